@@ -207,11 +207,10 @@ impl City {
     /// Validates and builds the lookup tables; called after deserialising.
     fn finish(&mut self) -> Result<(), CityError> {
         let b = self.bbox;
-        if !(b.min_lat < b.max_lat && b.min_lng < b.max_lng)
-            || ![b.min_lat, b.max_lat, b.min_lng, b.max_lng]
-                .iter()
-                .all(|v| v.is_finite())
-        {
+        let finite = [b.min_lat, b.max_lat, b.min_lng, b.max_lng]
+            .iter()
+            .all(|v| v.is_finite());
+        if !finite || b.min_lat >= b.max_lat || b.min_lng >= b.max_lng {
             return Err(CityError::Invalid(format!(
                 "bbox must have min < max and finite values: {b:?}"
             )));
@@ -240,10 +239,14 @@ impl City {
     }
 
     pub fn from_json(text: &str) -> Result<City, CityError> {
-        let mut c: City =
-            serde_json::from_str(text).map_err(|e| CityError::Invalid(e.to_string()))?;
-        c.finish()?;
-        Ok(c)
+        let c: City = serde_json::from_str(text).map_err(|e| CityError::Invalid(e.to_string()))?;
+        c.validated()
+    }
+
+    /// Checks a deserialised city (e.g. one embedded in a manifest) and builds its lookup tables.
+    pub fn validated(mut self) -> Result<City, CityError> {
+        self.finish()?;
+        Ok(self)
     }
 
     pub fn load(path: &Path) -> Result<City, CityError> {
@@ -308,7 +311,7 @@ impl City {
     pub fn offset(&self, c: Cell, dr: i32, dc: i32) -> Option<Cell> {
         let r = c.row as i64 + dr as i64;
         let col = c.col as i64 + dc as i64;
-        (r >= 0 && col >= 0 && r < self.rows as i64 && col < self.cols as i64).then(|| Cell {
+        (r >= 0 && col >= 0 && r < self.rows as i64 && col < self.cols as i64).then_some(Cell {
             row: r as u32,
             col: col as u32,
         })

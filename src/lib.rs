@@ -3,8 +3,12 @@
 //! One definition of each shared thing (DESIGN.md): [`city`] maps positions and times to states, [`action`]
 //! fixes the 10 moves, [`features`] builds a state's tensor.
 pub mod action;
+pub mod checkpoint;
 pub mod city;
 pub mod features;
+pub mod nn;
+pub mod policy;
+pub mod serve;
 
 /// Generated gRPC types and services of `proto/cac/v1/policy.proto`.
 pub mod proto {

@@ -1,0 +1,206 @@
+//! The networks, defined once: an encoder of the `[5, 5, 5]` state tensor and a 10-way head. The actor, the
+//! critics and every baseline are this `PolicyNet` under a different variable-store path.
+use serde::{Deserialize, Serialize};
+use tch::{nn, nn::Module, Kind, Tensor};
+
+use crate::action::NUM_ACTIONS;
+use crate::features::{CHANNELS, FEATURE_LEN, SIDE};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum EncoderKind {
+    /// The authors' encoder: two 3x3 convolutions with stride-1 max pooling, then Linear(30, hidden).
+    Conv,
+    /// A two-layer perceptron over the flattened 125 features.
+    Mlp,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NetConfig {
+    pub encoder: EncoderKind,
+    pub hidden: i64,
+    /// Slope of the LeakyReLU activations (the authors used 0.2).
+    pub leaky_slope: f64,
+}
+
+impl Default for NetConfig {
+    fn default() -> Self {
+        NetConfig {
+            encoder: EncoderKind::Conv,
+            hidden: 64,
+            leaky_slope: 0.2,
+        }
+    }
+}
+
+// One encoder per network, built once: the size difference between variants does not matter.
+#[allow(clippy::large_enum_variant)]
+enum Encoder {
+    Conv {
+        c1: nn::Conv2D,
+        c2: nn::Conv2D,
+        fc: nn::Linear,
+        norm: nn::LayerNorm,
+    },
+    Mlp {
+        l1: nn::Linear,
+        l2: nn::Linear,
+        norm: nn::LayerNorm,
+    },
+}
+
+/// Encoder + linear head to 10 outputs (logits for a policy, Q values for a critic).
+pub struct PolicyNet {
+    encoder: Encoder,
+    head: nn::Linear,
+    slope: Tensor,
+    pub config: NetConfig,
+}
+
+/// Stride-1 2x2 max pooling as the max of four shifted views: identical output, several times faster forward
+/// than the stock kernel on 5x5 maps (PERF-NOTES), but slower backward, so only used without gradients.
+fn max_pool_shifted(x: &Tensor) -> Tensor {
+    let (h, w) = (x.size()[2], x.size()[3]);
+    let v = |dh: i64, dw: i64| x.narrow(2, dh, h - 1).narrow(3, dw, w - 1);
+    v(0, 0)
+        .maximum(&v(0, 1))
+        .maximum(&v(1, 0).maximum(&v(1, 1)))
+}
+
+impl PolicyNet {
+    pub fn new(p: &nn::Path, config: &NetConfig) -> PolicyNet {
+        let h = config.hidden;
+        let encoder = match config.encoder {
+            EncoderKind::Conv => Encoder::Conv {
+                c1: nn::conv2d(
+                    p / "c1",
+                    CHANNELS as i64,
+                    20,
+                    3,
+                    nn::ConvConfig {
+                        padding: 1,
+                        ..Default::default()
+                    },
+                ),
+                c2: nn::conv2d(p / "c2", 20, 30, 3, Default::default()),
+                fc: nn::linear(p / "fc", 30, h, Default::default()),
+                norm: nn::layer_norm(p / "norm", vec![h], Default::default()),
+            },
+            EncoderKind::Mlp => Encoder::Mlp {
+                l1: nn::linear(p / "l1", FEATURE_LEN as i64, h, Default::default()),
+                l2: nn::linear(p / "l2", h, h, Default::default()),
+                norm: nn::layer_norm(p / "norm", vec![h], Default::default()),
+            },
+        };
+        let head = nn::linear(p / "head", h, NUM_ACTIONS as i64, Default::default());
+        let slope = Tensor::from_slice(&[config.leaky_slope as f32]).to_device(p.device());
+        PolicyNet {
+            encoder,
+            head,
+            slope,
+            config: config.clone(),
+        }
+    }
+
+    fn act(&self, x: &Tensor) -> Tensor {
+        // prelu with a constant weight is LeakyReLU(slope) in one kernel (Tensor::leaky_relu fixes 0.01).
+        x.prelu(&self.slope)
+    }
+
+    /// Outputs `[B, 10]` for a batch of states `[B, 5, 5, 5]` (or `[B, 125]`). `grad` picks the pooling kernel
+    /// that is fastest for a pass with or without back-propagation; both compute the same values.
+    pub fn forward(&self, xs: &Tensor, grad: bool) -> Tensor {
+        let b = xs.size()[0];
+        let z = match &self.encoder {
+            Encoder::Conv { c1, c2, fc, norm } => {
+                let pool = |x: &Tensor| {
+                    if grad {
+                        x.max_pool2d([2, 2], [1, 1], [0, 0], [1, 1], false)
+                    } else {
+                        max_pool_shifted(x)
+                    }
+                };
+                let x = xs.reshape([b, CHANNELS as i64, SIDE as i64, SIDE as i64]);
+                let x = pool(&self.act(&x.apply(c1)));
+                let x = pool(&self.act(&x.apply(c2)));
+                self.act(&norm.forward(&x.flatten(1, -1).apply(fc)))
+            }
+            Encoder::Mlp { l1, l2, norm } => {
+                let x = xs.reshape([b, FEATURE_LEN as i64]);
+                let x = self.act(&x.apply(l1));
+                self.act(&norm.forward(&x.apply(l2)))
+            }
+        };
+        z.apply(&self.head)
+    }
+}
+
+/// Masked softmax over the 10 actions: `mask` is `[B, 10]` bool (true = allowed); a row with nothing allowed
+/// keeps its unmasked distribution rather than producing NaN.
+pub fn masked_softmax(logits: &Tensor, mask: Option<&Tensor>) -> Tensor {
+    match mask {
+        None => logits.softmax(-1, Kind::Float),
+        Some(m) => {
+            let any = m.any_dim(-1, true);
+            let m = m.logical_or(&any.logical_not());
+            logits
+                .masked_fill(&m.logical_not(), f64::NEG_INFINITY)
+                .softmax(-1, Kind::Float)
+        }
+    }
+}
+
+/// Greedy distribution (one-hot on the best allowed action), used for Q-value policies such as CQL.
+pub fn masked_greedy(q: &Tensor, mask: Option<&Tensor>) -> Tensor {
+    let q = match mask {
+        None => q.shallow_clone(),
+        Some(m) => q.masked_fill(&m.logical_not(), f64::NEG_INFINITY),
+    };
+    let best = q.argmax(-1, true);
+    q.zeros_like().scatter_value(-1, &best, 1.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Device;
+
+    #[test]
+    fn both_poolings_agree_and_shapes_hold() {
+        tch::manual_seed(0);
+        for enc in [EncoderKind::Conv, EncoderKind::Mlp] {
+            let vs = nn::VarStore::new(Device::Cpu);
+            let net = PolicyNet::new(
+                &vs.root(),
+                &NetConfig {
+                    encoder: enc,
+                    hidden: 64,
+                    leaky_slope: 0.2,
+                },
+            );
+            let x = Tensor::randn([7, 5, 5, 5], (Kind::Float, Device::Cpu));
+            let a = net.forward(&x, true);
+            let b = tch::no_grad(|| net.forward(&x, false));
+            assert_eq!(a.size(), vec![7, 10]);
+            let diff = (a - b).abs().max().double_value(&[]);
+            assert!(diff < 1e-6, "{enc:?}: {diff}");
+        }
+    }
+
+    #[test]
+    fn masking_zeroes_forbidden_moves() {
+        let logits = Tensor::from_slice(&[1.0f32, 2.0, 3.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+            .reshape([1, 10]);
+        let mut allowed = [true; 10];
+        allowed[2] = false;
+        let mask = Tensor::from_slice(&allowed).reshape([1, 10]);
+        let p = masked_softmax(&logits, Some(&mask));
+        assert_eq!(p.double_value(&[0, 2]), 0.0);
+        assert!((p.sum(Kind::Float).double_value(&[]) - 1.0).abs() < 1e-6);
+        let g = masked_greedy(&logits, Some(&mask));
+        assert_eq!(g.double_value(&[0, 1]), 1.0);
+        let none = Tensor::from_slice(&[false; 10]).reshape([1, 10]);
+        let p = masked_softmax(&logits, Some(&none));
+        assert!((p.sum(Kind::Float).double_value(&[]) - 1.0).abs() < 1e-6);
+    }
+}

@@ -1,0 +1,224 @@
+//! A loaded, validated policy: the one place that turns feature rows into action distributions, shared by the
+//! evaluator and the server so that what is served is exactly what was evaluated.
+use std::collections::HashMap;
+use std::path::Path;
+
+use tch::{nn, Device, Kind, Tensor};
+
+use crate::action::NUM_ACTIONS;
+use crate::checkpoint::{self, CheckpointError, Manifest, PolicyHead, ACTOR_FILE};
+use crate::features::FEATURE_LEN;
+use crate::nn::{masked_greedy, masked_softmax, PolicyNet};
+
+/// Variable-store path of the actor (or, for Q-value policies, the Q network that is served).
+pub const ACTOR_PATH: &str = "actor";
+
+pub struct Policy {
+    pub manifest: Manifest,
+    net: PolicyNet,
+    _vs: nn::VarStore,
+    mean: Tensor,
+    std: Tensor,
+    device: Device,
+}
+
+impl Policy {
+    /// Loads a version folder (or a model folder's `latest`): manifest, sha256 of every file, schema hash,
+    /// tensor names and shapes, and a finite forward pass on a sanity batch.
+    pub fn load(path: &Path, device: Device) -> Result<Policy, CheckpointError> {
+        let dir = checkpoint::resolve(path)?;
+        let manifest = checkpoint::read_verified(&dir)?;
+        let weights_path = dir.join(ACTOR_FILE);
+        let weights_err = |reason: String| CheckpointError::Weights {
+            path: dir.display().to_string(),
+            reason,
+        };
+        let mut vs = nn::VarStore::new(device);
+        let net = PolicyNet::new(&(vs.root() / ACTOR_PATH), &manifest.network);
+        let stored: HashMap<String, Tensor> = Tensor::read_safetensors(&weights_path)
+            .map_err(|e| weights_err(e.to_string()))?
+            .into_iter()
+            .collect();
+        // VarStore::load copies with broadcasting, so a wrongly shaped tensor could slip through: check first.
+        let vars = vs.variables();
+        for (name, var) in &vars {
+            let t = stored
+                .get(name)
+                .ok_or_else(|| weights_err(format!("tensor {name} missing")))?;
+            if t.size() != var.size() {
+                return Err(weights_err(format!(
+                    "tensor {name} has shape {:?}, the network needs {:?}",
+                    t.size(),
+                    var.size()
+                )));
+            }
+        }
+        if let Some(extra) = stored.keys().find(|k| !vars.contains_key(*k)) {
+            return Err(weights_err(format!("unexpected tensor {extra}")));
+        }
+        vs.load(&weights_path)
+            .map_err(|e| weights_err(e.to_string()))?;
+        vs.freeze();
+        let to_t = |v: &[f32]| {
+            Tensor::from_slice(v)
+                .to_device(device)
+                .reshape([1, FEATURE_LEN as i64])
+        };
+        let policy = Policy {
+            mean: to_t(&manifest.normalization.mean),
+            std: to_t(&manifest.normalization.std),
+            manifest,
+            net,
+            _vs: vs,
+            device,
+        };
+        let probe = policy.distribution_raw(&vec![0.0; 4 * FEATURE_LEN], None);
+        if probe.iter().any(|v| !v.is_finite()) {
+            return Err(weights_err(
+                "sanity forward pass produced non-finite values".into(),
+            ));
+        }
+        Ok(policy)
+    }
+
+    pub fn version(&self) -> String {
+        format!("{}/{}", self.manifest.name, self.manifest.version)
+    }
+
+    pub fn device(&self) -> Device {
+        self.device
+    }
+
+    /// Distributions for `n` raw (un-normalised) feature rows (`n * 125` floats), with an optional
+    /// `n * 10` mask of allowed actions; returns `n * 10` probabilities.
+    pub fn distribution_raw(&self, raw: &[f32], mask: Option<&[bool]>) -> Vec<f32> {
+        assert_eq!(
+            raw.len() % FEATURE_LEN,
+            0,
+            "feature rows must be {FEATURE_LEN} floats each"
+        );
+        let n = (raw.len() / FEATURE_LEN) as i64;
+        tch::no_grad(|| {
+            let x = Tensor::from_slice(raw)
+                .to_device(self.device)
+                .reshape([n, FEATURE_LEN as i64]);
+            let x = (x - &self.mean) / &self.std;
+            let mask = mask.map(|m| {
+                Tensor::from_slice(m)
+                    .to_device(self.device)
+                    .reshape([n, NUM_ACTIONS as i64])
+            });
+            let out = self.net.forward(&x, false);
+            let p = match self.manifest.policy_head {
+                PolicyHead::Softmax => masked_softmax(&out, mask.as_ref()),
+                PolicyHead::Greedy => masked_greedy(&out, mask.as_ref()),
+            };
+            let p = p.to_kind(Kind::Float).to_device(Device::Cpu).reshape([-1]);
+            Vec::<f32>::try_from(&p).expect("float tensor converts")
+        })
+    }
+}
+
+/// What a new checkpoint version says about itself (the rest of the manifest is filled in here).
+pub struct NewVersion<'a> {
+    pub name: &'a str,
+    pub version: &'a str,
+    pub algorithm: &'a str,
+    pub policy_head: PolicyHead,
+    pub network: crate::nn::NetConfig,
+    pub normalization: crate::features::Normalization,
+    pub city: crate::city::City,
+    pub training: serde_json::Value,
+    pub dataset_hash: Option<String>,
+    pub evaluation: Option<serde_json::Value>,
+}
+
+/// Writes the served network (variables under [`ACTOR_PATH`] of `actor`) plus any extra weight stores (critics,
+/// optimiser state) as one checkpoint version under `model_dir`.
+pub fn write_checkpoint(
+    model_dir: &Path,
+    meta: NewVersion<'_>,
+    actor: &nn::VarStore,
+    extra: &[(&str, &nn::VarStore)],
+) -> Result<std::path::PathBuf, CheckpointError> {
+    let mut manifest = Manifest {
+        format_version: checkpoint::FORMAT_VERSION,
+        name: meta.name.to_string(),
+        version: meta.version.to_string(),
+        algorithm: meta.algorithm.to_string(),
+        created_at: chrono::Utc::now(),
+        feature_schema: crate::features::FeatureSchema::current(),
+        normalization: meta.normalization,
+        network: meta.network,
+        policy_head: meta.policy_head,
+        actions: crate::action::Action::names(),
+        training: meta.training,
+        dataset_hash: meta.dataset_hash,
+        evaluation: meta.evaluation,
+        files: Default::default(),
+        city: meta.city,
+    };
+    checkpoint::write_version(model_dir, &mut manifest, |dir| {
+        let mut names = vec![ACTOR_FILE.to_string()];
+        save_subtree(actor, ACTOR_PATH, &dir.join(ACTOR_FILE))?;
+        for (file, vs) in extra {
+            vs.save(dir.join(file)).map_err(|e| e.to_string())?;
+            names.push(file.to_string());
+        }
+        Ok(names)
+    })
+}
+
+/// Saves only the variables under `prefix.` so a store holding actor and critics yields an actor-only file.
+fn save_subtree(vs: &nn::VarStore, prefix: &str, path: &Path) -> Result<(), String> {
+    let vars = vs.variables();
+    let mut named: Vec<(String, Tensor)> = vars
+        .into_iter()
+        .filter(|(k, _)| k.starts_with(&format!("{prefix}.")))
+        .collect();
+    if named.is_empty() {
+        return Err(format!("no variables under {prefix}"));
+    }
+    named.sort_by(|a, b| a.0.cmp(&b.0));
+    let refs: Vec<(&str, Tensor)> = named
+        .iter()
+        .map(|(k, t)| (k.as_str(), t.to_device(Device::Cpu)))
+        .collect();
+    Tensor::write_safetensors(&refs, path).map_err(|e| e.to_string())
+}
+
+/// Writes a randomly initialised actor (algorithm `init`): a checkpoint to wire up and smoke-test a server
+/// before any training, never a policy to serve vehicles with.
+pub fn write_initialised(
+    model_dir: &Path,
+    version: &str,
+    city: crate::city::City,
+    seed: i64,
+) -> Result<std::path::PathBuf, CheckpointError> {
+    tch::manual_seed(seed);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let network = crate::nn::NetConfig::default();
+    let _net = PolicyNet::new(&(vs.root() / ACTOR_PATH), &network);
+    let name = model_dir
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or("model")
+        .to_string();
+    write_checkpoint(
+        model_dir,
+        NewVersion {
+            name: &name,
+            version,
+            algorithm: "init",
+            policy_head: PolicyHead::Softmax,
+            network,
+            normalization: crate::features::Normalization::identity(),
+            city,
+            training: serde_json::json!({ "note": "random initialisation, not trained", "seed": seed }),
+            dataset_hash: None,
+            evaluation: None,
+        },
+        &vs,
+        &[],
+    )
+}

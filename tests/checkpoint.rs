@@ -1,0 +1,95 @@
+//! Checkpoint round trip and refusal of tampered or mismatched checkpoints (DESIGN.md §5).
+mod common;
+
+use cac_serve::checkpoint::{self, CheckpointError};
+use cac_serve::features::FEATURE_LEN;
+use cac_serve::policy::Policy;
+use tch::{Device, Kind, Tensor};
+
+#[test]
+fn round_trip_gives_bit_identical_outputs() {
+    let dir = tempfile::tempdir().unwrap();
+    let (path, _vs, net) = common::write_random_actor(dir.path(), "m", "v1", 7);
+    let x = Tensor::randn([16, FEATURE_LEN as i64], (Kind::Float, Device::Cpu));
+    let raw: Vec<f32> = Vec::try_from(&x.reshape([-1])).unwrap();
+    let served = Policy::load(&path, Device::Cpu)
+        .unwrap()
+        .distribution_raw(&raw, None);
+    let via_latest = Policy::load(&dir.path().join("m"), Device::Cpu)
+        .unwrap()
+        .distribution_raw(&raw, None);
+    assert_eq!(
+        served, via_latest,
+        "the version folder and the latest pointer load different weights"
+    );
+    let direct = tch::no_grad(|| net.forward(&x, false).softmax(-1, Kind::Float));
+    let direct: Vec<f32> = Vec::try_from(&direct.reshape([-1])).unwrap();
+    assert_eq!(
+        served, direct,
+        "served distribution is not bit-identical to the saved network's"
+    );
+    for row in served.chunks(10) {
+        assert!((row.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+    }
+    assert_eq!(
+        checkpoint::list_versions(&dir.path().join("m")).unwrap(),
+        vec!["v1"]
+    );
+}
+
+#[test]
+fn tampered_weights_are_refused_with_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let (path, _, _) = common::write_random_actor(dir.path(), "m", "v1", 1);
+    let file = path.join(checkpoint::ACTOR_FILE);
+    let mut bytes = std::fs::read(&file).unwrap();
+    let last = bytes.len() - 1;
+    bytes[last] ^= 0x55;
+    std::fs::write(&file, bytes).unwrap();
+    let err = Policy::load(&path, Device::Cpu)
+        .err()
+        .expect("tampered checkpoint must be refused");
+    assert!(matches!(err, CheckpointError::Tampered { .. }), "{err}");
+    assert!(
+        err.to_string()
+            .contains("sha256 mismatch for actor.safetensors"),
+        "{err}"
+    );
+}
+
+#[test]
+fn schema_mismatch_and_missing_pointer_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let (path, _, _) = common::write_random_actor(dir.path(), "m", "v1", 2);
+    let mpath = path.join(checkpoint::MANIFEST);
+    let text = std::fs::read_to_string(&mpath)
+        .unwrap()
+        .replace(&cac_serve::features::schema_hash(), &"0".repeat(64));
+    std::fs::write(&mpath, text).unwrap();
+    let err = Policy::load(&path, Device::Cpu).err().unwrap();
+    assert!(
+        matches!(err, CheckpointError::SchemaMismatch { .. }),
+        "{err}"
+    );
+    let err = Policy::load(dir.path(), Device::Cpu).err().unwrap();
+    assert!(
+        err.to_string()
+            .contains("neither manifest.json nor a latest pointer"),
+        "{err}"
+    );
+}
+
+#[test]
+fn versions_are_immutable_and_no_temporary_folder_remains() {
+    let dir = tempfile::tempdir().unwrap();
+    common::write_random_actor(dir.path(), "m", "v1", 3);
+    let result = std::panic::catch_unwind(|| common::write_random_actor(dir.path(), "m", "v1", 4));
+    assert!(result.is_err(), "rewriting an existing version must fail");
+    let leftovers: Vec<_> = std::fs::read_dir(dir.path().join("m"))
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with(".tmp"))
+        .collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
+}
