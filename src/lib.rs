@@ -8,6 +8,7 @@ pub mod city;
 pub mod features;
 pub mod nn;
 pub mod policy;
+pub mod rl;
 pub mod serve;
 
 /// Generated gRPC types and services of `proto/cac/v1/policy.proto`.

@@ -133,13 +133,13 @@ pub struct NewVersion<'a> {
     pub evaluation: Option<serde_json::Value>,
 }
 
-/// Writes the served network (variables under [`ACTOR_PATH`] of `actor`) plus any extra weight stores (critics,
-/// optimiser state) as one checkpoint version under `model_dir`.
+/// Writes the served network (tensors named `actor.*`) plus any extra named tensor groups (critics, targets,
+/// optimiser state for resuming), one safetensors file each, as one checkpoint version under `model_dir`.
 pub fn write_checkpoint(
     model_dir: &Path,
     meta: NewVersion<'_>,
-    actor: &nn::VarStore,
-    extra: &[(&str, &nn::VarStore)],
+    served: &[(String, Tensor)],
+    extra: &[(String, Vec<(String, Tensor)>)],
 ) -> Result<std::path::PathBuf, CheckpointError> {
     let mut manifest = Manifest {
         format_version: checkpoint::FORMAT_VERSION,
@@ -158,33 +158,39 @@ pub fn write_checkpoint(
         files: Default::default(),
         city: meta.city,
     };
+    if served.is_empty()
+        || served
+            .iter()
+            .any(|(k, _)| !k.starts_with(&format!("{ACTOR_PATH}.")))
+    {
+        return Err(CheckpointError::Invalid(format!(
+            "served tensors must be named {ACTOR_PATH}.*"
+        )));
+    }
     checkpoint::write_version(model_dir, &mut manifest, |dir| {
+        save_named(served, &dir.join(ACTOR_FILE))?;
         let mut names = vec![ACTOR_FILE.to_string()];
-        save_subtree(actor, ACTOR_PATH, &dir.join(ACTOR_FILE))?;
-        for (file, vs) in extra {
-            vs.save(dir.join(file)).map_err(|e| e.to_string())?;
-            names.push(file.to_string());
+        for (file, tensors) in extra {
+            save_named(tensors, &dir.join(file))?;
+            names.push(file.clone());
         }
         Ok(names)
     })
 }
 
-/// Saves only the variables under `prefix.` so a store holding actor and critics yields an actor-only file.
-fn save_subtree(vs: &nn::VarStore, prefix: &str, path: &Path) -> Result<(), String> {
-    let vars = vs.variables();
-    let mut named: Vec<(String, Tensor)> = vars
-        .into_iter()
-        .filter(|(k, _)| k.starts_with(&format!("{prefix}.")))
-        .collect();
-    if named.is_empty() {
-        return Err(format!("no variables under {prefix}"));
-    }
-    named.sort_by(|a, b| a.0.cmp(&b.0));
-    let refs: Vec<(&str, Tensor)> = named
+/// Named tensors of a variable store, for [`write_checkpoint`].
+pub fn named(vs: &nn::VarStore) -> Vec<(String, Tensor)> {
+    let mut v: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+fn save_named(tensors: &[(String, Tensor)], path: &Path) -> Result<(), String> {
+    let cpu: Vec<(&str, Tensor)> = tensors
         .iter()
         .map(|(k, t)| (k.as_str(), t.to_device(Device::Cpu)))
         .collect();
-    Tensor::write_safetensors(&refs, path).map_err(|e| e.to_string())
+    Tensor::write_safetensors(&cpu, path).map_err(|e| e.to_string())
 }
 
 /// Writes a randomly initialised actor (algorithm `init`): a checkpoint to wire up and smoke-test a server
@@ -218,7 +224,7 @@ pub fn write_initialised(
             dataset_hash: None,
             evaluation: None,
         },
-        &vs,
+        &named(&vs),
         &[],
     )
 }

@@ -6,7 +6,7 @@ use cac_serve::checkpoint::PolicyHead;
 use cac_serve::city::{BBox, City, FareRule, Poi, PoiKind};
 use cac_serve::features::Normalization;
 use cac_serve::nn::{NetConfig, PolicyNet};
-use cac_serve::policy::{write_checkpoint, NewVersion, ACTOR_PATH};
+use cac_serve::policy::{named, write_checkpoint, NewVersion, ACTOR_PATH};
 use tch::{nn, Device};
 
 /// 6 x 8 cells of about 1 km near Shenzhen; cell 9 (row 1, col 1) is inaccessible.
@@ -68,7 +68,7 @@ pub fn write_random_actor(
             dataset_hash: None,
             evaluation: None,
         },
-        &vs,
+        &named(&vs),
         &[],
     )
     .unwrap();

@@ -1,0 +1,163 @@
+//! Training hyper-parameters. Each is a command-line flag and may come from a JSON config file; the effective
+//! set is saved in the checkpoint manifest. Defaults are the authors' run where the paper is silent.
+use serde::{Deserialize, Serialize};
+
+use crate::nn::EncoderKind;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Algo {
+    /// Conservative Actor-Critic: discrete SAC with twin critics plus the CQL regulariser.
+    Cac,
+    /// Discrete CQL: double DQN with the conservative regulariser; greedy policy.
+    Cql,
+    /// Discrete SAC: CAC without the regulariser.
+    Sac,
+    /// Behaviour cloning of the data's actions.
+    Bc,
+}
+
+impl Algo {
+    pub fn name(self) -> &'static str {
+        match self {
+            Algo::Cac => "cac",
+            Algo::Cql => "cql",
+            Algo::Sac => "sac",
+            Algo::Bc => "bc",
+        }
+    }
+}
+
+/// Declares the hyper-parameters once: the resolved struct (serde, with defaults) and the clap flags (all
+/// optional, so that an unset flag falls back to the config file and then to the default).
+macro_rules! hyper_params {
+    ($($(#[doc = $doc:literal])* $name:ident : $ty:ty = $default:expr;)*) => {
+        #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+        #[serde(default, deny_unknown_fields)]
+        pub struct HyperParams { $($(#[doc = $doc])* pub $name: $ty,)* }
+
+        impl Default for HyperParams {
+            fn default() -> Self { HyperParams { $($name: $default,)* } }
+        }
+
+        #[derive(Debug, Clone, Default, clap::Args)]
+        pub struct HyperArgs { $($(#[doc = $doc])* #[arg(long)] pub $name: Option<$ty>,)* }
+
+        impl HyperArgs {
+            /// Flags over `base` (a config file's values or the defaults).
+            pub fn over(&self, mut base: HyperParams) -> HyperParams {
+                $(if let Some(v) = self.$name.clone() { base.$name = v; })*
+                base
+            }
+        }
+    };
+}
+
+hyper_params! {
+    /// Gradient steps.
+    steps: u64 = 90_000;
+    /// Transitions per minibatch.
+    batch: i64 = 64;
+    /// Critic (and CQL Q-network) learning rate.
+    critic_lr: f64 = 6.25e-5;
+    /// Actor (and BC) learning rate.
+    actor_lr: f64 = 1e-4;
+    /// Adam epsilon.
+    adam_eps: f64 = 1e-4;
+    /// Discount factor.
+    gamma: f64 = 0.99;
+    /// Entropy temperature zeta (initial value when auto-tuned).
+    zeta: f64 = 1.0;
+    /// Tune zeta toward a target entropy instead of keeping it fixed.
+    auto_entropy: bool = false;
+    /// Target entropy as a fraction of the uniform policy's entropy ln(10), when auto-tuned.
+    target_entropy_ratio: f64 = 0.5;
+    /// Learning rate of the temperature, when auto-tuned.
+    temperature_lr: f64 = 3e-4;
+    /// Weight beta of the conservative regulariser (CAC, CQL).
+    beta: f64 = 0.1;
+    /// Hard target copy every this many steps.
+    target_update_every: u64 = 8000;
+    /// Polyak averaging factor per step instead of hard copies (0 = hard copies).
+    polyak_tau: f64 = 0.0;
+    /// Network encoder.
+    encoder: EncoderKind = EncoderKind::Conv;
+    /// Width of the encoder's last layer.
+    hidden: i64 = 64;
+    /// Write a checkpoint every this many steps (0 = only the final one).
+    save_every: u64 = 10_000;
+    /// Log losses to the CSV every this many steps.
+    log_every: u64 = 100;
+    /// libtorch intra-op threads.
+    threads: i32 = 2;
+}
+
+impl HyperParams {
+    pub fn validate(&self) -> Result<(), String> {
+        let checks = [
+            (self.steps > 0, "steps must be positive"),
+            (self.batch > 0, "batch must be positive"),
+            (
+                self.critic_lr > 0.0 && self.actor_lr > 0.0 && self.temperature_lr > 0.0,
+                "learning rates must be positive",
+            ),
+            (self.adam_eps > 0.0, "adam_eps must be positive"),
+            (
+                (0.0..=1.0).contains(&self.gamma),
+                "gamma must lie in [0, 1]",
+            ),
+            (self.zeta > 0.0, "zeta must be positive"),
+            (self.beta >= 0.0, "beta must be non-negative"),
+            (
+                (0.0..1.0).contains(&self.target_entropy_ratio),
+                "target_entropy_ratio must lie in [0, 1)",
+            ),
+            (
+                self.target_update_every > 0,
+                "target_update_every must be positive",
+            ),
+            (
+                (0.0..=1.0).contains(&self.polyak_tau),
+                "polyak_tau must lie in [0, 1]",
+            ),
+            (self.hidden > 0, "hidden must be positive"),
+            (self.log_every > 0, "log_every must be positive"),
+            (self.threads > 0, "threads must be positive"),
+        ];
+        match checks.iter().find(|(ok, _)| !ok) {
+            Some((_, msg)) => Err(msg.to_string()),
+            None => Ok(()),
+        }
+    }
+
+    pub fn net(&self) -> crate::nn::NetConfig {
+        crate::nn::NetConfig {
+            encoder: self.encoder,
+            hidden: self.hidden,
+            leaky_slope: 0.2,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flags_override_file_which_overrides_defaults() {
+        let file: HyperParams = serde_json::from_str(r#"{"batch": 256, "gamma": 0.9}"#).unwrap();
+        let args = HyperArgs {
+            gamma: Some(0.5),
+            ..Default::default()
+        };
+        let p = args.over(file);
+        assert_eq!((p.batch, p.gamma, p.critic_lr), (256, 0.5, 6.25e-5));
+        assert!(serde_json::from_str::<HyperParams>(r#"{"bogus": 1}"#).is_err());
+        assert!(HyperParams {
+            gamma: 2.0,
+            ..Default::default()
+        }
+        .validate()
+        .is_err());
+    }
+}

@@ -1,0 +1,8 @@
+//! Offline reinforcement learning: the static buffer, the shared losses and optimiser, the algorithms (CAC,
+//! CQL, SAC, BC) and the training loop.
+pub mod adam;
+pub mod algos;
+pub mod buffer;
+pub mod config;
+pub mod losses;
+pub mod trainer;

@@ -1,0 +1,286 @@
+//! The training loop shared by every algorithm: seeded minibatches, progress bar, CSV training curves,
+//! periodic atomic checkpoints with a `latest` pointer, exact resume, and a stop on non-finite losses.
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use indicatif::{ProgressBar, ProgressStyle};
+use tch::{Device, Tensor};
+
+use crate::checkpoint::{self, CheckpointError};
+use crate::city::City;
+use crate::features::Normalization;
+use crate::policy::{write_checkpoint, NewVersion};
+use crate::rl::algos::{self, Algorithm, StepStats};
+use crate::rl::buffer::OfflineBuffer;
+use crate::rl::config::{Algo, HyperParams};
+
+pub const OPTIM_FILE: &str = "optim.safetensors";
+pub const CURVES_FILE: &str = "training.csv";
+
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error("invalid hyper-parameters: {0}")]
+    Config(String),
+    #[error("non-finite loss at step {step} ({detail}); the last good checkpoint is {last_good}")]
+    NonFinite {
+        step: u64,
+        detail: String,
+        last_good: String,
+    },
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+    #[error("cannot resume from {path}: {reason}")]
+    Resume { path: String, reason: String },
+    #[error("{path}: {source}")]
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
+}
+
+/// Everything a run needs besides the buffer.
+pub struct RunSpec {
+    pub algo: Algo,
+    pub hp: HyperParams,
+    pub seed: u64,
+    /// Model folder (`models/NAME`); versions `step-NNNNNNNN` are written beneath it.
+    pub out: PathBuf,
+    pub resume: bool,
+    pub city: City,
+    pub normalization: Normalization,
+    pub dataset_hash: Option<String>,
+    pub progress: bool,
+}
+
+pub struct RunOutcome {
+    pub final_dir: PathBuf,
+    pub steps: u64,
+    pub last: [f64; 6],
+    pub steps_per_sec: f64,
+}
+
+pub fn version_name(step: u64) -> String {
+    format!("step-{step:08}")
+}
+
+pub fn train(buffer: &OfflineBuffer, spec: &RunSpec) -> Result<RunOutcome, TrainError> {
+    spec.hp.validate().map_err(TrainError::Config)?;
+    tch::set_num_threads(spec.hp.threads);
+    tch::manual_seed(spec.seed as i64);
+    let device = buffer.device;
+    let mut algo = algos::build(spec.algo, &spec.hp, device);
+    let mut step = 0;
+    let mut last_good = String::from("none");
+    if spec.resume {
+        let dir = checkpoint::resolve(&spec.out)?;
+        step = restore(algo.as_mut(), &dir, spec)?;
+        last_good = dir.display().to_string();
+    }
+    let curves_path = spec.out.join(CURVES_FILE);
+    std::fs::create_dir_all(&spec.out).map_err(|source| TrainError::Io {
+        path: spec.out.display().to_string(),
+        source,
+    })?;
+    let mut curves = open_curves(&curves_path, step)?;
+    let bar = progress_bar(spec, step);
+    let started = Instant::now();
+    let first_step = step;
+    let mut last = [0.0; 6];
+    let mut final_dir = PathBuf::from(&last_good);
+    while step < spec.hp.steps {
+        step += 1;
+        let batch = buffer.sample(spec.hp.batch, spec.seed, step);
+        let stats = algo.update(&batch, step);
+        check_finite(&stats, step, &last_good)?;
+        if step % spec.hp.log_every == 0 || step == spec.hp.steps {
+            last = stats.values();
+            let rate = (step - first_step) as f64 / started.elapsed().as_secs_f64().max(1e-9);
+            let row: Vec<String> = std::iter::once(step.to_string())
+                .chain(last.iter().map(|v| format!("{v:.6}")))
+                .chain(std::iter::once(format!("{rate:.1}")))
+                .collect();
+            writeln!(curves, "{}", row.join(",")).map_err(|source| TrainError::Io {
+                path: curves_path.display().to_string(),
+                source,
+            })?;
+            bar.set_message(format!(
+                "critic {:.4} actor {:.4} Q {:.3} H {:.3} {:.0} steps/s",
+                last[0], last[1], last[2], last[3], rate
+            ));
+        }
+        bar.set_position(step);
+        let periodic = spec.hp.save_every > 0 && step % spec.hp.save_every == 0;
+        if periodic || step == spec.hp.steps {
+            let rate = (step - first_step) as f64 / started.elapsed().as_secs_f64().max(1e-9);
+            final_dir = save(algo.as_mut(), spec, step, rate, buffer.len())?;
+            last_good = final_dir.display().to_string();
+        }
+    }
+    curves.flush().map_err(|source| TrainError::Io {
+        path: curves_path.display().to_string(),
+        source,
+    })?;
+    bar.finish_and_clear();
+    let steps_per_sec = (step - first_step) as f64 / started.elapsed().as_secs_f64().max(1e-9);
+    Ok(RunOutcome {
+        final_dir,
+        steps: step,
+        last,
+        steps_per_sec,
+    })
+}
+
+fn check_finite(stats: &StepStats, step: u64, last_good: &str) -> Result<(), TrainError> {
+    let critic = stats.critic_loss.double_value(&[]);
+    let actor = stats.actor_loss.double_value(&[]);
+    if critic.is_finite() && actor.is_finite() {
+        return Ok(());
+    }
+    Err(TrainError::NonFinite {
+        step,
+        detail: format!("critic loss {critic}, actor loss {actor}"),
+        last_good: last_good.to_string(),
+    })
+}
+
+fn progress_bar(spec: &RunSpec, start: u64) -> ProgressBar {
+    if !spec.progress {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(spec.hp.steps);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{prefix} [{elapsed_precise}] {wide_bar} {pos}/{len} ({eta}) {msg}",
+        )
+        .expect("valid template"),
+    );
+    bar.set_prefix(spec.algo.name());
+    bar.set_position(start);
+    bar
+}
+
+/// Appends to the curves CSV of a resumed run (dropping rows past the resumed step), or starts a new one.
+fn open_curves(path: &Path, resumed_at: u64) -> Result<std::fs::File, TrainError> {
+    let io = |source| TrainError::Io {
+        path: path.display().to_string(),
+        source,
+    };
+    let header = format!("step,{},steps_per_sec", StepStats::NAMES.join(","));
+    let mut kept = vec![header];
+    if resumed_at > 0 {
+        if let Ok(text) = std::fs::read_to_string(path) {
+            kept.extend(
+                text.lines()
+                    .skip(1)
+                    .filter(|l| {
+                        l.split(',')
+                            .next()
+                            .and_then(|s| s.parse::<u64>().ok())
+                            .is_some_and(|s| s <= resumed_at)
+                    })
+                    .map(str::to_string),
+            );
+        }
+    }
+    let mut f = std::fs::File::create(path).map_err(io)?;
+    writeln!(f, "{}", kept.join("\n")).map_err(io)?;
+    Ok(f)
+}
+
+fn save(
+    algo: &mut dyn Algorithm,
+    spec: &RunSpec,
+    step: u64,
+    rate: f64,
+    transitions: i64,
+) -> Result<PathBuf, TrainError> {
+    let served = algo.served();
+    let head = algo.policy_head();
+    // A store saved as actor.safetensors is exactly the served file already written.
+    let mut extra: Vec<(String, algos::NamedTensors)> = algo
+        .stores()
+        .into_iter()
+        .map(|(stem, vs)| (format!("{stem}.safetensors"), crate::policy::named(vs)))
+        .filter(|(file, _)| file != crate::checkpoint::ACTOR_FILE)
+        .collect();
+    extra.push((OPTIM_FILE.to_string(), algos::optimizer_state(algo)));
+    let name = spec
+        .out
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or("model")
+        .to_string();
+    let training = serde_json::json!({
+        "algo": spec.algo.name(),
+        "seed": spec.seed,
+        "step": step,
+        "hyper_params": spec.hp,
+        "steps_per_sec": rate,
+        "transitions": transitions,
+        "device": format!("{:?}", tch::Device::cuda_if_available()),
+    });
+    let version = version_name(step);
+    let meta = NewVersion {
+        name: &name,
+        version: &version,
+        algorithm: spec.algo.name(),
+        policy_head: head,
+        network: spec.hp.net(),
+        normalization: spec.normalization.clone(),
+        city: spec.city.clone(),
+        training,
+        dataset_hash: spec.dataset_hash.clone(),
+        evaluation: None,
+    };
+    Ok(write_checkpoint(&spec.out, meta, &served, &extra)?)
+}
+
+/// Loads every store and the optimiser state of a checkpoint; returns the step it was written at.
+fn restore(algo: &mut dyn Algorithm, dir: &Path, spec: &RunSpec) -> Result<u64, TrainError> {
+    let err = |reason: String| TrainError::Resume {
+        path: dir.display().to_string(),
+        reason,
+    };
+    let manifest = checkpoint::read_verified(dir)?;
+    if manifest.algorithm != spec.algo.name() {
+        return Err(err(format!(
+            "checkpoint was trained with {}, not {}",
+            manifest.algorithm,
+            spec.algo.name()
+        )));
+    }
+    if manifest.network != spec.hp.net() {
+        return Err(err(
+            "network configuration differs from the checkpoint's".into()
+        ));
+    }
+    let step = manifest
+        .training
+        .get("step")
+        .and_then(|s| s.as_u64())
+        .ok_or_else(|| err("manifest has no training.step".into()))?;
+    for (stem, vs) in algo.stores() {
+        vs.load(dir.join(format!("{stem}.safetensors")))
+            .map_err(|e| err(format!("{stem}: {e}")))?;
+    }
+    let stored: HashMap<String, Tensor> = Tensor::read_safetensors(dir.join(OPTIM_FILE))
+        .map_err(|e| err(e.to_string()))?
+        .into_iter()
+        .map(|(k, t)| (k, t.to_device(Device::Cpu)))
+        .collect();
+    let stored: HashMap<String, Tensor> = stored
+        .into_iter()
+        .map(|(k, t)| (k, t.to_device(algo_device(algo))))
+        .collect();
+    algos::load_optimizer_state(algo, &stored).map_err(err)?;
+    Ok(step)
+}
+
+fn algo_device(algo: &mut dyn Algorithm) -> Device {
+    algo.stores()
+        .first()
+        .map(|(_, vs)| vs.device())
+        .unwrap_or(Device::Cpu)
+}

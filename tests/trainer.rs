@@ -1,0 +1,198 @@
+//! The offline trainer on tiny hand-made problems: the regulariser's effect, learning a known best path,
+//! and exact resume.
+mod common;
+
+use cac_serve::action::Action;
+use cac_serve::city::{Cell, City, TimeSlot};
+use cac_serve::features::{build_raw, Normalization, Traffic, TrafficLookup, FEATURE_LEN};
+use cac_serve::nn::EncoderKind;
+use cac_serve::policy::Policy;
+use cac_serve::rl::buffer::{OfflineBuffer, TransitionRows};
+use cac_serve::rl::config::{Algo, HyperParams};
+use cac_serve::rl::trainer::{train, RunSpec};
+use tch::Device;
+
+struct NoTraffic;
+impl TrafficLookup for NoTraffic {
+    fn traffic(&self, _: Cell, _: TimeSlot) -> Option<Traffic> {
+        None
+    }
+}
+
+const T: TimeSlot = TimeSlot { slot: 100, day: 2 };
+const ALPHA: f32 = 0.8;
+const FARE: f32 = 20.0;
+
+/// A corridor world on the tiny city's row 3 (8 cells, all accessible): the passenger waits at col 6.
+/// Every action is tried from every cell, so the data covers the whole MDP; the best path is to go east
+/// (or west from col 7) and pick up at col 6.
+fn corridor() -> (City, Vec<f32>, TransitionRows) {
+    let city = common::tiny_city();
+    let cols = city.cols as i64;
+    let mut feats = vec![0f32; cols as usize * FEATURE_LEN];
+    for c in 0..cols {
+        build_raw(
+            &city,
+            &NoTraffic,
+            Cell {
+                row: 3,
+                col: c as u32,
+            },
+            T,
+            &mut feats[c as usize * FEATURE_LEN..(c as usize + 1) * FEATURE_LEN],
+        );
+    }
+    let mut rows = TransitionRows::default();
+    for c in 0..cols {
+        for a in [Action::E, Action::W, Action::Stay, Action::Pickup] {
+            let (next, r, done) = match a {
+                Action::Pickup if c == 6 => (c, (2.0 - ALPHA) * FARE, true),
+                Action::E if c + 1 < cols => (c + 1, -ALPHA, false),
+                Action::W if c > 0 => (c - 1, -ALPHA, false),
+                _ => (c, -ALPHA, false),
+            };
+            rows.push(c, a.index() as i64, r, next, done);
+        }
+    }
+    (city, feats, rows)
+}
+
+fn quick_params(steps: u64) -> HyperParams {
+    HyperParams {
+        steps,
+        batch: 32,
+        critic_lr: 3e-3,
+        actor_lr: 1e-3,
+        gamma: 0.9,
+        zeta: 0.5,
+        target_update_every: 50,
+        encoder: EncoderKind::Mlp,
+        hidden: 64,
+        save_every: 0,
+        log_every: 50,
+        threads: 1,
+        ..Default::default()
+    }
+}
+
+/// libtorch's generator (network initialisation) is process-wide: runs in parallel test threads would
+/// interleave their draws, so training runs take turns.
+static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn run(algo: Algo, hp: HyperParams, out: &std::path::Path, resume: bool) -> std::path::PathBuf {
+    let _turn = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let (city, feats, rows) = corridor();
+    let norm = Normalization::fit(feats.chunks(FEATURE_LEN));
+    let buffer = OfflineBuffer::new(&feats, &norm, &rows, Device::Cpu).unwrap();
+    let spec = RunSpec {
+        algo,
+        hp,
+        seed: 5,
+        out: out.to_path_buf(),
+        resume,
+        city,
+        normalization: norm,
+        dataset_hash: None,
+        progress: false,
+    };
+    train(&buffer, &spec).unwrap().final_dir
+}
+
+fn best_actions(model: &std::path::Path) -> Vec<Action> {
+    let (_, feats, _) = corridor();
+    let policy = Policy::load(model, Device::Cpu).unwrap();
+    let probs = policy.distribution_raw(&feats, None);
+    probs
+        .chunks(10)
+        .map(|p| {
+            let best = (0..10).max_by(|&a, &b| p[a].total_cmp(&p[b])).unwrap();
+            Action::from_index(best).unwrap()
+        })
+        .collect()
+}
+
+#[test]
+fn cac_cql_and_sac_learn_the_best_path() {
+    let dir = tempfile::tempdir().unwrap();
+    for algo in [Algo::Cac, Algo::Cql, Algo::Sac] {
+        let model = run(
+            algo,
+            quick_params(1500),
+            &dir.path().join(algo.name()),
+            false,
+        );
+        let acts = best_actions(&model);
+        let want: Vec<Action> = (0..8)
+            .map(|c| {
+                if c < 6 {
+                    Action::E
+                } else if c == 6 {
+                    Action::Pickup
+                } else {
+                    Action::W
+                }
+            })
+            .collect();
+        assert_eq!(acts, want, "{} did not learn the corridor", algo.name());
+    }
+}
+
+#[test]
+fn resuming_equals_uninterrupted_training() {
+    let dir = tempfile::tempdir().unwrap();
+    let straight = run(
+        Algo::Cac,
+        HyperParams {
+            save_every: 40,
+            ..quick_params(80)
+        },
+        &dir.path().join("a"),
+        false,
+    );
+    run(
+        Algo::Cac,
+        HyperParams {
+            save_every: 40,
+            ..quick_params(40)
+        },
+        &dir.path().join("b"),
+        false,
+    );
+    let resumed = run(
+        Algo::Cac,
+        HyperParams {
+            save_every: 40,
+            ..quick_params(80)
+        },
+        &dir.path().join("b"),
+        true,
+    );
+    for file in [
+        "actor.safetensors",
+        "critics.safetensors",
+        "targets.safetensors",
+        "optim.safetensors",
+    ] {
+        let a = std::fs::read(straight.join(file)).unwrap();
+        let b = std::fs::read(resumed.join(file)).unwrap();
+        assert!(
+            a == b,
+            "{file} differs between uninterrupted and resumed training"
+        );
+    }
+    // Step for step: the logged losses agree on every row (all but the timing column).
+    let curve = |d: &str| -> Vec<String> {
+        let text = std::fs::read_to_string(dir.path().join(d).join("training.csv")).unwrap();
+        text.lines()
+            .map(|l| l.rsplit_once(',').unwrap().0.to_string())
+            .collect()
+    };
+    let (a, b) = (curve("a"), curve("b"));
+    assert_eq!(a.len(), 3, "header, step 50 and the final step: {a:?}");
+    assert!(a.iter().all(|row| b.contains(row)), "{a:?} vs {b:?}");
+    assert!(
+        b.iter()
+            .all(|row| a.contains(row) || row.starts_with("40,")),
+        "{b:?}"
+    );
+}
