@@ -125,7 +125,7 @@ pub struct FeatureGaps {
 /// Writes the raw (un-normalised) feature vector of a state into `out` (125 floats).
 pub fn build_raw(
     city: &City,
-    traffic: &impl TrafficLookup,
+    traffic: &(impl TrafficLookup + ?Sized),
     cell: Cell,
     t: TimeSlot,
     out: &mut [f32],

@@ -10,6 +10,7 @@ pub mod nn;
 pub mod policy;
 pub mod rl;
 pub mod serve;
+pub mod sim;
 
 /// Generated gRPC types and services of `proto/cac/v1/policy.proto`.
 pub mod proto {

@@ -228,3 +228,34 @@ pub fn write_initialised(
         &[],
     )
 }
+
+/// Inverse-CDF draw from a distribution with a uniform `u` in [0, 1); never picks a zero-probability action.
+pub fn sample_index(probs: &[f32], u: f32) -> usize {
+    let total: f32 = probs.iter().sum();
+    let mut acc = 0.0;
+    let mut last = 0;
+    for (i, &p) in probs.iter().enumerate() {
+        if p > 0.0 {
+            acc += p / total;
+            last = i;
+            if u < acc {
+                return i;
+            }
+        }
+    }
+    last
+}
+
+#[cfg(test)]
+mod tests {
+    use super::sample_index;
+
+    #[test]
+    fn sampling_respects_zero_mass() {
+        let p = [0.0, 0.5, 0.0, 0.5];
+        assert_eq!(sample_index(&p, 0.0), 1);
+        assert_eq!(sample_index(&p, 0.49), 1);
+        assert_eq!(sample_index(&p, 0.51), 3);
+        assert_eq!(sample_index(&p, 0.9999999), 3);
+    }
+}

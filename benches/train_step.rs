@@ -1,0 +1,87 @@
+//! Gradient steps per second of each algorithm at batch 64 and 256 on the authors' conv encoder (and the MLP
+//! option), over a resident buffer of random transitions: the real update path, minibatch gather included.
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use tch::Device;
+
+use cac_serve::features::{Normalization, FEATURE_LEN};
+use cac_serve::nn::EncoderKind;
+use cac_serve::rl::algos;
+use cac_serve::rl::buffer::{OfflineBuffer, TransitionRows};
+use cac_serve::rl::config::{Algo, HyperParams};
+
+fn buffer() -> OfflineBuffer {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    let states = 20_000usize;
+    let feats: Vec<f32> = (0..states * FEATURE_LEN)
+        .map(|_| rng.random::<f32>())
+        .collect();
+    let mut rows = TransitionRows::default();
+    for _ in 0..100_000 {
+        let s = rng.random_range(0..states as i64);
+        rows.push(
+            s,
+            rng.random_range(0..10),
+            rng.random::<f32>(),
+            rng.random_range(0..states as i64),
+            rng.random_bool(0.05),
+        );
+    }
+    OfflineBuffer::new(
+        &feats,
+        &Normalization::identity(),
+        &rows,
+        Device::cuda_if_available(),
+    )
+    .unwrap()
+}
+
+fn bench(c: &mut Criterion) {
+    let threads: i32 = std::env::var("CAC_BENCH_THREADS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(2);
+    tch::set_num_threads(threads);
+    let buf = buffer();
+    for encoder in [EncoderKind::Conv, EncoderKind::Mlp] {
+        let hidden = if encoder == EncoderKind::Conv {
+            64
+        } else {
+            256
+        };
+        let mut group = c.benchmark_group(format!("train_step/{encoder:?}").to_lowercase());
+        group.throughput(Throughput::Elements(1));
+        for algo in [Algo::Cac, Algo::Sac, Algo::Cql, Algo::Bc] {
+            for batch in [64i64, 256] {
+                let hp = HyperParams {
+                    batch,
+                    encoder,
+                    hidden,
+                    threads,
+                    ..Default::default()
+                };
+                let mut a = algos::build(algo, &hp, buf.device);
+                let mut step = 0u64;
+                group.bench_with_input(
+                    BenchmarkId::new(algo.name(), batch),
+                    &batch,
+                    |bench, &batch| {
+                        bench.iter(|| {
+                            step += 1;
+                            let b = buf.sample(batch, 7, step);
+                            a.update(&b, step)
+                        })
+                    },
+                );
+            }
+        }
+        group.finish();
+    }
+}
+
+criterion_group! {
+    name = benches;
+    config = Criterion::default().sample_size(20).measurement_time(std::time::Duration::from_secs(4));
+    targets = bench
+}
+criterion_main!(benches);

@@ -1,0 +1,4 @@
+//! Simulation and evaluation: the paper's DataEnv, the metrics of Table I, and policies to score.
+pub mod data_env;
+pub mod metrics;
+pub mod policies;
