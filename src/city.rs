@@ -207,11 +207,11 @@ impl City {
     /// Validates and builds the lookup tables; called after deserialising.
     fn finish(&mut self) -> Result<(), CityError> {
         let b = self.bbox;
-        if !(b.min_lat < b.max_lat && b.min_lng < b.max_lng)
-            || ![b.min_lat, b.max_lat, b.min_lng, b.max_lng]
-                .iter()
-                .all(|v| v.is_finite())
-        {
+        let ordered = b.min_lat < b.max_lat && b.min_lng < b.max_lng;
+        let finite = [b.min_lat, b.max_lat, b.min_lng, b.max_lng]
+            .iter()
+            .all(|v| v.is_finite());
+        if !ordered || !finite {
             return Err(CityError::Invalid(format!(
                 "bbox must have min < max and finite values: {b:?}"
             )));
@@ -308,7 +308,7 @@ impl City {
     pub fn offset(&self, c: Cell, dr: i32, dc: i32) -> Option<Cell> {
         let r = c.row as i64 + dr as i64;
         let col = c.col as i64 + dc as i64;
-        (r >= 0 && col >= 0 && r < self.rows as i64 && col < self.cols as i64).then(|| Cell {
+        (r >= 0 && col >= 0 && r < self.rows as i64 && col < self.cols as i64).then_some(Cell {
             row: r as u32,
             col: col as u32,
         })

@@ -4,7 +4,11 @@
 //! fixes the 10 moves, [`features`] builds a state's tensor.
 pub mod action;
 pub mod city;
+pub mod dataset;
 pub mod features;
+pub mod plot;
+pub mod prepare;
+pub mod synth;
 
 /// Generated gRPC types and services of `proto/cac/v1/policy.proto`.
 pub mod proto {

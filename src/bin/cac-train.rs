@@ -16,6 +16,10 @@ struct Cli {
 enum Command {
     /// Print the feature schema hash this build produces.
     Schema,
+    /// Generate a synthetic city, its ground-truth world and a GPS log.
+    Synth(cac_serve::synth::SynthArgs),
+    /// Turn a GPS CSV into the processed data set (trajectories, traffic table, goals, split).
+    Prepare(cac_serve::prepare::PrepareArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -32,6 +36,8 @@ fn main() -> anyhow::Result<()> {
                 serde_json::to_string_pretty(&cac_serve::features::FeatureSchema::current())?
             );
         }
+        Command::Synth(args) => cac_serve::synth::run(args)?,
+        Command::Prepare(args) => cac_serve::prepare::run(args)?,
     }
     Ok(())
 }
