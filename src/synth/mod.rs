@@ -52,7 +52,9 @@ pub struct SynthArgs {
     /// order, teleport), kinds drawn uniformly.
     #[arg(long, default_value_t = 0.01)]
     pub defect_rate: f64,
-    /// Passengers per working driver and day: the demand level against the fleet.
+    /// Passengers per working driver and day: the demand level against the fleet. 24 gives a human mean seek
+    /// of about 24 minutes with 600 drivers; a denser fleet finds passengers faster at the same ratio (3000
+    /// drivers: use about 16 for the same seek time).
     #[arg(long, default_value_t = 24.0)]
     pub passengers_per_driver_day: f64,
 }
