@@ -283,3 +283,35 @@ pub fn list_versions(model_dir: &Path) -> Result<Vec<String>, CheckpointError> {
     out.sort();
     Ok(out)
 }
+
+/// Copies the served network of a checkpoint into a new serving-only version (no critics or optimiser state)
+/// under `to_model_dir`, keeping the manifest's training record and adding `evaluation` when given.
+pub fn export_serving(
+    from: &Path,
+    to_model_dir: &Path,
+    version: &str,
+    evaluation: Option<serde_json::Value>,
+) -> Result<PathBuf, CheckpointError> {
+    let src = resolve(from)?;
+    let mut manifest = read_verified(&src)?;
+    manifest.name = to_model_dir
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or("model")
+        .to_string();
+    manifest.version = version.to_string();
+    manifest.created_at = Utc::now();
+    if evaluation.is_some() {
+        manifest.evaluation = evaluation;
+    }
+    if let serde_json::Value::Object(t) = &mut manifest.training {
+        t.insert(
+            "exported_from".into(),
+            serde_json::Value::String(src.display().to_string()),
+        );
+    }
+    write_version(to_model_dir, &mut manifest, |dir| {
+        fs::copy(src.join(ACTOR_FILE), dir.join(ACTOR_FILE)).map_err(|e| e.to_string())?;
+        Ok(vec![ACTOR_FILE.to_string()])
+    })
+}

@@ -5,12 +5,16 @@
 pub mod action;
 pub mod checkpoint;
 pub mod city;
+pub mod dataset;
 pub mod features;
 pub mod nn;
+pub mod plot;
 pub mod policy;
+pub mod prepare;
 pub mod rl;
 pub mod serve;
 pub mod sim;
+pub mod synth;
 
 /// Generated gRPC types and services of `proto/cac/v1/policy.proto`.
 pub mod proto {

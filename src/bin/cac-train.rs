@@ -1,4 +1,4 @@
-//! `cac-train`: synthesise, prepare, fit and evaluate (DESIGN.md §8).
+//! `cac-train`: synthesise, prepare, fit, evaluate and export (DESIGN.md §8).
 use std::path::PathBuf;
 
 use clap::{Parser, Subcommand};
@@ -16,9 +16,29 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Print the feature schema (version, hash, shape) this build produces.
-    Schema,
-    /// Write an untrained, randomly initialised actor for a city (smoke tests and wiring; not a policy).
+    /// Generate a synthetic city, its ground-truth world and a GPS log.
+    Synth(cac_serve::synth::SynthArgs),
+    /// Turn a GPS CSV into the processed data set (trajectories, traffic table, goals, split).
+    Prepare(cac_serve::prepare::PrepareArgs),
+    /// Train CAC or a baseline (CQL, SAC, BC) offline on a prepared data set.
+    Fit(Box<cac_serve::rl::fit::FitArgs>),
+    /// Score checkpoints against the humans and a random policy; writes Table I and the figures.
+    Eval(cac_serve::sim::eval::EvalArgs),
+    /// Copy a checkpoint's served network into a serving-only version (e.g. models/default).
+    Export {
+        /// Source checkpoint (version folder, or model folder with `latest`).
+        #[arg(long)]
+        from: PathBuf,
+        /// Destination model folder.
+        #[arg(long)]
+        to: PathBuf,
+        #[arg(long)]
+        version: String,
+        /// A Table I JSON (`eval` output) whose row for this checkpoint goes into the manifest.
+        #[arg(long)]
+        evaluation: Option<PathBuf>,
+    },
+    /// Write an untrained, randomly initialised actor for a city (wiring and smoke tests; not a policy).
     Init {
         #[arg(long)]
         city: PathBuf,
@@ -30,6 +50,8 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: i64,
     },
+    /// Print the feature schema (version, hash, shape) this build produces.
+    Schema,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -40,11 +62,22 @@ fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().command {
-        Command::Schema => {
-            println!(
-                "{}",
-                serde_json::to_string_pretty(&cac_serve::features::FeatureSchema::current())?
-            );
+        Command::Synth(args) => cac_serve::synth::run(args)?,
+        Command::Prepare(args) => cac_serve::prepare::run(args)?,
+        Command::Fit(args) => cac_serve::rl::fit::run(*args)?,
+        Command::Eval(args) => cac_serve::sim::eval::run(args)?,
+        Command::Export {
+            from,
+            to,
+            version,
+            evaluation,
+        } => {
+            let evaluation = match evaluation {
+                Some(path) => Some(cac_serve::sim::eval::row_for(&path, &from)?),
+                None => None,
+            };
+            let path = cac_serve::checkpoint::export_serving(&from, &to, &version, evaluation)?;
+            println!("exported {} to {}", from.display(), path.display());
         }
         Command::Init {
             city,
@@ -55,6 +88,12 @@ fn main() -> anyhow::Result<()> {
             let city = cac_serve::city::City::load(&city)?;
             let path = cac_serve::policy::write_initialised(&out, &version, city, seed)?;
             println!("wrote untrained actor to {}", path.display());
+        }
+        Command::Schema => {
+            println!(
+                "{}",
+                serde_json::to_string_pretty(&cac_serve::features::FeatureSchema::current())?
+            );
         }
     }
     Ok(())

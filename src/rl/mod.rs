@@ -4,5 +4,7 @@ pub mod adam;
 pub mod algos;
 pub mod buffer;
 pub mod config;
+pub mod fit;
+pub mod from_dataset;
 pub mod losses;
 pub mod trainer;

@@ -1,0 +1,123 @@
+//! `cac-train fit`: load a data set, build the buffer, train one algorithm, plot its curves.
+use std::path::PathBuf;
+
+use anyhow::{bail, Context};
+use tch::Device;
+
+use crate::dataset::Dataset;
+use crate::rl::config::{Algo, HyperArgs, HyperParams};
+use crate::rl::from_dataset::{buffer_for_split, TRAIN_SPLIT};
+use crate::rl::trainer::{train, RunSpec, CURVES_FILE};
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct FitArgs {
+    /// Prepared data set folder (`cac-train prepare`).
+    #[arg(long)]
+    pub data: PathBuf,
+    #[arg(long, value_enum)]
+    pub algo: Algo,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Model folder, e.g. models/NAME; versions are written beneath it.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Continue from the model folder's latest checkpoint (same step count and optimiser state).
+    #[arg(long)]
+    pub resume: bool,
+    /// JSON file of hyper-parameters; flags given on the command line win.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// cpu, cuda, or auto (CUDA when available).
+    #[arg(long, default_value = "auto")]
+    pub device: String,
+    #[arg(long)]
+    pub no_progress: bool,
+    #[command(flatten)]
+    pub hyper: HyperArgs,
+}
+
+pub fn device_from(name: &str) -> anyhow::Result<Device> {
+    Ok(match name {
+        "auto" => Device::cuda_if_available(),
+        "cpu" => Device::Cpu,
+        "cuda" if tch::Cuda::is_available() => Device::Cuda(0),
+        "cuda" => bail!("--device cuda, but CUDA is not available to this build"),
+        other => bail!("--device must be cpu, cuda or auto, not {other:?}"),
+    })
+}
+
+pub fn run(args: FitArgs) -> anyhow::Result<()> {
+    let base = match &args.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            serde_json::from_str::<HyperParams>(&text)
+                .with_context(|| format!("parsing {}", path.display()))?
+        }
+        None => HyperParams::default(),
+    };
+    let hp = args.hyper.over(base);
+    hp.validate()
+        .map_err(|e| anyhow::anyhow!("invalid hyper-parameters: {e}"))?;
+    let device = device_from(&args.device)?;
+    let ds = Dataset::load(&args.data)
+        .with_context(|| format!("loading data set {}", args.data.display()))?;
+    let prepared = buffer_for_split(&ds, TRAIN_SPLIT, device).map_err(anyhow::Error::msg)?;
+    eprintln!(
+        "fit {}: {} transitions over {} distinct states on {:?}, {} steps at batch {}",
+        args.algo.name(),
+        prepared.buffer.len(),
+        prepared.states,
+        device,
+        hp.steps,
+        hp.batch
+    );
+    let spec = RunSpec {
+        algo: args.algo,
+        hp,
+        seed: args.seed,
+        out: args.out.clone(),
+        resume: args.resume,
+        city: ds.city.clone(),
+        normalization: prepared.normalization,
+        dataset_hash: Some(ds.meta.dataset_hash.clone()),
+        progress: !args.no_progress,
+    };
+    let outcome = train(&prepared.buffer, &spec)?;
+    plot_curves(&args.out)?;
+    println!(
+        "{}: {} steps, {:.1} steps/s, final critic loss {:.4}, actor loss {:.4}, mean Q {:.3}, entropy {:.3}; checkpoint {}",
+        args.algo.name(),
+        outcome.steps,
+        outcome.steps_per_sec,
+        outcome.last[0],
+        outcome.last[1],
+        outcome.last[2],
+        outcome.last[3],
+        outcome.final_dir.display()
+    );
+    Ok(())
+}
+
+/// `training.png` beside `training.csv`: each logged scalar over steps, one panel per series.
+fn plot_curves(out: &std::path::Path) -> anyhow::Result<()> {
+    let text = std::fs::read_to_string(out.join(CURVES_FILE))?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
+    let rows: Vec<Vec<f64>> = lines
+        .map(|l| l.split(',').filter_map(|v| v.parse().ok()).collect())
+        .filter(|r: &Vec<f64>| r.len() == header.len())
+        .collect();
+    for (col, name) in header.iter().enumerate().skip(1).take(4) {
+        let series = crate::plot::Series {
+            name: name.to_string(),
+            points: rows.iter().map(|r| (r[0], r[col])).collect(),
+        };
+        crate::plot::line_chart(
+            &out.join(format!("training-{name}.png")),
+            &format!("{name} over gradient steps"),
+            &[series],
+        )?;
+    }
+    Ok(())
+}

@@ -1,0 +1,230 @@
+//! `cac-train eval`: scores checkpoints, the human drivers of the test set and a uniform-random policy on the
+//! DataEnv over several seeds, and writes Table I (markdown and JSON), the Fig. 4 distributions and a map of
+//! example trajectories.
+use std::path::PathBuf;
+
+use anyhow::Context;
+use serde::Serialize;
+
+use crate::city::{Cell, TimeSlot};
+use crate::dataset::{decode_state, Dataset};
+use crate::policy::Policy;
+use crate::sim::data_env::{DataEnv, Episode, EvalPolicy, GoalLookup, UniformPolicy};
+use crate::sim::metrics::{Failure, MetricSpread, Metrics, Outcome};
+use crate::sim::policies::CheckpointPolicy;
+use crate::sim::report;
+
+pub const TEST_SPLIT: u8 = 2;
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct EvalArgs {
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Checkpoints to score (version folders or model folders with a `latest`).
+    #[arg(long, num_args = 1.., required = true)]
+    pub model: Vec<PathBuf>,
+    #[arg(long, default_value_t = 10)]
+    pub seeds: u64,
+    /// Most start states (first states of test trajectories), as in the paper.
+    #[arg(long, default_value_t = 10_000)]
+    pub episodes: usize,
+    /// Mask moves into inaccessible cells, as the server does (the paper's protocol does not).
+    #[arg(long)]
+    pub mask: bool,
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// One row of Table I.
+#[derive(Debug, Clone, Serialize)]
+pub struct Row {
+    pub name: String,
+    /// `name/version` of a checkpoint, or the row's kind.
+    pub label: String,
+    pub algorithm: String,
+    pub metrics: MetricSpread,
+    #[serde(skip)]
+    pub outcomes: Vec<Outcome>,
+    #[serde(skip)]
+    pub paths: Vec<Vec<Cell>>,
+}
+
+struct DatasetGoals<'a>(&'a Dataset);
+impl GoalLookup for DatasetGoals<'_> {
+    fn fare(&self, cell: Cell, t: TimeSlot) -> Option<f64> {
+        let s = crate::dataset::state_index(&self.0.city, &cell, t) as i64;
+        self.0.goals.fare_at(s).map(f64::from)
+    }
+}
+
+/// First states of the test trajectories, the humans' own outcomes from them, and a few human paths.
+pub struct TestSet {
+    pub starts: Vec<(Cell, TimeSlot)>,
+    pub human: Vec<Outcome>,
+    pub human_paths: Vec<Vec<Cell>>,
+}
+
+/// The test set's first states (at most `limit`) with the humans' outcomes.
+pub fn test_starts(ds: &Dataset, limit: usize) -> TestSet {
+    let tj = &ds.trajectories;
+    let mut starts = Vec::new();
+    let mut human = Vec::new();
+    let mut paths = Vec::new();
+    for j in 0..tj.len() {
+        if tj.split[j] != TEST_SPLIT || tj.len[j] == 0 {
+            continue;
+        }
+        let first = ds.transitions.state[tj.start[j] as usize] as u32;
+        starts.push(decode_state(&ds.city, first));
+        if paths.len() < report::MAP_PATHS {
+            let (a, n) = (tj.start[j] as usize, tj.len[j] as usize);
+            let tr = &ds.transitions;
+            let mut cells: Vec<Cell> = tr.state[a..a + n]
+                .iter()
+                .map(|&s| decode_state(&ds.city, s as u32).0)
+                .collect();
+            cells.push(decode_state(&ds.city, tr.next_state[a + n - 1] as u32).0);
+            paths.push(cells);
+        }
+        let success = tj.success[j] == 1;
+        human.push(Outcome {
+            seek_minutes: tj.seek_minutes[j] as f64,
+            fare: if success { tj.fare[j] as f64 } else { 0.0 },
+            failure: (!success).then_some(Failure::Timeout),
+        });
+        if starts.len() == limit {
+            break;
+        }
+    }
+    TestSet {
+        starts,
+        human,
+        human_paths: paths,
+    }
+}
+
+/// Scores one policy over `seeds` seeds; keeps the first seed's outcomes and a few paths for the plots.
+pub fn score(
+    env: &DataEnv,
+    policy: &mut dyn EvalPolicy,
+    starts: &[(Cell, TimeSlot)],
+    seeds: u64,
+) -> (MetricSpread, Vec<Outcome>, Vec<Vec<Cell>>) {
+    let mut per_seed = Vec::new();
+    let mut first: Vec<Episode> = Vec::new();
+    for seed in 0..seeds.max(1) {
+        let episodes = env.run(policy, starts, seed, seed == 0);
+        per_seed.push(Metrics::of(
+            &episodes.iter().map(|e| e.outcome).collect::<Vec<_>>(),
+        ));
+        if seed == 0 {
+            first = episodes;
+        }
+    }
+    let outcomes = first.iter().map(|e| e.outcome).collect();
+    let paths = first
+        .into_iter()
+        .take(report::MAP_PATHS)
+        .map(|e| e.path)
+        .collect();
+    (MetricSpread::of(&per_seed), outcomes, paths)
+}
+
+pub fn evaluate(
+    ds: &Dataset,
+    models: &[PathBuf],
+    seeds: u64,
+    episodes: usize,
+    mask: bool,
+) -> anyhow::Result<Vec<Row>> {
+    let TestSet {
+        starts,
+        human,
+        human_paths,
+    } = test_starts(ds, episodes);
+    anyhow::ensure!(!starts.is_empty(), "the data set has no test trajectories");
+    let goals = DatasetGoals(ds);
+    let env = DataEnv {
+        city: &ds.city,
+        goals: &goals,
+    };
+    let mut rows = vec![Row {
+        name: "Humans".into(),
+        label: "human".into(),
+        algorithm: "human".into(),
+        metrics: MetricSpread::of(&[Metrics::of(&human)]),
+        outcomes: human,
+        paths: human_paths,
+    }];
+    let (metrics, outcomes, paths) = score(&env, &mut UniformPolicy, &starts, seeds);
+    rows.push(Row {
+        name: "Random".into(),
+        label: "random".into(),
+        algorithm: "random".into(),
+        metrics,
+        outcomes,
+        paths,
+    });
+    for path in models {
+        let policy = Policy::load(path, tch::Device::Cpu)
+            .with_context(|| format!("loading {}", path.display()))?;
+        anyhow::ensure!(
+            policy.manifest.city == ds.city,
+            "{} was trained for city {}, the data set is {}",
+            path.display(),
+            policy.manifest.city.name,
+            ds.city.name
+        );
+        let algorithm = policy.manifest.algorithm.clone();
+        let label = policy.version();
+        let mut p = CheckpointPolicy {
+            label: label.clone(),
+            policy,
+            traffic: &ds.traffic,
+            mask,
+        };
+        let (metrics, outcomes, paths) = score(&env, &mut p, &starts, seeds);
+        rows.push(Row {
+            name: algorithm.to_uppercase(),
+            label,
+            algorithm,
+            metrics,
+            outcomes,
+            paths,
+        });
+    }
+    Ok(rows)
+}
+
+pub fn run(args: EvalArgs) -> anyhow::Result<()> {
+    let ds = Dataset::load(&args.data)
+        .with_context(|| format!("loading data set {}", args.data.display()))?;
+    let rows = evaluate(&ds, &args.model, args.seeds, args.episodes, args.mask)?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let table = report::write_all(&args.out, &ds, &rows)?;
+    println!("{table}");
+    println!("report written to {}", args.out.display());
+    Ok(())
+}
+
+/// The Table I JSON row of the checkpoint at `model` (matched by its `name/version`), with the table's
+/// protocol, for a manifest's `evaluation` field.
+pub fn row_for(
+    table_json: &std::path::Path,
+    model: &std::path::Path,
+) -> anyhow::Result<serde_json::Value> {
+    let version = crate::checkpoint::read_verified(&crate::checkpoint::resolve(model)?)?;
+    let label = format!("{}/{}", version.name, version.version);
+    let text = std::fs::read_to_string(table_json)
+        .with_context(|| format!("reading {}", table_json.display()))?;
+    let rows: Vec<serde_json::Value> = serde_json::from_str(&text)?;
+    let human = rows.iter().find(|r| r["algorithm"] == "human").cloned();
+    let row = rows
+        .into_iter()
+        .find(|r| r["label"] == label.as_str())
+        .with_context(|| format!("{} has no row for {label}", table_json.display()))?;
+    Ok(
+        serde_json::json!({ "protocol": "DataEnv, test start states, 60 steps", "policy": row, "humans": human }),
+    )
+}
