@@ -1,0 +1,54 @@
+#!/usr/bin/env bash
+# The paper's experiment end to end: synth -> prepare -> fit BC, CQL, SAC, CAC -> eval -> Table I.
+#   scripts/reproduce.sh            default synthetic Shenzhen, 90k gradient steps per algorithm
+#   scripts/reproduce.sh --quick    a tiny city and a few hundred steps (what the tests run)
+#   scripts/reproduce.sh --publish  also export the CAC checkpoint, with its evaluation, to models/default
+# Stages run one after another: libtorch's threads spin, so two torch jobs side by side slow both down.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+QUICK=0
+PUBLISH=0
+for arg in "$@"; do
+  case "$arg" in
+    --quick) QUICK=1 ;;
+    --publish) PUBLISH=1 ;;
+    *) echo "unknown argument $arg (use --quick, --publish)" >&2; exit 2 ;;
+  esac
+done
+source scripts/env.sh
+OUT="${CAC_REPRO_DIR:-runs/$([ $QUICK = 1 ] && echo quick || echo repro)}"
+SEED="${CAC_REPRO_SEED:-1}"
+if [ $QUICK = 1 ]; then
+  SYNTH=(--preset tiny --drivers 40 --days 3)
+  FIT=(--steps 300 --save-every 0 --target-update-every 100)
+  EVAL=(--seeds 2 --episodes 500)
+else
+  SYNTH=(--preset shenzhen)
+  FIT=(--steps "${CAC_REPRO_STEPS:-90000}" --save-every 30000)
+  EVAL=(--seeds 10 --episodes 10000)
+fi
+stage() { printf '\n[reproduce %s] %s\n' "$(date +%T)" "$*" >&2; }
+timed() { local t=$SECONDS; "$@"; echo "[reproduce] $(( SECONDS - t )) s: ${*:1:3}" >&2; }
+
+stage "building cac-train (release)"
+cargo build --release --bin cac-train
+BIN=target/release/cac-train
+mkdir -p "$OUT"
+stage "synth ${SYNTH[*]} -> $OUT/synth"
+timed "$BIN" synth "${SYNTH[@]}" --seed "$SEED" --out "$OUT/synth"
+stage "prepare -> $OUT/data"
+timed "$BIN" prepare --gps "$OUT/synth/gps.csv.gz" --city "$OUT/synth/city.json" --out "$OUT/data" --seed "$SEED"
+for algo in bc cql sac cac; do
+  stage "fit $algo ${FIT[*]}"
+  rm -rf "$OUT/models/$algo"
+  timed "$BIN" fit --data "$OUT/data" --algo "$algo" --seed "$SEED" --out "$OUT/models/$algo" "${FIT[@]}"
+done
+stage "eval ${EVAL[*]}"
+timed "$BIN" eval --data "$OUT/data" --model "$OUT/models/bc" "$OUT/models/cql" "$OUT/models/sac" "$OUT/models/cac" \
+  "${EVAL[@]}" --out "$OUT/report"
+if [ $PUBLISH = 1 ]; then
+  version="cac-$(date -u +%Y%m%d-%H%M%S)"
+  stage "export $OUT/models/cac -> models/default/$version"
+  "$BIN" export --from "$OUT/models/cac" --to models/default --version "$version" --evaluation "$OUT/report/table1.json"
+fi
+stage "done in ${SECONDS} s; Table I is $OUT/report/table1.md"
