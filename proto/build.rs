@@ -15,6 +15,8 @@ fn main() {
         .compile_protos(&["proto/cac/v1/policy.proto"], &["proto"])
         .expect("compile proto/cac/v1/policy.proto");
     println!("cargo:rerun-if-changed=proto/cac/v1/policy.proto");
+    // sqlx::migrate! embeds these at compile time.
+    println!("cargo:rerun-if-changed=migrations");
 
     link_libtorch();
 }

@@ -1,70 +1,92 @@
-//! `cac-server`: serves a trained policy over HTTP (DESIGN.md §6).
-use std::net::SocketAddr;
+//! `cac-server`: serves a trained policy over HTTP and gRPC (DESIGN.md §6, §8).
+//!
+//! `cac-server [serve] --model models/default --database-url sqlite://PATH|postgres://... --http-addr ...`
+//! serves (the default with no subcommand); `cac-server import --data DATA --database-url ...` loads a data
+//! set's traffic table into the store's historical profile.
 use std::path::PathBuf;
-use std::sync::Arc;
 
 use anyhow::Context;
-use clap::Parser;
-use tracing::info;
+use clap::{Parser, Subcommand};
 
-use cac_serve::policy::Policy;
-use cac_serve::serve::core::PolicyCore;
-use cac_serve::serve::inference::{BatchConfig, InferenceHandle};
-use cac_serve::serve::snapshot::TrafficSnapshot;
+use cac_serve::serve::store::{import, redact, Store};
+use cac_serve::serve::{ServeConfig, Server};
 
 #[derive(Parser, Debug)]
 #[command(
     name = "cac-server",
     version,
-    about = "Serves a passenger-seeking policy"
+    about = "Serves a passenger-seeking policy",
+    args_conflicts_with_subcommands = true
 )]
-struct Args {
-    /// Checkpoint: a version folder, or a model folder whose `latest` names one.
-    #[arg(long, env = "CAC_MODEL", default_value = "models/default")]
-    model: PathBuf,
-    #[arg(long, env = "CAC_HTTP_ADDR", default_value = "127.0.0.1:8080")]
-    http_addr: SocketAddr,
-    /// Most states per forward pass.
-    #[arg(long, env = "CAC_MAX_BATCH", default_value_t = 64)]
-    max_batch: usize,
-    /// Queued requests beyond which the server answers 429.
-    #[arg(long, env = "CAC_QUEUE_CAPACITY", default_value_t = 4096)]
-    queue_capacity: usize,
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+    #[command(flatten)]
+    serve: ServeConfig,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Serve the policy (the default).
+    Serve(ServeConfig),
+    /// Import a prepared data set's traffic table (`DATA/traffic.safetensors`) as the historical profile.
+    Import(ImportArgs),
+}
+
+#[derive(clap::Args, Debug)]
+struct ImportArgs {
+    /// A prepared data set folder with city.json and traffic.safetensors.
+    #[arg(long, env = "CAC_DATA")]
+    data: PathBuf,
+    /// `sqlite://PATH` or `postgres://...`.
+    #[arg(long, env = "CAC_DATABASE_URL")]
+    database_url: String,
+    #[arg(long, env = "CAC_LOG_JSON")]
+    log_json: bool,
+}
+
+fn init_logging(json: bool) {
+    let filter =
+        tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    let builder = tracing_subscriber::fmt().with_env_filter(filter);
+    if json {
+        builder
+            .json()
+            .flatten_event(true)
+            .with_current_span(true)
+            .init();
+    } else {
+        builder.init();
+    }
 }
 
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .init();
-    let args = Args::parse();
-    let policy = Policy::load(&args.model, tch::Device::cuda_if_available())
-        .with_context(|| format!("loading model {}", args.model.display()))?;
-    info!(version = %policy.version(), algorithm = %policy.manifest.algorithm, "model loaded");
-    let city = policy.manifest.city.clone();
-    let inference = InferenceHandle::start(
-        policy,
-        BatchConfig {
-            max_batch: args.max_batch,
-            queue_capacity: args.queue_capacity,
-            torch_threads: 1,
-        },
-    );
-    let core = Arc::new(PolicyCore {
-        city,
-        traffic: Arc::new(TrafficSnapshot::empty()),
-        inference,
-    });
-    let listener = tokio::net::TcpListener::bind(args.http_addr)
-        .await
-        .with_context(|| format!("binding {}", args.http_addr))?;
-    info!(addr = %listener.local_addr()?, "HTTP listening");
-    axum::serve(listener, cac_serve::serve::http::router(core))
-        .with_graceful_shutdown(async {
-            let _ = tokio::signal::ctrl_c().await;
-        })
-        .await?;
-    Ok(())
+    let cli = Cli::parse();
+    match cli.command {
+        Some(Command::Import(args)) => {
+            init_logging(args.log_json);
+            let store = Store::connect(&args.database_url).await?;
+            let report = import::import_profile(&store, &args.data)
+                .await
+                .with_context(|| format!("importing {}", args.data.display()))?;
+            tracing::info!(
+                city = %report.city,
+                rows = report.rows,
+                profile_version = report.profile_version,
+                store = %redact(&args.database_url),
+                "traffic profile imported"
+            );
+            store.close().await;
+            Ok(())
+        }
+        Some(Command::Serve(config)) => serve(config).await,
+        None => serve(cli.serve).await,
+    }
+}
+
+async fn serve(config: ServeConfig) -> anyhow::Result<()> {
+    init_logging(config.log_json);
+    let handle = Server::start(config).await?;
+    handle.run_until_signal().await
 }

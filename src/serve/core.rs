@@ -1,7 +1,12 @@
-//! The one request path behind every adapter: validate a vehicle's state, map it to (cell, slot, day), build
-//! its features from the traffic snapshot, mask impossible moves, infer, and optionally sample.
+//! The one request path behind every adapter (HTTP and gRPC alike): validate a vehicle's state, map it to
+//! (cell, slot, day) with the city of the model that will answer, build its features from the traffic
+//! snapshot, mask impossible moves, infer on the batching thread, and optionally sample. Traffic ingest and
+//! readiness live here too; model management is in [`crate::serve::models`].
+use std::path::PathBuf;
 use std::sync::Arc;
+use std::time::Duration;
 
+use arc_swap::ArcSwap;
 use chrono::{DateTime, Utc};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -9,9 +14,15 @@ use serde::{Deserialize, Serialize};
 
 use crate::action::{Action, NUM_ACTIONS};
 use crate::city::{Cell, City, TimeSlot};
-use crate::features::{build_raw, FEATURE_LEN};
-use crate::serve::inference::{InferenceError, InferenceHandle};
-use crate::serve::snapshot::TrafficSnapshot;
+use crate::features::{build_raw, FEATURE_LEN, TRAFFIC_CHANNELS, TRAFFIC_NAMES};
+use crate::serve::inference::{ActiveModel, InferenceError, InferenceHandle, Inferred, Pending};
+use crate::serve::metrics;
+use crate::serve::models::ModelRegistry;
+use crate::serve::snapshot::TrafficFeed;
+use crate::serve::store::{IngestOutcome, LiveRow};
+
+/// Event times further ahead of the server clock than this are refused (they would shadow real data).
+pub const MAX_FUTURE_SKEW: Duration = Duration::from_secs(300);
 
 /// A vehicle's state as the adapters hand it over (already decoded from JSON or protobuf).
 #[derive(Debug, Clone)]
@@ -35,15 +46,17 @@ pub struct ActionProb {
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct FeatureReport {
-    /// Neighbourhood cells (of 25) without traffic data.
+    /// Neighbourhood cells (of 25) without traffic data (outside the grid, or no live and no profile value).
     pub missing: u32,
-    /// Neighbourhood cells whose live values were too old and fell back to the profile.
+    /// Neighbourhood cells whose live value was older than the live age limit and fell back to the profile.
     pub stale: u32,
+    /// `live`, `profile`, `mixed` or `none`: what the neighbourhood's traffic values came from.
     pub source: String,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct Decision {
+    /// `name/version` of the model that computed this distribution.
     pub model_version: String,
     pub cell: u32,
     pub row: u32,
@@ -55,80 +68,233 @@ pub struct Decision {
     pub features: FeatureReport,
 }
 
+/// One live observation as the adapters decode it (the time already parsed).
+#[derive(Debug, Clone)]
+pub struct ObservationInput {
+    pub row: i64,
+    pub col: i64,
+    pub event_time: DateTime<Utc>,
+    /// demand, volume, speed_kmh, wait_minutes; `None` = not observed.
+    pub values: [Option<f64>; TRAFFIC_CHANNELS],
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum ServeError {
     #[error("{message}")]
-    BadInput {
-        field: &'static str,
-        message: String,
-    },
+    BadInput { field: String, message: String },
+    #[error("{message}")]
+    TooLarge { field: String, message: String },
     #[error("the server is overloaded; retry later")]
     Overloaded,
+    #[error("inference did not finish within the request deadline")]
+    Timeout,
     #[error("{0}")]
     Unavailable(String),
 }
 
+impl ServeError {
+    pub fn bad(field: impl Into<String>, message: impl Into<String>) -> ServeError {
+        ServeError::BadInput {
+            field: field.into(),
+            message: message.into(),
+        }
+    }
+
+    /// The same error with its field prefixed (`states[3].` + `lat`).
+    pub fn within(self, prefix: &str) -> ServeError {
+        match self {
+            ServeError::BadInput { field, message } => ServeError::BadInput {
+                field: format!("{prefix}.{field}"),
+                message,
+            },
+            other => other,
+        }
+    }
+
+    pub fn field(&self) -> Option<&str> {
+        match self {
+            ServeError::BadInput { field, .. } | ServeError::TooLarge { field, .. } => Some(field),
+            _ => None,
+        }
+    }
+}
+
+impl From<InferenceError> for ServeError {
+    fn from(e: InferenceError) -> ServeError {
+        match e {
+            InferenceError::Overloaded => {
+                metrics::rejected("queue_full");
+                ServeError::Overloaded
+            }
+            InferenceError::Stopped => ServeError::Unavailable(e.to_string()),
+        }
+    }
+}
+
+/// A state ready for inference: the model that will answer it, its features (raw, before normalisation),
+/// its action mask and what the features were built from.
+#[derive(Debug, Clone)]
+pub struct PreparedState {
+    pub model: Arc<ActiveModel>,
+    pub cell: Cell,
+    pub time: TimeSlot,
+    pub features: Vec<f32>,
+    pub mask: [bool; NUM_ACTIONS],
+    pub targets: [Option<u32>; NUM_ACTIONS],
+    pub report: FeatureReport,
+}
+
+#[derive(Debug, Clone)]
+pub struct CoreOptions {
+    /// Mask moves that leave the grid or enter inaccessible cells (on by default).
+    pub mask_actions: bool,
+    pub request_timeout: Duration,
+    pub max_states_per_request: usize,
+    pub max_observations_per_request: usize,
+    pub model_dir: PathBuf,
+    pub device: tch::Device,
+}
+
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct Readiness {
+    pub ready: bool,
+    pub model_version: String,
+    pub city: String,
+    pub store: String,
+    pub store_error: Option<String>,
+}
+
 pub struct PolicyCore {
-    pub city: City,
-    pub traffic: Arc<TrafficSnapshot>,
-    pub inference: InferenceHandle,
+    pub(crate) active: ArcSwap<ActiveModel>,
+    pub(crate) inference: InferenceHandle,
+    pub(crate) traffic: Arc<TrafficFeed>,
+    pub(crate) options: CoreOptions,
+    pub(crate) registry: ModelRegistry,
+}
+
+/// Maps a query to its cell and slot in `city`, or says which field is wrong.
+pub fn locate(city: &City, q: &StateQuery) -> Result<(Cell, TimeSlot), ServeError> {
+    for (field, v) in [("lat", q.lat), ("lng", q.lng)] {
+        if !v.is_finite() {
+            return Err(ServeError::bad(
+                field,
+                format!("{field} must be a finite number"),
+            ));
+        }
+    }
+    if !(-90.0..=90.0).contains(&q.lat) {
+        return Err(ServeError::bad("lat", "lat must lie in [-90, 90]"));
+    }
+    if !(-180.0..=180.0).contains(&q.lng) {
+        return Err(ServeError::bad("lng", "lng must lie in [-180, 180]"));
+    }
+    let cell = city.cell_at(q.lat, q.lng).ok_or_else(|| {
+        ServeError::bad(
+            "lat",
+            format!(
+                "({}, {}) lies outside the city {} that the model was trained for",
+                q.lat, q.lng, city.name
+            ),
+        )
+    })?;
+    Ok((cell, city.time_slot(q.time)))
+}
+
+/// Allowed actions from `cell`: moves that stay on the grid and avoid inaccessible cells, plus STAY/PICKUP;
+/// and each action's target cell id.
+pub fn action_mask(city: &City, cell: Cell) -> ([bool; NUM_ACTIONS], [Option<u32>; NUM_ACTIONS]) {
+    let mut mask = [true; NUM_ACTIONS];
+    let mut target = [None; NUM_ACTIONS];
+    for a in Action::ALL {
+        let to = city.step(cell, a);
+        target[a.index()] = to.map(|c| city.cell_id(c));
+        mask[a.index()] = to.is_some_and(|c| city.is_accessible(c));
+    }
+    (mask, target)
 }
 
 impl PolicyCore {
-    /// Maps a query to its cell and slot, or says which field is wrong.
-    pub fn locate(&self, q: &StateQuery) -> Result<(Cell, TimeSlot), ServeError> {
-        for (field, v) in [("lat", q.lat), ("lng", q.lng)] {
-            if !v.is_finite() {
-                return Err(ServeError::BadInput {
-                    field,
-                    message: format!("{field} must be a finite number"),
-                });
+    pub(crate) fn new(
+        first: Arc<ActiveModel>,
+        inference: InferenceHandle,
+        traffic: Arc<TrafficFeed>,
+        options: CoreOptions,
+    ) -> PolicyCore {
+        let registry = ModelRegistry::new(&first);
+        PolicyCore {
+            active: ArcSwap::new(first),
+            inference,
+            traffic,
+            options,
+            registry,
+        }
+    }
+
+    /// The model new requests are admitted under.
+    pub fn active_model(&self) -> Arc<ActiveModel> {
+        self.active.load_full()
+    }
+
+    pub fn options(&self) -> &CoreOptions {
+        &self.options
+    }
+
+    pub fn traffic(&self) -> &Arc<TrafficFeed> {
+        &self.traffic
+    }
+
+    /// Locates a query, builds its raw features from the current snapshot with the active model's city and
+    /// computes its mask. What is built here is exactly what the model is fed.
+    pub fn prepare(&self, q: &StateQuery) -> Result<PreparedState, ServeError> {
+        let model = self.active_model();
+        let (cell, time) = locate(&model.city, q)?;
+        let snapshot = self.traffic.snapshot();
+        let view = snapshot.view(Utc::now().timestamp_millis());
+        let mut features = vec![0f32; FEATURE_LEN];
+        let gaps = build_raw(&model.city, &view, cell, time, &mut features);
+        let (mask, targets) = action_mask(&model.city, cell);
+        let report = FeatureReport {
+            missing: gaps.missing,
+            stale: view.stale(),
+            source: view.source().to_string(),
+        };
+        metrics::features(report.missing, report.stale, view.source());
+        Ok(PreparedState {
+            model,
+            cell,
+            time,
+            features,
+            mask,
+            targets,
+            report,
+        })
+    }
+
+    /// The raw (un-normalised) feature vector the server would feed the model for `q`, and its report.
+    pub fn raw_features(&self, q: &StateQuery) -> Result<(Vec<f32>, FeatureReport), ServeError> {
+        let p = self.prepare(q)?;
+        Ok((p.features, p.report))
+    }
+
+    fn submit(&self, p: &PreparedState) -> Result<Pending, ServeError> {
+        let mask = self.options.mask_actions.then_some(p.mask);
+        Ok(self
+            .inference
+            .submit(p.model.clone(), p.features.clone(), mask)?)
+    }
+
+    async fn wait(&self, pending: Pending) -> Result<Inferred, ServeError> {
+        match tokio::time::timeout(self.options.request_timeout, pending.wait()).await {
+            Ok(r) => Ok(r?),
+            Err(_) => {
+                metrics::rejected("deadline");
+                Err(ServeError::Timeout)
             }
         }
-        if !(-90.0..=90.0).contains(&q.lat) || !(-180.0..=180.0).contains(&q.lng) {
-            return Err(ServeError::BadInput {
-                field: "lat",
-                message: "lat/lng out of range".into(),
-            });
-        }
-        let cell = self
-            .city
-            .cell_at(q.lat, q.lng)
-            .ok_or_else(|| ServeError::BadInput {
-                field: "lat",
-                message: format!(
-                    "({}, {}) lies outside the city {} that the model was trained for",
-                    q.lat, q.lng, self.city.name
-                ),
-            })?;
-        Ok((cell, self.city.time_slot(q.time)))
     }
 
-    /// Allowed actions from `cell`: moves that stay on the grid and avoid inaccessible cells, plus STAY/PICKUP.
-    pub fn action_mask(&self, cell: Cell) -> ([bool; NUM_ACTIONS], [Option<u32>; NUM_ACTIONS]) {
-        let mut mask = [true; NUM_ACTIONS];
-        let mut target = [None; NUM_ACTIONS];
-        for a in Action::ALL {
-            let to = self.city.step(cell, a);
-            target[a.index()] = to.map(|c| self.city.cell_id(c));
-            mask[a.index()] = to.is_some_and(|c| self.city.is_accessible(c));
-        }
-        (mask, target)
-    }
-
-    pub async fn decide(&self, q: &StateQuery) -> Result<Decision, ServeError> {
-        let (cell, t) = self.locate(q)?;
-        let mut features = vec![0f32; FEATURE_LEN];
-        let gaps = build_raw(&self.city, self.traffic.as_ref(), cell, t, &mut features);
-        let (mask, target) = self.action_mask(cell);
-        let inferred = self
-            .inference
-            .infer(features, mask)
-            .await
-            .map_err(|e| match e {
-                InferenceError::Overloaded => ServeError::Overloaded,
-                InferenceError::Stopped => ServeError::Unavailable(e.to_string()),
-            })?;
+    fn decision(&self, q: &StateQuery, p: PreparedState, inferred: Inferred) -> Decision {
+        let city = &p.model.city;
         let sampled_action = q.sample.then(|| {
             let mut rng = match q.seed {
                 Some(s) => ChaCha8Rng::seed_from_u64(s),
@@ -138,29 +304,175 @@ impl PolicyCore {
                 .name()
                 .to_string()
         });
-        Ok(Decision {
+        let masking = self.options.mask_actions;
+        Decision {
             model_version: inferred.model_version,
-            cell: self.city.cell_id(cell),
-            row: cell.row,
-            col: cell.col,
-            slot: t.slot,
-            day: t.day,
+            cell: city.cell_id(p.cell),
+            row: p.cell.row,
+            col: p.cell.col,
+            slot: p.time.slot,
+            day: p.time.day,
             actions: Action::ALL
                 .iter()
                 .map(|a| ActionProb {
                     action: a.name().into(),
                     prob: inferred.probs[a.index()],
-                    target_cell: target[a.index()],
-                    masked: !mask[a.index()],
+                    target_cell: p.targets[a.index()],
+                    masked: masking && !p.mask[a.index()],
                 })
                 .collect(),
             sampled_action,
-            features: FeatureReport {
-                missing: gaps.missing,
-                stale: 0,
-                source: self.traffic.source.to_string(),
-            },
-        })
+            features: p.report,
+        }
+    }
+
+    pub async fn decide(&self, q: &StateQuery) -> Result<Decision, ServeError> {
+        let p = self.prepare(q)?;
+        let pending = self.submit(&p)?;
+        let inferred = self.wait(pending).await?;
+        Ok(self.decision(q, p, inferred))
+    }
+
+    /// Several states at once (they join the same batches); all or nothing.
+    pub async fn decide_many(&self, qs: &[StateQuery]) -> Result<Vec<Decision>, ServeError> {
+        let limit = self.options.max_states_per_request;
+        if qs.is_empty() {
+            return Err(ServeError::bad("states", "at least one state is required"));
+        }
+        if qs.len() > limit {
+            return Err(ServeError::TooLarge {
+                field: "states".into(),
+                message: format!("{} states in one request; the limit is {limit}", qs.len()),
+            });
+        }
+        let prepared = qs
+            .iter()
+            .enumerate()
+            .map(|(i, q)| {
+                self.prepare(q)
+                    .map_err(|e| e.within(&format!("states[{i}]")))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let pending = prepared
+            .iter()
+            .map(|p| self.submit(p))
+            .collect::<Result<Vec<_>, _>>()?;
+        let deadline = tokio::time::Instant::now() + self.options.request_timeout;
+        let mut out = Vec::with_capacity(qs.len());
+        for ((q, p), pend) in qs.iter().zip(prepared).zip(pending) {
+            let inferred = match tokio::time::timeout_at(deadline, pend.wait()).await {
+                Ok(r) => r?,
+                Err(_) => {
+                    metrics::rejected("deadline");
+                    return Err(ServeError::Timeout);
+                }
+            };
+            out.push(self.decision(q, p, inferred));
+        }
+        Ok(out)
+    }
+
+    /// Validates live observations against the active model's city and writes them (idempotent; older events
+    /// never overwrite newer ones), then asks the snapshot to refresh.
+    pub async fn ingest(&self, obs: &[ObservationInput]) -> Result<IngestOutcome, ServeError> {
+        let limit = self.options.max_observations_per_request;
+        if obs.is_empty() {
+            return Err(ServeError::bad(
+                "observations",
+                "at least one observation is required",
+            ));
+        }
+        if obs.len() > limit {
+            return Err(ServeError::TooLarge {
+                field: "observations".into(),
+                message: format!(
+                    "{} observations in one request; the limit is {limit}",
+                    obs.len()
+                ),
+            });
+        }
+        let model = self.active_model();
+        let city = &model.city;
+        let latest_ok = Utc::now() + MAX_FUTURE_SKEW;
+        let mut rows = Vec::with_capacity(obs.len());
+        for (i, o) in obs.iter().enumerate() {
+            let at = |f: &str| format!("observations[{i}].{f}");
+            if o.row < 0 || o.row >= city.rows as i64 {
+                return Err(ServeError::bad(
+                    at("row"),
+                    format!("row {} outside the {}-row grid", o.row, city.rows),
+                ));
+            }
+            if o.col < 0 || o.col >= city.cols as i64 {
+                return Err(ServeError::bad(
+                    at("col"),
+                    format!("col {} outside the {}-column grid", o.col, city.cols),
+                ));
+            }
+            if o.event_time > latest_ok {
+                return Err(ServeError::bad(
+                    at("event_time"),
+                    format!(
+                        "event time {} lies in the future",
+                        o.event_time.to_rfc3339()
+                    ),
+                ));
+            }
+            let mut values = [None; TRAFFIC_CHANNELS];
+            for (ch, v) in o.values.iter().enumerate() {
+                if let Some(v) = *v {
+                    if !v.is_finite() || v < 0.0 || v > f32::MAX as f64 {
+                        return Err(ServeError::bad(
+                            at(TRAFFIC_NAMES[ch]),
+                            format!("{} must be a finite non-negative number", TRAFFIC_NAMES[ch]),
+                        ));
+                    }
+                    values[ch] = Some(v as f32);
+                }
+            }
+            if values.iter().all(Option::is_none) {
+                return Err(ServeError::bad(
+                    at("demand"),
+                    "an observation needs at least one of demand, volume, speed_kmh, wait_minutes",
+                ));
+            }
+            let t = city.time_slot(o.event_time);
+            rows.push(LiveRow {
+                row: o.row as u32,
+                col: o.col as u32,
+                slot: t.slot,
+                day: t.day,
+                event_time_ms: o.event_time.timestamp_millis(),
+                values,
+            });
+        }
+        let outcome = self
+            .traffic
+            .store()
+            .upsert_live(&rows)
+            .await
+            .map_err(|e| ServeError::Unavailable(e.to_string()))?;
+        metrics::traffic_ingested(outcome.accepted, outcome.ignored_older);
+        self.traffic.poke();
+        Ok(outcome)
+    }
+
+    /// Ready when a model is serving and the store answers within a second.
+    pub async fn readiness(&self) -> Readiness {
+        let model = self.active_model();
+        let store = self.traffic.store();
+        let err = match tokio::time::timeout(Duration::from_secs(1), store.ping()).await {
+            Ok(Ok(())) => None,
+            Ok(Err(e)) => Some(e.to_string()),
+            Err(_) => Some("store did not answer within 1 s".to_string()),
+        };
+        Readiness {
+            ready: err.is_none(),
+            model_version: model.label(),
+            city: model.city.name.clone(),
+            store: store.backend().into(),
+            store_error: err,
+        }
     }
 }
 

@@ -1,18 +1,27 @@
-//! HTTP adapter (axum): decodes JSON into a [`StateQuery`], calls the core, encodes the decision. No policy
-//! logic lives here.
+//! Public HTTP adapter (axum): decodes JSON into core calls and encodes the results. No policy logic here.
 use std::sync::Arc;
+use std::time::Instant;
 
 use axum::extract::rejection::JsonRejection;
-use axum::extract::{DefaultBodyLimit, State};
-use axum::http::{header, StatusCode};
+use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
-use axum::routing::{get, post};
+use axum::routing::{get, post, MethodRouter};
 use axum::{Json, Router};
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
+use tower::ServiceBuilder;
+use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
+use tower_http::trace::TraceLayer;
 
-use crate::serve::core::{Decision, PolicyCore, ServeError, StateQuery};
+use crate::serve::core::{
+    Decision, ObservationInput, PolicyCore, Readiness, ServeError, StateQuery,
+};
+use crate::serve::metrics;
+use crate::serve::store::IngestOutcome;
 
+/// The smallest body limit used by tests of the original `/v1/action` contract.
 pub const BODY_LIMIT_BYTES: usize = 64 * 1024;
 
 /// A timestamp as RFC 3339 text or unix seconds.
@@ -24,30 +33,30 @@ pub enum Timestamp {
 }
 
 impl Timestamp {
-    pub fn to_utc(&self) -> Result<DateTime<Utc>, ServeError> {
-        let bad = |m: String| ServeError::BadInput {
-            field: "timestamp",
-            message: m,
-        };
+    pub fn to_utc(&self, field: &str) -> Result<DateTime<Utc>, ServeError> {
         match self {
             Timestamp::Unix(s) => DateTime::<Utc>::from_timestamp(*s, 0)
-                .ok_or_else(|| bad(format!("unix seconds {s} out of range"))),
+                .ok_or_else(|| ServeError::bad(field, format!("unix seconds {s} out of range"))),
             Timestamp::Text(t) => DateTime::parse_from_rfc3339(t)
                 .map(|d| d.with_timezone(&Utc))
-                .map_err(|e| bad(format!("not RFC 3339 ({e}): {t:?}"))),
+                .map_err(|e| ServeError::bad(field, format!("not RFC 3339 ({e}): {t:?}"))),
         }
     }
 }
 
+/// One vehicle state.
 #[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ActionRequest {
     pub vehicle_id: Option<String>,
     pub lat: f64,
     pub lng: f64,
+    /// RFC 3339 text or unix seconds.
     pub timestamp: Timestamp,
+    /// Draw one action from the distribution.
     #[serde(default)]
     pub sample: bool,
+    /// Makes the draw reproducible.
     pub seed: Option<u64>,
 }
 
@@ -56,16 +65,68 @@ impl ActionRequest {
         Ok(StateQuery {
             lat: self.lat,
             lng: self.lng,
-            time: self.timestamp.to_utc()?,
+            time: self.timestamp.to_utc("timestamp")?,
             sample: self.sample,
             seed: self.seed,
         })
     }
 }
 
-#[derive(Debug, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ActionsRequest {
+    pub states: Vec<ActionRequest>,
+}
+
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct ActionsResponse {
+    /// One decision per state, in request order.
+    pub decisions: Vec<Decision>,
+}
+
+/// A live traffic observation of one cell at an event time.
+#[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct TrafficObservation {
+    pub row: i64,
+    pub col: i64,
+    /// Event time (RFC 3339 or unix seconds): fixes the (slot, day) and which write is newer.
+    pub event_time: Timestamp,
+    pub demand: Option<f64>,
+    pub volume: Option<f64>,
+    pub speed_kmh: Option<f64>,
+    pub wait_minutes: Option<f64>,
+}
+
+#[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct TrafficBatch {
+    pub observations: Vec<TrafficObservation>,
+}
+
+impl TrafficBatch {
+    pub fn to_inputs(&self) -> Result<Vec<ObservationInput>, ServeError> {
+        self.observations
+            .iter()
+            .enumerate()
+            .map(|(i, o)| {
+                Ok(ObservationInput {
+                    row: o.row,
+                    col: o.col,
+                    event_time: o
+                        .event_time
+                        .to_utc(&format!("observations[{i}].event_time"))?,
+                    values: [o.demand, o.volume, o.speed_kmh, o.wait_minutes],
+                })
+            })
+            .collect()
+    }
+}
+
+#[derive(Debug, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct ErrorBody {
     pub error: String,
+    /// The offending request field, when one is to blame (`lat`, `states[2].timestamp`, ...).
     pub field: Option<String>,
 }
 
@@ -76,7 +137,7 @@ pub struct ApiError {
 }
 
 impl ApiError {
-    fn new(status: StatusCode, error: impl Into<String>, field: Option<&str>) -> ApiError {
+    pub fn new(status: StatusCode, error: impl Into<String>, field: Option<&str>) -> ApiError {
         ApiError {
             status,
             body: ErrorBody {
@@ -89,30 +150,49 @@ impl ApiError {
 
 impl From<ServeError> for ApiError {
     fn from(e: ServeError) -> ApiError {
-        match &e {
-            ServeError::BadInput { field, .. } => {
-                ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, e.to_string(), Some(field))
-            }
-            ServeError::Overloaded => {
-                ApiError::new(StatusCode::TOO_MANY_REQUESTS, e.to_string(), None)
-            }
-            ServeError::Unavailable(_) => {
-                ApiError::new(StatusCode::SERVICE_UNAVAILABLE, e.to_string(), None)
-            }
-        }
+        let status = match &e {
+            ServeError::BadInput { .. } => StatusCode::UNPROCESSABLE_ENTITY,
+            ServeError::TooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
+            ServeError::Overloaded => StatusCode::TOO_MANY_REQUESTS,
+            ServeError::Timeout => StatusCode::GATEWAY_TIMEOUT,
+            ServeError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
+        };
+        ApiError::new(status, e.to_string(), e.field())
+    }
+}
+
+/// The field a serde error blames: `path: message` from axum's path-tracking deserialiser, plus the name
+/// in backticks of "missing field `x`" / "unknown field `x`".
+fn rejected_field(text: &str) -> Option<String> {
+    let detail = text
+        .split_once("target type: ")
+        .map(|(_, d)| d)
+        .unwrap_or(text);
+    let (path, message) = match detail.split_once(": ") {
+        Some((p, m)) if !p.contains(' ') => (p, m),
+        _ => (".", detail),
+    };
+    let named = (message.contains("missing field") || message.contains("unknown field"))
+        .then(|| message.split('`').nth(1))
+        .flatten();
+    match (path, named) {
+        (".", Some(n)) => Some(n.to_string()),
+        (".", None) => None,
+        (p, Some(n)) => Some(format!("{p}.{n}")),
+        (p, None) => Some(p.to_string()),
     }
 }
 
 impl From<JsonRejection> for ApiError {
     fn from(r: JsonRejection) -> ApiError {
         let text = r.body_text();
-        // serde names the offending field as "unknown field `x`" or "missing field `x`"; surface it.
-        let field = text.split('`').nth(1).map(str::to_string);
-        let status = match &r {
-            JsonRejection::MissingJsonContentType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
-            JsonRejection::JsonSyntaxError(_) => StatusCode::BAD_REQUEST,
-            JsonRejection::JsonDataError(_) => StatusCode::UNPROCESSABLE_ENTITY,
-            _ => r.status(),
+        let (status, field) = match &r {
+            JsonRejection::MissingJsonContentType(_) => (StatusCode::UNSUPPORTED_MEDIA_TYPE, None),
+            JsonRejection::JsonSyntaxError(_) => (StatusCode::BAD_REQUEST, None),
+            JsonRejection::JsonDataError(_) => {
+                (StatusCode::UNPROCESSABLE_ENTITY, rejected_field(&text))
+            }
+            _ => (r.status(), None),
         };
         ApiError {
             status,
@@ -124,23 +204,68 @@ impl From<JsonRejection> for ApiError {
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         let mut resp = (self.status, Json(self.body)).into_response();
-        if self.status == StatusCode::TOO_MANY_REQUESTS {
+        if matches!(
+            self.status,
+            StatusCode::TOO_MANY_REQUESTS | StatusCode::SERVICE_UNAVAILABLE
+        ) {
             resp.headers_mut()
-                .insert(header::RETRY_AFTER, header::HeaderValue::from_static("1"));
+                .insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
         }
         resp
     }
 }
 
-async fn healthz() -> &'static str {
-    "ok"
+#[derive(Debug, Serialize, utoipa::ToSchema)]
+pub struct Health {
+    pub status: String,
 }
 
-async fn readyz(State(core): State<Arc<PolicyCore>>) -> Json<serde_json::Value> {
-    Json(serde_json::json!({ "ready": true, "city": core.city.name }))
+/// Liveness: the process answers.
+#[utoipa::path(get, path = "/healthz", tag = "operations", responses((status = 200, body = Health)))]
+pub async fn healthz() -> Json<Health> {
+    Json(Health {
+        status: "ok".into(),
+    })
 }
 
-async fn action(
+/// Readiness: a model is loaded and the traffic store is reachable.
+#[utoipa::path(get, path = "/readyz", tag = "operations", responses(
+    (status = 200, body = Readiness), (status = 503, body = Readiness)))]
+pub async fn readyz(State(core): State<Arc<PolicyCore>>) -> (StatusCode, Json<Readiness>) {
+    let r = core.readiness().await;
+    let status = if r.ready {
+        StatusCode::OK
+    } else {
+        StatusCode::SERVICE_UNAVAILABLE
+    };
+    (status, Json(r))
+}
+
+/// Prometheus metrics (text exposition format).
+#[utoipa::path(get, path = "/metrics", tag = "operations", responses((status = 200, body = String, content_type = "text/plain")))]
+pub async fn metrics_text() -> impl IntoResponse {
+    (
+        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
+        metrics::render(),
+    )
+}
+
+/// This document.
+#[utoipa::path(get, path = "/openapi.json", tag = "operations", responses((status = 200, description = "OpenAPI 3.1 document")))]
+pub async fn openapi_json() -> impl IntoResponse {
+    Json(crate::serve::openapi::spec())
+}
+
+/// The action distribution for one vehicle state.
+#[utoipa::path(post, path = "/v1/action", tag = "policy", request_body = ActionRequest, responses(
+    (status = 200, body = Decision),
+    (status = 400, body = ErrorBody, description = "malformed JSON"),
+    (status = 413, body = ErrorBody, description = "body too large"),
+    (status = 415, body = ErrorBody, description = "not application/json"),
+    (status = 422, body = ErrorBody, description = "invalid field"),
+    (status = 429, body = ErrorBody, description = "queue full; Retry-After"),
+    (status = 503, body = ErrorBody), (status = 504, body = ErrorBody, description = "deadline passed")))]
+pub async fn action(
     State(core): State<Arc<PolicyCore>>,
     body: Result<Json<ActionRequest>, JsonRejection>,
 ) -> Result<Json<Decision>, ApiError> {
@@ -149,11 +274,144 @@ async fn action(
     Ok(Json(core.decide(&query).await?))
 }
 
-pub fn router(core: Arc<PolicyCore>) -> Router {
-    Router::new()
-        .route("/healthz", get(healthz))
-        .route("/readyz", get(readyz))
-        .route("/v1/action", post(action))
-        .layer(DefaultBodyLimit::max(BODY_LIMIT_BYTES))
-        .with_state(core)
+/// Distributions for a batch of states (at most `--max-states-per-request`), all or nothing.
+#[utoipa::path(post, path = "/v1/actions", tag = "policy", request_body = ActionsRequest, responses(
+    (status = 200, body = ActionsResponse),
+    (status = 400, body = ErrorBody), (status = 413, body = ErrorBody), (status = 415, body = ErrorBody),
+    (status = 422, body = ErrorBody), (status = 429, body = ErrorBody), (status = 503, body = ErrorBody),
+    (status = 504, body = ErrorBody)))]
+pub async fn actions(
+    State(core): State<Arc<PolicyCore>>,
+    body: Result<Json<ActionsRequest>, JsonRejection>,
+) -> Result<Json<ActionsResponse>, ApiError> {
+    let Json(req) = body?;
+    let queries = req
+        .states
+        .iter()
+        .enumerate()
+        .map(|(i, s)| s.to_query().map_err(|e| e.within(&format!("states[{i}]"))))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(Json(ActionsResponse {
+        decisions: core.decide_many(&queries).await?,
+    }))
+}
+
+/// Live traffic observations (idempotent upserts; an older event never overwrites a newer one).
+#[utoipa::path(post, path = "/v1/traffic", tag = "traffic", request_body = TrafficBatch, responses(
+    (status = 200, body = IngestOutcome),
+    (status = 400, body = ErrorBody), (status = 413, body = ErrorBody), (status = 415, body = ErrorBody),
+    (status = 422, body = ErrorBody), (status = 503, body = ErrorBody)))]
+pub async fn traffic(
+    State(core): State<Arc<PolicyCore>>,
+    body: Result<Json<TrafficBatch>, JsonRejection>,
+) -> Result<Json<IngestOutcome>, ApiError> {
+    let Json(req) = body?;
+    let inputs = req.to_inputs()?;
+    Ok(Json(core.ingest(&inputs).await?))
+}
+
+/// A router that remembers which (method, path) it serves, so the OpenAPI test can compare.
+pub struct RouteTable<S> {
+    pub router: Router<S>,
+    pub routes: Vec<(&'static str, &'static str)>,
+}
+
+impl<S: Clone + Send + Sync + 'static> RouteTable<S> {
+    pub fn new() -> Self {
+        RouteTable {
+            router: Router::new(),
+            routes: Vec::new(),
+        }
+    }
+
+    pub fn add(
+        mut self,
+        method: &'static str,
+        path: &'static str,
+        handler: MethodRouter<S>,
+    ) -> Self {
+        self.routes.push((method, path));
+        self.router = self.router.route(path, handler);
+        self
+    }
+}
+
+impl<S: Clone + Send + Sync + 'static> Default for RouteTable<S> {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+fn public_routes() -> RouteTable<Arc<PolicyCore>> {
+    RouteTable::new()
+        .add("get", "/healthz", get(healthz))
+        .add("get", "/readyz", get(readyz))
+        .add("get", "/metrics", get(metrics_text))
+        .add("get", "/openapi.json", get(openapi_json))
+        .add("post", "/v1/action", post(action))
+        .add("post", "/v1/actions", post(actions))
+        .add("post", "/v1/traffic", post(traffic))
+}
+
+/// (method, path) of every public route.
+pub fn route_table() -> Vec<(&'static str, &'static str)> {
+    public_routes().routes
+}
+
+/// Counts requests by route and status and times them.
+pub async fn track(req: Request, next: Next) -> Response {
+    let started = Instant::now();
+    let route = req
+        .extensions()
+        .get::<MatchedPath>()
+        .map(|p| p.as_str().to_string())
+        .unwrap_or_else(|| "unmatched".into());
+    let method = req.method().as_str().to_string();
+    let resp = next.run(req).await;
+    metrics::http_request(&route, &method, resp.status().as_u16(), started.elapsed());
+    resp
+}
+
+/// Request ids (`x-request-id`, generated when absent, echoed back) and a tracing span per request.
+pub fn with_common_layers(router: Router, body_limit: usize) -> Router {
+    router.layer(DefaultBodyLimit::max(body_limit)).layer(
+        ServiceBuilder::new()
+            .layer(SetRequestIdLayer::x_request_id(MakeRequestUuid))
+            .layer(
+                TraceLayer::new_for_http().make_span_with(|req: &Request| {
+                    let id = req
+                        .headers()
+                        .get("x-request-id")
+                        .and_then(|v| v.to_str().ok())
+                        .unwrap_or("-");
+                    tracing::info_span!("http", method = %req.method(), uri = %req.uri(), request_id = %id)
+                }),
+            )
+            .layer(PropagateRequestIdLayer::x_request_id()),
+    )
+}
+
+pub fn router(core: Arc<PolicyCore>, body_limit: usize) -> Router {
+    let r = public_routes()
+        .router
+        .route_layer(middleware::from_fn(track))
+        .with_state(core);
+    with_common_layers(r, body_limit)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::rejected_field;
+
+    #[test]
+    fn serde_errors_name_their_field() {
+        let t = "Failed to deserialize the JSON body into the target type: missing field `lat` at line 1 column 5";
+        assert_eq!(rejected_field(t).as_deref(), Some("lat"));
+        let t = "Failed to deserialize the JSON body into the target type: states[1]: missing field `lat` at line 1";
+        assert_eq!(rejected_field(t).as_deref(), Some("states[1].lat"));
+        let t = "Failed to deserialize the JSON body into the target type: lat: invalid type: string \"x\", expected f64";
+        assert_eq!(rejected_field(t).as_deref(), Some("lat"));
+        let t = "Failed to deserialize the JSON body into the target type: unknown field `speed`, expected one of `a`";
+        assert_eq!(rejected_field(t).as_deref(), Some("speed"));
+    }
 }

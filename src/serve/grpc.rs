@@ -1,0 +1,258 @@
+//! gRPC adapter (tonic) for `cac.v1.PolicyService`: protobuf in, core call, protobuf out. Health and
+//! reflection are added by [`crate::serve::server`].
+use std::pin::Pin;
+use std::sync::Arc;
+use std::time::Instant;
+
+use chrono::{DateTime, Utc};
+use tokio::sync::{mpsc, watch};
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Code, Request, Response, Status, Streaming};
+
+use crate::action::Action;
+use crate::proto as pb;
+use crate::serve::core::{Decision, ObservationInput, PolicyCore, ServeError, StateQuery};
+use crate::serve::metrics;
+use crate::serve::shutdown;
+
+/// Replies buffered per stream before the server stops reading that stream's requests (backpressure).
+pub const STREAM_BUFFER: usize = 32;
+
+pub struct PolicyGrpc {
+    core: Arc<PolicyCore>,
+    shutdown: watch::Receiver<bool>,
+}
+
+impl PolicyGrpc {
+    pub fn new(core: Arc<PolicyCore>, shutdown: watch::Receiver<bool>) -> PolicyGrpc {
+        PolicyGrpc { core, shutdown }
+    }
+}
+
+pub fn status_of(e: &ServeError) -> Status {
+    match e {
+        ServeError::BadInput { field, message } | ServeError::TooLarge { field, message } => {
+            let mut s = Status::invalid_argument(format!("{field}: {message}"));
+            if let Ok(v) = field.parse() {
+                s.metadata_mut().insert("x-field", v);
+            }
+            s
+        }
+        ServeError::Overloaded => {
+            let mut s = Status::resource_exhausted(e.to_string());
+            s.metadata_mut().insert("retry-after", "1".parse().unwrap());
+            s
+        }
+        ServeError::Timeout => Status::deadline_exceeded(e.to_string()),
+        ServeError::Unavailable(m) => Status::unavailable(m.clone()),
+    }
+}
+
+fn code_name(c: Code) -> String {
+    format!("{c:?}").chars().fold(String::new(), |mut s, ch| {
+        if ch.is_uppercase() && !s.is_empty() {
+            s.push('_');
+        }
+        s.push(ch.to_ascii_uppercase());
+        s
+    })
+}
+
+pub fn query_of(m: &pb::ActionRequest) -> Result<StateQuery, ServeError> {
+    let time = if !m.timestamp_rfc3339.is_empty() {
+        DateTime::parse_from_rfc3339(&m.timestamp_rfc3339)
+            .map(|d| d.with_timezone(&Utc))
+            .map_err(|e| ServeError::bad("timestamp_rfc3339", format!("not RFC 3339: {e}")))?
+    } else if m.unix_seconds != 0 {
+        DateTime::<Utc>::from_timestamp(m.unix_seconds, 0)
+            .ok_or_else(|| ServeError::bad("unix_seconds", "out of range"))?
+    } else {
+        return Err(ServeError::bad(
+            "unix_seconds",
+            "either unix_seconds or timestamp_rfc3339 must be set",
+        ));
+    };
+    Ok(StateQuery {
+        lat: m.lat,
+        lng: m.lng,
+        time,
+        sample: m.sample,
+        seed: m.seed,
+    })
+}
+
+pub fn response_of(request_id: String, d: Decision) -> pb::ActionResponse {
+    pb::ActionResponse {
+        request_id,
+        model_version: d.model_version,
+        cell: d.cell as i32,
+        row: d.row,
+        col: d.col,
+        slot: d.slot,
+        day: d.day,
+        actions: d
+            .actions
+            .iter()
+            .enumerate()
+            .map(|(i, a)| pb::ActionProb {
+                action: i as u32,
+                name: a.action.clone(),
+                prob: a.prob,
+                target_cell: a.target_cell.map_or(-1, |c| c as i32),
+                masked: a.masked,
+            })
+            .collect(),
+        sampled_action: d
+            .sampled_action
+            .and_then(|n| Action::ALL.iter().find(|a| a.name() == n))
+            .map(|a| a.index() as u32),
+        features: Some(pb::FeatureReport {
+            missing: d.features.missing,
+            stale: d.features.stale,
+            source: d.features.source,
+        }),
+    }
+}
+
+async fn one(core: &PolicyCore, m: &pb::ActionRequest) -> Result<Decision, ServeError> {
+    core.decide(&query_of(m)?).await
+}
+
+fn stream_reply(res: Result<Decision, ServeError>, request_id: String) -> pb::StreamActionReply {
+    let reply = match res {
+        Ok(d) => pb::stream_action_reply::Reply::Action(response_of(request_id, d)),
+        Err(e) => {
+            let status = status_of(&e);
+            pb::stream_action_reply::Reply::Error(pb::StreamError {
+                request_id,
+                code: code_name(status.code()),
+                message: e.to_string(),
+                field: e.field().unwrap_or("").to_string(),
+            })
+        }
+    };
+    pb::StreamActionReply { reply: Some(reply) }
+}
+
+type ReplyStream =
+    Pin<Box<dyn tokio_stream::Stream<Item = Result<pb::StreamActionReply, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl pb::policy_service_server::PolicyService for PolicyGrpc {
+    async fn get_action(
+        &self,
+        request: Request<pb::ActionRequest>,
+    ) -> Result<Response<pb::ActionResponse>, Status> {
+        let started = Instant::now();
+        let m = request.into_inner();
+        let res = one(&self.core, &m).await;
+        let out = res
+            .map(|d| Response::new(response_of(m.request_id.clone(), d)))
+            .map_err(|e| status_of(&e));
+        let code = out
+            .as_ref()
+            .map_or_else(|s| code_name(s.code()), |_| "OK".into());
+        metrics::grpc_request("GetAction", &code, started.elapsed());
+        out
+    }
+
+    type StreamActionsStream = ReplyStream;
+
+    /// One reply per message, in order; a bad message gets a `StreamError` and the stream goes on. Messages
+    /// are handled one at a time and replies wait in a bounded channel, so a slow reader slows its sender.
+    async fn stream_actions(
+        &self,
+        request: Request<Streaming<pb::ActionRequest>>,
+    ) -> Result<Response<Self::StreamActionsStream>, Status> {
+        let mut inbound = request.into_inner();
+        let (tx, rx) = mpsc::channel(STREAM_BUFFER);
+        let core = self.core.clone();
+        let mut stop = self.shutdown.clone();
+        tokio::spawn(async move {
+            loop {
+                let next = tokio::select! {
+                    m = inbound.message() => m,
+                    _ = shutdown::wait(&mut stop) => break,
+                };
+                match next {
+                    Ok(Some(m)) => {
+                        let started = Instant::now();
+                        let res = one(&core, &m).await;
+                        let code = res
+                            .as_ref()
+                            .map_or_else(|e| code_name(status_of(e).code()), |_| "OK".into());
+                        metrics::grpc_request("StreamActions", &code, started.elapsed());
+                        if tx.send(Ok(stream_reply(res, m.request_id))).await.is_err() {
+                            break;
+                        }
+                    }
+                    Ok(None) => break,
+                    Err(status) => {
+                        let _ = tx.send(Err(status)).await;
+                        break;
+                    }
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    async fn ingest_traffic(
+        &self,
+        request: Request<pb::IngestTrafficRequest>,
+    ) -> Result<Response<pb::IngestTrafficResponse>, Status> {
+        let started = Instant::now();
+        let req = request.into_inner();
+        let inputs = req
+            .observations
+            .iter()
+            .enumerate()
+            .map(|(i, o)| {
+                let event_time = DateTime::<Utc>::from_timestamp(o.event_unix_seconds, 0)
+                    .ok_or_else(|| {
+                        ServeError::bad(
+                            format!("observations[{i}].event_unix_seconds"),
+                            "out of range",
+                        )
+                    })?;
+                Ok(ObservationInput {
+                    row: o.row as i64,
+                    col: o.col as i64,
+                    event_time,
+                    values: [o.demand, o.volume, o.speed_kmh, o.wait_minutes]
+                        .map(|v| v.map(f64::from)),
+                })
+            })
+            .collect::<Result<Vec<_>, ServeError>>();
+        let res = match inputs {
+            Ok(inputs) => self.core.ingest(&inputs).await,
+            Err(e) => Err(e),
+        };
+        let out = res
+            .map(|o| {
+                Response::new(pb::IngestTrafficResponse {
+                    accepted: o.accepted,
+                    ignored_older: o.ignored_older,
+                })
+            })
+            .map_err(|e| status_of(&e));
+        let code = out
+            .as_ref()
+            .map_or_else(|s| code_name(s.code()), |_| "OK".into());
+        metrics::grpc_request("IngestTraffic", &code, started.elapsed());
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::code_name;
+    use tonic::Code;
+
+    #[test]
+    fn code_names_are_grpc_style() {
+        assert_eq!(code_name(Code::InvalidArgument), "INVALID_ARGUMENT");
+        assert_eq!(code_name(Code::ResourceExhausted), "RESOURCE_EXHAUSTED");
+        assert_eq!(code_name(Code::Ok), "OK");
+    }
+}

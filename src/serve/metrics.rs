@@ -1,0 +1,117 @@
+//! Prometheus metrics: one process-wide recorder (the `metrics` facade is global), rendered by `/metrics`.
+//! Every metric the server records is named here.
+use std::sync::OnceLock;
+use std::time::Duration;
+
+use metrics::{counter, gauge, histogram};
+use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
+
+static HANDLE: OnceLock<Option<PrometheusHandle>> = OnceLock::new();
+
+const LATENCY_BUCKETS: &[f64] = &[
+    0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0,
+];
+const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0, 512.0];
+
+/// Installs the recorder once per process (later calls reuse it). None when another recorder was installed
+/// first by the embedding program; `/metrics` then says so.
+pub fn install() -> Option<PrometheusHandle> {
+    HANDLE
+        .get_or_init(|| {
+            let builder = PrometheusBuilder::new()
+                .set_buckets(LATENCY_BUCKETS)
+                .and_then(|b| {
+                    b.set_buckets_for_metric(
+                        Matcher::Full("cac_inference_batch_size".into()),
+                        BATCH_BUCKETS,
+                    )
+                })
+                .expect("static bucket lists are non-empty");
+            match builder.install_recorder() {
+                Ok(h) => Some(h),
+                Err(e) => {
+                    tracing::warn!(error = %e, "metrics recorder not installed");
+                    None
+                }
+            }
+        })
+        .clone()
+}
+
+/// The Prometheus text exposition of everything recorded so far.
+pub fn render() -> String {
+    match install() {
+        Some(h) => {
+            h.run_upkeep();
+            h.render()
+        }
+        None => "# metrics recorder unavailable\n".into(),
+    }
+}
+
+pub fn http_request(route: &str, method: &str, status: u16, elapsed: Duration) {
+    counter!("cac_http_requests_total", "route" => route.to_string(), "method" => method.to_string(), "status" => status.to_string()).increment(1);
+    histogram!("cac_http_request_duration_seconds", "route" => route.to_string())
+        .record(elapsed.as_secs_f64());
+}
+
+pub fn grpc_request(method: &'static str, code: &str, elapsed: Duration) {
+    counter!("cac_grpc_requests_total", "method" => method, "code" => code.to_string())
+        .increment(1);
+    histogram!("cac_grpc_request_duration_seconds", "method" => method)
+        .record(elapsed.as_secs_f64());
+}
+
+pub fn inference_batch(size: usize, forward: Duration) {
+    histogram!("cac_inference_batch_size").record(size as f64);
+    histogram!("cac_inference_forward_seconds").record(forward.as_secs_f64());
+}
+
+pub fn queue_time(waited: Duration) {
+    histogram!("cac_inference_queue_seconds").record(waited.as_secs_f64());
+}
+
+pub fn rejected(reason: &'static str) {
+    counter!("cac_requests_rejected_total", "reason" => reason).increment(1);
+}
+
+/// Per served state: neighbourhood cells without data, cells whose live value was stale, and the source.
+pub fn features(missing: u32, stale: u32, source: &'static str) {
+    counter!("cac_features_missing_total").increment(missing as u64);
+    counter!("cac_features_stale_total").increment(stale as u64);
+    counter!("cac_features_source_total", "source" => source).increment(1);
+}
+
+pub fn traffic_ingested(accepted: u32, ignored: u32) {
+    counter!("cac_traffic_observations_total", "result" => "accepted").increment(accepted as u64);
+    counter!("cac_traffic_observations_total", "result" => "ignored_older")
+        .increment(ignored as u64);
+}
+
+pub fn snapshot_refreshed(profile_entries: usize, live_entries: usize) {
+    gauge!("cac_traffic_snapshot_profile_entries").set(profile_entries as f64);
+    gauge!("cac_traffic_snapshot_live_entries").set(live_entries as f64);
+    gauge!("cac_traffic_snapshot_refreshed_unix_seconds")
+        .set(chrono::Utc::now().timestamp() as f64);
+}
+
+pub fn snapshot_refresh_failed() {
+    counter!("cac_traffic_snapshot_refresh_failures_total").increment(1);
+}
+
+/// `cac_model_info{name, version, algorithm} 1` for the serving model; the previous one is set to 0.
+pub fn model_active(
+    name: &str,
+    version: &str,
+    algorithm: &str,
+    previous: Option<(&str, &str, &str)>,
+) {
+    if let Some((n, v, a)) = previous {
+        gauge!("cac_model_info", "name" => n.to_string(), "version" => v.to_string(), "algorithm" => a.to_string()).set(0.0);
+    }
+    gauge!("cac_model_info", "name" => name.to_string(), "version" => version.to_string(), "algorithm" => algorithm.to_string()).set(1.0);
+}
+
+pub fn model_load(result: &'static str) {
+    counter!("cac_model_loads_total", "result" => result).increment(1);
+}
