@@ -1,38 +1,16 @@
 //! The HTTP server on an ephemeral loopback port, spoken to with a real HTTP client.
 mod common;
 
-use std::sync::Arc;
-
-use cac_serve::policy::Policy;
-use cac_serve::serve::core::PolicyCore;
-use cac_serve::serve::inference::{BatchConfig, InferenceHandle};
-use cac_serve::serve::snapshot::TrafficSnapshot;
 use serde_json::{json, Value};
 
-async fn start() -> (String, tempfile::TempDir) {
-    let dir = tempfile::tempdir().unwrap();
-    let (path, _, _) = common::write_random_actor(dir.path(), "m", "v1", 11);
-    let policy = Policy::load(&path, tch::Device::Cpu).unwrap();
-    let city = policy.manifest.city.clone();
-    let inference = InferenceHandle::start(policy, BatchConfig::default());
-    let core = Arc::new(PolicyCore {
-        city,
-        traffic: Arc::new(TrafficSnapshot::empty()),
-        inference,
-    });
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = listener.local_addr().unwrap();
-    tokio::spawn(async move {
-        axum::serve(listener, cac_serve::serve::http::router(core))
-            .await
-            .unwrap()
-    });
-    (format!("http://{addr}"), dir)
+async fn start() -> common::TestServer {
+    common::start_server(|_, c| c.body_limit_bytes = cac_serve::serve::http::BODY_LIMIT_BYTES).await
 }
 
 #[tokio::test]
 async fn health_ready_and_a_valid_distribution() {
-    let (base, _dir) = start().await;
+    let s = start().await;
+    let base = &s.http;
     let client = reqwest::Client::new();
     assert_eq!(
         client
@@ -43,14 +21,12 @@ async fn health_ready_and_a_valid_distribution() {
             .status(),
         200
     );
+    let ready = client.get(format!("{base}/readyz")).send().await.unwrap();
+    assert_eq!(ready.status(), 200);
+    let ready: Value = ready.json().await.unwrap();
     assert_eq!(
-        client
-            .get(format!("{base}/readyz"))
-            .send()
-            .await
-            .unwrap()
-            .status(),
-        200
+        (ready["ready"].as_bool(), ready["store"].as_str()),
+        (Some(true), Some("sqlite"))
     );
     // Row 2, col 1 of the tiny city: its SW neighbour (row 1, col 0) is fine, its S neighbour (1, 1) is blocked.
     let body = json!({ "lat": 22.5 + 2.5 * 0.009, "lng": 114.0 + 1.5 * 0.0097, "timestamp": "2016-07-04T08:00:00+08:00", "sample": true, "seed": 42 });
@@ -61,6 +37,7 @@ async fn health_ready_and_a_valid_distribution() {
         .await
         .unwrap();
     assert_eq!(resp.status(), 200);
+    assert!(resp.headers().contains_key("x-request-id"));
     let v: Value = resp.json().await.unwrap();
     assert_eq!(v["model_version"], "m/v1");
     assert_eq!(
@@ -85,26 +62,134 @@ async fn health_ready_and_a_valid_distribution() {
         ),
         (Some("S"), Some(true), Some(0.0))
     );
+    // No traffic imported: every neighbourhood cell is missing.
+    assert_eq!(
+        (
+            v["features"]["missing"].as_u64(),
+            v["features"]["source"].as_str()
+        ),
+        (Some(25), Some("none"))
+    );
     let sampled = v["sampled_action"].as_str().unwrap().to_string();
-    let again: Value = client
-        .post(format!("{base}/v1/action"))
-        .json(&body)
+    for _ in 0..3 {
+        let again: Value = client
+            .post(format!("{base}/v1/action"))
+            .json(&body)
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        assert_eq!(
+            again["sampled_action"].as_str(),
+            Some(sampled.as_str()),
+            "same seed, same draw"
+        );
+        assert_eq!(
+            again["actions"], v["actions"],
+            "same state, same distribution"
+        );
+    }
+    // Different seeds eventually draw different actions (the distribution is not one-hot).
+    let mut draws = std::collections::HashSet::new();
+    for seed in 0..40u64 {
+        let b = json!({ "lat": 22.5 + 2.5 * 0.009, "lng": 114.0 + 1.5 * 0.0097, "timestamp": 1467590400, "sample": true, "seed": seed });
+        let r: Value = client
+            .post(format!("{base}/v1/action"))
+            .json(&b)
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        draws.insert(r["sampled_action"].as_str().unwrap().to_string());
+    }
+    assert!(draws.len() > 1 && !draws.contains("S"), "draws {draws:?}");
+}
+
+#[tokio::test]
+async fn batch_of_states_and_its_limits() {
+    let s = common::start_server(|_, c| c.max_states_per_request = 4).await;
+    let client = reqwest::Client::new();
+    let state = |row: u32, col: u32| {
+        let (lat, lng) = common::center(row, col);
+        json!({ "lat": lat, "lng": lng, "timestamp": 1467590400 })
+    };
+    let resp = client
+        .post(format!("{}/v1/actions", s.http))
+        .json(&json!({ "states": [state(0, 0), state(3, 4), state(5, 7)] }))
         .send()
         .await
+        .unwrap();
+    assert_eq!(resp.status(), 200);
+    let v: Value = resp.json().await.unwrap();
+    let ds = v["decisions"].as_array().unwrap();
+    assert_eq!(ds.len(), 3);
+    assert_eq!(
+        (ds[1]["row"].as_u64(), ds[1]["col"].as_u64()),
+        (Some(3), Some(4))
+    );
+    for d in ds {
+        let total: f64 = d["actions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|a| a["prob"].as_f64().unwrap())
+            .sum();
+        assert!((total - 1.0).abs() < 1e-5);
+    }
+    // Corner (0, 0): SE, S, SW, W, NW leave the grid, NE enters the inaccessible cell (1, 1).
+    let masked: Vec<&str> = ds[0]["actions"]
+        .as_array()
         .unwrap()
-        .json()
+        .iter()
+        .filter(|a| a["masked"] == true)
+        .map(|a| a["action"].as_str().unwrap())
+        .collect();
+    assert_eq!(masked, ["NE", "SE", "S", "SW", "W", "NW"]);
+    let five =
+        json!({ "states": [state(0, 0), state(0, 0), state(0, 0), state(0, 0), state(0, 0)] });
+    let resp = client
+        .post(format!("{}/v1/actions", s.http))
+        .json(&five)
+        .send()
         .await
         .unwrap();
+    assert_eq!(resp.status(), 413);
+    assert_eq!(resp.json::<Value>().await.unwrap()["field"], "states");
+    let bad =
+        json!({ "states": [state(0, 0), { "lat": 22.5, "lng": 114.0, "timestamp": "noon" }] });
+    let resp = client
+        .post(format!("{}/v1/actions", s.http))
+        .json(&bad)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status(), 422);
     assert_eq!(
-        again["sampled_action"].as_str(),
-        Some(sampled.as_str()),
-        "same seed, same draw"
+        resp.json::<Value>().await.unwrap()["field"],
+        "states[1].timestamp"
+    );
+    let bad = json!({ "states": [state(0, 0), { "lng": 114.0, "timestamp": 0 }] });
+    let resp = client
+        .post(format!("{}/v1/actions", s.http))
+        .json(&bad)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status(), 422);
+    assert_eq!(
+        resp.json::<Value>().await.unwrap()["field"],
+        "states[1].lat"
     );
 }
 
 #[tokio::test]
 async fn bad_input_gets_a_json_error_naming_the_field() {
-    let (base, _dir) = start().await;
+    let s = start().await;
+    let base = &s.http;
     let client = reqwest::Client::new();
     let cases = [
         (
@@ -117,7 +202,17 @@ async fn bad_input_gets_a_json_error_naming_the_field() {
             422,
             "lat",
         ),
+        (
+            json!({ "lat": 22.52, "lng": 200.0, "timestamp": 0 }),
+            422,
+            "lng",
+        ),
         (json!({ "lng": 114.01, "timestamp": 0 }), 422, "lat"),
+        (
+            json!({ "lat": "north", "lng": 114.01, "timestamp": 0 }),
+            422,
+            "lat",
+        ),
         (
             json!({ "lat": 22.52, "lng": 114.01, "timestamp": 0, "speed": 3 }),
             422,
@@ -163,4 +258,139 @@ async fn bad_input_gets_a_json_error_naming_the_field() {
         .await
         .unwrap();
     assert_eq!(resp.status(), 413);
+    // Traffic ingest validation.
+    let now = chrono::Utc::now().timestamp();
+    let cases = [
+        (
+            json!({ "observations": [{ "row": 6, "col": 0, "event_time": now, "demand": 1.0 }] }),
+            422,
+            "observations[0].row",
+        ),
+        (
+            json!({ "observations": [{ "row": 0, "col": -1, "event_time": now, "demand": 1.0 }] }),
+            422,
+            "observations[0].col",
+        ),
+        (
+            json!({ "observations": [{ "row": 0, "col": 0, "event_time": now, "demand": -1.0 }] }),
+            422,
+            "observations[0].demand",
+        ),
+        (
+            json!({ "observations": [{ "row": 0, "col": 0, "event_time": "soon", "demand": 1.0 }] }),
+            422,
+            "observations[0].event_time",
+        ),
+        (
+            json!({ "observations": [{ "row": 0, "col": 0, "event_time": now + 86_400, "demand": 1.0 }] }),
+            422,
+            "observations[0].event_time",
+        ),
+        (
+            json!({ "observations": [{ "row": 0, "col": 0, "event_time": now }] }),
+            422,
+            "observations[0].demand",
+        ),
+        (json!({ "observations": [] }), 422, "observations"),
+        (
+            json!({ "observations": [{ "row": 0, "col": 0, "event_time": now, "wait": 1.0 }] }),
+            422,
+            "observations[0].wait",
+        ),
+    ];
+    for (body, status, field) in cases {
+        let resp = client
+            .post(format!("{base}/v1/traffic"))
+            .json(&body)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(resp.status().as_u16(), status, "{body}");
+        let v: Value = resp.json().await.unwrap();
+        assert_eq!(v["field"], field, "{body}: {v}");
+    }
+    // NaN cannot be written in JSON; a huge value overflowing f32 is refused too.
+    let body =
+        json!({ "observations": [{ "row": 0, "col": 0, "event_time": now, "speed_kmh": 1e300 }] });
+    let resp = client
+        .post(format!("{base}/v1/traffic"))
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status(), 422);
+    assert_eq!(
+        client
+            .get(format!("{base}/v1/action"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        405
+    );
+    assert_eq!(
+        client
+            .get(format!("{base}/nope"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        404
+    );
+}
+
+#[tokio::test]
+async fn metrics_and_openapi_describe_the_server() {
+    let s = start().await;
+    let client = reqwest::Client::new();
+    let (lat, lng) = common::center(2, 2);
+    let ok = client
+        .post(format!("{}/v1/action", s.http))
+        .json(&json!({ "lat": lat, "lng": lng, "timestamp": 1467590400 }))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(ok.status(), 200);
+    let text = client
+        .get(format!("{}/metrics", s.http))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    for name in [
+        "cac_http_requests_total",
+        "cac_http_request_duration_seconds_bucket",
+        "cac_inference_queue_seconds_bucket",
+        "cac_inference_batch_size_bucket",
+        "cac_features_missing_total",
+        "cac_features_stale_total",
+        "cac_model_info",
+    ] {
+        assert!(text.contains(name), "{name} missing from /metrics:\n{text}");
+    }
+    assert!(text.contains("route=\"/v1/action\""), "{text}");
+    let spec: Value = client
+        .get(format!("{}/openapi.json", s.http))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let mut documented: Vec<(String, String)> = spec["paths"]
+        .as_object()
+        .unwrap()
+        .iter()
+        .flat_map(|(p, item)| {
+            item.as_object()
+                .unwrap()
+                .keys()
+                .map(move |m| (m.clone(), p.clone()))
+        })
+        .collect();
+    documented.sort();
+    assert_eq!(documented, cac_serve::serve::openapi::served_routes());
+    assert!(spec["components"]["schemas"]["Decision"].is_object());
 }

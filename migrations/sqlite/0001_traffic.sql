@@ -28,6 +28,8 @@ CREATE TABLE IF NOT EXISTS traffic_live (
 ) WITHOUT ROWID;
 
 CREATE INDEX IF NOT EXISTS traffic_live_event_time ON traffic_live (event_time_ms);
+-- Snapshot refreshes read what was written since their last look.
+CREATE INDEX IF NOT EXISTS traffic_live_received ON traffic_live (received_ms);
 
 -- key/value facts about the store: profile_version (bumped by every import), profile_city, profile_source.
 CREATE TABLE IF NOT EXISTS store_meta (

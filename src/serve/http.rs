@@ -178,6 +178,8 @@ fn rejected_field(text: &str) -> Option<String> {
     match (path, named) {
         (".", Some(n)) => Some(n.to_string()),
         (".", None) => None,
+        // For an unknown field the path already ends with it.
+        (p, Some(n)) if p == n || p.ends_with(&format!(".{n}")) => Some(p.to_string()),
         (p, Some(n)) => Some(format!("{p}.{n}")),
         (p, None) => Some(p.to_string()),
     }
@@ -413,5 +415,9 @@ mod tests {
         assert_eq!(rejected_field(t).as_deref(), Some("lat"));
         let t = "Failed to deserialize the JSON body into the target type: unknown field `speed`, expected one of `a`";
         assert_eq!(rejected_field(t).as_deref(), Some("speed"));
+        let t = "Failed to deserialize the JSON body into the target type: speed: unknown field `speed`, expected `a`";
+        assert_eq!(rejected_field(t).as_deref(), Some("speed"));
+        let t = "Failed to deserialize the JSON body into the target type: states[0].x: unknown field `x`, expected `a`";
+        assert_eq!(rejected_field(t).as_deref(), Some("states[0].x"));
     }
 }

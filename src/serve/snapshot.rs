@@ -2,8 +2,9 @@
 //! background task that keeps it current from the store.
 //!
 //! A snapshot is the store's historical profile (reloaded only when an import bumps `profile_version`) plus
-//! the live observations younger than `max_live_age`. A lookup prefers a fresh live value, falls back to the
-//! profile when the live one is too old (counted as stale), and reports what it used.
+//! the newest live observation per (cell, slot, day) (read incrementally by write time). A lookup prefers a
+//! live value younger than `max_live_age`, falls back to the profile when the live one is older (counted as
+//! stale), and reports what it used.
 use std::cell::Cell as StdCell;
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -59,6 +60,43 @@ struct LiveEntry {
     values: [Option<f32>; 4],
 }
 
+/// The newest live observation per (cell, slot, day).
+#[derive(Debug, Clone, Default)]
+pub struct LiveMap(HashMap<u64, LiveEntry>);
+
+impl LiveMap {
+    pub fn from_rows<'a>(rows: impl IntoIterator<Item = &'a LiveRow>) -> LiveMap {
+        let mut m = LiveMap::default();
+        m.merge(rows);
+        m
+    }
+
+    /// Keeps, per key, the row with the newest event time (merging the same rows twice changes nothing).
+    pub fn merge<'a>(&mut self, rows: impl IntoIterator<Item = &'a LiveRow>) {
+        for r in rows {
+            let k = key(r.row, r.col, r.slot, r.day);
+            let e = LiveEntry {
+                event_time_ms: r.event_time_ms,
+                values: r.values,
+            };
+            match self.0.get(&k) {
+                Some(old) if old.event_time_ms >= e.event_time_ms => {}
+                _ => {
+                    self.0.insert(k, e);
+                }
+            }
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.0.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.0.is_empty()
+    }
+}
+
 /// Where one neighbourhood cell's traffic came from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Origin {
@@ -75,7 +113,7 @@ pub enum Origin {
 #[derive(Debug, Clone)]
 pub struct TrafficSnapshot {
     profile: Arc<Profile>,
-    live: HashMap<u64, LiveEntry>,
+    live: Arc<LiveMap>,
     max_live_age_ms: i64,
     pub source: &'static str,
 }
@@ -90,7 +128,7 @@ impl TrafficSnapshot {
     pub fn empty() -> TrafficSnapshot {
         TrafficSnapshot {
             profile: Arc::new(Profile::default()),
-            live: HashMap::new(),
+            live: Arc::new(LiveMap::default()),
             max_live_age_ms: 900_000,
             source: "none",
         }
@@ -98,27 +136,13 @@ impl TrafficSnapshot {
 
     pub fn new(
         profile: Arc<Profile>,
-        live: &[LiveRow],
+        live: Arc<LiveMap>,
         max_live_age: Duration,
         source: &'static str,
     ) -> Self {
-        let mut map: HashMap<u64, LiveEntry> = HashMap::with_capacity(live.len());
-        for r in live {
-            let k = key(r.row, r.col, r.slot, r.day);
-            let e = LiveEntry {
-                event_time_ms: r.event_time_ms,
-                values: r.values,
-            };
-            match map.get(&k) {
-                Some(old) if old.event_time_ms >= e.event_time_ms => {}
-                _ => {
-                    map.insert(k, e);
-                }
-            }
-        }
         TrafficSnapshot {
             profile,
-            live: map,
+            live,
             max_live_age_ms: max_live_age.as_millis() as i64,
             source,
         }
@@ -152,7 +176,7 @@ impl TrafficSnapshot {
     pub fn lookup(&self, cell: Cell, t: TimeSlot, now_ms: i64) -> (Option<Traffic>, Origin) {
         let k = key_of(cell, t);
         let profile = self.profile.values.get(&k).copied();
-        match self.live.get(&k) {
+        match self.live.0.get(&k) {
             Some(l) if now_ms - l.event_time_ms <= self.max_live_age_ms => {
                 let base = profile.unwrap_or([0.0; 4]);
                 let v = std::array::from_fn(|i| l.values[i].unwrap_or(base[i]));
@@ -230,12 +254,27 @@ impl TrafficLookup for SnapshotView<'_> {
     }
 }
 
-/// The current snapshot, refreshed from the store by [`TrafficFeed::run`].
+/// Re-read this much of the live table's write history on every refresh, so rows committed slightly out of
+/// order (or by a server whose clock lags) are not missed.
+const OVERLAP_MS: i64 = 30_000;
+/// Every this many refreshes the live table is read in full (heals anything the overlap missed).
+const FULL_RELOAD_EVERY: u64 = 300;
+
+#[derive(Default)]
+struct FeedCursor {
+    /// Newest `received_ms` seen; None before the first (full) load.
+    received_ms: Option<i64>,
+    refreshes: u64,
+}
+
+/// The current snapshot, refreshed from the store by [`TrafficFeed::run`]: the profile when its version
+/// changes, and live rows written since the last refresh (merged, newest event time wins).
 pub struct TrafficFeed {
     store: Store,
     current: ArcSwap<TrafficSnapshot>,
     max_live_age: Duration,
     wake: Notify,
+    cursor: tokio::sync::Mutex<FeedCursor>,
 }
 
 impl TrafficFeed {
@@ -249,6 +288,7 @@ impl TrafficFeed {
             current: ArcSwap::from_pointee(TrafficSnapshot::empty()),
             max_live_age,
             wake: Notify::new(),
+            cursor: Default::default(),
         });
         feed.refresh().await?;
         Ok(feed)
@@ -271,21 +311,40 @@ impl TrafficFeed {
         self.wake.notify_one();
     }
 
-    /// Reloads live rows (and the profile when its version changed) and swaps the snapshot in.
+    /// Reloads what changed and swaps the new snapshot in.
     pub async fn refresh(&self) -> Result<(), StoreError> {
+        let mut cursor = self.cursor.lock().await;
         let old = self.current.load_full();
         let version = self.store.profile_version().await?;
-        let profile = if version != old.profile.version || (version > 0 && old.profile.is_empty()) {
+        let profile = if version != old.profile.version {
             let rows = self.store.load_profile().await?;
             tracing::info!(version, rows = rows.len(), "traffic profile loaded");
             Arc::new(Profile::from_rows(&rows, version))
         } else {
             old.profile.clone()
         };
-        let since = Utc::now().timestamp_millis() - self.max_live_age.as_millis() as i64;
-        let live = self.store.load_live_since(since).await?;
-        let source = self.store.backend();
-        let snap = TrafficSnapshot::new(profile, &live, self.max_live_age, source);
+        let since = match cursor.received_ms {
+            Some(r) if cursor.refreshes % FULL_RELOAD_EVERY != 0 => r - OVERLAP_MS,
+            _ => i64::MIN,
+        };
+        let full = since == i64::MIN;
+        let rows = self.store.load_live_received_since(since).await?;
+        let newest = rows.iter().map(|(_, r)| *r).max();
+        let live = if full {
+            Arc::new(LiveMap::from_rows(rows.iter().map(|(r, _)| r)))
+        } else if rows.is_empty() {
+            old.live.clone()
+        } else {
+            let mut m = LiveMap::clone(&old.live);
+            m.merge(rows.iter().map(|(r, _)| r));
+            Arc::new(m)
+        };
+        cursor.received_ms = match (cursor.received_ms, newest) {
+            (Some(a), Some(b)) => Some(a.max(b)),
+            (a, b) => a.or(b).or(Some(0)),
+        };
+        cursor.refreshes += 1;
+        let snap = TrafficSnapshot::new(profile, live, self.max_live_age, self.store.backend());
         metrics::snapshot_refreshed(snap.len(), snap.live_len());
         self.current.store(Arc::new(snap));
         Ok(())
@@ -340,11 +399,11 @@ mod tests {
         );
         let snap = TrafficSnapshot::new(
             Arc::new(profile),
-            &[
+            Arc::new(LiveMap::from_rows(&[
                 live(0, 10_000, 9.0),
                 live(0, 5_000, 7.0),
                 live(1, 10_000, 5.0),
-            ],
+            ])),
             Duration::from_secs(60),
             "test",
         );

@@ -74,3 +74,109 @@ pub fn write_random_actor(
     .unwrap();
     (path, vs, net)
 }
+
+pub const ADMIN_TOKEN: &str = "test-admin-token-0123456789";
+
+/// A server on ephemeral loopback ports over a fresh SQLite file, serving `<dir>/models/m/v1`.
+pub struct TestServer {
+    pub handle: Option<cac_serve::serve::ServerHandle>,
+    pub dir: tempfile::TempDir,
+    pub http: String,
+    pub grpc: String,
+    pub admin: Option<String>,
+    pub db_url: String,
+}
+
+impl TestServer {
+    pub fn handle(&self) -> &cac_serve::serve::ServerHandle {
+        self.handle.as_ref().unwrap()
+    }
+    pub fn core(&self) -> &std::sync::Arc<cac_serve::serve::core::PolicyCore> {
+        &self.handle().core
+    }
+    pub fn models(&self) -> PathBuf {
+        self.dir.path().join("models")
+    }
+    pub async fn shutdown(&mut self) {
+        self.handle.take().unwrap().shutdown().await.unwrap();
+    }
+}
+
+/// Starts a test server; `tweak` adjusts the configuration first (the model and data already exist then).
+pub async fn start_server(
+    tweak: impl FnOnce(&Path, &mut cac_serve::serve::ServeConfig),
+) -> TestServer {
+    let dir = tempfile::tempdir().unwrap();
+    let models = dir.path().join("models");
+    write_random_actor(&models, "m", "v1", 11);
+    let db_url = format!("sqlite://{}", dir.path().join("traffic.sqlite").display());
+    let mut config = cac_serve::serve::ServeConfig::ephemeral(models.join("m"), db_url.clone());
+    config.model_dir = models;
+    config.admin_token = Some(ADMIN_TOKEN.into());
+    config.refresh_interval_ms = 50;
+    config.device = "cpu".into();
+    config.shutdown_grace_secs = 5;
+    tweak(dir.path(), &mut config);
+    let db_url = config.store_url();
+    let handle = cac_serve::serve::Server::start(config).await.unwrap();
+    TestServer {
+        http: format!("http://{}", handle.http_addr),
+        grpc: format!("http://{}", handle.grpc_addr),
+        admin: handle.admin_addr.map(|a| format!("http://{a}")),
+        handle: Some(handle),
+        dir,
+        db_url,
+    }
+}
+
+/// (lat, lng) of the centre of cell (row, col) of [`tiny_city`].
+pub fn center(row: u32, col: u32) -> (f64, f64) {
+    tiny_city().cell_center(cac_serve::city::Cell { row, col })
+}
+
+/// Writes a prepared data set folder (`city.json`, `traffic.safetensors`) for [`tiny_city`]: Monday
+/// (day 0) slots 90..=100 observed except every 5th state, with values that differ per state.
+pub fn write_dataset(dir: &Path) -> PathBuf {
+    let city = tiny_city();
+    std::fs::create_dir_all(dir).unwrap();
+    std::fs::write(dir.join("city.json"), city.to_json()).unwrap();
+    let cells = city.num_cells() as usize;
+    let states = cells * 2016;
+    let mut traffic = vec![0f32; states * 4];
+    let mut observed = vec![0u8; states];
+    for slot in 90..=100usize {
+        for cell in 0..cells {
+            let i = slot * cells + cell;
+            if i % 5 == 0 {
+                continue;
+            }
+            observed[i] = 1;
+            for ch in 0..4 {
+                traffic[i * 4 + ch] = ((i * 7 + ch * 13) % 50) as f32 * 0.5 + ch as f32;
+            }
+        }
+    }
+    let t = tch::Tensor::from_slice(&traffic).reshape([states as i64, 4]);
+    let o = tch::Tensor::from_slice(&observed).reshape([states as i64]);
+    tch::Tensor::write_safetensors(
+        &[("traffic", t), ("observed", o)],
+        dir.join("traffic.safetensors"),
+    )
+    .unwrap();
+    dir.to_path_buf()
+}
+
+/// Retries `f` every 20 ms for up to 5 s until it returns Some.
+pub async fn eventually<T, F, Fut>(mut f: F) -> T
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Option<T>>,
+{
+    for _ in 0..250 {
+        if let Some(v) = f().await {
+            return v;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
+    panic!("condition not reached within 5 s");
+}

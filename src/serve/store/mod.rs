@@ -186,11 +186,14 @@ impl Store {
         }
     }
 
-    /// Live rows whose event time is at or after `min_event_ms`: older ones are stale anyway.
-    pub async fn load_live_since(&self, min_event_ms: i64) -> Result<Vec<LiveRow>, StoreError> {
+    /// Live rows written (by any server) at or after `min_received_ms`, each with its `received_ms`.
+    pub async fn load_live_received_since(
+        &self,
+        min_received_ms: i64,
+    ) -> Result<Vec<(LiveRow, i64)>, StoreError> {
         match self {
-            Store::Sqlite(p) => sqlite::load_live_since(p, min_event_ms).await,
-            Store::Postgres(p) => pg::load_live_since(p, min_event_ms).await,
+            Store::Sqlite(p) => sqlite::load_live_received_since(p, min_received_ms).await,
+            Store::Postgres(p) => pg::load_live_received_since(p, min_received_ms).await,
         }
     }
 

@@ -129,29 +129,32 @@ pub(super) async fn load_profile(pool: &PgPool) -> Result<Vec<ProfileRow>, Store
         .collect()
 }
 
-pub(super) async fn load_live_since(
+pub(super) async fn load_live_received_since(
     pool: &PgPool,
-    min_event_ms: i64,
-) -> Result<Vec<LiveRow>, StoreError> {
+    min_received_ms: i64,
+) -> Result<Vec<(LiveRow, i64)>, StoreError> {
     let rows = sqlx::query(
-        "SELECT cell_row, cell_col, slot, day, event_time_ms, demand, volume, speed_kmh, wait_minutes \
-         FROM traffic_live WHERE event_time_ms >= $1",
+        "SELECT cell_row, cell_col, slot, day, event_time_ms, demand, volume, speed_kmh, wait_minutes, received_ms \
+         FROM traffic_live WHERE received_ms >= $1",
     )
-    .bind(min_event_ms)
+    .bind(min_received_ms)
     .fetch_all(pool)
     .await?;
     rows.iter()
         .map(|r| {
             let v =
                 |i: usize| -> Result<Option<f32>, sqlx::Error> { r.try_get::<Option<f32>, _>(i) };
-            Ok(LiveRow {
-                row: to_u32(r.try_get::<i32, _>(0)? as i64, "row")?,
-                col: to_u32(r.try_get::<i32, _>(1)? as i64, "col")?,
-                slot: to_u32(r.try_get::<i32, _>(2)? as i64, "slot")?,
-                day: to_u32(r.try_get::<i32, _>(3)? as i64, "day")?,
-                event_time_ms: r.try_get(4)?,
-                values: [v(5)?, v(6)?, v(7)?, v(8)?],
-            })
+            Ok((
+                LiveRow {
+                    row: to_u32(r.try_get::<i32, _>(0)? as i64, "row")?,
+                    col: to_u32(r.try_get::<i32, _>(1)? as i64, "col")?,
+                    slot: to_u32(r.try_get::<i32, _>(2)? as i64, "slot")?,
+                    day: to_u32(r.try_get::<i32, _>(3)? as i64, "day")?,
+                    event_time_ms: r.try_get(4)?,
+                    values: [v(5)?, v(6)?, v(7)?, v(8)?],
+                },
+                r.try_get::<i64, _>(9)?,
+            ))
         })
         .collect()
 }

@@ -129,15 +129,15 @@ pub(super) async fn load_profile(pool: &SqlitePool) -> Result<Vec<ProfileRow>, S
         .collect()
 }
 
-pub(super) async fn load_live_since(
+pub(super) async fn load_live_received_since(
     pool: &SqlitePool,
-    min_event_ms: i64,
-) -> Result<Vec<LiveRow>, StoreError> {
+    min_received_ms: i64,
+) -> Result<Vec<(LiveRow, i64)>, StoreError> {
     let rows = sqlx::query(
-        "SELECT cell_row, cell_col, slot, day, event_time_ms, demand, volume, speed_kmh, wait_minutes \
-         FROM traffic_live WHERE event_time_ms >= ?",
+        "SELECT cell_row, cell_col, slot, day, event_time_ms, demand, volume, speed_kmh, wait_minutes, received_ms \
+         FROM traffic_live WHERE received_ms >= ?",
     )
-    .bind(min_event_ms)
+    .bind(min_received_ms)
     .fetch_all(pool)
     .await?;
     rows.iter()
@@ -145,14 +145,17 @@ pub(super) async fn load_live_since(
             let v = |i: usize| -> Result<Option<f32>, sqlx::Error> {
                 Ok(r.try_get::<Option<f64>, _>(i)?.map(|x| x as f32))
             };
-            Ok(LiveRow {
-                row: to_u32(r.try_get(0)?, "row")?,
-                col: to_u32(r.try_get(1)?, "col")?,
-                slot: to_u32(r.try_get(2)?, "slot")?,
-                day: to_u32(r.try_get(3)?, "day")?,
-                event_time_ms: r.try_get(4)?,
-                values: [v(5)?, v(6)?, v(7)?, v(8)?],
-            })
+            Ok((
+                LiveRow {
+                    row: to_u32(r.try_get(0)?, "row")?,
+                    col: to_u32(r.try_get(1)?, "col")?,
+                    slot: to_u32(r.try_get(2)?, "slot")?,
+                    day: to_u32(r.try_get(3)?, "day")?,
+                    event_time_ms: r.try_get(4)?,
+                    values: [v(5)?, v(6)?, v(7)?, v(8)?],
+                },
+                r.try_get::<i64, _>(9)?,
+            ))
         })
         .collect()
 }
