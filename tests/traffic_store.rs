@@ -1,0 +1,434 @@
+//! The traffic-feature store behind a running server: profile import (the `cac-server import` command),
+//! live ingest with event times, staleness fallback, and no train/serve skew. SQLite always; PostgreSQL
+//! when `CAC_TEST_POSTGRES_URL` is set.
+mod common;
+
+use std::time::Duration;
+
+use cac_serve::city::{Cell, TimeSlot};
+use cac_serve::features::{build_raw, FEATURE_LEN};
+use cac_serve::policy::Policy;
+use cac_serve::serve::core::{action_mask, StateQuery};
+use cac_serve::serve::store::import::DatasetTraffic;
+use cac_serve::serve::store::{ProfileRow, Store};
+use chrono::{DateTime, TimeZone, Utc};
+use serde_json::{json, Value};
+
+/// Channel 1 (demand) at the centre of the 5 x 5 window.
+const CENTER_DEMAND: usize = 25 + 2 * 5 + 2;
+const CENTER_VOLUME: usize = 50 + 2 * 5 + 2;
+
+fn query_at(row: u32, col: u32, time: DateTime<Utc>) -> StateQuery {
+    let (lat, lng) = common::center(row, col);
+    StateQuery {
+        lat,
+        lng,
+        time,
+        sample: false,
+        seed: None,
+    }
+}
+
+/// The start of the current 5-minute slot, at least 5 s in the past (so T..T+3 s are all in the past and in
+/// one slot).
+async fn slot_start() -> DateTime<Utc> {
+    loop {
+        let now = Utc::now().timestamp();
+        let start = now - now.rem_euclid(300);
+        if now - start >= 5 && now - start < 290 {
+            return Utc.timestamp_opt(start, 0).unwrap();
+        }
+        tokio::time::sleep(Duration::from_secs(1)).await;
+    }
+}
+
+/// The no-skew check: after importing a data set's profile, the server's features for a state equal
+/// `build_raw` over the data set's table, and the served distribution equals `Policy::distribution_raw`.
+async fn no_skew(s: &common::TestServer, data: &std::path::Path) {
+    let city = common::tiny_city();
+    let table = DatasetTraffic::load(data, &city).unwrap();
+    let policy = Policy::load(&s.models().join("m"), tch::Device::Cpu).unwrap();
+    let client = reqwest::Client::new();
+    // Monday 2016-07-04 08:00 +08:00 = slot 96, day 0; 08:20 = slot 100. Corner, edge and inner cells.
+    for (row, col, time) in [
+        (2, 3, "2016-07-04T08:00:00+08:00"),
+        (0, 0, "2016-07-04T08:20:00+08:00"),
+        (5, 7, "2016-07-04T07:31:00+08:00"),
+        (1, 2, "2016-07-04T07:30:00+08:00"),
+    ] {
+        let t = DateTime::parse_from_rfc3339(time)
+            .unwrap()
+            .with_timezone(&Utc);
+        let q = query_at(row, col, t);
+        let slot = city.time_slot(t);
+        let cell = Cell { row, col };
+        let mut expected = vec![0f32; FEATURE_LEN];
+        let gaps = build_raw(&city, &table, cell, slot, &mut expected);
+        let (served, report) = eventually_profile(s, &q).await;
+        assert_eq!(served, expected, "features of ({row}, {col}) at {time}");
+        assert_eq!(report.missing, gaps.missing);
+        assert_eq!(report.stale, 0);
+        let (mask, _) = action_mask(&city, cell);
+        let want = policy.distribution_raw(&expected, Some(&mask));
+        let (lat, lng) = common::center(row, col);
+        let v: Value = client
+            .post(format!("{}/v1/action", s.http))
+            .json(&json!({ "lat": lat, "lng": lng, "timestamp": time }))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        let got: Vec<f32> = v["actions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|a| a["prob"].as_f64().unwrap() as f32)
+            .collect();
+        for (g, w) in got.iter().zip(&want) {
+            assert!((g - w).abs() < 1e-6, "served {got:?} vs evaluated {want:?}");
+        }
+        assert_eq!(v["features"]["missing"].as_u64(), Some(gaps.missing as u64));
+    }
+    // A slot without any data: everything missing, source none.
+    let q = query_at(
+        2,
+        3,
+        DateTime::parse_from_rfc3339("2016-07-05T12:00:00+08:00")
+            .unwrap()
+            .with_timezone(&Utc),
+    );
+    let (_, report) = s.core().raw_features(&q).unwrap();
+    assert_eq!((report.missing, report.source.as_str()), (25, "none"));
+}
+
+/// Waits until the snapshot has picked up the imported profile, then returns the features of `q`.
+async fn eventually_profile(
+    s: &common::TestServer,
+    q: &StateQuery,
+) -> (Vec<f32>, cac_serve::serve::core::FeatureReport) {
+    common::eventually(|| async {
+        let (f, r) = s.core().raw_features(q).unwrap();
+        (s.core().traffic().snapshot().profile().version > 0).then_some((f, r))
+    })
+    .await
+}
+
+#[tokio::test]
+async fn imported_profile_is_served_without_skew() {
+    let s = common::start_server(|_, _| {}).await;
+    let data = common::write_dataset(&s.dir.path().join("data"));
+    // The real command line, against the running server's store.
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_cac-server"))
+        .args([
+            "import",
+            "--data",
+            data.to_str().unwrap(),
+            "--database-url",
+            &s.db_url,
+        ])
+        .env_remove("CAC_DATABASE_URL")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "import failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    no_skew(&s, &data).await;
+    // Importing again is idempotent: same rows, a new profile version, same features.
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_cac-server"))
+        .args([
+            "import",
+            "--data",
+            data.to_str().unwrap(),
+            "--database-url",
+            &s.db_url,
+        ])
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let store = Store::connect(&s.db_url).await.unwrap();
+    assert_eq!(store.profile_version().await.unwrap(), 2);
+    let rows = store.load_profile().await.unwrap();
+    let expected = 48 * 11 - (0..48 * 11).filter(|i| (90 * 48 + i) % 5 == 0).count();
+    assert_eq!(rows.len(), expected);
+}
+
+#[tokio::test]
+async fn import_refuses_a_mismatched_table() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = common::write_dataset(&dir.path().join("data"));
+    // A city with another grid no longer matches the table's shape.
+    let mut city: Value =
+        serde_json::from_str(&std::fs::read_to_string(data.join("city.json")).unwrap()).unwrap();
+    city["rows"] = json!(7);
+    std::fs::write(data.join("city.json"), city.to_string()).unwrap();
+    let url = format!("sqlite://{}", dir.path().join("t.sqlite").display());
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_cac-server"))
+        .args([
+            "import",
+            "--data",
+            data.to_str().unwrap(),
+            "--database-url",
+            &url,
+        ])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("expected F32 [112896, 4]"), "{err}");
+}
+
+/// Live values win while fresh, fall back to the profile when stale, and older events never overwrite
+/// newer ones.
+async fn live_then_stale(s: &common::TestServer, store: &Store) {
+    let city = common::tiny_city();
+    let t0 = slot_start().await;
+    let slot: TimeSlot = city.time_slot(t0);
+    let rows: Vec<ProfileRow> = (0..6)
+        .flat_map(|row| (0..8).map(move |col| (row, col)))
+        .map(|(row, col)| ProfileRow {
+            row,
+            col,
+            slot: slot.slot,
+            day: slot.day,
+            traffic: [1.0, 2.0, 3.0, 4.0],
+        })
+        .collect();
+    store.import_profile(&rows, "tiny", "test").await.unwrap();
+    let q = query_at(2, 3, t0);
+    let (f, r) = common::eventually(|| async {
+        let (f, r) = s.core().raw_features(&q).unwrap();
+        (f[CENTER_DEMAND] == 1.0).then_some((f, r))
+    })
+    .await;
+    assert_eq!(
+        (f[CENTER_VOLUME], r.source.as_str(), r.missing, r.stale),
+        (2.0, "profile", 0, 0)
+    );
+
+    let client = reqwest::Client::new();
+    let post = |body: Value| {
+        let client = client.clone();
+        let url = format!("{}/v1/traffic", s.http);
+        async move {
+            let resp = client.post(url).json(&body).send().await.unwrap();
+            assert_eq!(resp.status(), 200);
+            resp.json::<Value>().await.unwrap()
+        }
+    };
+    // Last week's live value for the same (cell, slot, day) is stale: the profile is used and it is reported.
+    let week_ago = (t0 - chrono::Duration::days(7)).timestamp();
+    let v = post(
+        json!({ "observations": [{ "row": 2, "col": 3, "event_time": week_ago, "demand": 99.0 }] }),
+    )
+    .await;
+    assert_eq!(
+        (v["accepted"].as_u64(), v["ignored_older"].as_u64()),
+        (Some(1), Some(0))
+    );
+    let (lat, lng) = common::center(2, 3);
+    let decision = common::eventually(|| async {
+        let v: Value = client
+            .post(format!("{}/v1/action", s.http))
+            .json(&json!({ "lat": lat, "lng": lng, "timestamp": t0.timestamp() }))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        (v["features"]["stale"].as_u64() == Some(1)).then_some(v)
+    })
+    .await;
+    assert_eq!(decision["features"]["source"], "profile");
+    assert_eq!(s.core().raw_features(&q).unwrap().0[CENTER_DEMAND], 1.0);
+
+    // A fresh value wins; unobserved channels still come from the profile.
+    let v = post(json!({ "observations": [{ "row": 2, "col": 3, "event_time": t0.timestamp() + 2, "demand": 42.0 }] })).await;
+    assert_eq!(v["accepted"].as_u64(), Some(1));
+    let (f, r) = common::eventually(|| async {
+        let (f, r) = s.core().raw_features(&q).unwrap();
+        (f[CENTER_DEMAND] == 42.0).then_some((f, r))
+    })
+    .await;
+    assert_eq!(
+        (f[CENTER_VOLUME], r.source.as_str(), r.stale),
+        (2.0, "mixed", 0)
+    );
+    // Older (out of order) and repeated writes are ignored.
+    let v = post(json!({ "observations": [
+        { "row": 2, "col": 3, "event_time": t0.timestamp() + 1, "demand": 7.0 },
+        { "row": 2, "col": 3, "event_time": t0.timestamp() + 2, "demand": 42.0 },
+        { "row": 2, "col": 4, "event_time": t0.timestamp() + 3, "demand": 5.0, "volume": 6.0, "speed_kmh": 7.0, "wait_minutes": 8.0 }
+    ] }))
+    .await;
+    assert_eq!(
+        (v["accepted"].as_u64(), v["ignored_older"].as_u64()),
+        (Some(1), Some(2))
+    );
+    let f = common::eventually(|| async {
+        let (f, _) = s.core().raw_features(&q).unwrap();
+        (f[CENTER_DEMAND + 1] == 5.0).then_some(f)
+    })
+    .await;
+    assert_eq!(f[CENTER_DEMAND], 42.0);
+    assert_eq!(f[CENTER_VOLUME + 1], 6.0);
+    let metrics = client
+        .get(format!("{}/metrics", s.http))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(metrics.contains("cac_features_stale_total"), "{metrics}");
+    assert!(
+        metrics.contains("cac_traffic_observations_total"),
+        "{metrics}"
+    );
+}
+
+#[tokio::test]
+async fn features_follow_ingested_traffic_and_fall_back_when_stale() {
+    let s = common::start_server(|_, c| c.max_live_age_secs = 600).await;
+    let store = Store::connect(&s.db_url).await.unwrap();
+    live_then_stale(&s, &store).await;
+}
+
+#[tokio::test]
+async fn grpc_ingest_writes_the_same_store() {
+    use cac_serve::proto::{
+        policy_service_client::PolicyServiceClient, IngestTrafficRequest, TrafficObservation,
+    };
+    let s = common::start_server(|_, c| c.max_live_age_secs = 600).await;
+    let mut client = PolicyServiceClient::connect(s.grpc.clone()).await.unwrap();
+    let t0 = slot_start().await;
+    let obs = |demand: f32, dt: i64| TrafficObservation {
+        row: 4,
+        col: 4,
+        event_unix_seconds: t0.timestamp() + dt,
+        demand: Some(demand),
+        volume: None,
+        speed_kmh: Some(30.0),
+        wait_minutes: None,
+    };
+    let r = client
+        .ingest_traffic(IngestTrafficRequest {
+            observations: vec![obs(3.0, 2), obs(1.0, 1)],
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!((r.accepted, r.ignored_older), (1, 1));
+    let q = query_at(4, 4, t0);
+    let f = common::eventually(|| async {
+        let (f, _) = s.core().raw_features(&q).unwrap();
+        (f[CENTER_DEMAND] == 3.0).then_some(f)
+    })
+    .await;
+    assert_eq!(f[75 + 12], 30.0);
+    let bad = client
+        .ingest_traffic(IngestTrafficRequest {
+            observations: vec![TrafficObservation {
+                row: 99,
+                ..obs(1.0, 0)
+            }],
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(bad.code(), tonic::Code::InvalidArgument);
+    assert!(
+        bad.message().contains("observations[0].row"),
+        "{}",
+        bad.message()
+    );
+}
+
+#[tokio::test]
+async fn start_up_fails_fast_on_an_unreachable_store_or_missing_model() {
+    let dir = tempfile::tempdir().unwrap();
+    common::write_random_actor(&dir.path().join("models"), "m", "v1", 3);
+    let missing_dir = format!("sqlite://{}/no/such/dir/t.sqlite", dir.path().display());
+    let cfg = cac_serve::serve::ServeConfig::ephemeral(dir.path().join("models/m"), missing_dir);
+    let err = cac_serve::serve::Server::start(cfg).await.err().unwrap();
+    assert!(
+        format!("{err:#}").contains("cannot open the traffic store"),
+        "{err:#}"
+    );
+    // Nothing listens on port 1: a PostgreSQL URL there fails at start, naming the store without its password.
+    let cfg = cac_serve::serve::ServeConfig::ephemeral(
+        dir.path().join("models/m"),
+        "postgres://cac:secret@127.0.0.1:1/cac",
+    );
+    let err = format!(
+        "{:#}",
+        cac_serve::serve::Server::start(cfg).await.err().unwrap()
+    );
+    assert!(
+        err.contains("cannot open the traffic store postgres://cac:***@127.0.0.1:1/cac"),
+        "{err}"
+    );
+    assert!(!err.contains("secret"));
+    let url = format!("sqlite://{}/t.sqlite", dir.path().display());
+    let cfg = cac_serve::serve::ServeConfig::ephemeral(dir.path().join("models/none"), url.clone());
+    let err = format!(
+        "{:#}",
+        cac_serve::serve::Server::start(cfg).await.err().unwrap()
+    );
+    assert!(err.contains("cannot serve model"), "{err}");
+    let cfg = cac_serve::serve::ServeConfig {
+        max_batch: 0,
+        ..cac_serve::serve::ServeConfig::ephemeral(dir.path().join("models/m"), url)
+    };
+    let err = format!(
+        "{:#}",
+        cac_serve::serve::Server::start(cfg).await.err().unwrap()
+    );
+    assert!(err.contains("--max-batch"), "{err}");
+}
+
+/// Everything above against PostgreSQL, when `CAC_TEST_POSTGRES_URL` names a database this test may empty.
+#[tokio::test]
+async fn postgres_backend_end_to_end() {
+    let Ok(url) = std::env::var("CAC_TEST_POSTGRES_URL") else {
+        eprintln!("note: CAC_TEST_POSTGRES_URL is not set; skipping the PostgreSQL test (scripts/start-postgres.sh starts one)");
+        return;
+    };
+    {
+        let store = Store::connect(&url)
+            .await
+            .expect("connect to CAC_TEST_POSTGRES_URL");
+        let Store::Postgres(pool) = &store else {
+            panic!("not a PostgreSQL store")
+        };
+        sqlx::query("TRUNCATE traffic_profile, traffic_live, store_meta")
+            .execute(pool)
+            .await
+            .unwrap();
+        store.close().await;
+    }
+    let u = url.clone();
+    let s = common::start_server(move |_, c| {
+        c.database_url = Some(u);
+        c.max_live_age_secs = 600;
+    })
+    .await;
+    let data = common::write_dataset(&s.dir.path().join("data"));
+    let store = Store::connect(&url).await.unwrap();
+    assert_eq!(store.backend(), "postgres");
+    cac_serve::serve::store::import::import_profile(&store, &data)
+        .await
+        .unwrap();
+    no_skew(&s, &data).await;
+    live_then_stale(&s, &store).await;
+    let ready: Value = reqwest::get(format!("{}/readyz", s.http))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(ready["store"], "postgres");
+}
