@@ -1,0 +1,344 @@
+//! The gRPC server (and the behaviours shared with HTTP under load: overload, deadlines, shutdown), spoken to
+//! with real tonic and reqwest clients.
+mod common;
+
+use std::time::Duration;
+
+use cac_serve::proto::policy_service_client::PolicyServiceClient;
+use cac_serve::proto::{stream_action_reply::Reply, ActionRequest};
+use serde_json::{json, Value};
+use tokio_stream::StreamExt;
+
+async fn channel(url: &str) -> tonic::transport::Channel {
+    tonic::transport::Endpoint::from_shared(url.to_string())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap()
+}
+
+fn request(id: &str, row: u32, col: u32) -> ActionRequest {
+    let (lat, lng) = common::center(row, col);
+    ActionRequest {
+        request_id: id.into(),
+        vehicle_id: "taxi-1".into(),
+        lat,
+        lng,
+        unix_seconds: 1_467_590_400,
+        timestamp_rfc3339: String::new(),
+        sample: true,
+        seed: Some(7),
+    }
+}
+
+#[tokio::test]
+async fn get_action_health_and_reflection() {
+    let s = common::start_server(|_, _| {}).await;
+    let mut client = PolicyServiceClient::connect(s.grpc.clone()).await.unwrap();
+    let r = client
+        .get_action(request("a", 2, 1))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        (
+            r.request_id.as_str(),
+            r.model_version.as_str(),
+            r.row,
+            r.col,
+            r.slot,
+            r.day
+        ),
+        ("a", "m/v1", 2, 1, 96, 0)
+    );
+    assert_eq!(r.actions.len(), 10);
+    let total: f32 = r.actions.iter().map(|a| a.prob).sum();
+    assert!((total - 1.0).abs() < 1e-5);
+    assert!(
+        r.actions[4].masked && r.actions[4].prob == 0.0,
+        "S of (2, 1) enters the blocked cell"
+    );
+    assert_eq!(r.actions[8].target_cell, 2 * 8 + 1);
+    let again = client
+        .get_action(request("b", 2, 1))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        again.sampled_action, r.sampled_action,
+        "seeded draws repeat"
+    );
+    assert!(r.sampled_action.is_some_and(|a| a != 4));
+    // The HTTP adapter gives the same distribution for the same state: one core.
+    let (lat, lng) = common::center(2, 1);
+    let v: Value = reqwest::Client::new()
+        .post(format!("{}/v1/action", s.http))
+        .json(&json!({ "lat": lat, "lng": lng, "timestamp": 1_467_590_400 }))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    for (a, h) in r.actions.iter().zip(v["actions"].as_array().unwrap()) {
+        assert_eq!(a.prob, h["prob"].as_f64().unwrap() as f32);
+    }
+    let bad = client
+        .get_action(ActionRequest {
+            lat: f64::NAN,
+            ..request("c", 0, 0)
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(bad.code(), tonic::Code::InvalidArgument);
+    assert_eq!(bad.metadata().get("x-field").unwrap(), "lat");
+    let bad = client
+        .get_action(ActionRequest {
+            unix_seconds: 0,
+            ..request("d", 0, 0)
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(bad.code(), tonic::Code::InvalidArgument);
+
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel(&s.grpc).await);
+    let h = health
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: "cac.v1.PolicyService".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        h.status(),
+        tonic_health::pb::health_check_response::ServingStatus::Serving
+    );
+
+    use tonic_reflection::pb::v1::{
+        server_reflection_client::ServerReflectionClient,
+        server_reflection_request::MessageRequest, server_reflection_response::MessageResponse,
+        ServerReflectionRequest,
+    };
+    let mut refl = ServerReflectionClient::new(channel(&s.grpc).await);
+    let req = ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(MessageRequest::ListServices(String::new())),
+    };
+    let mut replies = refl
+        .server_reflection_info(tokio_stream::iter(vec![req]))
+        .await
+        .unwrap()
+        .into_inner();
+    let Some(MessageResponse::ListServicesResponse(list)) =
+        replies.next().await.unwrap().unwrap().message_response
+    else {
+        panic!("no service list")
+    };
+    let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+    assert!(
+        names.contains(&"cac.v1.PolicyService".to_string()),
+        "{names:?}"
+    );
+}
+
+#[tokio::test]
+async fn stream_errors_do_not_end_the_stream() {
+    let s = common::start_server(|_, _| {}).await;
+    let mut client = PolicyServiceClient::connect(s.grpc.clone()).await.unwrap();
+    let msgs = vec![
+        request("1", 0, 0),
+        ActionRequest {
+            lat: 10.0,
+            ..request("2", 0, 0)
+        },
+        request("3", 3, 3),
+        ActionRequest {
+            timestamp_rfc3339: "tomorrow".into(),
+            ..request("4", 0, 0)
+        },
+        request("5", 5, 7),
+    ];
+    let mut replies = client
+        .stream_actions(tokio_stream::iter(msgs))
+        .await
+        .unwrap()
+        .into_inner();
+    let mut got = Vec::new();
+    while let Some(r) = replies.next().await {
+        got.push(r.unwrap().reply.unwrap());
+    }
+    assert_eq!(got.len(), 5, "one reply per message");
+    let ids: Vec<String> = got
+        .iter()
+        .map(|r| match r {
+            Reply::Action(a) => format!("ok:{}", a.request_id),
+            Reply::Error(e) => format!("err:{}:{}:{}", e.request_id, e.code, e.field),
+        })
+        .collect();
+    assert_eq!(
+        ids,
+        [
+            "ok:1",
+            "err:2:INVALID_ARGUMENT:lat",
+            "ok:3",
+            "err:4:INVALID_ARGUMENT:timestamp_rfc3339",
+            "ok:5"
+        ]
+    );
+    // A long stream with a slow reader: the server waits for the reader (bounded channel) and loses nothing.
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    let mut replies = client
+        .stream_actions(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    let sender = tokio::spawn(async move {
+        for i in 0..300 {
+            tx.send(request(&i.to_string(), i % 6, i % 8))
+                .await
+                .unwrap();
+        }
+    });
+    let mut n = 0;
+    while let Some(r) = replies.next().await {
+        let Some(Reply::Action(a)) = r.unwrap().reply else {
+            panic!("unexpected error reply")
+        };
+        assert_eq!(a.request_id, n.to_string(), "in order");
+        n += 1;
+        if n % 50 == 0 {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+    sender.await.unwrap();
+    assert_eq!(n, 300);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn overload_gets_429_and_resource_exhausted() {
+    let s = common::start_server(|_, c| {
+        c.queue_capacity = 2;
+        c.max_batch = 1;
+    })
+    .await;
+    let (lat, lng) = common::center(2, 2);
+    let state = json!({ "lat": lat, "lng": lng, "timestamp": 0 });
+    let states: Vec<Value> = (0..100).map(|_| state.clone()).collect();
+    let http = reqwest::Client::new();
+    let resp = http
+        .post(format!("{}/v1/actions", s.http))
+        .json(&json!({ "states": states }))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status(), 429);
+    assert_eq!(resp.headers()["retry-after"], "1");
+    let v: Value = resp.json().await.unwrap();
+    assert!(v["error"].as_str().unwrap().contains("overloaded"));
+    // Many concurrent single requests: each is answered or refused, never anything else.
+    let mut tasks = Vec::new();
+    for i in 0..64 {
+        let client = PolicyServiceClient::connect(s.grpc.clone()).await.unwrap();
+        tasks.push(tokio::spawn(async move {
+            let mut client = client;
+            match client.get_action(request(&i.to_string(), 2, 2)).await {
+                Ok(_) => tonic::Code::Ok,
+                Err(e) => e.code(),
+            }
+        }));
+    }
+    for t in tasks {
+        let code = t.await.unwrap();
+        assert!(
+            matches!(code, tonic::Code::Ok | tonic::Code::ResourceExhausted),
+            "{code:?}"
+        );
+    }
+    // The server still serves afterwards.
+    let ok = http
+        .post(format!("{}/v1/action", s.http))
+        .json(&state)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(ok.status(), 200);
+}
+
+#[tokio::test]
+async fn a_request_past_its_deadline_gets_504_and_deadline_exceeded() {
+    // The inference thread waits 100 ms to fill a batch; requests give up after 5 ms.
+    let s = common::start_server(|_, c| {
+        c.max_wait_us = 100_000;
+        c.request_timeout_ms = 5;
+    })
+    .await;
+    let (lat, lng) = common::center(2, 2);
+    let resp = reqwest::Client::new()
+        .post(format!("{}/v1/action", s.http))
+        .json(&json!({ "lat": lat, "lng": lng, "timestamp": 0 }))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status(), 504);
+    let mut client = PolicyServiceClient::connect(s.grpc.clone()).await.unwrap();
+    let err = client.get_action(request("x", 2, 2)).await.unwrap_err();
+    assert_eq!(err.code(), tonic::Code::DeadlineExceeded);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_drains_in_flight_requests_and_streams() {
+    // Batches wait 300 ms to fill, so requests are still in flight when shutdown starts.
+    let mut s = common::start_server(|_, c| {
+        c.max_wait_us = 300_000;
+        c.request_timeout_ms = 5_000;
+    })
+    .await;
+    let http = reqwest::Client::new();
+    let (lat, lng) = common::center(2, 2);
+    let mut in_flight = Vec::new();
+    for _ in 0..5 {
+        let req = http
+            .post(format!("{}/v1/action", s.http))
+            .json(&json!({ "lat": lat, "lng": lng, "timestamp": 0 }));
+        in_flight.push(tokio::spawn(async move {
+            req.send().await.map(|r| r.status().as_u16())
+        }));
+    }
+    let mut client = PolicyServiceClient::connect(s.grpc.clone()).await.unwrap();
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    let mut replies = client
+        .stream_actions(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    tx.send(request("first", 1, 0)).await.unwrap();
+    assert!(matches!(
+        replies.next().await.unwrap().unwrap().reply,
+        Some(Reply::Action(_))
+    ));
+    tx.send(request("during", 1, 0)).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let started = std::time::Instant::now();
+    s.shutdown().await;
+    assert!(
+        started.elapsed() < Duration::from_secs(4),
+        "drained well within the grace period"
+    );
+    for t in in_flight {
+        assert_eq!(
+            t.await.unwrap().unwrap(),
+            200,
+            "in-flight HTTP request finished"
+        );
+    }
+    // The message being worked on is answered, then the stream ends cleanly.
+    let r = replies.next().await.unwrap().unwrap();
+    assert!(matches!(r.reply, Some(Reply::Action(a)) if a.request_id == "during"));
+    assert!(replies.next().await.is_none_or(|r| r.is_ok()));
+    // Nothing listens any more.
+    assert!(http
+        .get(format!("{}/healthz", s.http))
+        .send()
+        .await
+        .is_err());
+}
