@@ -50,6 +50,17 @@ pub fn write_random_actor(
     version: &str,
     seed: i64,
 ) -> (PathBuf, nn::VarStore, PolicyNet) {
+    write_random_actor_for(dir, name, version, seed, tiny_city())
+}
+
+/// [`write_random_actor`] for another city.
+pub fn write_random_actor_for(
+    dir: &Path,
+    name: &str,
+    version: &str,
+    seed: i64,
+    city: City,
+) -> (PathBuf, nn::VarStore, PolicyNet) {
     tch::manual_seed(seed);
     let vs = nn::VarStore::new(Device::Cpu);
     let config = NetConfig::default();
@@ -63,7 +74,7 @@ pub fn write_random_actor(
             policy_head: PolicyHead::Softmax,
             network: config,
             normalization: Normalization::identity(),
-            city: tiny_city(),
+            city,
             training: serde_json::json!({ "note": "random initialisation for tests" }),
             dataset_hash: None,
             evaluation: None,
