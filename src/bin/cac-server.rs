@@ -28,7 +28,7 @@ struct Cli {
 #[derive(Subcommand, Debug)]
 enum Command {
     /// Serve the policy (the default).
-    Serve(ServeConfig),
+    Serve(Box<ServeConfig>),
     /// Import a prepared data set's traffic table (`DATA/traffic.safetensors`) as the historical profile.
     Import(ImportArgs),
 }
@@ -80,7 +80,7 @@ async fn main() -> anyhow::Result<()> {
             store.close().await;
             Ok(())
         }
-        Some(Command::Serve(config)) => serve(config).await,
+        Some(Command::Serve(config)) => serve(*config).await,
         None => serve(cli.serve).await,
     }
 }

@@ -6,7 +6,7 @@
 //! Hot swap: a request is admitted under an [`ActiveModel`] (it holds an `Arc` of it) and is answered by
 //! exactly that model. A new model is installed on the thread before the core starts admitting requests for
 //! it; a model is dropped from the thread once no request and not the core references its [`ActiveModel`].
-use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::mpsc::{self, Receiver, SyncSender, TrySendError};
 use std::sync::{Arc, Weak};
 use std::thread;
 use std::time::{Duration, Instant};
@@ -224,10 +224,7 @@ fn run(rx: Receiver<Msg>, config: BatchConfig) {
                     if left.is_zero() {
                         None
                     } else {
-                        match rx.recv_timeout(left) {
-                            Ok(m) => Some(m),
-                            Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => None,
-                        }
+                        rx.recv_timeout(left).ok()
                     }
                 }
             };
