@@ -13,6 +13,8 @@ RUN CAC_LIBTORCH_DIR=/opt/libtorch CAC_WHEEL_CACHE=/tmp/wheels bash scripts/setu
 ENV LIBTORCH=/opt/libtorch
 COPY Cargo.toml Cargo.lock ./
 COPY proto proto
+# sqlx::migrate! embeds the migrations at compile time.
+COPY migrations migrations
 COPY src src
 COPY benches benches
 COPY tests tests

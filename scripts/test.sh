@@ -1,8 +1,24 @@
 #!/usr/bin/env bash
-# Every test: installs what it needs (libtorch), then runs the unit, integration and doc tests.
+# Every test: installs what it needs (libtorch; PostgreSQL from Debian's packages for the store tests), starts a
+# throw-away PostgreSQL on loopback, runs the unit, integration and doc tests, and stops the database again.
+# CAC_TEST_POSTGRES_URL=postgres://... uses an existing database instead; CAC_SKIP_POSTGRES=1 skips those tests.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
+if [ -z "${CAC_TEST_POSTGRES_URL:-}" ] && [ "${CAC_SKIP_POSTGRES:-0}" != 1 ]; then
+  PG_ROOT="$(mktemp -d /tmp/cac-pg.XXXXXX)"
+  export PG_ROOT
+  echo "[test] starting PostgreSQL in $PG_ROOT (scripts/start-postgres.sh)" >&2
+  CAC_TEST_POSTGRES_URL="$(scripts/start-postgres.sh)"
+  export CAC_TEST_POSTGRES_URL
+  stop_pg() {
+    local bin
+    bin="$(ls -d /usr/lib/postgresql/*/bin | sort -V | tail -n 1)"
+    su postgres -s /bin/sh -c "$bin/pg_ctl -D $PG_ROOT/data -m fast stop" >/dev/null 2>&1 || true
+    rm -rf "$PG_ROOT"
+  }
+  trap stop_pg EXIT
+fi
 echo "[test] cargo test --all-targets" >&2
 cargo test --all-targets "$@"
 echo "[test] cargo test --doc" >&2

@@ -70,6 +70,36 @@ impl TrafficTable {
         }
     }
 
+    /// Reads `dir/traffic.safetensors` for `city`, checking dtypes and shapes (not the data set's hashes).
+    pub fn load(dir: &Path, city: &City) -> Result<TrafficTable> {
+        let bytes = std::fs::read(dir.join(TRAFFIC_FILE))
+            .with_context(|| format!("reading {TRAFFIC_FILE}"))?;
+        let st = SafeTensors::deserialize(&bytes).context("traffic: not safetensors")?;
+        let (traffic, shape) = r_f32(&st, TRAFFIC_FILE, "traffic")?;
+        let n = num_states(city);
+        ensure!(
+            shape == [n, TRAFFIC_CHANNELS],
+            "{TRAFFIC_FILE}: traffic shape {shape:?}, expected [{n}, {TRAFFIC_CHANNELS}]"
+        );
+        let observed = r_u8(&st, TRAFFIC_FILE, "observed")?;
+        ensure!(
+            observed.len() == n,
+            "{TRAFFIC_FILE}: observed has {} states",
+            observed.len()
+        );
+        Ok(TrafficTable {
+            num_cells: city.num_cells(),
+            cols: city.cols,
+            traffic,
+            observed,
+        })
+    }
+
+    /// Every observed state index with its values.
+    pub fn observed_states(&self) -> impl Iterator<Item = (u32, Traffic)> + '_ {
+        (0..self.observed.len() as u32).filter_map(|s| self.get(s).map(|v| (s, v)))
+    }
+
     pub fn get(&self, state: u32) -> Option<Traffic> {
         let s = state as usize;
         if self.observed.get(s).copied().unwrap_or(0) == 0 {
@@ -458,26 +488,7 @@ impl Dataset {
         let read = |file: &str| -> Result<Vec<u8>> {
             std::fs::read(dir.join(file)).with_context(|| format!("reading {file}"))
         };
-        let bytes = read(TRAFFIC_FILE)?;
-        let st = SafeTensors::deserialize(&bytes).context("traffic: not safetensors")?;
-        let (traffic, shape) = r_f32(&st, TRAFFIC_FILE, "traffic")?;
-        let n = num_states(&city);
-        ensure!(
-            shape == [n, TRAFFIC_CHANNELS],
-            "{TRAFFIC_FILE}: traffic shape {shape:?}, expected [{n}, {TRAFFIC_CHANNELS}]"
-        );
-        let observed = r_u8(&st, TRAFFIC_FILE, "observed")?;
-        ensure!(
-            observed.len() == n,
-            "{TRAFFIC_FILE}: observed has {} states",
-            observed.len()
-        );
-        let traffic = TrafficTable {
-            num_cells: city.num_cells(),
-            cols: city.cols,
-            traffic,
-            observed,
-        };
+        let traffic = TrafficTable::load(dir, &city)?;
 
         let bytes = read(TRANSITIONS_FILE)?;
         let st = SafeTensors::deserialize(&bytes).context("transitions: not safetensors")?;

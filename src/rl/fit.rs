@@ -62,7 +62,8 @@ pub fn run(args: FitArgs) -> anyhow::Result<()> {
     let device = device_from(&args.device)?;
     let ds = Dataset::load(&args.data)
         .with_context(|| format!("loading data set {}", args.data.display()))?;
-    let prepared = buffer_for_split(&ds, TRAIN_SPLIT, device).map_err(anyhow::Error::msg)?;
+    let prepared = buffer_for_split(&ds, TRAIN_SPLIT, hp.pickup_outcomes, device)
+        .map_err(anyhow::Error::msg)?;
     eprintln!(
         "fit {}: {} transitions over {} distinct states on {:?}, {} steps at batch {}",
         args.algo.name(),
