@@ -23,7 +23,9 @@ if [ $QUICK = 1 ]; then
   FIT=(--steps 300 --save-every 0 --target-update-every 100)
   EVAL=(--seeds 2 --episodes 500)
 else
-  SYNTH=(--preset shenzhen)
+  # A month of a 3000-taxi fleet, so each (cell, slot, weekday) is seen about four times, as in the paper's
+  # data; 16 passengers per driver-day keeps the humans' mean seek near the paper's 24 minutes.
+  SYNTH=(--preset shenzhen --drivers 3000 --days 28 --passengers-per-driver-day 16)
   FIT=(--steps "${CAC_REPRO_STEPS:-90000}" --save-every 30000)
   EVAL=(--seeds 10 --episodes 10000)
 fi

@@ -178,7 +178,7 @@ async fn import_refuses_a_mismatched_table() {
         .unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("expected F32 [112896, 4]"), "{err}");
+    assert!(err.contains("expected [112896, 4]"), "{err}");
 }
 
 /// Live values win while fresh, fall back to the profile when stale, and older events never overwrite

@@ -66,8 +66,10 @@ hyper_params! {
     adam_eps: f64 = 1e-4;
     /// Discount factor.
     gamma: f64 = 0.99;
-    /// Entropy temperature zeta (initial value when auto-tuned).
-    zeta: f64 = 1.0;
+    /// Entropy temperature zeta (initial value when auto-tuned). The authors' 1.0 makes the entropy bonus
+    /// (up to zeta * ln 10 = 2.3 per step) outweigh the step penalty alpha = 0.8, so the soft-optimal policy
+    /// wanders instead of picking up; 0.1 keeps the bonus below the penalty.
+    zeta: f64 = 0.1;
     /// Tune zeta toward a target entropy instead of keeping it fixed.
     auto_entropy: bool = false;
     /// Target entropy as a fraction of the uniform policy's entropy ln(10), when auto-tuned.
