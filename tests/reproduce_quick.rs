@@ -1,0 +1,106 @@
+//! The quick reproduction, in process: tiny synth -> prepare -> fit BC, CQL, SAC, CAC -> eval -> Table I,
+//! then export of the CAC checkpoint with its evaluation, which a server loads.
+use cac_serve::checkpoint;
+use cac_serve::policy::Policy;
+use cac_serve::prepare::{prepare, PrepareArgs};
+use cac_serve::rl::config::{Algo, HyperArgs};
+use cac_serve::rl::fit::{run as fit, FitArgs};
+use cac_serve::sim::eval::{row_for, run as eval, EvalArgs};
+use cac_serve::synth::{generate, SynthArgs};
+
+#[test]
+fn synth_prepare_fit_eval_export() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    generate(&SynthArgs {
+        preset: "tiny".into(),
+        seed: 2,
+        out: root.join("synth"),
+        drivers: Some(30),
+        days: Some(2),
+        sample_secs: 30,
+        defect_rate: 0.01,
+        passengers_per_driver_day: 24.0,
+    })
+    .unwrap();
+    prepare(&PrepareArgs {
+        gps: root.join("synth/gps.csv.gz"),
+        city: root.join("synth/city.json"),
+        out: root.join("data"),
+        alpha: 0.8,
+        seed: 2,
+        max_speed_kmh: 150.0,
+        max_gap_min: 10.0,
+    })
+    .unwrap();
+    let mut models = Vec::new();
+    for algo in [Algo::Bc, Algo::Cql, Algo::Sac, Algo::Cac] {
+        let out = root.join("models").join(algo.name());
+        fit(FitArgs {
+            data: root.join("data"),
+            algo,
+            seed: 2,
+            out: out.clone(),
+            resume: false,
+            config: None,
+            device: "cpu".into(),
+            no_progress: true,
+            hyper: HyperArgs {
+                steps: Some(60),
+                save_every: Some(0),
+                log_every: Some(20),
+                threads: Some(1),
+                ..Default::default()
+            },
+        })
+        .unwrap();
+        assert!(
+            out.join("training.csv").is_file() && out.join("training-critic_loss.png").is_file()
+        );
+        models.push(out);
+    }
+    let report = root.join("report");
+    eval(EvalArgs {
+        data: root.join("data"),
+        model: models.clone(),
+        seeds: 2,
+        episodes: 200,
+        mask: false,
+        out: report.clone(),
+    })
+    .unwrap();
+    let table = std::fs::read_to_string(report.join("table1.md")).unwrap();
+    for name in ["Humans", "Random", "BC", "CQL", "SAC", "CAC"] {
+        assert!(
+            table.contains(&format!("| {name} |")),
+            "{name} missing from\n{table}"
+        );
+    }
+    for png in [
+        "fig4-log-seek-time.png",
+        "fig4-fare.png",
+        "fig4-joint-cac.png",
+        "fig5-trajectories.png",
+    ] {
+        assert!(
+            std::fs::metadata(report.join(png)).unwrap().len() > 1000,
+            "{png}"
+        );
+    }
+    let evaluation = row_for(&report.join("table1.json"), &models[3]).unwrap();
+    let exported =
+        checkpoint::export_serving(&models[3], &root.join("default"), "v1", Some(evaluation))
+            .unwrap();
+    let policy = Policy::load(&exported, tch::Device::Cpu).unwrap();
+    assert_eq!(policy.manifest.algorithm, "cac");
+    assert_eq!(
+        policy.manifest.files.len(),
+        1,
+        "a serving export carries only the actor"
+    );
+    let ev = policy.manifest.evaluation.as_ref().unwrap();
+    assert!(
+        ev["policy"]["metrics"]["mean"]["success_rate"].is_number(),
+        "{ev}"
+    );
+}
