@@ -67,6 +67,11 @@ fn synth_prepare_fit_eval_export() {
         episodes: 200,
         mask: false,
         out: report.clone(),
+        world: Some(root.join("synth/world.json")),
+        fleet: vec![1, 10, 50],
+        human_share: 0.75,
+        world_slot: 96,
+        world_day: 0,
     })
     .unwrap();
     let table = std::fs::read_to_string(report.join("table1.md")).unwrap();
@@ -76,7 +81,14 @@ fn synth_prepare_fit_eval_export() {
             "{name} missing from\n{table}"
         );
     }
+    let fleet = std::fs::read_to_string(report.join("fleet.md")).unwrap();
+    assert_eq!(
+        fleet.lines().count(),
+        2 + 5 * 3,
+        "5 policies x 3 fleet sizes\n{fleet}"
+    );
     for png in [
+        "fleet.png",
         "fig4-log-seek-time.png",
         "fig4-fare.png",
         "fig4-joint-cac.png",

@@ -33,6 +33,86 @@ pub struct EvalArgs {
     pub mask: bool,
     #[arg(long)]
     pub out: PathBuf,
+    /// The synthetic world's ground truth (`synth`'s world.json): also run the multi-vehicle WorldEnv.
+    #[arg(long)]
+    pub world: Option<PathBuf>,
+    /// Fleet sizes for the WorldEnv.
+    #[arg(long, value_delimiter = ',', default_values_t = [1, 10, 100, 1000])]
+    pub fleet: Vec<usize>,
+    /// Share of passengers the world's human drivers take (the synth run's pickups / passengers).
+    #[arg(long, default_value_t = 0.75)]
+    pub human_share: f64,
+    /// Local start (slot of day, weekday 0 = Monday) of every WorldEnv episode; default Monday 08:00.
+    #[arg(long, default_value_t = 96)]
+    pub world_slot: u32,
+    #[arg(long, default_value_t = 0)]
+    pub world_day: u32,
+}
+
+/// WorldEnv metrics of one policy at one fleet size.
+#[derive(Debug, Clone, Serialize)]
+pub struct FleetRow {
+    pub name: String,
+    pub fleet: usize,
+    pub metrics: MetricSpread,
+}
+
+/// Runs every policy on the WorldEnv at each fleet size, `seeds` times each.
+pub fn evaluate_fleet(
+    ds: &Dataset,
+    args: &EvalArgs,
+    world_path: &std::path::Path,
+) -> anyhow::Result<Vec<FleetRow>> {
+    let text = std::fs::read_to_string(world_path)
+        .with_context(|| format!("reading {}", world_path.display()))?;
+    let world: crate::synth::world::World =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", world_path.display()))?;
+    anyhow::ensure!(
+        args.world_slot < crate::city::SLOTS_PER_DAY && args.world_day < 7,
+        "--world-slot must be < 288 and --world-day < 7"
+    );
+    let env = crate::sim::world_env::WorldEnv::new(&ds.city, &world, args.human_share);
+    let cells: Vec<Cell> = test_starts(ds, usize::MAX)
+        .starts
+        .into_iter()
+        .map(|s| s.0)
+        .collect();
+    anyhow::ensure!(!cells.is_empty(), "the data set has no test trajectories");
+    let t0 = TimeSlot {
+        slot: args.world_slot,
+        day: args.world_day,
+    };
+    let mut policies: Vec<(String, Box<dyn EvalPolicy + '_>)> =
+        vec![("Random".into(), Box::new(UniformPolicy))];
+    for path in &args.model {
+        let policy = Policy::load(path, tch::Device::Cpu)
+            .with_context(|| format!("loading {}", path.display()))?;
+        let name = policy.manifest.algorithm.to_uppercase();
+        policies.push((
+            name,
+            Box::new(CheckpointPolicy {
+                label: policy.version(),
+                policy,
+                traffic: &ds.traffic,
+                mask: args.mask,
+            }),
+        ));
+    }
+    let mut rows = Vec::new();
+    for (name, policy) in policies.iter_mut() {
+        for &n in &args.fleet {
+            let starts: Vec<Cell> = cells.iter().copied().cycle().take(n).collect();
+            let per_seed: Vec<Metrics> = (0..args.seeds.max(1))
+                .map(|seed| Metrics::of(&env.run(policy.as_mut(), &starts, t0, seed)))
+                .collect();
+            rows.push(FleetRow {
+                name: name.clone(),
+                fleet: n,
+                metrics: MetricSpread::of(&per_seed),
+            });
+        }
+    }
+    Ok(rows)
 }
 
 /// One row of Table I.
@@ -204,6 +284,10 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         .with_context(|| format!("creating {}", args.out.display()))?;
     let table = report::write_all(&args.out, &ds, &rows)?;
     println!("{table}");
+    if let Some(world) = &args.world {
+        let fleet = evaluate_fleet(&ds, &args, world)?;
+        println!("{}", report::write_fleet(&args.out, &fleet)?);
+    }
     println!("report written to {}", args.out.display());
     Ok(())
 }

@@ -4,3 +4,4 @@ pub mod eval;
 pub mod metrics;
 pub mod policies;
 pub mod report;
+pub mod world_env;

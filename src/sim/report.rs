@@ -142,3 +142,45 @@ pub fn write_all(out: &Path, ds: &Dataset, rows: &[Row]) -> anyhow::Result<Strin
     )?;
     Ok(table)
 }
+
+/// The WorldEnv fleet table (`fleet.md`, `fleet.json`) and seeking time against fleet size (`fleet.png`).
+pub fn write_fleet(out: &Path, rows: &[crate::sim::eval::FleetRow]) -> anyhow::Result<String> {
+    let mut s = String::from("| Policy | Fleet | Ave. seek time (min) | EE (Yuan/hour) | Success rate | Failed: inaccessible |\n|---|---|---|---|---|---|\n");
+    for r in rows {
+        let (m, d) = (&r.metrics.mean, &r.metrics.std);
+        s += &format!(
+            "| {} | {} | {:.2} ± {:.2} | {:.2} ± {:.2} | {:.3} ± {:.3} | {:.3} |\n",
+            r.name,
+            r.fleet,
+            m.avg_seek_minutes,
+            d.avg_seek_minutes,
+            m.earning_efficiency,
+            d.earning_efficiency,
+            m.success_rate,
+            d.success_rate,
+            m.failed_inaccessible
+        );
+    }
+    std::fs::write(out.join("fleet.md"), &s).context("writing fleet.md")?;
+    std::fs::write(out.join("fleet.json"), serde_json::to_string_pretty(rows)?)
+        .context("writing fleet.json")?;
+    let mut names: Vec<&str> = rows.iter().map(|r| r.name.as_str()).collect();
+    names.dedup();
+    let series: Vec<Series> = names
+        .iter()
+        .map(|n| Series {
+            name: n.to_string(),
+            points: rows
+                .iter()
+                .filter(|r| r.name == *n)
+                .map(|r| ((r.fleet as f64).log10(), r.metrics.mean.avg_seek_minutes))
+                .collect(),
+        })
+        .collect();
+    plot::line_chart(
+        &out.join("fleet.png"),
+        "WorldEnv: seeking minutes per robotaxi vs log10(fleet size)",
+        &series,
+    )?;
+    Ok(s)
+}

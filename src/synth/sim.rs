@@ -58,14 +58,14 @@ pub struct DayOutput {
 }
 
 /// Destination sampling by the gravity model, one cumulative table per open origin.
-struct TripSampler {
+pub(crate) struct TripSampler {
     open: Vec<u32>,
     index: Vec<u32>,
     cdf: Vec<f32>,
 }
 
 impl TripSampler {
-    fn new(city: &City, trips: &TripModel) -> TripSampler {
+    pub(crate) fn new(city: &City, trips: &TripModel) -> TripSampler {
         let open: Vec<u32> = (0..city.num_cells())
             .filter(|&i| city.is_accessible(city.cell_of_id(i)))
             .collect();
@@ -96,7 +96,7 @@ impl TripSampler {
         TripSampler { open, index, cdf }
     }
 
-    fn sample(&self, origin: u32, rng: &mut impl Rng) -> u32 {
+    pub(crate) fn sample(&self, origin: u32, rng: &mut impl Rng) -> u32 {
         let n = self.open.len();
         let k = self.index[origin as usize] as usize;
         let row = &self.cdf[k * n..(k + 1) * n];
@@ -191,7 +191,7 @@ impl Taxi {
     }
 }
 
-fn poisson(rate: f64, rng: &mut impl Rng) -> u32 {
+pub(crate) fn poisson(rate: f64, rng: &mut impl Rng) -> u32 {
     if rate <= 0.0 {
         return 0;
     }
