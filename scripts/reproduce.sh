@@ -21,7 +21,7 @@ SEED="${CAC_REPRO_SEED:-1}"
 if [ $QUICK = 1 ]; then
   SYNTH=(--preset tiny --drivers 40 --days 3)
   FIT=(--steps 300 --save-every 0 --target-update-every 100)
-  EVAL=(--seeds 2 --episodes 500)
+  EVAL=(--seeds 2 --episodes 500 --fleet 1,10,50)
 else
   # A month of a 3000-taxi fleet, so each (cell, slot, weekday) is seen about four times, as in the paper's
   # data; 16 passengers per driver-day keeps the humans' mean seek near the paper's 24 minutes.
@@ -47,7 +47,7 @@ for algo in bc cql sac cac; do
 done
 stage "eval ${EVAL[*]}"
 timed "$BIN" eval --data "$OUT/data" --model "$OUT/models/bc" "$OUT/models/cql" "$OUT/models/sac" "$OUT/models/cac" \
-  "${EVAL[@]}" --out "$OUT/report"
+  --world "$OUT/synth/world.json" "${EVAL[@]}" --out "$OUT/report"
 if [ $PUBLISH = 1 ]; then
   version="cac-$(date -u +%Y%m%d-%H%M%S)"
   stage "export $OUT/models/cac -> models/default/$version"

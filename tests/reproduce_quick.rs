@@ -69,7 +69,7 @@ fn synth_prepare_fit_eval_export() {
         out: report.clone(),
         world: Some(root.join("synth/world.json")),
         fleet: vec![1, 10, 50],
-        human_share: 0.75,
+        human_share: None,
         world_slot: 96,
         world_day: 0,
     })

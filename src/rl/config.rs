@@ -90,7 +90,8 @@ hyper_params! {
     save_every: u64 = 10_000;
     /// Log losses to the CSV every this many steps.
     log_every: u64 = 100;
-    /// Add each logged seeking state's PICKUP outcome (fare in a goal state, a STAY elsewhere) to the buffer.
+    /// Add each logged seeking state's PICKUP outcome (fare in a goal state, a STAY elsewhere) to the buffer
+    /// (value-based algorithms; BC always imitates the logged actions only).
     pickup_outcomes: bool = true;
     /// libtorch intra-op threads.
     threads: i32 = 2;

@@ -56,7 +56,12 @@ pub fn run(args: FitArgs) -> anyhow::Result<()> {
         }
         None => HyperParams::default(),
     };
-    let hp = args.hyper.over(base);
+    let mut hp = args.hyper.over(base);
+    if args.algo == Algo::Bc && hp.pickup_outcomes {
+        // Imitation learns the logged actions only; counterfactual pickups are for value learning.
+        eprintln!("fit bc: pickup outcomes are not added to a behaviour-cloning buffer");
+        hp.pickup_outcomes = false;
+    }
     hp.validate()
         .map_err(|e| anyhow::anyhow!("invalid hyper-parameters: {e}"))?;
     let device = device_from(&args.device)?;

@@ -39,9 +39,10 @@ pub struct EvalArgs {
     /// Fleet sizes for the WorldEnv.
     #[arg(long, value_delimiter = ',', default_values_t = [1, 10, 100, 1000])]
     pub fleet: Vec<usize>,
-    /// Share of passengers the world's human drivers take (the synth run's pickups / passengers).
-    #[arg(long, default_value_t = 0.75)]
-    pub human_share: f64,
+    /// Share of passengers the world's human drivers take; default: pickups / passengers from the synth run's
+    /// summary.json beside world.json.
+    #[arg(long)]
+    pub human_share: Option<f64>,
     /// Local start (slot of day, weekday 0 = Monday) of every WorldEnv episode; default Monday 08:00.
     #[arg(long, default_value_t = 96)]
     pub world_slot: u32,
@@ -71,7 +72,26 @@ pub fn evaluate_fleet(
         args.world_slot < crate::city::SLOTS_PER_DAY && args.world_day < 7,
         "--world-slot must be < 288 and --world-day < 7"
     );
-    let env = crate::sim::world_env::WorldEnv::new(&ds.city, &world, args.human_share);
+    let human_share = match args.human_share {
+        Some(v) => v,
+        None => {
+            let summary = world_path.with_file_name("summary.json");
+            let text = std::fs::read_to_string(&summary).with_context(|| {
+                format!("reading {} (or pass --human-share)", summary.display())
+            })?;
+            let v: serde_json::Value = serde_json::from_str(&text)?;
+            let (p, n) = (v["pickups"].as_f64(), v["passengers"].as_f64());
+            p.zip(n)
+                .filter(|(_, n)| *n > 0.0)
+                .map(|(p, n)| p / n)
+                .with_context(|| format!("{} lacks pickups/passengers", summary.display()))?
+        }
+    };
+    eprintln!(
+        "WorldEnv: human drivers take {:.1}% of passengers",
+        100.0 * human_share
+    );
+    let env = crate::sim::world_env::WorldEnv::new(&ds.city, &world, human_share);
     let cells: Vec<Cell> = test_starts(ds, usize::MAX)
         .starts
         .into_iter()
@@ -87,7 +107,7 @@ pub fn evaluate_fleet(
     for path in &args.model {
         let policy = Policy::load(path, tch::Device::Cpu)
             .with_context(|| format!("loading {}", path.display()))?;
-        let name = policy.manifest.algorithm.to_uppercase();
+        let name = row_name(&policy);
         policies.push((
             name,
             Box::new(CheckpointPolicy {
@@ -265,7 +285,7 @@ pub fn evaluate(
         };
         let (metrics, outcomes, paths) = score(&env, &mut p, &starts, seeds);
         rows.push(Row {
-            name: algorithm.to_uppercase(),
+            name: row_name(&p.policy),
             label,
             algorithm,
             metrics,
@@ -311,4 +331,14 @@ pub fn row_for(
     Ok(
         serde_json::json!({ "protocol": "DataEnv, test start states, 60 steps", "policy": row, "humans": human }),
     )
+}
+
+/// A checkpoint's row name: its algorithm, plus its model name when that says more (e.g. `CAC (cac-beta1)`).
+fn row_name(policy: &Policy) -> String {
+    let m = &policy.manifest;
+    if m.name == m.algorithm {
+        m.algorithm.to_uppercase()
+    } else {
+        format!("{} ({})", m.algorithm.to_uppercase(), m.name)
+    }
 }

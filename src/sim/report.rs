@@ -125,7 +125,7 @@ pub fn write_all(out: &Path, ds: &Dataset, rows: &[Row]) -> anyhow::Result<Strin
             },
         ];
         plot::scatter(
-            &out.join(format!("fig4-joint-{}.png", r.algorithm)),
+            &out.join(format!("fig4-joint-{}.png", slug(&r.name))),
             &format!("log seeking time vs fare: humans and {}", r.name),
             &series,
         )?;
@@ -183,4 +183,17 @@ pub fn write_fleet(out: &Path, rows: &[crate::sim::eval::FleetRow]) -> anyhow::R
         &series,
     )?;
     Ok(s)
+}
+
+/// A file-name-safe lower-case form of a row name.
+fn slug(name: &str) -> String {
+    let s: String = name
+        .to_lowercase()
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() { c } else { '-' })
+        .collect();
+    s.split('-')
+        .filter(|p| !p.is_empty())
+        .collect::<Vec<_>>()
+        .join("-")
 }

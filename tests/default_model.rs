@@ -1,0 +1,46 @@
+//! The bundled model (`models/default`) is a trained CAC checkpoint that loads, carries its evaluation, and
+//! gives a valid distribution for a state of its city.
+use cac_serve::city::{Cell, TimeSlot};
+use cac_serve::features::{build_raw, Traffic, TrafficLookup, FEATURE_LEN};
+use cac_serve::policy::Policy;
+
+struct NoTraffic;
+impl TrafficLookup for NoTraffic {
+    fn traffic(&self, _: Cell, _: TimeSlot) -> Option<Traffic> {
+        None
+    }
+}
+
+#[test]
+fn bundled_default_model_is_a_trained_cac_actor() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default");
+    let policy = Policy::load(&dir, tch::Device::Cpu).expect("models/default loads");
+    let m = &policy.manifest;
+    assert_eq!(m.algorithm, "cac");
+    assert_eq!(m.files.len(), 1, "the bundled model is serving-only");
+    let eval = m
+        .evaluation
+        .as_ref()
+        .expect("the bundled model records its evaluation");
+    let cac = &eval["policy"]["metrics"]["mean"];
+    let humans = &eval["humans"]["metrics"]["mean"];
+    assert!(
+        cac["avg_seek_minutes"].as_f64().unwrap() < humans["avg_seek_minutes"].as_f64().unwrap()
+    );
+    assert!(m.training["step"].as_u64().unwrap() > 0 && m.dataset_hash.is_some());
+    let (lat, lng) = (22.60, 114.05);
+    let cell = m.city.cell_at(lat, lng).unwrap();
+    let mut f = vec![0f32; FEATURE_LEN];
+    build_raw(
+        &m.city,
+        &NoTraffic,
+        cell,
+        TimeSlot { slot: 102, day: 0 },
+        &mut f,
+    );
+    let p = policy.distribution_raw(&f, None);
+    assert_eq!(p.len(), 10);
+    assert!(
+        (p.iter().sum::<f32>() - 1.0).abs() < 1e-5 && p.iter().all(|v| v.is_finite() && *v >= 0.0)
+    );
+}
