@@ -4,6 +4,8 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use crate::city::{Cell, TimeSlot};
@@ -15,6 +17,8 @@ use crate::sim::policies::CheckpointPolicy;
 use crate::sim::report;
 
 pub const TEST_SPLIT: u8 = 2;
+/// Vehicle-episodes per seed and fleet size in the WorldEnv (a fleet of n runs in ceil(200 / n) worlds).
+const FLEET_EPISODES: usize = 200;
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct EvalArgs {
@@ -121,9 +125,26 @@ pub fn evaluate_fleet(
     let mut rows = Vec::new();
     for (name, policy) in policies.iter_mut() {
         for &n in &args.fleet {
-            let starts: Vec<Cell> = cells.iter().copied().cycle().take(n).collect();
+            // Start cells drawn at random from the test set's first states, and enough independent worlds per
+            // seed for FLEET_EPISODES vehicle-episodes, so small and large fleets differ only in crowding.
+            let replicas = FLEET_EPISODES.div_ceil(n.max(1));
             let per_seed: Vec<Metrics> = (0..args.seeds.max(1))
-                .map(|seed| Metrics::of(&env.run(policy.as_mut(), &starts, t0, seed)))
+                .map(|seed| {
+                    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xF1EE7);
+                    let mut outcomes = Vec::with_capacity(replicas * n);
+                    for r in 0..replicas {
+                        let starts: Vec<Cell> = (0..n)
+                            .map(|_| cells[rng.random_range(0..cells.len())])
+                            .collect();
+                        outcomes.extend(env.run(
+                            policy.as_mut(),
+                            &starts,
+                            t0,
+                            seed * 1_000_003 + r as u64,
+                        ));
+                    }
+                    Metrics::of(&outcomes)
+                })
                 .collect();
             rows.push(FleetRow {
                 name: name.clone(),
