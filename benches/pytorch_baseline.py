@@ -87,21 +87,32 @@ def plain_cac(batch, steps, states, data):
     return steps / (time.perf_counter() - t)
 
 
+_ENCODER_FACTORY = None
+
+
+def encoder_factory():
+    """d3rlpy's factory for the conv encoder above, registered once per process."""
+    global _ENCODER_FACTORY
+    if _ENCODER_FACTORY is None:
+        import dataclasses
+        from d3rlpy.models.encoders import EncoderFactory, register_encoder_factory
+
+        @dataclasses.dataclass()
+        class CacEncoderFactory(EncoderFactory):
+            def create(self, observation_shape):
+                return Encoder()
+
+            @staticmethod
+            def get_type():
+                return "cac_conv"
+
+        register_encoder_factory(CacEncoderFactory)
+        _ENCODER_FACTORY = CacEncoderFactory
+    return _ENCODER_FACTORY()
+
+
 def d3rlpy_sac(batch, steps, data):
-    import dataclasses
     import d3rlpy
-    from d3rlpy.models.encoders import EncoderFactory, register_encoder_factory
-
-    @dataclasses.dataclass()
-    class CacEncoderFactory(EncoderFactory):
-        def create(self, observation_shape):
-            return Encoder()
-
-        @staticmethod
-        def get_type():
-            return "cac_conv"
-
-    register_encoder_factory(CacEncoderFactory)
     feats, s_idx, acts, rews, s2_idx, done = data
     # One trajectory per 20 transitions; d3rlpy stores observations per transition.
     obs = feats.index_select(0, s_idx).numpy()
@@ -110,7 +121,7 @@ def d3rlpy_sac(batch, steps, data):
     dataset = d3rlpy.dataset.MDPDataset(obs, acts.numpy(), rews.numpy(), terminals)
     sac = d3rlpy.algos.DiscreteSACConfig(
         batch_size=batch, actor_learning_rate=1e-4, critic_learning_rate=6.25e-5, gamma=0.99,
-        actor_encoder_factory=CacEncoderFactory(), critic_encoder_factory=CacEncoderFactory(),
+        actor_encoder_factory=encoder_factory(), critic_encoder_factory=encoder_factory(),
         target_update_interval=8000,
     ).create(device="cpu:0")
     kw = dict(show_progress=False, logger_adapter=d3rlpy.logging.NoopAdapterFactory(), save_interval=10**9)
