@@ -3,6 +3,21 @@ mod common;
 
 use serde_json::{json, Value};
 
+/// Posts each body and checks its status and the `{error, field}` body's field.
+async fn expect_errors<'a>(
+    client: &reqwest::Client,
+    url: &str,
+    cases: impl IntoIterator<Item = (Value, u16, &'a str)>,
+) {
+    for (body, status, field) in cases {
+        let resp = client.post(url).json(&body).send().await.unwrap();
+        assert_eq!(resp.status().as_u16(), status, "{body}");
+        let v: Value = resp.json().await.unwrap();
+        assert_eq!(v["field"], field, "{body}: {v}");
+        assert!(v["error"].as_str().is_some_and(|e| !e.is_empty()), "{v}");
+    }
+}
+
 async fn start() -> common::TestServer {
     common::start_server(|_, c| c.body_limit_bytes = cac_serve::serve::http::BODY_LIMIT_BYTES).await
 }
@@ -219,18 +234,7 @@ async fn bad_input_gets_a_json_error_naming_the_field() {
             "speed",
         ),
     ];
-    for (body, status, field) in cases {
-        let resp = client
-            .post(format!("{base}/v1/action"))
-            .json(&body)
-            .send()
-            .await
-            .unwrap();
-        assert_eq!(resp.status().as_u16(), status, "{body}");
-        let v: Value = resp.json().await.unwrap();
-        assert_eq!(v["field"], field, "{body}: {v}");
-        assert!(v["error"].as_str().is_some_and(|e| !e.is_empty()));
-    }
+    expect_errors(&client, &format!("{base}/v1/action"), cases).await;
     let resp = client
         .post(format!("{base}/v1/action"))
         .header("content-type", "application/json")
@@ -298,17 +302,7 @@ async fn bad_input_gets_a_json_error_naming_the_field() {
             "observations[0].wait",
         ),
     ];
-    for (body, status, field) in cases {
-        let resp = client
-            .post(format!("{base}/v1/traffic"))
-            .json(&body)
-            .send()
-            .await
-            .unwrap();
-        assert_eq!(resp.status().as_u16(), status, "{body}");
-        let v: Value = resp.json().await.unwrap();
-        assert_eq!(v["field"], field, "{body}: {v}");
-    }
+    expect_errors(&client, &format!("{base}/v1/traffic"), cases).await;
     // NaN cannot be written in JSON; a huge value overflowing f32 is refused too.
     let body =
         json!({ "observations": [{ "row": 0, "col": 0, "event_time": now, "speed_kmh": 1e300 }] });
