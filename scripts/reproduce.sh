@@ -40,10 +40,20 @@ stage "synth ${SYNTH[*]} -> $OUT/synth"
 timed "$BIN" synth "${SYNTH[@]}" --seed "$SEED" --out "$OUT/synth"
 stage "prepare -> $OUT/data"
 timed "$BIN" prepare --gps "$OUT/synth/gps.csv.gz" --city "$OUT/synth/city.json" --out "$OUT/data" --seed "$SEED"
+# The tuned settings of README's Table I: the conservative regulariser at beta = 1 for both CQL and CAC (the
+# authors' 0.1 barely moves critics whose TD loss is near 90), and CAC's temperature tuned toward 20 % of the
+# uniform policy's entropy. SAC is CAC without the regulariser; BC imitates the logged actions.
+extra_flags() {
+  case "$1" in
+    cql) echo --beta 1.0 ;;
+    cac) echo --beta 1.0 --auto-entropy true --target-entropy-ratio 0.2 ;;
+  esac
+}
 for algo in bc cql sac cac; do
-  stage "fit $algo ${FIT[*]}"
+  read -r -a EXTRA <<< "$(extra_flags "$algo")"
+  stage "fit $algo ${FIT[*]} ${EXTRA[*]}"
   rm -rf "$OUT/models/$algo"
-  timed "$BIN" fit --data "$OUT/data" --algo "$algo" --seed "$SEED" --out "$OUT/models/$algo" "${FIT[@]}"
+  timed "$BIN" fit --data "$OUT/data" --algo "$algo" --seed "$SEED" --out "$OUT/models/$algo" "${FIT[@]}" "${EXTRA[@]}"
 done
 stage "eval ${EVAL[*]}"
 timed "$BIN" eval --data "$OUT/data" --model "$OUT/models/bc" "$OUT/models/cql" "$OUT/models/sac" "$OUT/models/cac" \
