@@ -11,6 +11,31 @@ use cac_serve::proto::{ListModelsRequest, LoadModelRequest, RollbackRequest};
 use serde_json::{json, Value};
 use tonic::metadata::MetadataValue;
 
+type BearerFn = fn(tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status>;
+
+/// Adds the test admin token to every gRPC request.
+fn bearer(mut req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+    req.metadata_mut().insert(
+        "authorization",
+        MetadataValue::try_from(format!("Bearer {}", common::ADMIN_TOKEN)).unwrap(),
+    );
+    Ok(req)
+}
+
+/// A gRPC admin client on the server's admin listener that sends the right token.
+async fn admin_grpc(
+    s: &common::TestServer,
+) -> AdminServiceClient<
+    tonic::service::interceptor::InterceptedService<tonic::transport::Channel, BearerFn>,
+> {
+    let channel = tonic::transport::Endpoint::from_shared(s.admin.clone().unwrap())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    AdminServiceClient::with_interceptor(channel, bearer as BearerFn)
+}
+
 fn auth(req: reqwest::RequestBuilder) -> reqwest::RequestBuilder {
     req.bearer_auth(common::ADMIN_TOKEN)
 }
@@ -226,20 +251,7 @@ async fn bad_checkpoints_are_refused_and_the_old_model_keeps_serving() {
         assert_eq!(err["field"].as_str(), field, "{err}");
     }
     assert_eq!(served_version(&s).await, "m/v1", "refusals change nothing");
-    let mut grpc = AdminServiceClient::with_interceptor(
-        tonic::transport::Endpoint::from_shared(s.admin.clone().unwrap())
-            .unwrap()
-            .connect()
-            .await
-            .unwrap(),
-        |mut req: tonic::Request<()>| {
-            req.metadata_mut().insert(
-                "authorization",
-                MetadataValue::try_from(format!("Bearer {}", common::ADMIN_TOKEN)).unwrap(),
-            );
-            Ok(req)
-        },
-    );
+    let mut grpc = admin_grpc(&s).await;
     let err = grpc
         .load_model(LoadModelRequest {
             name: "m".into(),
@@ -274,20 +286,7 @@ async fn load_latest_rollback_and_a_model_for_another_city() {
     city["bbox"]["max_lat"] = json!(23.5 + 6.0 * 0.009);
     let north = City::from_json(&city.to_string()).unwrap();
     common::write_random_actor_for(&models, "north", "n1", 5, north.clone());
-    let mut grpc = AdminServiceClient::with_interceptor(
-        tonic::transport::Endpoint::from_shared(s.admin.clone().unwrap())
-            .unwrap()
-            .connect()
-            .await
-            .unwrap(),
-        |mut req: tonic::Request<()>| {
-            req.metadata_mut().insert(
-                "authorization",
-                MetadataValue::try_from(format!("Bearer {}", common::ADMIN_TOKEN)).unwrap(),
-            );
-            Ok(req)
-        },
-    );
+    let mut grpc = admin_grpc(&s).await;
     let info = grpc
         .load_model(LoadModelRequest {
             name: "north".into(),
