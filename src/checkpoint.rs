@@ -107,6 +107,9 @@ impl Manifest {
             )));
         }
         self.normalization.validate().map_err(bad)?;
+        self.network
+            .validate()
+            .map_err(|e| bad(format!("network: {e}")))?;
         if !self.files.contains_key(ACTOR_FILE) {
             return Err(bad(format!("no {ACTOR_FILE} listed")));
         }

@@ -23,6 +23,28 @@ pub struct NetConfig {
     pub leaky_slope: f64,
 }
 
+/// The widest hidden layer a checkpoint may ask for: a guard against manifests that would allocate absurdly.
+pub const MAX_HIDDEN: i64 = 4096;
+
+impl NetConfig {
+    /// Sizes libtorch can build (a zero or negative width would make it panic while initialising).
+    pub fn validate(&self) -> Result<(), String> {
+        if !(1..=MAX_HIDDEN).contains(&self.hidden) {
+            return Err(format!(
+                "hidden width {} must lie in 1..={MAX_HIDDEN}",
+                self.hidden
+            ));
+        }
+        if !(0.0..1.0).contains(&self.leaky_slope) {
+            return Err(format!(
+                "leaky_slope {} must lie in [0, 1)",
+                self.leaky_slope
+            ));
+        }
+        Ok(())
+    }
+}
+
 impl Default for NetConfig {
     fn default() -> Self {
         NetConfig {

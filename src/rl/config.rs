@@ -125,7 +125,10 @@ impl HyperParams {
                 (0.0..=1.0).contains(&self.polyak_tau),
                 "polyak_tau must lie in [0, 1]",
             ),
-            (self.hidden > 0, "hidden must be positive"),
+            (
+                (1..=crate::nn::MAX_HIDDEN).contains(&self.hidden),
+                "hidden must lie in 1..=4096 (what a checkpoint may hold)",
+            ),
             (self.log_every > 0, "log_every must be positive"),
             (self.threads > 0, "threads must be positive"),
         ];

@@ -114,6 +114,31 @@ pub fn response_of(request_id: String, d: Decision) -> pb::ActionResponse {
     }
 }
 
+/// The observations of an ingest request, or which one is wrong.
+pub fn observations_of(
+    req: &pb::IngestTrafficRequest,
+) -> Result<Vec<ObservationInput>, ServeError> {
+    req.observations
+        .iter()
+        .enumerate()
+        .map(|(i, o)| {
+            let event_time =
+                DateTime::<Utc>::from_timestamp(o.event_unix_seconds, 0).ok_or_else(|| {
+                    ServeError::bad(
+                        format!("observations[{i}].event_unix_seconds"),
+                        "out of range",
+                    )
+                })?;
+            Ok(ObservationInput {
+                row: o.row as i64,
+                col: o.col as i64,
+                event_time,
+                values: [o.demand, o.volume, o.speed_kmh, o.wait_minutes].map(|v| v.map(f64::from)),
+            })
+        })
+        .collect()
+}
+
 async fn one(core: &PolicyCore, m: &pb::ActionRequest) -> Result<Decision, ServeError> {
     core.decide(&query_of(m)?).await
 }
@@ -203,27 +228,7 @@ impl pb::policy_service_server::PolicyService for PolicyGrpc {
     ) -> Result<Response<pb::IngestTrafficResponse>, Status> {
         let started = Instant::now();
         let req = request.into_inner();
-        let inputs = req
-            .observations
-            .iter()
-            .enumerate()
-            .map(|(i, o)| {
-                let event_time = DateTime::<Utc>::from_timestamp(o.event_unix_seconds, 0)
-                    .ok_or_else(|| {
-                        ServeError::bad(
-                            format!("observations[{i}].event_unix_seconds"),
-                            "out of range",
-                        )
-                    })?;
-                Ok(ObservationInput {
-                    row: o.row as i64,
-                    col: o.col as i64,
-                    event_time,
-                    values: [o.demand, o.volume, o.speed_kmh, o.wait_minutes]
-                        .map(|v| v.map(f64::from)),
-                })
-            })
-            .collect::<Result<Vec<_>, ServeError>>();
+        let inputs = observations_of(&req);
         let res = match inputs {
             Ok(inputs) => self.core.ingest(&inputs).await,
             Err(e) => Err(e),

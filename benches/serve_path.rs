@@ -1,0 +1,136 @@
+//! The serving request path, piece by piece, on the bundled model (`models/default`) with a live traffic
+//! value in every cell: building one state's features (locate, snapshot lookup, 5x5x5 tensor, mask); the
+//! actor's batched forward pass at batch 1, 8, 64 and 256; and the whole core path (features + queue +
+//! batching thread + inference + decision) for one state and for 64 states in one call.
+use std::time::Duration;
+
+use chrono::Utc;
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use tch::Device;
+
+use cac_serve::city::{Cell, City};
+use cac_serve::features::FEATURE_LEN;
+use cac_serve::policy::Policy;
+use cac_serve::serve::core::{action_mask, ObservationInput, PolicyCore, StateQuery};
+use cac_serve::serve::{ServeConfig, Server};
+
+const MODEL: &str = "models/default";
+
+/// Queries spread over the city's accessible cells, at one time.
+fn queries(city: &City, n: usize) -> Vec<StateQuery> {
+    let cells: Vec<Cell> = (0..city.rows)
+        .flat_map(|row| (0..city.cols).map(move |col| Cell { row, col }))
+        .filter(|c| city.is_accessible(*c))
+        .collect();
+    (0..n)
+        .map(|i| {
+            let (lat, lng) = city.cell_center(cells[(i * 7919) % cells.len()]);
+            StateQuery {
+                lat,
+                lng,
+                time: Utc::now(),
+                sample: false,
+                seed: None,
+            }
+        })
+        .collect()
+}
+
+/// Live observations for every cell, so features come from the live map as in production.
+async fn fill_live_traffic(core: &PolicyCore, city: &City) {
+    let now = Utc::now();
+    let obs: Vec<ObservationInput> = (0..city.rows as i64)
+        .flat_map(|row| (0..city.cols as i64).map(move |col| (row, col)))
+        .map(|(row, col)| ObservationInput {
+            row,
+            col,
+            event_time: now,
+            values: [Some(3.0), Some(40.0), Some(25.0), Some(6.0)],
+        })
+        .collect();
+    for chunk in obs.chunks(core.options().max_observations_per_request) {
+        core.ingest(chunk).await.expect("ingest");
+    }
+    let want = obs.len();
+    for _ in 0..200 {
+        if core.traffic().snapshot().live_len() >= want {
+            return;
+        }
+        core.traffic().poke();
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    panic!("the snapshot never picked up the live traffic");
+}
+
+fn bench(c: &mut Criterion) {
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let db = format!("sqlite://{}", dir.path().join("traffic.sqlite").display());
+    let mut config = ServeConfig::ephemeral(MODEL, db);
+    config.device = "cpu".into();
+    let handle = rt.block_on(Server::start(config)).expect("server starts");
+    let core = handle.core.clone();
+    let city = core.active_model().city.clone();
+    rt.block_on(fill_live_traffic(&core, &city));
+    let qs = queries(&city, 4096);
+
+    let mut g = c.benchmark_group("serve/features");
+    g.throughput(Throughput::Elements(1));
+    let mut i = 0;
+    g.bench_function("prepare_one_state", |b| {
+        b.iter(|| {
+            i = (i + 1) % qs.len();
+            core.prepare(&qs[i]).unwrap()
+        })
+    });
+    g.finish();
+
+    tch::set_num_threads(1);
+    let policy = Policy::load(std::path::Path::new(MODEL), Device::Cpu).unwrap();
+    let raw: Vec<f32> = qs[..256]
+        .iter()
+        .flat_map(|q| core.prepare(q).unwrap().features)
+        .collect();
+    let mask: Vec<bool> = qs[..256]
+        .iter()
+        .flat_map(|q| {
+            let p = core.prepare(q).unwrap();
+            action_mask(&city, p.cell).0
+        })
+        .collect();
+    let mut g = c.benchmark_group("serve/actor_forward");
+    for batch in [1usize, 8, 64, 256] {
+        g.throughput(Throughput::Elements(batch as u64));
+        g.bench_with_input(BenchmarkId::from_parameter(batch), &batch, |b, &n| {
+            b.iter(|| policy.distribution_raw(&raw[..n * FEATURE_LEN], Some(&mask[..n * 10])))
+        });
+    }
+    g.finish();
+
+    let mut g = c.benchmark_group("serve/core_path");
+    g.throughput(Throughput::Elements(1));
+    let mut i = 0;
+    g.bench_function("decide_one_state", |b| {
+        b.iter(|| {
+            i = (i + 1) % qs.len();
+            rt.block_on(core.decide(&qs[i])).unwrap()
+        })
+    });
+    g.throughput(Throughput::Elements(64));
+    let mut i = 0;
+    g.bench_function("decide_64_states", |b| {
+        b.iter(|| {
+            i = (i + 64) % (qs.len() - 64);
+            rt.block_on(core.decide_many(&qs[i..i + 64])).unwrap()
+        })
+    });
+    g.finish();
+    rt.block_on(handle.shutdown()).unwrap();
+}
+
+criterion_group! {
+    name = benches;
+    config = Criterion::default().sample_size(30).measurement_time(Duration::from_secs(3));
+    targets = bench
+}
+criterion_main!(benches);

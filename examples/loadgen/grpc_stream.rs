@@ -1,0 +1,149 @@
+//! Many vehicles' `StreamActions` streams at once, each keeping a window of states in flight.
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use cac_serve::proto::policy_service_client::PolicyServiceClient;
+use cac_serve::proto::{stream_action_reply::Reply, ActionRequest};
+use tokio::sync::{mpsc, Semaphore};
+use tokio_stream::wrappers::ReceiverStream;
+use tokio_stream::StreamExt;
+
+use crate::stats::Latencies;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// gRPC endpoint, e.g. http://127.0.0.1:50051 (loopback).
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    grpc: String,
+    /// The served model (its city gives valid coordinates).
+    #[arg(long, default_value = "models/default")]
+    model: PathBuf,
+    #[arg(long, default_value_t = 64)]
+    streams: usize,
+    /// HTTP/2 connections the streams are spread over.
+    #[arg(long, default_value_t = 4)]
+    connections: usize,
+    #[arg(long, default_value_t = 2000)]
+    states_per_stream: usize,
+    /// States a stream sends ahead of its replies.
+    #[arg(long, default_value_t = 8)]
+    window: usize,
+    /// Hard stop: streams still open then are cut.
+    #[arg(long, default_value_t = 60)]
+    max_seconds: u64,
+}
+
+struct StreamResult {
+    ok: usize,
+    errors: usize,
+    latencies_us: Vec<u32>,
+}
+
+pub async fn run(args: Args) -> anyhow::Result<()> {
+    let centres = Arc::new(crate::cell_centres(&args.model)?);
+    let mut channels = Vec::new();
+    for _ in 0..args.connections.max(1) {
+        channels.push(
+            tonic::transport::Endpoint::from_shared(args.grpc.clone())?
+                .connect()
+                .await?,
+        );
+    }
+    let started = Instant::now();
+    let deadline = started + Duration::from_secs(args.max_seconds);
+    let mut tasks = Vec::new();
+    for s in 0..args.streams {
+        let client = PolicyServiceClient::new(channels[s % channels.len()].clone());
+        let centres = centres.clone();
+        let (n, window) = (args.states_per_stream, args.window.max(1));
+        tasks.push(tokio::spawn(async move {
+            one_stream(client, centres, s, n, window, started, deadline).await
+        }));
+    }
+    let (mut ok, mut errors, mut lat) = (0, 0, Vec::new());
+    for t in tasks {
+        let r = t.await?;
+        ok += r.ok;
+        errors += r.errors;
+        lat.extend(r.latencies_us);
+    }
+    let secs = started.elapsed().as_secs_f64();
+    println!(
+        "grpc-stream: {} streams x {} states over {} connections (window {}): {ok} ok, {errors} failed in {secs:.2} s = {:.0} states/s; {}",
+        args.streams,
+        args.states_per_stream,
+        args.connections,
+        args.window,
+        ok as f64 / secs,
+        Latencies::new(lat).summary()
+    );
+    anyhow::ensure!(errors == 0, "{errors} states failed");
+    Ok(())
+}
+
+async fn one_stream(
+    mut client: PolicyServiceClient<tonic::transport::Channel>,
+    centres: Arc<Vec<(f64, f64)>>,
+    stream: usize,
+    n: usize,
+    window: usize,
+    started: Instant,
+    deadline: Instant,
+) -> StreamResult {
+    let (tx, rx) = mpsc::channel(window);
+    let permits = Arc::new(Semaphore::new(window));
+    let sender_permits = permits.clone();
+    // The send time rides in the request id, which every reply echoes.
+    tokio::spawn(async move {
+        for i in 0..n {
+            let Ok(p) = sender_permits.acquire().await else {
+                return;
+            };
+            p.forget();
+            let (lat, lng) = centres[(stream * 7919 + i * 31) % centres.len()];
+            let sent = started.elapsed().as_micros();
+            let req = ActionRequest {
+                request_id: sent.to_string(),
+                vehicle_id: format!("v{stream}"),
+                lat,
+                lng,
+                unix_seconds: chrono::Utc::now().timestamp(),
+                ..Default::default()
+            };
+            if tx.send(req).await.is_err() {
+                return;
+            }
+        }
+    });
+    let mut out = StreamResult {
+        ok: 0,
+        errors: 0,
+        latencies_us: Vec::with_capacity(n),
+    };
+    let mut replies = match client.stream_actions(ReceiverStream::new(rx)).await {
+        Ok(r) => r.into_inner(),
+        Err(_) => {
+            out.errors = n;
+            return out;
+        }
+    };
+    while out.ok + out.errors < n {
+        let next = match tokio::time::timeout_at(deadline.into(), replies.next()).await {
+            Ok(Some(Ok(m))) => m,
+            _ => break,
+        };
+        permits.add_permits(1);
+        match next.reply {
+            Some(Reply::Action(a)) => {
+                let sent: u128 = a.request_id.parse().unwrap_or(0);
+                out.latencies_us
+                    .push((started.elapsed().as_micros() - sent) as u32);
+                out.ok += 1;
+            }
+            _ => out.errors += 1,
+        }
+    }
+    out.errors = n - out.ok;
+    out
+}

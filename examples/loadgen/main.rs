@@ -1,0 +1,61 @@
+//! Load clients for `scripts/load.sh` (loopback only, bounded in requests and time):
+//!   grpc-stream  many `StreamActions` streams, each with a window of states in flight: states/s, latency
+//!   bodies       JSON bodies of `POST /v1/action` over a model's accessible cells, one per line (for wrk/oha)
+//!   swap         HTTP `POST /v1/action` load while the admin API swaps models N times: every response must
+//!                succeed and name a model that was active while it was in flight
+//! `cargo run --release --example loadgen -- grpc-stream --help`
+mod grpc_stream;
+mod stats;
+mod swap;
+mod swap_log;
+
+use std::path::PathBuf;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    GrpcStream(grpc_stream::Args),
+    Swap(swap::Args),
+    Bodies {
+        #[arg(long, default_value = "models/default")]
+        model: PathBuf,
+        #[arg(long, default_value_t = 512)]
+        count: usize,
+    },
+}
+
+/// (lat, lng) of the centres of a model's accessible cells, so every generated state is valid.
+pub fn cell_centres(model: &std::path::Path) -> anyhow::Result<Vec<(f64, f64)>> {
+    let dir = cac_serve::checkpoint::resolve(model)?;
+    let city = cac_serve::checkpoint::read_verified(&dir)?.city;
+    Ok((0..city.rows)
+        .flat_map(|row| (0..city.cols).map(move |col| cac_serve::city::Cell { row, col }))
+        .filter(|c| city.is_accessible(*c))
+        .map(|c| city.cell_center(c))
+        .collect())
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    match Cli::parse().command {
+        Command::GrpcStream(args) => grpc_stream::run(args).await,
+        Command::Swap(args) => swap::run(args).await,
+        Command::Bodies { model, count } => {
+            let centres = cell_centres(&model)?;
+            let now = chrono::Utc::now().timestamp();
+            for i in 0..count {
+                let (lat, lng) = centres[(i * 7919) % centres.len()];
+                let body = serde_json::json!({ "lat": lat, "lng": lng, "timestamp": now });
+                println!("{body}");
+            }
+            Ok(())
+        }
+    }
+}

@@ -1,0 +1,137 @@
+#!/usr/bin/env bash
+# Serving load benchmark, loopback only and bounded in requests and time (BENCHMARKS.md, "Serving"):
+#   1. the release server on a copy of models/default with a populated SQLite traffic store;
+#   2. wrk at each concurrency against GET /healthz (a static JSON reply through the same HTTP stack: the
+#      ceiling) and POST /v1/action, reporting /v1/action as a ratio of the ceiling;
+#   3. oha at a fixed rate of half the peak /v1/action throughput: p50 / p99 / p99.9 there;
+#   4. StreamActions over many gRPC streams (examples/loadgen);
+#   5. 50 hot swaps under HTTP load: no failed request, every model_version active while in flight;
+#   6. a soak of CAC_LOAD_SOAK_REQUESTS requests (default 1 M) with the server's RSS sampled throughout.
+# Knobs: CAC_LOAD_SECONDS (per wrk run, default 10), CAC_LOAD_CONCURRENCY ("16 64 256"), CAC_LOAD_PORT_BASE
+# (18080: HTTP, +1 gRPC, +2 admin), CAC_LOAD_DIR (runs/load), CAC_LOAD_SKIP ("soak swap ..." to skip steps).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+source scripts/env.sh
+SECS="${CAC_LOAD_SECONDS:-10}"
+read -r -a CONCURRENCY <<< "${CAC_LOAD_CONCURRENCY:-16 64 256}"
+SOAK="${CAC_LOAD_SOAK_REQUESTS:-1000000}"
+PORT="${CAC_LOAD_PORT_BASE:-18080}"
+OUT="${CAC_LOAD_DIR:-runs/load}"
+SKIP=" ${CAC_LOAD_SKIP:-} "
+HTTP="http://127.0.0.1:$PORT"
+GRPC="http://127.0.0.1:$((PORT + 1))"
+ADMIN="http://127.0.0.1:$((PORT + 2))"
+step() { printf '\n[load %s] %s\n' "$(date +%T)" "$*" >&2; }
+skip() { [[ "$SKIP" == *" $1 "* ]]; }
+
+step "tools: wrk (Debian) and oha (cargo)"
+if ! command -v wrk >/dev/null; then
+  [ "$(id -u)" = 0 ] || { echo "wrk is missing: apt-get install wrk (as root)" >&2; exit 1; }
+  apt-get install -y -q wrk >/dev/null
+fi
+command -v oha >/dev/null || cargo install oha --locked --version 1.16.0
+step "building cac-server, cac-train and the load clients (release)"
+cargo build --release --bin cac-server --bin cac-train --example loadgen
+BIN=target/release
+LOADGEN=target/release/examples/loadgen
+
+mkdir -p "$OUT"
+if [ ! -f "$OUT/data/meta.json" ]; then
+  step "a week of synthetic traffic for the default model's city -> $OUT/data"
+  "$BIN/cac-train" synth --preset shenzhen --drivers 300 --days 7 --seed 7 --out "$OUT/synth"
+  "$BIN/cac-train" prepare --gps "$OUT/synth/gps.csv.gz" --city "$OUT/synth/city.json" --out "$OUT/data" --seed 7
+fi
+step "two serving versions of models/default (the hot swap alternates them) and a fresh SQLite store"
+rm -rf "$OUT/models" "$OUT/traffic.sqlite"*
+for v in load-a load-b; do "$BIN/cac-train" export --from models/default --to "$OUT/models/default" --version "$v"; done
+DB="sqlite://$OUT/traffic.sqlite"
+"$BIN/cac-server" import --data "$OUT/data" --database-url "$DB"
+"$LOADGEN" bodies --model models/default --count 512 > "$OUT/bodies.jsonl"
+
+TOKEN="load-$RANDOM$RANDOM"
+step "starting cac-server on $HTTP (gRPC $GRPC, admin $ADMIN)"
+# `timeout` bounds the server's life even if this script is killed before its trap runs.
+CAC_ADMIN_TOKEN="$TOKEN" timeout 3600 "$BIN/cac-server" --model "$OUT/models/default/load-a" \
+  --model-dir "$OUT/models" --database-url "$DB" --http-addr "127.0.0.1:$PORT" \
+  --grpc-addr "127.0.0.1:$((PORT + 1))" --admin-addr "127.0.0.1:$((PORT + 2))" > "$OUT/server.log" 2>&1 &
+SERVER=$!
+trap 'kill $SERVER 2>/dev/null || true' EXIT
+for _ in $(seq 100); do curl -sf "$HTTP/readyz" >/dev/null 2>&1 && break; sleep 0.2; done
+curl -sf "$HTTP/readyz" >/dev/null || { cat "$OUT/server.log" >&2; exit 1; }
+PID=$(pgrep -P $SERVER cac-server || echo $SERVER)
+rss_mb() { awk '/VmRSS/ {printf "%.1f", $2 / 1024}' "/proc/$PID/status"; }
+SUMMARY="$OUT/summary.md"
+{
+  echo "# scripts/load.sh, $(date -u +%FT%TZ), $(nproc) cores, ${SECS} s per wrk run"
+  echo
+  echo "| endpoint | connections | req/s | p50 ms | p99 ms | p99.9 ms | failed | ratio to /healthz |"
+  echo "| --- | --- | --- | --- | --- | --- | --- | --- |"
+} > "$SUMMARY"
+field() { sed -n "s/.* $1=\([0-9.]*\).*/\1/p" <<< "$2"; }
+ms() { awk -v u="$1" 'BEGIN { printf "%.3f", u / 1000 }'; }
+PEAK=0
+wrk_run() { # endpoint connections [bodies]
+  local url=$HTTP$1 args=()
+  [ -n "${3:-}" ] && args=(-- "$3")
+  wrk -t 2 -c "$2" -d "${SECS}s" --latency -s scripts/load/wrk.lua "$url" "${args[@]}" | grep '^WRK '
+}
+step "wrk: /healthz (ceiling) and /v1/action at ${CONCURRENCY[*]} connections, ${SECS} s each"
+curl -sf -X POST -H 'content-type: application/json' -d "$(head -1 "$OUT/bodies.jsonl")" "$HTTP/v1/action" > /dev/null
+for c in "${CONCURRENCY[@]}"; do
+  hello=$(wrk_run /healthz "$c")
+  action=$(wrk_run /v1/action "$c" "$OUT/bodies.jsonl")
+  ratio=$(awk -v a="$(field rps "$action")" -v h="$(field rps "$hello")" 'BEGIN { printf "%.2f", a / h }')
+  for pair in "/healthz|$hello|1.00" "/v1/action|$action|$ratio"; do
+    IFS='|' read -r ep line r <<< "$pair"
+    printf '| %s | %s | %.0f | %s | %s | %s | %d | %s |\n' "$ep" "$c" "$(field rps "$line")" \
+      "$(ms "$(field p50_us "$line")")" "$(ms "$(field p99_us "$line")")" "$(ms "$(field p999_us "$line")")" \
+      "$(( $(field non2xx "$line") + $(field socket_errors "$line") ))" "$r" | tee -a "$SUMMARY"
+  done
+  PEAK=$(awk -v p="$PEAK" -v a="$(field rps "$action")" 'BEGIN { print (a > p ? a : p) }')
+done
+
+HALF=$(awk -v p="$PEAK" 'BEGIN { printf "%d", p / 2 }')
+step "oha: /v1/action at a fixed $HALF req/s (half of the peak $PEAK), 64 connections, ${SECS} s"
+oha -z "${SECS}s" -c 64 -q "$HALF" --latency-correction --no-tui --output-format json -m POST \
+  -H 'content-type: application/json' -d "$(head -1 "$OUT/bodies.jsonl")" "$HTTP/v1/action" > "$OUT/oha-half.json"
+python3 - "$OUT/oha-half.json" "$HALF" <<'PY' | tee -a "$SUMMARY"
+import json, sys
+r = json.load(open(sys.argv[1]))
+s, p = r["summary"], r["latencyPercentiles"]
+codes = r.get("statusCodeDistribution", {})
+failed = sum(v for k, v in codes.items() if not k.startswith("2")) + sum(r.get("errorDistribution", {}).values())
+print(f"\nFixed rate {sys.argv[2]} req/s (half of peak): achieved {s['requestsPerSec']:.0f} req/s, "
+      f"p50 {p['p50'] * 1e3:.3f} ms, p99 {p['p99'] * 1e3:.3f} ms, p99.9 {p['p99.9'] * 1e3:.3f} ms, {failed} failed")
+PY
+
+if ! skip grpc; then
+  step "gRPC StreamActions: 256 streams x 2000 states, window 8"
+  echo | tee -a "$SUMMARY"
+  "$LOADGEN" grpc-stream --grpc "$GRPC" --model models/default --streams 256 --states-per-stream 2000 \
+    --connections 4 --window 8 --max-seconds 120 | tee -a "$SUMMARY"
+fi
+if ! skip swap; then
+  step "50 hot swaps between load-a and load-b under 32 HTTP connections"
+  CAC_ADMIN_TOKEN="$TOKEN" "$LOADGEN" swap --http "$HTTP" --admin "$ADMIN" --model models/default \
+    --name default --versions load-a,load-b --swaps 50 --connections 32 --interval-ms 100 | tee -a "$SUMMARY"
+fi
+if ! skip soak; then
+  step "soak: $SOAK requests to /v1/action at 64 connections, RSS sampled every 5 s"
+  echo -e "\nRSS soak ($SOAK requests, 64 connections): before $(rss_mb) MB" | tee -a "$SUMMARY"
+  oha -n "$SOAK" -c 64 --no-tui --output-format json -m POST -H 'content-type: application/json' \
+    -d "$(head -1 "$OUT/bodies.jsonl")" "$HTTP/v1/action" > "$OUT/oha-soak.json" &
+  LOADER=$!
+  samples=()
+  while kill -0 $LOADER 2>/dev/null; do samples+=("$(rss_mb)"); sleep 5; done
+  wait $LOADER
+  python3 - "$OUT/oha-soak.json" "$(rss_mb)" "${samples[@]}" <<'PY' | tee -a "$SUMMARY"
+import json, sys
+r = json.load(open(sys.argv[1]))
+codes = r.get("statusCodeDistribution", {})
+ok = sum(v for k, v in codes.items() if k.startswith("2"))
+after, samples = float(sys.argv[2]), [float(x) for x in sys.argv[3:]]
+print(f"RSS soak: {ok} ok of {sum(codes.values())} at {r['summary']['requestsPerSec']:.0f} req/s; "
+      f"RSS every 5 s (MB): {' '.join(f'{x:.0f}' for x in samples)}; after {after:.1f} MB")
+PY
+fi
+step "done: $SUMMARY"
