@@ -48,7 +48,7 @@ DB="sqlite://$OUT/traffic.sqlite"
 "$BIN/cac-server" import --data "$OUT/data" --database-url "$DB"
 "$LOADGEN" bodies --model models/default --count 512 > "$OUT/bodies.jsonl"
 
-TOKEN="load-$RANDOM$RANDOM"
+TOKEN="load-$(head -c 16 /dev/urandom | od -An -tx1 | tr -d " \n")"
 step "starting cac-server on $HTTP (gRPC $GRPC, admin $ADMIN)"
 # `timeout` bounds the server's life even if this script is killed before its trap runs.
 CAC_ADMIN_TOKEN="$TOKEN" timeout 3600 "$BIN/cac-server" --model "$OUT/models/default/load-a" \

@@ -2,6 +2,11 @@
 //!
 //! One definition of each shared thing (DESIGN.md): [`city`] maps positions and times to states, [`action`]
 //! fixes the 10 moves, [`features`] builds a state's tensor.
+/// jemalloc for every binary, test and bench of the crate. Its unprefixed `malloc` also serves libtorch, which
+/// allocates for every tensor op: glibc's malloc was a fifth of the request path's CPU under load.
+#[global_allocator]
+static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
+
 pub mod action;
 pub mod checkpoint;
 pub mod city;

@@ -5,8 +5,8 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use chrono::{DateTime, Utc};
-use tokio::sync::{mpsc, watch};
-use tokio_stream::wrappers::ReceiverStream;
+use futures::StreamExt;
+use tokio::sync::watch;
 use tonic::{Code, Request, Response, Status, Streaming};
 
 use crate::action::Action;
@@ -15,8 +15,8 @@ use crate::serve::core::{Decision, ObservationInput, PolicyCore, ServeError, Sta
 use crate::serve::metrics;
 use crate::serve::shutdown;
 
-/// Replies buffered per stream before the server stops reading that stream's requests (backpressure).
-pub const STREAM_BUFFER: usize = 32;
+/// Messages of one stream in progress at once (their replies still leave in order).
+pub const STREAM_PIPELINE: usize = 16;
 
 pub struct PolicyGrpc {
     core: Arc<PolicyCore>,
@@ -183,43 +183,35 @@ impl pb::policy_service_server::PolicyService for PolicyGrpc {
 
     type StreamActionsStream = ReplyStream;
 
-    /// One reply per message, in order; a bad message gets a `StreamError` and the stream goes on. Messages
-    /// are handled one at a time and replies wait in a bounded channel, so a slow reader slows its sender.
+    /// One reply per message, in order; a bad message gets a `StreamError` and the stream goes on. Up to
+    /// [`STREAM_PIPELINE`] messages of a stream are worked on at once (so one vehicle's states can share a
+    /// batch); replies are produced only as fast as the client reads them, so a slow reader slows its sender.
+    /// On shutdown no new message is read, and those in progress are answered before the stream ends.
     async fn stream_actions(
         &self,
         request: Request<Streaming<pb::ActionRequest>>,
     ) -> Result<Response<Self::StreamActionsStream>, Status> {
-        let mut inbound = request.into_inner();
-        let (tx, rx) = mpsc::channel(STREAM_BUFFER);
         let core = self.core.clone();
         let mut stop = self.shutdown.clone();
-        tokio::spawn(async move {
-            loop {
-                let next = tokio::select! {
-                    m = inbound.message() => m,
-                    _ = shutdown::wait(&mut stop) => break,
-                };
-                match next {
-                    Ok(Some(m)) => {
-                        let started = Instant::now();
-                        let res = one(&core, &m).await;
-                        let code = res
-                            .as_ref()
-                            .map_or_else(|e| code_name(status_of(e).code()), |_| "OK".into());
-                        metrics::grpc_request("StreamActions", &code, started.elapsed());
-                        if tx.send(Ok(stream_reply(res, m.request_id))).await.is_err() {
-                            break;
-                        }
-                    }
-                    Ok(None) => break,
-                    Err(status) => {
-                        let _ = tx.send(Err(status)).await;
-                        break;
-                    }
+        let stopped = async move { shutdown::wait(&mut stop).await };
+        let replies = request
+            .into_inner()
+            .take_until(stopped)
+            .map(move |next| {
+                let core = core.clone();
+                async move {
+                    let m = next?;
+                    let started = Instant::now();
+                    let res = one(&core, &m).await;
+                    let code = res
+                        .as_ref()
+                        .map_or_else(|e| code_name(status_of(e).code()), |_| "OK".into());
+                    metrics::grpc_request("StreamActions", &code, started.elapsed());
+                    Ok(stream_reply(res, m.request_id))
                 }
-            }
-        });
-        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+            })
+            .buffered(STREAM_PIPELINE);
+        Ok(Response::new(Box::pin(replies)))
     }
 
     async fn ingest_traffic(
