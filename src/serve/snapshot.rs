@@ -6,7 +6,8 @@
 //! live value younger than `max_live_age`, falls back to the profile when the live one is older (counted as
 //! stale), and reports what it used.
 use std::cell::Cell as StdCell;
-use std::collections::HashMap;
+// Keys are packed integers of our own, so a fast non-keyed hash is safe; a request does 50 lookups.
+use rustc_hash::FxHashMap as HashMap;
 use std::sync::Arc;
 use std::time::Duration;
 
