@@ -8,7 +8,7 @@
 #   5. 50 hot swaps under HTTP load: no failed request, every model_version active while in flight;
 #   6. a soak of CAC_LOAD_SOAK_REQUESTS requests (default 1 M) with the server's RSS sampled throughout.
 # Knobs: CAC_LOAD_SECONDS (per wrk run, default 10), CAC_LOAD_CONCURRENCY ("16 64 256"), CAC_LOAD_PORT_BASE
-# (18080: HTTP, +1 gRPC, +2 admin), CAC_LOAD_DIR (runs/load), CAC_LOAD_SKIP ("soak swap ..." to skip steps).
+# (18080: HTTP, +1 gRPC, +2 admin), CAC_LOAD_DIR (runs/load), CAC_LOAD_SKIP (any of "http grpc swap soak": steps to skip).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
@@ -75,6 +75,7 @@ wrk_run() { # endpoint connections [bodies]
   [ -n "${3:-}" ] && args=(-- "$3")
   wrk -t 2 -c "$2" -d "${SECS}s" --latency -s scripts/load/wrk.lua "$url" "${args[@]}" | grep '^WRK '
 }
+if ! skip http; then
 step "wrk: /healthz (ceiling) and /v1/action at ${CONCURRENCY[*]} connections, ${SECS} s each"
 curl -sf -X POST -H 'content-type: application/json' -d "$(head -1 "$OUT/bodies.jsonl")" "$HTTP/v1/action" > /dev/null
 for c in "${CONCURRENCY[@]}"; do
@@ -99,10 +100,13 @@ import json, sys
 r = json.load(open(sys.argv[1]))
 s, p = r["summary"], r["latencyPercentiles"]
 codes = r.get("statusCodeDistribution", {})
-failed = sum(v for k, v in codes.items() if not k.startswith("2")) + sum(r.get("errorDistribution", {}).values())
+# oha cancels what is in flight when its -z time is up ("aborted due to deadline"): not server failures.
+errors = {k: v for k, v in r.get("errorDistribution", {}).items() if "aborted due to deadline" not in k}
+failed = sum(v for k, v in codes.items() if not k.startswith("2")) + sum(errors.values())
 print(f"\nFixed rate {sys.argv[2]} req/s (half of peak): achieved {s['requestsPerSec']:.0f} req/s, "
       f"p50 {p['p50'] * 1e3:.3f} ms, p99 {p['p99'] * 1e3:.3f} ms, p99.9 {p['p99.9'] * 1e3:.3f} ms, {failed} failed")
 PY
+fi
 
 if ! skip grpc; then
   step "gRPC StreamActions: 256 streams x 2000 states, window 8"

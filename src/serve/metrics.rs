@@ -28,7 +28,10 @@ pub fn install() -> Option<PrometheusHandle> {
                 })
                 .expect("static bucket lists are non-empty");
             match builder.install_recorder() {
-                Ok(h) => Some(h),
+                Ok(h) => {
+                    spawn_upkeep(h.clone());
+                    Some(h)
+                }
                 Err(e) => {
                     tracing::warn!(error = %e, "metrics recorder not installed");
                     None
@@ -36,6 +39,24 @@ pub fn install() -> Option<PrometheusHandle> {
             }
         })
         .clone()
+}
+
+/// How often histogram samples are folded into their buckets when nobody scrapes `/metrics`.
+pub const UPKEEP_PERIOD: Duration = Duration::from_secs(5);
+
+/// The exporter keeps every histogram sample until upkeep drains it, and upkeep otherwise runs only when
+/// `/metrics` is scraped: an unscraped server grew by about 37 MB per million requests. One thread per
+/// process (like the recorder) drains them on a timer.
+fn spawn_upkeep(handle: PrometheusHandle) {
+    let spawned = std::thread::Builder::new()
+        .name("cac-metrics-upkeep".into())
+        .spawn(move || loop {
+            std::thread::sleep(UPKEEP_PERIOD);
+            handle.run_upkeep();
+        });
+    if let Err(e) = spawned {
+        tracing::warn!(error = %e, "metrics upkeep thread not started; histograms drain only on scrape");
+    }
 }
 
 /// The Prometheus text exposition of everything recorded so far.
@@ -114,4 +135,24 @@ pub fn model_active(
 
 pub fn model_load(result: &'static str) {
     counter!("cac_model_loads_total", "result" => result).increment(1);
+}
+
+#[cfg(test)]
+mod tests {
+    /// Histogram samples pile up until upkeep; the soak in scripts/load.sh found RSS growing without a
+    /// scraper. The recorder must come with its upkeep thread.
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn installing_the_recorder_starts_its_upkeep_thread() {
+        assert!(super::install().is_some());
+        let names: Vec<String> = std::fs::read_dir("/proc/self/task")
+            .unwrap()
+            .filter_map(|t| std::fs::read_to_string(t.ok()?.path().join("comm")).ok())
+            .map(|n| n.trim().to_string())
+            .collect();
+        assert!(
+            names.iter().any(|n| n.starts_with("cac-metrics-up")),
+            "threads: {names:?}"
+        );
+    }
 }
