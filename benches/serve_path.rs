@@ -105,6 +105,15 @@ fn bench(c: &mut Criterion) {
             b.iter(|| policy.distribution_raw(&raw[..n * FEATURE_LEN], Some(&mask[..n * 10])))
         });
     }
+    // Serving sees a different batch size almost every pass; oneDNN builds a primitive per input shape.
+    g.throughput(Throughput::Elements(1));
+    let mut n = 0;
+    g.bench_function("cycling_batch_1_to_8_per_state", |b| {
+        b.iter(|| {
+            n = n % 8 + 1;
+            policy.distribution_raw(&raw[..n * FEATURE_LEN], Some(&mask[..n * 10]))
+        })
+    });
     g.finish();
 
     let mut g = c.benchmark_group("serve/core_path");
