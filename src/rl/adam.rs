@@ -4,8 +4,12 @@ use tch::{nn, Tensor};
 
 pub struct Adam {
     params: Vec<(String, Tensor)>,
-    m: Vec<Tensor>,
-    v: Vec<Tensor>,
+    /// Every parameter's values, end to end: each parameter's data is a view into it, so one update of a
+    /// handful of kernels moves them all (per-parameter updates cost ~10 small kernels each, and a step's
+    /// three optimisers hold 30 parameters). `m` and `v` share its layout.
+    flat: Tensor,
+    m: Tensor,
+    v: Tensor,
     pub lr: f64,
     pub beta1: f64,
     pub beta2: f64,
@@ -21,12 +25,28 @@ impl Adam {
             .filter(|(_, t)| t.requires_grad())
             .collect();
         params.sort_by(|a, b| a.0.cmp(&b.0));
-        let m = params.iter().map(|(_, p)| p.zeros_like()).collect();
-        let v = params.iter().map(|(_, p)| p.zeros_like()).collect();
+        let flat = tch::no_grad(|| {
+            let pieces: Vec<Tensor> = params
+                .iter()
+                .map(|(_, p)| p.detach().reshape([-1]))
+                .collect();
+            if pieces.is_empty() {
+                Tensor::zeros([0], (tch::Kind::Float, vs.device()))
+            } else {
+                Tensor::cat(&pieces, 0)
+            }
+        });
+        let mut offset = 0;
+        for (_, p) in params.iter_mut() {
+            let n = p.numel() as i64;
+            p.set_data(&flat.narrow(0, offset, n).view(p.size().as_slice()));
+            offset += n;
+        }
         Adam {
             params,
-            m,
-            v,
+            m: flat.zeros_like(),
+            v: flat.zeros_like(),
+            flat,
             lr,
             beta1: 0.9,
             beta2: 0.999,
@@ -41,7 +61,17 @@ impl Adam {
         }
     }
 
-    /// Back-propagates `loss` and applies one Adam update to every parameter.
+    /// `(offset, length)` of each parameter in the flat buffers.
+    fn spans(&self) -> impl Iterator<Item = (i64, i64)> + '_ {
+        self.params.iter().scan(0i64, |off, (_, p)| {
+            let n = p.numel() as i64;
+            *off += n;
+            Some((*off - n, n))
+        })
+    }
+
+    /// Back-propagates `loss` and applies one Adam update to every parameter (a parameter the loss does not
+    /// reach counts as a zero gradient).
     pub fn backward_step(&mut self, loss: &Tensor) {
         self.zero_grad();
         loss.backward();
@@ -50,25 +80,39 @@ impl Adam {
         let bc2 = 1.0 - self.beta2.powi(self.step as i32);
         let step_size = self.lr / bc1;
         tch::no_grad(|| {
-            for (((_, p), m), v) in self.params.iter_mut().zip(&mut self.m).zip(&mut self.v) {
-                let g = p.grad();
-                if !g.defined() {
-                    continue;
-                }
-                let _ = m.lerp_(&g, 1.0 - self.beta1);
-                let _ = v.lerp_(&(&g * &g), 1.0 - self.beta2);
-                let denom = (v.sqrt() / bc2.sqrt()) + self.eps;
-                let _ = p.g_sub_(&(&*m / denom * step_size));
+            let grads: Vec<Tensor> = self
+                .params
+                .iter()
+                .map(|(_, p)| {
+                    let g = p.grad();
+                    if g.defined() {
+                        g.reshape([-1])
+                    } else {
+                        p.zeros_like().reshape([-1])
+                    }
+                })
+                .collect();
+            if grads.is_empty() {
+                return;
             }
+            let g = Tensor::cat(&grads, 0);
+            let _ = self.m.lerp_(&g, 1.0 - self.beta1);
+            let _ = self.v.lerp_(&(&g * &g), 1.0 - self.beta2);
+            // p -= step_size * m / (sqrt(v / bc2) + eps), with the scale folded into the divisor.
+            let denom = ((self.v.sqrt() / bc2.sqrt()) + self.eps) / -step_size;
+            let _ = self.flat.addcdiv_(&self.m, &denom);
         });
     }
 
     /// Named state tensors (`m.<param>`, `v.<param>`, `step`) for a checkpoint.
     pub fn state(&self, prefix: &str) -> Vec<(String, Tensor)> {
         let mut out = Vec::with_capacity(2 * self.params.len() + 1);
-        for (((name, _), m), v) in self.params.iter().zip(&self.m).zip(&self.v) {
-            out.push((format!("{prefix}.m.{name}"), m.shallow_clone()));
-            out.push((format!("{prefix}.v.{name}"), v.shallow_clone()));
+        for ((name, p), (off, n)) in self.params.iter().zip(self.spans()) {
+            let shape = p.size();
+            for (kind, buf) in [("m", &self.m), ("v", &self.v)] {
+                let piece = buf.narrow(0, off, n).view(shape.as_slice());
+                out.push((format!("{prefix}.{kind}.{name}"), piece));
+            }
         }
         out.push((format!("{prefix}.step"), Tensor::from_slice(&[self.step])));
         out
@@ -85,12 +129,14 @@ impl Adam {
                 .get(&k)
                 .ok_or_else(|| format!("optimiser state lacks {k}"))
         };
+        let spans: Vec<(i64, i64)> = self.spans().collect();
         tch::no_grad(|| -> Result<(), String> {
-            for (((name, p), m), v) in self.params.iter().zip(&mut self.m).zip(&mut self.v) {
-                for (dst, key) in [
-                    (&mut *m, format!("{prefix}.m.{name}")),
-                    (&mut *v, format!("{prefix}.v.{name}")),
+            for ((name, p), (off, n)) in self.params.iter().zip(spans) {
+                for (buf, key) in [
+                    (&self.m, format!("{prefix}.m.{name}")),
+                    (&self.v, format!("{prefix}.v.{name}")),
                 ] {
+                    let mut dst = buf.narrow(0, off, n).view(p.size().as_slice());
                     let src = get(key.clone())?;
                     if src.size() != p.size() {
                         return Err(format!(
