@@ -41,6 +41,12 @@ pub enum CheckpointError {
         found: String,
         expected: String,
     },
+    #[error(
+        "{path}: {algorithm} is history-conditioned: its actions depend on the vehicle's trajectory so far, \
+         which a request (position and time) does not carry; evaluate it with `cac-train eval` and serve a \
+         state-conditioned model (e.g. gail, cgail, cac)"
+    )]
+    HistoryConditioned { path: String, algorithm: String },
     #[error("{path}: weights do not match the manifest's network: {reason}")]
     Weights { path: String, reason: String },
     #[error("{0}")]
@@ -62,6 +68,10 @@ pub enum PolicyHead {
     Softmax,
     /// One-hot on the largest Q value (CQL).
     Greedy,
+    /// Softmax of logits conditioned on the vehicle's trajectory so far through a GRU of width
+    /// `history_hidden` (TrajGAIL): a stateless request cannot supply that, so [`crate::policy::Policy`]
+    /// refuses it and [`crate::policy::HistoryPolicy`] (the evaluator's) loads it.
+    HistorySoftmax { history_hidden: i64 },
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -69,6 +69,11 @@ fn max_pool_shifted(x: &Tensor) -> Tensor {
 
 impl PolicyNet {
     pub fn new(p: &nn::Path, config: &NetConfig) -> PolicyNet {
+        PolicyNet::with_outputs(p, config, NUM_ACTIONS as i64)
+    }
+
+    /// The same encoder with a head of `outputs` values (1 for a state-value network).
+    pub fn with_outputs(p: &nn::Path, config: &NetConfig, outputs: i64) -> PolicyNet {
         let h = config.hidden;
         let encoder = match config.encoder {
             EncoderKind::Conv => Encoder::Conv {
@@ -92,7 +97,7 @@ impl PolicyNet {
                 norm: nn::layer_norm(p / "norm", vec![h], Default::default()),
             },
         };
-        let head = nn::linear(p / "head", h, NUM_ACTIONS as i64, Default::default());
+        let head = nn::linear(p / "head", h, outputs, Default::default());
         let slope = Tensor::from_slice(&[config.leaky_slope as f32]).to_device(p.device());
         PolicyNet {
             encoder,
@@ -110,8 +115,32 @@ impl PolicyNet {
     /// Outputs `[B, 10]` for a batch of states `[B, 5, 5, 5]` (or `[B, 125]`). `grad` picks the pooling kernel
     /// that is fastest for a pass with or without back-propagation; both compute the same values.
     pub fn forward(&self, xs: &Tensor, grad: bool) -> Tensor {
+        self.encode(xs, None, grad).apply(&self.head)
+    }
+
+    /// `forward` with a conditioning `shift` (`[B, hidden]`, e.g. a driver embedding or a history summary)
+    /// added to the encoder's last linear layer before its normalisation.
+    pub fn forward_shifted(&self, xs: &Tensor, shift: Option<&Tensor>, grad: bool) -> Tensor {
+        self.encode(xs, shift, grad).apply(&self.head)
+    }
+
+    /// Name (below the network's path) of the bias that `shift` adds to: a constant shift folds into it
+    /// exactly, so a network conditioned on a fixed value is served as a plain `PolicyNet`.
+    pub fn shift_bias(&self) -> &'static str {
+        match self.encoder {
+            Encoder::Conv { .. } => "fc.bias",
+            Encoder::Mlp { .. } => "l2.bias",
+        }
+    }
+
+    /// The encoder's `[B, hidden]` output.
+    pub fn encode(&self, xs: &Tensor, shift: Option<&Tensor>, grad: bool) -> Tensor {
+        let shifted = |x: Tensor| match shift {
+            Some(s) => x + s,
+            None => x,
+        };
         let b = xs.size()[0];
-        let z = match &self.encoder {
+        match &self.encoder {
             Encoder::Conv { c1, c2, fc, norm } => {
                 let pool = |x: &Tensor| {
                     if grad {
@@ -123,15 +152,68 @@ impl PolicyNet {
                 let x = xs.reshape([b, CHANNELS as i64, SIDE as i64, SIDE as i64]);
                 let x = pool(&self.act(&x.apply(c1)));
                 let x = pool(&self.act(&x.apply(c2)));
-                self.act(&norm.forward(&x.flatten(1, -1).apply(fc)))
+                self.act(&norm.forward(&shifted(x.flatten(1, -1).apply(fc))))
             }
             Encoder::Mlp { l1, l2, norm } => {
                 let x = xs.reshape([b, FEATURE_LEN as i64]);
                 let x = self.act(&x.apply(l1));
-                self.act(&norm.forward(&x.apply(l2)))
+                self.act(&norm.forward(&shifted(x.apply(l2))))
             }
-        };
-        z.apply(&self.head)
+        }
+    }
+}
+
+/// The trajectory so far (TrajGAIL's variable-length MDP): a GRU over the (state encoding, action) pairs of
+/// the steps taken, projected to the shift that conditions a [`PolicyNet`] on them. Step `t` sees steps `< t`.
+pub struct HistoryEncoder {
+    gru: nn::GRU,
+    proj: nn::Linear,
+}
+
+impl HistoryEncoder {
+    /// `state_dim` is the width of the state encodings (the `PolicyNet`'s hidden), `hidden` the GRU's.
+    pub fn new(p: &nn::Path, state_dim: i64, hidden: i64) -> HistoryEncoder {
+        let input = state_dim + NUM_ACTIONS as i64;
+        HistoryEncoder {
+            gru: nn::gru(p / "gru", input, hidden, Default::default()),
+            proj: nn::linear(p / "proj", hidden, state_dim, Default::default()),
+        }
+    }
+
+    fn input(z: &Tensor, a: &Tensor) -> Tensor {
+        Tensor::cat(&[z.shallow_clone(), a.onehot(NUM_ACTIONS as i64)], -1)
+    }
+
+    /// Shifts `[B, T, state_dim]` for padded sequences of encodings `z` `[B, T, state_dim]` and actions
+    /// `a` `[B, T]`: step `t`'s shift summarises steps `0..t` (zero history at `t = 0`).
+    pub fn shifts(&self, z: &Tensor, a: &Tensor) -> Tensor {
+        use tch::nn::RNN;
+        let (out, _) = self.gru.seq(&Self::input(z, a));
+        let t = out.size()[1];
+        let before = Tensor::cat(
+            &[out.zeros_like().narrow(1, 0, 1), out.narrow(1, 0, t - 1)],
+            1,
+        );
+        self.proj.forward(&before)
+    }
+
+    /// Empty histories for `n` trajectories (a `[1, n, hidden]` GRU state).
+    pub fn start(&self, n: i64) -> Tensor {
+        use tch::nn::RNN;
+        self.gru.zero_state(n).0
+    }
+
+    /// The shift `[n, state_dim]` for GRU states `h` `[1, n, hidden]`.
+    pub fn shift(&self, h: &Tensor) -> Tensor {
+        self.proj.forward(&h.squeeze_dim(0))
+    }
+
+    /// GRU states after one more step (encodings `z` `[n, state_dim]`, actions `a` `[n]`).
+    pub fn advance(&self, h: &Tensor, z: &Tensor, a: &Tensor) -> Tensor {
+        use tch::nn::RNN;
+        self.gru
+            .step(&Self::input(z, a), &nn::GRUState(h.shallow_clone()))
+            .0
     }
 }
 

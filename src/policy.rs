@@ -8,7 +8,7 @@ use tch::{nn, Device, Kind, Tensor};
 use crate::action::NUM_ACTIONS;
 use crate::checkpoint::{self, CheckpointError, Manifest, PolicyHead, ACTOR_FILE};
 use crate::features::FEATURE_LEN;
-use crate::nn::{masked_greedy, masked_softmax, PolicyNet};
+use crate::nn::{masked_greedy, masked_softmax, HistoryEncoder, PolicyNet};
 
 /// Variable-store path of the actor (or, for Q-value policies, the Q network that is served).
 pub const ACTOR_PATH: &str = "actor";
@@ -24,60 +24,30 @@ pub struct Policy {
 
 impl Policy {
     /// Loads a version folder (or a model folder's `latest`): manifest, sha256 of every file, schema hash,
-    /// tensor names and shapes, and a finite forward pass on a sanity batch.
+    /// tensor names and shapes, and a finite forward pass on a sanity batch. A history-conditioned
+    /// checkpoint (TrajGAIL) is refused: it cannot answer a request that carries no trajectory.
     pub fn load(path: &Path, device: Device) -> Result<Policy, CheckpointError> {
-        let dir = checkpoint::resolve(path)?;
-        let manifest = checkpoint::read_verified(&dir)?;
-        let weights_path = dir.join(ACTOR_FILE);
-        let weights_err = |reason: String| CheckpointError::Weights {
-            path: dir.display().to_string(),
-            reason,
-        };
+        let (dir, manifest) = read_dir(path)?;
+        if let PolicyHead::HistorySoftmax { .. } = manifest.policy_head {
+            return Err(CheckpointError::HistoryConditioned {
+                path: dir.display().to_string(),
+                algorithm: manifest.algorithm,
+            });
+        }
         let mut vs = nn::VarStore::new(device);
         let net = PolicyNet::new(&(vs.root() / ACTOR_PATH), &manifest.network);
-        let stored: HashMap<String, Tensor> = Tensor::read_safetensors(&weights_path)
-            .map_err(|e| weights_err(e.to_string()))?
-            .into_iter()
-            .collect();
-        // VarStore::load copies with broadcasting, so a wrongly shaped tensor could slip through: check first.
-        let vars = vs.variables();
-        for (name, var) in &vars {
-            let t = stored
-                .get(name)
-                .ok_or_else(|| weights_err(format!("tensor {name} missing")))?;
-            if t.size() != var.size() {
-                return Err(weights_err(format!(
-                    "tensor {name} has shape {:?}, the network needs {:?}",
-                    t.size(),
-                    var.size()
-                )));
-            }
-        }
-        if let Some(extra) = stored.keys().find(|k| !vars.contains_key(*k)) {
-            return Err(weights_err(format!("unexpected tensor {extra}")));
-        }
-        vs.load(&weights_path)
-            .map_err(|e| weights_err(e.to_string()))?;
-        vs.freeze();
-        let to_t = |v: &[f32]| {
-            Tensor::from_slice(v)
-                .to_device(device)
-                .reshape([1, FEATURE_LEN as i64])
-        };
+        load_weights(&dir, &mut vs)?;
+        let (mean, std) = normalisation(&manifest, device);
         let policy = Policy {
-            mean: to_t(&manifest.normalization.mean),
-            std: to_t(&manifest.normalization.std),
+            mean,
+            std,
             manifest,
             net,
             _vs: vs,
             device,
         };
         let probe = policy.distribution_raw(&vec![0.0; 4 * FEATURE_LEN], None);
-        if probe.iter().any(|v| !v.is_finite()) {
-            return Err(weights_err(
-                "sanity forward pass produced non-finite values".into(),
-            ));
-        }
+        sane(&dir, &probe)?;
         Ok(policy)
     }
 
@@ -110,12 +80,179 @@ impl Policy {
             });
             let out = self.net.forward(&x, false);
             let p = match self.manifest.policy_head {
-                PolicyHead::Softmax => masked_softmax(&out, mask.as_ref()),
                 PolicyHead::Greedy => masked_greedy(&out, mask.as_ref()),
+                _ => masked_softmax(&out, mask.as_ref()),
             };
-            let p = p.to_kind(Kind::Float).to_device(Device::Cpu).reshape([-1]);
-            Vec::<f32>::try_from(&p).expect("float tensor converts")
+            to_host(&p)
         })
+    }
+}
+
+fn read_dir(path: &Path) -> Result<(std::path::PathBuf, Manifest), CheckpointError> {
+    let dir = checkpoint::resolve(path)?;
+    let manifest = checkpoint::read_verified(&dir)?;
+    Ok((dir, manifest))
+}
+
+/// Loads `actor.safetensors` into `vs`, whose variables must match its tensors exactly in names and shapes.
+fn load_weights(dir: &Path, vs: &mut nn::VarStore) -> Result<(), CheckpointError> {
+    let weights_path = dir.join(ACTOR_FILE);
+    let weights_err = |reason: String| CheckpointError::Weights {
+        path: dir.display().to_string(),
+        reason,
+    };
+    let stored: HashMap<String, Tensor> = Tensor::read_safetensors(&weights_path)
+        .map_err(|e| weights_err(e.to_string()))?
+        .into_iter()
+        .collect();
+    // VarStore::load copies with broadcasting, so a wrongly shaped tensor could slip through: check first.
+    let vars = vs.variables();
+    for (name, var) in &vars {
+        let t = stored
+            .get(name)
+            .ok_or_else(|| weights_err(format!("tensor {name} missing")))?;
+        if t.size() != var.size() {
+            return Err(weights_err(format!(
+                "tensor {name} has shape {:?}, the network needs {:?}",
+                t.size(),
+                var.size()
+            )));
+        }
+    }
+    if let Some(extra) = stored.keys().find(|k| !vars.contains_key(*k)) {
+        return Err(weights_err(format!("unexpected tensor {extra}")));
+    }
+    vs.load(&weights_path)
+        .map_err(|e| weights_err(e.to_string()))?;
+    vs.freeze();
+    Ok(())
+}
+
+fn normalisation(manifest: &Manifest, device: Device) -> (Tensor, Tensor) {
+    let to_t = |v: &[f32]| {
+        Tensor::from_slice(v)
+            .to_device(device)
+            .reshape([1, FEATURE_LEN as i64])
+    };
+    (
+        to_t(&manifest.normalization.mean),
+        to_t(&manifest.normalization.std),
+    )
+}
+
+fn sane(dir: &Path, probe: &[f32]) -> Result<(), CheckpointError> {
+    if probe.iter().any(|v| !v.is_finite()) {
+        return Err(CheckpointError::Weights {
+            path: dir.display().to_string(),
+            reason: "sanity forward pass produced non-finite values".into(),
+        });
+    }
+    Ok(())
+}
+
+fn to_host(p: &Tensor) -> Vec<f32> {
+    let p = p.to_kind(Kind::Float).to_device(Device::Cpu).reshape([-1]);
+    Vec::<f32>::try_from(&p).expect("float tensor converts")
+}
+
+/// A history-conditioned checkpoint (TrajGAIL) for the evaluator: it keeps each episode's GRU state, fed
+/// with the states it was shown and the actions it was told were taken.
+pub struct HistoryPolicy {
+    pub manifest: Manifest,
+    net: PolicyNet,
+    history: HistoryEncoder,
+    _vs: nn::VarStore,
+    mean: Tensor,
+    std: Tensor,
+    /// GRU states `[1, episodes, hidden]`.
+    h: Tensor,
+    /// The last call's episodes and state encodings, for [`HistoryPolicy::took`].
+    pending: Option<(Tensor, Tensor)>,
+}
+
+impl HistoryPolicy {
+    pub fn load(path: &Path, device: Device) -> Result<HistoryPolicy, CheckpointError> {
+        let (dir, manifest) = read_dir(path)?;
+        let PolicyHead::HistorySoftmax { history_hidden } = manifest.policy_head else {
+            return Err(CheckpointError::Invalid(format!(
+                "{}: not a history-conditioned checkpoint; load it with Policy::load",
+                dir.display()
+            )));
+        };
+        let mut vs = nn::VarStore::new(device);
+        let p = vs.root() / ACTOR_PATH;
+        let net = PolicyNet::new(&p, &manifest.network);
+        let history =
+            HistoryEncoder::new(&(&p / "history"), manifest.network.hidden, history_hidden);
+        load_weights(&dir, &mut vs)?;
+        let (mean, std) = normalisation(&manifest, device);
+        let mut policy = HistoryPolicy {
+            h: history.start(0),
+            mean,
+            std,
+            manifest,
+            net,
+            history,
+            _vs: vs,
+            pending: None,
+        };
+        policy.start(4);
+        let probe = policy.distribution_raw(&[0, 1, 2, 3], &vec![0.0; 4 * FEATURE_LEN], None);
+        sane(&dir, &probe)?;
+        Ok(policy)
+    }
+
+    pub fn version(&self) -> String {
+        format!("{}/{}", self.manifest.name, self.manifest.version)
+    }
+
+    /// Forgets every trajectory and starts `episodes` empty ones.
+    pub fn start(&mut self, episodes: usize) {
+        self.h = self.history.start(episodes as i64);
+        self.pending = None;
+    }
+
+    /// Distributions for the current states of `episodes` (raw feature rows, optional mask), as
+    /// [`Policy::distribution_raw`]; then [`HistoryPolicy::took`] must report the actions taken.
+    pub fn distribution_raw(
+        &mut self,
+        episodes: &[usize],
+        raw: &[f32],
+        mask: Option<&[bool]>,
+    ) -> Vec<f32> {
+        let n = episodes.len() as i64;
+        let device = self.h.device();
+        tch::no_grad(|| {
+            let x = Tensor::from_slice(raw)
+                .to_device(device)
+                .reshape([n, FEATURE_LEN as i64]);
+            let x = (x - &self.mean) / &self.std;
+            let ids = Tensor::from_slice(&episodes.iter().map(|&i| i as i64).collect::<Vec<_>>())
+                .to_device(device);
+            let shift = self.history.shift(&self.h.index_select(1, &ids));
+            let out = self.net.forward_shifted(&x, Some(&shift), false);
+            let mask = mask.map(|m| {
+                Tensor::from_slice(m)
+                    .to_device(device)
+                    .reshape([n, NUM_ACTIONS as i64])
+            });
+            self.pending = Some((ids, self.net.encode(&x, None, false)));
+            to_host(&masked_softmax(&out, mask.as_ref()))
+        })
+    }
+
+    /// Appends the actions taken in the states of the last [`HistoryPolicy::distribution_raw`] call.
+    pub fn took(&mut self, actions: &[usize]) {
+        let (ids, z) = self
+            .pending
+            .take()
+            .expect("took() follows distribution_raw()");
+        let a = Tensor::from_slice(&actions.iter().map(|&a| a as i64).collect::<Vec<_>>())
+            .to_device(z.device());
+        tch::no_grad(|| {
+            let h = self.history.advance(&self.h.index_select(1, &ids), &z, &a);
+            let _ = self.h.index_copy_(1, &ids, &h);
+        });
     }
 }
 

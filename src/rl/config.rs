@@ -15,6 +15,12 @@ pub enum Algo {
     Sac,
     /// Behaviour cloning of the data's actions.
     Bc,
+    /// GAIL: a policy trained by PPO on DataEnv rollouts against a discriminator of expert (state, action).
+    Gail,
+    /// cGAIL: GAIL with one condition embedding per expert driver, shared networks conditioned on it.
+    Cgail,
+    /// TrajGAIL: GAIL whose policy and discriminator see the trajectory so far (a GRU over it).
+    Trajgail,
 }
 
 impl Algo {
@@ -24,7 +30,16 @@ impl Algo {
             Algo::Cql => "cql",
             Algo::Sac => "sac",
             Algo::Bc => "bc",
+            Algo::Gail => "gail",
+            Algo::Cgail => "cgail",
+            Algo::Trajgail => "trajgail",
         }
+    }
+
+    /// The adversarial imitation learners, which learn from the experts' demonstrations by interacting
+    /// with the DataEnv instead of from the offline buffer.
+    pub fn is_imitation(self) -> bool {
+        matches!(self, Algo::Gail | Algo::Cgail | Algo::Trajgail)
     }
 }
 
@@ -95,6 +110,36 @@ hyper_params! {
     pickup_outcomes: bool = true;
     /// libtorch intra-op threads.
     threads: i32 = 2;
+    /// Imitation learners (gail, cgail, trajgail; one `step` is one iteration of rollouts, discriminator
+    /// and PPO epochs): the demonstrations are the train-split trajectories of this many top earners
+    /// (earnings per hour), as in the paper's setting.
+    experts: usize = 50;
+    /// Imitation: DataEnv episodes per iteration, started from expert trajectories' first states.
+    rollout_episodes: usize = 256;
+    /// Imitation: PPO epochs over each iteration's rollouts.
+    ppo_epochs: u64 = 4;
+    /// Imitation: episodes per PPO minibatch.
+    ppo_batch: usize = 64;
+    /// Imitation: PPO's clip range of the probability ratio.
+    ppo_clip: f64 = 0.2;
+    /// Imitation: learning rate of the policy and the value network.
+    ppo_lr: f64 = 3e-4;
+    /// Imitation: lambda of the generalised advantage estimate.
+    gae_lambda: f64 = 0.95;
+    /// Imitation: weight of the value loss.
+    value_coef: f64 = 0.5;
+    /// Imitation: weight of the entropy bonus.
+    entropy_coef: f64 = 0.01;
+    /// Imitation: discriminator learning rate.
+    disc_lr: f64 = 3e-4;
+    /// Imitation: discriminator steps per iteration (each on all rollout steps against as many expert
+    /// episodes).
+    disc_steps: u64 = 1;
+    /// Imitation: bound on the per-step reward log D - log(1 - D); a move into an inaccessible cell also
+    /// charges the bound for each step left (the experts never reach that absorbing state).
+    reward_clip: f64 = 5.0;
+    /// TrajGAIL: width of the GRU over the trajectory so far.
+    history_hidden: i64 = 64;
 }
 
 impl HyperParams {
@@ -128,6 +173,22 @@ impl HyperParams {
             (self.hidden > 0, "hidden must be positive"),
             (self.log_every > 0, "log_every must be positive"),
             (self.threads > 0, "threads must be positive"),
+            (
+                self.experts > 0 && self.rollout_episodes > 0 && self.ppo_batch > 0,
+                "experts, rollout_episodes and ppo_batch must be positive",
+            ),
+            (
+                self.ppo_lr > 0.0 && self.disc_lr > 0.0,
+                "imitation learning rates must be positive",
+            ),
+            (
+                self.ppo_clip > 0.0 && (0.0..=1.0).contains(&self.gae_lambda),
+                "ppo_clip must be positive and gae_lambda lie in [0, 1]",
+            ),
+            (
+                self.reward_clip > 0.0 && self.history_hidden > 0,
+                "reward_clip and history_hidden must be positive",
+            ),
         ];
         match checks.iter().find(|(ok, _)| !ok) {
             Some((_, msg)) => Err(msg.to_string()),

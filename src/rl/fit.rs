@@ -1,4 +1,5 @@
-//! `cac-train fit`: load a data set, build the buffer, train one algorithm, plot its curves.
+//! `cac-train fit`: load a data set, build the buffer (or, for the imitation learners, select the experts'
+//! demonstrations), train one algorithm, plot its curves.
 use std::path::PathBuf;
 
 use anyhow::{bail, Context};
@@ -7,6 +8,7 @@ use tch::Device;
 use crate::dataset::Dataset;
 use crate::rl::config::{Algo, HyperArgs, HyperParams};
 use crate::rl::from_dataset::{buffer_for_split, TRAIN_SPLIT};
+use crate::rl::imitation;
 use crate::rl::trainer::{train, RunSpec, CURVES_FILE};
 
 #[derive(Debug, Clone, clap::Args)]
@@ -67,39 +69,55 @@ pub fn run(args: FitArgs) -> anyhow::Result<()> {
     let device = device_from(&args.device)?;
     let ds = Dataset::load(&args.data)
         .with_context(|| format!("loading data set {}", args.data.display()))?;
-    let prepared = buffer_for_split(&ds, TRAIN_SPLIT, hp.pickup_outcomes, device)
-        .map_err(anyhow::Error::msg)?;
-    eprintln!(
-        "fit {}: {} transitions over {} distinct states on {:?}, {} steps at batch {}",
-        args.algo.name(),
-        prepared.buffer.len(),
-        prepared.states,
-        device,
-        hp.steps,
-        hp.batch
-    );
-    let spec = RunSpec {
+    let mut spec = RunSpec {
         algo: args.algo,
         hp,
         seed: args.seed,
         out: args.out.clone(),
         resume: args.resume,
         city: ds.city.clone(),
-        normalization: prepared.normalization,
+        normalization: crate::features::Normalization::identity(),
         dataset_hash: Some(ds.meta.dataset_hash.clone()),
         progress: !args.no_progress,
     };
-    let outcome = train(&prepared.buffer, &spec)?;
+    let outcome = if args.algo.is_imitation() {
+        let demos = imitation::select_experts(&ds, spec.hp.experts).map_err(anyhow::Error::msg)?;
+        eprintln!(
+            "fit {}: {} demonstrations ({} steps) of the top {} earners ({:.1} to {:.1} Yuan/h) on {:?}, {} iterations of {} rollouts",
+            args.algo.name(),
+            demos.demos.len(),
+            demos.steps(),
+            demos.plates.len(),
+            demos.earnings_per_hour.last().copied().unwrap_or_default(),
+            demos.earnings_per_hour.first().copied().unwrap_or_default(),
+            device,
+            spec.hp.steps,
+            spec.hp.rollout_episodes
+        );
+        spec.normalization = demos.normalization.clone();
+        imitation::train(&ds, demos, &spec, device)?
+    } else {
+        let prepared = buffer_for_split(&ds, TRAIN_SPLIT, spec.hp.pickup_outcomes, device)
+            .map_err(anyhow::Error::msg)?;
+        eprintln!(
+            "fit {}: {} transitions over {} distinct states on {:?}, {} steps at batch {}",
+            args.algo.name(),
+            prepared.buffer.len(),
+            prepared.states,
+            device,
+            spec.hp.steps,
+            spec.hp.batch
+        );
+        spec.normalization = prepared.normalization;
+        train(&prepared.buffer, &spec)?
+    };
     plot_curves(&args.out)?;
     println!(
-        "{}: {} steps, {:.1} steps/s, final critic loss {:.4}, actor loss {:.4}, mean Q {:.3}, entropy {:.3}; checkpoint {}",
+        "{}: {} steps, {:.1} steps/s, final {}; checkpoint {}",
         args.algo.name(),
         outcome.steps,
         outcome.steps_per_sec,
-        outcome.last[0],
-        outcome.last[1],
-        outcome.last[2],
-        outcome.last[3],
+        outcome.summary(),
         outcome.final_dir.display()
     );
     Ok(())

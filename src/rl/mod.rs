@@ -6,5 +6,6 @@ pub mod buffer;
 pub mod config;
 pub mod fit;
 pub mod from_dataset;
+pub mod imitation;
 pub mod losses;
 pub mod trainer;

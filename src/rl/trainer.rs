@@ -1,5 +1,7 @@
-//! The training loop shared by every algorithm: seeded minibatches, progress bar, CSV training curves,
-//! periodic atomic checkpoints with a `latest` pointer, exact resume, and a stop on non-finite losses.
+//! The training loop shared by every learner: progress bar, CSV training curves, periodic atomic checkpoints
+//! with a `latest` pointer, exact resume, and a stop on non-finite losses. A [`Learner`] step is an offline
+//! algorithm's gradient step on a seeded minibatch ([`train`]) or an imitation learner's iteration of rollouts,
+//! discriminator and PPO epochs ([`crate::rl::imitation`]).
 use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -12,7 +14,8 @@ use crate::checkpoint::{self, CheckpointError};
 use crate::city::City;
 use crate::features::Normalization;
 use crate::policy::{write_checkpoint, NewVersion};
-use crate::rl::algos::{self, Algorithm, StepStats};
+use crate::rl::adam::Adam;
+use crate::rl::algos::{self, Algorithm, NamedTensors, StepStats};
 use crate::rl::buffer::OfflineBuffer;
 use crate::rl::config::{Algo, HyperParams};
 
@@ -57,25 +60,115 @@ pub struct RunSpec {
 pub struct RunOutcome {
     pub final_dir: PathBuf,
     pub steps: u64,
-    pub last: [f64; 6],
+    /// The learner's scalars at the last logged step, named by `names`.
+    pub names: &'static [&'static str],
+    pub last: Vec<f64>,
     pub steps_per_sec: f64,
+}
+
+impl RunOutcome {
+    /// `name value` pairs of the last logged scalars.
+    pub fn summary(&self) -> String {
+        self.names
+            .iter()
+            .zip(&self.last)
+            .map(|(n, v)| format!("{n} {v:.4}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    }
+}
+
+/// What the loop trains: one step at a time, each reporting named scalars (the first two must stay finite),
+/// and the networks and optimisers a checkpoint saves.
+pub trait Learner {
+    fn stat_names(&self) -> &'static [&'static str];
+    /// One step, counted from 1; the scalars in the order of `stat_names`.
+    fn step(&mut self, step: u64) -> Vec<Tensor>;
+    /// The served network's variables, named `actor.*` as [`crate::policy::Policy`] loads them.
+    fn served(&self) -> NamedTensors;
+    fn policy_head(&self) -> checkpoint::PolicyHead;
+    /// Every trainable store by file stem (for resuming); a store named `actor` is the served file.
+    fn stores(&mut self) -> Vec<(&'static str, &mut tch::nn::VarStore)>;
+    fn optimizers(&mut self) -> Vec<(&'static str, &mut Adam)>;
+    /// How many samples (transitions, expert steps) the learner learns from, for the manifest.
+    fn samples(&self) -> i64;
+    /// Anything else the manifest's training record should say about the run.
+    fn notes(&self) -> serde_json::Value {
+        serde_json::Value::Null
+    }
+}
+
+/// An offline algorithm on a static buffer: each step is one update on that step's seeded minibatch.
+struct Offline<'a> {
+    algo: Box<dyn Algorithm>,
+    buffer: &'a OfflineBuffer,
+    batch: i64,
+    seed: u64,
+}
+
+impl Learner for Offline<'_> {
+    fn stat_names(&self) -> &'static [&'static str] {
+        &StepStats::NAMES
+    }
+    fn step(&mut self, step: u64) -> Vec<Tensor> {
+        let batch = self.buffer.sample(self.batch, self.seed, step);
+        self.algo.update(&batch, step).into_vec()
+    }
+    fn served(&self) -> NamedTensors {
+        self.algo.served()
+    }
+    fn policy_head(&self) -> checkpoint::PolicyHead {
+        self.algo.policy_head()
+    }
+    fn stores(&mut self) -> Vec<(&'static str, &mut tch::nn::VarStore)> {
+        self.algo.stores()
+    }
+    fn optimizers(&mut self) -> Vec<(&'static str, &mut Adam)> {
+        self.algo.optimizers()
+    }
+    fn samples(&self) -> i64 {
+        self.buffer.len()
+    }
 }
 
 pub fn version_name(step: u64) -> String {
     format!("step-{step:08}")
 }
 
+/// Trains an offline algorithm on `buffer`.
 pub fn train(buffer: &OfflineBuffer, spec: &RunSpec) -> Result<RunOutcome, TrainError> {
+    if spec.algo.is_imitation() {
+        return Err(TrainError::Config(format!(
+            "{} learns online from demonstrations: use rl::imitation::train",
+            spec.algo.name()
+        )));
+    }
+    seed_run(spec)?;
+    let mut learner = Offline {
+        algo: algos::build(spec.algo, &spec.hp, buffer.device),
+        buffer,
+        batch: spec.hp.batch,
+        seed: spec.seed,
+    };
+    run(&mut learner, spec)
+}
+
+/// Validates the hyper-parameters and seeds libtorch; call before building a learner's networks.
+pub fn seed_run(spec: &RunSpec) -> Result<(), TrainError> {
     spec.hp.validate().map_err(TrainError::Config)?;
     tch::set_num_threads(spec.hp.threads);
     tch::manual_seed(spec.seed as i64);
-    let device = buffer.device;
-    let mut algo = algos::build(spec.algo, &spec.hp, device);
+    Ok(())
+}
+
+/// The loop: `spec.hp.steps` steps of `learner` (continuing the latest checkpoint when resuming).
+pub fn run(learner: &mut dyn Learner, spec: &RunSpec) -> Result<RunOutcome, TrainError> {
+    let names = learner.stat_names();
     let mut step = 0;
     let mut last_good = String::from("none");
     if spec.resume {
         let dir = checkpoint::resolve(&spec.out)?;
-        step = restore(algo.as_mut(), &dir, spec)?;
+        step = restore(learner, &dir, spec)?;
         last_good = dir.display().to_string();
     }
     let curves_path = spec.out.join(CURVES_FILE);
@@ -83,19 +176,18 @@ pub fn train(buffer: &OfflineBuffer, spec: &RunSpec) -> Result<RunOutcome, Train
         path: spec.out.display().to_string(),
         source,
     })?;
-    let mut curves = open_curves(&curves_path, step)?;
+    let mut curves = open_curves(&curves_path, names, step)?;
     let bar = progress_bar(spec, step);
     let started = Instant::now();
     let first_step = step;
-    let mut last = [0.0; 6];
+    let mut last = vec![0.0; names.len()];
     let mut final_dir = PathBuf::from(&last_good);
     while step < spec.hp.steps {
         step += 1;
-        let batch = buffer.sample(spec.hp.batch, spec.seed, step);
-        let stats = algo.update(&batch, step);
-        check_finite(&stats, step, &last_good)?;
+        let stats = learner.step(step);
+        check_finite(names, &stats, step, &last_good)?;
         if step % spec.hp.log_every == 0 || step == spec.hp.steps {
-            last = stats.values();
+            last = stats.iter().map(|t| t.double_value(&[])).collect();
             let rate = (step - first_step) as f64 / started.elapsed().as_secs_f64().max(1e-9);
             let row: Vec<String> = std::iter::once(step.to_string())
                 .chain(last.iter().map(|v| format!("{v:.6}")))
@@ -105,16 +197,19 @@ pub fn train(buffer: &OfflineBuffer, spec: &RunSpec) -> Result<RunOutcome, Train
                 path: curves_path.display().to_string(),
                 source,
             })?;
-            bar.set_message(format!(
-                "critic {:.4} actor {:.4} Q {:.3} H {:.3} {:.0} steps/s",
-                last[0], last[1], last[2], last[3], rate
-            ));
+            let shown: Vec<String> = names
+                .iter()
+                .zip(&last)
+                .take(4)
+                .map(|(n, v)| format!("{n} {v:.3}"))
+                .collect();
+            bar.set_message(format!("{} {rate:.1} steps/s", shown.join(" ")));
         }
         bar.set_position(step);
         let periodic = spec.hp.save_every > 0 && step % spec.hp.save_every == 0;
         if periodic || step == spec.hp.steps {
             let rate = (step - first_step) as f64 / started.elapsed().as_secs_f64().max(1e-9);
-            final_dir = save(algo.as_mut(), spec, step, rate, buffer.len())?;
+            final_dir = save(learner, spec, step, rate)?;
             last_good = final_dir.display().to_string();
         }
     }
@@ -127,20 +222,30 @@ pub fn train(buffer: &OfflineBuffer, spec: &RunSpec) -> Result<RunOutcome, Train
     Ok(RunOutcome {
         final_dir,
         steps: step,
+        names,
         last,
         steps_per_sec,
     })
 }
 
-fn check_finite(stats: &StepStats, step: u64, last_good: &str) -> Result<(), TrainError> {
-    let critic = stats.critic_loss.double_value(&[]);
-    let actor = stats.actor_loss.double_value(&[]);
-    if critic.is_finite() && actor.is_finite() {
+fn check_finite(
+    names: &[&str],
+    stats: &[Tensor],
+    step: u64,
+    last_good: &str,
+) -> Result<(), TrainError> {
+    let watched: Vec<f64> = stats.iter().take(2).map(|t| t.double_value(&[])).collect();
+    if watched.iter().all(|v| v.is_finite()) {
         return Ok(());
     }
+    let detail: Vec<String> = names
+        .iter()
+        .zip(&watched)
+        .map(|(n, v)| format!("{n} {v}"))
+        .collect();
     Err(TrainError::NonFinite {
         step,
-        detail: format!("critic loss {critic}, actor loss {actor}"),
+        detail: detail.join(", "),
         last_good: last_good.to_string(),
     })
 }
@@ -162,12 +267,12 @@ fn progress_bar(spec: &RunSpec, start: u64) -> ProgressBar {
 }
 
 /// Appends to the curves CSV of a resumed run (dropping rows past the resumed step), or starts a new one.
-fn open_curves(path: &Path, resumed_at: u64) -> Result<std::fs::File, TrainError> {
+fn open_curves(path: &Path, names: &[&str], resumed_at: u64) -> Result<std::fs::File, TrainError> {
     let io = |source| TrainError::Io {
         path: path.display().to_string(),
         source,
     };
-    let header = format!("step,{},steps_per_sec", StepStats::NAMES.join(","));
+    let header = format!("step,{},steps_per_sec", names.join(","));
     let mut kept = vec![header];
     if resumed_at > 0 {
         if let Ok(text) = std::fs::read_to_string(path) {
@@ -190,11 +295,10 @@ fn open_curves(path: &Path, resumed_at: u64) -> Result<std::fs::File, TrainError
 }
 
 fn save(
-    algo: &mut dyn Algorithm,
+    algo: &mut dyn Learner,
     spec: &RunSpec,
     step: u64,
     rate: f64,
-    transitions: i64,
 ) -> Result<PathBuf, TrainError> {
     let served = algo.served();
     let head = algo.policy_head();
@@ -205,22 +309,29 @@ fn save(
         .map(|(stem, vs)| (format!("{stem}.safetensors"), crate::policy::named(vs)))
         .filter(|(file, _)| file != crate::checkpoint::ACTOR_FILE)
         .collect();
-    extra.push((OPTIM_FILE.to_string(), algos::optimizer_state(algo)));
+    extra.push((
+        OPTIM_FILE.to_string(),
+        algos::optimizer_state(algo.optimizers()),
+    ));
     let name = spec
         .out
         .file_name()
         .and_then(|n| n.to_str())
         .unwrap_or("model")
         .to_string();
-    let training = serde_json::json!({
+    let mut training = serde_json::json!({
         "algo": spec.algo.name(),
         "seed": spec.seed,
         "step": step,
         "hyper_params": spec.hp,
         "steps_per_sec": rate,
-        "transitions": transitions,
+        "transitions": algo.samples(),
         "device": format!("{:?}", tch::Device::cuda_if_available()),
     });
+    let notes = algo.notes();
+    if !notes.is_null() {
+        training["imitation"] = notes;
+    }
     let version = version_name(step);
     let meta = NewVersion {
         name: &name,
@@ -238,7 +349,7 @@ fn save(
 }
 
 /// Loads every store and the optimiser state of a checkpoint; returns the step it was written at.
-fn restore(algo: &mut dyn Algorithm, dir: &Path, spec: &RunSpec) -> Result<u64, TrainError> {
+fn restore(algo: &mut dyn Learner, dir: &Path, spec: &RunSpec) -> Result<u64, TrainError> {
     let err = |reason: String| TrainError::Resume {
         path: dir.display().to_string(),
         reason,
@@ -274,11 +385,11 @@ fn restore(algo: &mut dyn Algorithm, dir: &Path, spec: &RunSpec) -> Result<u64, 
         .into_iter()
         .map(|(k, t)| (k, t.to_device(algo_device(algo))))
         .collect();
-    algos::load_optimizer_state(algo, &stored).map_err(err)?;
+    algos::load_optimizer_state(algo.optimizers(), &stored).map_err(err)?;
     Ok(step)
 }
 
-fn algo_device(algo: &mut dyn Algorithm) -> Device {
+fn algo_device(algo: &mut dyn Learner) -> Device {
     algo.stores()
         .first()
         .map(|(_, vs)| vs.device())

@@ -20,7 +20,16 @@ pub trait GoalLookup {
 /// A policy under evaluation: one action per state, for many episodes at once.
 pub trait EvalPolicy {
     fn name(&self) -> String;
-    fn act(&mut self, states: &[(Cell, TimeSlot)], rng: &mut ChaCha8Rng) -> Vec<Action>;
+    /// Called before a run of `episodes` episodes (a history-conditioned policy forgets its trajectories).
+    fn start(&mut self, _episodes: usize) {}
+    /// `states[i]` is the current state of episode `episodes[i]`; the policy is told nothing else, so one
+    /// that conditions on the trajectory so far remembers the states it saw and the actions it chose.
+    fn act(
+        &mut self,
+        episodes: &[usize],
+        states: &[(Cell, TimeSlot)],
+        rng: &mut ChaCha8Rng,
+    ) -> Vec<Action>;
 }
 
 pub struct DataEnv<'a> {
@@ -45,6 +54,7 @@ impl DataEnv<'_> {
         keep_paths: bool,
     ) -> Vec<Episode> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        policy.start(starts.len());
         let mut state: Vec<(Cell, TimeSlot)> = starts.to_vec();
         let mut done: Vec<Option<Outcome>> = vec![None; starts.len()];
         let mut paths: Vec<Vec<Cell>> = starts
@@ -57,7 +67,7 @@ impl DataEnv<'_> {
                 break;
             }
             let live_states: Vec<(Cell, TimeSlot)> = live.iter().map(|&i| state[i]).collect();
-            let actions = policy.act(&live_states, &mut rng);
+            let actions = policy.act(&live, &live_states, &mut rng);
             for (&i, a) in live.iter().zip(actions) {
                 let (cell, t) = state[i];
                 let elapsed = step as f64 * SLOT_MINUTES;
@@ -117,7 +127,12 @@ impl EvalPolicy for UniformPolicy {
     fn name(&self) -> String {
         "random".into()
     }
-    fn act(&mut self, states: &[(Cell, TimeSlot)], rng: &mut ChaCha8Rng) -> Vec<Action> {
+    fn act(
+        &mut self,
+        _: &[usize],
+        states: &[(Cell, TimeSlot)],
+        rng: &mut ChaCha8Rng,
+    ) -> Vec<Action> {
         use rand::Rng;
         states
             .iter()
@@ -143,7 +158,12 @@ mod tests {
         fn name(&self) -> String {
             "script".into()
         }
-        fn act(&mut self, states: &[(Cell, TimeSlot)], _: &mut ChaCha8Rng) -> Vec<Action> {
+        fn act(
+            &mut self,
+            _: &[usize],
+            states: &[(Cell, TimeSlot)],
+            _: &mut ChaCha8Rng,
+        ) -> Vec<Action> {
             let a = self.0[self.1.min(self.0.len() - 1)];
             self.1 += 1;
             vec![a; states.len()]

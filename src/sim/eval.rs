@@ -10,10 +10,9 @@ use serde::Serialize;
 
 use crate::city::{Cell, TimeSlot};
 use crate::dataset::{decode_state, Dataset};
-use crate::policy::Policy;
 use crate::sim::data_env::{DataEnv, Episode, EvalPolicy, GoalLookup, UniformPolicy};
 use crate::sim::metrics::{Failure, MetricSpread, Metrics, Outcome};
-use crate::sim::policies::CheckpointPolicy;
+use crate::sim::policies::{CheckpointPolicy, Model};
 use crate::sim::report;
 
 pub const TEST_SPLIT: u8 = 2;
@@ -109,14 +108,14 @@ pub fn evaluate_fleet(
     let mut policies: Vec<(String, Box<dyn EvalPolicy + '_>)> =
         vec![("Random".into(), Box::new(UniformPolicy))];
     for path in &args.model {
-        let policy = Policy::load(path, tch::Device::Cpu)
+        let model = Model::load(path, tch::Device::Cpu)
             .with_context(|| format!("loading {}", path.display()))?;
-        let name = row_name(&policy);
+        let name = row_name(model.manifest());
         policies.push((
             name,
             Box::new(CheckpointPolicy {
-                label: policy.version(),
-                policy,
+                label: model.version(),
+                model,
                 traffic: &ds.traffic,
                 mask: args.mask,
             }),
@@ -170,7 +169,8 @@ pub struct Row {
     pub paths: Vec<Vec<Cell>>,
 }
 
-struct DatasetGoals<'a>(&'a Dataset);
+/// The data set's goal states (where passengers wait in the DataEnv).
+pub struct DatasetGoals<'a>(pub &'a Dataset);
 impl GoalLookup for DatasetGoals<'_> {
     fn fare(&self, cell: Cell, t: TimeSlot) -> Option<f64> {
         let s = crate::dataset::state_index(&self.0.city, &cell, t) as i64;
@@ -287,26 +287,26 @@ pub fn evaluate(
         paths,
     });
     for path in models {
-        let policy = Policy::load(path, tch::Device::Cpu)
+        let model = Model::load(path, tch::Device::Cpu)
             .with_context(|| format!("loading {}", path.display()))?;
         anyhow::ensure!(
-            policy.manifest.city == ds.city,
+            model.manifest().city == ds.city,
             "{} was trained for city {}, the data set is {}",
             path.display(),
-            policy.manifest.city.name,
+            model.manifest().city.name,
             ds.city.name
         );
-        let algorithm = policy.manifest.algorithm.clone();
-        let label = policy.version();
+        let algorithm = model.manifest().algorithm.clone();
+        let label = model.version();
         let mut p = CheckpointPolicy {
             label: label.clone(),
-            policy,
+            model,
             traffic: &ds.traffic,
             mask,
         };
         let (metrics, outcomes, paths) = score(&env, &mut p, &starts, seeds);
         rows.push(Row {
-            name: row_name(&p.policy),
+            name: row_name(p.model.manifest()),
             label,
             algorithm,
             metrics,
@@ -355,11 +355,16 @@ pub fn row_for(
 }
 
 /// A checkpoint's row name: its algorithm, plus its model name when that says more (e.g. `CAC (cac-beta1)`).
-fn row_name(policy: &Policy) -> String {
-    let m = &policy.manifest;
+fn row_name(m: &crate::checkpoint::Manifest) -> String {
+    // The paper's spelling of the imitation baselines; the others are acronyms.
+    let algo = match m.algorithm.as_str() {
+        "cgail" => "cGAIL".to_string(),
+        "trajgail" => "TrajGAIL".to_string(),
+        other => other.to_uppercase(),
+    };
     if m.name == m.algorithm {
-        m.algorithm.to_uppercase()
+        algo
     } else {
-        format!("{} ({})", m.algorithm.to_uppercase(), m.name)
+        format!("{algo} ({})", m.name)
     }
 }

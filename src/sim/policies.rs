@@ -1,18 +1,54 @@
 //! A trained checkpoint as an [`EvalPolicy`]: features from the same builder and distribution from the same
 //! [`Policy::distribution_raw`] the server uses, then a draw (a greedy head yields one-hot rows, so CQL acts
-//! greedily).
+//! greedily). A history-conditioned checkpoint (TrajGAIL), which the server refuses, runs through
+//! [`HistoryPolicy`], fed each episode's states and the actions drawn.
+use std::path::Path;
+
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::action::{Action, NUM_ACTIONS};
+use crate::checkpoint::{CheckpointError, Manifest, PolicyHead};
 use crate::city::{Cell, TimeSlot};
 use crate::features::{build_raw, TrafficLookup, FEATURE_LEN};
-use crate::policy::{sample_index, Policy};
+use crate::policy::{sample_index, HistoryPolicy, Policy};
 use crate::sim::data_env::EvalPolicy;
+
+/// A loaded checkpoint: stateless (what the server serves) or history-conditioned.
+// One per evaluated checkpoint: the size difference between variants does not matter.
+#[allow(clippy::large_enum_variant)]
+pub enum Model {
+    Stateless(Policy),
+    History(HistoryPolicy),
+}
+
+impl Model {
+    /// Loads either kind, as its manifest's policy head says.
+    pub fn load(path: &Path, device: tch::Device) -> Result<Model, CheckpointError> {
+        let dir = crate::checkpoint::resolve(path)?;
+        let manifest = crate::checkpoint::read_verified(&dir)?;
+        Ok(match manifest.policy_head {
+            PolicyHead::HistorySoftmax { .. } => Model::History(HistoryPolicy::load(&dir, device)?),
+            _ => Model::Stateless(Policy::load(&dir, device)?),
+        })
+    }
+
+    pub fn manifest(&self) -> &Manifest {
+        match self {
+            Model::Stateless(p) => &p.manifest,
+            Model::History(p) => &p.manifest,
+        }
+    }
+
+    pub fn version(&self) -> String {
+        let m = self.manifest();
+        format!("{}/{}", m.name, m.version)
+    }
+}
 
 pub struct CheckpointPolicy<'a> {
     pub label: String,
-    pub policy: Policy,
+    pub model: Model,
     pub traffic: &'a dyn TrafficLookup,
     /// Mask moves into inaccessible cells as the server does (off for the paper's protocol).
     pub mask: bool,
@@ -23,8 +59,19 @@ impl EvalPolicy for CheckpointPolicy<'_> {
         self.label.clone()
     }
 
-    fn act(&mut self, states: &[(Cell, TimeSlot)], rng: &mut ChaCha8Rng) -> Vec<Action> {
-        let city = &self.policy.manifest.city;
+    fn start(&mut self, episodes: usize) {
+        if let Model::History(p) = &mut self.model {
+            p.start(episodes);
+        }
+    }
+
+    fn act(
+        &mut self,
+        episodes: &[usize],
+        states: &[(Cell, TimeSlot)],
+        rng: &mut ChaCha8Rng,
+    ) -> Vec<Action> {
+        let city = &self.model.manifest().city;
         let mut feats = vec![0f32; states.len() * FEATURE_LEN];
         let mut mask = vec![true; states.len() * NUM_ACTIONS];
         for (i, (cell, t)) in states.iter().enumerate() {
@@ -42,12 +89,18 @@ impl EvalPolicy for CheckpointPolicy<'_> {
                 }
             }
         }
-        let probs = self
-            .policy
-            .distribution_raw(&feats, self.mask.then_some(mask.as_slice()));
-        probs
+        let mask = self.mask.then_some(mask.as_slice());
+        let probs = match &mut self.model {
+            Model::Stateless(p) => p.distribution_raw(&feats, mask),
+            Model::History(p) => p.distribution_raw(episodes, &feats, mask),
+        };
+        let chosen: Vec<usize> = probs
             .chunks(NUM_ACTIONS)
-            .map(|p| Action::ALL[sample_index(p, rng.random::<f32>())])
-            .collect()
+            .map(|p| sample_index(p, rng.random::<f32>()))
+            .collect();
+        if let Model::History(p) = &mut self.model {
+            p.took(&chosen);
+        }
+        chosen.into_iter().map(|a| Action::ALL[a]).collect()
     }
 }

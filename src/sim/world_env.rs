@@ -46,6 +46,7 @@ impl<'a> WorldEnv<'a> {
         seed: u64,
     ) -> Vec<Outcome> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        policy.start(cells.len());
         let n_cells = self.city.num_cells() as usize;
         // Waiting passengers per cell, as the slot each one leaves at.
         let mut waiting: Vec<Vec<u32>> = vec![Vec::new(); n_cells];
@@ -67,7 +68,7 @@ impl<'a> WorldEnv<'a> {
                 break;
             }
             let states: Vec<(Cell, TimeSlot)> = live.iter().map(|&i| (pos[i], t)).collect();
-            let actions = policy.act(&states, &mut rng);
+            let actions = policy.act(&live, &states, &mut rng);
             // Who asks first is random, so no vehicle index is favoured when two compete for one passenger.
             let mut order: Vec<(usize, Action)> = live.into_iter().zip(actions).collect();
             order.shuffle(&mut rng);
@@ -127,7 +128,12 @@ mod tests {
         fn name(&self) -> String {
             "pickup".into()
         }
-        fn act(&mut self, states: &[(Cell, TimeSlot)], _: &mut ChaCha8Rng) -> Vec<Action> {
+        fn act(
+            &mut self,
+            _: &[usize],
+            states: &[(Cell, TimeSlot)],
+            _: &mut ChaCha8Rng,
+        ) -> Vec<Action> {
             vec![Action::Pickup; states.len()]
         }
     }

@@ -38,16 +38,16 @@ impl StepStats {
         "zeta",
     ];
 
-    pub fn values(&self) -> [f64; 6] {
-        [
-            &self.critic_loss,
-            &self.actor_loss,
-            &self.mean_q,
-            &self.entropy,
-            &self.conservative,
-            &self.zeta,
+    /// In the order of [`StepStats::NAMES`].
+    pub fn into_vec(self) -> Vec<Tensor> {
+        vec![
+            self.critic_loss,
+            self.actor_loss,
+            self.mean_q,
+            self.entropy,
+            self.conservative,
+            self.zeta,
         ]
-        .map(|t| t.double_value(&[]))
     }
 }
 
@@ -75,6 +75,9 @@ pub fn build(algo: Algo, hp: &HyperParams, device: Device) -> Box<dyn Algorithm>
         Algo::Sac => Box::new(ActorCritic::new(hp, 0.0, device)),
         Algo::Cql => Box::new(DiscreteCql::new(hp, device)),
         Algo::Bc => Box::new(BehaviourCloning::new(hp, device)),
+        Algo::Gail | Algo::Cgail | Algo::Trajgail => {
+            panic!("{} learns online: rl::imitation builds it", algo.name())
+        }
     }
 }
 
@@ -92,19 +95,19 @@ pub fn renamed(vs: &nn::VarStore, from: &str, to: &str) -> NamedTensors {
     out
 }
 
-/// Optimiser state of an algorithm as one named group.
-pub fn optimizer_state(algo: &mut dyn Algorithm) -> NamedTensors {
-    algo.optimizers()
+/// The state of named optimisers as one group.
+pub fn optimizer_state(optimizers: Vec<(&'static str, &mut Adam)>) -> NamedTensors {
+    optimizers
         .into_iter()
         .flat_map(|(name, opt)| opt.state(name))
         .collect()
 }
 
 pub fn load_optimizer_state(
-    algo: &mut dyn Algorithm,
+    optimizers: Vec<(&'static str, &mut Adam)>,
     stored: &HashMap<String, Tensor>,
 ) -> Result<(), String> {
-    for (name, opt) in algo.optimizers() {
+    for (name, opt) in optimizers {
         opt.load_state(name, stored)?;
     }
     Ok(())
