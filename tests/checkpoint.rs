@@ -93,3 +93,65 @@ fn versions_are_immutable_and_no_temporary_folder_remains() {
         .collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
 }
+
+/// A history-conditioned (TrajGAIL) checkpoint: refused by the serving loader, and so by the server's admin
+/// load, with an error that says why; loaded by the evaluator's HistoryPolicy, whose distributions follow
+/// each episode's history.
+#[tokio::test]
+async fn history_conditioned_checkpoints_are_refused_for_serving() {
+    use cac_serve::checkpoint::PolicyHead;
+    use cac_serve::features::Normalization;
+    use cac_serve::nn::{HistoryEncoder, NetConfig, PolicyNet};
+    use cac_serve::policy::{named, write_checkpoint, HistoryPolicy, NewVersion, ACTOR_PATH};
+
+    let dir = tempfile::tempdir().unwrap();
+    tch::manual_seed(3);
+    let vs = tch::nn::VarStore::new(Device::Cpu);
+    let config = NetConfig::default();
+    let p = vs.root() / ACTOR_PATH;
+    let _net = PolicyNet::new(&p, &config);
+    let _history = HistoryEncoder::new(&(&p / "history"), config.hidden, 16);
+    let path = write_checkpoint(
+        &dir.path().join("traj"),
+        NewVersion {
+            name: "traj",
+            version: "v1",
+            algorithm: "trajgail",
+            policy_head: PolicyHead::HistorySoftmax { history_hidden: 16 },
+            network: config,
+            normalization: Normalization::identity(),
+            city: common::tiny_city(),
+            training: serde_json::json!({ "note": "random initialisation for tests" }),
+            dataset_hash: None,
+            evaluation: None,
+        },
+        &named(&vs),
+        &[],
+    )
+    .unwrap();
+    let err = Policy::load(&path, Device::Cpu).err().unwrap();
+    assert!(
+        matches!(err, CheckpointError::HistoryConditioned { .. }),
+        "{err}"
+    );
+    let err = cac_serve::serve::models::load_checkpoint(path.clone(), 2, Device::Cpu)
+        .await
+        .err()
+        .unwrap();
+    assert!(
+        err.to_string().contains("trajgail is history-conditioned"),
+        "{err}"
+    );
+    let mut policy = HistoryPolicy::load(&path, Device::Cpu).unwrap();
+    policy.start(2);
+    let raw = vec![0.5f32; 2 * FEATURE_LEN];
+    let first = policy.distribution_raw(&[0, 1], &raw, None);
+    assert_eq!(first[..10], first[10..], "empty histories act alike");
+    policy.took(&[0, 4]);
+    let second = policy.distribution_raw(&[0, 1], &raw, None);
+    assert_ne!(
+        second[..10],
+        second[10..],
+        "different histories act differently"
+    );
+}

@@ -69,7 +69,7 @@ macro_rules! hyper_params {
 }
 
 hyper_params! {
-    /// Gradient steps.
+    /// Gradient steps (offline algorithms) or iterations (imitation learners).
     steps: u64 = 90_000;
     /// Transitions per minibatch.
     batch: i64 = 64;
@@ -135,8 +135,8 @@ hyper_params! {
     /// Imitation: discriminator steps per iteration (each on all rollout steps against as many expert
     /// episodes).
     disc_steps: u64 = 1;
-    /// Imitation: bound on the per-step reward log D - log(1 - D); a move into an inaccessible cell also
-    /// charges the bound for each step left (the experts never reach that absorbing state).
+    /// Imitation: floor of the per-step reward log D; a move into an inaccessible cell also charges the floor
+    /// for each step left (the experts never reach that absorbing state).
     reward_clip: f64 = 5.0;
     /// TrajGAIL: width of the GRU over the trajectory so far.
     history_hidden: i64 = 64;

@@ -15,9 +15,13 @@ pub fn discriminator_loss(expert: &Tensor, learner: &Tensor) -> Tensor {
     bce(expert, 1.0) + bce(learner, 0.0)
 }
 
-/// The learner's reward `log D - log(1 - D)`, which is the discriminator's logit, bounded by `clip`.
+/// The learner's reward `log D(s, a)`, floored at `-clip`: never positive, so every step costs the more the
+/// less expert-like it is and ending the episode by a pickup (the experts' ending) is what pays, as with the
+/// DataEnv's own step penalty. A reward that can be positive pays for dragging episodes out to the timeout
+/// instead: with the logit `log D - log(1 - D)`, GAIL's Shenzhen rollouts went from 16 to 259 minutes (GAIL's
+/// original `-log(1 - D)` is positive everywhere).
 pub fn reward(logits: &Tensor, clip: f64) -> Tensor {
-    logits.clamp(-clip, clip)
+    logits.log_sigmoid().clamp_min(-clip)
 }
 
 /// GAE over one episode with rewards `r`, values `v` and `after`, the value of what follows the last step;

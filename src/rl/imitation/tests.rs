@@ -131,9 +131,9 @@ fn discriminator_separates_experts_from_a_random_policy() {
     );
 }
 
-fn train(algo: Algo, data: &Path, out: &Path) {
+fn fit_args(algo: Algo, data: &Path, out: &Path, steps: u64, rollouts: usize) -> FitArgs {
     let hp = small_net(HyperParams::default());
-    fit(FitArgs {
+    FitArgs {
         data: data.to_path_buf(),
         algo,
         seed: 3,
@@ -143,10 +143,10 @@ fn train(algo: Algo, data: &Path, out: &Path) {
         device: "cpu".into(),
         no_progress: true,
         hyper: HyperArgs {
-            steps: Some(25),
+            steps: Some(steps),
             save_every: Some(0),
             log_every: Some(5),
-            rollout_episodes: Some(64),
+            rollout_episodes: Some(rollouts),
             ppo_batch: Some(16),
             ppo_lr: Some(1e-3),
             disc_lr: Some(1e-3),
@@ -157,8 +157,41 @@ fn train(algo: Algo, data: &Path, out: &Path) {
             experts: Some(hp.experts),
             ..Default::default()
         },
-    })
-    .unwrap();
+    }
+}
+
+fn train(algo: Algo, data: &Path, out: &Path) {
+    fit(fit_args(algo, data, out, 25, 64)).unwrap();
+}
+
+#[test]
+fn resuming_equals_uninterrupted_training() {
+    let _turn = TORCH.lock().unwrap_or_else(|e| e.into_inner());
+    let data = &world().1;
+    let dir = tempfile::tempdir().unwrap();
+    let run = |name: &str, steps: u64, resume: bool| {
+        let mut args = fit_args(Algo::Cgail, data, &dir.path().join(name), steps, 16);
+        args.resume = resume;
+        args.hyper.save_every = Some(2);
+        fit(args).unwrap();
+    };
+    run("straight", 4, false);
+    run("resumed", 2, false);
+    run("resumed", 4, true);
+    for file in [
+        "actor.safetensors",
+        "policy.safetensors",
+        "value.safetensors",
+        "discriminator.safetensors",
+        "optim.safetensors",
+    ] {
+        let read =
+            |name: &str| std::fs::read(dir.path().join(name).join("step-00000004").join(file));
+        assert!(
+            read("straight").unwrap() == read("resumed").unwrap(),
+            "{file} differs between uninterrupted and resumed training"
+        );
+    }
 }
 
 #[test]
