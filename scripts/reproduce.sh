@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The paper's experiment end to end: synth -> prepare -> fit BC, CQL, SAC, CAC -> eval -> Table I.
+# The paper's experiment end to end: synth -> prepare -> fit BC, CQL, SAC, CAC, GAIL, cGAIL, TrajGAIL -> eval
+# -> Table I.
 #   scripts/reproduce.sh            default synthetic Shenzhen, 90k gradient steps per algorithm
 #   scripts/reproduce.sh --quick    a tiny city and a few hundred steps (what the tests run)
 #   scripts/reproduce.sh --publish  also export the CAC checkpoint, with its evaluation, to models/default
@@ -21,12 +22,15 @@ SEED="${CAC_REPRO_SEED:-1}"
 if [ $QUICK = 1 ]; then
   SYNTH=(--preset tiny --drivers 40 --days 3)
   FIT=(--steps 300 --save-every 0 --target-update-every 100)
+  IL=(--steps 5 --save-every 0 --log-every 1 --rollout-episodes 32 --experts 10)
   EVAL=(--seeds 2 --episodes 500 --fleet 1,10,50)
 else
   # A month of a 3000-taxi fleet, so each (cell, slot, weekday) is seen about four times, as in the paper's
   # data; 16 passengers per driver-day keeps the humans' mean seek near the paper's 24 minutes.
   SYNTH=(--preset shenzhen --drivers 3000 --days 28 --passengers-per-driver-day 16)
   FIT=(--steps "${CAC_REPRO_STEPS:-90000}" --save-every 30000)
+  # Imitation learners: a step is one iteration (256 DataEnv rollouts, a discriminator step, 4 PPO epochs).
+  IL=(--steps "${CAC_REPRO_IL_STEPS:-60}" --save-every 20 --log-every 5)
   EVAL=(--seeds 10 --episodes 10000)
 fi
 stage() { printf '\n[reproduce %s] %s\n' "$(date +%T)" "$*" >&2; }
@@ -55,8 +59,16 @@ for algo in bc cql sac cac; do
   rm -rf "$OUT/models/$algo"
   timed "$BIN" fit --data "$OUT/data" --algo "$algo" --seed "$SEED" --out "$OUT/models/$algo" "${FIT[@]}" "${EXTRA[@]}"
 done
+# GAIL, cGAIL and TrajGAIL learn from the top earners' demonstrations by acting on the DataEnv.
+for algo in gail cgail trajgail; do
+  stage "fit $algo ${IL[*]}"
+  rm -rf "$OUT/models/$algo"
+  timed "$BIN" fit --data "$OUT/data" --algo "$algo" --seed "$SEED" --out "$OUT/models/$algo" "${IL[@]}"
+done
 stage "eval ${EVAL[*]}"
-timed "$BIN" eval --data "$OUT/data" --model "$OUT/models/bc" "$OUT/models/cql" "$OUT/models/sac" "$OUT/models/cac" \
+MODELS=()
+for algo in bc cql sac cac gail cgail trajgail; do MODELS+=("$OUT/models/$algo"); done
+timed "$BIN" eval --data "$OUT/data" --model "${MODELS[@]}" \
   --world "$OUT/synth/world.json" "${EVAL[@]}" --out "$OUT/report"
 if [ $PUBLISH = 1 ]; then
   version="cac-$(date -u +%Y%m%d-%H%M%S)"

@@ -1,5 +1,6 @@
-//! The quick reproduction, in process: tiny synth -> prepare -> fit BC, CQL, SAC, CAC -> eval -> Table I,
-//! then export of the CAC checkpoint with its evaluation, which a server loads.
+//! The quick reproduction, in process: tiny synth -> prepare -> fit BC, CQL, SAC, CAC and a few iterations of
+//! GAIL, cGAIL, TrajGAIL -> eval -> Table I, then export of the CAC checkpoint with its evaluation, which a
+//! server loads.
 use cac_serve::checkpoint;
 use cac_serve::policy::Policy;
 use cac_serve::prepare::{prepare, PrepareArgs};
@@ -59,6 +60,32 @@ fn synth_prepare_fit_eval_export() {
         );
         models.push(out);
     }
+    for algo in [Algo::Gail, Algo::Cgail, Algo::Trajgail] {
+        let out = root.join("models").join(algo.name());
+        fit(FitArgs {
+            data: root.join("data"),
+            algo,
+            seed: 2,
+            out: out.clone(),
+            resume: false,
+            config: None,
+            device: "cpu".into(),
+            no_progress: true,
+            hyper: HyperArgs {
+                steps: Some(1),
+                save_every: Some(0),
+                log_every: Some(1),
+                rollout_episodes: Some(8),
+                ppo_epochs: Some(1),
+                experts: Some(10),
+                threads: Some(1),
+                ..Default::default()
+            },
+        })
+        .unwrap();
+        assert!(out.join("training-disc_loss.png").is_file());
+        models.push(out);
+    }
     let report = root.join("report");
     eval(EvalArgs {
         data: root.join("data"),
@@ -75,7 +102,9 @@ fn synth_prepare_fit_eval_export() {
     })
     .unwrap();
     let table = std::fs::read_to_string(report.join("table1.md")).unwrap();
-    for name in ["Humans", "Random", "BC", "CQL", "SAC", "CAC"] {
+    for name in [
+        "Humans", "Random", "BC", "CQL", "SAC", "CAC", "GAIL", "cGAIL", "TrajGAIL",
+    ] {
         assert!(
             table.contains(&format!("| {name} |")),
             "{name} missing from\n{table}"
@@ -84,8 +113,8 @@ fn synth_prepare_fit_eval_export() {
     let fleet = std::fs::read_to_string(report.join("fleet.md")).unwrap();
     assert_eq!(
         fleet.lines().count(),
-        2 + 5 * 3,
-        "5 policies x 3 fleet sizes\n{fleet}"
+        2 + 8 * 3,
+        "8 policies x 3 fleet sizes\n{fleet}"
     );
     for png in [
         "fleet.png",

@@ -20,7 +20,8 @@ enum Command {
     Synth(cac_serve::synth::SynthArgs),
     /// Turn a GPS CSV into the processed data set (trajectories, traffic table, goals, split).
     Prepare(cac_serve::prepare::PrepareArgs),
-    /// Train CAC or a baseline (CQL, SAC, BC) offline on a prepared data set.
+    /// Train CAC or a baseline on a prepared data set: offline (CQL, SAC, BC) or, for the imitation learners
+    /// (GAIL, cGAIL, TrajGAIL), from the top earners' demonstrations by acting on the DataEnv.
     Fit(Box<cac_serve::rl::fit::FitArgs>),
     /// Score checkpoints against the humans and a random policy; writes Table I and the figures.
     Eval(cac_serve::sim::eval::EvalArgs),
