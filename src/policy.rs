@@ -67,17 +67,8 @@ impl Policy {
             0,
             "feature rows must be {FEATURE_LEN} floats each"
         );
-        let n = (raw.len() / FEATURE_LEN) as i64;
         tch::no_grad(|| {
-            let x = Tensor::from_slice(raw)
-                .to_device(self.device)
-                .reshape([n, FEATURE_LEN as i64]);
-            let x = (x - &self.mean) / &self.std;
-            let mask = mask.map(|m| {
-                Tensor::from_slice(m)
-                    .to_device(self.device)
-                    .reshape([n, NUM_ACTIONS as i64])
-            });
+            let (x, mask) = inputs(raw, mask, &self.mean, &self.std);
             let out = self.net.forward(&x, false);
             let p = match self.manifest.policy_head {
                 PolicyHead::Greedy => masked_greedy(&out, mask.as_ref()),
@@ -86,6 +77,26 @@ impl Policy {
             to_host(&p)
         })
     }
+}
+
+/// Normalised inputs `[n, 125]` of raw feature rows and the optional `[n, 10]` mask, on the stats' device.
+fn inputs(
+    raw: &[f32],
+    mask: Option<&[bool]>,
+    mean: &Tensor,
+    std: &Tensor,
+) -> (Tensor, Option<Tensor>) {
+    let n = (raw.len() / FEATURE_LEN) as i64;
+    let device = mean.device();
+    let x = Tensor::from_slice(raw)
+        .to_device(device)
+        .reshape([n, FEATURE_LEN as i64]);
+    let mask = mask.map(|m| {
+        Tensor::from_slice(m)
+            .to_device(device)
+            .reshape([n, NUM_ACTIONS as i64])
+    });
+    ((x - mean) / std, mask)
 }
 
 fn read_dir(path: &Path) -> Result<(std::path::PathBuf, Manifest), CheckpointError> {
@@ -220,22 +231,12 @@ impl HistoryPolicy {
         raw: &[f32],
         mask: Option<&[bool]>,
     ) -> Vec<f32> {
-        let n = episodes.len() as i64;
-        let device = self.h.device();
         tch::no_grad(|| {
-            let x = Tensor::from_slice(raw)
-                .to_device(device)
-                .reshape([n, FEATURE_LEN as i64]);
-            let x = (x - &self.mean) / &self.std;
+            let (x, mask) = inputs(raw, mask, &self.mean, &self.std);
             let ids = Tensor::from_slice(&episodes.iter().map(|&i| i as i64).collect::<Vec<_>>())
-                .to_device(device);
+                .to_device(x.device());
             let shift = self.history.shift(&self.h.index_select(1, &ids));
             let out = self.net.forward_shifted(&x, Some(&shift), false);
-            let mask = mask.map(|m| {
-                Tensor::from_slice(m)
-                    .to_device(device)
-                    .reshape([n, NUM_ACTIONS as i64])
-            });
             self.pending = Some((ids, self.net.encode(&x, None, false)));
             to_host(&masked_softmax(&out, mask.as_ref()))
         })

@@ -6,6 +6,7 @@ use tch::{nn, nn::Module, Device, Kind, Tensor};
 
 use super::episodes::Seq;
 use crate::nn::{HistoryEncoder, NetConfig, PolicyNet};
+use crate::rl::algos::{renamed, NamedTensors};
 use crate::rl::config::Algo;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -127,12 +128,66 @@ impl CondNet {
         }
     }
 
-    /// The served constant shift of a driver-conditioned network: the mean expert embedding, so the
-    /// served policy acts as the average of the experts it learned.
-    pub fn mean_condition(&self) -> Option<Tensor> {
-        match &self.cond {
-            Condition::Driver(e) => Some(e.ws.mean_dim(0, false, Kind::Float).detach()),
-            _ => None,
+    /// The variables to serve from `vs`, in which this network lives under `path`, named `actor.*`. A
+    /// driver-conditioned network is served on the mean expert embedding (the average of the experts it
+    /// learned), folded into the bias it shifts, so that it loads as a plain [`PolicyNet`].
+    pub fn served(&self, vs: &nn::VarStore, path: &str) -> NamedTensors {
+        let mut vars = renamed(vs, path, crate::policy::ACTOR_PATH);
+        if let Condition::Driver(e) = &self.cond {
+            let shift = e.ws.mean_dim(0, false, Kind::Float).detach();
+            vars.retain(|(k, _)| !k.starts_with("actor.condition."));
+            let bias = format!("actor.{}", self.net.shift_bias());
+            for (k, t) in vars.iter_mut() {
+                if *k == bias {
+                    *t = (&*t + &shift).detach();
+                }
+            }
+        }
+        vars
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::EncoderKind;
+
+    #[test]
+    fn a_served_driver_network_equals_the_mean_condition() {
+        tch::manual_seed(2);
+        for encoder in [EncoderKind::Conv, EncoderKind::Mlp] {
+            let config = NetConfig {
+                encoder,
+                hidden: 16,
+                leaky_slope: 0.2,
+            };
+            let vs = nn::VarStore::new(Device::Cpu);
+            let net = CondNet::new(
+                &(vs.root() / "actor"),
+                Conditioning::Driver,
+                &config,
+                10,
+                5,
+                8,
+            );
+            let x = Tensor::randn([7, 125], (Kind::Float, Device::Cpu));
+            let Condition::Driver(e) = &net.cond else {
+                unreachable!()
+            };
+            let mean = e.ws.mean_dim(0, true, Kind::Float).expand([7, 16], false);
+            let conditioned = tch::no_grad(|| net.net.forward_shifted(&x, Some(&mean), false));
+            let mut served_vs = nn::VarStore::new(Device::Cpu);
+            let plain = PolicyNet::new(&(served_vs.root() / "actor"), &config);
+            tch::no_grad(|| {
+                for (name, t) in net.served(&vs, "actor") {
+                    served_vs.variables()[&name].shallow_clone().copy_(&t);
+                }
+            });
+            served_vs.freeze();
+            assert_eq!(served_vs.variables().len(), net.served(&vs, "actor").len());
+            let served = tch::no_grad(|| plain.forward(&x, false));
+            let diff = (served - conditioned).abs().max().double_value(&[]);
+            assert!(diff < 1e-5, "{encoder:?}: {diff}");
         }
     }
 }

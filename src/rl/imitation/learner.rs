@@ -16,7 +16,7 @@ use crate::city::{Cell, TimeSlot};
 use crate::dataset::{decode_state, Dataset};
 use crate::features::FEATURE_LEN;
 use crate::rl::adam::Adam;
-use crate::rl::algos::{renamed, NamedTensors};
+use crate::rl::algos::NamedTensors;
 use crate::rl::config::HyperParams;
 use crate::rl::losses;
 use crate::rl::trainer::{Learner, RunSpec};
@@ -257,18 +257,8 @@ impl Learner for Imitation<'_> {
     }
 
     fn served(&self) -> NamedTensors {
-        let mut vars = renamed(&self.policy_vs, "actor", "actor");
-        if let Some(shift) = self.policy.mean_condition() {
-            // Fold the serving condition into the bias it shifts: the served network is a plain PolicyNet.
-            vars.retain(|(k, _)| !k.starts_with("actor.condition."));
-            let bias = format!("actor.{}", self.policy.net.shift_bias());
-            for (k, t) in vars.iter_mut() {
-                if *k == bias {
-                    *t = (&*t + &shift).detach();
-                }
-            }
-        }
-        vars
+        self.policy
+            .served(&self.policy_vs, crate::policy::ACTOR_PATH)
     }
 
     fn policy_head(&self) -> PolicyHead {
