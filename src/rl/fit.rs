@@ -66,6 +66,13 @@ pub fn run(args: FitArgs) -> anyhow::Result<()> {
     }
     hp.validate()
         .map_err(|e| anyhow::anyhow!("invalid hyper-parameters: {e}"))?;
+    if args.algo.is_imitation() && hp.steps == HyperParams::default().steps {
+        // The default counts offline gradient steps; as many imitation iterations would take days.
+        bail!(
+            "fit {}: pass --steps (or steps in --config): a step is an iteration of rollouts, discriminator and PPO epochs (the reproduction uses 60)",
+            args.algo.name()
+        );
+    }
     let device = device_from(&args.device)?;
     let ds = Dataset::load(&args.data)
         .with_context(|| format!("loading data set {}", args.data.display()))?;
