@@ -34,8 +34,35 @@ fn synth_prepare_fit_eval_export() {
         max_gap_min: 10.0,
     })
     .unwrap();
+    // Offline learners take gradient steps; the imitation learners take iterations of rollouts and PPO.
+    let offline = HyperArgs {
+        steps: Some(60),
+        save_every: Some(0),
+        log_every: Some(20),
+        threads: Some(1),
+        ..Default::default()
+    };
+    let imitation = HyperArgs {
+        steps: Some(1),
+        save_every: Some(0),
+        log_every: Some(1),
+        rollout_episodes: Some(8),
+        ppo_epochs: Some(1),
+        experts: Some(10),
+        threads: Some(1),
+        ..Default::default()
+    };
+    let runs = [
+        (Algo::Bc, &offline, "critic_loss"),
+        (Algo::Cql, &offline, "critic_loss"),
+        (Algo::Sac, &offline, "critic_loss"),
+        (Algo::Cac, &offline, "critic_loss"),
+        (Algo::Gail, &imitation, "disc_loss"),
+        (Algo::Cgail, &imitation, "disc_loss"),
+        (Algo::Trajgail, &imitation, "disc_loss"),
+    ];
     let mut models = Vec::new();
-    for algo in [Algo::Bc, Algo::Cql, Algo::Sac, Algo::Cac] {
+    for (algo, hyper, curve) in runs {
         let out = root.join("models").join(algo.name());
         fit(FitArgs {
             data: root.join("data"),
@@ -46,44 +73,11 @@ fn synth_prepare_fit_eval_export() {
             config: None,
             device: "cpu".into(),
             no_progress: true,
-            hyper: HyperArgs {
-                steps: Some(60),
-                save_every: Some(0),
-                log_every: Some(20),
-                threads: Some(1),
-                ..Default::default()
-            },
+            hyper: hyper.clone(),
         })
         .unwrap();
-        assert!(
-            out.join("training.csv").is_file() && out.join("training-critic_loss.png").is_file()
-        );
-        models.push(out);
-    }
-    for algo in [Algo::Gail, Algo::Cgail, Algo::Trajgail] {
-        let out = root.join("models").join(algo.name());
-        fit(FitArgs {
-            data: root.join("data"),
-            algo,
-            seed: 2,
-            out: out.clone(),
-            resume: false,
-            config: None,
-            device: "cpu".into(),
-            no_progress: true,
-            hyper: HyperArgs {
-                steps: Some(1),
-                save_every: Some(0),
-                log_every: Some(1),
-                rollout_episodes: Some(8),
-                ppo_epochs: Some(1),
-                experts: Some(10),
-                threads: Some(1),
-                ..Default::default()
-            },
-        })
-        .unwrap();
-        assert!(out.join("training-disc_loss.png").is_file());
+        assert!(out.join("training.csv").is_file());
+        assert!(out.join(format!("training-{curve}.png")).is_file());
         models.push(out);
     }
     let report = root.join("report");
