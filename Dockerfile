@@ -17,6 +17,7 @@ COPY proto proto
 COPY migrations migrations
 COPY src src
 COPY benches benches
+COPY examples examples
 COPY tests tests
 RUN cargo build --release --locked --bin cac-server --bin cac-train
 
