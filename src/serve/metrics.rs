@@ -145,14 +145,22 @@ mod tests {
     #[test]
     fn installing_the_recorder_starts_its_upkeep_thread() {
         assert!(super::install().is_some());
-        let names: Vec<String> = std::fs::read_dir("/proc/self/task")
-            .unwrap()
-            .filter_map(|t| std::fs::read_to_string(t.ok()?.path().join("comm")).ok())
-            .map(|n| n.trim().to_string())
-            .collect();
-        assert!(
-            names.iter().any(|n| n.starts_with("cac-metrics-up")),
-            "threads: {names:?}"
-        );
+        let names = || -> Vec<String> {
+            std::fs::read_dir("/proc/self/task")
+                .unwrap()
+                .filter_map(|t| std::fs::read_to_string(t.ok()?.path().join("comm")).ok())
+                .map(|n| n.trim().to_string())
+                .collect()
+        };
+        // A thread names itself once it runs; until then it shows its parent's name.
+        let started = std::time::Instant::now();
+        while !names().iter().any(|n| n.starts_with("cac-metrics-up")) {
+            assert!(
+                started.elapsed() < std::time::Duration::from_secs(5),
+                "threads: {:?}",
+                names()
+            );
+            std::thread::sleep(std::time::Duration::from_millis(10));
+        }
     }
 }
