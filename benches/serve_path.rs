@@ -18,10 +18,7 @@ const MODEL: &str = "models/default";
 
 /// Queries spread over the city's accessible cells, at one time.
 fn queries(city: &City, n: usize) -> Vec<StateQuery> {
-    let cells: Vec<Cell> = (0..city.rows)
-        .flat_map(|row| (0..city.cols).map(move |col| Cell { row, col }))
-        .filter(|c| city.is_accessible(*c))
-        .collect();
+    let cells: Vec<Cell> = city.accessible_cells().collect();
     (0..n)
         .map(|i| {
             let (lat, lng) = city.cell_center(cells[(i * 7919) % cells.len()]);

@@ -327,6 +327,19 @@ impl City {
         !self.blocked.contains(&self.cell_id(c))
     }
 
+    /// The cell an action enters when it stays on the grid and that cell is accessible (STAY and PICKUP
+    /// enter the cell they are in); None for a move that would fail.
+    pub fn enter(&self, c: Cell, a: Action) -> Option<Cell> {
+        self.step(c, a).filter(|n| self.is_accessible(*n))
+    }
+
+    /// Every accessible cell, row by row.
+    pub fn accessible_cells(&self) -> impl Iterator<Item = Cell> + '_ {
+        (0..self.rows)
+            .flat_map(move |row| (0..self.cols).map(move |col| Cell { row, col }))
+            .filter(|c| self.is_accessible(*c))
+    }
+
     /// Local (slot, day) of a UTC instant in the city's time zone.
     pub fn time_slot(&self, t: DateTime<Utc>) -> TimeSlot {
         let tz = self.tz.expect("city validated");

@@ -137,7 +137,7 @@ impl PolicyNet {
     /// Outputs `[B, 10]` for a batch of states `[B, 5, 5, 5]` (or `[B, 125]`). `grad` picks the pooling kernel
     /// that is fastest for a pass with or without back-propagation; both compute the same values.
     pub fn forward(&self, xs: &Tensor, grad: bool) -> Tensor {
-        self.encode(xs, None, grad).apply(&self.head)
+        self.forward_shifted(xs, None, grad)
     }
 
     /// `forward` with a conditioning `shift` (`[B, hidden]`, e.g. a driver embedding or a history summary)

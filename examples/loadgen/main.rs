@@ -35,9 +35,8 @@ enum Command {
 pub fn cell_centres(model: &std::path::Path) -> anyhow::Result<Vec<(f64, f64)>> {
     let dir = cac_serve::checkpoint::resolve(model)?;
     let city = cac_serve::checkpoint::read_verified(&dir)?.city;
-    Ok((0..city.rows)
-        .flat_map(|row| (0..city.cols).map(move |col| cac_serve::city::Cell { row, col }))
-        .filter(|c| city.is_accessible(*c))
+    Ok(city
+        .accessible_cells()
         .map(|c| city.cell_center(c))
         .collect())
 }

@@ -206,9 +206,8 @@ pub fn action_mask(city: &City, cell: Cell) -> ([bool; NUM_ACTIONS], [Option<u32
     let mut mask = [true; NUM_ACTIONS];
     let mut target = [None; NUM_ACTIONS];
     for a in Action::ALL {
-        let to = city.step(cell, a);
-        target[a.index()] = to.map(|c| city.cell_id(c));
-        mask[a.index()] = to.is_some_and(|c| city.is_accessible(c));
+        target[a.index()] = city.step(cell, a).map(|c| city.cell_id(c));
+        mask[a.index()] = city.enter(cell, a).is_some();
     }
     (mask, target)
 }

@@ -82,9 +82,7 @@ impl DataEnv<'_> {
                     }
                 }
                 let next = if a.is_move() {
-                    self.city
-                        .step(cell, a)
-                        .filter(|c| self.city.is_accessible(*c))
+                    self.city.enter(cell, a)
                 } else {
                     Some(cell)
                 };

@@ -84,8 +84,7 @@ impl EvalPolicy for CheckpointPolicy<'_> {
             );
             if self.mask {
                 for a in Action::ALL {
-                    mask[i * NUM_ACTIONS + a.index()] =
-                        city.step(*cell, a).is_some_and(|c| city.is_accessible(c));
+                    mask[i * NUM_ACTIONS + a.index()] = city.enter(*cell, a).is_some();
                 }
             }
         }

@@ -89,9 +89,7 @@ impl<'a> WorldEnv<'a> {
                     continue;
                 }
                 match if a.is_move() {
-                    self.city
-                        .step(cell, a)
-                        .filter(|c| self.city.is_accessible(*c))
+                    self.city.enter(cell, a)
                 } else {
                     Some(cell)
                 } {
