@@ -141,34 +141,24 @@ async fn hot_swap_under_concurrent_load_loses_no_request() {
     common::write_random_actor(&s.models(), "m", "v2", 12);
     let stop = Arc::new(AtomicBool::new(false));
     let mut workers = Vec::new();
+    let started = std::time::Instant::now();
     for w in 0..6 {
-        let url = format!("{}/v1/action", s.http);
-        let stop = stop.clone();
+        let (http, stop) = (s.http.clone(), stop.clone());
         workers.push(tokio::spawn(async move {
-            let client = reqwest::Client::new();
-            let mut seen = Vec::new();
-            let mut i = 0u32;
-            while !stop.load(Ordering::Relaxed) || seen.len() < 20 {
-                let (lat, lng) = common::center(i % 6, (i + w) % 8);
-                let resp = client
-                    .post(&url)
-                    .json(&json!({ "lat": lat, "lng": lng, "timestamp": 1_467_590_400 }))
-                    .send()
-                    .await
-                    .unwrap();
-                assert_eq!(resp.status(), 200, "no request fails during a swap");
-                let v: Value = resp.json().await.unwrap();
-                let total: f64 = v["actions"]
-                    .as_array()
-                    .unwrap()
-                    .iter()
-                    .map(|a| a["prob"].as_f64().unwrap())
-                    .sum();
-                assert!((total - 1.0).abs() < 1e-5);
-                seen.push(v["model_version"].as_str().unwrap().to_string());
-                i += 1;
-            }
-            seen
+            let answers = common::post_actions_until(&http, w, stop, 20, started).await;
+            answers
+                .into_iter()
+                .map(|a| {
+                    let total: f64 = a.body["actions"]
+                        .as_array()
+                        .unwrap()
+                        .iter()
+                        .map(|p| p["prob"].as_f64().unwrap())
+                        .sum();
+                    assert!((total - 1.0).abs() < 1e-5);
+                    a.body["model_version"].as_str().unwrap().to_string()
+                })
+                .collect::<Vec<_>>()
         }));
     }
     tokio::time::sleep(std::time::Duration::from_millis(150)).await;

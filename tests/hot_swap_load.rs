@@ -9,7 +9,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use serde_json::{json, Value};
+use serde_json::json;
 use swap_log::{verify, Observed, Swap};
 
 const SWAPS: usize = 50;
@@ -23,30 +23,9 @@ async fn fifty_swaps_under_load_fail_no_request_and_never_mix_versions() {
     let stop = Arc::new(AtomicBool::new(false));
     let mut workers = Vec::new();
     for w in 0..4u32 {
-        let (url, stop) = (format!("{}/v1/action", s.http), stop.clone());
+        let (http, stop) = (s.http.clone(), stop.clone());
         workers.push(tokio::spawn(async move {
-            let client = reqwest::Client::new();
-            let mut seen = Vec::new();
-            let mut i = 0u32;
-            while !stop.load(Ordering::Relaxed) {
-                let (lat, lng) = common::center((i + w) % 6, (i * 3) % 8);
-                let sent_us = now_us();
-                let resp = client
-                    .post(&url)
-                    .json(&json!({ "lat": lat, "lng": lng, "timestamp": 1_467_590_400 }))
-                    .send()
-                    .await
-                    .unwrap();
-                assert_eq!(resp.status(), 200, "a request failed during the swaps");
-                let v: Value = resp.json().await.unwrap();
-                seen.push(Observed {
-                    sent_us,
-                    received_us: now_us(),
-                    version: v["model_version"].as_str().unwrap().to_string(),
-                });
-                i += 1;
-            }
-            seen
+            common::post_actions_until(&http, w, stop, 0, started).await
         }));
     }
     let admin = reqwest::Client::new();
@@ -81,7 +60,11 @@ async fn fifty_swaps_under_load_fail_no_request_and_never_mix_versions() {
     stop.store(true, Ordering::Relaxed);
     let mut seen = Vec::new();
     for w in workers {
-        seen.extend(w.await.unwrap());
+        seen.extend(w.await.unwrap().into_iter().map(|a| Observed {
+            sent_us: a.sent_us,
+            received_us: a.received_us,
+            version: a.body["model_version"].as_str().unwrap().to_string(),
+        }));
     }
     verify("m/v1", &swaps, &seen).unwrap();
     let distinct = |v: &str| seen.iter().filter(|o| o.version == v).count();

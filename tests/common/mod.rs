@@ -191,3 +191,46 @@ where
     }
     panic!("condition not reached within 5 s");
 }
+
+/// One answer of [`post_actions_until`]: when it was sent and received (microseconds since the caller's
+/// start) and its JSON body.
+pub struct Answered {
+    pub sent_us: u64,
+    pub received_us: u64,
+    pub body: serde_json::Value,
+}
+
+/// A client posting states of [`tiny_city`] to `POST /v1/action` until `stop` is set and at least `min`
+/// have been answered; every answer must be a 200.
+pub async fn post_actions_until(
+    http: &str,
+    worker: u32,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    min: usize,
+    started: std::time::Instant,
+) -> Vec<Answered> {
+    let client = reqwest::Client::new();
+    let url = format!("{http}/v1/action");
+    let now_us = || started.elapsed().as_micros() as u64;
+    let mut out = Vec::new();
+    let mut i = 0u32;
+    while !stop.load(std::sync::atomic::Ordering::Relaxed) || out.len() < min {
+        let (lat, lng) = center((i + worker) % 6, (i * 3) % 8);
+        let sent_us = now_us();
+        let resp = client
+            .post(&url)
+            .json(&serde_json::json!({ "lat": lat, "lng": lng, "timestamp": 1_467_590_400 }))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(resp.status(), 200, "no request fails during a swap");
+        let body = resp.json().await.unwrap();
+        out.push(Answered {
+            sent_us,
+            received_us: now_us(),
+            body,
+        });
+        i += 1;
+    }
+    out
+}
