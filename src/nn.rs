@@ -129,9 +129,16 @@ impl PolicyNet {
         }
     }
 
-    fn act(&self, x: &Tensor) -> Tensor {
-        // prelu with a constant weight is LeakyReLU(slope) in one kernel (Tensor::leaky_relu fixes 0.01).
-        x.prelu(&self.slope)
+    /// LeakyReLU(slope). Without gradients, prelu with a constant weight does it in one kernel
+    /// (`Tensor::leaky_relu` fixes the slope at 0.01); but prelu's backward also reduces a weight gradient in
+    /// a scalar loop, the largest single cost of a training step, so a pass with gradients uses
+    /// `relu(x) - relu(-slope * x)`: the same values bit for bit, and a backward of vectorised kernels.
+    fn act(&self, x: &Tensor, grad: bool) -> Tensor {
+        if grad {
+            x.relu() - (x * -self.config.leaky_slope).relu()
+        } else {
+            x.prelu(&self.slope)
+        }
     }
 
     /// Outputs `[B, 10]` for a batch of states `[B, 5, 5, 5]` (or `[B, 125]`). `grad` picks the pooling kernel
@@ -172,14 +179,16 @@ impl PolicyNet {
                     }
                 };
                 let x = xs.reshape([b, CHANNELS as i64, SIDE as i64, SIDE as i64]);
-                let x = pool(&self.act(&x.apply(c1)));
-                let x = pool(&self.act(&x.apply(c2)));
-                self.act(&norm.forward(&shifted(x.flatten(1, -1).apply(fc))))
+                // The activation is monotone, so it commutes with max pooling: applying it after the pool
+                // gives the authors' conv -> act -> pool exactly, on a smaller map.
+                let x = self.act(&pool(&x.apply(c1)), grad);
+                let x = self.act(&pool(&x.apply(c2)), grad);
+                self.act(&norm.forward(&shifted(x.flatten(1, -1).apply(fc))), grad)
             }
             Encoder::Mlp { l1, l2, norm } => {
                 let x = xs.reshape([b, FEATURE_LEN as i64]);
-                let x = self.act(&x.apply(l1));
-                self.act(&norm.forward(&shifted(x.apply(l2))))
+                let x = self.act(&x.apply(l1), grad);
+                self.act(&norm.forward(&shifted(x.apply(l2))), grad)
             }
         }
     }
