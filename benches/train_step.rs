@@ -41,7 +41,6 @@ fn bench(c: &mut Criterion) {
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(2);
-    tch::set_num_threads(threads);
     let buf = buffer();
     for encoder in [EncoderKind::Conv, EncoderKind::Mlp] {
         let hidden = if encoder == EncoderKind::Conv {
@@ -51,28 +50,40 @@ fn bench(c: &mut Criterion) {
         };
         let mut group = c.benchmark_group(format!("train_step/{encoder:?}").to_lowercase());
         group.throughput(Throughput::Elements(1));
-        for algo in [Algo::Cac, Algo::Sac, Algo::Cql, Algo::Bc] {
+        // CAC also with its step on one thread (`split_step` off), for the comparison in BENCHMARKS.md.
+        let runs = [
+            (Algo::Cac, true),
+            (Algo::Cac, false),
+            (Algo::Sac, true),
+            (Algo::Cql, true),
+            (Algo::Bc, true),
+        ];
+        for (algo, split_step) in runs {
             for batch in [64i64, 256] {
                 let hp = HyperParams {
                     batch,
                     encoder,
                     hidden,
                     threads,
+                    split_step,
                     ..Default::default()
                 };
+                // As the trainer does: a split step gives each half its share of the threads.
+                tch::set_num_threads(hp.intra_op_threads(algo, buf.device));
                 let mut a = algos::build(algo, &hp, buf.device);
                 let mut step = 0u64;
-                group.bench_with_input(
-                    BenchmarkId::new(algo.name(), batch),
-                    &batch,
-                    |bench, &batch| {
-                        bench.iter(|| {
-                            step += 1;
-                            let b = buf.sample(batch, 7, step);
-                            a.update(&b, step)
-                        })
-                    },
-                );
+                let name = if split_step {
+                    algo.name().to_string()
+                } else {
+                    format!("{}-unsplit", algo.name())
+                };
+                group.bench_with_input(BenchmarkId::new(name, batch), &batch, |bench, &batch| {
+                    bench.iter(|| {
+                        step += 1;
+                        let b = buf.sample(batch, 7, step);
+                        a.update(&b, step)
+                    })
+                });
             }
         }
         group.finish();

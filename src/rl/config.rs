@@ -108,8 +108,12 @@ hyper_params! {
     /// Add each logged seeking state's PICKUP outcome (fare in a goal state, a STAY elsewhere) to the buffer
     /// (value-based algorithms; BC always imitates the logged actions only).
     pickup_outcomes: bool = true;
-    /// libtorch intra-op threads.
+    /// CPU threads of a training step (libtorch's intra-op threads, or see `split_step`).
     threads: i32 = 2;
+    /// CAC and SAC on the CPU with `threads >= 2`: run the critics' half and the actor's half of each step on
+    /// two threads at once, with `threads / 2` intra-op threads each. The small kernels of these networks
+    /// scale poorly within an op, so this is faster; the arithmetic is the same.
+    split_step: bool = true;
     /// Imitation learners (gail, cgail, trajgail; one `step` is one iteration of rollouts, discriminator
     /// and PPO epochs): the demonstrations are the train-split trajectories of this many top earners
     /// (earnings per hour), as in the paper's setting.
@@ -196,6 +200,23 @@ impl HyperParams {
         match checks.iter().find(|(ok, _)| !ok) {
             Some((_, msg)) => Err(msg.to_string()),
             None => Ok(()),
+        }
+    }
+
+    /// Whether an actor-critic step on `device` runs its two halves on two threads (see `split_step`).
+    pub fn splits_step(&self, algo: Algo, device: tch::Device) -> bool {
+        self.split_step
+            && self.threads >= 2
+            && device == tch::Device::Cpu
+            && matches!(algo, Algo::Cac | Algo::Sac)
+    }
+
+    /// libtorch's intra-op thread count for training `algo` on `device`.
+    pub fn intra_op_threads(&self, algo: Algo, device: tch::Device) -> i32 {
+        if self.splits_step(algo, device) {
+            self.threads / 2
+        } else {
+            self.threads
         }
     }
 

@@ -143,7 +143,7 @@ pub fn train(buffer: &OfflineBuffer, spec: &RunSpec) -> Result<RunOutcome, Train
             spec.algo.name()
         )));
     }
-    seed_run(spec)?;
+    seed_run(spec, buffer.device)?;
     let mut learner = Offline {
         algo: algos::build(spec.algo, &spec.hp, buffer.device),
         buffer,
@@ -153,10 +153,11 @@ pub fn train(buffer: &OfflineBuffer, spec: &RunSpec) -> Result<RunOutcome, Train
     run(&mut learner, spec)
 }
 
-/// Validates the hyper-parameters and seeds libtorch; call before building a learner's networks.
-pub fn seed_run(spec: &RunSpec) -> Result<(), TrainError> {
+/// Validates the hyper-parameters, sets libtorch's threads and seeds it; call before building a learner's
+/// networks.
+pub fn seed_run(spec: &RunSpec, device: tch::Device) -> Result<(), TrainError> {
     spec.hp.validate().map_err(TrainError::Config)?;
-    tch::set_num_threads(spec.hp.threads);
+    tch::set_num_threads(spec.hp.intra_op_threads(spec.algo, device));
     tch::manual_seed(spec.seed as i64);
     Ok(())
 }

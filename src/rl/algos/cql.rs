@@ -22,7 +22,7 @@ impl DiscreteCql {
     pub fn new(hp: &HyperParams, device: Device) -> DiscreteCql {
         let q = Critics::new(1, &hp.net(), device);
         DiscreteCql {
-            opt: Adam::new(&q.vs, hp.critic_lr, hp.adam_eps),
+            opt: Adam::new(&q.online.vs, hp.critic_lr, hp.adam_eps),
             q,
             beta: hp.beta,
             gamma: hp.gamma,
@@ -35,11 +35,11 @@ impl DiscreteCql {
 impl Algorithm for DiscreteCql {
     fn update(&mut self, b: &Batch, step: u64) -> StepStats {
         let target = tch::no_grad(|| {
-            let best = self.q.q_first_no_grad(&b.s2).argmax(-1, false);
-            let v_next = losses::q_of(&self.q.target_min(&b.s2), &best);
+            let best = self.q.online.q_first_no_grad(&b.s2).argmax(-1, false);
+            let v_next = losses::q_of(&self.q.targets.min_no_grad(&b.s2), &best);
             losses::td_target(&b.r, &b.done, self.gamma, &v_next)
         });
-        let q_all = self.q.q_all(&b.s).remove(0);
+        let q_all = self.q.online.q_all(&b.s).remove(0);
         let q_sa = losses::q_of(&q_all, &b.a);
         let gap = losses::conservative_gap(&q_all, &q_sa);
         let loss = losses::td_loss(&q_sa, &target) + self.beta * &gap;
@@ -57,7 +57,7 @@ impl Algorithm for DiscreteCql {
     }
 
     fn served(&self) -> NamedTensors {
-        renamed(&self.q.vs, "q0", "actor")
+        renamed(&self.q.online.vs, "q0", "actor")
     }
 
     fn policy_head(&self) -> PolicyHead {
@@ -66,8 +66,8 @@ impl Algorithm for DiscreteCql {
 
     fn stores(&mut self) -> Vec<(&'static str, &mut nn::VarStore)> {
         vec![
-            ("critics", &mut self.q.vs),
-            ("targets", &mut self.q.target_vs),
+            ("critics", &mut self.q.online.vs),
+            ("targets", &mut self.q.targets.vs),
         ]
     }
 

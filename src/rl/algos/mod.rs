@@ -71,8 +71,7 @@ pub trait Algorithm {
 
 pub fn build(algo: Algo, hp: &HyperParams, device: Device) -> Box<dyn Algorithm> {
     match algo {
-        Algo::Cac => Box::new(ActorCritic::new(hp, hp.beta, device)),
-        Algo::Sac => Box::new(ActorCritic::new(hp, 0.0, device)),
+        Algo::Cac | Algo::Sac => Box::new(ActorCritic::new(hp, algo, device)),
         Algo::Cql => Box::new(DiscreteCql::new(hp, device)),
         Algo::Bc => Box::new(BehaviourCloning::new(hp, device)),
         Algo::Gail | Algo::Cgail | Algo::Trajgail => {

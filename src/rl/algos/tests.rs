@@ -64,3 +64,48 @@ fn regulariser_lowers_q_of_actions_absent_from_the_data() {
         "absent actions should sit below the data action: {conservative:.3}"
     );
 }
+
+/// Two copies of one CAC, one running each step's halves on two threads: after the same steps on the same
+/// minibatches they hold the same networks (up to the rounding of kernels run with other thread counts).
+#[test]
+fn a_split_step_computes_the_one_thread_step() {
+    let hp = |split_step| HyperParams {
+        threads: 2,
+        split_step,
+        critic_lr: 1e-3,
+        actor_lr: 1e-3,
+        target_update_every: 5,
+        ..Default::default()
+    };
+    assert!(hp(true).splits_step(Algo::Cac, Device::Cpu));
+    let mut split = build(Algo::Cac, &hp(true), Device::Cpu);
+    let mut single = build(Algo::Cac, &hp(false), Device::Cpu);
+    // Start from the same weights whatever other tests do to libtorch's global generator meanwhile.
+    for ((_, dst), (_, src)) in single.stores().into_iter().zip(split.stores()) {
+        dst.copy(src).unwrap();
+    }
+    let before: Vec<Tensor> = split.served().iter().map(|(_, t)| t.copy()).collect();
+    for step in 1..=12 {
+        let mut b = batch();
+        b.a = Tensor::full([32], (step % 10) as i64, (Kind::Int64, Device::Cpu));
+        let (x, y) = (split.update(&b, step), single.update(&b, step));
+        for (u, v) in x.into_vec().iter().zip(y.into_vec()) {
+            let (u, v) = (u.double_value(&[]), v.double_value(&[]));
+            assert!(
+                (u - v).abs() <= 1e-4 * (1.0 + v.abs()),
+                "step {step}: {u} vs {v}"
+            );
+        }
+        for ((name, t), (_, t2)) in split.served().iter().zip(single.served()) {
+            let diff = (t - &t2).abs().max().double_value(&[]);
+            assert!(diff < 1e-5, "step {step}: {name} differs by {diff}");
+        }
+    }
+    let moved: f64 = split
+        .served()
+        .iter()
+        .zip(&before)
+        .map(|((_, t), b)| (t - b).abs().max().double_value(&[]))
+        .sum();
+    assert!(moved > 1e-3, "the actor barely moved ({moved})");
+}

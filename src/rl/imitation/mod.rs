@@ -32,7 +32,7 @@ pub fn train(
             spec.algo.name()
         )));
     }
-    trainer::seed_run(spec)?;
+    trainer::seed_run(spec, device)?;
     let mut learner = Imitation::new(ds, demos, spec, device);
     trainer::run(&mut learner, spec)
 }
