@@ -55,6 +55,15 @@ impl Default for NetConfig {
     }
 }
 
+/// Channels of the conv encoder's two 3x3 convolutions (the first padded by 1, the second unpadded).
+const C1_OUT: i64 = 20;
+const C2_OUT: i64 = 30;
+/// Epsilon of the encoder's layer normalisation (tch's default, named for the folded form).
+const NORM_EPS: f64 = 1e-5;
+
+mod folded;
+pub use folded::FoldedNet;
+
 // One encoder per network, built once: the size difference between variants does not matter.
 #[allow(clippy::large_enum_variant)]
 enum Encoder {
@@ -97,26 +106,30 @@ impl PolicyNet {
     /// The same encoder with a head of `outputs` values (1 for a state-value network).
     pub fn with_outputs(p: &nn::Path, config: &NetConfig, outputs: i64) -> PolicyNet {
         let h = config.hidden;
+        let norm_config = nn::LayerNormConfig {
+            eps: NORM_EPS,
+            ..Default::default()
+        };
         let encoder = match config.encoder {
             EncoderKind::Conv => Encoder::Conv {
                 c1: nn::conv2d(
                     p / "c1",
                     CHANNELS as i64,
-                    20,
+                    C1_OUT,
                     3,
                     nn::ConvConfig {
                         padding: 1,
                         ..Default::default()
                     },
                 ),
-                c2: nn::conv2d(p / "c2", 20, 30, 3, Default::default()),
-                fc: nn::linear(p / "fc", 30, h, Default::default()),
-                norm: nn::layer_norm(p / "norm", vec![h], Default::default()),
+                c2: nn::conv2d(p / "c2", C1_OUT, C2_OUT, 3, Default::default()),
+                fc: nn::linear(p / "fc", C2_OUT, h, Default::default()),
+                norm: nn::layer_norm(p / "norm", vec![h], norm_config),
             },
             EncoderKind::Mlp => Encoder::Mlp {
                 l1: nn::linear(p / "l1", FEATURE_LEN as i64, h, Default::default()),
                 l2: nn::linear(p / "l2", h, h, Default::default()),
-                norm: nn::layer_norm(p / "norm", vec![h], Default::default()),
+                norm: nn::layer_norm(p / "norm", vec![h], norm_config),
             },
         };
         let head = nn::linear(p / "head", h, outputs, Default::default());

@@ -8,15 +8,15 @@ use tch::{nn, Device, Kind, Tensor};
 use crate::action::NUM_ACTIONS;
 use crate::checkpoint::{self, CheckpointError, Manifest, PolicyHead, ACTOR_FILE};
 use crate::features::FEATURE_LEN;
-use crate::nn::{masked_greedy, masked_softmax, HistoryEncoder, PolicyNet};
+use crate::nn::{masked_greedy, masked_softmax, FoldedNet, HistoryEncoder, PolicyNet};
 
 /// Variable-store path of the actor (or, for Q-value policies, the Q network that is served).
 pub const ACTOR_PATH: &str = "actor";
 
 pub struct Policy {
     pub manifest: Manifest,
-    net: PolicyNet,
-    _vs: nn::VarStore,
+    /// The loaded actor in its inference form (the same outputs, a fraction of the per-call cost).
+    net: FoldedNet,
     mean: Tensor,
     std: Tensor,
     device: Device,
@@ -42,8 +42,7 @@ impl Policy {
             mean,
             std,
             manifest,
-            net,
-            _vs: vs,
+            net: FoldedNet::new(&net),
             device,
         };
         let probe = policy.distribution_raw(&vec![0.0; 4 * FEATURE_LEN], None);
@@ -69,7 +68,7 @@ impl Policy {
         );
         tch::no_grad(|| {
             let (x, mask) = inputs(raw, mask, &self.mean, &self.std);
-            let out = self.net.forward(&x, false);
+            let out = self.net.forward(&x);
             let p = match self.manifest.policy_head {
                 PolicyHead::Greedy => masked_greedy(&out, mask.as_ref()),
                 _ => masked_softmax(&out, mask.as_ref()),

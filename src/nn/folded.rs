@@ -1,0 +1,183 @@
+//! The inference form of a [`PolicyNet`] (no gradients): the conv encoder's two convolutions folded into
+//! dense matrices. On a 5 x 5 map a convolution is a fixed linear map (125 -> 500 values, then 320 -> 120),
+//! so one matrix product replaces each; and the stride-1 pool after the second convolution, from 2 x 2 to
+//! 1 x 1, is the max over its four positions. Maps are kept channels-last so that the pooling views and the
+//! max run over contiguous channels. Same outputs as `PolicyNet::forward` up to float rounding, at a
+//! fraction of the per-call cost of libtorch's convolution kernels on such small maps (see BENCHMARKS.md).
+use tch::{nn, Kind, Tensor};
+
+use super::{Encoder, PolicyNet, C1_OUT as C1, C2_OUT as C2, NORM_EPS};
+use crate::features::{CHANNELS, FEATURE_LEN, SIDE};
+
+enum Stem {
+    /// `[125, 25 * C1]` columns in (h, w, c) order, then `[16 * C1, 4 * C2]` rows in (h, w, c) order and
+    /// columns in (position, c) order.
+    Conv {
+        w1: Tensor,
+        b1: Tensor,
+        w2: Tensor,
+        b2: Tensor,
+    },
+    /// The perceptron's first layer, transposed.
+    Mlp { w1: Tensor, b1: Tensor },
+}
+
+pub struct FoldedNet {
+    stem: Stem,
+    /// The encoder's last linear layer (conv: `fc`, MLP: `l2`), transposed, with its normalisation.
+    last_w: Tensor,
+    last_b: Tensor,
+    norm_w: Tensor,
+    norm_b: Tensor,
+    head_w: Tensor,
+    head_b: Tensor,
+    slope: Tensor,
+}
+
+fn affine(t: &Option<Tensor>) -> Tensor {
+    t.as_ref()
+        .expect("PolicyNet's normalisation is affine")
+        .detach()
+}
+
+fn transposed(l: &nn::Linear) -> (Tensor, Tensor) {
+    let b = l.bs.as_ref().expect("PolicyNet layers have biases");
+    (l.ws.detach().tr().contiguous(), b.detach())
+}
+
+/// The linear map of a stride-1 convolution `conv` (bias left out, `padding` as built) on `[c, side, side]`
+/// inputs, as a `[c * side * side, out]` matrix whose rows follow the inputs' (c, h, w) order: the images
+/// of the unit basis.
+fn dense_map(conv: &nn::Conv2D, padding: i64, c: i64, side: i64) -> Tensor {
+    let n = c * side * side;
+    let basis = Tensor::eye(n, (Kind::Float, conv.ws.device())).reshape([n, c, side, side]);
+    basis
+        .conv2d(
+            &conv.ws,
+            None::<Tensor>,
+            [1, 1],
+            [padding, padding],
+            [1, 1],
+            1,
+        )
+        .reshape([n, -1])
+}
+
+impl FoldedNet {
+    pub fn new(net: &PolicyNet) -> FoldedNet {
+        tch::no_grad(|| {
+            let (stem, last, norm) = match &net.encoder {
+                Encoder::Conv { c1, c2, fc, norm } => {
+                    let side = SIDE as i64;
+                    let bias = |conv: &nn::Conv2D, positions: i64| {
+                        let b = conv
+                            .bs
+                            .as_ref()
+                            .expect("PolicyNet convolutions have biases");
+                        b.detach().repeat([positions])
+                    };
+                    // Output columns of conv 1: (c, h, w) -> (h, w, c).
+                    let w1 = dense_map(c1, 1, CHANNELS as i64, side)
+                        .reshape([-1, C1, side, side])
+                        .permute([0, 2, 3, 1])
+                        .reshape([FEATURE_LEN as i64, -1]);
+                    // Conv 2 on the pooled 4 x 4 map: rows (c, h, w) -> (h, w, c), columns
+                    // (c, position) -> (position, c).
+                    let inner = side - 1;
+                    let w2 = dense_map(c2, 0, C1, inner)
+                        .reshape([C1, inner, inner, C2, 4])
+                        .permute([1, 2, 0, 4, 3])
+                        .reshape([C1 * inner * inner, 4 * C2]);
+                    let stem = Stem::Conv {
+                        w1: w1.contiguous(),
+                        b1: bias(c1, side * side),
+                        w2: w2.contiguous(),
+                        b2: bias(c2, 4),
+                    };
+                    (stem, fc, norm)
+                }
+                Encoder::Mlp { l1, l2, norm } => {
+                    let (w1, b1) = transposed(l1);
+                    (Stem::Mlp { w1, b1 }, l2, norm)
+                }
+            };
+            let (last_w, last_b) = transposed(last);
+            let (head_w, head_b) = transposed(&net.head);
+            FoldedNet {
+                stem,
+                last_w,
+                last_b,
+                norm_w: affine(&norm.ws),
+                norm_b: affine(&norm.bs),
+                head_w,
+                head_b,
+                slope: net.slope.detach(),
+            }
+        })
+    }
+
+    /// Outputs `[B, 10]` for states `[B, 125]` (or `[B, 5, 5, 5]`), as `PolicyNet::forward` computes them.
+    pub fn forward(&self, xs: &Tensor) -> Tensor {
+        tch::no_grad(|| {
+            let b = xs.size()[0];
+            let x = xs.reshape([b, FEATURE_LEN as i64]);
+            let x = match &self.stem {
+                Stem::Conv { w1, b1, w2, b2 } => {
+                    let side = SIDE as i64;
+                    let y = b1.addmm(&x, w1).reshape([b, side, side, C1]);
+                    let v = |dh: i64, dw: i64| y.narrow(1, dh, side - 1).narrow(2, dw, side - 1);
+                    let pooled = v(0, 0)
+                        .maximum(&v(0, 1))
+                        .maximum(&v(1, 0).maximum(&v(1, 1)));
+                    let y = pooled.prelu(&self.slope).reshape([b, -1]);
+                    let y = b2.addmm(&y, w2).reshape([b, 4, C2]).amax([1], false);
+                    y.prelu(&self.slope)
+                }
+                Stem::Mlp { w1, b1 } => b1.addmm(&x, w1).prelu(&self.slope),
+            };
+            let x = self.last_b.addmm(&x, &self.last_w);
+            let width = self.norm_w.size();
+            let x = x.layer_norm(
+                &width,
+                Some(&self.norm_w),
+                Some(&self.norm_b),
+                NORM_EPS,
+                false,
+            );
+            let x = x.prelu(&self.slope);
+            self.head_b.addmm(&x, &self.head_w)
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::{EncoderKind, NetConfig};
+    use tch::Device;
+
+    #[test]
+    fn folded_outputs_equal_the_network_s() {
+        for encoder in [EncoderKind::Conv, EncoderKind::Mlp] {
+            let vs = nn::VarStore::new(Device::Cpu);
+            let config = NetConfig {
+                encoder,
+                ..Default::default()
+            };
+            let net = PolicyNet::new(&vs.root(), &config);
+            let folded = FoldedNet::new(&net);
+            for b in [1, 3, 64] {
+                let x = Tensor::randn([b, 5, 5, 5], (Kind::Float, Device::Cpu)) * 2.0;
+                let want = tch::no_grad(|| net.forward(&x, false));
+                let got = folded.forward(&x);
+                assert_eq!(got.size(), vec![b, 10]);
+                let diff = (&want - &got).abs().max().double_value(&[]);
+                let scale = want.abs().max().double_value(&[]);
+                assert!(
+                    diff <= 1e-5 * (1.0 + scale),
+                    "{encoder:?} batch {b}: {diff}"
+                );
+            }
+        }
+    }
+}
