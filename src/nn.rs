@@ -1,7 +1,7 @@
 //! The networks, defined once: an encoder of the `[5, 5, 5]` state tensor and a 10-way head. The actor, the
 //! critics and every baseline are this `PolicyNet` under a different variable-store path.
 use serde::{Deserialize, Serialize};
-use tch::{nn, nn::Module, Kind, Tensor};
+use tch::{nn, nn::Module, Tensor};
 
 use crate::action::NUM_ACTIONS;
 use crate::features::{CHANNELS, FEATURE_LEN, SIDE};
@@ -261,35 +261,10 @@ impl HistoryEncoder {
     }
 }
 
-/// Masked softmax over the 10 actions: `mask` is `[B, 10]` bool (true = allowed); a row with nothing allowed
-/// keeps its unmasked distribution rather than producing NaN.
-pub fn masked_softmax(logits: &Tensor, mask: Option<&Tensor>) -> Tensor {
-    match mask {
-        None => logits.softmax(-1, Kind::Float),
-        Some(m) => {
-            let any = m.any_dim(-1, true);
-            let m = m.logical_or(&any.logical_not());
-            logits
-                .masked_fill(&m.logical_not(), f64::NEG_INFINITY)
-                .softmax(-1, Kind::Float)
-        }
-    }
-}
-
-/// Greedy distribution (one-hot on the best allowed action), used for Q-value policies such as CQL.
-pub fn masked_greedy(q: &Tensor, mask: Option<&Tensor>) -> Tensor {
-    let q = match mask {
-        None => q.shallow_clone(),
-        Some(m) => q.masked_fill(&m.logical_not(), f64::NEG_INFINITY),
-    };
-    let best = q.argmax(-1, true);
-    q.zeros_like().scatter_value(-1, &best, 1.0)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use tch::Device;
+    use tch::{Device, Kind};
 
     #[test]
     fn both_poolings_agree_and_shapes_hold() {
@@ -311,22 +286,5 @@ mod tests {
             let diff = (a - b).abs().max().double_value(&[]);
             assert!(diff < 1e-6, "{enc:?}: {diff}");
         }
-    }
-
-    #[test]
-    fn masking_zeroes_forbidden_moves() {
-        let logits = Tensor::from_slice(&[1.0f32, 2.0, 3.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
-            .reshape([1, 10]);
-        let mut allowed = [true; 10];
-        allowed[2] = false;
-        let mask = Tensor::from_slice(&allowed).reshape([1, 10]);
-        let p = masked_softmax(&logits, Some(&mask));
-        assert_eq!(p.double_value(&[0, 2]), 0.0);
-        assert!((p.sum(Kind::Float).double_value(&[]) - 1.0).abs() < 1e-6);
-        let g = masked_greedy(&logits, Some(&mask));
-        assert_eq!(g.double_value(&[0, 1]), 1.0);
-        let none = Tensor::from_slice(&[false; 10]).reshape([1, 10]);
-        let p = masked_softmax(&logits, Some(&none));
-        assert!((p.sum(Kind::Float).double_value(&[]) - 1.0).abs() < 1e-6);
     }
 }

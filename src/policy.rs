@@ -5,10 +5,11 @@ use std::path::Path;
 
 use tch::{nn, Device, Kind, Tensor};
 
-use crate::action::NUM_ACTIONS;
 use crate::checkpoint::{self, CheckpointError, Manifest, PolicyHead, ACTOR_FILE};
 use crate::features::FEATURE_LEN;
-use crate::nn::{masked_greedy, masked_softmax, FoldedNet, HistoryEncoder, PolicyNet};
+use crate::nn::{FoldedNet, HistoryEncoder, PolicyNet};
+
+mod heads;
 
 /// Variable-store path of the actor (or, for Q-value policies, the Q network that is served).
 pub const ACTOR_PATH: &str = "actor";
@@ -66,36 +67,23 @@ impl Policy {
             0,
             "feature rows must be {FEATURE_LEN} floats each"
         );
-        tch::no_grad(|| {
-            let (x, mask) = inputs(raw, mask, &self.mean, &self.std);
-            let out = self.net.forward(&x);
-            let p = match self.manifest.policy_head {
-                PolicyHead::Greedy => masked_greedy(&out, mask.as_ref()),
-                _ => masked_softmax(&out, mask.as_ref()),
-            };
-            to_host(&p)
-        })
+        let mut out = tch::no_grad(|| {
+            let x = inputs(raw, &self.mean, &self.std);
+            to_host(&self.net.forward(&x))
+        });
+        let greedy = self.manifest.policy_head == PolicyHead::Greedy;
+        heads::distributions(&mut out, mask, greedy);
+        out
     }
 }
 
-/// Normalised inputs `[n, 125]` of raw feature rows and the optional `[n, 10]` mask, on the stats' device.
-fn inputs(
-    raw: &[f32],
-    mask: Option<&[bool]>,
-    mean: &Tensor,
-    std: &Tensor,
-) -> (Tensor, Option<Tensor>) {
+/// Normalised inputs `[n, 125]` of raw feature rows, on the stats' device.
+fn inputs(raw: &[f32], mean: &Tensor, std: &Tensor) -> Tensor {
     let n = (raw.len() / FEATURE_LEN) as i64;
-    let device = mean.device();
     let x = Tensor::from_slice(raw)
-        .to_device(device)
+        .to_device(mean.device())
         .reshape([n, FEATURE_LEN as i64]);
-    let mask = mask.map(|m| {
-        Tensor::from_slice(m)
-            .to_device(device)
-            .reshape([n, NUM_ACTIONS as i64])
-    });
-    ((x - mean) / std, mask)
+    (x - mean) / std
 }
 
 fn read_dir(path: &Path) -> Result<(std::path::PathBuf, Manifest), CheckpointError> {
@@ -230,15 +218,17 @@ impl HistoryPolicy {
         raw: &[f32],
         mask: Option<&[bool]>,
     ) -> Vec<f32> {
-        tch::no_grad(|| {
-            let (x, mask) = inputs(raw, mask, &self.mean, &self.std);
+        let mut out = tch::no_grad(|| {
+            let x = inputs(raw, &self.mean, &self.std);
             let ids = Tensor::from_slice(&episodes.iter().map(|&i| i as i64).collect::<Vec<_>>())
                 .to_device(x.device());
             let shift = self.history.shift(&self.h.index_select(1, &ids));
             let out = self.net.forward_shifted(&x, Some(&shift), false);
             self.pending = Some((ids, self.net.encode(&x, None, false)));
-            to_host(&masked_softmax(&out, mask.as_ref()))
-        })
+            to_host(&out)
+        });
+        heads::distributions(&mut out, mask, false);
+        out
     }
 
     /// Appends the actions taken in the states of the last [`HistoryPolicy::distribution_raw`] call.

@@ -3,12 +3,11 @@ mod common;
 
 use cac_serve::checkpoint::{self, CheckpointError};
 use cac_serve::features::FEATURE_LEN;
-use cac_serve::nn::FoldedNet;
 use cac_serve::policy::Policy;
 use tch::{Device, Kind, Tensor};
 
 #[test]
-fn round_trip_gives_bit_identical_outputs() {
+fn round_trip_gives_the_saved_network_s_outputs() {
     let dir = tempfile::tempdir().unwrap();
     let (path, _vs, net) = common::write_random_actor(dir.path(), "m", "v1", 7);
     let x = Tensor::randn([16, FEATURE_LEN as i64], (Kind::Float, Device::Cpu));
@@ -23,14 +22,8 @@ fn round_trip_gives_bit_identical_outputs() {
         served, via_latest,
         "the version folder and the latest pointer load different weights"
     );
-    // The server runs the network in its folded inference form: bit for bit that form of the saved
-    // weights, and the network's own forward pass up to float rounding.
-    let folded = FoldedNet::new(&net).forward(&x).softmax(-1, Kind::Float);
-    let folded: Vec<f32> = Vec::try_from(&folded.reshape([-1])).unwrap();
-    assert_eq!(
-        served, folded,
-        "served distribution is not bit-identical to the saved network's"
-    );
+    // The server runs the network in a folded inference form and its head on the host: the saved
+    // network's own distribution up to float rounding.
     let direct = tch::no_grad(|| net.forward(&x, false).softmax(-1, Kind::Float));
     let direct: Vec<f32> = Vec::try_from(&direct.reshape([-1])).unwrap();
     let worst = served
@@ -38,7 +31,10 @@ fn round_trip_gives_bit_identical_outputs() {
         .zip(&direct)
         .map(|(a, b)| (a - b).abs())
         .fold(0f32, f32::max);
-    assert!(worst < 1e-6, "folded and direct forward differ by {worst}");
+    assert!(
+        worst < 1e-6,
+        "served distribution differs from the saved network's by {worst}"
+    );
     for row in served.chunks(10) {
         assert!((row.iter().sum::<f32>() - 1.0).abs() < 1e-5);
     }

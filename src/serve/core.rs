@@ -276,10 +276,20 @@ impl PolicyCore {
     }
 
     fn submit(&self, p: &PreparedState) -> Result<Pending, ServeError> {
-        let mask = self.options.mask_actions.then_some(p.mask);
-        Ok(self
-            .inference
-            .submit(p.model.clone(), p.features.clone(), mask)?)
+        let mut one = self.submit_many(std::slice::from_ref(p))?;
+        Ok(one.pop().expect("one state queued"))
+    }
+
+    /// The states of one request, queued together so they share a forward pass.
+    fn submit_many(&self, prepared: &[PreparedState]) -> Result<Vec<Pending>, ServeError> {
+        let states = prepared
+            .iter()
+            .map(|p| {
+                let mask = self.options.mask_actions.then_some(p.mask);
+                (p.model.clone(), p.features.clone(), mask)
+            })
+            .collect();
+        Ok(self.inference.submit_many(states)?)
     }
 
     async fn wait(&self, pending: Pending) -> Result<Inferred, ServeError> {
@@ -352,10 +362,7 @@ impl PolicyCore {
                     .map_err(|e| e.within(&format!("states[{i}]")))
             })
             .collect::<Result<Vec<_>, _>>()?;
-        let pending = prepared
-            .iter()
-            .map(|p| self.submit(p))
-            .collect::<Result<Vec<_>, _>>()?;
+        let pending = self.submit_many(&prepared)?;
         let deadline = tokio::time::Instant::now() + self.options.request_timeout;
         let mut out = Vec::with_capacity(qs.len());
         for ((q, p), pend) in qs.iter().zip(prepared).zip(pending) {

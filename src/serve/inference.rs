@@ -6,7 +6,8 @@
 //! Hot swap: a request is admitted under an [`ActiveModel`] (it holds an `Arc` of it) and is answered by
 //! exactly that model. A new model is installed on the thread before the core starts admitting requests for
 //! it; a model is dropped from the thread once no request and not the core references its [`ActiveModel`].
-use std::sync::mpsc::{self, Receiver, SyncSender, TrySendError};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::mpsc::{self, Receiver, Sender};
 use std::sync::{Arc, Weak};
 use std::thread;
 use std::time::{Duration, Instant};
@@ -25,7 +26,7 @@ pub struct BatchConfig {
     pub max_batch: usize,
     /// How long to wait for more requests to fill a batch (zero: run what is queued).
     pub max_wait: Duration,
-    /// Requests that may wait in the queue before new ones are refused.
+    /// States that may wait in the queue before new requests are refused (a request is refused whole).
     pub queue_capacity: usize,
     /// libtorch intra-op threads for the inference thread (PERF-NOTES: leave a core to the async runtime).
     pub torch_threads: i32,
@@ -80,7 +81,8 @@ struct Job {
 }
 
 enum Msg {
-    Job(Job),
+    /// One request's states, queued together so that they share a forward pass.
+    Jobs(Vec<Job>),
     Install {
         model: Weak<ActiveModel>,
         generation: u64,
@@ -97,24 +99,37 @@ pub enum InferenceError {
     Stopped,
 }
 
+/// One state to infer: the model it was admitted under, its raw features and its optional action mask.
+pub type StateInput = (Arc<ActiveModel>, Vec<f32>, Option<[bool; NUM_ACTIONS]>);
+
 #[derive(Clone)]
 pub struct InferenceHandle {
-    tx: SyncSender<Msg>,
+    tx: Sender<Msg>,
+    /// States sent and not yet taken by the thread, bounded by the queue capacity.
+    queued: Arc<AtomicUsize>,
+    capacity: usize,
 }
 
 impl InferenceHandle {
     /// Starts the thread (with no model; [`InferenceHandle::install`] the first one).
     pub fn start(config: BatchConfig) -> InferenceHandle {
-        let (tx, rx) = mpsc::sync_channel(config.queue_capacity.max(1));
+        let (tx, rx) = mpsc::channel();
+        let queued = Arc::new(AtomicUsize::new(0));
+        let capacity = config.queue_capacity.max(1);
+        let taken = queued.clone();
         thread::Builder::new()
             .name("cac-inference".into())
-            .spawn(move || run(rx, config))
+            .spawn(move || run(rx, &taken, config))
             .expect("spawn inference thread");
-        InferenceHandle { tx }
+        InferenceHandle {
+            tx,
+            queued,
+            capacity,
+        }
     }
 
     /// Hands a validated policy to the thread under `model`'s generation; resolves once it is installed, so
-    /// requests admitted under `model` afterwards find it. Waits for queue space rather than failing.
+    /// requests admitted under `model` afterwards find it. A full queue does not refuse it (only states count).
     pub async fn install(
         &self,
         model: &Arc<ActiveModel>,
@@ -127,45 +142,39 @@ impl InferenceHandle {
             policy: Box::new(policy),
             done,
         };
-        let tx = self.tx.clone();
-        tokio::task::spawn_blocking(move || tx.send(msg).map_err(|_| InferenceError::Stopped))
-            .await
-            .map_err(|_| InferenceError::Stopped)??;
+        self.tx.send(msg).map_err(|_| InferenceError::Stopped)?;
         rx.await.map_err(|_| InferenceError::Stopped)
     }
 
-    /// Queues one state's raw features (and mask) for `model` without waiting; refused when the queue is full.
-    pub fn submit(
-        &self,
-        model: Arc<ActiveModel>,
-        features: Vec<f32>,
-        mask: Option<[bool; NUM_ACTIONS]>,
-    ) -> Result<Pending, InferenceError> {
-        debug_assert_eq!(features.len(), FEATURE_LEN);
-        let (reply, rx) = oneshot::channel();
-        self.tx
-            .try_send(Msg::Job(Job {
-                model,
-                features,
-                mask,
-                enqueued: Instant::now(),
-                reply,
-            }))
-            .map_err(|e| match e {
-                TrySendError::Full(_) => InferenceError::Overloaded,
-                TrySendError::Disconnected(_) => InferenceError::Stopped,
-            })?;
-        Ok(Pending(rx))
-    }
-
-    /// Queues one state and waits for its batch to run.
-    pub async fn infer(
-        &self,
-        model: Arc<ActiveModel>,
-        features: Vec<f32>,
-        mask: Option<[bool; NUM_ACTIONS]>,
-    ) -> Result<Inferred, InferenceError> {
-        self.submit(model, features, mask)?.wait().await
+    /// Queues states (of one request) as one message, one slot of the queue, so the thread takes them into
+    /// the same batch; refused as a whole when the queue is full.
+    pub fn submit_many(&self, states: Vec<StateInput>) -> Result<Vec<Pending>, InferenceError> {
+        let enqueued = Instant::now();
+        let (jobs, pending): (Vec<Job>, Vec<Pending>) = states
+            .into_iter()
+            .map(|(model, features, mask)| {
+                debug_assert_eq!(features.len(), FEATURE_LEN);
+                let (reply, rx) = oneshot::channel();
+                let job = Job {
+                    model,
+                    features,
+                    mask,
+                    enqueued,
+                    reply,
+                };
+                (job, Pending(rx))
+            })
+            .unzip();
+        let n = jobs.len();
+        if self.queued.fetch_add(n, Ordering::AcqRel) + n > self.capacity {
+            self.queued.fetch_sub(n, Ordering::AcqRel);
+            return Err(InferenceError::Overloaded);
+        }
+        if self.tx.send(Msg::Jobs(jobs)).is_err() {
+            self.queued.fetch_sub(n, Ordering::AcqRel);
+            return Err(InferenceError::Stopped);
+        }
+        Ok(pending)
     }
 }
 
@@ -184,9 +193,12 @@ struct Loaded {
     policy: Policy,
 }
 
-fn accept(msg: Msg, jobs: &mut Vec<Job>, models: &mut Vec<Loaded>) {
+fn accept(msg: Msg, jobs: &mut Vec<Job>, models: &mut Vec<Loaded>, queued: &AtomicUsize) {
     match msg {
-        Msg::Job(j) => jobs.push(j),
+        Msg::Jobs(js) => {
+            queued.fetch_sub(js.len(), Ordering::AcqRel);
+            jobs.extend(js);
+        }
         Msg::Install {
             model,
             generation,
@@ -203,13 +215,13 @@ fn accept(msg: Msg, jobs: &mut Vec<Job>, models: &mut Vec<Loaded>) {
     }
 }
 
-fn run(rx: Receiver<Msg>, config: BatchConfig) {
+fn run(rx: Receiver<Msg>, queued: &AtomicUsize, config: BatchConfig) {
     tch::set_num_threads(config.torch_threads.max(1));
     let max_batch = config.max_batch.max(1);
     let mut models: Vec<Loaded> = Vec::new();
     let mut jobs: Vec<Job> = Vec::with_capacity(max_batch);
     while let Ok(first) = rx.recv() {
-        accept(first, &mut jobs, &mut models);
+        accept(first, &mut jobs, &mut models, queued);
         if jobs.is_empty() {
             continue;
         }
@@ -229,17 +241,19 @@ fn run(rx: Receiver<Msg>, config: BatchConfig) {
                 }
             };
             match next {
-                Some(m) => accept(m, &mut jobs, &mut models),
+                Some(m) => accept(m, &mut jobs, &mut models, queued),
                 None => break,
             }
         }
-        run_batch(&mut jobs, &models);
+        run_batch(&mut jobs, &models, max_batch);
         // Drop models nothing refers to any more (the core swapped them out and their requests are done).
         models.retain(|m| m.model.strong_count() > 0);
     }
 }
 
-fn run_batch(jobs: &mut Vec<Job>, models: &[Loaded]) {
+/// Answers every queued job: one forward pass per model and per `max_batch` states (a multi-state request
+/// can take a batch past `max_batch`).
+fn run_batch(jobs: &mut Vec<Job>, models: &[Loaded], max_batch: usize) {
     let now = Instant::now();
     // Requests whose caller gave up (timeout, disconnect) are skipped.
     jobs.retain(|j| !j.reply.is_closed());
@@ -250,10 +264,14 @@ fn run_batch(jobs: &mut Vec<Job>, models: &[Loaded]) {
     let mut masks = Vec::new();
     while !jobs.is_empty() {
         let generation = jobs[0].model.generation;
-        let (mine, rest): (Vec<Job>, Vec<Job>) = jobs
+        let (mut mine, rest): (Vec<Job>, Vec<Job>) = jobs
             .drain(..)
             .partition(|j| j.model.generation == generation);
         *jobs = rest;
+        if mine.len() > max_batch {
+            // The rest of this model's jobs go round again.
+            jobs.extend(mine.drain(max_batch..));
+        }
         let Some(loaded) = models.iter().find(|m| m.generation == generation) else {
             // Cannot happen: a generation is installed before any request is admitted under it. Dropping
             // the replies answers these requests with "stopped" rather than a wrong model.
@@ -286,5 +304,66 @@ fn run_batch(jobs: &mut Vec<Job>, models: &[Loaded]) {
                 batch_size: n,
             });
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    async fn handle(config: BatchConfig) -> (InferenceHandle, Arc<ActiveModel>) {
+        let policy =
+            Policy::load(std::path::Path::new("models/default"), tch::Device::Cpu).unwrap();
+        let m = &policy.manifest;
+        let model = Arc::new(ActiveModel {
+            generation: 1,
+            name: m.name.clone(),
+            version: m.version.clone(),
+            algorithm: m.algorithm.clone(),
+            created_at: m.created_at.to_rfc3339(),
+            path: "models/default".into(),
+            city: m.city.clone(),
+        });
+        let h = InferenceHandle::start(config);
+        h.install(&model, policy).await.unwrap();
+        (h, model)
+    }
+
+    fn states(model: &Arc<ActiveModel>, n: usize) -> Vec<StateInput> {
+        (0..n)
+            .map(|i| (model.clone(), vec![i as f32 * 0.01; FEATURE_LEN], None))
+            .collect()
+    }
+
+    #[tokio::test]
+    async fn one_request_s_states_share_a_forward_pass_and_the_queue_counts_states() {
+        let (h, model) = handle(BatchConfig {
+            queue_capacity: 40,
+            ..Default::default()
+        })
+        .await;
+        let pending = h.submit_many(states(&model, 40)).unwrap();
+        for p in pending {
+            let r = p.wait().await.unwrap();
+            assert_eq!(r.batch_size, 40);
+            assert!((r.probs.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+        }
+        // 41 states never fit a queue of 40, whatever the thread has taken meanwhile.
+        assert!(matches!(
+            h.submit_many(states(&model, 41)),
+            Err(InferenceError::Overloaded)
+        ));
+        // Past max_batch (64), a request's states are split over passes of at most 64.
+        let (h, model) = handle(BatchConfig::default()).await;
+        let sizes: Vec<usize> = {
+            let pending = h.submit_many(states(&model, 100)).unwrap();
+            let mut out = Vec::new();
+            for p in pending {
+                out.push(p.wait().await.unwrap().batch_size);
+            }
+            out
+        };
+        assert_eq!(sizes.iter().filter(|&&n| n == 64).count(), 64);
+        assert_eq!(sizes.iter().filter(|&&n| n == 36).count(), 36);
     }
 }
