@@ -3,7 +3,7 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use tch::{nn, Device, Kind, Tensor};
+use tch::{nn, Device, Tensor};
 
 use crate::checkpoint::{self, CheckpointError, Manifest, PolicyHead, ACTOR_FILE};
 use crate::features::FEATURE_LEN;
@@ -80,9 +80,11 @@ impl Policy {
 /// Normalised inputs `[n, 125]` of raw feature rows, on the stats' device.
 fn inputs(raw: &[f32], mean: &Tensor, std: &Tensor) -> Tensor {
     let n = (raw.len() / FEATURE_LEN) as i64;
-    let x = Tensor::from_slice(raw)
-        .to_device(mean.device())
-        .reshape([n, FEATURE_LEN as i64]);
+    let x = Tensor::from_slice(raw).reshape([n, FEATURE_LEN as i64]);
+    let x = match mean.device() {
+        Device::Cpu => x,
+        device => x.to_device(device),
+    };
     (x - mean) / std
 }
 
@@ -149,8 +151,13 @@ fn sane(dir: &Path, probe: &[f32]) -> Result<(), CheckpointError> {
 }
 
 fn to_host(p: &Tensor) -> Vec<f32> {
-    let p = p.to_kind(Kind::Float).to_device(Device::Cpu).reshape([-1]);
-    Vec::<f32>::try_from(&p).expect("float tensor converts")
+    // Each conversion is a libtorch call even when it has nothing to do: skip those.
+    let p = if p.device() == Device::Cpu {
+        p.shallow_clone()
+    } else {
+        p.to_device(Device::Cpu)
+    };
+    Vec::<f32>::try_from(&p.reshape([-1])).expect("float tensor converts")
 }
 
 /// A history-conditioned checkpoint (TrajGAIL) for the evaluator: it keeps each episode's GRU state, fed

@@ -125,10 +125,13 @@ impl FoldedNet {
                 Stem::Conv { w1, b1, w2, b2 } => {
                     let side = SIDE as i64;
                     let y = b1.addmm(&x, w1).reshape([b, side, side, C1]);
-                    let v = |dh: i64, dw: i64| y.narrow(1, dh, side - 1).narrow(2, dw, side - 1);
-                    let pooled = v(0, 0)
-                        .maximum(&v(0, 1))
-                        .maximum(&v(1, 0).maximum(&v(1, 1)));
+                    // 2 x 2 stride-1 pooling as two pairwise maxima, along w then h (fewer calls than
+                    // four shifted views, the same values).
+                    let pair = |y: &Tensor, dim: i64| {
+                        let n = y.size()[dim as usize] - 1;
+                        y.narrow(dim, 0, n).maximum(&y.narrow(dim, 1, n))
+                    };
+                    let pooled = pair(&pair(&y, 2), 1);
                     let y = pooled.prelu(&self.slope).reshape([b, -1]);
                     let y = b2.addmm(&y, w2).reshape([b, 4, C2]).amax([1], false);
                     y.prelu(&self.slope)
