@@ -275,18 +275,19 @@ impl PolicyCore {
         Ok((p.features, p.report))
     }
 
-    fn submit(&self, p: &PreparedState) -> Result<Pending, ServeError> {
-        let mut one = self.submit_many(std::slice::from_ref(p))?;
+    fn submit(&self, p: &mut PreparedState) -> Result<Pending, ServeError> {
+        let mut one = self.submit_many(std::slice::from_mut(p))?;
         Ok(one.pop().expect("one state queued"))
     }
 
-    /// The states of one request, queued together so they share a forward pass.
-    fn submit_many(&self, prepared: &[PreparedState]) -> Result<Vec<Pending>, ServeError> {
+    /// The states of one request, queued together so they share a forward pass (their features move to
+    /// the queue; the decision needs the rest).
+    fn submit_many(&self, prepared: &mut [PreparedState]) -> Result<Vec<Pending>, ServeError> {
         let states = prepared
-            .iter()
+            .iter_mut()
             .map(|p| {
                 let mask = self.options.mask_actions.then_some(p.mask);
-                (p.model.clone(), p.features.clone(), mask)
+                (p.model.clone(), std::mem::take(&mut p.features), mask)
             })
             .collect();
         Ok(self.inference.submit_many(states)?)
@@ -336,8 +337,8 @@ impl PolicyCore {
     }
 
     pub async fn decide(&self, q: &StateQuery) -> Result<Decision, ServeError> {
-        let p = self.prepare(q)?;
-        let pending = self.submit(&p)?;
+        let mut p = self.prepare(q)?;
+        let pending = self.submit(&mut p)?;
         let inferred = self.wait(pending).await?;
         Ok(self.decision(q, p, inferred))
     }
@@ -354,7 +355,7 @@ impl PolicyCore {
                 message: format!("{} states in one request; the limit is {limit}", qs.len()),
             });
         }
-        let prepared = qs
+        let mut prepared = qs
             .iter()
             .enumerate()
             .map(|(i, q)| {
@@ -362,7 +363,7 @@ impl PolicyCore {
                     .map_err(|e| e.within(&format!("states[{i}]")))
             })
             .collect::<Result<Vec<_>, _>>()?;
-        let pending = self.submit_many(&prepared)?;
+        let pending = self.submit_many(&mut prepared)?;
         let deadline = tokio::time::Instant::now() + self.options.request_timeout;
         let mut out = Vec::with_capacity(qs.len());
         for ((q, p), pend) in qs.iter().zip(prepared).zip(pending) {
