@@ -146,8 +146,8 @@ impl InferenceHandle {
         rx.await.map_err(|_| InferenceError::Stopped)
     }
 
-    /// Queues states (of one request) as one message, one slot of the queue, so the thread takes them into
-    /// the same batch; refused as a whole when the queue is full.
+    /// Queues the states of one request as one message, so the thread takes them into the same batch;
+    /// refused as a whole when they would take the queue past its capacity (counted in states).
     pub fn submit_many(&self, states: Vec<StateInput>) -> Result<Vec<Pending>, InferenceError> {
         let enqueued = Instant::now();
         let (jobs, pending): (Vec<Job>, Vec<Pending>) = states

@@ -114,7 +114,7 @@ impl CriticPass {
     }
 
     /// Each critic's TD error against `target` plus beta times its conservative gap, one Adam step on their
-    /// sum. Returns the loss and the summed gaps.
+    /// sum. Returns the loss and the members' mean gap.
     fn update(&self, target: &Tensor, beta: f64, opt: &mut Adam) -> (Tensor, Tensor) {
         let sum = |terms: Vec<Tensor>| Tensor::stack(&terms, 0).sum(Kind::Float);
         let td = sum(self
@@ -134,7 +134,7 @@ impl CriticPass {
         };
         let total = &td + beta * &gap;
         opt.backward_step(&total);
-        (total.detach(), gap.detach())
+        (total.detach(), gap.detach() / self.q_all.len() as f64)
     }
 }
 
@@ -151,7 +151,7 @@ struct ActorSide<'a> {
 
 impl ActorSide<'_> {
     /// `r + gamma (1 - done) sum_a' pi(a'|s') [min_i Qbar_i(s', a') - zeta log pi(a'|s')]`.
-    fn soft_target(&self, b: &Halves) -> Tensor {
+    fn soft_target(&self, b: &ActorBatch) -> Tensor {
         tch::no_grad(|| {
             let v_next = losses::soft_value(
                 &self.targets.min_no_grad(&b.s2),
@@ -184,16 +184,16 @@ impl ActorSide<'_> {
 
 /// The minibatch tensors the actor's side reads, as handles of their own (a tensor may move to another
 /// thread but not be shared with one).
-struct Halves {
+struct ActorBatch {
     s: Tensor,
     s2: Tensor,
     r: Tensor,
     done: Tensor,
 }
 
-impl Halves {
-    fn of(b: &Batch) -> Halves {
-        Halves {
+impl ActorBatch {
+    fn of(b: &Batch) -> ActorBatch {
+        ActorBatch {
             s: b.s.shallow_clone(),
             s2: b.s2.shallow_clone(),
             r: b.r.shallow_clone(),
@@ -218,15 +218,15 @@ impl Algorithm for ActorCritic {
         let ((critic_loss, gap, q_min), (actor_loss, entropy)) = if let Some(pool) = &self.pool {
             // The halves meet twice: the critics need the soft target, the actor the critics' values.
             // Neither waits for the other's backward pass, so the two run side by side.
-            let halves = Halves::of(b);
+            let actor_batch = ActorBatch::of(b);
             let (q_tx, q_rx) = mpsc::channel::<Tensor>();
             let (target_tx, target_rx) = mpsc::channel::<Tensor>();
             let mut actor = None;
             let actor_slot = &mut actor;
             let critic = pool.in_place_scope(|scope| {
                 scope.spawn(move |_| {
-                    let _ = target_tx.send(side.soft_target(&halves));
-                    let logits = side.actor.forward(&halves.s, true);
+                    let _ = target_tx.send(side.soft_target(&actor_batch));
+                    let logits = side.actor.forward(&actor_batch.s, true);
                     // A closed channel means the critics' half panicked; the scope re-raises that.
                     if let Ok(q_min) = q_rx.recv() {
                         *actor_slot = Some(side.update(&logits, &q_min));
@@ -241,7 +241,7 @@ impl Algorithm for ActorCritic {
             });
             (critic, actor.expect("the actor's half ran"))
         } else {
-            let target = side.soft_target(&Halves::of(b));
+            let target = side.soft_target(&ActorBatch::of(b));
             let pass = CriticPass::new(online, &b.s, &b.a);
             let (loss, gap) = pass.update(&target, beta, opt_critic);
             let q_min = pass.q_min();
@@ -256,7 +256,7 @@ impl Algorithm for ActorCritic {
             actor_loss,
             mean_q: q_min.mean(Kind::Float),
             entropy,
-            conservative: gap / 2.0,
+            conservative: gap,
             zeta: zeta.reshape([-1]).get(0),
         }
     }
