@@ -66,12 +66,20 @@ fn regulariser_lowers_q_of_actions_absent_from_the_data() {
 }
 
 /// Two copies of one CAC, one running each step's halves on two threads: after the same steps on the same
-/// minibatches they hold the same networks (up to the rounding of kernels run with other thread counts).
+/// minibatches they hold the same networks (up to the rounding of kernels run with other thread counts), with
+/// a fixed and with a learned temperature.
 #[test]
 fn a_split_step_computes_the_one_thread_step() {
+    for auto_entropy in [false, true] {
+        split_matches_unsplit(auto_entropy);
+    }
+}
+
+fn split_matches_unsplit(auto_entropy: bool) {
     let hp = |split_step| HyperParams {
         threads: 2,
         split_step,
+        auto_entropy,
         critic_lr: 1e-3,
         actor_lr: 1e-3,
         target_update_every: 5,
