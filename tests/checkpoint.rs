@@ -107,9 +107,8 @@ fn versions_are_immutable_and_no_temporary_folder_remains() {
 #[tokio::test]
 async fn history_conditioned_checkpoints_are_refused_for_serving() {
     use cac_serve::checkpoint::PolicyHead;
-    use cac_serve::features::Normalization;
     use cac_serve::nn::{HistoryEncoder, NetConfig, PolicyNet};
-    use cac_serve::policy::{named, write_checkpoint, HistoryPolicy, NewVersion, ACTOR_PATH};
+    use cac_serve::policy::{HistoryPolicy, ACTOR_PATH};
 
     let dir = tempfile::tempdir().unwrap();
     tch::manual_seed(3);
@@ -118,24 +117,18 @@ async fn history_conditioned_checkpoints_are_refused_for_serving() {
     let p = vs.root() / ACTOR_PATH;
     let _net = PolicyNet::new(&p, &config);
     let _history = HistoryEncoder::new(&(&p / "history"), config.hidden, 16);
-    let path = write_checkpoint(
+    let path = common::write_test_checkpoint(
         &dir.path().join("traj"),
-        NewVersion {
+        common::TestVersion {
             name: "traj",
             version: "v1",
             algorithm: "trajgail",
             policy_head: PolicyHead::HistorySoftmax { history_hidden: 16 },
             network: config,
-            normalization: Normalization::identity(),
             city: common::tiny_city(),
-            training: serde_json::json!({ "note": "random initialisation for tests" }),
-            dataset_hash: None,
-            evaluation: None,
         },
-        &named(&vs),
-        &[],
-    )
-    .unwrap();
+        &vs,
+    );
     let err = Policy::load(&path, Device::Cpu).err().unwrap();
     assert!(
         matches!(err, CheckpointError::HistoryConditioned { .. }),

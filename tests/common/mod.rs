@@ -43,6 +43,38 @@ pub fn tiny_city() -> City {
     .unwrap()
 }
 
+/// What a test checkpoint says about itself (the rest is fixed: identity normalisation, no data set).
+pub struct TestVersion<'a> {
+    pub name: &'a str,
+    pub version: &'a str,
+    pub algorithm: &'a str,
+    pub policy_head: PolicyHead,
+    pub network: NetConfig,
+    pub city: City,
+}
+
+/// Writes the networks in `vs` as a checkpoint version under the model folder `model_dir`; returns its folder.
+pub fn write_test_checkpoint(model_dir: &Path, v: TestVersion, vs: &nn::VarStore) -> PathBuf {
+    write_checkpoint(
+        model_dir,
+        NewVersion {
+            name: v.name,
+            version: v.version,
+            algorithm: v.algorithm,
+            policy_head: v.policy_head,
+            network: v.network,
+            normalization: Normalization::identity(),
+            city: v.city,
+            training: serde_json::json!({ "note": "random initialisation for tests" }),
+            dataset_hash: None,
+            evaluation: None,
+        },
+        &named(vs),
+        &[],
+    )
+    .unwrap()
+}
+
 /// Writes a randomly initialised actor as `<dir>/<name>/<version>`; returns the folder, store and network.
 pub fn write_random_actor(
     dir: &Path,
@@ -65,24 +97,18 @@ pub fn write_random_actor_for(
     let vs = nn::VarStore::new(Device::Cpu);
     let config = NetConfig::default();
     let net = PolicyNet::new(&(vs.root() / ACTOR_PATH), &config);
-    let path = write_checkpoint(
+    let path = write_test_checkpoint(
         &dir.join(name),
-        NewVersion {
+        TestVersion {
             name,
             version,
             algorithm: "init",
             policy_head: PolicyHead::Softmax,
             network: config,
-            normalization: Normalization::identity(),
             city,
-            training: serde_json::json!({ "note": "random initialisation for tests" }),
-            dataset_hash: None,
-            evaluation: None,
         },
-        &named(&vs),
-        &[],
-    )
-    .unwrap();
+        &vs,
+    );
     (path, vs, net)
 }
 
