@@ -11,7 +11,7 @@ use tch::Device;
 use cac_serve::city::{Cell, City};
 use cac_serve::features::FEATURE_LEN;
 use cac_serve::policy::Policy;
-use cac_serve::serve::core::{action_mask, ObservationInput, PolicyCore, StateQuery};
+use cac_serve::serve::core::{ObservationInput, PolicyCore, StateQuery};
 use cac_serve::serve::{ServeConfig, Server};
 
 const MODEL: &str = "models/default";
@@ -84,17 +84,12 @@ fn bench(c: &mut Criterion) {
 
     tch::set_num_threads(1);
     let policy = Policy::load(std::path::Path::new(MODEL), Device::Cpu).unwrap();
-    let raw: Vec<f32> = qs[..256]
-        .iter()
-        .flat_map(|q| core.prepare(q).unwrap().features)
-        .collect();
-    let mask: Vec<bool> = qs[..256]
-        .iter()
-        .flat_map(|q| {
-            let p = core.prepare(q).unwrap();
-            action_mask(&city, p.cell).0
-        })
-        .collect();
+    let (mut raw, mut mask) = (Vec::new(), Vec::new());
+    for q in &qs[..256] {
+        let p = core.prepare(q).unwrap();
+        raw.extend_from_slice(&p.features);
+        mask.extend_from_slice(&p.mask);
+    }
     let mut g = c.benchmark_group("serve/actor_forward");
     for batch in [1usize, 8, 64, 256] {
         g.throughput(Throughput::Elements(batch as u64));
@@ -102,7 +97,7 @@ fn bench(c: &mut Criterion) {
             b.iter(|| policy.distribution_raw(&raw[..n * FEATURE_LEN], Some(&mask[..n * 10])))
         });
     }
-    // Serving sees a different batch size almost every pass; oneDNN builds a primitive per input shape.
+    // Serving sees a different batch size almost every pass.
     g.throughput(Throughput::Elements(1));
     let mut n = 0;
     g.bench_function("cycling_batch_1_to_8_per_state", |b| {
