@@ -6,7 +6,7 @@ use std::path::Path;
 use tch::{nn, Device, Tensor};
 
 use crate::checkpoint::{self, CheckpointError, Manifest, PolicyHead, ACTOR_FILE};
-use crate::features::FEATURE_LEN;
+use crate::features::{Normalization, FEATURE_LEN};
 use crate::nn::{FoldedNet, HistoryEncoder, PolicyNet};
 
 mod heads;
@@ -18,8 +18,6 @@ pub struct Policy {
     pub manifest: Manifest,
     /// The loaded actor in its inference form (the same outputs, a fraction of the per-call cost).
     net: FoldedNet,
-    mean: Tensor,
-    std: Tensor,
     device: Device,
 }
 
@@ -38,10 +36,7 @@ impl Policy {
         let mut vs = nn::VarStore::new(device);
         let net = PolicyNet::new(&(vs.root() / ACTOR_PATH), &manifest.network);
         load_weights(&dir, &mut vs)?;
-        let (mean, std) = normalisation(&manifest, device);
         let policy = Policy {
-            mean,
-            std,
             manifest,
             net: FoldedNet::new(&net),
             device,
@@ -68,7 +63,7 @@ impl Policy {
             "feature rows must be {FEATURE_LEN} floats each"
         );
         let mut out = tch::no_grad(|| {
-            let x = inputs(raw, &self.mean, &self.std);
+            let x = inputs(raw, &self.manifest.normalization, self.device);
             to_host(&self.net.forward(&x))
         });
         let greedy = self.manifest.policy_head == PolicyHead::Greedy;
@@ -77,15 +72,18 @@ impl Policy {
     }
 }
 
-/// Normalised inputs `[n, 125]` of raw feature rows, on the stats' device.
-fn inputs(raw: &[f32], mean: &Tensor, std: &Tensor) -> Tensor {
+/// Normalised inputs `[n, 125]` of raw feature rows, on `device`. They are normalised on the host: per element
+/// the same f32 subtraction and division as the training buffer's tensor ops, without two libtorch calls.
+fn inputs(raw: &[f32], norm: &Normalization, device: Device) -> Tensor {
     let n = (raw.len() / FEATURE_LEN) as i64;
-    let x = Tensor::from_slice(raw).reshape([n, FEATURE_LEN as i64]);
-    let x = match mean.device() {
+    let mut x = raw.to_vec();
+    x.chunks_exact_mut(FEATURE_LEN)
+        .for_each(|row| norm.apply(row));
+    let x = Tensor::from_slice(&x).view([n, FEATURE_LEN as i64]);
+    match device {
         Device::Cpu => x,
         device => x.to_device(device),
-    };
-    (x - mean) / std
+    }
 }
 
 fn read_dir(path: &Path) -> Result<(std::path::PathBuf, Manifest), CheckpointError> {
@@ -128,18 +126,6 @@ fn load_weights(dir: &Path, vs: &mut nn::VarStore) -> Result<(), CheckpointError
     Ok(())
 }
 
-fn normalisation(manifest: &Manifest, device: Device) -> (Tensor, Tensor) {
-    let to_t = |v: &[f32]| {
-        Tensor::from_slice(v)
-            .to_device(device)
-            .reshape([1, FEATURE_LEN as i64])
-    };
-    (
-        to_t(&manifest.normalization.mean),
-        to_t(&manifest.normalization.std),
-    )
-}
-
 fn sane(dir: &Path, probe: &[f32]) -> Result<(), CheckpointError> {
     if probe.iter().any(|v| !v.is_finite()) {
         return Err(CheckpointError::Weights {
@@ -167,8 +153,7 @@ pub struct HistoryPolicy {
     net: PolicyNet,
     history: HistoryEncoder,
     _vs: nn::VarStore,
-    mean: Tensor,
-    std: Tensor,
+    device: Device,
     /// GRU states `[1, episodes, hidden]`.
     h: Tensor,
     /// The last call's episodes and state encodings, for [`HistoryPolicy::took`].
@@ -190,11 +175,9 @@ impl HistoryPolicy {
         let history =
             HistoryEncoder::new(&(&p / "history"), manifest.network.hidden, history_hidden);
         load_weights(&dir, &mut vs)?;
-        let (mean, std) = normalisation(&manifest, device);
         let mut policy = HistoryPolicy {
             h: history.start(0),
-            mean,
-            std,
+            device,
             manifest,
             net,
             history,
@@ -226,7 +209,7 @@ impl HistoryPolicy {
         mask: Option<&[bool]>,
     ) -> Vec<f32> {
         let mut out = tch::no_grad(|| {
-            let x = inputs(raw, &self.mean, &self.std);
+            let x = inputs(raw, &self.manifest.normalization, self.device);
             let ids = Tensor::from_slice(&episodes.iter().map(|&i| i as i64).collect::<Vec<_>>())
                 .to_device(x.device());
             let shift = self.history.shift(&self.h.index_select(1, &ids));
