@@ -211,10 +211,7 @@ pub fn router(core: Arc<PolicyCore>, token: &str, body_limit: usize) -> Router {
         AdminGrpc { core: core.clone() },
     ))
     .into_axum_router();
-    let http = admin_routes()
-        .router
-        .route_layer(middleware::from_fn(api::track))
-        .with_state(core);
+    let http = admin_routes().tracked().with_state(core);
     let guarded = http.merge(grpc).layer(middleware::from_fn_with_state(
         Token(digest(token.as_bytes())),
         require_token,

@@ -2,6 +2,7 @@
 //! (cell, slot, day) with the city of the model that will answer, build its features from the traffic
 //! snapshot, mask impossible moves, infer on the batching thread, and optionally sample. Traffic ingest and
 //! readiness live here too; model management is in [`crate::serve::models`].
+use std::borrow::Cow;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
@@ -36,7 +37,9 @@ pub struct StateQuery {
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct ActionProb {
-    pub action: String,
+    /// An action name (`Action::name`); borrowed, so a response allocates no names.
+    #[schema(value_type = String)]
+    pub action: Cow<'static, str>,
     pub prob: f32,
     /// Target cell id (`row * cols + col`), absent when the move leaves the grid.
     pub target_cell: Option<u32>,
@@ -325,7 +328,7 @@ impl PolicyCore {
             actions: Action::ALL
                 .iter()
                 .map(|a| ActionProb {
-                    action: a.name().into(),
+                    action: Cow::Borrowed(a.name()),
                     prob: inferred.probs[a.index()],
                     target_cell: p.targets[a.index()],
                     masked: masking && !p.mask[a.index()],

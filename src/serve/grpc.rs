@@ -96,7 +96,7 @@ pub fn response_of(request_id: String, d: Decision) -> pb::ActionResponse {
             .enumerate()
             .map(|(i, a)| pb::ActionProb {
                 action: i as u32,
-                name: a.action.clone(),
+                name: a.action.to_string(),
                 prob: a.prob,
                 target_cell: a.target_cell.map_or(-1, |c| c as i32),
                 masked: a.masked,

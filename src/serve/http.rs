@@ -338,6 +338,18 @@ impl<S: Clone + Send + Sync + 'static> RouteTable<S> {
     }
 }
 
+impl<S: Clone + Send + Sync + 'static> RouteTable<S> {
+    /// The router, each route counted and timed by [`track`].
+    pub fn tracked(self) -> Router<S> {
+        let paths: Arc<[&'static str]> = self.routes.iter().map(|(_, p)| *p).collect();
+        self.router
+            .route_layer(middleware::from_fn(move |req: Request, next: Next| {
+                let paths = paths.clone();
+                async move { track(&paths, req, next).await }
+            }))
+    }
+}
+
 impl<S: Clone + Send + Sync + 'static> Default for RouteTable<S> {
     fn default() -> Self {
         Self::new()
@@ -360,17 +372,17 @@ pub fn route_table() -> Vec<(&'static str, &'static str)> {
     public_routes().routes
 }
 
-/// Counts requests by route and status and times them.
-pub async fn track(req: Request, next: Next) -> Response {
+/// Counts requests by route and status and times them. `routes` are the router's own patterns, so that the
+/// route label is a `&'static str` (nothing is allocated per request).
+async fn track(routes: &[&'static str], req: Request, next: Next) -> Response {
     let started = Instant::now();
-    let route = req
-        .extensions()
-        .get::<MatchedPath>()
-        .map(|p| p.as_str().to_string())
-        .unwrap_or_else(|| "unmatched".into());
-    let method = req.method().as_str().to_string();
+    let matched = req.extensions().get::<MatchedPath>().map(|p| p.as_str());
+    let route = matched
+        .and_then(|m| routes.iter().find(|r| **r == m).copied())
+        .unwrap_or("unmatched");
+    let method = req.method().clone();
     let resp = next.run(req).await;
-    metrics::http_request(&route, &method, resp.status().as_u16(), started.elapsed());
+    metrics::http_request(route, &method, resp.status(), started.elapsed());
     resp
 }
 
@@ -394,10 +406,7 @@ pub fn with_common_layers(router: Router, body_limit: usize) -> Router {
 }
 
 pub fn router(core: Arc<PolicyCore>, body_limit: usize) -> Router {
-    let r = public_routes()
-        .router
-        .route_layer(middleware::from_fn(track))
-        .with_state(core);
+    let r = public_routes().tracked().with_state(core);
     with_common_layers(r, body_limit)
 }
 

@@ -3,7 +3,8 @@
 use std::sync::OnceLock;
 use std::time::Duration;
 
-use metrics::{counter, gauge, histogram};
+use axum::http::{Method, StatusCode};
+use metrics::{counter, gauge, histogram, Counter, Histogram, SharedString};
 use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
 
 static HANDLE: OnceLock<Option<PrometheusHandle>> = OnceLock::new();
@@ -70,10 +71,37 @@ pub fn render() -> String {
     }
 }
 
-pub fn http_request(route: &str, method: &str, status: u16, elapsed: Duration) {
-    counter!("cac_http_requests_total", "route" => route.to_string(), "method" => method.to_string(), "status" => status.to_string()).increment(1);
-    histogram!("cac_http_request_duration_seconds", "route" => route.to_string())
-        .record(elapsed.as_secs_f64());
+/// `route` is the route table's pattern (`/v1/action`), `unmatched` for anything else.
+pub fn http_request(route: &'static str, method: &Method, status: StatusCode, elapsed: Duration) {
+    let (method, status) = (method_label(method), status_label(status));
+    counter!("cac_http_requests_total", "route" => route, "method" => method, "status" => status)
+        .increment(1);
+    histogram!("cac_http_request_duration_seconds", "route" => route).record(elapsed.as_secs_f64());
+}
+
+// Static label values where the set is known, so that labelling a request allocates nothing.
+fn method_label(m: &Method) -> SharedString {
+    match *m {
+        Method::GET => "GET".into(),
+        Method::POST => "POST".into(),
+        Method::PUT => "PUT".into(),
+        Method::DELETE => "DELETE".into(),
+        Method::HEAD => "HEAD".into(),
+        Method::OPTIONS => "OPTIONS".into(),
+        _ => m.as_str().to_string().into(),
+    }
+}
+
+fn status_label(s: StatusCode) -> SharedString {
+    const KNOWN: [&str; 14] = [
+        "200", "400", "401", "403", "404", "405", "408", "413", "415", "422", "429", "500", "503",
+        "504",
+    ];
+    let code = s.as_str();
+    match KNOWN.iter().find(|k| **k == code) {
+        Some(k) => (*k).into(),
+        None => code.to_string().into(),
+    }
 }
 
 pub fn grpc_request(method: &'static str, code: &str, elapsed: Duration) {
@@ -83,13 +111,44 @@ pub fn grpc_request(method: &'static str, code: &str, elapsed: Duration) {
         .record(elapsed.as_secs_f64());
 }
 
+/// The sources [`features`] counts (what `SnapshotView::source` reports).
+const FEATURE_SOURCES: [&str; 4] = ["live", "profile", "mixed", "none"];
+
+/// Handles of the metrics recorded for every state and batch, registered once: a `counter!` call builds its
+/// key and looks it up in the registry each time. They bind to the recorder installed at first use, so
+/// that use installs ours first (as the server does at start).
+struct PerState {
+    missing: Counter,
+    stale: Counter,
+    sources: [Counter; FEATURE_SOURCES.len()],
+    queue: Histogram,
+    batch_size: Histogram,
+    forward: Histogram,
+}
+
+fn per_state() -> &'static PerState {
+    static HANDLES: OnceLock<PerState> = OnceLock::new();
+    HANDLES.get_or_init(|| {
+        install();
+        PerState {
+            missing: counter!("cac_features_missing_total"),
+            stale: counter!("cac_features_stale_total"),
+            sources: FEATURE_SOURCES.map(|s| counter!("cac_features_source_total", "source" => s)),
+            queue: histogram!("cac_inference_queue_seconds"),
+            batch_size: histogram!("cac_inference_batch_size"),
+            forward: histogram!("cac_inference_forward_seconds"),
+        }
+    })
+}
+
 pub fn inference_batch(size: usize, forward: Duration) {
-    histogram!("cac_inference_batch_size").record(size as f64);
-    histogram!("cac_inference_forward_seconds").record(forward.as_secs_f64());
+    let h = per_state();
+    h.batch_size.record(size as f64);
+    h.forward.record(forward.as_secs_f64());
 }
 
 pub fn queue_time(waited: Duration) {
-    histogram!("cac_inference_queue_seconds").record(waited.as_secs_f64());
+    per_state().queue.record(waited.as_secs_f64());
 }
 
 pub fn rejected(reason: &'static str) {
@@ -98,9 +157,13 @@ pub fn rejected(reason: &'static str) {
 
 /// Per served state: neighbourhood cells without data, cells whose live value was stale, and the source.
 pub fn features(missing: u32, stale: u32, source: &'static str) {
-    counter!("cac_features_missing_total").increment(missing as u64);
-    counter!("cac_features_stale_total").increment(stale as u64);
-    counter!("cac_features_source_total", "source" => source).increment(1);
+    let h = per_state();
+    h.missing.increment(missing as u64);
+    h.stale.increment(stale as u64);
+    match FEATURE_SOURCES.iter().position(|s| *s == source) {
+        Some(i) => h.sources[i].increment(1),
+        None => counter!("cac_features_source_total", "source" => source).increment(1),
+    }
 }
 
 pub fn traffic_ingested(accepted: u32, ignored: u32) {
