@@ -5,6 +5,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{anyhow, Context};
+use axum::serve::ListenerExt;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
 use tokio::task::JoinHandle;
@@ -131,7 +132,7 @@ impl Server {
         tasks.push((
             "http",
             tokio::spawn(async move {
-                axum::serve(http_listener, app)
+                axum::serve(no_delay(http_listener), app)
                     .with_graceful_shutdown(async move { shutdown::wait(&mut rx).await })
                     .await
                     .context("HTTP server")
@@ -157,9 +158,10 @@ impl Server {
                     .add_service(health_service)
                     .add_service(reflection)
                     .add_service(policy_service)
-                    .serve_with_incoming_shutdown(TcpIncoming::from(grpc_listener), async move {
-                        shutdown::wait(&mut rx).await
-                    })
+                    .serve_with_incoming_shutdown(
+                        TcpIncoming::from(grpc_listener).with_nodelay(Some(true)),
+                        async move { shutdown::wait(&mut rx).await },
+                    )
                     .await
                     .context("gRPC server")
             }),
@@ -171,7 +173,7 @@ impl Server {
             tasks.push((
                 "admin",
                 tokio::spawn(async move {
-                    axum::serve(listener, app)
+                    axum::serve(no_delay(listener), app)
                         .with_graceful_shutdown(async move { shutdown::wait(&mut rx).await })
                         .await
                         .context("admin server")
@@ -190,6 +192,16 @@ impl Server {
             health,
         })
     }
+}
+
+/// Replies leave at once: without TCP_NODELAY, Nagle's algorithm can hold a small reply back until the
+/// client's delayed ACK (40 ms on Linux).
+fn no_delay(listener: TcpListener) -> impl axum::serve::Listener<Addr = SocketAddr> {
+    listener.tap_io(|tcp| {
+        if let Err(e) = tcp.set_nodelay(true) {
+            tracing::debug!(error = %e, "TCP_NODELAY not set");
+        }
+    })
 }
 
 impl ServerHandle {
