@@ -3,7 +3,8 @@
 #   1. the release server on a copy of models/default with a populated SQLite traffic store;
 #   2. wrk at each concurrency against GET /healthz (a static JSON reply through the same HTTP stack: the
 #      ceiling) and POST /v1/action, reporting /v1/action as a ratio of the ceiling;
-#   3. oha at a fixed rate of half the peak /v1/action throughput: p50 / p99 / p99.9 there;
+#   3. oha at a fixed rate of half the peak /v1/action throughput: p50 / p99 / p99.9 there; then the same rate
+#      evenly paced by examples/loadgen http-rate (oha's -q sends in 1 ms bursts), latency from each scheduled time;
 #   4. StreamActions over many gRPC streams (examples/loadgen);
 #   5. 50 hot swaps under HTTP load: no failed request, every model_version active while in flight;
 #   6. a soak of CAC_LOAD_SOAK_REQUESTS requests (default 1 M) with the server's RSS sampled throughout.
@@ -106,6 +107,9 @@ failed = sum(v for k, v in codes.items() if not k.startswith("2")) + sum(errors.
 print(f"\nFixed rate {sys.argv[2]} req/s (half of peak): achieved {s['requestsPerSec']:.0f} req/s, "
       f"p50 {p['p50'] * 1e3:.3f} ms, p99 {p['p99'] * 1e3:.3f} ms, p99.9 {p['p99.9'] * 1e3:.3f} ms, {failed} failed")
 PY
+step "loadgen http-rate: /v1/action at the same $HALF req/s, evenly paced, 64 connections, ${SECS} s"
+"$LOADGEN" http-rate --addr "127.0.0.1:$PORT" --bodies "$OUT/bodies.jsonl" --rate "$HALF" --connections 64 \
+  --seconds "$SECS" | tee -a "$SUMMARY"
 fi
 
 if ! skip grpc; then

@@ -1,10 +1,12 @@
 //! Load clients for `scripts/load.sh` (loopback only, bounded in requests and time):
 //!   grpc-stream  many `StreamActions` streams, each with a window of states in flight: states/s, latency
+//!   http-rate    open-loop HTTP POSTs at a fixed, evenly paced rate: latency from each scheduled send time
 //!   bodies       JSON bodies of `POST /v1/action` over a model's accessible cells, one per line (for wrk/oha)
 //!   swap         HTTP `POST /v1/action` load while the admin API swaps models N times: every response must
 //!                succeed and name a model that was active while it was in flight
 //! `cargo run --release --example loadgen -- grpc-stream --help`
 mod grpc_stream;
+mod http_rate;
 mod stats;
 mod swap;
 mod swap_log;
@@ -22,6 +24,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     GrpcStream(grpc_stream::Args),
+    HttpRate(http_rate::Args),
     Swap(swap::Args),
     Bodies {
         #[arg(long, default_value = "models/default")]
@@ -41,11 +44,13 @@ pub fn cell_centres(model: &std::path::Path) -> anyhow::Result<Vec<(f64, f64)>> 
         .collect())
 }
 
-#[tokio::main]
-async fn main() -> anyhow::Result<()> {
+fn main() -> anyhow::Result<()> {
+    let runtime = || tokio::runtime::Runtime::new();
     match Cli::parse().command {
-        Command::GrpcStream(args) => grpc_stream::run(args).await,
-        Command::Swap(args) => swap::run(args).await,
+        Command::GrpcStream(args) => runtime()?.block_on(grpc_stream::run(args)),
+        Command::Swap(args) => runtime()?.block_on(swap::run(args)),
+        // Its own single-threaded runtime: the generator should take as little CPU as it can.
+        Command::HttpRate(args) => http_rate::run(args),
         Command::Bodies { model, count } => {
             let centres = cell_centres(&model)?;
             let now = chrono::Utc::now().timestamp();
