@@ -1,4 +1,5 @@
 //! The store's queries in PostgreSQL's dialect (`$n` placeholders, INTEGER/BIGINT, single-precision REAL).
+use futures::TryStreamExt;
 use sqlx::{PgPool, Postgres, QueryBuilder, Row};
 
 use super::{to_u32, IngestOutcome, LiveRow, ProfileRow, StoreError};
@@ -106,27 +107,28 @@ pub(super) async fn meta(pool: &PgPool, key: &str) -> Result<Option<String>, Sto
 }
 
 pub(super) async fn load_profile(pool: &PgPool) -> Result<Vec<ProfileRow>, StoreError> {
-    let rows = sqlx::query(
+    // Streamed row by row: collecting every database row first cost a transient 150-200 MB for a 240k-row
+    // profile, which the allocator then kept.
+    let mut rows = sqlx::query(
         "SELECT cell_row, cell_col, slot, day, demand, volume, speed_kmh, wait_minutes FROM traffic_profile",
     )
-    .fetch_all(pool)
-    .await?;
-    rows.iter()
-        .map(|r| {
-            Ok(ProfileRow {
-                row: to_u32(r.try_get::<i32, _>(0)? as i64, "row")?,
-                col: to_u32(r.try_get::<i32, _>(1)? as i64, "col")?,
-                slot: to_u32(r.try_get::<i32, _>(2)? as i64, "slot")?,
-                day: to_u32(r.try_get::<i32, _>(3)? as i64, "day")?,
-                traffic: [
-                    r.try_get::<f32, _>(4)?,
-                    r.try_get::<f32, _>(5)?,
-                    r.try_get::<f32, _>(6)?,
-                    r.try_get::<f32, _>(7)?,
-                ],
-            })
-        })
-        .collect()
+    .fetch(pool);
+    let mut out = Vec::new();
+    while let Some(r) = rows.try_next().await? {
+        out.push(ProfileRow {
+            row: to_u32(r.try_get::<i32, _>(0)? as i64, "row")?,
+            col: to_u32(r.try_get::<i32, _>(1)? as i64, "col")?,
+            slot: to_u32(r.try_get::<i32, _>(2)? as i64, "slot")?,
+            day: to_u32(r.try_get::<i32, _>(3)? as i64, "day")?,
+            traffic: [
+                r.try_get::<f32, _>(4)?,
+                r.try_get::<f32, _>(5)?,
+                r.try_get::<f32, _>(6)?,
+                r.try_get::<f32, _>(7)?,
+            ],
+        });
+    }
+    Ok(out)
 }
 
 pub(super) async fn load_live_received_since(

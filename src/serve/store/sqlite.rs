@@ -1,4 +1,5 @@
 //! The store's queries in SQLite's dialect (`?` placeholders, 64-bit integers, double-precision reals).
+use futures::TryStreamExt;
 use sqlx::{QueryBuilder, Row, Sqlite, SqlitePool};
 
 use super::{to_u32, IngestOutcome, LiveRow, ProfileRow, StoreError};
@@ -106,27 +107,28 @@ pub(super) async fn meta(pool: &SqlitePool, key: &str) -> Result<Option<String>,
 }
 
 pub(super) async fn load_profile(pool: &SqlitePool) -> Result<Vec<ProfileRow>, StoreError> {
-    let rows = sqlx::query(
+    // Streamed row by row: collecting every database row first cost a transient 150-200 MB for a 240k-row
+    // profile, which the allocator then kept.
+    let mut rows = sqlx::query(
         "SELECT cell_row, cell_col, slot, day, demand, volume, speed_kmh, wait_minutes FROM traffic_profile",
     )
-    .fetch_all(pool)
-    .await?;
-    rows.iter()
-        .map(|r| {
-            Ok(ProfileRow {
-                row: to_u32(r.try_get(0)?, "row")?,
-                col: to_u32(r.try_get(1)?, "col")?,
-                slot: to_u32(r.try_get(2)?, "slot")?,
-                day: to_u32(r.try_get(3)?, "day")?,
-                traffic: [
-                    r.try_get::<f64, _>(4)? as f32,
-                    r.try_get::<f64, _>(5)? as f32,
-                    r.try_get::<f64, _>(6)? as f32,
-                    r.try_get::<f64, _>(7)? as f32,
-                ],
-            })
-        })
-        .collect()
+    .fetch(pool);
+    let mut out = Vec::new();
+    while let Some(r) = rows.try_next().await? {
+        out.push(ProfileRow {
+            row: to_u32(r.try_get(0)?, "row")?,
+            col: to_u32(r.try_get(1)?, "col")?,
+            slot: to_u32(r.try_get(2)?, "slot")?,
+            day: to_u32(r.try_get(3)?, "day")?,
+            traffic: [
+                r.try_get::<f64, _>(4)? as f32,
+                r.try_get::<f64, _>(5)? as f32,
+                r.try_get::<f64, _>(6)? as f32,
+                r.try_get::<f64, _>(7)? as f32,
+            ],
+        });
+    }
+    Ok(out)
 }
 
 pub(super) async fn load_live_received_since(
