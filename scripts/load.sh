@@ -37,7 +37,7 @@ BIN=target/release
 LOADGEN=target/release/examples/loadgen
 
 mkdir -p "$OUT"
-if [ ! -f "$OUT/data/meta.json" ]; then
+if [ ! -f "$OUT/data/dataset.json" ]; then
   step "a week of synthetic traffic for the default model's city -> $OUT/data"
   "$BIN/cac-train" synth --preset shenzhen --drivers 300 --days 7 --seed 7 --out "$OUT/synth"
   "$BIN/cac-train" prepare --gps "$OUT/synth/gps.csv.gz" --city "$OUT/synth/city.json" --out "$OUT/data" --seed 7
