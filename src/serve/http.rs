@@ -336,9 +336,7 @@ impl<S: Clone + Send + Sync + 'static> RouteTable<S> {
         self.router = self.router.route(path, handler);
         self
     }
-}
 
-impl<S: Clone + Send + Sync + 'static> RouteTable<S> {
     /// The router, each route counted and timed by [`track`].
     pub fn tracked(self) -> Router<S> {
         let paths: Arc<[&'static str]> = self.routes.iter().map(|(_, p)| *p).collect();
