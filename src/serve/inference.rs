@@ -312,18 +312,10 @@ mod tests {
     use super::*;
 
     async fn handle(config: BatchConfig) -> (InferenceHandle, Arc<ActiveModel>) {
-        let policy =
-            Policy::load(std::path::Path::new("models/default"), tch::Device::Cpu).unwrap();
-        let m = &policy.manifest;
-        let model = Arc::new(ActiveModel {
-            generation: 1,
-            name: m.name.clone(),
-            version: m.version.clone(),
-            algorithm: m.algorithm.clone(),
-            created_at: m.created_at.to_rfc3339(),
-            path: "models/default".into(),
-            city: m.city.clone(),
-        });
+        let (policy, model) =
+            crate::serve::models::load_checkpoint("models/default".into(), 1, tch::Device::Cpu)
+                .await
+                .unwrap();
         let h = InferenceHandle::start(config);
         h.install(&model, policy).await.unwrap();
         (h, model)
