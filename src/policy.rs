@@ -62,10 +62,9 @@ impl Policy {
             0,
             "feature rows must be {FEATURE_LEN} floats each"
         );
-        let mut out = tch::no_grad(|| {
-            let x = inputs(raw, &self.manifest.normalization, self.device);
-            to_host(&self.net.forward(&x))
-        });
+        // `FoldedNet::forward` runs without gradients itself.
+        let x = inputs(raw, &self.manifest.normalization, self.device);
+        let mut out = to_host(&self.net.forward(&x));
         let greedy = self.manifest.policy_head == PolicyHead::Greedy;
         heads::distributions(&mut out, mask, greedy);
         out

@@ -29,6 +29,8 @@ pub struct FoldedNet {
     last_b: Tensor,
     norm_w: Tensor,
     norm_b: Tensor,
+    /// The normalised width (the encoder's hidden size), kept so a pass need not ask libtorch for it.
+    hidden: i64,
     head_w: Tensor,
     head_b: Tensor,
     slope: Tensor,
@@ -103,12 +105,14 @@ impl FoldedNet {
             };
             let (last_w, last_b) = transposed(last);
             let (head_w, head_b) = transposed(&net.head);
+            let hidden = last_w.size()[1];
             FoldedNet {
                 stem,
                 last_w,
                 last_b,
                 norm_w: affine(&norm.ws),
                 norm_b: affine(&norm.bs),
+                hidden,
                 head_w,
                 head_b,
                 slope: net.slope.detach(),
@@ -126,10 +130,10 @@ impl FoldedNet {
                     let side = SIDE as i64;
                     let y = b1.addmm(&x, w1).reshape([b, side, side, C1]);
                     // 2 x 2 stride-1 pooling as two pairwise maxima, along w then h (fewer calls than
-                    // four shifted views, the same values).
+                    // four shifted views, the same values): 5 -> 4 positions each.
                     let pair = |y: &Tensor, dim: i64| {
-                        let n = y.size()[dim as usize] - 1;
-                        y.narrow(dim, 0, n).maximum(&y.narrow(dim, 1, n))
+                        y.narrow(dim, 0, side - 1)
+                            .maximum(&y.narrow(dim, 1, side - 1))
                     };
                     let pooled = pair(&pair(&y, 2), 1);
                     let y = pooled.prelu(&self.slope).reshape([b, -1]);
@@ -139,9 +143,8 @@ impl FoldedNet {
                 Stem::Mlp { w1, b1 } => b1.addmm(&x, w1).prelu(&self.slope),
             };
             let x = self.last_b.addmm(&x, &self.last_w);
-            let width = self.norm_w.size();
             let x = x.layer_norm(
-                &width,
+                [self.hidden],
                 Some(&self.norm_w),
                 Some(&self.norm_b),
                 NORM_EPS,
