@@ -63,8 +63,12 @@ fn pace(tx: mpsc::UnboundedSender<Instant>, start: Instant, rate: f64, total: u6
     let mut i = 0u64;
     while i < total {
         let now = Instant::now();
-        while i < total && start + period.mul_f64(i as f64) <= now {
-            if tx.send(start + period.mul_f64(i as f64)).is_err() {
+        while i < total {
+            let due = start + period.mul_f64(i as f64);
+            if due > now {
+                break;
+            }
+            if tx.send(due).is_err() {
                 return;
             }
             i += 1;
