@@ -91,7 +91,7 @@ fn bench(c: &mut Criterion) {
         mask.extend_from_slice(&p.mask);
     }
     let mut g = c.benchmark_group("serve/actor_forward");
-    for batch in [1usize, 8, 64, 256] {
+    for batch in [1usize, 8, 32, 64, 256] {
         g.throughput(Throughput::Elements(batch as u64));
         g.bench_with_input(BenchmarkId::from_parameter(batch), &batch, |b, &n| {
             b.iter(|| policy.distribution_raw(&raw[..n * FEATURE_LEN], Some(&mask[..n * 10])))

@@ -62,7 +62,9 @@ const C2_OUT: i64 = 30;
 const NORM_EPS: f64 = 1e-5;
 
 mod folded;
+mod host;
 pub use folded::FoldedNet;
+pub use host::HostNet;
 
 // One encoder per network, built once: the size difference between variants does not matter.
 #[allow(clippy::large_enum_variant)]

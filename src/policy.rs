@@ -7,17 +7,23 @@ use tch::{nn, Device, Tensor};
 
 use crate::checkpoint::{self, CheckpointError, Manifest, PolicyHead, ACTOR_FILE};
 use crate::features::{Normalization, FEATURE_LEN};
-use crate::nn::{FoldedNet, HistoryEncoder, PolicyNet};
+use crate::nn::{FoldedNet, HistoryEncoder, HostNet, PolicyNet};
 
 mod heads;
 
 /// Variable-store path of the actor (or, for Q-value policies, the Q network that is served).
 pub const ACTOR_PATH: &str = "actor";
 
+/// Largest batch the host forward takes on CPU. libtorch's per-op dispatch (~30 us a pass) dominates small
+/// batches; from about 32-64 rows its kernels win (BENCHMARKS.md, `serve_path`).
+const HOST_BATCH_MAX: usize = 32;
+
 pub struct Policy {
     pub manifest: Manifest,
     /// The loaded actor in its inference form (the same outputs, a fraction of the per-call cost).
     net: FoldedNet,
+    /// On CPU, the same actor on plain slices for batches up to [`HOST_BATCH_MAX`].
+    host: Option<HostNet>,
     device: Device,
 }
 
@@ -36,13 +42,25 @@ impl Policy {
         let mut vs = nn::VarStore::new(device);
         let net = PolicyNet::new(&(vs.root() / ACTOR_PATH), &manifest.network);
         load_weights(&dir, &mut vs)?;
-        let policy = Policy {
+        let mut policy = Policy {
             manifest,
             net: FoldedNet::new(&net),
+            host: None,
             device,
         };
-        let probe = policy.distribution_raw(&vec![0.0; 4 * FEATURE_LEN], None);
-        sane(&dir, &probe)?;
+        let probe = probe_rows(4);
+        let want = policy.distribution_raw(&probe, None);
+        sane(&dir, &want)?;
+        if device == Device::Cpu {
+            policy.host = Some(HostNet::new(&net));
+            let got = policy.distribution_raw(&probe, None);
+            // A disagreement would be a bug in the host forward, not in the checkpoint: serve through libtorch.
+            if let Some((i, g, w)) = first_apart(&got, &want, 1e-4) {
+                tracing::warn!(path = %dir.display(), i, got = g, want = w,
+                    "host forward disagrees with libtorch on the probe batch; serving through libtorch");
+                policy.host = None;
+            }
+        }
         Ok(policy)
     }
 
@@ -62,27 +80,57 @@ impl Policy {
             0,
             "feature rows must be {FEATURE_LEN} floats each"
         );
-        // `FoldedNet::forward` runs without gradients itself.
-        let x = inputs(raw, &self.manifest.normalization, self.device);
-        let mut out = to_host(&self.net.forward(&x));
+        let x = normalised(raw, &self.manifest.normalization);
+        let mut out = match &self.host {
+            Some(host) if x.len() <= HOST_BATCH_MAX * FEATURE_LEN => host.forward(&x),
+            // `FoldedNet::forward` runs without gradients itself.
+            _ => to_host(&self.net.forward(&to_device(x, self.device))),
+        };
         let greedy = self.manifest.policy_head == PolicyHead::Greedy;
         heads::distributions(&mut out, mask, greedy);
         out
     }
 }
 
-/// Normalised inputs `[n, 125]` of raw feature rows, on `device`. They are normalised on the host: per element
-/// the same f32 subtraction and division as the training buffer's tensor ops, without two libtorch calls.
-fn inputs(raw: &[f32], norm: &Normalization, device: Device) -> Tensor {
-    let n = (raw.len() / FEATURE_LEN) as i64;
+/// Raw feature rows normalised on the host: per element the same f32 subtraction and division as the
+/// training buffer's tensor ops, without two libtorch calls.
+fn normalised(raw: &[f32], norm: &Normalization) -> Vec<f32> {
     let mut x = raw.to_vec();
     x.chunks_exact_mut(FEATURE_LEN)
         .for_each(|row| norm.apply(row));
+    x
+}
+
+/// Normalised rows as an `[n, 125]` tensor on `device`.
+fn to_device(x: Vec<f32>, device: Device) -> Tensor {
+    let n = (x.len() / FEATURE_LEN) as i64;
     let x = Tensor::from_slice(&x).view([n, FEATURE_LEN as i64]);
     match device {
         Device::Cpu => x,
         device => x.to_device(device),
     }
+}
+
+/// Normalised inputs `[n, 125]` of raw feature rows, on `device`.
+fn inputs(raw: &[f32], norm: &Normalization, device: Device) -> Tensor {
+    to_device(normalised(raw, norm), device)
+}
+
+/// `n` deterministic rows of varied raw features for the load-time checks (zeros would leave the
+/// convolutions' weights untested).
+fn probe_rows(n: usize) -> Vec<f32> {
+    (0..n * FEATURE_LEN)
+        .map(|i| ((i * 7919) % 23) as f32 / 11.0 - 1.0)
+        .collect()
+}
+
+/// The first index where `a` and `b` differ by more than `tol`, with both values.
+fn first_apart(a: &[f32], b: &[f32], tol: f32) -> Option<(usize, f32, f32)> {
+    a.iter()
+        .zip(b)
+        .enumerate()
+        .find(|(_, (x, y))| (*x - *y).abs() > tol)
+        .map(|(i, (x, y))| (i, *x, *y))
 }
 
 fn read_dir(path: &Path) -> Result<(std::path::PathBuf, Manifest), CheckpointError> {

@@ -10,19 +10,35 @@ use tch::{Device, Kind, Tensor};
 fn round_trip_gives_the_saved_network_s_outputs() {
     let dir = tempfile::tempdir().unwrap();
     let (path, _vs, net) = common::write_random_actor(dir.path(), "m", "v1", 7);
-    let x = Tensor::randn([16, FEATURE_LEN as i64], (Kind::Float, Device::Cpu));
+    // 16 rows take the host forward on CPU, 100 take libtorch's: both must give the saved network's outputs.
+    for rows in [16, 100] {
+        check_round_trip(dir.path(), &path, &net, rows);
+    }
+    assert_eq!(
+        checkpoint::list_versions(&dir.path().join("m")).unwrap(),
+        vec!["v1"]
+    );
+}
+
+fn check_round_trip(
+    dir: &std::path::Path,
+    path: &std::path::Path,
+    net: &cac_serve::nn::PolicyNet,
+    rows: i64,
+) {
+    let x = Tensor::randn([rows, FEATURE_LEN as i64], (Kind::Float, Device::Cpu));
     let raw: Vec<f32> = Vec::try_from(&x.reshape([-1])).unwrap();
-    let served = Policy::load(&path, Device::Cpu)
+    let served = Policy::load(path, Device::Cpu)
         .unwrap()
         .distribution_raw(&raw, None);
-    let via_latest = Policy::load(&dir.path().join("m"), Device::Cpu)
+    let via_latest = Policy::load(&dir.join("m"), Device::Cpu)
         .unwrap()
         .distribution_raw(&raw, None);
     assert_eq!(
         served, via_latest,
         "the version folder and the latest pointer load different weights"
     );
-    // The server runs the network in a folded inference form and its head on the host: the saved
+    // The server runs the network in an inference form and its head on the host: the saved
     // network's own distribution up to float rounding.
     let direct = tch::no_grad(|| net.forward(&x, false).softmax(-1, Kind::Float));
     let direct: Vec<f32> = Vec::try_from(&direct.reshape([-1])).unwrap();
@@ -33,15 +49,11 @@ fn round_trip_gives_the_saved_network_s_outputs() {
         .fold(0f32, f32::max);
     assert!(
         worst < 1e-6,
-        "served distribution differs from the saved network's by {worst}"
+        "{rows} rows: served distribution differs from the saved network's by {worst}"
     );
     for row in served.chunks(10) {
         assert!((row.iter().sum::<f32>() - 1.0).abs() < 1e-5);
     }
-    assert_eq!(
-        checkpoint::list_versions(&dir.path().join("m")).unwrap(),
-        vec!["v1"]
-    );
 }
 
 #[test]

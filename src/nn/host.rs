@@ -1,0 +1,298 @@
+//! The actor's inference form on the host: its weights copied out once, and the forward pass as `gemm`
+//! products on plain slices. A serving batch is a handful of states; libtorch spends about 30 us per pass on
+//! dispatch (a dozen small ops), several times the arithmetic. Here the convolutions are im2col products
+//! (each 3 x 3 window gathered into a row, one matrix product per layer for the whole batch: 25 rows per state
+//! for conv 1, 4 for conv 2), which do only the convolution's own multiply-adds (half of the dense folded
+//! form's). Used on CPU; CUDA keeps [`super::FoldedNet`].
+use tch::Tensor;
+
+use tch::nn;
+
+use super::{Encoder, PolicyNet, C1_OUT, C2_OUT, NORM_EPS};
+use crate::action::NUM_ACTIONS;
+use crate::features::{CHANNELS, FEATURE_LEN, SIDE};
+
+const C1: usize = C1_OUT as usize;
+const C2: usize = C2_OUT as usize;
+/// Side of the map after the first pooling (4), and of conv 2's unpadded output on it (2).
+const INNER: usize = SIDE - 1;
+const SIDE2: usize = INNER - 2;
+const POSITIONS2: usize = SIDE2 * SIDE2;
+
+/// A dense layer `y = x W + b`, with `W` row-major `[inputs, outputs]`.
+struct Dense {
+    w: Vec<f32>,
+    b: Vec<f32>,
+    inputs: usize,
+}
+
+impl Dense {
+    /// From a `[inputs, outputs]` weight matrix and its bias.
+    fn new(w: &Tensor, b: &Tensor) -> Dense {
+        let inputs = w.size()[0] as usize;
+        let (w, b) = (host_values(w), host_values(b));
+        assert_eq!(w.len(), inputs * b.len(), "weight shape matches the bias");
+        Dense { w, b, inputs }
+    }
+
+    fn linear(l: &nn::Linear) -> Dense {
+        let b = l.bs.as_ref().expect("PolicyNet layers have biases");
+        Dense::new(&l.ws.detach().tr(), &b.detach())
+    }
+
+    /// A 3 x 3 convolution as a product with its im2col rows, whose values run (kh, kw, c).
+    fn conv(c: &nn::Conv2D) -> Dense {
+        let b = c.bs.as_ref().expect("PolicyNet convolutions have biases");
+        let out = c.ws.size()[0];
+        Dense::new(
+            &c.ws.detach().permute([2, 3, 1, 0]).reshape([-1, out]),
+            &b.detach(),
+        )
+    }
+
+    fn outputs(&self) -> usize {
+        self.b.len()
+    }
+
+    /// `n` rows of `x` (`n * inputs`) -> `n * outputs`, written into `out` (resized).
+    fn apply(&self, x: &[f32], n: usize, out: &mut Vec<f32>) {
+        let (k, m) = (self.inputs, self.outputs());
+        assert_eq!(x.len(), n * k, "input rows of {k} values");
+        out.clear();
+        for _ in 0..n {
+            out.extend_from_slice(&self.b);
+        }
+        // SAFETY: `x` is n x k, `self.w` is k x m (checked in `new`), `out` is n x m, all row-major and
+        // contiguous; the strides below describe exactly those buffers, and `out` does not alias the inputs.
+        unsafe {
+            gemm::gemm(
+                n,
+                m,
+                k,
+                out.as_mut_ptr(),
+                1,
+                m as isize,
+                true,
+                x.as_ptr(),
+                1,
+                k as isize,
+                self.w.as_ptr(),
+                1,
+                m as isize,
+                1.0,
+                1.0,
+                false,
+                false,
+                false,
+                gemm::Parallelism::None,
+            );
+        }
+    }
+}
+
+/// A float tensor's values in row-major order, on the host.
+fn host_values(t: &Tensor) -> Vec<f32> {
+    let flat = t.to_device(tch::Device::Cpu).contiguous().reshape([-1]);
+    Vec::<f32>::try_from(&flat).expect("PolicyNet's tensors are f32")
+}
+
+enum HostStem {
+    Conv { l1: Dense, l2: Dense },
+    Mlp { l1: Dense },
+}
+
+pub struct HostNet {
+    stem: HostStem,
+    last: Dense,
+    norm_w: Vec<f32>,
+    norm_b: Vec<f32>,
+    head: Dense,
+    slope: f32,
+}
+
+fn leaky(v: &mut [f32], slope: f32) {
+    v.iter_mut().for_each(|x| {
+        if *x < 0.0 {
+            *x *= slope
+        }
+    });
+}
+
+/// 2 x 2 stride-1 max pooling of channels-last `[n, 5, 5, C1]` maps into `[n, 4, 4, C1]`.
+fn pool_first(y: &[f32], n: usize, out: &mut Vec<f32>) {
+    out.clear();
+    let at = |s: usize, h: usize, w: usize| ((s * SIDE + h) * SIDE + w) * C1;
+    for s in 0..n {
+        for h in 0..INNER {
+            for w in 0..INNER {
+                let (a, b) = (at(s, h, w), at(s, h, w + 1));
+                let (c, d) = (at(s, h + 1, w), at(s, h + 1, w + 1));
+                out.extend((0..C1).map(|i| y[a + i].max(y[b + i]).max(y[c + i].max(y[d + i]))));
+            }
+        }
+    }
+}
+
+/// im2col of conv 1 (3 x 3, padding 1) on `[n, 5, 5, 5]` inputs in (c, h, w) order: a row of 45 values per
+/// output position, in (kh, kw, c) order. Each state is first laid out channels-last with its zero border, so
+/// that every window row is one contiguous copy.
+fn windows_first(x: &[f32], n: usize, out: &mut Vec<f32>) {
+    const PADDED: usize = SIDE + 2;
+    out.clear();
+    let mut map = [0f32; PADDED * PADDED * CHANNELS];
+    for s in x.chunks_exact(FEATURE_LEN).take(n) {
+        for (c, plane) in s.chunks_exact(SIDE * SIDE).enumerate() {
+            for (i, &v) in plane.iter().enumerate() {
+                map[((i / SIDE + 1) * PADDED + i % SIDE + 1) * CHANNELS + c] = v;
+            }
+        }
+        for h in 0..SIDE {
+            for w in 0..SIDE {
+                for kh in 0..3 {
+                    let at = ((h + kh) * PADDED + w) * CHANNELS;
+                    out.extend_from_slice(&map[at..at + 3 * CHANNELS]);
+                }
+            }
+        }
+    }
+}
+
+/// im2col of conv 2 (3 x 3, no padding) on channels-last `[n, 4, 4, C1]` maps: a row of 180 values per
+/// output position (2 x 2 of them), in (kh, kw, c) order, each window row one contiguous copy.
+fn windows_second(p: &[f32], n: usize, out: &mut Vec<f32>) {
+    out.clear();
+    for s in p.chunks_exact(INNER * INNER * C1).take(n) {
+        for h in 0..SIDE2 {
+            for w in 0..SIDE2 {
+                for kh in 0..3 {
+                    let at = ((h + kh) * INNER + w) * C1;
+                    out.extend_from_slice(&s[at..at + 3 * C1]);
+                }
+            }
+        }
+    }
+}
+
+/// The max over the four positions of `[n, 4, C2]` maps (the last pooling, 2 x 2 -> 1 x 1): `[n, C2]`.
+fn pool_last(y: &[f32], n: usize, out: &mut Vec<f32>) {
+    out.clear();
+    for s in y.chunks_exact(POSITIONS2 * C2).take(n) {
+        out.extend((0..C2).map(|c| (1..POSITIONS2).fold(s[c], |m, p| m.max(s[p * C2 + c]))));
+    }
+}
+
+impl HostNet {
+    /// Copies `net`'s weights to the host (`net` may live on any device).
+    pub fn new(net: &PolicyNet) -> HostNet {
+        let (stem, last, norm) = tch::no_grad(|| match &net.encoder {
+            Encoder::Conv { c1, c2, fc, norm } => (
+                HostStem::Conv {
+                    l1: Dense::conv(c1),
+                    l2: Dense::conv(c2),
+                },
+                fc,
+                norm,
+            ),
+            Encoder::Mlp { l1, l2, norm } => (
+                HostStem::Mlp {
+                    l1: Dense::linear(l1),
+                },
+                l2,
+                norm,
+            ),
+        });
+        let affine = |t: &Option<Tensor>| {
+            host_values(
+                &t.as_ref()
+                    .expect("PolicyNet's normalisation is affine")
+                    .detach(),
+            )
+        };
+        HostNet {
+            stem,
+            last: Dense::linear(last),
+            norm_w: affine(&norm.ws),
+            norm_b: affine(&norm.bs),
+            head: Dense::linear(&net.head),
+            slope: net.config.leaky_slope as f32,
+        }
+    }
+
+    /// Outputs (`n * 10`) for `n` normalised feature rows (`n * 125`), as `PolicyNet::forward` computes them.
+    pub fn forward(&self, x: &[f32]) -> Vec<f32> {
+        assert_eq!(x.len() % FEATURE_LEN, 0, "rows of {FEATURE_LEN} features");
+        let n = x.len() / FEATURE_LEN;
+        let (mut a, mut b) = (Vec::new(), Vec::new());
+        match &self.stem {
+            HostStem::Conv { l1, l2 } => {
+                windows_first(x, n, &mut a);
+                l1.apply(&a, n * SIDE * SIDE, &mut b);
+                pool_first(&b, n, &mut a);
+                leaky(&mut a, self.slope);
+                windows_second(&a, n, &mut b);
+                l2.apply(&b, n * POSITIONS2, &mut a);
+                pool_last(&a, n, &mut b);
+                leaky(&mut b, self.slope);
+            }
+            HostStem::Mlp { l1 } => {
+                l1.apply(x, n, &mut b);
+                leaky(&mut b, self.slope);
+            }
+        }
+        self.last.apply(&b, n, &mut a);
+        for row in a.chunks_exact_mut(self.last.outputs()) {
+            self.normalise(row);
+            leaky(row, self.slope);
+        }
+        self.head.apply(&a, n, &mut b);
+        debug_assert_eq!(b.len(), n * NUM_ACTIONS);
+        b
+    }
+
+    /// Layer normalisation of one row, with the biased variance and the affine map of `nn::layer_norm`.
+    fn normalise(&self, row: &mut [f32]) {
+        let len = row.len() as f32;
+        let mean = row.iter().sum::<f32>() / len;
+        let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / len;
+        let inv = 1.0 / (var + NORM_EPS as f32).sqrt();
+        for ((v, w), b) in row.iter_mut().zip(&self.norm_w).zip(&self.norm_b) {
+            *v = (*v - mean) * inv * w + b;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::{EncoderKind, NetConfig, PolicyNet};
+    use tch::{nn, Device, Kind};
+
+    #[test]
+    fn host_outputs_equal_the_network_s() {
+        for encoder in [EncoderKind::Conv, EncoderKind::Mlp] {
+            let vs = nn::VarStore::new(Device::Cpu);
+            let config = NetConfig {
+                encoder,
+                ..Default::default()
+            };
+            let net = PolicyNet::new(&vs.root(), &config);
+            let host = HostNet::new(&net);
+            for b in [1, 3, 64, 300] {
+                let x = Tensor::randn([b, FEATURE_LEN as i64], (Kind::Float, Device::Cpu)) * 2.0;
+                let want = tch::no_grad(|| net.forward(&x.view([b, 5, 5, 5]), false));
+                let want = Vec::<f32>::try_from(&want.reshape([-1])).unwrap();
+                let got = host.forward(&Vec::<f32>::try_from(&x.reshape([-1])).unwrap());
+                assert_eq!(got.len(), want.len());
+                let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+                let diff = got
+                    .iter()
+                    .zip(&want)
+                    .fold(0f32, |m, (g, w)| m.max((g - w).abs()));
+                assert!(
+                    diff <= 1e-5 * (1.0 + scale),
+                    "{encoder:?} batch {b}: {diff}"
+                );
+            }
+        }
+    }
+}
