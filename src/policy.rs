@@ -2,6 +2,7 @@
 //! evaluator and the server so that what is served is exactly what was evaluated.
 use std::collections::HashMap;
 use std::path::Path;
+use std::sync::Arc;
 
 use tch::{nn, Device, Tensor};
 
@@ -23,8 +24,33 @@ pub struct Policy {
     /// The loaded actor in its inference form (the same outputs, a fraction of the per-call cost).
     net: FoldedNet,
     /// On CPU, the same actor on plain slices for batches up to [`HOST_BATCH_MAX`].
-    host: Option<HostNet>,
+    host: Option<Arc<HostPolicy>>,
     device: Device,
+}
+
+/// A policy's host form (CPU only): the actor on plain slices, normalisation and head, and no libtorch
+/// state, so it is `Sync` and any thread may run it (the server runs small requests on their own worker).
+pub struct HostPolicy {
+    net: HostNet,
+    normalization: Normalization,
+    greedy: bool,
+}
+
+impl HostPolicy {
+    /// As [`Policy::distribution_raw`].
+    pub fn distribution_raw(&self, raw: &[f32], mask: Option<&[bool]>) -> Vec<f32> {
+        let mut out = self.net.forward(&normalised(raw, &self.normalization));
+        heads::distributions(&mut out, mask, self.greedy);
+        out
+    }
+}
+
+impl std::fmt::Debug for HostPolicy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("HostPolicy")
+            .field("greedy", &self.greedy)
+            .finish_non_exhaustive()
+    }
 }
 
 impl Policy {
@@ -52,7 +78,11 @@ impl Policy {
         let want = policy.distribution_raw(&probe, None);
         sane(&dir, &want)?;
         if device == Device::Cpu {
-            policy.host = Some(HostNet::new(&net));
+            policy.host = Some(Arc::new(HostPolicy {
+                net: HostNet::new(&net),
+                normalization: policy.manifest.normalization.clone(),
+                greedy: policy.manifest.policy_head == PolicyHead::Greedy,
+            }));
             let got = policy.distribution_raw(&probe, None);
             // A disagreement would be a bug in the host forward, not in the checkpoint: serve through libtorch.
             if let Some((i, g, w)) = first_apart(&got, &want, 1e-4) {
@@ -72,6 +102,11 @@ impl Policy {
         self.device
     }
 
+    /// The host form, on CPU (shared: the inference thread keeps using it too).
+    pub fn host_form(&self) -> Option<Arc<HostPolicy>> {
+        self.host.clone()
+    }
+
     /// Distributions for `n` raw (un-normalised) feature rows (`n * 125` floats), with an optional
     /// `n * 10` mask of allowed actions; returns `n * 10` probabilities.
     pub fn distribution_raw(&self, raw: &[f32], mask: Option<&[bool]>) -> Vec<f32> {
@@ -80,15 +115,19 @@ impl Policy {
             0,
             "feature rows must be {FEATURE_LEN} floats each"
         );
-        let x = normalised(raw, &self.manifest.normalization);
-        let mut out = match &self.host {
-            Some(host) if x.len() <= HOST_BATCH_MAX * FEATURE_LEN => host.forward(&x),
-            // `FoldedNet::forward` runs without gradients itself.
-            _ => to_host(&self.net.forward(&to_device(x, self.device))),
-        };
-        let greedy = self.manifest.policy_head == PolicyHead::Greedy;
-        heads::distributions(&mut out, mask, greedy);
-        out
+        match &self.host {
+            Some(host) if raw.len() <= HOST_BATCH_MAX * FEATURE_LEN => {
+                host.distribution_raw(raw, mask)
+            }
+            _ => {
+                // `FoldedNet::forward` runs without gradients itself.
+                let x = inputs(raw, &self.manifest.normalization, self.device);
+                let mut out = to_host(&self.net.forward(&x));
+                let greedy = self.manifest.policy_head == PolicyHead::Greedy;
+                heads::distributions(&mut out, mask, greedy);
+                out
+            }
+        }
     }
 }
 
@@ -101,19 +140,14 @@ fn normalised(raw: &[f32], norm: &Normalization) -> Vec<f32> {
     x
 }
 
-/// Normalised rows as an `[n, 125]` tensor on `device`.
-fn to_device(x: Vec<f32>, device: Device) -> Tensor {
-    let n = (x.len() / FEATURE_LEN) as i64;
-    let x = Tensor::from_slice(&x).view([n, FEATURE_LEN as i64]);
+/// Normalised inputs `[n, 125]` of raw feature rows, on `device`.
+fn inputs(raw: &[f32], norm: &Normalization, device: Device) -> Tensor {
+    let n = (raw.len() / FEATURE_LEN) as i64;
+    let x = Tensor::from_slice(&normalised(raw, norm)).view([n, FEATURE_LEN as i64]);
     match device {
         Device::Cpu => x,
         device => x.to_device(device),
     }
-}
-
-/// Normalised inputs `[n, 125]` of raw feature rows, on `device`.
-fn inputs(raw: &[f32], norm: &Normalization, device: Device) -> Tensor {
-    to_device(normalised(raw, norm), device)
 }
 
 /// `n` deterministic rows of varied raw features for the load-time checks (zeros would leave the

@@ -137,7 +137,12 @@ async fn admin_is_off_without_a_token() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn hot_swap_under_concurrent_load_loses_no_request() {
-    let s = common::start_server(|_, c| c.max_wait_us = 200).await;
+    // Every request through the inference thread's queue; tests/hot_swap_load.rs covers the inline path.
+    let s = common::start_server(|_, c| {
+        c.max_wait_us = 200;
+        c.inline_states = 0;
+    })
+    .await;
     common::write_random_actor(&s.models(), "m", "v2", 12);
     let stop = Arc::new(AtomicBool::new(false));
     let mut workers = Vec::new();

@@ -219,6 +219,8 @@ async fn overload_gets_429_and_resource_exhausted() {
     let s = common::start_server(|_, c| {
         c.queue_capacity = 2;
         c.max_batch = 1;
+        // Single requests too go through the queue (by default they run inline and are never refused).
+        c.inline_states = 0;
     })
     .await;
     let (lat, lng) = common::center(2, 2);
@@ -266,8 +268,9 @@ async fn overload_gets_429_and_resource_exhausted() {
 
 #[tokio::test]
 async fn a_request_past_its_deadline_gets_504_and_deadline_exceeded() {
-    // The inference thread waits 100 ms to fill a batch; requests give up after 5 ms.
+    // The inference thread waits 100 ms to fill a batch; requests (all queued) give up after 5 ms.
     let s = common::start_server(|_, c| {
+        c.inline_states = 0;
         c.max_wait_us = 100_000;
         c.request_timeout_ms = 5;
     })
@@ -287,8 +290,9 @@ async fn a_request_past_its_deadline_gets_504_and_deadline_exceeded() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shutdown_drains_in_flight_requests_and_streams() {
-    // Batches wait 300 ms to fill, so requests are still in flight when shutdown starts.
+    // Batches wait 300 ms to fill, so requests (all queued) are still in flight when shutdown starts.
     let mut s = common::start_server(|_, c| {
+        c.inline_states = 0;
         c.max_wait_us = 300_000;
         c.request_timeout_ms = 5_000;
     })

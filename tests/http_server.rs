@@ -388,3 +388,42 @@ async fn metrics_and_openapi_describe_the_server() {
     assert_eq!(documented, cac_serve::serve::openapi::served_routes());
     assert!(spec["components"]["schemas"]["Decision"].is_object());
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn inline_and_batched_requests_get_the_same_distribution() {
+    // Single requests run inline on their worker by default; `inline_states = 0` queues every one.
+    let inline = start().await;
+    let queued = common::start_server(|_, c| c.inline_states = 0).await;
+    let client = reqwest::Client::new();
+    let probs = |v: &Value| -> Vec<f64> {
+        v["actions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|a| a["prob"].as_f64().unwrap())
+            .collect()
+    };
+    for (row, col) in [(2, 1), (0, 0), (3, 5)] {
+        let (lat, lng) = common::center(row, col);
+        let body = json!({ "lat": lat, "lng": lng, "timestamp": "2016-07-04T08:00:00+08:00" });
+        let mut answers = Vec::new();
+        for s in [&inline, &queued] {
+            let resp = client
+                .post(format!("{}/v1/action", s.http))
+                .json(&body)
+                .send()
+                .await
+                .unwrap();
+            assert_eq!(resp.status(), 200);
+            answers.push(resp.json::<Value>().await.unwrap());
+        }
+        let (a, b) = (probs(&answers[0]), probs(&answers[1]));
+        let worst = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f64::max);
+        assert!(worst < 1e-6, "cell ({row}, {col}): paths differ by {worst}");
+        assert_eq!(answers[0]["model_version"], answers[1]["model_version"]);
+    }
+}

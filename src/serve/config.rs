@@ -38,6 +38,11 @@ pub struct ServeConfig {
     /// Queued states beyond which requests are refused with 429 / RESOURCE_EXHAUSTED.
     #[arg(long, env = "CAC_QUEUE_CAPACITY", default_value_t = 4096)]
     pub queue_capacity: usize,
+    /// Requests of at most this many states run the actor inline on their own worker (CPU only: the actor's
+    /// host form), for latency; larger ones, and every one when 0, are batched on the inference thread,
+    /// which serves more states per second at saturation.
+    #[arg(long, env = "CAC_INLINE_STATES", default_value_t = 8)]
+    pub inline_states: usize,
     /// Per-request deadline for inference, in milliseconds (504 / DEADLINE_EXCEEDED past it).
     #[arg(long, env = "CAC_REQUEST_TIMEOUT_MS", default_value_t = 2000)]
     pub request_timeout_ms: u64,
@@ -91,6 +96,7 @@ impl Default for ServeConfig {
             max_batch: 64,
             max_wait_us: 0,
             queue_capacity: 4096,
+            inline_states: 8,
             request_timeout_ms: 2000,
             torch_threads: 1,
             device: "auto".into(),

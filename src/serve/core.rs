@@ -5,7 +5,7 @@
 use std::borrow::Cow;
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use arc_swap::ArcSwap;
 use chrono::{DateTime, Utc};
@@ -156,6 +156,9 @@ pub struct CoreOptions {
     pub max_observations_per_request: usize,
     pub model_dir: PathBuf,
     pub device: tch::Device,
+    /// Requests of at most this many states run inline on their worker when the model has a host form
+    /// (CPU); larger ones, and every one when 0, are batched on the inference thread.
+    pub inline_states: usize,
 }
 
 #[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
@@ -339,10 +342,51 @@ impl PolicyCore {
         }
     }
 
+    /// Runs a small request on the calling worker through its model's host form: no queue and none of the
+    /// two thread hand-offs, for lower latency (at saturation, the thread's batches serve more states per
+    /// second: BENCHMARKS.md). `None` when the request must go to the inference thread.
+    fn infer_inline(&self, prepared: &[PreparedState]) -> Option<Vec<Inferred>> {
+        let model = &prepared.first()?.model;
+        let host = model.host.as_ref()?;
+        // A swap between two states' `prepare` leaves them under different models: the thread sorts that out.
+        if prepared.len() > self.options.inline_states
+            || prepared
+                .iter()
+                .any(|p| p.model.generation != model.generation)
+        {
+            return None;
+        }
+        let mut feats = Vec::with_capacity(prepared.len() * FEATURE_LEN);
+        let mut masks = Vec::with_capacity(prepared.len() * NUM_ACTIONS);
+        for p in prepared {
+            feats.extend_from_slice(&p.features);
+            masks.extend_from_slice(&p.mask);
+        }
+        let started = Instant::now();
+        let probs = host.distribution_raw(&feats, self.options.mask_actions.then_some(&masks[..]));
+        metrics::inference_batch(prepared.len(), started.elapsed());
+        let version = model.label();
+        let inferred = probs
+            .chunks_exact(NUM_ACTIONS)
+            .map(|row| Inferred {
+                probs: row.try_into().expect("rows of NUM_ACTIONS"),
+                model_version: version.clone(),
+                generation: model.generation,
+                batch_size: prepared.len(),
+            })
+            .collect();
+        Some(inferred)
+    }
+
     pub async fn decide(&self, q: &StateQuery) -> Result<Decision, ServeError> {
         let mut p = self.prepare(q)?;
-        let pending = self.submit(&mut p)?;
-        let inferred = self.wait(pending).await?;
+        let inferred = match self.infer_inline(std::slice::from_ref(&p)) {
+            Some(mut one) => one.pop().expect("one state inferred"),
+            None => {
+                let pending = self.submit(&mut p)?;
+                self.wait(pending).await?
+            }
+        };
         Ok(self.decision(q, p, inferred))
     }
 
@@ -366,6 +410,10 @@ impl PolicyCore {
                     .map_err(|e| e.within(&format!("states[{i}]")))
             })
             .collect::<Result<Vec<_>, _>>()?;
+        if let Some(inferred) = self.infer_inline(&prepared) {
+            let decided = qs.iter().zip(prepared).zip(inferred);
+            return Ok(decided.map(|((q, p), i)| self.decision(q, p, i)).collect());
+        }
         let pending = self.submit_many(&mut prepared)?;
         let deadline = tokio::time::Instant::now() + self.options.request_timeout;
         let mut out = Vec::with_capacity(qs.len());

@@ -1,7 +1,8 @@
 //! The inference thread: it owns the models (libtorch tensors are not `Sync`), gathers queued requests into
 //! a batch (dynamic batching: up to `max_batch` states, waiting at most `max_wait` for more), runs one forward
 //! pass per model in the batch and answers each request. A bounded queue turns overload into an error the
-//! adapters map to 429 / RESOURCE_EXHAUSTED.
+//! adapters map to 429 / RESOURCE_EXHAUSTED. On CPU, requests of a few states skip the thread and run on
+//! their worker through the model's host form (`PolicyCore::infer_inline`, `--inline-states`).
 //!
 //! Hot swap: a request is admitted under an [`ActiveModel`] (it holds an `Arc` of it) and is answered by
 //! exactly that model. A new model is installed on the thread before the core starts admitting requests for
@@ -17,7 +18,7 @@ use tokio::sync::oneshot;
 use crate::action::NUM_ACTIONS;
 use crate::city::City;
 use crate::features::FEATURE_LEN;
-use crate::policy::Policy;
+use crate::policy::{HostPolicy, Policy};
 use crate::serve::metrics;
 
 #[derive(Debug, Clone)]
@@ -54,6 +55,8 @@ pub struct ActiveModel {
     pub created_at: String,
     pub path: std::path::PathBuf,
     pub city: City,
+    /// The policy's host form (CPU), which small requests run on their own worker.
+    pub host: Option<Arc<HostPolicy>>,
 }
 
 impl ActiveModel {

@@ -75,6 +75,7 @@ pub async fn load_checkpoint(
             created_at: m.created_at.to_rfc3339(),
             path: dir,
             city: m.city.clone(),
+            host: policy.host_form(),
         });
         Ok((policy, active))
     })

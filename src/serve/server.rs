@@ -93,6 +93,7 @@ impl Server {
                 max_states_per_request: config.max_states_per_request,
                 max_observations_per_request: config.max_observations_per_request,
                 model_dir: config.model_dir.clone(),
+                inline_states: config.inline_states,
                 device,
             },
         ));
