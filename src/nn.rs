@@ -263,6 +263,33 @@ impl HistoryEncoder {
     }
 }
 
+/// Checks an inference form against `PolicyNet::forward` on random networks of both encoders: `forward`
+/// gives the form's `[b, 10]` outputs of `net` for `[b, 5, 5, 5]` inputs; they must agree within 1e-5.
+#[cfg(test)]
+fn assert_matches_network(batches: &[i64], forward: impl Fn(&PolicyNet, &Tensor) -> Tensor) {
+    use tch::{Device, Kind};
+    for encoder in [EncoderKind::Conv, EncoderKind::Mlp] {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let config = NetConfig {
+            encoder,
+            ..Default::default()
+        };
+        let net = PolicyNet::new(&vs.root(), &config);
+        for &b in batches {
+            let x = Tensor::randn([b, 5, 5, 5], (Kind::Float, Device::Cpu)) * 2.0;
+            let want = tch::no_grad(|| net.forward(&x, false));
+            let got = forward(&net, &x);
+            assert_eq!(got.size(), vec![b, NUM_ACTIONS as i64]);
+            let diff = (&want - &got).abs().max().double_value(&[]);
+            let scale = want.abs().max().double_value(&[]);
+            assert!(
+                diff <= 1e-5 * (1.0 + scale),
+                "{encoder:?} batch {b}: {diff}"
+            );
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -159,31 +159,9 @@ impl FoldedNet {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nn::{EncoderKind, NetConfig};
-    use tch::Device;
 
     #[test]
     fn folded_outputs_equal_the_network_s() {
-        for encoder in [EncoderKind::Conv, EncoderKind::Mlp] {
-            let vs = nn::VarStore::new(Device::Cpu);
-            let config = NetConfig {
-                encoder,
-                ..Default::default()
-            };
-            let net = PolicyNet::new(&vs.root(), &config);
-            let folded = FoldedNet::new(&net);
-            for b in [1, 3, 64] {
-                let x = Tensor::randn([b, 5, 5, 5], (Kind::Float, Device::Cpu)) * 2.0;
-                let want = tch::no_grad(|| net.forward(&x, false));
-                let got = folded.forward(&x);
-                assert_eq!(got.size(), vec![b, 10]);
-                let diff = (&want - &got).abs().max().double_value(&[]);
-                let scale = want.abs().max().double_value(&[]);
-                assert!(
-                    diff <= 1e-5 * (1.0 + scale),
-                    "{encoder:?} batch {b}: {diff}"
-                );
-            }
-        }
+        super::super::assert_matches_network(&[1, 3, 64], |net, x| FoldedNet::new(net).forward(x));
     }
 }

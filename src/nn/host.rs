@@ -264,35 +264,13 @@ impl HostNet {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nn::{EncoderKind, NetConfig, PolicyNet};
-    use tch::{nn, Device, Kind};
 
     #[test]
     fn host_outputs_equal_the_network_s() {
-        for encoder in [EncoderKind::Conv, EncoderKind::Mlp] {
-            let vs = nn::VarStore::new(Device::Cpu);
-            let config = NetConfig {
-                encoder,
-                ..Default::default()
-            };
-            let net = PolicyNet::new(&vs.root(), &config);
-            let host = HostNet::new(&net);
-            for b in [1, 3, 64, 300] {
-                let x = Tensor::randn([b, FEATURE_LEN as i64], (Kind::Float, Device::Cpu)) * 2.0;
-                let want = tch::no_grad(|| net.forward(&x.view([b, 5, 5, 5]), false));
-                let want = Vec::<f32>::try_from(&want.reshape([-1])).unwrap();
-                let got = host.forward(&Vec::<f32>::try_from(&x.reshape([-1])).unwrap());
-                assert_eq!(got.len(), want.len());
-                let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
-                let diff = got
-                    .iter()
-                    .zip(&want)
-                    .fold(0f32, |m, (g, w)| m.max((g - w).abs()));
-                assert!(
-                    diff <= 1e-5 * (1.0 + scale),
-                    "{encoder:?} batch {b}: {diff}"
-                );
-            }
-        }
+        super::super::assert_matches_network(&[1, 3, 64, 300], |net, x| {
+            let rows = Vec::<f32>::try_from(&x.reshape([-1])).unwrap();
+            let out = HostNet::new(net).forward(&rows);
+            Tensor::from_slice(&out).view([x.size()[0], NUM_ACTIONS as i64])
+        });
     }
 }
