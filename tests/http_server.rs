@@ -391,7 +391,8 @@ async fn metrics_and_openapi_describe_the_server() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn inline_and_batched_requests_get_the_same_distribution() {
-    // Single requests run inline on their worker by default; `inline_states = 0` queues every one.
+    // Single requests run inline on their worker by default; `inline_states = 0` queues every one. Both
+    // take the host forward (a batch of one); what differs is the path around it: queue, batch, reply.
     let inline = start().await;
     let queued = common::start_server(|_, c| c.inline_states = 0).await;
     let client = reqwest::Client::new();

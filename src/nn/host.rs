@@ -108,6 +108,8 @@ pub struct HostNet {
     norm_b: Vec<f32>,
     head: Dense,
     slope: f32,
+    /// The most values one state takes in any intermediate buffer, so a pass allocates each buffer once.
+    widest: usize,
 }
 
 fn leaky(v: &mut [f32], slope: f32) {
@@ -208,13 +210,29 @@ impl HostNet {
                     .detach(),
             )
         };
+        let (last, head) = (Dense::linear(last), Dense::linear(&net.head));
+        let stem_widths = match &stem {
+            HostStem::Conv { l1, l2 } => vec![
+                SIDE * SIDE * l1.inputs,
+                SIDE * SIDE * l1.outputs(),
+                POSITIONS2 * l2.inputs,
+                POSITIONS2 * l2.outputs(),
+            ],
+            HostStem::Mlp { l1 } => vec![l1.outputs()],
+        };
+        let widest = stem_widths
+            .into_iter()
+            .chain([last.outputs(), head.outputs()])
+            .max()
+            .unwrap_or(0);
         HostNet {
             stem,
-            last: Dense::linear(last),
+            last,
             norm_w: affine(&norm.ws),
             norm_b: affine(&norm.bs),
-            head: Dense::linear(&net.head),
+            head,
             slope: net.config.leaky_slope as f32,
+            widest,
         }
     }
 
@@ -222,7 +240,10 @@ impl HostNet {
     pub fn forward(&self, x: &[f32]) -> Vec<f32> {
         assert_eq!(x.len() % FEATURE_LEN, 0, "rows of {FEATURE_LEN} features");
         let n = x.len() / FEATURE_LEN;
-        let (mut a, mut b) = (Vec::new(), Vec::new());
+        let (mut a, mut b) = (
+            Vec::with_capacity(n * self.widest),
+            Vec::with_capacity(n * self.widest),
+        );
         match &self.stem {
             HostStem::Conv { l1, l2 } => {
                 windows_first(x, n, &mut a);

@@ -365,17 +365,7 @@ impl PolicyCore {
         let started = Instant::now();
         let probs = host.distribution_raw(&feats, self.options.mask_actions.then_some(&masks[..]));
         metrics::inference_batch(prepared.len(), started.elapsed());
-        let version = model.label();
-        let inferred = probs
-            .chunks_exact(NUM_ACTIONS)
-            .map(|row| Inferred {
-                probs: row.try_into().expect("rows of NUM_ACTIONS"),
-                model_version: version.clone(),
-                generation: model.generation,
-                batch_size: prepared.len(),
-            })
-            .collect();
-        Some(inferred)
+        Some(Inferred::rows(&probs, &model.label(), model.generation).collect())
     }
 
     pub async fn decide(&self, q: &StateQuery) -> Result<Decision, ServeError> {

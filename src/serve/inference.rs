@@ -75,6 +75,23 @@ pub struct Inferred {
     pub batch_size: usize,
 }
 
+impl Inferred {
+    /// One answer per row of a forward pass's `n * NUM_ACTIONS` probabilities.
+    pub(crate) fn rows<'a>(
+        probs: &'a [f32],
+        model_version: &'a str,
+        generation: u64,
+    ) -> impl Iterator<Item = Inferred> + 'a {
+        let batch_size = probs.len() / NUM_ACTIONS;
+        probs.chunks_exact(NUM_ACTIONS).map(move |row| Inferred {
+            probs: row.try_into().expect("rows of NUM_ACTIONS"),
+            model_version: model_version.to_string(),
+            generation,
+            batch_size,
+        })
+    }
+}
+
 struct Job {
     model: Arc<ActiveModel>,
     features: Vec<f32>,
@@ -296,16 +313,11 @@ fn run_batch(jobs: &mut Vec<Job>, models: &[Loaded], max_batch: usize) {
             .distribution_raw(&feats, masked.then_some(masks.as_slice()));
         metrics::inference_batch(mine.len(), started.elapsed());
         let version = loaded.policy.version();
-        let n = mine.len();
-        for (i, job) in mine.into_iter().enumerate() {
-            let mut p = [0f32; NUM_ACTIONS];
-            p.copy_from_slice(&probs[i * NUM_ACTIONS..(i + 1) * NUM_ACTIONS]);
-            let _ = job.reply.send(Inferred {
-                probs: p,
-                model_version: version.clone(),
-                generation,
-                batch_size: n,
-            });
+        for (job, inferred) in mine
+            .into_iter()
+            .zip(Inferred::rows(&probs, &version, generation))
+        {
+            let _ = job.reply.send(inferred);
         }
     }
 }
