@@ -1,12 +1,17 @@
 //! The serving request path, piece by piece, on the bundled model (`models/default`) with a live traffic
 //! value in every cell: building one state's features (locate, snapshot lookup, 5x5x5 tensor, mask); the
 //! actor's batched forward pass at batch 1, 8, 64 and 256; and the whole core path (features + queue +
-//! batching thread + inference + decision) for one state and for 64 states in one call.
+//! batching thread + inference + decision) for one state and for 64 states in one call; and the public HTTP
+//! router in process for `/v1/action` against `/healthz`.
 use std::time::Duration;
 
+use axum::body::Body;
+use axum::http::Request;
 use chrono::Utc;
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use http_body_util::BodyExt;
 use tch::Device;
+use tower::ServiceExt;
 
 use cac_serve::city::{Cell, City};
 use cac_serve::features::FEATURE_LEN;
@@ -123,6 +128,43 @@ fn bench(c: &mut Criterion) {
         b.iter(|| {
             i = (i + 64) % (qs.len() - 64);
             rt.block_on(core.decide_many(&qs[i..i + 64])).unwrap()
+        })
+    });
+    g.finish();
+
+    // The public router in process (no socket): what the HTTP adapter adds around the core path, against the
+    // static reply the load script uses as its ceiling.
+    let router = cac_serve::serve::http::router(core.clone(), 64 * 1024);
+    let bodies: Vec<String> = qs
+        .iter()
+        .map(|q| {
+            format!(
+                r#"{{"lat":{},"lng":{},"timestamp":{}}}"#,
+                q.lat,
+                q.lng,
+                q.time.timestamp()
+            )
+        })
+        .collect();
+    let call = |req: Request<Body>| {
+        let resp = rt.block_on(router.clone().oneshot(req)).unwrap();
+        assert!(resp.status().is_success(), "{}", resp.status());
+        rt.block_on(resp.into_body().collect()).unwrap().to_bytes()
+    };
+    let mut g = c.benchmark_group("serve/http_router");
+    g.throughput(Throughput::Elements(1));
+    g.bench_function("healthz", |b| {
+        b.iter(|| call(Request::get("/healthz").body(Body::empty()).unwrap()))
+    });
+    let mut i = 0;
+    g.bench_function("action_one_state", |b| {
+        b.iter(|| {
+            i = (i + 1) % bodies.len();
+            let req = Request::post("/v1/action")
+                .header("content-type", "application/json")
+                .body(Body::from(bodies[i].clone()))
+                .unwrap();
+            call(req)
         })
     });
     g.finish();

@@ -263,15 +263,23 @@ impl HistoryEncoder {
     }
 }
 
-/// Checks an inference form against `PolicyNet::forward` on random networks of both encoders: `forward`
+/// Checks an inference form against `PolicyNet::forward` on random networks of both encoders and two widths: `forward`
 /// gives the form's `[b, 10]` outputs of `net` for `[b, 5, 5, 5]` inputs; they must agree within 1e-5.
 #[cfg(test)]
 fn assert_matches_network(batches: &[i64], forward: impl Fn(&PolicyNet, &Tensor) -> Tensor) {
     use tch::{Device, Kind};
-    for encoder in [EncoderKind::Conv, EncoderKind::Mlp] {
+    // Widths that are and are not whole SIMD vectors (the host form pads them).
+    let shapes = [
+        (EncoderKind::Conv, 64),
+        (EncoderKind::Mlp, 64),
+        (EncoderKind::Conv, 30),
+        (EncoderKind::Mlp, 13),
+    ];
+    for (encoder, hidden) in shapes {
         let vs = nn::VarStore::new(Device::Cpu);
         let config = NetConfig {
             encoder,
+            hidden,
             ..Default::default()
         };
         let net = PolicyNet::new(&vs.root(), &config);
@@ -284,7 +292,7 @@ fn assert_matches_network(batches: &[i64], forward: impl Fn(&PolicyNet, &Tensor)
             let scale = want.abs().max().double_value(&[]);
             assert!(
                 diff <= 1e-5 * (1.0 + scale),
-                "{encoder:?} batch {b}: {diff}"
+                "{encoder:?} hidden {hidden} batch {b}: {diff}"
             );
         }
     }

@@ -12,73 +12,95 @@ use super::{Encoder, PolicyNet, C1_OUT, C2_OUT, NORM_EPS};
 use crate::action::NUM_ACTIONS;
 use crate::features::{CHANNELS, FEATURE_LEN, SIDE};
 
-const C1: usize = C1_OUT as usize;
-const C2: usize = C2_OUT as usize;
+/// Channel counts as the host lays them out: padded with zero channels to whole SIMD vectors (8 floats), so
+/// that `gemm` multiplies every layer's buffers as they are instead of repacking them on each call (the
+/// repacking cost as much as the products at serving batch sizes).
+const fn padded(n: usize) -> usize {
+    n.div_ceil(8) * 8
+}
+const C1P: usize = padded(C1_OUT as usize);
+const C2P: usize = padded(C2_OUT as usize);
 /// Side of the map after the first pooling (4), and of conv 2's unpadded output on it (2).
 const INNER: usize = SIDE - 1;
 const SIDE2: usize = INNER - 2;
 const POSITIONS2: usize = SIDE2 * SIDE2;
 
-/// A dense layer `y = x W + b`, with `W` row-major `[inputs, outputs]`.
+/// A dense layer `y = x W + b` on rows of `inputs` values (padded inputs meet zero weights), writing rows of
+/// `stride` values: the `outputs` real ones, then zeros.
 struct Dense {
+    /// Row-major `[inputs, stride]`.
     w: Vec<f32>,
+    /// `stride` values, zero past `outputs`.
     b: Vec<f32>,
     inputs: usize,
+    outputs: usize,
+    stride: usize,
 }
 
 impl Dense {
-    /// From a `[inputs, outputs]` weight matrix and its bias.
-    fn new(w: &Tensor, b: &Tensor) -> Dense {
-        let inputs = w.size()[0] as usize;
-        let (w, b) = (host_values(w), host_values(b));
-        assert_eq!(w.len(), inputs * b.len(), "weight shape matches the bias");
-        Dense { w, b, inputs }
+    /// From weights `[groups, in, out]` and bias `[out]`, each group's inputs padded to `group_inputs`.
+    fn new(w: &Tensor, b: &Tensor, group_inputs: i64) -> Dense {
+        let (size, outputs) = (w.size(), b.size()[0]);
+        assert_eq!(size.len(), 3, "weights are [groups, in, out]");
+        assert_eq!(size[2], outputs, "weight shape matches the bias");
+        assert!(group_inputs >= size[1], "padding only adds inputs");
+        let stride = padded(outputs as usize) as i64;
+        let w = w.constant_pad_nd([0, stride - outputs, 0, group_inputs - size[1]]);
+        Dense {
+            w: host_values(&w),
+            b: host_values(&b.constant_pad_nd([0, stride - outputs])),
+            inputs: (size[0] * group_inputs) as usize,
+            outputs: outputs as usize,
+            stride: stride as usize,
+        }
     }
 
-    fn linear(l: &nn::Linear) -> Dense {
+    /// A linear layer on rows of `inputs` values (at least its own input width).
+    fn linear(l: &nn::Linear, inputs: usize) -> Dense {
         let b = l.bs.as_ref().expect("PolicyNet layers have biases");
-        Dense::new(&l.ws.detach().tr(), &b.detach())
+        Dense::new(&l.ws.detach().tr().unsqueeze(0), &b.detach(), inputs as i64)
     }
 
-    /// A 3 x 3 convolution as a product with its im2col rows, whose values run (kh, kw, c).
-    fn conv(c: &nn::Conv2D) -> Dense {
+    /// A 3 x 3 convolution as a product with its im2col rows, whose values run (kh, kw, c) with `channels`
+    /// (at least the convolution's input channels) per window position.
+    fn conv(c: &nn::Conv2D, channels: usize) -> Dense {
         let b = c.bs.as_ref().expect("PolicyNet convolutions have biases");
-        let out = c.ws.size()[0];
-        Dense::new(
-            &c.ws.detach().permute([2, 3, 1, 0]).reshape([-1, out]),
-            &b.detach(),
-        )
+        let size = c.ws.size();
+        let w =
+            c.ws.detach()
+                .permute([2, 3, 1, 0])
+                .reshape([9, size[1], size[0]]);
+        Dense::new(&w, &b.detach(), channels as i64)
     }
 
-    fn outputs(&self) -> usize {
-        self.b.len()
-    }
-
-    /// `n` rows of `x` (`n * inputs`) -> `n * outputs`, written into `out` (resized).
+    /// `n` rows of `x` (`n * inputs`) -> `n * stride`, written into `out` (resized).
     fn apply(&self, x: &[f32], n: usize, out: &mut Vec<f32>) {
-        let (k, m) = (self.inputs, self.outputs());
+        let (k, m) = (self.inputs, self.stride);
         assert_eq!(x.len(), n * k, "input rows of {k} values");
         out.clear();
         for _ in 0..n {
             out.extend_from_slice(&self.b);
         }
+        // The product as `out^T = W^T x^T` (m x n): `W^T` is column-major with unit row stride and m a whole
+        // number of SIMD vectors, and `x^T` has unit row stride, so `gemm` packs neither (and a single row
+        // takes its matrix-vector path).
         // SAFETY: `x` is n x k, `self.w` is k x m (checked in `new`), `out` is n x m, all row-major and
         // contiguous; the strides below describe exactly those buffers, and `out` does not alias the inputs.
         unsafe {
             gemm::gemm(
-                n,
                 m,
+                n,
                 k,
                 out.as_mut_ptr(),
-                1,
                 m as isize,
+                1,
                 true,
-                x.as_ptr(),
-                1,
-                k as isize,
                 self.w.as_ptr(),
-                1,
                 m as isize,
+                1,
+                x.as_ptr(),
+                k as isize,
+                1,
                 1.0,
                 1.0,
                 false,
@@ -120,16 +142,22 @@ fn leaky(v: &mut [f32], slope: f32) {
     });
 }
 
-/// 2 x 2 stride-1 max pooling of channels-last `[n, 5, 5, C1]` maps into `[n, 4, 4, C1]`.
+/// 2 x 2 stride-1 max pooling of channels-last `[n, 5, 5, C1P]` maps into `[n, 4, 4, C1P]`. Whole pixels
+/// as fixed-size arrays, so the channel loop compiles to vector maxima without bounds checks.
 fn pool_first(y: &[f32], n: usize, out: &mut Vec<f32>) {
     out.clear();
-    let at = |s: usize, h: usize, w: usize| ((s * SIDE + h) * SIDE + w) * C1;
-    for s in 0..n {
-        for h in 0..INNER {
-            for w in 0..INNER {
-                let (a, b) = (at(s, h, w), at(s, h, w + 1));
-                let (c, d) = (at(s, h + 1, w), at(s, h + 1, w + 1));
-                out.extend((0..C1).map(|i| y[a + i].max(y[b + i]).max(y[c + i].max(y[d + i]))));
+    out.resize(n * INNER * INNER * C1P, 0.0);
+    let maps = y.chunks_exact(SIDE * SIDE * C1P);
+    for (map, pooled) in maps.zip(out.chunks_exact_mut(INNER * INNER * C1P)) {
+        let px = |h: usize, w: usize| -> &[f32; C1P] {
+            map[(h * SIDE + w) * C1P..][..C1P].try_into().unwrap()
+        };
+        for (i, o) in pooled.chunks_exact_mut(C1P).enumerate() {
+            let o: &mut [f32; C1P] = o.try_into().unwrap();
+            let (h, w) = (i / INNER, i % INNER);
+            let (a, b, c, d) = (px(h, w), px(h, w + 1), px(h + 1, w), px(h + 1, w + 1));
+            for k in 0..C1P {
+                o[k] = a[k].max(b[k]).max(c[k].max(d[k]));
             }
         }
     }
@@ -159,27 +187,38 @@ fn windows_first(x: &[f32], n: usize, out: &mut Vec<f32>) {
     }
 }
 
-/// im2col of conv 2 (3 x 3, no padding) on channels-last `[n, 4, 4, C1]` maps: a row of 180 values per
+/// im2col of conv 2 (3 x 3, no padding) on channels-last `[n, 4, 4, C1P]` maps: a row of 9 * C1P values per
 /// output position (2 x 2 of them), in (kh, kw, c) order, each window row one contiguous copy.
 fn windows_second(p: &[f32], n: usize, out: &mut Vec<f32>) {
     out.clear();
-    for s in p.chunks_exact(INNER * INNER * C1).take(n) {
+    for s in p.chunks_exact(INNER * INNER * C1P).take(n) {
         for h in 0..SIDE2 {
             for w in 0..SIDE2 {
                 for kh in 0..3 {
-                    let at = ((h + kh) * INNER + w) * C1;
-                    out.extend_from_slice(&s[at..at + 3 * C1]);
+                    let at = ((h + kh) * INNER + w) * C1P;
+                    out.extend_from_slice(&s[at..at + 3 * C1P]);
                 }
             }
         }
     }
 }
 
-/// The max over the four positions of `[n, 4, C2]` maps (the last pooling, 2 x 2 -> 1 x 1): `[n, C2]`.
+/// The max over the four positions of `[n, 4, C2P]` maps (the last pooling, 2 x 2 -> 1 x 1): `[n, C2P]`.
 fn pool_last(y: &[f32], n: usize, out: &mut Vec<f32>) {
     out.clear();
-    for s in y.chunks_exact(POSITIONS2 * C2).take(n) {
-        out.extend((0..C2).map(|c| (1..POSITIONS2).fold(s[c], |m, p| m.max(s[p * C2 + c]))));
+    out.resize(n * C2P, 0.0);
+    for (map, o) in y
+        .chunks_exact(POSITIONS2 * C2P)
+        .zip(out.chunks_exact_mut(C2P))
+    {
+        let o: &mut [f32; C2P] = o.try_into().unwrap();
+        o.copy_from_slice(&map[..C2P]);
+        for p in map.chunks_exact(C2P).skip(1) {
+            let p: &[f32; C2P] = p.try_into().unwrap();
+            for k in 0..C2P {
+                o[k] = o[k].max(p[k]);
+            }
+        }
     }
 }
 
@@ -189,19 +228,17 @@ impl HostNet {
         let (stem, last, norm) = tch::no_grad(|| match &net.encoder {
             Encoder::Conv { c1, c2, fc, norm } => (
                 HostStem::Conv {
-                    l1: Dense::conv(c1),
-                    l2: Dense::conv(c2),
+                    l1: Dense::conv(c1, CHANNELS),
+                    l2: Dense::conv(c2, C1P),
                 },
-                fc,
+                Dense::linear(fc, C2P),
                 norm,
             ),
-            Encoder::Mlp { l1, l2, norm } => (
-                HostStem::Mlp {
-                    l1: Dense::linear(l1),
-                },
-                l2,
-                norm,
-            ),
+            Encoder::Mlp { l1, l2, norm } => {
+                let l1 = Dense::linear(l1, FEATURE_LEN);
+                let l2 = Dense::linear(l2, l1.stride);
+                (HostStem::Mlp { l1 }, l2, norm)
+            }
         });
         let affine = |t: &Option<Tensor>| {
             host_values(
@@ -210,19 +247,20 @@ impl HostNet {
                     .detach(),
             )
         };
-        let (last, head) = (Dense::linear(last), Dense::linear(&net.head));
+        let head = tch::no_grad(|| Dense::linear(&net.head, last.stride));
+        assert_eq!(head.outputs, NUM_ACTIONS, "the head scores every action");
         let stem_widths = match &stem {
             HostStem::Conv { l1, l2 } => vec![
                 SIDE * SIDE * l1.inputs,
-                SIDE * SIDE * l1.outputs(),
+                SIDE * SIDE * l1.stride,
                 POSITIONS2 * l2.inputs,
-                POSITIONS2 * l2.outputs(),
+                POSITIONS2 * l2.stride,
             ],
-            HostStem::Mlp { l1 } => vec![l1.outputs()],
+            HostStem::Mlp { l1 } => vec![l1.stride],
         };
         let widest = stem_widths
             .into_iter()
-            .chain([last.outputs(), head.outputs()])
+            .chain([last.stride, head.stride])
             .max()
             .unwrap_or(0);
         HostNet {
@@ -261,13 +299,18 @@ impl HostNet {
             }
         }
         self.last.apply(&b, n, &mut a);
-        for row in a.chunks_exact_mut(self.last.outputs()) {
+        for row in a.chunks_exact_mut(self.last.stride) {
+            // The padding stays zero: it meets the head's zero weights.
+            let row = &mut row[..self.last.outputs];
             self.normalise(row);
             leaky(row, self.slope);
         }
         self.head.apply(&a, n, &mut b);
-        debug_assert_eq!(b.len(), n * NUM_ACTIONS);
-        b
+        let mut out = Vec::with_capacity(n * NUM_ACTIONS);
+        for row in b.chunks_exact(self.head.stride) {
+            out.extend_from_slice(&row[..NUM_ACTIONS]);
+        }
+        out
     }
 
     /// Layer normalisation of one row, with the biased variance and the affine map of `nn::layer_norm`.
