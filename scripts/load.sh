@@ -2,18 +2,21 @@
 # Serving load benchmark, loopback only and bounded in requests and time (BENCHMARKS.md, "Serving"):
 #   1. the release server on a copy of models/default with a populated SQLite traffic store;
 #   2. wrk at each concurrency against GET /healthz (a static JSON reply through the same HTTP stack: the
-#      ceiling) and POST /v1/action, reporting /v1/action as a ratio of the ceiling;
+#      ceiling) and POST /v1/action in alternating rounds, reporting /v1/action as a ratio of the ceiling
+#      (per round, and the median);
 #   3. oha at a fixed rate of half the peak /v1/action throughput: p50 / p99 / p99.9 there; then the same rate
 #      evenly paced by examples/loadgen http-rate (oha's -q sends in 1 ms bursts), latency from each scheduled time;
 #   4. StreamActions over many gRPC streams (examples/loadgen);
 #   5. 50 hot swaps under HTTP load: no failed request, every model_version active while in flight;
 #   6. a soak of CAC_LOAD_SOAK_REQUESTS requests (default 1 M) with the server's RSS sampled throughout.
-# Knobs: CAC_LOAD_SECONDS (per wrk run, default 10), CAC_LOAD_CONCURRENCY ("16 64 256"), CAC_LOAD_PORT_BASE
+# Knobs: CAC_LOAD_SECONDS (per wrk run and per paced run, default 5), CAC_LOAD_ROUNDS (alternating
+# /healthz-/v1/action pairs per concurrency, default 3), CAC_LOAD_CONCURRENCY ("16 64 256"), CAC_LOAD_PORT_BASE
 # (18080: HTTP, +1 gRPC, +2 admin), CAC_LOAD_DIR (runs/load), CAC_LOAD_SKIP (any of "http grpc swap soak": steps to skip).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
-SECS="${CAC_LOAD_SECONDS:-10}"
+SECS="${CAC_LOAD_SECONDS:-5}"
+ROUNDS="${CAC_LOAD_ROUNDS:-3}"
 read -r -a CONCURRENCY <<< "${CAC_LOAD_CONCURRENCY:-16 64 256}"
 SOAK="${CAC_LOAD_SOAK_REQUESTS:-1000000}"
 PORT="${CAC_LOAD_PORT_BASE:-18080}"
@@ -65,8 +68,8 @@ SUMMARY="$OUT/summary.md"
 {
   echo "# scripts/load.sh, $(date -u +%FT%TZ), $(nproc) cores, ${SECS} s per wrk run"
   echo
-  echo "| endpoint | connections | req/s | p50 ms | p99 ms | p99.9 ms | failed | ratio to /healthz |"
-  echo "| --- | --- | --- | --- | --- | --- | --- | --- |"
+  echo "| endpoint | connections | round | req/s | p50 ms | p99 ms | p99.9 ms | failed | ratio to /healthz |"
+  echo "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"
 } > "$SUMMARY"
 field() { sed -n "s/.* $1=\([0-9.]*\).*/\1/p" <<< "$2"; }
 ms() { awk -v u="$1" 'BEGIN { printf "%.3f", u / 1000 }'; }
@@ -77,20 +80,30 @@ wrk_run() { # endpoint connections [bodies]
   wrk -t 2 -c "$2" -d "${SECS}s" --latency -s scripts/load/wrk.lua "$url" "${args[@]}" | grep '^WRK '
 }
 if ! skip http; then
-step "wrk: /healthz (ceiling) and /v1/action at ${CONCURRENCY[*]} connections, ${SECS} s each"
+step "wrk: /healthz (ceiling) and /v1/action at ${CONCURRENCY[*]} connections, $ROUNDS alternating rounds of ${SECS} s"
 curl -sf -X POST -H 'content-type: application/json' -d "$(head -1 "$OUT/bodies.jsonl")" "$HTTP/v1/action" > /dev/null
+RATIOS=()
 for c in "${CONCURRENCY[@]}"; do
-  hello=$(wrk_run /healthz "$c")
-  action=$(wrk_run /v1/action "$c" "$OUT/bodies.jsonl")
-  ratio=$(awk -v a="$(field rps "$action")" -v h="$(field rps "$hello")" 'BEGIN { printf "%.2f", a / h }')
-  for pair in "/healthz|$hello|1.00" "/v1/action|$action|$ratio"; do
-    IFS='|' read -r ep line r <<< "$pair"
-    printf '| %s | %s | %.0f | %s | %s | %s | %d | %s |\n' "$ep" "$c" "$(field rps "$line")" \
-      "$(ms "$(field p50_us "$line")")" "$(ms "$(field p99_us "$line")")" "$(ms "$(field p999_us "$line")")" \
-      "$(( $(field non2xx "$line") + $(field socket_errors "$line") ))" "$r" | tee -a "$SUMMARY"
+  # Alternating rounds: the VM's speed drifts by tens of percent within a minute, and a ratio of two runs
+  # taken back to back is only as good as the drift between them.
+  ratios=()
+  for round in $(seq "$ROUNDS"); do
+    hello=$(wrk_run /healthz "$c")
+    action=$(wrk_run /v1/action "$c" "$OUT/bodies.jsonl")
+    ratio=$(awk -v a="$(field rps "$action")" -v h="$(field rps "$hello")" 'BEGIN { printf "%.2f", a / h }')
+    ratios+=("$ratio")
+    for pair in "/healthz|$hello|1.00" "/v1/action|$action|$ratio"; do
+      IFS='|' read -r ep line r <<< "$pair"
+      printf '| %s | %s | %s | %.0f | %s | %s | %s | %d | %s |\n' "$ep" "$c" "$round" "$(field rps "$line")" \
+        "$(ms "$(field p50_us "$line")")" "$(ms "$(field p99_us "$line")")" "$(ms "$(field p999_us "$line")")" \
+        "$(( $(field non2xx "$line") + $(field socket_errors "$line") ))" "$r" | tee -a "$SUMMARY"
+    done
+    PEAK=$(awk -v p="$PEAK" -v a="$(field rps "$action")" 'BEGIN { print (a > p ? a : p) }')
   done
-  PEAK=$(awk -v p="$PEAK" -v a="$(field rps "$action")" 'BEGIN { print (a > p ? a : p) }')
+  RATIOS+=("$c connections: median $(printf '%s\n' "${ratios[@]}" | sort -n | awk '{ v[NR] = $1 } END { print v[int((NR + 1) / 2)] }') (rounds: ${ratios[*]})")
 done
+echo -e "\n/v1/action as a ratio of /healthz, median over $ROUNDS alternating rounds:" | tee -a "$SUMMARY"
+printf -- '- %s\n' "${RATIOS[@]}" | tee -a "$SUMMARY"
 
 HALF=$(awk -v p="$PEAK" 'BEGIN { printf "%d", p / 2 }')
 step "oha: /v1/action at a fixed $HALF req/s (half of the peak $PEAK), 64 connections, ${SECS} s"

@@ -55,6 +55,21 @@ fn micros(d: Duration) -> u32 {
     d.as_micros().min(u32::MAX as u128) as u32
 }
 
+/// CPU time (user + system, all threads) this process has used so far, from `/proc/self/stat`: the
+/// generator's share of the machine it shares with the server. Zero where that file cannot be read.
+fn own_cpu() -> Duration {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    // The fields after the parenthesised command name; utime and stime are the 14th and 15th overall.
+    let after_name = stat.rsplit_once(')').map(|(_, rest)| rest).unwrap_or("");
+    let ticks: u64 = after_name
+        .split_whitespace()
+        .skip(11)
+        .take(2)
+        .filter_map(|f| f.parse::<u64>().ok())
+        .sum();
+    Duration::from_secs_f64(ticks as f64 / rustix::param::clock_ticks_per_second() as f64)
+}
+
 /// Releases the scheduled send times of `total` requests at `rate` into `tx`: each tick, every send then
 /// due. Ticks rather than one wake per send keep the pacer's and the runtime's wake-ups (syscalls on both
 /// sides) to one per tick; a send leaves at most one tick late, and that lateness counts in its latency.
@@ -143,7 +158,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let total = (args.rate * args.seconds as f64).round() as u64;
     let (tx, rx) = mpsc::unbounded_channel();
     let schedule = Arc::new(Mutex::new(rx));
-    let (tallies, wall) = runtime.block_on(async {
+    let (tallies, wall, cpu) = runtime.block_on(async {
         let tasks: Vec<_> = (0..args.connections)
             .map(|c| {
                 let first = c * 7919;
@@ -157,6 +172,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .collect();
         // Connections open first; the schedule starts once they had time to.
         tokio::time::sleep(Duration::from_millis(50)).await;
+        let cpu_before = own_cpu();
         let start = Instant::now();
         let (rate, tick) = (args.rate, Duration::from_micros(args.tick_us.max(1)));
         let pacer = std::thread::spawn(move || pace(tx, start, rate, total, tick));
@@ -165,7 +181,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             tallies.push(t.await?);
         }
         pacer.join().expect("pacing thread");
-        anyhow::Ok((tallies, start.elapsed()))
+        anyhow::Ok((tallies, start.elapsed(), own_cpu() - cpu_before))
     })?;
     let mut all = Tally::default();
     for t in tallies {
@@ -187,7 +203,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let dispatch = Latencies::new(all.dispatch_us);
     println!(
         "Paced {:.0} req/s ({} connections, {} s, loadgen http-rate): {} ok, {} failed of {} scheduled, \
-         {:.0} req/s; latency from the scheduled time {}; dispatch lag p99 {:.3} ms",
+         {:.0} req/s; latency from the scheduled time {}; dispatch lag p99 {:.3} ms; generator CPU {:.2} cores \
+         ({:.1} us per request)",
         args.rate,
         args.connections,
         args.seconds,
@@ -197,6 +214,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         done as f64 / wall.as_secs_f64(),
         latency.summary(),
         dispatch.percentile(99.0).as_secs_f64() * 1e3,
+        cpu.as_secs_f64() / wall.as_secs_f64(),
+        cpu.as_secs_f64() * 1e6 / done.max(1) as f64,
     );
     Ok(())
 }
