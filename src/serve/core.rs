@@ -218,6 +218,26 @@ pub fn action_mask(city: &City, cell: Cell) -> ([bool; NUM_ACTIONS], [Option<u32
     (mask, target)
 }
 
+/// A state in an inaccessible cell whose in-grid neighbours are all inaccessible (the middle of the sea) has
+/// no allowed action: an error that says so, rather than a distribution over moves that are all masked.
+fn some_action_allowed(
+    q: &StateQuery,
+    cell: Cell,
+    mask: &[bool; NUM_ACTIONS],
+) -> Result<(), ServeError> {
+    if mask.iter().any(|&allowed| allowed) {
+        return Ok(());
+    }
+    Err(ServeError::bad(
+        "lat",
+        format!(
+            "({}, {}) lies in cell (row {}, col {}), which is inaccessible and has no accessible neighbour: \
+             no action is allowed there",
+            q.lat, q.lng, cell.row, cell.col
+        ),
+    ))
+}
+
 impl PolicyCore {
     pub(crate) fn new(
         first: Arc<ActiveModel>,
@@ -258,6 +278,9 @@ impl PolicyCore {
         let mut features = vec![0f32; FEATURE_LEN];
         let gaps = build_raw(&model.city, &view, cell, time, &mut features);
         let (mask, targets) = action_mask(&model.city, cell);
+        if self.options.mask_actions {
+            some_action_allowed(q, cell, &mask)?;
+        }
         let report = FeatureReport {
             missing: gaps.missing,
             stale: view.stale(),
@@ -521,5 +544,64 @@ impl PolicyCore {
             store: store.backend().into(),
             store_error: err,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::city::{BBox, FareRule};
+
+    /// 4 x 5 cells; the 3 x 3 block around (1, 1) is inaccessible.
+    fn city_with_a_lake() -> City {
+        City::new(
+            "lake",
+            BBox {
+                min_lat: 22.5,
+                min_lng: 114.0,
+                max_lat: 22.5 + 4.0 * 0.009,
+                max_lng: 114.0 + 5.0 * 0.0097,
+            },
+            1000.0,
+            4,
+            5,
+            "Asia/Shanghai",
+            vec![],
+            FareRule::shenzhen(),
+            vec![0, 1, 2, 5, 6, 7, 10, 11, 12],
+        )
+        .unwrap()
+    }
+
+    fn query_at(city: &City, cell: Cell) -> StateQuery {
+        let (lat, lng) = city.cell_center(cell);
+        StateQuery {
+            lat,
+            lng,
+            time: Utc::now(),
+            sample: false,
+            seed: None,
+        }
+    }
+
+    #[test]
+    fn a_cell_with_no_allowed_action_is_refused_and_its_shore_is_served() {
+        let city = city_with_a_lake();
+        let middle = Cell { row: 1, col: 1 };
+        let (mask, _) = action_mask(&city, middle);
+        assert!(mask.iter().all(|&allowed| !allowed));
+        let err = some_action_allowed(&query_at(&city, middle), middle, &mask).unwrap_err();
+        assert_eq!(err.field(), Some("lat"));
+        assert!(err.to_string().contains("no accessible neighbour"), "{err}");
+        // In the lake but at its shore: the moves onto land are allowed, STAY and PICKUP are not.
+        let shore = Cell { row: 2, col: 2 };
+        let (mask, _) = action_mask(&city, shore);
+        let allowed: Vec<&str> = Action::ALL
+            .iter()
+            .filter(|a| mask[a.index()])
+            .map(|a| a.name())
+            .collect();
+        assert_eq!(allowed, ["N", "NE", "E", "SE", "NW"]);
+        assert!(some_action_allowed(&query_at(&city, shore), shore, &mask).is_ok());
     }
 }
