@@ -380,6 +380,11 @@ pub(crate) mod tests {
 
     /// A 4 x 5 test city around Shenzhen with one blocked cell and two POIs.
     pub fn tiny_city() -> City {
+        tiny_city_blocking(vec![7])
+    }
+
+    /// The same 4 x 5 city with the given cells (ids) inaccessible.
+    pub fn tiny_city_blocking(inaccessible: Vec<u32>) -> City {
         City::new(
             "tiny",
             BBox {
@@ -407,7 +412,7 @@ pub(crate) mod tests {
                 },
             ],
             FareRule::shenzhen(),
-            vec![7],
+            inaccessible,
         )
         .unwrap()
     }

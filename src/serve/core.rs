@@ -550,27 +550,11 @@ impl PolicyCore {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::city::{BBox, FareRule};
+    use crate::city::tests::tiny_city_blocking;
 
-    /// 4 x 5 cells; the 3 x 3 block around (1, 1) is inaccessible.
+    /// The 4 x 5 test city with the 3 x 3 block around (1, 1) inaccessible.
     fn city_with_a_lake() -> City {
-        City::new(
-            "lake",
-            BBox {
-                min_lat: 22.5,
-                min_lng: 114.0,
-                max_lat: 22.5 + 4.0 * 0.009,
-                max_lng: 114.0 + 5.0 * 0.0097,
-            },
-            1000.0,
-            4,
-            5,
-            "Asia/Shanghai",
-            vec![],
-            FareRule::shenzhen(),
-            vec![0, 1, 2, 5, 6, 7, 10, 11, 12],
-        )
-        .unwrap()
+        tiny_city_blocking(vec![0, 1, 2, 5, 6, 7, 10, 11, 12])
     }
 
     fn query_at(city: &City, cell: Cell) -> StateQuery {
