@@ -19,7 +19,7 @@ use crate::features::{build_raw, FEATURE_LEN, TRAFFIC_CHANNELS, TRAFFIC_NAMES};
 use crate::serve::inference::{ActiveModel, InferenceError, InferenceHandle, Inferred, Pending};
 use crate::serve::metrics;
 use crate::serve::models::ModelRegistry;
-use crate::serve::snapshot::TrafficFeed;
+use crate::serve::snapshot::{FeatureSource, TrafficFeed};
 use crate::serve::store::{IngestOutcome, LiveRow};
 
 /// Event times further ahead of the server clock than this are refused (they would shadow real data).
@@ -54,7 +54,7 @@ pub struct FeatureReport {
     /// Neighbourhood cells whose live value was older than the live age limit and fell back to the profile.
     pub stale: u32,
     /// `live`, `profile`, `mixed` or `none`: what the neighbourhood's traffic values came from.
-    pub source: String,
+    pub source: FeatureSource,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
@@ -284,9 +284,9 @@ impl PolicyCore {
         let report = FeatureReport {
             missing: gaps.missing,
             stale: view.stale(),
-            source: view.source().to_string(),
+            source: view.source(),
         };
-        metrics::features(report.missing, report.stale, view.source());
+        metrics::features(report.missing, report.stale, report.source);
         Ok(PreparedState {
             model,
             cell,

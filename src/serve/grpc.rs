@@ -109,7 +109,7 @@ pub fn response_of(request_id: String, d: Decision) -> pb::ActionResponse {
         features: Some(pb::FeatureReport {
             missing: d.features.missing,
             stale: d.features.stale,
-            source: d.features.source,
+            source: d.features.source.as_str().to_string(),
         }),
     }
 }

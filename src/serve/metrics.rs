@@ -7,6 +7,8 @@ use axum::http::{Method, StatusCode};
 use metrics::{counter, gauge, histogram, Counter, Histogram, SharedString};
 use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
 
+use crate::serve::snapshot::FeatureSource;
+
 static HANDLE: OnceLock<Option<PrometheusHandle>> = OnceLock::new();
 
 const LATENCY_BUCKETS: &[f64] = &[
@@ -111,16 +113,13 @@ pub fn grpc_request(method: &'static str, code: &str, elapsed: Duration) {
         .record(elapsed.as_secs_f64());
 }
 
-/// The sources [`features`] counts (what `SnapshotView::source` reports).
-const FEATURE_SOURCES: [&str; 4] = ["live", "profile", "mixed", "none"];
-
 /// Handles of the metrics recorded for every state and batch, registered once: a `counter!` call builds its
 /// key and looks it up in the registry each time. They bind to the recorder installed at first use, so
 /// that use installs ours first (as the server does at start).
 struct PerState {
     missing: Counter,
     stale: Counter,
-    sources: [Counter; FEATURE_SOURCES.len()],
+    sources: [Counter; FeatureSource::ALL.len()],
     queue: Histogram,
     batch_size: Histogram,
     forward: Histogram,
@@ -133,7 +132,8 @@ fn per_state() -> &'static PerState {
         PerState {
             missing: counter!("cac_features_missing_total"),
             stale: counter!("cac_features_stale_total"),
-            sources: FEATURE_SOURCES.map(|s| counter!("cac_features_source_total", "source" => s)),
+            sources: FeatureSource::ALL
+                .map(|s| counter!("cac_features_source_total", "source" => s.as_str())),
             queue: histogram!("cac_inference_queue_seconds"),
             batch_size: histogram!("cac_inference_batch_size"),
             forward: histogram!("cac_inference_forward_seconds"),
@@ -156,14 +156,11 @@ pub fn rejected(reason: &'static str) {
 }
 
 /// Per served state: neighbourhood cells without data, cells whose live value was stale, and the source.
-pub fn features(missing: u32, stale: u32, source: &'static str) {
+pub fn features(missing: u32, stale: u32, source: FeatureSource) {
     let h = per_state();
     h.missing.increment(missing as u64);
     h.stale.increment(stale as u64);
-    match FEATURE_SOURCES.iter().position(|s| *s == source) {
-        Some(i) => h.sources[i].increment(1),
-        None => counter!("cac_features_source_total", "source" => source).increment(1),
-    }
+    h.sources[source as usize].increment(1);
 }
 
 pub fn traffic_ingested(accepted: u32, ignored: u32) {

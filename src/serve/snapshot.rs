@@ -15,6 +15,8 @@ use arc_swap::ArcSwap;
 use chrono::Utc;
 use tokio::sync::{watch, Notify};
 
+use serde::{Deserialize, Serialize};
+
 use crate::city::{Cell, TimeSlot};
 use crate::features::{Traffic, TrafficLookup};
 use crate::serve::metrics;
@@ -226,13 +228,45 @@ impl SnapshotView<'_> {
         self.stale.get()
     }
 
-    /// `live`, `profile`, `mixed` (both) or `none` (no data in the neighbourhood).
-    pub fn source(&self) -> &'static str {
+    /// Where the values looked up so far came from.
+    pub fn source(&self) -> FeatureSource {
         match (self.live.get() > 0, self.profile.get() > 0) {
-            (true, false) => "live",
-            (false, true) => "profile",
-            (true, true) => "mixed",
-            (false, false) => "none",
+            (true, false) => FeatureSource::Live,
+            (false, true) => FeatureSource::Profile,
+            (true, true) => FeatureSource::Mixed,
+            (false, false) => FeatureSource::None,
+        }
+    }
+}
+
+/// Where a state's neighbourhood traffic values came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum FeatureSource {
+    /// Live observations only.
+    Live,
+    /// The historical profile only.
+    Profile,
+    /// Both.
+    Mixed,
+    /// No data in the neighbourhood.
+    None,
+}
+
+impl FeatureSource {
+    pub const ALL: [FeatureSource; 4] = [
+        FeatureSource::Live,
+        FeatureSource::Profile,
+        FeatureSource::Mixed,
+        FeatureSource::None,
+    ];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            FeatureSource::Live => "live",
+            FeatureSource::Profile => "profile",
+            FeatureSource::Mixed => "mixed",
+            FeatureSource::None => "none",
         }
     }
 }
@@ -428,6 +462,6 @@ mod tests {
         let view = snap.view(100_000);
         let _ = view.traffic(c0, t);
         let _ = view.traffic(c1, t);
-        assert_eq!((view.stale(), view.source()), (2, "profile"));
+        assert_eq!((view.stale(), view.source().as_str()), (2, "profile"));
     }
 }
