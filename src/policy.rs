@@ -78,20 +78,39 @@ impl Policy {
         let want = policy.distribution_raw(&probe, None);
         sane(&dir, &want)?;
         if device == Device::Cpu {
-            policy.host = Some(Arc::new(HostPolicy {
-                net: HostNet::new(&net),
-                normalization: policy.manifest.normalization.clone(),
-                greedy: policy.manifest.policy_head == PolicyHead::Greedy,
-            }));
-            let got = policy.distribution_raw(&probe, None);
-            // A disagreement would be a bug in the host forward, not in the checkpoint: serve through libtorch.
-            if let Some((i, g, w)) = first_apart(&got, &want, 1e-4) {
-                tracing::warn!(path = %dir.display(), i, got = g, want = w,
-                    "host forward disagrees with libtorch on the probe batch; serving through libtorch");
-                policy.host = None;
-            }
+            let host = policy.host_policy_of(&net);
+            policy.adopt_host_form(host, &probe, &want, &dir);
         }
         Ok(policy)
+    }
+
+    /// `net` in the host form, with this policy's normalisation and head.
+    fn host_policy_of(&self, net: &PolicyNet) -> HostPolicy {
+        HostPolicy {
+            net: HostNet::new(net),
+            normalization: self.manifest.normalization.clone(),
+            greedy: self.manifest.policy_head == PolicyHead::Greedy,
+        }
+    }
+
+    /// Serves small batches through `host` if it gives libtorch's distribution (`want`) on the probe batch.
+    /// A disagreement would be a bug in the host forward, not in the checkpoint: it is logged, and libtorch
+    /// keeps serving every batch.
+    fn adopt_host_form(
+        &mut self,
+        host: HostPolicy,
+        probe: &[f32],
+        want: &[f32],
+        dir: &Path,
+    ) -> bool {
+        let got = host.distribution_raw(probe, None);
+        if let Some((i, g, w)) = first_apart(&got, want, 1e-4) {
+            tracing::warn!(path = %dir.display(), i, got = g, want = w,
+                "host forward disagrees with libtorch on the probe batch; serving through libtorch");
+            return false;
+        }
+        self.host = Some(Arc::new(host));
+        true
     }
 
     pub fn version(&self) -> String {
@@ -446,7 +465,34 @@ pub fn sample_index(probs: &[f32], u: f32) -> usize {
 
 #[cfg(test)]
 mod tests {
-    use super::sample_index;
+    use super::*;
+
+    #[test]
+    fn a_host_form_that_disagrees_with_libtorch_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let city = crate::city::tests::tiny_city();
+        let path = write_initialised(&dir.path().join("m"), "v1", city, 3).unwrap();
+        let mut policy = Policy::load(&path, Device::Cpu).unwrap();
+        assert!(
+            policy.host_form().is_some(),
+            "a CPU policy serves small batches on the host"
+        );
+        policy.host = None;
+        let probe = probe_rows(4);
+        let want = policy.distribution_raw(&probe, None);
+        // The host form of another network: what a bug in the host forward would look like.
+        tch::manual_seed(4);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let other = PolicyNet::new(&(vs.root() / ACTOR_PATH), &policy.manifest.network);
+        let wrong = policy.host_policy_of(&other);
+        assert!(!policy.adopt_host_form(wrong, &probe, &want, &path));
+        assert!(policy.host_form().is_none());
+        assert_eq!(
+            policy.distribution_raw(&probe, None),
+            want,
+            "libtorch keeps serving"
+        );
+    }
 
     #[test]
     fn sampling_respects_zero_mass() {
