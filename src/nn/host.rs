@@ -4,9 +4,7 @@
 //! (each 3 x 3 window gathered into a row, one matrix product per layer for the whole batch: 25 rows per state
 //! for conv 1, 4 for conv 2), which do only the convolution's own multiply-adds (half of the dense folded
 //! form's). Used on CPU; CUDA keeps [`super::FoldedNet`].
-use tch::Tensor;
-
-use tch::nn;
+use tch::{nn, Tensor};
 
 use super::{Encoder, PolicyNet, C1_OUT, C2_OUT, NORM_EPS};
 use crate::action::NUM_ACTIONS;
@@ -163,9 +161,22 @@ fn pool_first(y: &[f32], n: usize, out: &mut Vec<f32>) {
     }
 }
 
+/// The 3 x 3 windows of one channels-last `side x side` map with `channels` values per pixel, appended to
+/// `out` as im2col rows in (kh, kw, c) order, one per output position (`side - 2` squared, row by row). Each
+/// window row is one contiguous copy.
+fn gather_windows(map: &[f32], side: usize, channels: usize, out: &mut Vec<f32>) {
+    for h in 0..side - 2 {
+        for w in 0..side - 2 {
+            for kh in 0..3 {
+                let at = ((h + kh) * side + w) * channels;
+                out.extend_from_slice(&map[at..at + 3 * channels]);
+            }
+        }
+    }
+}
+
 /// im2col of conv 1 (3 x 3, padding 1) on `[n, 5, 5, 5]` inputs in (c, h, w) order: a row of 45 values per
-/// output position, in (kh, kw, c) order. Each state is first laid out channels-last with its zero border, so
-/// that every window row is one contiguous copy.
+/// output position. Each state is first laid out channels-last with its zero border.
 fn windows_first(x: &[f32], n: usize, out: &mut Vec<f32>) {
     const PADDED: usize = SIDE + 2;
     out.clear();
@@ -176,30 +187,16 @@ fn windows_first(x: &[f32], n: usize, out: &mut Vec<f32>) {
                 map[((i / SIDE + 1) * PADDED + i % SIDE + 1) * CHANNELS + c] = v;
             }
         }
-        for h in 0..SIDE {
-            for w in 0..SIDE {
-                for kh in 0..3 {
-                    let at = ((h + kh) * PADDED + w) * CHANNELS;
-                    out.extend_from_slice(&map[at..at + 3 * CHANNELS]);
-                }
-            }
-        }
+        gather_windows(&map, PADDED, CHANNELS, out);
     }
 }
 
 /// im2col of conv 2 (3 x 3, no padding) on channels-last `[n, 4, 4, C1P]` maps: a row of 9 * C1P values per
-/// output position (2 x 2 of them), in (kh, kw, c) order, each window row one contiguous copy.
+/// output position (2 x 2 of them).
 fn windows_second(p: &[f32], n: usize, out: &mut Vec<f32>) {
     out.clear();
     for s in p.chunks_exact(INNER * INNER * C1P).take(n) {
-        for h in 0..SIDE2 {
-            for w in 0..SIDE2 {
-                for kh in 0..3 {
-                    let at = ((h + kh) * INNER + w) * C1P;
-                    out.extend_from_slice(&s[at..at + 3 * C1P]);
-                }
-            }
-        }
+        gather_windows(s, INNER, C1P, out);
     }
 }
 
@@ -306,11 +303,13 @@ impl HostNet {
             leaky(row, self.slope);
         }
         self.head.apply(&a, n, &mut b);
-        let mut out = Vec::with_capacity(n * NUM_ACTIONS);
-        for row in b.chunks_exact(self.head.stride) {
-            out.extend_from_slice(&row[..NUM_ACTIONS]);
+        // Each row's real outputs moved to the front, in place (a row never moves right).
+        let stride = self.head.stride;
+        for i in 0..n {
+            b.copy_within(i * stride..i * stride + NUM_ACTIONS, i * NUM_ACTIONS);
         }
-        out
+        b.truncate(n * NUM_ACTIONS);
+        b
     }
 
     /// Layer normalisation of one row, with the biased variance and the affine map of `nn::layer_norm`.

@@ -13,9 +13,8 @@ use std::time::Duration;
 
 use arc_swap::ArcSwap;
 use chrono::Utc;
-use tokio::sync::{watch, Notify};
-
 use serde::{Deserialize, Serialize};
+use tokio::sync::{watch, Notify};
 
 use crate::city::{Cell, TimeSlot};
 use crate::features::{Traffic, TrafficLookup};
@@ -254,6 +253,7 @@ pub enum FeatureSource {
 }
 
 impl FeatureSource {
+    /// In declaration order, so that `source as usize` indexes it.
     pub const ALL: [FeatureSource; 4] = [
         FeatureSource::Live,
         FeatureSource::Profile,
