@@ -1,25 +1,29 @@
 //! Open-loop HTTP load at a fixed rate, for latency at a given throughput: `POST`s of JSON bodies over
-//! keep-alive HTTP/1.1 connections (hyper), on one thread.
+//! keep-alive HTTP/1.1 connections, from one thread that wakes once per tick.
 //!
-//! Why not only oha's `-q`: oha paces with a tokio timer per request, and tokio timers tick in whole
-//! milliseconds, so its requests leave in bursts of rate/1000 each millisecond. Here a pacing thread sleeps
-//! in ticks of `--tick-us` (100 us) and releases the sends then due, and every latency runs from the scheduled
-//! time, not from when a connection got to send it: a send delayed by a busy generator or by no free
-//! connection counts against the result (no coordinated omission).
+//! Why not oha's `-q`: oha paces with a tokio timer per request, and tokio timers tick in whole
+//! milliseconds, so its requests leave in bursts of rate/1000 each millisecond.
+//! Why not a tokio/hyper client: it wakes on every response, and on this 2-core VM each wake-up is a
+//! context switch that costs about as much as the server's work for the request; such a client took
+//! 0.55 cores at 20k req/s of the two it shares with the server, and its own lag was most of the tail.
+//!
+//! Here the thread sleeps to the next tick (`--tick-us`, 100 us), then in one pass reads every response
+//! that arrived (one `epoll_wait` with a zero timeout) and writes the requests now due to idle
+//! connections. Every latency runs from the request's scheduled time to the tick at which its response
+//! was seen: a send delayed by a busy generator or by no idle connection counts against the result (no
+//! coordinated omission), and a latency is over-stated by at most one tick, never under-stated.
+use std::collections::VecDeque;
+use std::io::{ErrorKind, Read, Write};
 use std::net::SocketAddr;
 use std::path::PathBuf;
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use http_body_util::{BodyExt, Full};
-use hyper::body::Bytes;
-use hyper::Request;
-use hyper_util::rt::TokioIo;
-use tokio::sync::{mpsc, Mutex};
+use mio::net::TcpStream;
+use mio::{Events, Interest, Poll, Token};
 
 use crate::stats::Latencies;
 
-#[derive(clap::Args)]
+#[derive(clap::Args, Clone)]
 pub struct Args {
     /// Server address (loopback), e.g. 127.0.0.1:8080.
     #[arg(long, default_value = "127.0.0.1:8080")]
@@ -36,18 +40,19 @@ pub struct Args {
     connections: usize,
     #[arg(long, default_value_t = 10)]
     seconds: u64,
-    /// Pacing tick: the sends due within one tick leave together.
+    /// Pacing tick: the sends due within one tick leave together, and responses are seen once per tick.
     #[arg(long, default_value_t = 100)]
     tick_us: u64,
 }
 
+/// What one run saw.
 #[derive(Default)]
 struct Tally {
     ok: usize,
     failed: usize,
-    /// Scheduled time -> response, per completed request (microseconds).
+    /// Scheduled time -> response seen, per completed request (microseconds).
     latency_us: Vec<u32>,
-    /// Scheduled time -> handed to the connection, per request (microseconds).
+    /// Scheduled time -> written to a connection, per request (microseconds).
     dispatch_us: Vec<u32>,
 }
 
@@ -70,69 +75,252 @@ fn own_cpu() -> Duration {
     Duration::from_secs_f64(ticks as f64 / rustix::param::clock_ticks_per_second() as f64)
 }
 
-/// Releases the scheduled send times of `total` requests at `rate` into `tx`: each tick, every send then
-/// due. Ticks rather than one wake per send keep the pacer's and the runtime's wake-ups (syscalls on both
-/// sides) to one per tick; a send leaves at most one tick late, and that lateness counts in its latency.
-fn pace(tx: mpsc::UnboundedSender<Instant>, start: Instant, rate: f64, total: u64, tick: Duration) {
-    let period = Duration::from_secs_f64(1.0 / rate);
-    let mut i = 0u64;
-    while i < total {
-        let now = Instant::now();
-        while i < total {
-            let due = start + period.mul_f64(i as f64);
+/// The evenly spaced send times `start + i / rate` for `i < total`, released as they fall due.
+struct Schedule {
+    start: Instant,
+    period: Duration,
+    total: u64,
+    released: u64,
+}
+
+impl Schedule {
+    fn new(start: Instant, rate: f64, total: u64) -> Schedule {
+        let period = Duration::from_secs_f64(1.0 / rate);
+        Schedule {
+            start,
+            period,
+            total,
+            released: 0,
+        }
+    }
+
+    /// Appends to `backlog` every send time due by `now` not released before, in order.
+    fn release(&mut self, now: Instant, backlog: &mut VecDeque<Instant>) {
+        while self.released < self.total {
+            let due = self.start + self.period.mul_f64(self.released as f64);
             if due > now {
                 break;
             }
-            if tx.send(due).is_err() {
-                return;
-            }
-            i += 1;
+            backlog.push_back(due);
+            self.released += 1;
         }
-        std::thread::sleep(tick);
+    }
+
+    fn done(&self) -> bool {
+        self.released == self.total
     }
 }
 
-async fn connection(
-    args: Arc<Args>,
-    bodies: Arc<Vec<Bytes>>,
-    first: usize,
-    schedule: Arc<Mutex<mpsc::UnboundedReceiver<Instant>>>,
-) -> anyhow::Result<Tally> {
-    let stream = tokio::net::TcpStream::connect(args.addr).await?;
-    stream.set_nodelay(true)?;
-    let (mut sender, conn) = hyper::client::conn::http1::handshake(TokioIo::new(stream)).await?;
-    tokio::spawn(conn);
-    let host = args.addr.to_string();
-    let mut tally = Tally::default();
-    for k in first.. {
-        let Some(scheduled) = schedule.lock().await.recv().await else {
-            break;
-        };
-        tally.dispatch_us.push(micros(scheduled.elapsed()));
-        let req = Request::post(args.path.as_str())
-            .header(hyper::header::HOST, host.as_str())
-            .header(hyper::header::CONTENT_TYPE, "application/json")
-            .body(Full::new(bodies[k % bodies.len()].clone()))?;
-        let sent = async {
-            sender.ready().await?;
-            let resp = sender.send_request(req).await?;
-            let status = resp.status();
-            resp.into_body().collect().await?;
-            anyhow::Ok(status)
-        };
-        match sent.await {
-            Ok(status) if status.is_success() => tally.ok += 1,
-            Ok(_) => tally.failed += 1,
-            Err(e) => {
-                // The connection is gone: its share of the schedule falls to the others.
-                tally.failed += 1;
-                eprintln!("connection closed: {e}");
-                break;
+/// A response's framing, once its head is complete: status and total length (head + body).
+#[derive(Debug, PartialEq)]
+struct Framed {
+    status: u16,
+    len: usize,
+}
+
+/// Parses the response at the front of `buf`: `None` while its head is incomplete. The server answers
+/// with `content-length` (never chunked), so a response without one is an error.
+fn frame(buf: &[u8]) -> anyhow::Result<Option<Framed>> {
+    let mut headers = [httparse::EMPTY_HEADER; 32];
+    let mut response = httparse::Response::new(&mut headers);
+    let head = match response.parse(buf)? {
+        httparse::Status::Partial => return Ok(None),
+        httparse::Status::Complete(n) => n,
+    };
+    let length = response
+        .headers
+        .iter()
+        .find(|h| h.name.eq_ignore_ascii_case("content-length"))
+        .ok_or_else(|| anyhow::anyhow!("response without content-length"))?;
+    let body: usize = std::str::from_utf8(length.value)?.trim().parse()?;
+    Ok(Some(Framed {
+        status: response.code.unwrap_or(0),
+        len: head + body,
+    }))
+}
+
+/// The request bytes of each body, formatted once.
+fn requests(args: &Args, bodies: &[String]) -> Vec<Vec<u8>> {
+    bodies
+        .iter()
+        .map(|body| {
+            format!(
+                "POST {} HTTP/1.1\r\nhost: {}\r\ncontent-type: application/json\r\ncontent-length: {}\r\n\r\n{body}",
+                args.path,
+                args.addr,
+                body.len()
+            )
+            .into_bytes()
+        })
+        .collect()
+}
+
+struct Connection {
+    stream: TcpStream,
+    /// Response bytes read so far.
+    buf: Vec<u8>,
+    /// The scheduled time of the request on the wire, if any.
+    in_flight: Option<Instant>,
+    /// Request bytes the socket did not take yet.
+    unsent: Vec<u8>,
+    /// The next body this connection sends (connections start spread over the bodies).
+    next_body: usize,
+    alive: bool,
+}
+
+impl Connection {
+    fn send(&mut self, request: &[u8]) -> std::io::Result<()> {
+        self.unsent.extend_from_slice(request);
+        self.flush()
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        while !self.unsent.is_empty() {
+            match self.stream.write(&self.unsent) {
+                Ok(0) => return Err(ErrorKind::WriteZero.into()),
+                Ok(n) => drop(self.unsent.drain(..n)),
+                Err(e) if e.kind() == ErrorKind::WouldBlock => return Ok(()),
+                Err(e) if e.kind() == ErrorKind::Interrupted => {}
+                Err(e) => return Err(e),
             }
         }
-        tally.latency_us.push(micros(scheduled.elapsed()));
+        Ok(())
     }
-    Ok(tally)
+
+    /// Reads what arrived (to `WouldBlock`: the poll is edge-triggered); the status of the response it
+    /// completes, if it does.
+    fn receive(&mut self) -> anyhow::Result<Option<u16>> {
+        let mut chunk = [0u8; 4096];
+        loop {
+            match self.stream.read(&mut chunk) {
+                Ok(0) => anyhow::bail!("the server closed the connection"),
+                Ok(n) => self.buf.extend_from_slice(&chunk[..n]),
+                Err(e) if e.kind() == ErrorKind::WouldBlock => break,
+                Err(e) if e.kind() == ErrorKind::Interrupted => {}
+                Err(e) => return Err(e.into()),
+            }
+        }
+        match frame(&self.buf)? {
+            Some(f) if self.buf.len() >= f.len => {
+                anyhow::ensure!(
+                    self.buf.len() == f.len,
+                    "bytes after the response to the only request in flight"
+                );
+                self.buf.clear();
+                Ok(Some(f.status))
+            }
+            _ => Ok(None),
+        }
+    }
+}
+
+/// The connection is gone: its request in flight failed, and its share of the schedule falls to the others.
+fn fail(tally: &mut Tally, conn: &mut Connection, why: &dyn std::fmt::Display) {
+    if conn.in_flight.take().is_some() {
+        tally.failed += 1;
+    }
+    conn.alive = false;
+    eprintln!("connection closed: {why}");
+}
+
+/// How long in-flight requests may take to finish once the schedule is through.
+const DRAIN: Duration = Duration::from_secs(5);
+
+/// Runs the schedule against the server; returns the tally, the wall time and the generator's CPU.
+fn drive(args: &Args, bodies: &[String]) -> anyhow::Result<(Tally, Duration, Duration)> {
+    let requests = requests(args, bodies);
+    let mut poll = Poll::new()?;
+    let mut conns = Vec::with_capacity(args.connections);
+    for c in 0..args.connections {
+        let std_stream = std::net::TcpStream::connect(args.addr)?;
+        std_stream.set_nodelay(true)?;
+        std_stream.set_nonblocking(true)?;
+        let mut stream = TcpStream::from_std(std_stream);
+        poll.registry()
+            .register(&mut stream, Token(c), Interest::READABLE)?;
+        conns.push(Connection {
+            stream,
+            buf: Vec::with_capacity(4096),
+            in_flight: None,
+            unsent: Vec::new(),
+            next_body: c * 7919,
+            alive: true,
+        });
+    }
+    let mut idle: Vec<usize> = (0..conns.len()).rev().collect();
+    let mut events = Events::with_capacity(conns.len());
+    let mut tally = Tally::default();
+    let mut backlog = VecDeque::new();
+    let total = (args.rate * args.seconds as f64).round() as u64;
+    let tick = Duration::from_micros(args.tick_us.max(1));
+    let cpu_before = own_cpu();
+    let start = Instant::now();
+    let mut schedule = Schedule::new(start, args.rate, total);
+    let deadline = start + Duration::from_secs(args.seconds) + DRAIN;
+    loop {
+        poll.poll(&mut events, Some(Duration::ZERO))?;
+        let now = Instant::now();
+        for event in events.iter() {
+            let c = event.token().0;
+            let conn = &mut conns[c];
+            if !conn.alive {
+                continue;
+            }
+            if let Err(e) = conn.flush() {
+                fail(&mut tally, conn, &e);
+                continue;
+            }
+            match conn.receive() {
+                Ok(None) => {}
+                Ok(Some(status)) => {
+                    let Some(scheduled) = conn.in_flight.take() else {
+                        fail(&mut tally, conn, &"a response to no request");
+                        continue;
+                    };
+                    if (200..300).contains(&status) {
+                        tally.ok += 1;
+                    } else {
+                        tally.failed += 1;
+                    }
+                    tally.latency_us.push(micros(now - scheduled));
+                    idle.push(c);
+                }
+                Err(e) => fail(&mut tally, conn, &e),
+            }
+        }
+        schedule.release(now, &mut backlog);
+        while !backlog.is_empty() {
+            let Some(c) = idle.pop() else { break };
+            let conn = &mut conns[c];
+            if !conn.alive {
+                continue;
+            }
+            let scheduled = backlog.pop_front().expect("not empty");
+            tally.dispatch_us.push(micros(now - scheduled));
+            conn.in_flight = Some(scheduled);
+            let request = &requests[conn.next_body % requests.len()];
+            conn.next_body += 1;
+            if let Err(e) = conn.send(request) {
+                fail(&mut tally, conn, &e);
+            }
+        }
+        let in_flight = conns.iter().filter(|c| c.in_flight.is_some()).count();
+        if schedule.done() && backlog.is_empty() && in_flight == 0 {
+            break;
+        }
+        if now > deadline || conns.iter().all(|c| !c.alive) {
+            // What is still queued or on the wire never got its answer.
+            tally.failed += backlog.len() + in_flight + (total - schedule.released) as usize;
+            break;
+        }
+        // Sleep to the next tick boundary; a pass that overran it goes straight on.
+        let elapsed = Instant::now() - start;
+        let next = tick.mul_f64((elapsed.as_nanos() / tick.as_nanos() + 1) as f64);
+        if let Some(wait) = next.checked_sub(Instant::now() - start) {
+            std::thread::sleep(wait);
+        }
+    }
+    Ok((tally, start.elapsed(), own_cpu() - cpu_before))
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -145,72 +333,27 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.rate > 0.0 && args.connections > 0,
         "rate and connections must be positive"
     );
-    let bodies: Vec<Bytes> = std::fs::read_to_string(&args.bodies)?
+    let bodies: Vec<String> = std::fs::read_to_string(&args.bodies)?
         .lines()
         .filter(|l| !l.trim().is_empty())
-        .map(|l| Bytes::from(l.to_string()))
+        .map(str::to_string)
         .collect();
     anyhow::ensure!(!bodies.is_empty(), "{}: no bodies", args.bodies.display());
-    let (args, bodies) = (Arc::new(args), Arc::new(bodies));
-    let runtime = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()?;
-    let total = (args.rate * args.seconds as f64).round() as u64;
-    let (tx, rx) = mpsc::unbounded_channel();
-    let schedule = Arc::new(Mutex::new(rx));
-    let (tallies, wall, cpu) = runtime.block_on(async {
-        let tasks: Vec<_> = (0..args.connections)
-            .map(|c| {
-                let first = c * 7919;
-                tokio::spawn(connection(
-                    args.clone(),
-                    bodies.clone(),
-                    first,
-                    schedule.clone(),
-                ))
-            })
-            .collect();
-        // Connections open first; the schedule starts once they had time to.
-        tokio::time::sleep(Duration::from_millis(50)).await;
-        let cpu_before = own_cpu();
-        let start = Instant::now();
-        let (rate, tick) = (args.rate, Duration::from_micros(args.tick_us.max(1)));
-        let pacer = std::thread::spawn(move || pace(tx, start, rate, total, tick));
-        let mut tallies = Vec::new();
-        for t in tasks {
-            tallies.push(t.await?);
-        }
-        pacer.join().expect("pacing thread");
-        anyhow::Ok((tallies, start.elapsed(), own_cpu() - cpu_before))
-    })?;
-    let mut all = Tally::default();
-    for t in tallies {
-        match t {
-            Ok(t) => {
-                all.ok += t.ok;
-                all.failed += t.failed;
-                all.latency_us.extend(t.latency_us);
-                all.dispatch_us.extend(t.dispatch_us);
-            }
-            Err(e) => {
-                eprintln!("connection failed: {e}");
-                all.failed += 1;
-            }
-        }
-    }
-    let done = all.ok + all.failed;
-    let latency = Latencies::new(all.latency_us);
-    let dispatch = Latencies::new(all.dispatch_us);
+    let (tally, wall, cpu) = drive(&args, &bodies)?;
+    let done = tally.ok + tally.failed;
+    let latency = Latencies::new(tally.latency_us);
+    let dispatch = Latencies::new(tally.dispatch_us);
     println!(
-        "Paced {:.0} req/s ({} connections, {} s, loadgen http-rate): {} ok, {} failed of {} scheduled, \
-         {:.0} req/s; latency from the scheduled time {}; dispatch lag p99 {:.3} ms; generator CPU {:.2} cores \
-         ({:.1} us per request)",
+        "Paced {:.0} req/s ({} connections, {} s, {} us ticks, loadgen http-rate): {} ok, {} failed of {} \
+         scheduled, {:.0} req/s; latency from the scheduled time {}; dispatch lag p99 {:.3} ms; generator \
+         CPU {:.2} cores ({:.1} us per request)",
         args.rate,
         args.connections,
         args.seconds,
-        all.ok,
-        all.failed,
-        total,
+        args.tick_us,
+        tally.ok,
+        tally.failed,
+        (args.rate * args.seconds as f64).round(),
         done as f64 / wall.as_secs_f64(),
         latency.summary(),
         dispatch.percentile(99.0).as_secs_f64() * 1e3,
@@ -225,23 +368,120 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_pacer_releases_every_send_at_its_scheduled_time_in_order() {
-        let (tx, mut rx) = mpsc::unbounded_channel();
+    fn the_schedule_releases_every_send_at_its_time_in_order_and_none_early() {
         let start = Instant::now();
-        pace(tx, start, 20_000.0, 100, Duration::from_micros(100));
-        let mut released = Vec::new();
-        while let Ok(t) = rx.try_recv() {
-            released.push(t);
-        }
-        assert_eq!(released.len(), 100);
-        for (i, t) in released.iter().enumerate() {
+        let mut schedule = Schedule::new(start, 20_000.0, 100);
+        let mut backlog = VecDeque::new();
+        schedule.release(start + Duration::from_micros(1_000), &mut backlog);
+        // Sends 0..=20 are due by 1 ms (one every 50 us).
+        assert_eq!(backlog.len(), 21);
+        assert!(!schedule.done());
+        schedule.release(start + Duration::from_secs(1), &mut backlog);
+        assert_eq!(backlog.len(), 100);
+        assert!(schedule.done());
+        for (i, t) in backlog.iter().enumerate() {
             let want = start + Duration::from_micros(50).mul_f64(i as f64);
             assert!(
                 t.duration_since(want) < Duration::from_micros(1),
                 "send {i}"
             );
         }
-        // None leaves before it is due.
-        assert!(Instant::now() >= *released.last().unwrap());
+    }
+
+    #[test]
+    fn a_response_is_framed_by_its_content_length() {
+        let full =
+            b"HTTP/1.1 200 OK\r\ncontent-type: application/json\r\ncontent-length: 2\r\n\r\n{}";
+        assert_eq!(
+            frame(full).unwrap(),
+            Some(Framed {
+                status: 200,
+                len: full.len()
+            })
+        );
+        // A head cut short is not yet a response; a complete head frames the body still to come.
+        assert_eq!(frame(&full[..20]).unwrap(), None);
+        assert_eq!(
+            frame(&full[..full.len() - 1]).unwrap().unwrap().len,
+            full.len()
+        );
+        let chunked = b"HTTP/1.1 200 OK\r\ntransfer-encoding: chunked\r\n\r\n";
+        assert!(frame(chunked).is_err());
+        assert!(frame(b"not http at all\r\n\r\n").is_err());
+    }
+
+    /// A loopback HTTP/1.1 server that answers each request (head plus a body of `content-length`) with
+    /// `status`, split over two writes to exercise partial reads.
+    fn serve(status: u16) -> SocketAddr {
+        let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        let addr = listener.local_addr().unwrap();
+        std::thread::spawn(move || {
+            for stream in listener.incoming() {
+                let mut stream = stream.unwrap();
+                // Without it the body waits on the client's delayed ACK (Nagle), 40 ms a response.
+                stream.set_nodelay(true).unwrap();
+                std::thread::spawn(move || {
+                    let mut buf = Vec::new();
+                    let mut chunk = [0u8; 1024];
+                    loop {
+                        let mut headers = [httparse::EMPTY_HEADER; 16];
+                        let mut req = httparse::Request::new(&mut headers);
+                        if let Ok(httparse::Status::Complete(head)) = req.parse(&buf) {
+                            let len: usize = req
+                                .headers
+                                .iter()
+                                .find(|h| h.name == "content-length")
+                                .map(|h| std::str::from_utf8(h.value).unwrap().parse().unwrap())
+                                .unwrap_or(0);
+                            if buf.len() >= head + len {
+                                buf.drain(..head + len);
+                                let body = "{\"ok\":true}";
+                                let head = format!(
+                                    "HTTP/1.1 {status} X\r\ncontent-length: {}\r\n\r\n",
+                                    body.len()
+                                );
+                                stream.write_all(head.as_bytes()).unwrap();
+                                stream.write_all(body.as_bytes()).unwrap();
+                                continue;
+                            }
+                        }
+                        match stream.read(&mut chunk) {
+                            Ok(0) | Err(_) => return,
+                            Ok(n) => buf.extend_from_slice(&chunk[..n]),
+                        }
+                    }
+                });
+            }
+        });
+        addr
+    }
+
+    fn args(addr: SocketAddr) -> Args {
+        Args {
+            addr,
+            path: "/v1/action".into(),
+            bodies: PathBuf::new(),
+            rate: 2_000.0,
+            connections: 4,
+            seconds: 1,
+            tick_us: 100,
+        }
+    }
+
+    #[test]
+    fn every_scheduled_request_gets_its_answer_and_a_latency() {
+        let bodies = vec!["{\"lat\":1}".to_string(), "{\"lat\":22.5}".to_string()];
+        let (tally, wall, _) = drive(&args(serve(200)), &bodies).unwrap();
+        assert_eq!((tally.ok, tally.failed), (2_000, 0));
+        assert_eq!(tally.latency_us.len(), 2_000);
+        assert_eq!(tally.dispatch_us.len(), 2_000);
+        // The schedule spans one second; the run cannot end before its last send is due.
+        assert!(wall >= Duration::from_millis(999), "{wall:?}");
+    }
+
+    #[test]
+    fn error_statuses_count_as_failed() {
+        let (tally, _, _) = drive(&args(serve(503)), &["{}".to_string()]).unwrap();
+        assert_eq!((tally.ok, tally.failed), (0, 2_000));
     }
 }
