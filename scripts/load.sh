@@ -5,7 +5,8 @@
 #      ceiling) and POST /v1/action in alternating rounds, reporting /v1/action as a ratio of the ceiling
 #      (per round, and the median);
 #   3. oha at a fixed rate of half the peak /v1/action throughput: p50 / p99 / p99.9 there; then the same rate
-#      evenly paced by examples/loadgen http-rate (oha's -q sends in 1 ms bursts), latency from each scheduled time;
+#      evenly paced by examples/loadgen http-rate (oha's -q sends in 1 ms bursts), latency from each scheduled
+#      time, in CAC_LOAD_ROUNDS rounds with the median p99;
 #   4. StreamActions over many gRPC streams (examples/loadgen);
 #   5. 50 hot swaps under HTTP load: no failed request, every model_version active while in flight;
 #   6. a soak of CAC_LOAD_SOAK_REQUESTS requests (default 1 M) with the server's RSS sampled throughout.
@@ -120,9 +121,16 @@ failed = sum(v for k, v in codes.items() if not k.startswith("2")) + sum(errors.
 print(f"\nFixed rate {sys.argv[2]} req/s (half of peak): achieved {s['requestsPerSec']:.0f} req/s, "
       f"p50 {p['p50'] * 1e3:.3f} ms, p99 {p['p99'] * 1e3:.3f} ms, p99.9 {p['p99.9'] * 1e3:.3f} ms, {failed} failed")
 PY
-step "loadgen http-rate: /v1/action at the same $HALF req/s, evenly paced, 64 connections, ${SECS} s"
-"$LOADGEN" http-rate --addr "127.0.0.1:$PORT" --bodies "$OUT/bodies.jsonl" --rate "$HALF" --connections 64 \
-  --seconds "$SECS" | tee -a "$SUMMARY"
+step "loadgen http-rate: /v1/action at the same $HALF req/s, evenly paced, 64 connections, $ROUNDS rounds of ${SECS} s"
+P99S=()
+for round in $(seq "$ROUNDS"); do
+  line=$("$LOADGEN" http-rate --addr "127.0.0.1:$PORT" --bodies "$OUT/bodies.jsonl" --rate "$HALF" \
+    --connections 64 --seconds "$SECS")
+  echo "round $round: $line" | tee -a "$SUMMARY"
+  P99S+=("$(sed -n 's/.* p99 \([0-9.]*\) ms, p99\.9.*/\1/p' <<< "$line")")
+done
+echo "Paced p99 at half of peak, median over $ROUNDS rounds: $(printf '%s\n' "${P99S[@]}" | sort -n \
+  | awk '{ v[NR] = $1 } END { print v[int((NR + 1) / 2)] }') ms (rounds: ${P99S[*]})" | tee -a "$SUMMARY"
 fi
 
 if ! skip grpc; then
