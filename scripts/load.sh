@@ -6,7 +6,7 @@
 #      (per round, and the median);
 #   3. oha at a fixed rate of half the peak /v1/action throughput: p50 / p99 / p99.9 there; then the same rate
 #      evenly paced by examples/loadgen http-rate (oha's -q sends in 1 ms bursts), latency from each scheduled
-#      time, in CAC_LOAD_ROUNDS rounds with the median p99;
+#      time, in CAC_LOAD_ROUNDS rounds with the median p99 (runs/load/paced-N.png: latency over each round);
 #   4. StreamActions over many gRPC streams (examples/loadgen);
 #   5. 50 hot swaps under HTTP load: no failed request, every model_version active while in flight;
 #   6. a soak of CAC_LOAD_SOAK_REQUESTS requests (default 1 M) with the server's RSS sampled throughout.
@@ -125,7 +125,7 @@ step "loadgen http-rate: /v1/action at the same $HALF req/s, evenly paced, 64 co
 P99S=()
 for round in $(seq "$ROUNDS"); do
   line=$("$LOADGEN" http-rate --addr "127.0.0.1:$PORT" --bodies "$OUT/bodies.jsonl" --rate "$HALF" \
-    --connections 64 --seconds "$SECS")
+    --connections 64 --seconds "$SECS" --plot "$OUT/paced-$round.png")
   echo "round $round: $line" | tee -a "$SUMMARY"
   P99S+=("$(sed -n 's/.* p99 \([0-9.]*\) ms, p99\.9.*/\1/p' <<< "$line")")
 done

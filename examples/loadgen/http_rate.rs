@@ -43,6 +43,10 @@ pub struct Args {
     /// Pacing tick: the sends due within one tick leave together, and responses are seen once per tick.
     #[arg(long, default_value_t = 100)]
     tick_us: u64,
+    /// Writes a PNG of latency over the run (p50, p99 and max per 50 ms of scheduled time): where a tail
+    /// comes in bursts, it shows when.
+    #[arg(long)]
+    plot: Option<PathBuf>,
 }
 
 /// What one run saw.
@@ -52,6 +56,8 @@ struct Tally {
     failed: usize,
     /// Scheduled time -> response seen, per completed request (microseconds).
     latency_us: Vec<u32>,
+    /// Each completed request's scheduled time after the start (microseconds), beside `latency_us`.
+    scheduled_us: Vec<u32>,
     /// Scheduled time -> written to a connection, per request (microseconds).
     dispatch_us: Vec<u32>,
 }
@@ -283,6 +289,7 @@ fn drive(args: &Args, bodies: &[String]) -> anyhow::Result<(Tally, Duration, Dur
                         tally.failed += 1;
                     }
                     tally.latency_us.push(micros(now - scheduled));
+                    tally.scheduled_us.push(micros(scheduled - start));
                     idle.push(c);
                 }
                 Err(e) => fail(&mut tally, conn, &e),
@@ -323,6 +330,50 @@ fn drive(args: &Args, bodies: &[String]) -> anyhow::Result<(Tally, Duration, Dur
     Ok((tally, start.elapsed(), own_cpu() - cpu_before))
 }
 
+/// Latency over the run: per `window` of scheduled time with completed requests, its start (s) and the
+/// window's p50, p99 and max latency (ms).
+fn over_time(scheduled_us: &[u32], latency_us: &[u32], window: Duration) -> Vec<[f64; 4]> {
+    let width = window.as_micros().max(1) as u32;
+    let mut windows: std::collections::BTreeMap<u32, Vec<u32>> = Default::default();
+    for (&at, &lat) in scheduled_us.iter().zip(latency_us) {
+        windows.entry(at / width).or_default().push(lat);
+    }
+    windows
+        .into_iter()
+        .map(|(w, lats)| {
+            let l = Latencies::new(lats);
+            let ms = |p| l.percentile(p).as_secs_f64() * 1e3;
+            [
+                (w as u64 * width as u64) as f64 / 1e6,
+                ms(50.0),
+                ms(99.0),
+                ms(100.0),
+            ]
+        })
+        .collect()
+}
+
+fn plot_over_time(path: &std::path::Path, args: &Args, tally: &Tally) -> anyhow::Result<()> {
+    let rows = over_time(
+        &tally.scheduled_us,
+        &tally.latency_us,
+        Duration::from_millis(50),
+    );
+    let series = ["p50", "p99", "max"]
+        .iter()
+        .enumerate()
+        .map(|(k, name)| cac_serve::plot::Series {
+            name: format!("{name} latency (ms) per 50 ms of send time"),
+            points: rows.iter().map(|r| (r[0], r[k + 1])).collect(),
+        })
+        .collect::<Vec<_>>();
+    let title = format!(
+        "{} paced at {:.0} req/s, {} connections: latency over the run (s)",
+        args.path, args.rate, args.connections
+    );
+    cac_serve::plot::line_chart(path, &title, &series)
+}
+
 pub fn run(args: Args) -> anyhow::Result<()> {
     anyhow::ensure!(
         args.addr.ip().is_loopback(),
@@ -340,6 +391,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .collect();
     anyhow::ensure!(!bodies.is_empty(), "{}: no bodies", args.bodies.display());
     let (tally, wall, cpu) = drive(&args, &bodies)?;
+    if let Some(path) = &args.plot {
+        plot_over_time(path, &args, &tally)?;
+    }
     let done = tally.ok + tally.failed;
     let latency = Latencies::new(tally.latency_us);
     let dispatch = Latencies::new(tally.dispatch_us);
@@ -386,6 +440,24 @@ mod tests {
                 "send {i}"
             );
         }
+    }
+
+    #[test]
+    fn latency_over_time_is_summarised_per_window_of_send_time() {
+        // Two windows of 10 ms: the first with latencies 1..=100 us, the second with one slow request.
+        let scheduled: Vec<u32> = (0..100).map(|i| i * 100).chain([15_000]).collect();
+        let latency: Vec<u32> = (1..=100).chain([7_000]).collect();
+        let rows = over_time(&scheduled, &latency, Duration::from_millis(10));
+        // Seconds to microseconds, milliseconds to nanoseconds: whole numbers to compare.
+        let whole = |r: &[f64; 4]| r.map(|v| (v * 1e6).round() as i64);
+        let rows: Vec<_> = rows.iter().map(whole).collect();
+        assert_eq!(
+            rows,
+            [
+                [0, 50_000, 99_000, 100_000],
+                [10_000, 7_000_000, 7_000_000, 7_000_000]
+            ]
+        );
     }
 
     #[test]
@@ -465,6 +537,7 @@ mod tests {
             connections: 4,
             seconds: 1,
             tick_us: 100,
+            plot: None,
         }
     }
 
