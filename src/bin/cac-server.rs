@@ -3,6 +3,7 @@
 //! `cac-server [serve] --model models/default --database-url sqlite://PATH|postgres://... --http-addr ...`
 //! serves (the default with no subcommand); `cac-server import --data DATA --database-url ...` loads a data
 //! set's traffic table into the store's historical profile.
+use std::io::IsTerminal;
 use std::path::PathBuf;
 
 use anyhow::Context;
@@ -48,7 +49,10 @@ struct ImportArgs {
 fn init_logging(json: bool) {
     let filter =
         tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
-    let builder = tracing_subscriber::fmt().with_env_filter(filter);
+    // Colours only on a terminal: a log redirected to a file (or a collector) gets no escape codes.
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_ansi(std::io::stdout().is_terminal());
     if json {
         builder
             .json()
