@@ -11,13 +11,13 @@
 #   5. 50 hot swaps under HTTP load: no failed request, every model_version active while in flight;
 #   6. a soak of CAC_LOAD_SOAK_REQUESTS requests (default 1 M) with the server's RSS sampled throughout.
 # Knobs: CAC_LOAD_SECONDS (per wrk run and per paced run, default 5), CAC_LOAD_ROUNDS (alternating
-# /healthz-/v1/action pairs per concurrency, default 3), CAC_LOAD_CONCURRENCY ("16 64 256"), CAC_LOAD_PORT_BASE
+# /healthz-/v1/action pairs per concurrency, and paced runs; default 5), CAC_LOAD_CONCURRENCY ("16 64 256"), CAC_LOAD_PORT_BASE
 # (18080: HTTP, +1 gRPC, +2 admin), CAC_LOAD_DIR (runs/load), CAC_LOAD_SKIP (any of "http grpc swap soak": steps to skip).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
 SECS="${CAC_LOAD_SECONDS:-5}"
-ROUNDS="${CAC_LOAD_ROUNDS:-3}"
+ROUNDS="${CAC_LOAD_ROUNDS:-5}"
 read -r -a CONCURRENCY <<< "${CAC_LOAD_CONCURRENCY:-16 64 256}"
 SOAK="${CAC_LOAD_SOAK_REQUESTS:-1000000}"
 PORT="${CAC_LOAD_PORT_BASE:-18080}"
@@ -118,7 +118,7 @@ codes = r.get("statusCodeDistribution", {})
 # oha cancels what is in flight when its -z time is up ("aborted due to deadline"): not server failures.
 errors = {k: v for k, v in r.get("errorDistribution", {}).items() if "aborted due to deadline" not in k}
 failed = sum(v for k, v in codes.items() if not k.startswith("2")) + sum(errors.values())
-print(f"\nFixed rate {sys.argv[2]} req/s (half of peak): achieved {s['requestsPerSec']:.0f} req/s, "
+print(f"\nFixed rate {sys.argv[2]} req/s (half of peak; oha -q, in bursts of rate/1000 each ms): achieved {s['requestsPerSec']:.0f} req/s, "
       f"p50 {p['p50'] * 1e3:.3f} ms, p99 {p['p99'] * 1e3:.3f} ms, p99.9 {p['p99.9'] * 1e3:.3f} ms, {failed} failed")
 PY
 step "loadgen http-rate: /v1/action at the same $HALF req/s, evenly paced, 64 connections, $ROUNDS rounds of ${SECS} s"
