@@ -272,10 +272,6 @@ fn drive(args: &Args, bodies: &[String]) -> anyhow::Result<(Tally, Duration, Dur
             if !conn.alive {
                 continue;
             }
-            if let Err(e) = conn.flush() {
-                fail(&mut tally, conn, &e);
-                continue;
-            }
             match conn.receive() {
                 Ok(None) => {}
                 Ok(Some(status)) => {
@@ -293,6 +289,12 @@ fn drive(args: &Args, bodies: &[String]) -> anyhow::Result<(Tally, Duration, Dur
                     idle.push(c);
                 }
                 Err(e) => fail(&mut tally, conn, &e),
+            }
+        }
+        // A request the socket did not take whole (it never has on loopback) goes on at each tick.
+        for conn in conns.iter_mut().filter(|c| c.alive && !c.unsent.is_empty()) {
+            if let Err(e) = conn.flush() {
+                fail(&mut tally, conn, &e);
             }
         }
         schedule.release(now, &mut backlog);
