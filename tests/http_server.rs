@@ -53,6 +53,7 @@ async fn health_ready_and_a_valid_distribution() {
         .unwrap();
     assert_eq!(resp.status(), 200);
     assert!(resp.headers().contains_key("x-request-id"));
+    assert_eq!(resp.headers()["content-type"], "application/json");
     let v: Value = resp.json().await.unwrap();
     assert_eq!(v["model_version"], "m/v1");
     assert_eq!(
@@ -139,6 +140,7 @@ async fn batch_of_states_and_its_limits() {
         .await
         .unwrap();
     assert_eq!(resp.status(), 200);
+    assert_eq!(resp.headers()["content-type"], "application/json");
     let v: Value = resp.json().await.unwrap();
     let ds = v["decisions"].as_array().unwrap();
     assert_eq!(ds.len(), 3);

@@ -270,10 +270,33 @@ pub async fn openapi_json() -> impl IntoResponse {
 pub async fn action(
     State(core): State<Arc<PolicyCore>>,
     body: Result<Json<ActionRequest>, JsonRejection>,
-) -> Result<Json<Decision>, ApiError> {
+) -> Result<Response, ApiError> {
     let Json(req) = body?;
     let query = req.to_query()?;
-    Ok(Json(core.decide(&query).await?))
+    Ok(json_sized(&core.decide(&query).await?, DECISION_JSON_BYTES))
+}
+
+/// About what one decision's JSON takes (10 actions: 800-900 bytes), so its buffer is allocated once.
+const DECISION_JSON_BYTES: usize = 1024;
+
+/// A JSON response written into a buffer of `capacity` bytes: axum's `Json` starts at 128 and grows (a
+/// decision's reply would be copied three times on the way).
+fn json_sized<T: Serialize>(value: &T, capacity: usize) -> Response {
+    let mut buf = Vec::with_capacity(capacity);
+    match serde_json::to_writer(&mut buf, value) {
+        Ok(()) => (
+            [(
+                header::CONTENT_TYPE,
+                HeaderValue::from_static("application/json"),
+            )],
+            buf,
+        )
+            .into_response(),
+        Err(e) => {
+            tracing::error!(error = %e, "response serialization failed");
+            StatusCode::INTERNAL_SERVER_ERROR.into_response()
+        }
+    }
 }
 
 /// Distributions for a batch of states (at most `--max-states-per-request`), all or nothing.
@@ -285,7 +308,7 @@ pub async fn action(
 pub async fn actions(
     State(core): State<Arc<PolicyCore>>,
     body: Result<Json<ActionsRequest>, JsonRejection>,
-) -> Result<Json<ActionsResponse>, ApiError> {
+) -> Result<Response, ApiError> {
     let Json(req) = body?;
     let queries = req
         .states
@@ -293,9 +316,9 @@ pub async fn actions(
         .enumerate()
         .map(|(i, s)| s.to_query().map_err(|e| e.within(&format!("states[{i}]"))))
         .collect::<Result<Vec<_>, _>>()?;
-    Ok(Json(ActionsResponse {
-        decisions: core.decide_many(&queries).await?,
-    }))
+    let decisions = core.decide_many(&queries).await?;
+    let capacity = 16 + DECISION_JSON_BYTES * decisions.len();
+    Ok(json_sized(&ActionsResponse { decisions }, capacity))
 }
 
 /// Live traffic observations (idempotent upserts; an older event never overwrites a newer one).
