@@ -273,7 +273,7 @@ pub async fn action(
 ) -> Result<Response, ApiError> {
     let Json(req) = body?;
     let query = req.to_query()?;
-    Ok(json_sized(&core.decide(&query).await?, DECISION_JSON_BYTES))
+    json_sized(&core.decide(&query).await?, DECISION_JSON_BYTES)
 }
 
 /// About what one decision's JSON takes (10 actions: 800-900 bytes), so its buffer is allocated once.
@@ -281,22 +281,18 @@ const DECISION_JSON_BYTES: usize = 1024;
 
 /// A JSON response written into a buffer of `capacity` bytes: axum's `Json` starts at 128 and grows (a
 /// decision's reply would be copied three times on the way).
-fn json_sized<T: Serialize>(value: &T, capacity: usize) -> Response {
+fn json_sized<T: Serialize>(value: &T, capacity: usize) -> Result<Response, ApiError> {
     let mut buf = Vec::with_capacity(capacity);
-    match serde_json::to_writer(&mut buf, value) {
-        Ok(()) => (
-            [(
-                header::CONTENT_TYPE,
-                HeaderValue::from_static("application/json"),
-            )],
-            buf,
+    serde_json::to_writer(&mut buf, value).map_err(|e| {
+        tracing::error!(error = %e, "response serialization failed");
+        ApiError::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            "response serialization failed",
+            None,
         )
-            .into_response(),
-        Err(e) => {
-            tracing::error!(error = %e, "response serialization failed");
-            StatusCode::INTERNAL_SERVER_ERROR.into_response()
-        }
-    }
+    })?;
+    let json = HeaderValue::from_static("application/json");
+    Ok(([(header::CONTENT_TYPE, json)], buf).into_response())
 }
 
 /// Distributions for a batch of states (at most `--max-states-per-request`), all or nothing.
@@ -318,7 +314,7 @@ pub async fn actions(
         .collect::<Result<Vec<_>, _>>()?;
     let decisions = core.decide_many(&queries).await?;
     let capacity = 16 + DECISION_JSON_BYTES * decisions.len();
-    Ok(json_sized(&ActionsResponse { decisions }, capacity))
+    json_sized(&ActionsResponse { decisions }, capacity)
 }
 
 /// Live traffic observations (idempotent upserts; an older event never overwrites a newer one).
@@ -433,7 +429,22 @@ pub fn router(core: Arc<PolicyCore>, body_limit: usize) -> Router {
 
 #[cfg(test)]
 mod tests {
-    use super::rejected_field;
+    use super::{json_sized, rejected_field, ErrorBody};
+
+    #[tokio::test]
+    async fn a_sized_json_reply_is_the_value_as_serde_json_writes_it() {
+        let value = ErrorBody {
+            error: "x".repeat(300),
+            field: Some("lat".into()),
+        };
+        // A buffer smaller than the reply still gets all of it.
+        let resp = json_sized(&value, 16).unwrap_or_else(|_| panic!("serializes"));
+        assert_eq!(resp.headers()["content-type"], "application/json");
+        let body = axum::body::to_bytes(resp.into_body(), usize::MAX)
+            .await
+            .unwrap();
+        assert_eq!(body, serde_json::to_vec(&value).unwrap());
+    }
 
     #[test]
     fn serde_errors_name_their_field() {
