@@ -27,13 +27,7 @@ fn queries(city: &City, n: usize) -> Vec<StateQuery> {
     (0..n)
         .map(|i| {
             let (lat, lng) = city.cell_center(cells[(i * 7919) % cells.len()]);
-            StateQuery {
-                lat,
-                lng,
-                time: Utc::now(),
-                sample: false,
-                seed: None,
-            }
+            StateQuery::unsampled(lat, lng, Utc::now())
         })
         .collect()
 }

@@ -72,6 +72,7 @@ SUMMARY="$OUT/summary.md"
   echo "| endpoint | connections | round | req/s | p50 ms | p99 ms | p99.9 ms | failed | ratio to /healthz |"
   echo "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"
 } > "$SUMMARY"
+median() { printf '%s\n' "$@" | sort -n | awk '{ v[NR] = $1 } END { print v[int((NR + 1) / 2)] }'; }
 field() { sed -n "s/.* $1=\([0-9.]*\).*/\1/p" <<< "$2"; }
 ms() { awk -v u="$1" 'BEGIN { printf "%.3f", u / 1000 }'; }
 PEAK=0
@@ -101,7 +102,7 @@ for c in "${CONCURRENCY[@]}"; do
     done
     PEAK=$(awk -v p="$PEAK" -v a="$(field rps "$action")" 'BEGIN { print (a > p ? a : p) }')
   done
-  RATIOS+=("$c connections: median $(printf '%s\n' "${ratios[@]}" | sort -n | awk '{ v[NR] = $1 } END { print v[int((NR + 1) / 2)] }') (rounds: ${ratios[*]})")
+  RATIOS+=("$c connections: median $(median "${ratios[@]}") (rounds: ${ratios[*]})")
 done
 echo -e "\n/v1/action as a ratio of /healthz, median over $ROUNDS alternating rounds:" | tee -a "$SUMMARY"
 printf -- '- %s\n' "${RATIOS[@]}" | tee -a "$SUMMARY"
@@ -129,8 +130,8 @@ for round in $(seq "$ROUNDS"); do
   echo "round $round: $line" | tee -a "$SUMMARY"
   P99S+=("$(sed -n 's/.* p99 \([0-9.]*\) ms, p99\.9.*/\1/p' <<< "$line")")
 done
-echo "Paced p99 at half of peak, median over $ROUNDS rounds: $(printf '%s\n' "${P99S[@]}" | sort -n \
-  | awk '{ v[NR] = $1 } END { print v[int((NR + 1) / 2)] }') ms (rounds: ${P99S[*]})" | tee -a "$SUMMARY"
+echo "Paced p99 at half of peak, median over $ROUNDS rounds: $(median "${P99S[@]}") ms (rounds: ${P99S[*]})" \
+  | tee -a "$SUMMARY"
 fi
 
 if ! skip grpc; then

@@ -263,8 +263,8 @@ impl HistoryEncoder {
     }
 }
 
-/// Checks an inference form against `PolicyNet::forward` on random networks of both encoders and two widths: `forward`
-/// gives the form's `[b, 10]` outputs of `net` for `[b, 5, 5, 5]` inputs; they must agree within 1e-5.
+/// Checks an inference form against `PolicyNet::forward` on random networks of both encoders and two widths:
+/// `forward` gives the form's `[b, 10]` outputs of `net` for `[b, 5, 5, 5]` inputs; they must agree within 1e-5.
 #[cfg(test)]
 fn assert_matches_network(batches: &[i64], forward: impl Fn(&PolicyNet, &Tensor) -> Tensor) {
     use tch::{Device, Kind};

@@ -20,13 +20,7 @@ const CENTER_VOLUME: usize = 50 + 2 * 5 + 2;
 
 fn query_at(row: u32, col: u32, time: DateTime<Utc>) -> StateQuery {
     let (lat, lng) = common::center(row, col);
-    StateQuery {
-        lat,
-        lng,
-        time,
-        sample: false,
-        seed: None,
-    }
+    StateQuery::unsampled(lat, lng, time)
 }
 
 /// The start of the current 5-minute slot, at least 5 s in the past (so T..T+3 s are all in the past and in

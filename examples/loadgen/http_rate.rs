@@ -229,6 +229,31 @@ fn fail(tally: &mut Tally, conn: &mut Connection, why: &dyn std::fmt::Display) {
     eprintln!("connection closed: {why}");
 }
 
+/// Reads what arrived on `conn` and, when it completes the response to its request, tallies it (seen at
+/// `now`): true when the connection is idle again.
+fn answered(conn: &mut Connection, tally: &mut Tally, start: Instant, now: Instant) -> bool {
+    let status = match conn.receive() {
+        Ok(None) => return false,
+        Ok(Some(status)) => status,
+        Err(e) => {
+            fail(tally, conn, &e);
+            return false;
+        }
+    };
+    let Some(scheduled) = conn.in_flight.take() else {
+        fail(tally, conn, &"a response to no request");
+        return false;
+    };
+    if (200..300).contains(&status) {
+        tally.ok += 1;
+    } else {
+        tally.failed += 1;
+    }
+    tally.latency_us.push(micros(now - scheduled));
+    tally.scheduled_us.push(micros(scheduled - start));
+    true
+}
+
 /// How long in-flight requests may take to finish once the schedule is through.
 const DRAIN: Duration = Duration::from_secs(5);
 
@@ -268,27 +293,8 @@ fn drive(args: &Args, bodies: &[String]) -> anyhow::Result<(Tally, Duration, Dur
         let now = Instant::now();
         for event in events.iter() {
             let c = event.token().0;
-            let conn = &mut conns[c];
-            if !conn.alive {
-                continue;
-            }
-            match conn.receive() {
-                Ok(None) => {}
-                Ok(Some(status)) => {
-                    let Some(scheduled) = conn.in_flight.take() else {
-                        fail(&mut tally, conn, &"a response to no request");
-                        continue;
-                    };
-                    if (200..300).contains(&status) {
-                        tally.ok += 1;
-                    } else {
-                        tally.failed += 1;
-                    }
-                    tally.latency_us.push(micros(now - scheduled));
-                    tally.scheduled_us.push(micros(scheduled - start));
-                    idle.push(c);
-                }
-                Err(e) => fail(&mut tally, conn, &e),
+            if conns[c].alive && answered(&mut conns[c], &mut tally, start, now) {
+                idle.push(c);
             }
         }
         // A request the socket did not take whole (it never has on loopback) goes on at each tick.

@@ -35,6 +35,19 @@ pub struct StateQuery {
     pub seed: Option<u64>,
 }
 
+impl StateQuery {
+    /// The state at (`lat`, `lng`) and `time`, asking for the distribution only (no sampled action).
+    pub fn unsampled(lat: f64, lng: f64, time: DateTime<Utc>) -> StateQuery {
+        StateQuery {
+            lat,
+            lng,
+            time,
+            sample: false,
+            seed: None,
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct ActionProb {
     /// An action name (`Action::name`); borrowed, so a response allocates no names.
@@ -559,13 +572,7 @@ mod tests {
 
     fn query_at(city: &City, cell: Cell) -> StateQuery {
         let (lat, lng) = city.cell_center(cell);
-        StateQuery {
-            lat,
-            lng,
-            time: Utc::now(),
-            sample: false,
-            seed: None,
-        }
+        StateQuery::unsampled(lat, lng, Utc::now())
     }
 
     #[test]
