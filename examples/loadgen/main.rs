@@ -1,12 +1,14 @@
 //! Load clients for `scripts/load.sh` (loopback only, bounded in requests and time):
 //!   grpc-stream  many `StreamActions` streams, each with a window of states in flight: states/s, latency
 //!   http-rate    open-loop HTTP POSTs at a fixed, evenly paced rate: latency from each scheduled send time
+//!   stalls       one thread per core spinning on the clock: how much CPU time the machine itself withholds
 //!   bodies       JSON bodies of `POST /v1/action` over a model's accessible cells, one per line (for wrk/oha)
 //!   swap         HTTP `POST /v1/action` load while the admin API swaps models N times: every response must
 //!                succeed and name a model that was active while it was in flight
 //! `cargo run --release --example loadgen -- grpc-stream --help`
 mod grpc_stream;
 mod http_rate;
+mod stalls;
 mod stats;
 mod swap;
 mod swap_log;
@@ -26,6 +28,7 @@ enum Command {
     GrpcStream(grpc_stream::Args),
     HttpRate(http_rate::Args),
     Swap(swap::Args),
+    Stalls(stalls::Args),
     Bodies {
         #[arg(long, default_value = "models/default")]
         model: PathBuf,
@@ -51,6 +54,7 @@ fn main() -> anyhow::Result<()> {
         Command::Swap(args) => runtime()?.block_on(swap::run(args)),
         // Its own single-threaded runtime: the generator should take as little CPU as it can.
         Command::HttpRate(args) => http_rate::run(args),
+        Command::Stalls(args) => stalls::run(args),
         Command::Bodies { model, count } => {
             let centres = cell_centres(&model)?;
             let now = chrono::Utc::now().timestamp();
