@@ -7,7 +7,8 @@
 #   3. oha at a fixed rate of half the peak /v1/action throughput: p50 / p99 / p99.9 there; then the same rate
 #      evenly paced by examples/loadgen http-rate (oha's -q sends in 1 ms bursts), latency from each scheduled
 #      time, in CAC_LOAD_ROUNDS rounds with the median p99 (runs/load/paced-N.png: latency over each round),
-#      each after 2 s of `loadgen stalls` (the CPU time the machine itself withholds: a floor under the tail);
+#      each beside GET /healthz paced at the same rate and after 2 s of `loadgen stalls` (the CPU time the
+#      machine itself withholds): the tail of the machine and the HTTP stack without our handler;
 #   4. StreamActions over many gRPC streams (examples/loadgen);
 #   5. 50 hot swaps under HTTP load: no failed request, every model_version active while in flight;
 #   6. a soak of CAC_LOAD_SOAK_REQUESTS requests (default 1 M) with the server's RSS sampled throughout.
@@ -123,23 +124,31 @@ failed = sum(v for k, v in codes.items() if not k.startswith("2")) + sum(errors.
 print(f"\nFixed rate {sys.argv[2]} req/s (half of peak; oha -q, in bursts of rate/1000 each ms): achieved {s['requestsPerSec']:.0f} req/s, "
       f"p50 {p['p50'] * 1e3:.3f} ms, p99 {p['p99'] * 1e3:.3f} ms, p99.9 {p['p99.9'] * 1e3:.3f} ms, {failed} failed")
 PY
-step "loadgen http-rate: /v1/action at the same $HALF req/s, evenly paced, 64 connections, $ROUNDS rounds of ${SECS} s"
+step "loadgen http-rate: /v1/action and GET /healthz at the same $HALF req/s, evenly paced, 64 connections, $ROUNDS rounds of ${SECS} s each"
+paced() { # http-rate's endpoint arguments
+  "$LOADGEN" http-rate --addr "127.0.0.1:$PORT" --rate "$HALF" --connections 64 --seconds "$SECS" "$@"
+}
+p99() { sed -n 's/.* p99 \([0-9.]*\) ms, p99\.9.*/\1/p' <<< "$1"; }
 P99S=()
+HELLO_P99S=()
 LOST=()
 for round in $(seq "$ROUNDS"); do
   # The machine's own stalls just before the round (every core spinning, 2 s): on a VM the host takes vCPUs
   # away for milliseconds at a time, and the share of time it does is a floor under the tail.
   stalls=$("$LOADGEN" stalls --seconds 2)
   LOST+=("$(sed -n 's/.* \([0-9.]*\) % of core time lost.*/\1/p' <<< "$stalls")")
-  line=$("$LOADGEN" http-rate --addr "127.0.0.1:$PORT" --bodies "$OUT/bodies.jsonl" --rate "$HALF" \
-    --connections 64 --seconds "$SECS" --plot "$OUT/paced-$round.png")
-  echo "round $round: $line" | tee -a "$SUMMARY"
-  echo "  just before it: $stalls" | tee -a "$SUMMARY"
-  P99S+=("$(sed -n 's/.* p99 \([0-9.]*\) ms, p99\.9.*/\1/p' <<< "$line")")
+  # The static /healthz at the same rate: the tail of the machine and the HTTP stack without our handler.
+  hello=$(paced --path /healthz)
+  line=$(paced --bodies "$OUT/bodies.jsonl" --plot "$OUT/paced-$round.png")
+  printf 'round %s: %s\n  reference: %s\n  just before: %s\n' "$round" "$line" "$hello" "$stalls" | tee -a "$SUMMARY"
+  P99S+=("$(p99 "$line")")
+  HELLO_P99S+=("$(p99 "$hello")")
 done
-echo "Paced p99 at half of peak, median over $ROUNDS rounds: $(median "${P99S[@]}") ms (rounds: ${P99S[*]})" \
-  | tee -a "$SUMMARY"
-echo "Core time the machine withheld just before each round (% in stalls > 1 ms): ${LOST[*]}" | tee -a "$SUMMARY"
+{
+  echo "Paced p99 at half of peak, median over $ROUNDS rounds: /v1/action $(median "${P99S[@]}") ms (rounds: ${P99S[*]});" \
+    "GET /healthz at the same rate $(median "${HELLO_P99S[@]}") ms (rounds: ${HELLO_P99S[*]})"
+  echo "Core time the machine withheld just before each round (% in stalls > 1 ms): ${LOST[*]}"
+} | tee -a "$SUMMARY"
 fi
 
 if ! skip grpc; then

@@ -1,5 +1,6 @@
-//! Open-loop HTTP load at a fixed rate, for latency at a given throughput: `POST`s of JSON bodies over
-//! keep-alive HTTP/1.1 connections, from one thread that wakes once per tick.
+//! Open-loop HTTP load at a fixed rate, for latency at a given throughput: `POST`s of JSON bodies (or
+//! `GET`s, for a reference endpoint such as `/healthz`) over keep-alive HTTP/1.1 connections, from one
+//! thread that wakes once per tick.
 //!
 //! Why not oha's `-q`: oha paces with a tokio timer per request, and tokio timers tick in whole
 //! milliseconds, so its requests leave in bursts of rate/1000 each millisecond.
@@ -30,9 +31,9 @@ pub struct Args {
     addr: SocketAddr,
     #[arg(long, default_value = "/v1/action")]
     path: String,
-    /// JSON bodies, one per line (`loadgen bodies`), sent in turn.
+    /// JSON bodies, one per line (`loadgen bodies`), POSTed in turn; without it every request is a `GET`.
     #[arg(long)]
-    bodies: PathBuf,
+    bodies: Option<PathBuf>,
     /// Requests per second, spread evenly.
     #[arg(long)]
     rate: f64,
@@ -145,8 +146,13 @@ fn frame(buf: &[u8]) -> anyhow::Result<Option<Framed>> {
     }))
 }
 
-/// The request bytes of each body, formatted once.
+/// The request bytes of each body, formatted once; one `GET` where there are no bodies.
 fn requests(args: &Args, bodies: &[String]) -> Vec<Vec<u8>> {
+    if bodies.is_empty() {
+        return vec![
+            format!("GET {} HTTP/1.1\r\nhost: {}\r\n\r\n", args.path, args.addr).into_bytes(),
+        ];
+    }
     bodies
         .iter()
         .map(|body| {
@@ -392,12 +398,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.rate > 0.0 && args.connections > 0,
         "rate and connections must be positive"
     );
-    let bodies: Vec<String> = std::fs::read_to_string(&args.bodies)?
-        .lines()
-        .filter(|l| !l.trim().is_empty())
-        .map(str::to_string)
-        .collect();
-    anyhow::ensure!(!bodies.is_empty(), "{}: no bodies", args.bodies.display());
+    let bodies: Vec<String> = match &args.bodies {
+        None => Vec::new(),
+        Some(path) => {
+            let bodies: Vec<String> = std::fs::read_to_string(path)?
+                .lines()
+                .filter(|l| !l.trim().is_empty())
+                .map(str::to_string)
+                .collect();
+            anyhow::ensure!(!bodies.is_empty(), "{}: no bodies", path.display());
+            bodies
+        }
+    };
     let (tally, wall, cpu) = drive(&args, &bodies)?;
     if let Some(path) = &args.plot {
         plot_over_time(path, &args, &tally)?;
@@ -406,9 +418,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let latency = Latencies::new(tally.latency_us);
     let dispatch = Latencies::new(tally.dispatch_us);
     println!(
-        "Paced {:.0} req/s ({} connections, {} s, {} us ticks, loadgen http-rate): {} ok, {} failed of {} \
+        "Paced {} {} at {:.0} req/s ({} connections, {} s, {} us ticks, loadgen http-rate): {} ok, {} failed of {} \
          scheduled, {:.0} req/s; latency from the scheduled time {}; dispatch lag p99 {:.3} ms; generator \
          CPU {:.2} cores ({:.1} us per request)",
+        if args.bodies.is_some() { "POST" } else { "GET" },
+        args.path,
         args.rate,
         args.connections,
         args.seconds,
@@ -540,7 +554,7 @@ mod tests {
         Args {
             addr,
             path: "/v1/action".into(),
-            bodies: PathBuf::new(),
+            bodies: None,
             rate: 2_000.0,
             connections: 4,
             seconds: 1,
@@ -558,6 +572,19 @@ mod tests {
         assert_eq!(tally.dispatch_us.len(), 2_000);
         // The schedule spans one second; the run cannot end before its last send is due.
         assert!(wall >= Duration::from_millis(999), "{wall:?}");
+    }
+
+    #[test]
+    fn without_bodies_every_request_is_a_bodiless_get() {
+        let addr = serve(200);
+        let get = Args {
+            path: "/healthz".into(),
+            ..args(addr)
+        };
+        let expected = format!("GET /healthz HTTP/1.1\r\nhost: {addr}\r\n\r\n");
+        assert_eq!(requests(&get, &[]), vec![expected.into_bytes()]);
+        let (tally, _, _) = drive(&get, &[]).unwrap();
+        assert_eq!((tally.ok, tally.failed), (2_000, 0));
     }
 
     #[test]
