@@ -9,12 +9,13 @@
 #      time, in CAC_LOAD_ROUNDS rounds with the median p99 (runs/load/paced-N.png: latency over each round),
 #      each beside GET /healthz paced at the same rate and after 2 s of `loadgen stalls` (the CPU time the
 #      machine itself withholds): the tail of the machine and the HTTP stack without our handler;
-#   4. StreamActions over many gRPC streams (examples/loadgen);
-#   5. 50 hot swaps under HTTP load: no failed request, every model_version active while in flight;
-#   6. a soak of CAC_LOAD_SOAK_REQUESTS requests (default 1 M) with the server's RSS sampled throughout.
+#   4. a sweep of paced rates from 5 to 90 % of the peak, /healthz and /v1/action at each (runs/load/sweep.png);
+#   5. StreamActions over many gRPC streams (examples/loadgen);
+#   6. 50 hot swaps under HTTP load: no failed request, every model_version active while in flight;
+#   7. a soak of CAC_LOAD_SOAK_REQUESTS requests (default 1 M) with the server's RSS sampled throughout.
 # Knobs: CAC_LOAD_SECONDS (per wrk run and per paced run, default 5), CAC_LOAD_ROUNDS (alternating
 # /healthz-/v1/action pairs per concurrency, and paced runs; default 5), CAC_LOAD_CONCURRENCY ("16 64 256"), CAC_LOAD_PORT_BASE
-# (18080: HTTP, +1 gRPC, +2 admin), CAC_LOAD_DIR (runs/load), CAC_LOAD_SKIP (any of "http grpc swap soak": steps to skip).
+# (18080: HTTP, +1 gRPC, +2 admin), CAC_LOAD_DIR (runs/load), CAC_LOAD_SKIP (any of "http sweep grpc swap soak": steps to skip).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
@@ -149,6 +150,15 @@ done
     "GET /healthz at the same rate $(median "${HELLO_P99S[@]}") ms (rounds: ${HELLO_P99S[*]})"
   echo "Core time the machine withheld just before each round (% in stalls > 1 ms): ${LOST[*]}"
 } | tee -a "$SUMMARY"
+fi
+
+if ! skip http && ! skip sweep; then
+  RATES=$(awk -v p="$PEAK" 'BEGIN { n = split("0.05 0.1 0.25 0.5 0.75 0.9", f, " ");
+    for (i = 1; i <= n; i++) printf "%s%d", (i > 1 ? "," : ""), p * f[i] }')
+  step "sweep: GET /healthz then /v1/action paced at $RATES req/s (5-90 % of the peak), ${SECS} s each"
+  echo -e "\nLatency against offered load (loadgen sweep; $OUT/sweep.png):\n" >> "$SUMMARY"
+  "$LOADGEN" sweep --addr "127.0.0.1:$PORT" --bodies "$OUT/bodies.jsonl" --rates "$RATES" \
+    --seconds "$SECS" --plot "$OUT/sweep.png" | tee -a "$SUMMARY"
 fi
 
 if ! skip grpc; then

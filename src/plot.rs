@@ -7,6 +7,8 @@ use std::path::Path;
 use std::sync::OnceLock;
 
 use anyhow::{anyhow, Result};
+use plotters::coord::ranged1d::ValueFormatter;
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 
 const FONT: &str = "sans-serif";
@@ -41,12 +43,18 @@ pub struct Series {
     pub points: Vec<(f64, f64)>,
 }
 
-fn bounds(values: impl Iterator<Item = f64>) -> (f64, f64) {
-    let (lo, hi) = values
+/// The smallest and largest finite value; (inf, -inf) when there is none.
+fn extremes(values: impl Iterator<Item = f64>) -> (f64, f64) {
+    values
         .filter(|v| v.is_finite())
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
             (a.min(v), b.max(v))
-        });
+        })
+}
+
+/// A linear axis' range: the extremes, padded where they coincide.
+fn bounds(values: impl Iterator<Item = f64>) -> (f64, f64) {
+    let (lo, hi) = extremes(values);
     if !lo.is_finite() {
         return (0.0, 1.0);
     }
@@ -57,22 +65,62 @@ fn bounds(values: impl Iterator<Item = f64>) -> (f64, f64) {
     }
 }
 
+/// A log axis' range from the extremes of its (positive) values: a flat or empty series gets a range
+/// around it instead of a zero-width one.
+fn log_bounds((lo, hi): (f64, f64)) -> (f64, f64) {
+    if !(lo > 0.0 && hi.is_finite()) {
+        (1.0, 10.0)
+    } else if hi / lo < 1.01 {
+        (lo / 2.0, hi * 2.0)
+    } else {
+        (lo, hi)
+    }
+}
+
 /// Writes a line chart (800 x 500 PNG) of the series.
 pub fn line_chart(path: &Path, title: &str, series: &[Series]) -> Result<()> {
-    xy_chart(path, title, series, false)
+    xy_chart(path, title, series, Style::Lines, Scale::Linear)
+}
+
+/// A line chart with a logarithmic y axis, for values over decades such as latency tails. Points with
+/// y <= 0 cannot be drawn on it and are left out.
+pub fn line_chart_log_y(path: &Path, title: &str, series: &[Series]) -> Result<()> {
+    xy_chart(path, title, series, Style::Lines, Scale::Log)
 }
 
 /// Writes a scatter plot (800 x 500 PNG), one colour per series, drawn translucent so density shows.
 pub fn scatter(path: &Path, title: &str, series: &[Series]) -> Result<()> {
-    xy_chart(path, title, series, true)
+    xy_chart(path, title, series, Style::Points, Scale::Linear)
 }
 
-fn xy_chart(path: &Path, title: &str, series: &[Series], points: bool) -> Result<()> {
+#[derive(Clone, Copy, PartialEq)]
+enum Style {
+    Lines,
+    Points,
+}
+
+#[derive(Clone, Copy, PartialEq)]
+enum Scale {
+    Linear,
+    Log,
+}
+
+fn xy_chart(path: &Path, title: &str, series: &[Series], style: Style, y: Scale) -> Result<()> {
     let text = font_available();
     let root = BitMapBackend::new(path, (800, 500)).into_drawing_area();
     root.fill(&WHITE).map_err(err)?;
-    let (x0, x1) = bounds(series.iter().flat_map(|s| s.points.iter().map(|p| p.0)));
-    let (y0, y1) = bounds(series.iter().flat_map(|s| s.points.iter().map(|p| p.1)));
+    // A log axis cannot show y <= 0: such points are left out.
+    let drawable = |p: &(f64, f64)| y == Scale::Linear || p.1 > 0.0;
+    let kept: Vec<Series> = series
+        .iter()
+        .map(|s| Series {
+            name: s.name.clone(),
+            points: s.points.iter().copied().filter(drawable).collect(),
+        })
+        .collect();
+    let xs = || kept.iter().flat_map(|s| s.points.iter().map(|p| p.0));
+    let ys = || kept.iter().flat_map(|s| s.points.iter().map(|p| p.1));
+    let (x0, x1) = bounds(xs());
     let mut builder = ChartBuilder::on(&root);
     builder.margin(15);
     if text {
@@ -81,7 +129,34 @@ fn xy_chart(path: &Path, title: &str, series: &[Series], points: bool) -> Result
             .x_label_area_size(35)
             .y_label_area_size(55);
     }
-    let mut chart = builder.build_cartesian_2d(x0..x1, y0..y1).map_err(err)?;
+    match y {
+        Scale::Linear => {
+            let (y0, y1) = bounds(ys());
+            let chart = builder.build_cartesian_2d(x0..x1, y0..y1).map_err(err)?;
+            draw_series(chart, &kept, style, text)?;
+        }
+        Scale::Log => {
+            let (y0, y1) = log_bounds(extremes(ys()));
+            let chart = builder
+                .build_cartesian_2d(x0..x1, (y0..y1).log_scale())
+                .map_err(err)?;
+            draw_series(chart, &kept, style, text)?;
+        }
+    }
+    root.present().map_err(err)?;
+    Ok(())
+}
+
+/// The mesh, the series and their legend, on either kind of y axis.
+fn draw_series<'a, Y>(
+    mut chart: ChartContext<'a, BitMapBackend<'a>, Cartesian2d<RangedCoordf64, Y>>,
+    series: &[Series],
+    style: Style,
+    text: bool,
+) -> Result<()>
+where
+    Y: Ranged<ValueType = f64> + ValueFormatter<f64>,
+{
     let mut mesh = chart.configure_mesh();
     if !text {
         mesh.x_labels(0).y_labels(0);
@@ -89,18 +164,19 @@ fn xy_chart(path: &Path, title: &str, series: &[Series], points: bool) -> Result
     mesh.draw().map_err(err)?;
     for (i, s) in series.iter().enumerate() {
         let color = Palette99::pick(i).to_rgba();
-        let drawn = if points {
-            let style = color.mix(0.25).filled();
-            chart
-                .draw_series(s.points.iter().map(|&p| Circle::new(p, 2, style)))
-                .map_err(err)?
-        } else {
-            chart
+        let drawn = match style {
+            Style::Points => {
+                let fill = color.mix(0.25).filled();
+                chart
+                    .draw_series(s.points.iter().map(|&p| Circle::new(p, 2, fill)))
+                    .map_err(err)?
+            }
+            Style::Lines => chart
                 .draw_series(LineSeries::new(
                     s.points.iter().copied(),
                     color.stroke_width(2),
                 ))
-                .map_err(err)?
+                .map_err(err)?,
         };
         if text {
             drawn
@@ -117,7 +193,6 @@ fn xy_chart(path: &Path, title: &str, series: &[Series], points: bool) -> Result
             .draw()
             .map_err(err)?;
     }
-    root.present().map_err(err)?;
     Ok(())
 }
 
@@ -306,5 +381,33 @@ mod tests {
         .unwrap();
         assert!(std::fs::metadata(line).unwrap().len() > 100);
         assert!(std::fs::metadata(heat).unwrap().len() > 100);
+    }
+
+    #[test]
+    fn a_log_y_chart_leaves_out_what_it_cannot_draw() {
+        let dir = tempfile::tempdir().unwrap();
+        let tail = |name: &str, points: Vec<(f64, f64)>| Series {
+            name: name.into(),
+            points,
+        };
+        let path = dir.path().join("log.png");
+        let series = [
+            tail(
+                "p99",
+                vec![(1.0, 0.5), (2.0, 80.0), (3.0, 0.0), (4.0, -1.0)],
+            ),
+            tail("flat", vec![(1.0, 2.0), (4.0, 2.0)]),
+        ];
+        line_chart_log_y(&path, "latency", &series).unwrap();
+        assert!(std::fs::metadata(&path).unwrap().len() > 100);
+        // Nothing drawable at all still gives a chart, not an error.
+        line_chart_log_y(&path, "empty", &[tail("zero", vec![(0.0, 0.0)])]).unwrap();
+    }
+
+    #[test]
+    fn log_bounds_widen_a_flat_or_empty_range() {
+        assert_eq!(log_bounds((0.5, 80.0)), (0.5, 80.0));
+        assert_eq!(log_bounds((2.0, 2.0)), (1.0, 4.0));
+        assert_eq!(log_bounds(extremes(std::iter::empty())), (1.0, 10.0));
     }
 }

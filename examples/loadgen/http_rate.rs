@@ -61,7 +61,13 @@ struct Tally {
     scheduled_us: Vec<u32>,
     /// Scheduled time -> written to a connection, per request (microseconds).
     dispatch_us: Vec<u32>,
+    /// Passes of the loop more than [`LATE_PASS`] apart (it sleeps one tick between them): the generator
+    /// itself was off its CPU, and every request due meanwhile waits with it.
+    late_passes: usize,
+    longest_gap: Duration,
 }
+
+const LATE_PASS: Duration = Duration::from_millis(1);
 
 fn micros(d: Duration) -> u32 {
     d.as_micros().min(u32::MAX as u128) as u32
@@ -294,9 +300,14 @@ fn drive(args: &Args, bodies: &[String]) -> anyhow::Result<(Tally, Duration, Dur
     let start = Instant::now();
     let mut schedule = Schedule::new(start, args.rate, total);
     let deadline = start + Duration::from_secs(args.seconds) + DRAIN;
+    let mut last_pass = start;
     loop {
         poll.poll(&mut events, Some(Duration::ZERO))?;
         let now = Instant::now();
+        let gap = now - last_pass;
+        last_pass = now;
+        tally.late_passes += usize::from(gap > LATE_PASS);
+        tally.longest_gap = tally.longest_gap.max(gap);
         for event in events.iter() {
             let c = event.token().0;
             if conns[c].alive && answered(&mut conns[c], &mut tally, start, now) {
@@ -388,7 +399,49 @@ fn plot_over_time(path: &std::path::Path, args: &Args, tally: &Tally) -> anyhow:
     cac_serve::plot::line_chart(path, &title, &series)
 }
 
-pub fn run(args: Args) -> anyhow::Result<()> {
+/// One paced run, measured.
+pub struct Paced {
+    pub ok: usize,
+    pub failed: usize,
+    pub latency: Latencies,
+    pub dispatch: Latencies,
+    /// The generator's passes more than 1 ms apart, and the longest gap between two.
+    pub late_passes: usize,
+    pub longest_gap: Duration,
+    pub wall: Duration,
+    /// The generator's own CPU time.
+    pub cpu: Duration,
+}
+
+impl Args {
+    /// The arguments of a run at `rate` against `path`, `POST`ing `bodies` (or `GET`ting without).
+    pub fn new(addr: SocketAddr, path: &str, bodies: Option<PathBuf>, rate: f64) -> Args {
+        Args {
+            addr,
+            path: path.into(),
+            bodies,
+            rate,
+            connections: 64,
+            seconds: 10,
+            tick_us: 100,
+            plot: None,
+        }
+    }
+
+    pub fn connections(self, connections: usize) -> Args {
+        Args {
+            connections,
+            ..self
+        }
+    }
+
+    pub fn seconds(self, seconds: u64) -> Args {
+        Args { seconds, ..self }
+    }
+}
+
+/// Runs the schedule `args` describe (and writes its plot, if asked).
+pub fn measure(args: &Args) -> anyhow::Result<Paced> {
     anyhow::ensure!(
         args.addr.ip().is_loopback(),
         "load targets loopback only, not {}",
@@ -410,31 +463,45 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             bodies
         }
     };
-    let (tally, wall, cpu) = drive(&args, &bodies)?;
+    let (tally, wall, cpu) = drive(args, &bodies)?;
     if let Some(path) = &args.plot {
-        plot_over_time(path, &args, &tally)?;
+        plot_over_time(path, args, &tally)?;
     }
-    let done = tally.ok + tally.failed;
-    let latency = Latencies::new(tally.latency_us);
-    let dispatch = Latencies::new(tally.dispatch_us);
+    Ok(Paced {
+        ok: tally.ok,
+        failed: tally.failed,
+        latency: Latencies::new(tally.latency_us),
+        dispatch: Latencies::new(tally.dispatch_us),
+        late_passes: tally.late_passes,
+        longest_gap: tally.longest_gap,
+        wall,
+        cpu,
+    })
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let run = measure(&args)?;
+    let done = run.ok + run.failed;
     println!(
         "Paced {} {} at {:.0} req/s ({} connections, {} s, {} us ticks, loadgen http-rate): {} ok, {} failed of {} \
          scheduled, {:.0} req/s; latency from the scheduled time {}; dispatch lag p99 {:.3} ms; generator \
-         CPU {:.2} cores ({:.1} us per request)",
+         CPU {:.2} cores ({:.1} us per request); generator passes > 1 ms apart {}, longest {:.1} ms",
         if args.bodies.is_some() { "POST" } else { "GET" },
         args.path,
         args.rate,
         args.connections,
         args.seconds,
         args.tick_us,
-        tally.ok,
-        tally.failed,
+        run.ok,
+        run.failed,
         (args.rate * args.seconds as f64).round(),
-        done as f64 / wall.as_secs_f64(),
-        latency.summary(),
-        dispatch.percentile(99.0).as_secs_f64() * 1e3,
-        cpu.as_secs_f64() / wall.as_secs_f64(),
-        cpu.as_secs_f64() * 1e6 / done.max(1) as f64,
+        done as f64 / run.wall.as_secs_f64(),
+        run.latency.summary(),
+        run.dispatch.percentile(99.0).as_secs_f64() * 1e3,
+        run.cpu.as_secs_f64() / run.wall.as_secs_f64(),
+        run.cpu.as_secs_f64() * 1e6 / done.max(1) as f64,
+        run.late_passes,
+        run.longest_gap.as_secs_f64() * 1e3,
     );
     Ok(())
 }
@@ -551,16 +618,9 @@ mod tests {
     }
 
     fn args(addr: SocketAddr) -> Args {
-        Args {
-            addr,
-            path: "/v1/action".into(),
-            bodies: None,
-            rate: 2_000.0,
-            connections: 4,
-            seconds: 1,
-            tick_us: 100,
-            plot: None,
-        }
+        Args::new(addr, "/v1/action", None, 2_000.0)
+            .connections(4)
+            .seconds(1)
     }
 
     #[test]

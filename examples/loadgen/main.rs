@@ -1,6 +1,7 @@
 //! Load clients for `scripts/load.sh` (loopback only, bounded in requests and time):
 //!   grpc-stream  many `StreamActions` streams, each with a window of states in flight: states/s, latency
 //!   http-rate    open-loop HTTP POSTs at a fixed, evenly paced rate: latency from each scheduled send time
+//!   sweep        http-rate at a list of rates, GET /healthz then POST /v1/action at each: latency against load
 //!   stalls       one thread per core spinning on the clock: how much CPU time the machine itself withholds
 //!   bodies       JSON bodies of `POST /v1/action` over a model's accessible cells, one per line (for wrk/oha)
 //!   swap         HTTP `POST /v1/action` load while the admin API swaps models N times: every response must
@@ -12,6 +13,7 @@ mod stalls;
 mod stats;
 mod swap;
 mod swap_log;
+mod sweep;
 
 use std::path::PathBuf;
 
@@ -29,6 +31,7 @@ enum Command {
     HttpRate(http_rate::Args),
     Swap(swap::Args),
     Stalls(stalls::Args),
+    Sweep(sweep::Args),
     Bodies {
         #[arg(long, default_value = "models/default")]
         model: PathBuf,
@@ -55,6 +58,7 @@ fn main() -> anyhow::Result<()> {
         // Its own single-threaded runtime: the generator should take as little CPU as it can.
         Command::HttpRate(args) => http_rate::run(args),
         Command::Stalls(args) => stalls::run(args),
+        Command::Sweep(args) => sweep::run(args),
         Command::Bodies { model, count } => {
             let centres = cell_centres(&model)?;
             let now = chrono::Utc::now().timestamp();

@@ -1,0 +1,178 @@
+//! Latency against offered load: paced runs (`http-rate`) at a list of rates, each rate first against a
+//! static reference endpoint (`GET /healthz`) and then against `POST /v1/action`. A tail both endpoints
+//! share belongs to the machine and the HTTP stack; only what `/v1/action` adds belongs to the handler.
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use cac_serve::plot::Series;
+
+use crate::http_rate::{self, Paced};
+use crate::stats::Latencies;
+
+#[derive(clap::Args, Clone)]
+pub struct Args {
+    /// Server address (loopback), e.g. 127.0.0.1:8080.
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    addr: SocketAddr,
+    /// `POST /v1/action` bodies, one per line (`loadgen bodies`).
+    #[arg(long)]
+    bodies: PathBuf,
+    /// Offered rates in requests per second, comma-separated.
+    #[arg(long, value_delimiter = ',', required = true)]
+    rates: Vec<f64>,
+    /// The static endpoint each rate is measured on first.
+    #[arg(long, default_value = "/healthz")]
+    reference: String,
+    #[arg(long, default_value_t = 64)]
+    connections: usize,
+    /// Seconds per run (two runs per rate).
+    #[arg(long, default_value_t = 5)]
+    seconds: u64,
+    /// Writes a PNG of p50 and p99 against the offered rate, for both endpoints (log latency axis).
+    #[arg(long)]
+    plot: Option<PathBuf>,
+}
+
+/// Both endpoints at one offered rate.
+struct Point {
+    rate: f64,
+    reference: Paced,
+    action: Paced,
+}
+
+fn ms(l: &Latencies, p: f64) -> f64 {
+    l.percentile(p).as_secs_f64() * 1e3
+}
+
+fn triple(l: &Latencies) -> String {
+    format!(
+        "{:.3} / {:.3} / {:.3}",
+        ms(l, 50.0),
+        ms(l, 99.0),
+        ms(l, 99.9)
+    )
+}
+
+/// One Markdown table row: the rate, each endpoint's p50 / p99 / p99.9, the generator's longest gap
+/// between two passes in each run (a tail as long as it is the machine's, not the server's), and the
+/// failed requests.
+fn row(p: &Point) -> String {
+    let gap = |r: &Paced| r.longest_gap.as_secs_f64() * 1e3;
+    format!(
+        "| {:.0} | {} | {} | {:.1} / {:.1} | {} |",
+        p.rate,
+        triple(&p.reference.latency),
+        triple(&p.action.latency),
+        gap(&p.reference),
+        gap(&p.action),
+        p.reference.failed + p.action.failed
+    )
+}
+
+/// p50 and p99 of each endpoint against the offered rate.
+fn series(points: &[Point], reference: &str) -> Vec<Series> {
+    let mut out = Vec::new();
+    for (name, pick) in [
+        (
+            format!("GET {reference}"),
+            (|p: &Point| &p.reference.latency) as fn(&Point) -> &Latencies,
+        ),
+        ("POST /v1/action".to_string(), |p: &Point| &p.action.latency),
+    ] {
+        for q in [50.0, 99.0] {
+            out.push(Series {
+                name: format!("{name} p{q:.0} (ms)"),
+                points: points.iter().map(|p| (p.rate, ms(pick(p), q))).collect(),
+            });
+        }
+    }
+    out
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        args.rates.iter().all(|r| *r > 0.0),
+        "every rate must be positive"
+    );
+    println!(
+        "| offered req/s | GET {} p50 / p99 / p99.9 ms | POST /v1/action p50 / p99 / p99.9 ms | \
+         generator's longest gap, ms | failed |",
+        args.reference
+    );
+    println!("| --- | --- | --- | --- | --- |");
+    let paced = |path: &str, bodies: Option<PathBuf>, rate| {
+        let run = http_rate::Args::new(args.addr, path, bodies, rate)
+            .connections(args.connections)
+            .seconds(args.seconds);
+        http_rate::measure(&run)
+    };
+    let mut points = Vec::new();
+    for &rate in &args.rates {
+        let point = Point {
+            rate,
+            reference: paced(&args.reference, None, rate)?,
+            action: paced("/v1/action", Some(args.bodies.clone()), rate)?,
+        };
+        println!("{}", row(&point));
+        points.push(point);
+    }
+    if let Some(path) = &args.plot {
+        let title = format!(
+            "Latency (ms, log) against offered req/s ({} connections, {} s a run)",
+            args.connections, args.seconds
+        );
+        cac_serve::plot::line_chart_log_y(path, &title, &series(&points, &args.reference))?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::Duration;
+
+    fn paced(latency_us: Vec<u32>, failed: usize, gap_ms: u64) -> Paced {
+        Paced {
+            ok: latency_us.len(),
+            failed,
+            latency: Latencies::new(latency_us),
+            dispatch: Latencies::new(vec![]),
+            late_passes: 0,
+            longest_gap: Duration::from_millis(gap_ms),
+            wall: Duration::from_secs(1),
+            cpu: Duration::ZERO,
+        }
+    }
+
+    fn point() -> Point {
+        Point {
+            rate: 5000.0,
+            reference: paced((1..=1000).collect(), 1, 4),
+            action: paced((1..=1000).map(|u| u * 2).collect(), 2, 44),
+        }
+    }
+
+    #[test]
+    fn a_row_holds_both_endpoints_percentiles_and_the_failures() {
+        assert_eq!(
+            row(&point()),
+            "| 5000 | 0.500 / 0.990 / 0.999 | 1.000 / 1.980 / 1.998 | 4.0 / 44.0 | 3 |"
+        );
+    }
+
+    #[test]
+    fn the_plot_has_p50_and_p99_of_each_endpoint_against_the_rate() {
+        let s = series(&[point()], "/healthz");
+        let names: Vec<_> = s.iter().map(|s| s.name.as_str()).collect();
+        assert_eq!(
+            names,
+            [
+                "GET /healthz p50 (ms)",
+                "GET /healthz p99 (ms)",
+                "POST /v1/action p50 (ms)",
+                "POST /v1/action p99 (ms)"
+            ]
+        );
+        assert_eq!(s[3].points, vec![(5000.0, 1.98)]);
+    }
+}
