@@ -62,7 +62,7 @@ struct Tally {
     /// Scheduled time -> written to a connection, per request (microseconds).
     dispatch_us: Vec<u32>,
     /// Passes of the loop more than [`LATE_PASS`] apart (it sleeps one tick between them): the generator
-    /// itself was off its CPU, and every request due meanwhile waits with it.
+    /// was off its CPU (or a pass overran), and every request due meanwhile waited with it.
     late_passes: usize,
     longest_gap: Duration,
 }
