@@ -14,6 +14,8 @@ mod stats;
 mod swap;
 mod swap_log;
 mod sweep;
+#[cfg(test)]
+mod test_server;
 
 use std::path::PathBuf;
 

@@ -90,6 +90,11 @@ fn series(points: &[Point], reference: &str) -> Vec<Series> {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
+    sweep(&args).map(|_| ())
+}
+
+/// Runs the sweep, printing each rate's row as it is done; the points measured.
+fn sweep(args: &Args) -> anyhow::Result<Vec<Point>> {
     anyhow::ensure!(
         args.rates.iter().all(|r| *r > 0.0),
         "every rate must be positive"
@@ -123,7 +128,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
         cac_serve::plot::line_chart_log_y(path, &title, &series(&points, &args.reference))?;
     }
-    Ok(())
+    Ok(points)
 }
 
 #[cfg(test)]
@@ -174,5 +179,39 @@ mod tests {
             ]
         );
         assert_eq!(s[3].points, vec![(5000.0, 1.98)]);
+    }
+
+    #[test]
+    fn a_sweep_runs_both_endpoints_at_each_rate_and_draws_them() {
+        let dir = tempfile::tempdir().unwrap();
+        let bodies = dir.path().join("bodies.jsonl");
+        std::fs::write(&bodies, "{\"lat\":22.5}\n").unwrap();
+        let plot = dir.path().join("sweep.png");
+        let args = Args {
+            addr: crate::test_server::serve(200),
+            bodies,
+            rates: vec![500.0, 1000.0],
+            reference: "/healthz".into(),
+            connections: 4,
+            seconds: 1,
+            plot: Some(plot.clone()),
+        };
+        let points = sweep(&args).unwrap();
+        let answered = |p: &Point| {
+            (
+                p.rate,
+                p.reference.ok,
+                p.action.ok,
+                p.reference.failed + p.action.failed,
+            )
+        };
+        let answered: Vec<_> = points.iter().map(answered).collect();
+        assert_eq!(answered, [(500.0, 500, 500, 0), (1000.0, 1000, 1000, 0)]);
+        assert!(std::fs::metadata(&plot).unwrap().len() > 100);
+        let refused = Args {
+            rates: vec![500.0, 0.0],
+            ..args
+        };
+        assert!(sweep(&refused).is_err());
     }
 }
