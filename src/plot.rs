@@ -3,6 +3,7 @@
 //! Text needs a TrueType font, and this build ships none (no system-font feature). A font is registered at run
 //! time from `CAC_PLOT_FONT` or the common DejaVu path when present; without one the charts are drawn without
 //! text, never failing for lack of a font.
+use std::borrow::Cow;
 use std::path::Path;
 use std::sync::OnceLock;
 
@@ -38,6 +39,7 @@ fn err<E: std::fmt::Display>(e: E) -> anyhow::Error {
 }
 
 /// One named curve of (x, y) points.
+#[derive(Clone)]
 pub struct Series {
     pub name: String,
     pub points: Vec<(f64, f64)>,
@@ -93,13 +95,13 @@ pub fn scatter(path: &Path, title: &str, series: &[Series]) -> Result<()> {
     xy_chart(path, title, series, Style::Points, Scale::Linear)
 }
 
-#[derive(Clone, Copy, PartialEq)]
+#[derive(Clone, Copy)]
 enum Style {
     Lines,
     Points,
 }
 
-#[derive(Clone, Copy, PartialEq)]
+#[derive(Clone, Copy)]
 enum Scale {
     Linear,
     Log,
@@ -109,15 +111,19 @@ fn xy_chart(path: &Path, title: &str, series: &[Series], style: Style, y: Scale)
     let text = font_available();
     let root = BitMapBackend::new(path, (800, 500)).into_drawing_area();
     root.fill(&WHITE).map_err(err)?;
-    // A log axis cannot show y <= 0: such points are left out.
-    let drawable = |p: &(f64, f64)| y == Scale::Linear || p.1 > 0.0;
-    let kept: Vec<Series> = series
-        .iter()
-        .map(|s| Series {
-            name: s.name.clone(),
-            points: s.points.iter().copied().filter(drawable).collect(),
-        })
-        .collect();
+    // A log axis cannot show y <= 0: such points are left out (a linear chart draws the series as given).
+    let kept: Cow<[Series]> = match y {
+        Scale::Linear => Cow::Borrowed(series),
+        Scale::Log => Cow::Owned(
+            series
+                .iter()
+                .map(|s| Series {
+                    name: s.name.clone(),
+                    points: s.points.iter().copied().filter(|p| p.1 > 0.0).collect(),
+                })
+                .collect(),
+        ),
+    };
     let xs = || kept.iter().flat_map(|s| s.points.iter().map(|p| p.0));
     let ys = || kept.iter().flat_map(|s| s.points.iter().map(|p| p.1));
     let (x0, x1) = bounds(xs());

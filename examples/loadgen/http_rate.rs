@@ -24,6 +24,10 @@ use mio::{Events, Interest, Poll, Token};
 
 use crate::stats::Latencies;
 
+pub const DEFAULT_CONNECTIONS: usize = 64;
+const DEFAULT_SECONDS: u64 = 10;
+const DEFAULT_TICK_US: u64 = 100;
+
 #[derive(clap::Args, Clone)]
 pub struct Args {
     /// Server address (loopback), e.g. 127.0.0.1:8080.
@@ -37,12 +41,12 @@ pub struct Args {
     /// Requests per second, spread evenly.
     #[arg(long)]
     rate: f64,
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = DEFAULT_CONNECTIONS)]
     connections: usize,
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = DEFAULT_SECONDS)]
     seconds: u64,
     /// Pacing tick: the sends due within one tick leave together, and responses are seen once per tick.
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = DEFAULT_TICK_US)]
     tick_us: u64,
     /// Writes a PNG of latency over the run (p50, p99 and max per 50 ms of scheduled time): where a tail
     /// comes in bursts, it shows when.
@@ -367,12 +371,11 @@ fn over_time(scheduled_us: &[u32], latency_us: &[u32], window: Duration) -> Vec<
         .into_iter()
         .map(|(w, lats)| {
             let l = Latencies::new(lats);
-            let ms = |p| l.percentile(p).as_secs_f64() * 1e3;
             [
                 (w as u64 * width as u64) as f64 / 1e6,
-                ms(50.0),
-                ms(99.0),
-                ms(100.0),
+                l.ms(50.0),
+                l.ms(99.0),
+                l.ms(100.0),
             ]
         })
         .collect()
@@ -421,9 +424,9 @@ impl Args {
             path: path.into(),
             bodies,
             rate,
-            connections: 64,
-            seconds: 10,
-            tick_us: 100,
+            connections: DEFAULT_CONNECTIONS,
+            seconds: DEFAULT_SECONDS,
+            tick_us: DEFAULT_TICK_US,
             plot: None,
         }
     }
@@ -497,7 +500,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         (args.rate * args.seconds as f64).round(),
         done as f64 / run.wall.as_secs_f64(),
         run.latency.summary(),
-        run.dispatch.percentile(99.0).as_secs_f64() * 1e3,
+        run.dispatch.ms(99.0),
         run.cpu.as_secs_f64() / run.wall.as_secs_f64(),
         run.cpu.as_secs_f64() * 1e6 / done.max(1) as f64,
         run.late_passes,

@@ -16,14 +16,18 @@ impl Latencies {
         Duration::from_micros(self.0.get(i).copied().unwrap_or(0) as u64)
     }
 
+    /// The `p`th percentile in milliseconds.
+    pub fn ms(&self, p: f64) -> f64 {
+        self.percentile(p).as_secs_f64() * 1e3
+    }
+
     /// `p50 … p99 … p99.9 …` in milliseconds.
     pub fn summary(&self) -> String {
-        let ms = |p| self.percentile(p).as_secs_f64() * 1e3;
         format!(
             "p50 {:.3} ms, p99 {:.3} ms, p99.9 {:.3} ms",
-            ms(50.0),
-            ms(99.0),
-            ms(99.9)
+            self.ms(50.0),
+            self.ms(99.0),
+            self.ms(99.9)
         )
     }
 }

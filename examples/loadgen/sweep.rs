@@ -23,7 +23,7 @@ pub struct Args {
     /// The static endpoint each rate is measured on first.
     #[arg(long, default_value = "/healthz")]
     reference: String,
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = http_rate::DEFAULT_CONNECTIONS)]
     connections: usize,
     /// Seconds per run (two runs per rate).
     #[arg(long, default_value_t = 5)]
@@ -40,17 +40,8 @@ struct Point {
     action: Paced,
 }
 
-fn ms(l: &Latencies, p: f64) -> f64 {
-    l.percentile(p).as_secs_f64() * 1e3
-}
-
 fn triple(l: &Latencies) -> String {
-    format!(
-        "{:.3} / {:.3} / {:.3}",
-        ms(l, 50.0),
-        ms(l, 99.0),
-        ms(l, 99.9)
-    )
+    format!("{:.3} / {:.3} / {:.3}", l.ms(50.0), l.ms(99.0), l.ms(99.9))
 }
 
 /// One Markdown table row: the rate, each endpoint's p50 / p99 / p99.9, the generator's longest gap
@@ -71,22 +62,15 @@ fn row(p: &Point) -> String {
 
 /// p50 and p99 of each endpoint against the offered rate.
 fn series(points: &[Point], reference: &str) -> Vec<Series> {
-    let mut out = Vec::new();
-    for (name, pick) in [
-        (
-            format!("GET {reference}"),
-            (|p: &Point| &p.reference.latency) as fn(&Point) -> &Latencies,
-        ),
-        ("POST /v1/action".to_string(), |p: &Point| &p.action.latency),
-    ] {
-        for q in [50.0, 99.0] {
-            out.push(Series {
-                name: format!("{name} p{q:.0} (ms)"),
-                points: points.iter().map(|p| (p.rate, ms(pick(p), q))).collect(),
-            });
-        }
-    }
-    out
+    let endpoint = |name: String, pick: fn(&Point) -> &Latencies| {
+        [50.0, 99.0].map(|q| Series {
+            name: format!("{name} p{q:.0} (ms)"),
+            points: points.iter().map(|p| (p.rate, pick(p).ms(q))).collect(),
+        })
+    };
+    let reference = endpoint(format!("GET {reference}"), |p| &p.reference.latency);
+    let action = endpoint("POST /v1/action".into(), |p| &p.action.latency);
+    reference.into_iter().chain(action).collect()
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
