@@ -1,9 +1,14 @@
 #!/usr/bin/env bash
-# The paper's experiment end to end: synth -> prepare -> fit BC, CQL, SAC, CAC, GAIL, cGAIL, TrajGAIL -> eval
-# -> Table I.
-#   scripts/reproduce.sh            default synthetic Shenzhen, 90k gradient steps per algorithm
+# The paper's experiment end to end, on an honest protocol:
+#   synth -> prepare (temporal split: the last week is test, the week before it validation, the rest train)
+#   -> sweep (each algorithm's settings and checkpoint chosen on the validation week, one seed)
+#   -> fit BC, CQL, SAC, CAC (5 training seeds each) and GAIL, cGAIL, TrajGAIL (3 seeds) with those settings
+#   -> eval on the test week, once -> Table I with the spread over training seeds, and the WorldEnv table.
+#   scripts/reproduce.sh            default synthetic Shenzhen, a month of 3,000 taxis
 #   scripts/reproduce.sh --quick    a tiny city and a few hundred steps (what the tests run)
-#   scripts/reproduce.sh --publish  also export the CAC checkpoint, with its evaluation, to models/default
+#   scripts/reproduce.sh --publish  also export the seed-1 CAC checkpoint, with its evaluation, to models/default
+# Environment: CAC_REPRO_SEEDS (offline training seeds, default 5), CAC_REPRO_IL_SEEDS (default 3),
+# CAC_REPRO_SWEEP_STEPS (default 20000), CAC_REPRO_IL_STEPS (default 30), CAC_REPRO_DIR, CAC_REPRO_SEED (synth).
 # Stages run one after another: libtorch's threads spin, so two torch jobs side by side slow both down.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -19,19 +24,25 @@ done
 source scripts/env.sh
 OUT="${CAC_REPRO_DIR:-runs/$([ $QUICK = 1 ] && echo quick || echo repro)}"
 SEED="${CAC_REPRO_SEED:-1}"
+SEEDS="${CAC_REPRO_SEEDS:-5}"
+IL_SEEDS="${CAC_REPRO_IL_SEEDS:-3}"
 if [ $QUICK = 1 ]; then
   SYNTH=(--preset tiny --drivers 40 --days 3)
-  FIT=(--steps 300 --save-every 0 --target-update-every 100)
+  SPLIT=(--validation-days 1 --test-days 1)
+  SWEEP_COMMON="--steps 300 --save-every 150 --target-update-every 100"
   IL=(--steps 5 --save-every 0 --log-every 1 --rollout-episodes 32 --experts 10)
   EVAL=(--seeds 2 --episodes 500 --fleet 1,10,50)
+  SEEDS="${CAC_REPRO_SEEDS:-2}"
+  IL_SEEDS="${CAC_REPRO_IL_SEEDS:-1}"
 else
-  # A month of a 3000-taxi fleet, so each (cell, slot, weekday) is seen about four times, as in the paper's
-  # data; 16 passengers per driver-day keeps the humans' mean seek near the paper's 24 minutes.
+  # A month of a 3000-taxi fleet, so each (cell, slot, weekday) of the two train weeks is seen about twice;
+  # 16 passengers per driver-day keeps the humans' mean seek near the paper's 24 minutes.
   SYNTH=(--preset shenzhen --drivers 3000 --days 28 --passengers-per-driver-day 16)
-  FIT=(--steps "${CAC_REPRO_STEPS:-90000}" --save-every 30000)
+  SPLIT=(--validation-days 7 --test-days 7)
+  SWEEP_COMMON="--steps ${CAC_REPRO_SWEEP_STEPS:-20000} --save-every 5000"
   # Imitation learners: a step is one iteration (256 DataEnv rollouts, a discriminator step, 4 PPO epochs).
-  IL=(--steps "${CAC_REPRO_IL_STEPS:-60}" --save-every 20 --log-every 5)
-  EVAL=(--seeds 10 --episodes 10000)
+  IL=(--steps "${CAC_REPRO_IL_STEPS:-30}" --save-every 0 --log-every 5)
+  EVAL=(--seeds 3 --episodes 10000)
 fi
 stage() { printf '\n[reproduce %s] %s\n' "$(date +%T)" "$*" >&2; }
 timed() { local t=$SECONDS; "$@"; echo "[reproduce] $(( SECONDS - t )) s: ${*:1:3}" >&2; }
@@ -42,37 +53,52 @@ BIN=target/release/cac-train
 mkdir -p "$OUT"
 stage "synth ${SYNTH[*]} -> $OUT/synth"
 timed "$BIN" synth "${SYNTH[@]}" --seed "$SEED" --out "$OUT/synth"
-stage "prepare -> $OUT/data"
-timed "$BIN" prepare --gps "$OUT/synth/gps.csv.gz" --city "$OUT/synth/city.json" --out "$OUT/data" --seed "$SEED"
-# The tuned settings of README's Table I: the conservative regulariser at beta = 1 for both CQL and CAC (the
-# authors' 0.1 barely moves critics whose TD loss is near 90), and CAC's temperature tuned toward 20 % of the
-# uniform policy's entropy. SAC is CAC without the regulariser; BC imitates the logged actions.
-extra_flags() {
-  case "$1" in
-    cql) echo --beta 1.0 ;;
-    cac) echo --beta 1.0 --auto-entropy true --target-entropy-ratio 0.2 ;;
-  esac
-}
-for algo in bc cql sac cac; do
-  read -r -a EXTRA <<< "$(extra_flags "$algo")"
-  stage "fit $algo ${FIT[*]} ${EXTRA[*]}"
-  rm -rf "$OUT/models/$algo"
-  timed "$BIN" fit --data "$OUT/data" --algo "$algo" --seed "$SEED" --out "$OUT/models/$algo" "${FIT[@]}" "${EXTRA[@]}"
-done
-# GAIL, cGAIL and TrajGAIL learn from the top earners' demonstrations by acting on the DataEnv.
-for algo in gail cgail trajgail; do
-  stage "fit $algo ${IL[*]}"
-  rm -rf "$OUT/models/$algo"
-  timed "$BIN" fit --data "$OUT/data" --algo "$algo" --seed "$SEED" --out "$OUT/models/$algo" "${IL[@]}"
-done
-stage "eval ${EVAL[*]}"
+stage "prepare ${SPLIT[*]} -> $OUT/data"
+timed "$BIN" prepare --gps "$OUT/synth/gps.csv.gz" --city "$OUT/synth/city.json" --out "$OUT/data" "${SPLIT[@]}"
+
+# Model selection on the validation week only: the paper's settings and the variants that matter here (the
+# conservative weight, a fixed or learned temperature), each algorithm's best candidate and checkpoint.
+stage "sweep on the validation week (${SWEEP_COMMON})"
+timed "$BIN" sweep --data "$OUT/data" --out "$OUT/sweep" --seed 1 --common "$SWEEP_COMMON" \
+  --candidate "cac-b01=--algo cac --beta 0.1" \
+  --candidate "cac-b1=--algo cac --beta 1.0" \
+  --candidate "cac-b1-h02=--algo cac --beta 1.0 --auto-entropy true --target-entropy-ratio 0.2" \
+  --candidate "cac-b5-h02=--algo cac --beta 5.0 --auto-entropy true --target-entropy-ratio 0.2" \
+  --candidate "cql-b01=--algo cql --beta 0.1" \
+  --candidate "cql-b1=--algo cql --beta 1.0" \
+  --candidate "sac=--algo sac" \
+  --candidate "sac-h02=--algo sac --auto-entropy true --target-entropy-ratio 0.2" \
+  --candidate "bc=--algo bc"
+
 MODELS=()
-for algo in bc cql sac cac gail cgail trajgail; do MODELS+=("$OUT/models/$algo"); done
-timed "$BIN" eval --data "$OUT/data" --model "${MODELS[@]}" \
+for algo in bc cql sac cac; do
+  read -r -a CHOSEN < "$OUT/sweep/chosen/$algo.args"
+  for s in $(seq 1 "$SEEDS"); do
+    stage "fit $algo seed $s: ${CHOSEN[*]}"
+    rm -rf "$OUT/models/$algo/seed-$s"
+    timed "$BIN" fit --data "$OUT/data" --name "$algo" --seed "$s" --out "$OUT/models/$algo/seed-$s" \
+      --no-progress --save-every 0 "${CHOSEN[@]}"
+    MODELS+=("$OUT/models/$algo/seed-$s")
+  done
+done
+# GAIL, cGAIL and TrajGAIL learn from the top earners' train-week demonstrations by acting on the DataEnv
+# (with the train week's goals).
+for algo in gail cgail trajgail; do
+  for s in $(seq 1 "$IL_SEEDS"); do
+    stage "fit $algo seed $s: ${IL[*]}"
+    rm -rf "$OUT/models/$algo/seed-$s"
+    timed "$BIN" fit --data "$OUT/data" --algo "$algo" --name "$algo" --seed "$s" \
+      --out "$OUT/models/$algo/seed-$s" --no-progress "${IL[@]}"
+    MODELS+=("$OUT/models/$algo/seed-$s")
+  done
+done
+stage "eval on the test week, once: ${EVAL[*]}"
+timed "$BIN" eval --data "$OUT/data" --split test --model "${MODELS[@]}" \
   --world "$OUT/synth/world.json" "${EVAL[@]}" --out "$OUT/report"
 if [ $PUBLISH = 1 ]; then
   version="cac-$(date -u +%Y%m%d-%H%M%S)"
-  stage "export $OUT/models/cac -> models/default/$version"
-  "$BIN" export --from "$OUT/models/cac" --to models/default --version "$version" --evaluation "$OUT/report/table1.json"
+  stage "export $OUT/models/cac/seed-1 -> models/default/$version"
+  "$BIN" export --from "$OUT/models/cac/seed-1" --to models/default --version "$version" \
+    --evaluation "$OUT/report/table1.json"
 fi
-stage "done in ${SECONDS} s; Table I is $OUT/report/table1.md"
+stage "done in ${SECONDS} s; Table I is $OUT/report/table1.md, the sweep $OUT/sweep/sweep.md"

@@ -145,6 +145,20 @@ impl TimeSlot {
             }
         }
     }
+    /// The slot before this one (wrapping to the previous day of the week before midnight).
+    pub fn prev(self) -> TimeSlot {
+        if self.slot > 0 {
+            TimeSlot {
+                slot: self.slot - 1,
+                day: self.day,
+            }
+        } else {
+            TimeSlot {
+                slot: SLOTS_PER_DAY - 1,
+                day: (self.day + DAYS_PER_WEEK - 1) % DAYS_PER_WEEK,
+            }
+        }
+    }
     pub fn hour(self) -> u32 {
         self.slot / 12
     }

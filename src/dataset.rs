@@ -14,19 +14,58 @@ use sha2::{Digest, Sha256};
 use crate::city::{Cell, City, TimeSlot, DAYS_PER_WEEK, SLOTS_PER_DAY};
 use crate::features::{Traffic, TrafficLookup, TRAFFIC_CHANNELS};
 
-pub const FORMAT_VERSION: u32 = 1;
+/// 2: a temporal split with traffic and goal tables per split, and each trajectory's local date.
+pub const FORMAT_VERSION: u32 = 2;
 /// (slot, day) combinations per cell: 288 x 7.
 pub const TIMES_PER_WEEK: u32 = SLOTS_PER_DAY * DAYS_PER_WEEK;
 
-pub const SPLIT_TRAIN: u8 = 0;
-pub const SPLIT_VALIDATION: u8 = 1;
-pub const SPLIT_TEST: u8 = 2;
+/// Which days a trajectory, a traffic observation or a pickup belongs to. The split is by calendar day, so
+/// nothing of a test day reaches a table that training or the policy's features read.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Split {
+    Train,
+    Validation,
+    Test,
+}
+
+impl Split {
+    pub const ALL: [Split; 3] = [Split::Train, Split::Validation, Split::Test];
+
+    /// The label stored in `trajectories.split`.
+    pub fn id(self) -> u8 {
+        self as u8
+    }
+
+    pub fn from_id(id: u8) -> Option<Split> {
+        Split::ALL.get(id as usize).copied()
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Split::Train => "train",
+            Split::Validation => "validation",
+            Split::Test => "test",
+        }
+    }
+}
+
+/// `trajectories.split` of a trajectory that starts on one split's day and ends on another's: in no split.
+pub const SPLIT_NONE: u8 = u8::MAX;
 
 const CITY_FILE: &str = "city.json";
-const TRAFFIC_FILE: &str = "traffic.safetensors";
 const TRANSITIONS_FILE: &str = "transitions.safetensors";
 const TRAJECTORIES_FILE: &str = "trajectories.safetensors";
-const GOALS_FILE: &str = "goals.safetensors";
+
+/// Each split's traffic table, built from its own days only.
+pub fn traffic_file(split: Split) -> String {
+    format!("traffic-{}.safetensors", split.name())
+}
+
+/// Each split's goal table, built from its own days' pickups only.
+pub fn goals_file(split: Split) -> String {
+    format!("goals-{}.safetensors", split.name())
+}
 const META_FILE: &str = "dataset.json";
 
 pub fn num_states(city: &City) -> usize {
@@ -70,21 +109,22 @@ impl TrafficTable {
         }
     }
 
-    /// Reads `dir/traffic.safetensors` for `city`, checking dtypes and shapes (not the data set's hashes).
-    pub fn load(dir: &Path, city: &City) -> Result<TrafficTable> {
-        let bytes = std::fs::read(dir.join(TRAFFIC_FILE))
-            .with_context(|| format!("reading {TRAFFIC_FILE}"))?;
+    /// Reads one split's traffic table from `dir` for `city`, checking dtypes and shapes (not the data set's
+    /// hashes).
+    pub fn load(dir: &Path, city: &City, split: Split) -> Result<TrafficTable> {
+        let file = traffic_file(split);
+        let bytes = std::fs::read(dir.join(&file)).with_context(|| format!("reading {file}"))?;
         let st = SafeTensors::deserialize(&bytes).context("traffic: not safetensors")?;
-        let (traffic, shape) = r_f32(&st, TRAFFIC_FILE, "traffic")?;
+        let (traffic, shape) = r_f32(&st, &file, "traffic")?;
         let n = num_states(city);
         ensure!(
             shape == [n, TRAFFIC_CHANNELS],
-            "{TRAFFIC_FILE}: traffic shape {shape:?}, expected [{n}, {TRAFFIC_CHANNELS}]"
+            "{file}: traffic shape {shape:?}, expected [{n}, {TRAFFIC_CHANNELS}]"
         );
-        let observed = r_u8(&st, TRAFFIC_FILE, "observed")?;
+        let observed = r_u8(&st, &file, "observed")?;
         ensure!(
             observed.len() == n,
-            "{TRAFFIC_FILE}: observed has {} states",
+            "{file}: observed has {} states",
             observed.len()
         );
         Ok(TrafficTable {
@@ -149,8 +189,10 @@ pub struct Trajectories {
     /// First transition of the trajectory.
     pub start: Vec<i64>,
     pub len: Vec<i64>,
-    /// `SPLIT_TRAIN`, `SPLIT_VALIDATION` or `SPLIT_TEST`.
+    /// [`Split::id`], or [`SPLIT_NONE`] for a trajectory that crosses from one split's days into another's.
     pub split: Vec<u8>,
+    /// Local calendar date of the first fix, as days since 1970-01-01.
+    pub date: Vec<i64>,
     /// Index into `DatasetMeta::plates`.
     pub driver: Vec<i64>,
     /// Real (GPS clock) seeking time.
@@ -165,12 +207,16 @@ impl Trajectories {
     pub fn len(&self) -> usize {
         self.start.len()
     }
+    /// The indices of the trajectories in `split`.
+    pub fn of(&self, split: Split) -> impl Iterator<Item = usize> + '_ {
+        (0..self.len()).filter(move |&j| self.split[j] == split.id())
+    }
     pub fn is_empty(&self) -> bool {
         self.start.is_empty()
     }
 }
 
-/// Goal states (where trajectories ended with a pickup), sorted by state.
+/// Goal states (the real (cell, slot, weekday) of a pickup: where a passenger was found), sorted by state.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Goals {
     pub state: Vec<i64>,
@@ -187,21 +233,26 @@ impl Goals {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct SplitFractions {
-    pub train: f64,
-    pub validation: f64,
-    pub test: f64,
+/// One split's tables: what a learner (train), a model selection (validation) or the final score (test) reads.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SplitTables {
+    pub traffic: TrafficTable,
+    pub goals: Goals,
 }
 
-impl Default for SplitFractions {
-    fn default() -> Self {
-        SplitFractions {
-            train: 0.8,
-            validation: 0.1,
-            test: 0.1,
-        }
-    }
+/// What `dataset.json` says of one split.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct SplitMeta {
+    /// The local calendar dates the split holds (YYYY-MM-DD), ascending.
+    pub days: Vec<String>,
+    pub trajectories: u64,
+    pub successful_trajectories: u64,
+    pub goals: u64,
+    /// The humans' outcomes on this split's days (real GPS clock).
+    pub human: HumanSummary,
+    /// Per plate (same order as `DatasetMeta::plates`), on this split's days: total fare / total seeking
+    /// hours; 0 without pickups.
+    pub driver_earnings_per_hour: Vec<f64>,
 }
 
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -235,13 +286,14 @@ pub struct DatasetMeta {
     pub created_at: String,
     pub source: String,
     pub alpha: f64,
-    pub seed: u64,
-    pub split: SplitFractions,
+    /// Train, validation and test, by name.
+    pub splits: BTreeMap<Split, SplitMeta>,
+    /// Trajectories that start on one split's day and end on another's, left out of every split.
+    pub boundary_trajectories: u64,
     pub plates: Vec<String>,
     pub counts: Counts,
+    /// All days together (real GPS clock).
     pub human: HumanSummary,
-    /// Per plate (same order as `plates`): total fare / total seeking hours; 0 without pickups.
-    pub driver_earnings_per_hour: Vec<f64>,
     /// sha256 of every other file in the folder; filled by `write_atomic`.
     #[serde(default)]
     pub files: BTreeMap<String, String>,
@@ -253,11 +305,23 @@ pub struct DatasetMeta {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Dataset {
     pub city: City,
-    pub traffic: TrafficTable,
     pub transitions: Transitions,
     pub trajectories: Trajectories,
-    pub goals: Goals,
+    /// Indexed by [`Split::id`].
+    pub splits: [SplitTables; 3],
     pub meta: DatasetMeta,
+}
+
+impl Dataset {
+    pub fn tables(&self, split: Split) -> &SplitTables {
+        &self.splits[split.id() as usize]
+    }
+
+    /// The historical traffic profile a policy sees, in training and evaluation alike: the train days'
+    /// (what a server would have imported before the validation and test days happened).
+    pub fn profile(&self) -> &TrafficTable {
+        &self.tables(Split::Train).traffic
+    }
 }
 
 /// A named tensor ready for safetensors: dtype, shape and little-endian bytes.
@@ -395,17 +459,6 @@ impl Dataset {
         let mut meta = self.meta.clone();
         write_dir_atomic(dir, |tmp| {
             std::fs::write(tmp.join(CITY_FILE), self.city.to_json())?;
-            let states = self.traffic.observed.len();
-            write_tensors(
-                &tmp.join(TRAFFIC_FILE),
-                vec![
-                    (
-                        "traffic",
-                        t_f32(&self.traffic.traffic, vec![states, TRAFFIC_CHANNELS]),
-                    ),
-                    ("observed", t_u8(&self.traffic.observed)),
-                ],
-            )?;
             let t = &self.transitions;
             write_tensors(
                 &tmp.join(TRANSITIONS_FILE),
@@ -425,6 +478,7 @@ impl Dataset {
                     ("start", t_i64(&j.start)),
                     ("len", t_i64(&j.len)),
                     ("split", t_u8(&j.split)),
+                    ("date", t_i64(&j.date)),
                     ("driver", t_i64(&j.driver)),
                     (
                         "seek_minutes",
@@ -434,24 +488,41 @@ impl Dataset {
                     ("success", t_u8(&j.success)),
                 ],
             )?;
-            let g = &self.goals;
-            write_tensors(
-                &tmp.join(GOALS_FILE),
-                vec![
-                    ("state", t_i64(&g.state)),
-                    ("count", t_f32(&g.count, vec![g.count.len()])),
-                    ("mean_fare", t_f32(&g.mean_fare, vec![g.mean_fare.len()])),
-                ],
-            )?;
+            let mut files = vec![
+                CITY_FILE.to_string(),
+                TRANSITIONS_FILE.to_string(),
+                TRAJECTORIES_FILE.to_string(),
+            ];
+            for split in Split::ALL {
+                let tables = self.tables(split);
+                let tr = &tables.traffic;
+                let states = tr.observed.len();
+                write_tensors(
+                    &tmp.join(traffic_file(split)),
+                    vec![
+                        (
+                            "traffic",
+                            t_f32(&tr.traffic, vec![states, TRAFFIC_CHANNELS]),
+                        ),
+                        ("observed", t_u8(&tr.observed)),
+                    ],
+                )?;
+                let g = &tables.goals;
+                write_tensors(
+                    &tmp.join(goals_file(split)),
+                    vec![
+                        ("state", t_i64(&g.state)),
+                        ("count", t_f32(&g.count, vec![g.count.len()])),
+                        ("mean_fare", t_f32(&g.mean_fare, vec![g.mean_fare.len()])),
+                    ],
+                )?;
+                files.push(traffic_file(split));
+                files.push(goals_file(split));
+            }
             meta.files.clear();
-            for f in [
-                CITY_FILE,
-                TRAFFIC_FILE,
-                TRANSITIONS_FILE,
-                TRAJECTORIES_FILE,
-                GOALS_FILE,
-            ] {
-                meta.files.insert(f.to_string(), sha256_file(&tmp.join(f))?);
+            for f in files {
+                let hash = sha256_file(&tmp.join(&f))?;
+                meta.files.insert(f, hash);
             }
             meta.dataset_hash = dataset_hash(&meta.files);
             std::fs::write(tmp.join(META_FILE), serde_json::to_string_pretty(&meta)?)?;
@@ -488,7 +559,6 @@ impl Dataset {
         let read = |file: &str| -> Result<Vec<u8>> {
             std::fs::read(dir.join(file)).with_context(|| format!("reading {file}"))
         };
-        let traffic = TrafficTable::load(dir, &city)?;
 
         let bytes = read(TRANSITIONS_FILE)?;
         let st = SafeTensors::deserialize(&bytes).context("transitions: not safetensors")?;
@@ -522,6 +592,7 @@ impl Dataset {
             start: r_i64(&st, f, "start")?,
             len: r_i64(&st, f, "len")?,
             split: r_u8(&st, f, "split")?,
+            date: r_i64(&st, f, "date")?,
             driver: r_i64(&st, f, "driver")?,
             seek_minutes: r_f32(&st, f, "seek_minutes")?.0,
             fare: r_f32(&st, f, "fare")?.0,
@@ -532,6 +603,7 @@ impl Dataset {
             [
                 trajectories.len.len(),
                 trajectories.split.len(),
+                trajectories.date.len(),
                 trajectories.driver.len(),
                 trajectories.seek_minutes.len(),
                 trajectories.fare.len(),
@@ -547,29 +619,44 @@ impl Dataset {
             }
         }
 
-        let bytes = read(GOALS_FILE)?;
-        let st = SafeTensors::deserialize(&bytes).context("goals: not safetensors")?;
-        let f = GOALS_FILE;
-        let goals = Goals {
-            state: r_i64(&st, f, "state")?,
-            count: r_f32(&st, f, "count")?.0,
-            mean_fare: r_f32(&st, f, "mean_fare")?.0,
+        let load_split = |split: Split| -> Result<SplitTables> {
+            let traffic = TrafficTable::load(dir, &city, split)?;
+            let f = goals_file(split);
+            let bytes = read(&f)?;
+            let st = SafeTensors::deserialize(&bytes).context("goals: not safetensors")?;
+            let goals = Goals {
+                state: r_i64(&st, &f, "state")?,
+                count: r_f32(&st, &f, "count")?.0,
+                mean_fare: r_f32(&st, &f, "mean_fare")?.0,
+            };
+            ensure!(
+                goals.count.len() == goals.state.len()
+                    && goals.mean_fare.len() == goals.state.len(),
+                "{f}: tensors differ in length"
+            );
+            ensure!(
+                goals.state.windows(2).all(|w| w[0] < w[1]),
+                "{f}: states not strictly ascending"
+            );
+            Ok(SplitTables { traffic, goals })
         };
+        let splits = [
+            load_split(Split::Train)?,
+            load_split(Split::Validation)?,
+            load_split(Split::Test)?,
+        ];
         ensure!(
-            goals.count.len() == goals.state.len() && goals.mean_fare.len() == goals.state.len(),
-            "{f}: tensors differ in length"
+            trajectories
+                .split
+                .iter()
+                .all(|&s| s == SPLIT_NONE || Split::from_id(s).is_some()),
+            "{TRAJECTORIES_FILE}: unknown split label"
         );
-        ensure!(
-            goals.state.windows(2).all(|w| w[0] < w[1]),
-            "{f}: states not strictly ascending"
-        );
-
         Ok(Dataset {
             city,
-            traffic,
             transitions,
             trajectories,
-            goals,
+            splits,
             meta,
         })
     }

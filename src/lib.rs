@@ -12,6 +12,7 @@ pub mod checkpoint;
 pub mod city;
 pub mod dataset;
 pub mod features;
+pub mod mdp;
 pub mod nn;
 pub mod plot;
 pub mod policy;

@@ -4,9 +4,7 @@ use std::path::{Path, PathBuf};
 
 use cac_serve::action::Action;
 use cac_serve::city::{BBox, Cell, City, FareRule, Poi, PoiKind, TimeSlot};
-use cac_serve::dataset::{
-    decode_state, state_index, Dataset, SPLIT_TEST, SPLIT_TRAIN, SPLIT_VALIDATION,
-};
+use cac_serve::dataset::{decode_state, state_index, Dataset, Split};
 use cac_serve::prepare::{prepare, PrepareArgs};
 use cac_serve::synth::{generate, SynthArgs};
 
@@ -70,13 +68,15 @@ impl Case {
         std::fs::write(&p, bytes).unwrap();
         p
     }
-    fn args(&self, gps: &Path, city: &Path, out: &str, seed: u64) -> PrepareArgs {
+    /// Every day trains: these logs span one or two days.
+    fn args(&self, gps: &Path, city: &Path, out: &str) -> PrepareArgs {
         PrepareArgs {
             gps: gps.to_path_buf(),
             city: city.to_path_buf(),
             out: self.root.join(out),
             alpha: 0.8,
-            seed,
+            validation_days: 0,
+            test_days: 0,
             max_speed_kmh: 150.0,
             max_gap_min: 10.0,
         }
@@ -135,7 +135,7 @@ fn known_actions_and_fare() {
     let city = grid_city();
     let (text, fare) = known_trajectory(&city);
     let gps = case.file("gps.csv.gz", &gzip(&text));
-    let s = prepare(&case.args(&gps, &case.city(&city), "data", 1)).unwrap();
+    let s = prepare(&case.args(&gps, &case.city(&city), "data")).unwrap();
     let d = Dataset::load(&case.root.join("data")).unwrap();
     assert_eq!(s.meta.counts.trajectories, 1);
     assert_eq!(d.trajectories.success, vec![1]);
@@ -181,16 +181,18 @@ fn known_actions_and_fare() {
         .iter()
         .all(|&r| (r + 0.8).abs() < 1e-6));
     assert!((d.trajectories.seek_minutes[0] - 21.0).abs() < 1e-6);
-    // The goal is the final PICKUP state; the demand feature counts the real pickup.
+    // The goal is the real pickup (cell, slot), where the demand feature counts it too; the MDP clock of the
+    // final PICKUP step ran one slot ahead of it.
     let goal = state_index(
         &city,
         &Cell { row: 4, col: 3 },
-        TimeSlot { slot: 101, day: 0 },
+        TimeSlot { slot: 100, day: 0 },
     );
-    assert_eq!(d.goals.state, vec![goal as i64]);
-    assert!((d.goals.fare_at(goal as i64).unwrap() as f64 - fare).abs() < 1e-3);
+    let goals = &d.tables(Split::Train).goals;
+    assert_eq!(goals.state, vec![goal as i64]);
+    assert!((goals.fare_at(goal as i64).unwrap() as f64 - fare).abs() < 1e-3);
     let pickup = cac_serve::features::TrafficLookup::traffic(
-        &d.traffic,
+        d.profile(),
         Cell { row: 4, col: 3 },
         TimeSlot { slot: 100, day: 0 },
     )
@@ -201,7 +203,10 @@ fn known_actions_and_fare() {
         "waited 3 minutes in the pickup cell"
     );
     assert!((d.meta.human.mean_seek_minutes - 21.0).abs() < 1e-6);
-    assert_eq!(d.meta.driver_earnings_per_hour.len(), 1);
+    assert_eq!(
+        d.meta.splits[&Split::Train].driver_earnings_per_hour.len(),
+        1
+    );
 }
 
 #[test]
@@ -229,7 +234,7 @@ fn each_defect_kind_is_counted() {
     text += &row("D2", 360, p, 1);
     text += &row("D2", 420, centre(&city, 2, 3), 1);
     let gps = case.file("gps.csv", text.as_bytes());
-    let s = prepare(&case.args(&gps, &case.city(&city), "data", 1)).unwrap();
+    let s = prepare(&case.args(&gps, &case.city(&city), "data")).unwrap();
     let c = &s.meta.counts;
     let got = |k: &str| c.rows_dropped[k];
     assert_eq!(got("missing_field"), 2);
@@ -271,8 +276,8 @@ fn local_time_stamps_match_unix_ones() {
         })
         .collect();
     let cj = case.city(&city);
-    let a = prepare(&case.args(&case.file("a.csv", unix.as_bytes()), &cj, "a", 1)).unwrap();
-    let b = prepare(&case.args(&case.file("b.csv", local.as_bytes()), &cj, "b", 1)).unwrap();
+    let a = prepare(&case.args(&case.file("a.csv", unix.as_bytes()), &cj, "a")).unwrap();
+    let b = prepare(&case.args(&case.file("b.csv", local.as_bytes()), &cj, "b")).unwrap();
     assert_eq!(
         a.meta.files["transitions.safetensors"],
         b.meta.files["transitions.safetensors"]
@@ -298,20 +303,20 @@ fn bad_inputs_fail_cleanly_without_output() {
     );
     let e = format!(
         "{:#}",
-        prepare(&case.args(&unknown, &cj, "data", 1)).unwrap_err()
+        prepare(&case.args(&unknown, &cj, "data")).unwrap_err()
     );
     assert!(e.contains("unknown column(s): speed"), "{e}");
     let missing = case.file("m.csv", b"plate_id,timestamp,lat,occupied\n");
     let e = format!(
         "{:#}",
-        prepare(&case.args(&missing, &cj, "data", 1)).unwrap_err()
+        prepare(&case.args(&missing, &cj, "data")).unwrap_err()
     );
     assert!(e.contains("missing column(s): lng"), "{e}");
 
     let mut garbage = vec![0x1f, 0x8b, 8, 0, 0, 0, 0, 0, 0, 3];
     garbage.extend((0..5000u32).map(|i| (i * 7919 % 251) as u8));
     let corrupt = case.file("c.csv.gz", &garbage);
-    assert!(prepare(&case.args(&corrupt, &cj, "data", 1)).is_err());
+    assert!(prepare(&case.args(&corrupt, &cj, "data")).is_err());
 
     // A valid gzip cut short, past the header: fails while streaming, after work has started.
     let (text, _) = known_trajectory(&city);
@@ -327,7 +332,7 @@ fn bad_inputs_fail_cleanly_without_output() {
     let truncated = case.file("t.csv.gz", &gz[..gz.len() * 2 / 3]);
     let e = format!(
         "{:#}",
-        prepare(&case.args(&truncated, &cj, "data", 1)).unwrap_err()
+        prepare(&case.args(&truncated, &cj, "data")).unwrap_err()
     );
     assert!(e.contains("corrupt") || e.contains("GPS"), "{e}");
     assert!(
@@ -369,7 +374,7 @@ fn synth_then_prepare_then_load() {
 
     let cj = case.root.join("w1/city.json");
     let gps = case.root.join("w1/gps.csv.gz");
-    let p = prepare(&case.args(&gps, &cj, "data", 5)).unwrap();
+    let p = prepare(&case.args(&gps, &cj, "data")).unwrap();
     let d = Dataset::load(&case.root.join("data")).unwrap();
     let c = &d.meta.counts;
     assert_eq!(c.rows_read, s.rows);
@@ -432,21 +437,144 @@ fn synth_then_prepare_then_load() {
             assert_eq!(ta.next(), tb);
         }
     }
-    // The split is seeded and reproducible.
-    let count = |k| tj.split.iter().filter(|&&s| s == k).count();
-    assert!(count(SPLIT_TRAIN) > count(SPLIT_VALIDATION) && count(SPLIT_TEST) > 0);
-    let again = prepare(&case.args(&gps, &cj, "data2", 5)).unwrap();
+    // Deterministic.
+    let again = prepare(&case.args(&gps, &cj, "data2")).unwrap();
     assert_eq!(
         again.meta.files["trajectories.safetensors"],
         p.meta.files["trajectories.safetensors"]
     );
-    let other = prepare(&case.args(&gps, &cj, "data3", 6)).unwrap();
-    assert_ne!(
-        other.meta.files["trajectories.safetensors"],
-        p.meta.files["trajectories.safetensors"]
-    );
     assert_eq!(
-        other.meta.files["transitions.safetensors"],
+        again.meta.files["transitions.safetensors"],
         p.meta.files["transitions.safetensors"]
     );
+}
+
+/// The temporal split proven by removal: preparing the same log without its test days gives byte-identical
+/// train and validation tables (traffic profile, goals) and the same train transitions, so no test day
+/// contributes to anything that training, model selection or the policy's features read.
+#[test]
+fn no_test_day_reaches_a_train_or_validation_table() {
+    let case = Case::new();
+    generate(&SynthArgs {
+        preset: "tiny".into(),
+        seed: 9,
+        out: case.root.join("w"),
+        drivers: Some(30),
+        days: Some(5),
+        sample_secs: 60,
+        defect_rate: 0.0,
+        passengers_per_driver_day: 24.0,
+    })
+    .unwrap();
+    let cj = case.root.join("w/city.json");
+    let gps = case.root.join("w/gps.csv.gz");
+    let split_args = |gps: &Path, out: &str| PrepareArgs {
+        validation_days: 1,
+        test_days: 2,
+        ..case.args(gps, &cj, out)
+    };
+    let full = prepare(&split_args(&gps, "full")).unwrap().meta;
+    let days = |s: Split| full.splits[&s].days.clone();
+    assert_eq!(
+        (
+            days(Split::Train).len(),
+            days(Split::Validation).len(),
+            days(Split::Test).len()
+        ),
+        (2, 1, 2),
+        "{:?}",
+        full.splits
+    );
+    assert!(days(Split::Train).last() < days(Split::Validation).first());
+    assert!(days(Split::Validation).last() < days(Split::Test).first());
+    assert!(full.splits[&Split::Test].goals > 0);
+
+    // The same log without the rows of the test days (local dates, Asia/Shanghai).
+    let first_test = days(Split::Test)[0].clone();
+    let mut text = String::new();
+    std::io::Read::read_to_string(
+        &mut flate2::read::GzDecoder::new(std::fs::File::open(&gps).unwrap()),
+        &mut text,
+    )
+    .unwrap();
+    let mut kept = String::new();
+    let mut dropped = 0;
+    for (i, line) in text.lines().enumerate() {
+        let t: i64 = match line.split(',').nth(1).and_then(|v| v.parse().ok()) {
+            Some(t) if i > 0 => t,
+            _ => {
+                kept += line;
+                kept.push('\n');
+                continue;
+            }
+        };
+        let local = chrono::DateTime::from_timestamp(t, 0)
+            .unwrap()
+            .with_timezone(&chrono_tz::Asia::Shanghai)
+            .date_naive()
+            .to_string();
+        if local < first_test {
+            kept += line;
+            kept.push('\n');
+        } else {
+            dropped += 1;
+        }
+    }
+    assert!(dropped > 1000, "{dropped} test-day rows");
+    let cut = case.file("cut.csv", kept.as_bytes());
+    // Without test days the last day is a validation day: name the same split by its days.
+    let without = prepare(&PrepareArgs {
+        validation_days: 0,
+        test_days: 1,
+        ..case.args(&cut, &cj, "cut")
+    })
+    .unwrap()
+    .meta;
+    assert_eq!(without.splits[&Split::Train].days, days(Split::Train));
+    assert_eq!(without.splits[&Split::Test].days, days(Split::Validation));
+    for file in ["traffic-train.safetensors", "goals-train.safetensors"] {
+        assert_eq!(full.files[file], without.files[file], "{file}");
+    }
+    assert_eq!(
+        full.files["traffic-validation.safetensors"],
+        without.files["traffic-test.safetensors"]
+    );
+    assert_eq!(
+        full.files["goals-validation.safetensors"],
+        without.files["goals-test.safetensors"]
+    );
+    // The train transitions, in order, are the same.
+    let train_steps = |dir: &str| {
+        let d = Dataset::load(&case.root.join(dir)).unwrap();
+        let mut out = Vec::new();
+        for j in d.trajectories.of(Split::Train) {
+            let (a, n) = (
+                d.trajectories.start[j] as usize,
+                d.trajectories.len[j] as usize,
+            );
+            for k in a..a + n {
+                let t = &d.transitions;
+                out.push((
+                    t.state[k],
+                    t.action[k],
+                    t.reward[k].to_bits(),
+                    t.next_state[k],
+                ));
+            }
+        }
+        out
+    };
+    let steps = train_steps("full");
+    assert!(steps.len() > 1000, "{} train steps", steps.len());
+    assert_eq!(steps, train_steps("cut"));
+    // Trajectories are labelled by their days; one that crosses from one split into the next is in none.
+    let d = Dataset::load(&case.root.join("full")).unwrap();
+    let tj = &d.trajectories;
+    for split in Split::ALL {
+        let names = days(split);
+        for j in tj.of(split) {
+            let date = cac_serve::prepare::split::date_string(tj.date[j]);
+            assert!(names.contains(&date), "{date} not in {split:?} {names:?}");
+        }
+    }
 }

@@ -6,7 +6,7 @@ use cac_serve::policy::Policy;
 use cac_serve::prepare::{prepare, PrepareArgs};
 use cac_serve::rl::config::{Algo, HyperArgs};
 use cac_serve::rl::fit::{run as fit, FitArgs};
-use cac_serve::sim::eval::{row_for, run as eval, EvalArgs};
+use cac_serve::sim::eval::{row_for, run as eval, EvalArgs, EvalSplit};
 use cac_serve::synth::{generate, SynthArgs};
 
 #[test]
@@ -18,7 +18,7 @@ fn synth_prepare_fit_eval_export() {
         seed: 2,
         out: root.join("synth"),
         drivers: Some(30),
-        days: Some(2),
+        days: Some(3),
         sample_secs: 30,
         defect_rate: 0.01,
         passengers_per_driver_day: 24.0,
@@ -29,7 +29,8 @@ fn synth_prepare_fit_eval_export() {
         city: root.join("synth/city.json"),
         out: root.join("data"),
         alpha: 0.8,
-        seed: 2,
+        validation_days: 1,
+        test_days: 1,
         max_speed_kmh: 150.0,
         max_gap_min: 10.0,
     })
@@ -69,6 +70,7 @@ fn synth_prepare_fit_eval_export() {
             algo,
             seed: 2,
             out: out.clone(),
+            name: None,
             resume: false,
             config: None,
             device: "cpu".into(),
@@ -84,20 +86,29 @@ fn synth_prepare_fit_eval_export() {
     eval(EvalArgs {
         data: root.join("data"),
         model: models.clone(),
+        split: EvalSplit::Test,
         seeds: 2,
         episodes: 200,
-        mask: false,
         out: report.clone(),
         world: Some(root.join("synth/world.json")),
         fleet: vec![1, 10, 50],
         human_share: None,
-        world_slot: 96,
-        world_day: 0,
     })
     .unwrap();
     let table = std::fs::read_to_string(report.join("table1.md")).unwrap();
     for name in [
-        "Humans", "Random", "BC", "CQL", "SAC", "CAC", "GAIL", "cGAIL", "TrajGAIL",
+        "Humans (GPS clock)",
+        "Humans (step clock)",
+        "Random",
+        "Heuristic",
+        "Oracle",
+        "BC",
+        "CQL",
+        "SAC",
+        "CAC",
+        "GAIL",
+        "cGAIL",
+        "TrajGAIL",
     ] {
         assert!(
             table.contains(&format!("| {name} |")),
@@ -108,7 +119,13 @@ fn synth_prepare_fit_eval_export() {
     assert_eq!(
         fleet.lines().count(),
         2 + 8 * 3,
-        "8 policies x 3 fleet sizes\n{fleet}"
+        "the heuristic and 7 learners x 3 fleet sizes\n{fleet}"
+    );
+    let mixed = std::fs::read_to_string(report.join("mixed.md")).unwrap();
+    assert_eq!(
+        mixed.lines().count(),
+        2 + 8 * 3,
+        "the heuristic and 7 learners x 3 robotaxi shares\n{mixed}"
     );
     for png in [
         "fleet.png",

@@ -6,7 +6,7 @@ mod common;
 use std::time::Duration;
 
 use cac_serve::city::{Cell, TimeSlot};
-use cac_serve::dataset::TrafficTable;
+use cac_serve::dataset::{Split, TrafficTable};
 use cac_serve::features::{build_raw, FEATURE_LEN};
 use cac_serve::policy::Policy;
 use cac_serve::serve::core::{action_mask, StateQuery};
@@ -40,7 +40,7 @@ async fn slot_start() -> DateTime<Utc> {
 /// `build_raw` over the data set's table, and the served distribution equals `Policy::distribution_raw`.
 async fn no_skew(s: &common::TestServer, data: &std::path::Path) {
     let city = common::tiny_city();
-    let table = TrafficTable::load(data, &city).unwrap();
+    let table = TrafficTable::load(data, &city, Split::Train).unwrap();
     let policy = Policy::load(&s.models().join("m"), tch::Device::Cpu).unwrap();
     let client = reqwest::Client::new();
     // Monday 2016-07-04 08:00 +08:00 = slot 96, day 0; 08:20 = slot 100. Corner, edge and inner cells.

@@ -89,6 +89,7 @@ fn run(algo: Algo, hp: HyperParams, out: &std::path::Path, resume: bool) -> std:
         hp,
         seed: 5,
         out: out.to_path_buf(),
+        name: None,
         resume,
         city,
         normalization: norm,

@@ -1,4 +1,4 @@
-//! `cac-train`: synthesise, prepare, fit, evaluate and export (DESIGN.md §8).
+//! `cac-train`: synthesise, prepare, fit, select on validation, evaluate and export.
 use std::path::PathBuf;
 
 use clap::{Parser, Subcommand};
@@ -23,8 +23,12 @@ enum Command {
     /// Train CAC or a baseline on a prepared data set: offline (CQL, SAC, BC) or, for the imitation learners
     /// (GAIL, cGAIL, TrajGAIL), from the top earners' demonstrations by acting on the DataEnv.
     Fit(Box<cac_serve::rl::fit::FitArgs>),
-    /// Score checkpoints against the humans and a random policy; writes Table I and the figures.
+    /// Score checkpoints on the test (or validation) days against the humans, a random policy, a heuristic and
+    /// an oracle; writes Table I and the figures.
     Eval(cac_serve::sim::eval::EvalArgs),
+    /// Model selection on the validation days: train candidates, score every checkpoint, write the chosen
+    /// flags per algorithm.
+    Sweep(cac_serve::rl::sweep::SweepArgs),
     /// Copy a checkpoint's served network into a serving-only version (e.g. models/default).
     Export {
         /// Source checkpoint (version folder, or model folder with `latest`).
@@ -67,6 +71,7 @@ fn main() -> anyhow::Result<()> {
         Command::Prepare(args) => cac_serve::prepare::run(args)?,
         Command::Fit(args) => cac_serve::rl::fit::run(*args)?,
         Command::Eval(args) => cac_serve::sim::eval::run(args)?,
+        Command::Sweep(args) => cac_serve::rl::sweep::run(args)?,
         Command::Export {
             from,
             to,

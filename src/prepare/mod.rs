@@ -2,7 +2,8 @@
 //!
 //! Pipeline: stream and parse in parallel chunks (`reader`) -> per plate, in parallel: sort, dedup, drop
 //! teleports (`clean`), cut seeking trajectories, fares and traffic observations (`trajectories`) -> merge in
-//! plate order (`aggregate`) -> seeded split (`split`) -> atomic write (`Dataset::write_atomic`).
+//! plate order into per-split tables (`aggregate`, with the temporal split of `split`) -> atomic write
+//! (`Dataset::write_atomic`).
 //! Memory: 16 bytes per valid row (the parsed records are grouped per plate), never the CSV text.
 pub mod aggregate;
 pub mod clean;
@@ -24,7 +25,9 @@ use self::clock::LocalClock;
 use self::reader::{ChunkStream, Drop, DropCounts, ParseCtx, Rec};
 use self::trajectories::{process_plate, PlateOut};
 use crate::city::City;
-use crate::dataset::{Counts, Dataset, DatasetMeta, HumanSummary, SplitFractions, FORMAT_VERSION};
+use crate::dataset::{
+    Counts, Dataset, DatasetMeta, HumanSummary, Split, SplitMeta, Trajectories, FORMAT_VERSION,
+};
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct PrepareArgs {
@@ -41,9 +44,12 @@ pub struct PrepareArgs {
     /// Reward trade-off: (2 - alpha) * fare on PICKUP, -alpha per other step.
     #[arg(long, default_value_t = 0.8)]
     pub alpha: f64,
-    /// Seed of the train/validation/test split.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
+    /// The last N calendar days of the log are the test split.
+    #[arg(long, default_value_t = 7)]
+    pub test_days: u32,
+    /// The N days before the test days are the validation split (model selection); earlier days train.
+    #[arg(long, default_value_t = 7)]
+    pub validation_days: u32,
     /// A fix implying a faster jump from both neighbours is a teleport.
     #[arg(long, default_value_t = 150.0)]
     pub max_speed_kmh: f64,
@@ -86,6 +92,22 @@ pub fn run(args: PrepareArgs) -> Result<()> {
     println!(
         "  humans: mean seek {:.1} min, mean fare {:.1} Yuan, earning efficiency {:.1} Yuan/h, success {:.3}",
         h.mean_seek_minutes, h.mean_fare, h.earning_efficiency_yuan_per_hour, h.success_rate
+    );
+    for (split, m) in &s.meta.splits {
+        println!(
+            "  {:<10} {} days ({} .. {}), {} trajectories, {} goal states, humans {:.1} min",
+            split.name(),
+            m.days.len(),
+            m.days.first().map_or("-", String::as_str),
+            m.days.last().map_or("-", String::as_str),
+            m.trajectories,
+            m.goals,
+            m.human.mean_seek_minutes
+        );
+    }
+    println!(
+        "  {} trajectories cross a split boundary and are in no split",
+        s.meta.boundary_trajectories
     );
     println!(
         "  data set {:.1} MB, hash {}",
@@ -205,38 +227,37 @@ pub fn prepare(args: &PrepareArgs) -> Result<PrepareSummary> {
         reordered += c.reordered;
     }
     let outs: Vec<PlateOut> = results.into_iter().map(|(_, o)| o).collect();
-    let mut tables = aggregate::merge(&city, &outs, args.alpha);
+    let all_dates: Vec<i64> = outs.iter().flat_map(|o| o.dates.iter().copied()).collect();
+    let days = split::DaySplit::new(&all_dates, args.validation_days, args.test_days)
+        .map_err(anyhow::Error::msg)?;
+    let tables = aggregate::merge(&city, &outs, args.alpha, &days);
     drop(outs);
-    let fractions = SplitFractions::default();
-    tables.trajectories.split = split::split(tables.trajectories.len(), &fractions, args.seed);
 
     let tj = &tables.trajectories;
-    let mut fare_sum = vec![0f64; plates.len()];
-    let mut seek_sum = vec![0f64; plates.len()];
-    let (mut ok, mut total_fare, mut total_seek) = (0u64, 0f64, 0f64);
-    for i in 0..tj.len() {
-        if tj.success[i] == 1 {
-            ok += 1;
-            total_fare += tj.fare[i] as f64;
-            total_seek += tj.seek_minutes[i] as f64;
-            fare_sum[tj.driver[i] as usize] += tj.fare[i] as f64;
-            seek_sum[tj.driver[i] as usize] += tj.seek_minutes[i] as f64;
-        }
-    }
-    let per_hour = |fare: f64, minutes: f64| {
-        if minutes > 0.0 {
-            fare / (minutes / 60.0)
-        } else {
-            0.0
-        }
-    };
+    let all = humans(tj, plates.len(), |_| true);
+    let splits = Split::ALL
+        .iter()
+        .map(|&split| {
+            let h = humans(tj, plates.len(), |j| tj.split[j] == split.id());
+            let dates = &tables.dates[split.id() as usize];
+            let meta = SplitMeta {
+                days: dates.iter().map(|&d| split::date_string(d)).collect(),
+                trajectories: h.trajectories,
+                successful_trajectories: h.successful,
+                goals: tables.splits[split.id() as usize].goals.state.len() as u64,
+                human: h.summary,
+                driver_earnings_per_hour: h.per_driver,
+            };
+            (split, meta)
+        })
+        .collect();
     let meta = DatasetMeta {
         format_version: FORMAT_VERSION,
         created_at: chrono::Utc::now().to_rfc3339(),
         source: args.gps.display().to_string(),
         alpha: args.alpha,
-        seed: args.seed,
-        split: fractions,
+        splits,
+        boundary_trajectories: tables.boundary_trajectories,
         counts: Counts {
             rows_read,
             rows_dropped: Drop::ALL
@@ -246,31 +267,24 @@ pub fn prepare(args: &PrepareArgs) -> Result<PrepareSummary> {
             rows_reordered: reordered,
             plates: plates.len() as u64,
             trajectories: tj.len() as u64,
-            successful_trajectories: ok,
+            successful_trajectories: all.successful,
             transitions: tables.transitions.len() as u64,
-            goals: tables.goals.state.len() as u64,
+            goals: tables
+                .splits
+                .iter()
+                .map(|s| s.goals.state.len() as u64)
+                .sum(),
         },
-        human: HumanSummary {
-            mean_seek_minutes: total_seek / ok.max(1) as f64,
-            mean_fare: total_fare / ok.max(1) as f64,
-            earning_efficiency_yuan_per_hour: per_hour(total_fare, total_seek),
-            success_rate: ok as f64 / tj.len().max(1) as f64,
-        },
-        driver_earnings_per_hour: fare_sum
-            .iter()
-            .zip(&seek_sum)
-            .map(|(f, s)| per_hour(*f, *s))
-            .collect(),
+        human: all.summary,
         plates,
         files: Default::default(),
         dataset_hash: String::new(),
     };
     let dataset = Dataset {
         city,
-        traffic: tables.traffic,
         transitions: tables.transitions,
         trajectories: tables.trajectories,
-        goals: tables.goals,
+        splits: tables.splits,
         meta,
     };
     let meta = dataset
@@ -286,4 +300,50 @@ pub fn prepare(args: &PrepareArgs) -> Result<PrepareSummary> {
         parse_seconds,
         bytes_on_disk,
     })
+}
+
+/// The humans' outcomes over the trajectories `keep` selects (real GPS clock).
+struct Humans {
+    trajectories: u64,
+    successful: u64,
+    summary: HumanSummary,
+    per_driver: Vec<f64>,
+}
+
+fn humans(tj: &Trajectories, drivers: usize, keep: impl Fn(usize) -> bool) -> Humans {
+    let mut fare_sum = vec![0f64; drivers];
+    let mut seek_sum = vec![0f64; drivers];
+    let (mut n, mut ok, mut total_fare, mut total_seek) = (0u64, 0u64, 0f64, 0f64);
+    for j in (0..tj.len()).filter(|&j| keep(j)) {
+        n += 1;
+        if tj.success[j] == 1 {
+            ok += 1;
+            total_fare += tj.fare[j] as f64;
+            total_seek += tj.seek_minutes[j] as f64;
+            fare_sum[tj.driver[j] as usize] += tj.fare[j] as f64;
+            seek_sum[tj.driver[j] as usize] += tj.seek_minutes[j] as f64;
+        }
+    }
+    let per_hour = |fare: f64, minutes: f64| {
+        if minutes > 0.0 {
+            fare / (minutes / 60.0)
+        } else {
+            0.0
+        }
+    };
+    Humans {
+        trajectories: n,
+        successful: ok,
+        summary: HumanSummary {
+            mean_seek_minutes: total_seek / ok.max(1) as f64,
+            mean_fare: total_fare / ok.max(1) as f64,
+            earning_efficiency_yuan_per_hour: per_hour(total_fare, total_seek),
+            success_rate: ok as f64 / n.max(1) as f64,
+        },
+        per_driver: fare_sum
+            .iter()
+            .zip(&seek_sum)
+            .map(|(f, s)| per_hour(*f, *s))
+            .collect(),
+    }
 }

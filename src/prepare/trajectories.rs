@@ -25,6 +25,9 @@ pub struct Traj {
     pub success: bool,
     pub fare: f64,
     pub seek_minutes: f64,
+    /// Local dates (days since 1970-01-01) of the first and the last record (the pickup when successful).
+    pub date: i64,
+    pub end_date: i64,
     /// The real (cell, slot) of the pickup and the minutes spent in that cell before it.
     pub pickup: Option<(u32, f64)>,
 }
@@ -33,6 +36,8 @@ pub struct Traj {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TrafficEvent {
     pub state: u32,
+    /// Local date (days since 1970-01-01).
+    pub date: i64,
     pub volume: u8,
     pub speed_sum: f32,
     pub speed_n: u32,
@@ -146,6 +151,7 @@ fn seek_steps(city: &City, clock: &mut LocalClock, recs: &[Rec], success: bool) 
         boundary += 300;
     }
     let seek_minutes = (end - first.unix()) as f64 / 60.0;
+    let (date, end_date) = (clock.at(first.unix()).date, clock.at(end).date);
     if success {
         let p = recs.last().expect("pickup");
         let visited: Vec<Cell> = recs[seg.min(recs.len() - 1)..].iter().map(cell).collect();
@@ -158,6 +164,8 @@ fn seek_steps(city: &City, clock: &mut LocalClock, recs: &[Rec], success: bool) 
             success,
             fare: 0.0,
             seek_minutes,
+            date,
+            end_date,
             pickup: None,
         }
     } else {
@@ -168,6 +176,8 @@ fn seek_steps(city: &City, clock: &mut LocalClock, recs: &[Rec], success: bool) 
             success,
             fare: 0.0,
             seek_minutes,
+            date,
+            end_date,
             pickup: None,
         }
     }
@@ -231,6 +241,7 @@ pub fn process_plate(
 fn traffic_events(recs: &[Rec], city: &City, clock: &mut LocalClock, out: &mut PlateOut) {
     let mut seen: Vec<u32> = Vec::new();
     let mut current: Option<(i64, u32)> = None;
+    let mut date = i64::MIN;
     for (k, r) in recs.iter().enumerate() {
         let key = (r.unix().div_euclid(300), r.cell());
         if current != Some(key) {
@@ -238,6 +249,7 @@ fn traffic_events(recs: &[Rec], city: &City, clock: &mut LocalClock, out: &mut P
                 seen.clear();
             }
             let local = clock.at(r.unix());
+            date = local.date;
             if out.dates.last() != Some(&local.date) {
                 out.dates.push(local.date);
             }
@@ -247,6 +259,7 @@ fn traffic_events(recs: &[Rec], city: &City, clock: &mut LocalClock, out: &mut P
             }
             out.events.push(TrafficEvent {
                 state: state_index(city, &city.cell_of_id(key.1), local.slot),
+                date: local.date,
                 volume: fresh as u8,
                 speed_sum: 0.0,
                 speed_n: 0,
@@ -255,7 +268,8 @@ fn traffic_events(recs: &[Rec], city: &City, clock: &mut LocalClock, out: &mut P
         }
         if let Some(next) = recs.get(k + 1) {
             let dt = next.unix() - r.unix();
-            if dt > 0 && dt <= SPEED_MAX_DT {
+            // Only within one local day, so that no day's table depends on another day's fixes.
+            if dt > 0 && dt <= SPEED_MAX_DT && clock.at(next.unix()).date == date {
                 let kmh = City::distance_km(r.pos(), next.pos()) / (dt as f64 / 3600.0);
                 if kmh >= MOVING_KMH {
                     let e = out.events.last_mut().expect("pushed above");

@@ -7,7 +7,7 @@ use tch::Device;
 
 use crate::dataset::Dataset;
 use crate::rl::config::{Algo, HyperArgs, HyperParams};
-use crate::rl::from_dataset::{buffer_for_split, TRAIN_SPLIT};
+use crate::rl::from_dataset::train_buffer;
 use crate::rl::imitation;
 use crate::rl::trainer::{train, RunSpec, CURVES_FILE};
 
@@ -23,6 +23,10 @@ pub struct FitArgs {
     /// Model folder, e.g. models/NAME; versions are written beneath it.
     #[arg(long)]
     pub out: PathBuf,
+    /// The model name in the manifests (default: the model folder's name); training seeds of one
+    /// configuration share it.
+    #[arg(long)]
+    pub name: Option<String>,
     /// Continue from the model folder's latest checkpoint (same step count and optimiser state).
     #[arg(long)]
     pub resume: bool,
@@ -81,6 +85,7 @@ pub fn run(args: FitArgs) -> anyhow::Result<()> {
         hp,
         seed: args.seed,
         out: args.out.clone(),
+        name: args.name.clone(),
         resume: args.resume,
         city: ds.city.clone(),
         normalization: crate::features::Normalization::identity(),
@@ -104,8 +109,8 @@ pub fn run(args: FitArgs) -> anyhow::Result<()> {
         spec.normalization = demos.normalization.clone();
         imitation::train(&ds, demos, &spec, device)?
     } else {
-        let prepared = buffer_for_split(&ds, TRAIN_SPLIT, spec.hp.pickup_outcomes, device)
-            .map_err(anyhow::Error::msg)?;
+        let prepared =
+            train_buffer(&ds, spec.hp.pickup_outcomes, device).map_err(anyhow::Error::msg)?;
         eprintln!(
             "fit {}: {} transitions over {} distinct states on {:?}, {} steps at batch {}",
             args.algo.name(),

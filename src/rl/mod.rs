@@ -8,4 +8,5 @@ pub mod fit;
 pub mod from_dataset;
 pub mod imitation;
 pub mod losses;
+pub mod sweep;
 pub mod trainer;

@@ -50,6 +50,9 @@ pub struct RunSpec {
     pub seed: u64,
     /// Model folder (`models/NAME`); versions `step-NNNNNNNN` are written beneath it.
     pub out: PathBuf,
+    /// The manifest's model name; default the model folder's name. Training seeds of one configuration share
+    /// a name (e.g. `models/cac/seed-1` .. `seed-5`, all named `cac`), so `eval` shows them as one row.
+    pub name: Option<String>,
     pub resume: bool,
     pub city: City,
     pub normalization: Normalization,
@@ -314,12 +317,13 @@ fn save(
         OPTIM_FILE.to_string(),
         algos::optimizer_state(algo.optimizers()),
     ));
-    let name = spec
-        .out
-        .file_name()
-        .and_then(|n| n.to_str())
-        .unwrap_or("model")
-        .to_string();
+    let name = spec.name.clone().unwrap_or_else(|| {
+        spec.out
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or("model")
+            .to_string()
+    });
     let mut training = serde_json::json!({
         "algo": spec.algo.name(),
         "seed": spec.seed,

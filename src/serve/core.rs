@@ -219,16 +219,14 @@ pub fn locate(city: &City, q: &StateQuery) -> Result<(Cell, TimeSlot), ServeErro
     Ok((cell, city.time_slot(q.time)))
 }
 
-/// Allowed actions from `cell`: moves that stay on the grid and avoid inaccessible cells, plus STAY/PICKUP;
-/// and each action's target cell id.
+/// Allowed actions from `cell` (the MDP's rule, [`crate::mdp::allowed_actions`]) and each action's target
+/// cell id.
 pub fn action_mask(city: &City, cell: Cell) -> ([bool; NUM_ACTIONS], [Option<u32>; NUM_ACTIONS]) {
-    let mut mask = [true; NUM_ACTIONS];
     let mut target = [None; NUM_ACTIONS];
     for a in Action::ALL {
         target[a.index()] = city.step(cell, a).map(|c| city.cell_id(c));
-        mask[a.index()] = city.enter(cell, a).is_some();
     }
-    (mask, target)
+    (crate::mdp::allowed_actions(city, cell), target)
 }
 
 /// A state in an inaccessible cell whose in-grid neighbours are all inaccessible (the middle of the sea) has

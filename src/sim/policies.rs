@@ -83,9 +83,8 @@ impl EvalPolicy for CheckpointPolicy<'_> {
                 &mut feats[i * FEATURE_LEN..(i + 1) * FEATURE_LEN],
             );
             if self.mask {
-                for a in Action::ALL {
-                    mask[i * NUM_ACTIONS + a.index()] = city.enter(*cell, a).is_some();
-                }
+                mask[i * NUM_ACTIONS..(i + 1) * NUM_ACTIONS]
+                    .copy_from_slice(&crate::mdp::allowed_actions(city, *cell));
             }
         }
         let mask = self.mask.then_some(mask.as_slice());

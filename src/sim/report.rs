@@ -4,36 +4,102 @@ use std::path::Path;
 
 use anyhow::Context;
 
-use crate::dataset::Dataset;
+use crate::dataset::{Dataset, Split};
 use crate::plot::{self, Series};
 use crate::sim::eval::Row;
+use crate::sim::eval_set::EvalSet;
+use crate::sim::metrics::{MetricSpread, Metrics};
 
 /// Trajectories drawn per policy on the map.
 pub const MAP_PATHS: usize = 12;
 
+/// `mean ± std` when there is a spread, else the value.
+fn pm(spread: &MetricSpread, get: impl Fn(&Metrics) -> f64, p: usize) -> String {
+    let (v, e) = (get(&spread.mean), get(&spread.std));
+    if spread.seeds > 1 {
+        format!("{v:.p$} ± {e:.p$}")
+    } else {
+        format!("{v:.p$}")
+    }
+}
+
 pub fn markdown(rows: &[Row]) -> String {
-    let mut s = String::from("| Policy | Ave. seek time (min) | EE (Yuan/hour) | Success rate | Mean fare (Yuan) | Failed: inaccessible | Failed: timeout |\n|---|---|---|---|---|---|---|\n");
+    let mut s = String::from("| Policy | Ave. seek time (min) | EE (Yuan/hour) | Success rate | Mean fare (Yuan) | Failed: inaccessible | Failed: timeout | Seek, unmasked | EE, unmasked | Training seeds |\n|---|---|---|---|---|---|---|---|---|---|\n");
     for r in rows {
-        let (m, d) = (&r.metrics.mean, &r.metrics.std);
-        let pm = |v: f64, e: f64, p: usize| {
-            if r.metrics.seeds > 1 {
-                format!("{v:.p$} ± {e:.p$}")
-            } else {
-                format!("{v:.p$}")
-            }
+        let m = &r.metrics;
+        let unmasked = |get: fn(&Metrics) -> f64, p| {
+            r.unmasked
+                .as_ref()
+                .map_or("-".to_string(), |u| pm(u, get, p))
+        };
+        let seeds = match r.per_seed_seek_minutes.len() {
+            0 => "-".to_string(),
+            n => n.to_string(),
         };
         s += &format!(
-            "| {} | {} | {} | {} | {} | {} | {} |\n",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
             r.name,
-            pm(m.avg_seek_minutes, d.avg_seek_minutes, 2),
-            pm(m.earning_efficiency, d.earning_efficiency, 2),
-            pm(m.success_rate, d.success_rate, 3),
-            pm(m.mean_fare, d.mean_fare, 2),
-            pm(m.failed_inaccessible, d.failed_inaccessible, 3),
-            pm(m.failed_timeout, d.failed_timeout, 3),
+            pm(m, |m| m.avg_seek_minutes, 2),
+            pm(m, |m| m.earning_efficiency, 2),
+            pm(m, |m| m.success_rate, 3),
+            pm(m, |m| m.mean_fare, 2),
+            pm(m, |m| m.failed_inaccessible, 3),
+            pm(m, |m| m.failed_timeout, 3),
+            unmasked(|m| m.avg_seek_minutes, 2),
+            unmasked(|m| m.earning_efficiency, 2),
+            seeds,
         );
     }
     s
+}
+
+/// What the table was scored on, in words and numbers.
+pub fn protocol(ds: &Dataset, set: &EvalSet, seeds: u64) -> serde_json::Value {
+    let days = ds
+        .meta
+        .splits
+        .get(&set.split)
+        .map(|m| m.days.clone())
+        .unwrap_or_default();
+    let train_days = ds
+        .meta
+        .splits
+        .get(&Split::Train)
+        .map(|m| m.days.len())
+        .unwrap_or_default();
+    serde_json::json!({
+        "env": "DataEnv, 60 steps",
+        "split": set.split.name(),
+        "days": days,
+        "goals": format!("the {} days' pickups only", set.split.name()),
+        "features": format!("the train days' traffic profile ({train_days} days)"),
+        "starts": set.starts.len(),
+        "trajectories_in_split": set.trajectories,
+        "starts_at_goal": set.starts_at_goal,
+        "evaluation_seeds": seeds,
+        "policies": "as served (impossible moves masked); the unmasked columns are the paper's protocol",
+        "spread": "checkpoint rows: mean ± std over training seeds (over evaluation seeds when one seed)",
+    })
+}
+
+fn protocol_line(p: &serde_json::Value) -> String {
+    let days = p["days"].as_array().cloned().unwrap_or_default();
+    let span = match (days.first(), days.last()) {
+        (Some(a), Some(b)) => format!(
+            "{} to {}",
+            a.as_str().unwrap_or(""),
+            b.as_str().unwrap_or("")
+        ),
+        _ => "-".into(),
+    };
+    format!(
+        "DataEnv on the {} split ({span}): {} starts sampled from {} trajectories, {:.1} % of them already at a goal; goals from those days only, features from {}.\n\n",
+        p["split"].as_str().unwrap_or(""),
+        p["starts"],
+        p["trajectories_in_split"],
+        100.0 * p["starts_at_goal"].as_f64().unwrap_or(0.0),
+        p["features"].as_str().unwrap_or(""),
+    )
 }
 
 /// Gaussian kernel density on 200 points spanning the data, Silverman's bandwidth.
@@ -72,11 +138,42 @@ pub fn kde(values: &[f64]) -> Vec<(f64, f64)> {
         .collect()
 }
 
-pub fn write_all(out: &Path, ds: &Dataset, rows: &[Row]) -> anyhow::Result<String> {
-    let table = markdown(rows);
+pub fn write_all(
+    out: &Path,
+    ds: &Dataset,
+    set: &EvalSet,
+    seeds: u64,
+    rows: &[Row],
+) -> anyhow::Result<String> {
+    let protocol = protocol(ds, set, seeds);
+    let table = protocol_line(&protocol) + &markdown(rows);
     std::fs::write(out.join("table1.md"), &table).context("writing table1.md")?;
-    std::fs::write(out.join("table1.json"), serde_json::to_string_pretty(rows)?)
-        .context("writing table1.json")?;
+    let json = serde_json::json!({ "protocol": protocol, "rows": rows });
+    std::fs::write(
+        out.join("table1.json"),
+        serde_json::to_string_pretty(&json)?,
+    )
+    .context("writing table1.json")?;
+    let per_seed: Vec<Series> = rows
+        .iter()
+        .enumerate()
+        .filter(|(_, r)| !r.per_seed_seek_minutes.is_empty())
+        .map(|(i, r)| Series {
+            name: r.name.clone(),
+            points: r
+                .per_seed_seek_minutes
+                .iter()
+                .map(|&v| (i as f64, v))
+                .collect(),
+        })
+        .collect();
+    if !per_seed.is_empty() {
+        plot::scatter(
+            &out.join("per-seed-seek-time.png"),
+            "Average seeking minutes of each training seed (as served), by policy",
+            &per_seed,
+        )?;
+    }
     let success = |r: &Row| {
         r.outcomes
             .iter()
@@ -113,7 +210,7 @@ pub fn write_all(out: &Path, ds: &Dataset, rows: &[Row]) -> anyhow::Result<Strin
         &fare,
     )?;
     let human = success(&rows[0]);
-    for r in rows.iter().skip(1) {
+    for r in rows.iter().skip(2) {
         let series = [
             Series {
                 name: "Humans".into(),
@@ -144,7 +241,7 @@ pub fn write_all(out: &Path, ds: &Dataset, rows: &[Row]) -> anyhow::Result<Strin
 }
 
 /// The WorldEnv fleet table (`fleet.md`, `fleet.json`) and seeking time against fleet size (`fleet.png`).
-pub fn write_fleet(out: &Path, rows: &[crate::sim::eval::FleetRow]) -> anyhow::Result<String> {
+pub fn write_fleet(out: &Path, rows: &[crate::sim::fleet::FleetRow]) -> anyhow::Result<String> {
     let mut s = String::from("| Policy | Fleet | Ave. seek time (min) | EE (Yuan/hour) | Success rate | Failed: inaccessible |\n|---|---|---|---|---|---|\n");
     for r in rows {
         let (m, d) = (&r.metrics.mean, &r.metrics.std);
@@ -182,6 +279,31 @@ pub fn write_fleet(out: &Path, rows: &[crate::sim::eval::FleetRow]) -> anyhow::R
         "WorldEnv: seeking minutes per robotaxi vs log10(fleet size)",
         &series,
     )?;
+    Ok(s)
+}
+
+/// The mixed-world table (`mixed.md`, `mixed.json`): robotaxis and the humans of the same runs.
+pub fn write_mixed(out: &Path, rows: &[crate::sim::fleet::MixedRow]) -> anyhow::Result<String> {
+    let mut s = String::from("| Policy | Robotaxi share | Robotaxi seek (min) | Robotaxi EE (Yuan/hour) | Robotaxi success | Human seek, same runs (min) | Human EE | Robotaxi / human seek | Seeks scored (robotaxi / human) |\n|---|---|---|---|---|---|---|---|---|\n");
+    for r in rows {
+        let (rm, hm) = (&r.robotaxis.mean, &r.humans.mean);
+        s += &format!(
+            "| {} | {:.0} % | {} | {} | {} | {} | {} | {:.2} | {} / {} |\n",
+            r.name,
+            100.0 * r.robotaxi_share,
+            pm(&r.robotaxis, |m| m.avg_seek_minutes, 2),
+            pm(&r.robotaxis, |m| m.earning_efficiency, 2),
+            pm(&r.robotaxis, |m| m.success_rate, 3),
+            pm(&r.humans, |m| m.avg_seek_minutes, 2),
+            pm(&r.humans, |m| m.earning_efficiency, 2),
+            rm.avg_seek_minutes / hm.avg_seek_minutes.max(1e-9),
+            r.robotaxi_seeks,
+            r.human_seeks,
+        );
+    }
+    std::fs::write(out.join("mixed.md"), &s).context("writing mixed.md")?;
+    std::fs::write(out.join("mixed.json"), serde_json::to_string_pretty(rows)?)
+        .context("writing mixed.json")?;
     Ok(s)
 }
 

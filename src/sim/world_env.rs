@@ -1,19 +1,32 @@
 //! WorldEnv: the synthetic city's ground truth (`world.json`) as a stochastic, shared world. Passengers appear
 //! by the world's Poisson demand per (cell, slot), wait a limited time and ride with one taxi only; a fleet of
 //! robotaxis driven by one policy seeks among them at once, so policies that send every vehicle to the same
-//! goal congest it. The human drivers of the world compete as a hazard: each waiting passenger is taken by a
-//! human with the probability per slot that leaves `1 - human_share` of passengers to the robotaxis over a full
-//! wait, the share of passengers the world's simulated humans served.
+//! goal congest it. The human drivers of the world compete as a hazard: in every slot a passenger waits,
+//! their arrival slot included, a human takes them with the probability that leaves `1 - human_share` of
+//! passengers untaken over a full wait, the share of passengers the world's simulated humans served. Humans
+//! claim first within a slot, so a robotaxi has no slot of sole access to a new passenger.
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::action::Action;
 use crate::city::{Cell, City, TimeSlot, SLOT_MINUTES};
+use crate::mdp;
 use crate::sim::data_env::{EvalPolicy, FAILURE_PENALTY_MINUTES, MAX_STEPS};
 use crate::sim::metrics::{Failure, Outcome};
 use crate::synth::sim::{poisson, TripSampler};
 use crate::synth::world::World;
+
+/// Road distance over straight-line distance between two cell centres, for a trip's fare.
+pub const ROAD_DETOUR: f64 = 1.3;
+
+/// What became of the passengers of one run.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct PassengerCounts {
+    pub arrived: u64,
+    pub taken_by_humans: u64,
+    pub taken_by_robotaxis: u64,
+}
 
 pub struct WorldEnv<'a> {
     city: &'a City,
@@ -45,6 +58,18 @@ impl<'a> WorldEnv<'a> {
         t0: TimeSlot,
         seed: u64,
     ) -> Vec<Outcome> {
+        self.run_counted(policy, cells, t0, seed).0
+    }
+
+    /// [`WorldEnv::run`], with what became of the passengers.
+    pub fn run_counted(
+        &self,
+        policy: &mut dyn EvalPolicy,
+        cells: &[Cell],
+        t0: TimeSlot,
+        seed: u64,
+    ) -> (Vec<Outcome>, PassengerCounts) {
+        let mut counts = PassengerCounts::default();
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         policy.start(cells.len());
         let n_cells = self.city.num_cells() as usize;
@@ -56,12 +81,16 @@ impl<'a> WorldEnv<'a> {
         for step in 0..MAX_STEPS as u32 {
             let rates = self.world.demand.rates_per_slot(t.slot, t.day);
             for (c, queue) in waiting.iter_mut().enumerate() {
-                queue.retain(|&leaves| leaves > step && rng.random::<f64>() >= self.human_take);
+                queue.retain(|&leaves| leaves > step);
                 let arrivals = poisson(rates[c], &mut rng);
+                counts.arrived += arrivals as u64;
                 queue.extend(std::iter::repeat_n(
                     step + self.wait_slots,
                     arrivals as usize,
                 ));
+                let before = queue.len();
+                queue.retain(|_| rng.random::<f64>() >= self.human_take);
+                counts.taken_by_humans += (before - queue.len()) as u64;
             }
             let live: Vec<usize> = (0..cells.len()).filter(|&i| done[i].is_none()).collect();
             if live.is_empty() {
@@ -77,10 +106,11 @@ impl<'a> WorldEnv<'a> {
                 let cell = pos[i];
                 let id = self.city.cell_id(cell) as usize;
                 if a == Action::Pickup && waiting[id].pop().is_some() {
+                    counts.taken_by_robotaxis += 1;
                     let dest = self.city.cell_of_id(self.trips.sample(id as u32, &mut rng));
                     let km =
                         City::distance_km(self.city.cell_center(cell), self.city.cell_center(dest))
-                            * 1.3;
+                            * ROAD_DETOUR;
                     done[i] = Some(Outcome {
                         seek_minutes: elapsed,
                         fare: self.city.fare.fare(km, t.hour()),
@@ -88,12 +118,8 @@ impl<'a> WorldEnv<'a> {
                     });
                     continue;
                 }
-                match if a.is_move() {
-                    self.city.enter(cell, a)
-                } else {
-                    Some(cell)
-                } {
-                    Some(c) => pos[i] = c,
+                match mdp::transition(self.city, cell, t, a) {
+                    Some((c, _)) => pos[i] = c,
                     None => {
                         let minutes = elapsed + SLOT_MINUTES + FAILURE_PENALTY_MINUTES;
                         done[i] = Some(Outcome {
@@ -111,7 +137,8 @@ impl<'a> WorldEnv<'a> {
             fare: 0.0,
             failure: Some(Failure::Timeout),
         };
-        done.into_iter().map(|o| o.unwrap_or(timeout)).collect()
+        let outcomes = done.into_iter().map(|o| o.unwrap_or(timeout)).collect();
+        (outcomes, counts)
     }
 }
 
@@ -133,6 +160,61 @@ mod tests {
             _: &mut ChaCha8Rng,
         ) -> Vec<Action> {
             vec![Action::Pickup; states.len()]
+        }
+    }
+
+    fn tiny_world() -> (crate::synth::preset::Preset, World) {
+        let preset = crate::synth::preset::tiny();
+        let cfg = crate::synth::world::WorldConfig {
+            preset: "tiny".into(),
+            seed: 1,
+            drivers: 30,
+            days: 1,
+            sample_secs: 30,
+            defect_rate: 0.0,
+            passengers_per_driver_day: 24.0,
+        };
+        let world = crate::synth::world::build(&preset, &cfg);
+        (preset, world)
+    }
+
+    /// Never picks anyone up: every passenger is the humans' or expires.
+    struct Idle;
+    impl EvalPolicy for Idle {
+        fn name(&self) -> String {
+            "idle".into()
+        }
+        fn act(
+            &mut self,
+            _: &[usize],
+            states: &[(Cell, TimeSlot)],
+            _: &mut ChaCha8Rng,
+        ) -> Vec<Action> {
+            vec![Action::Stay; states.len()]
+        }
+    }
+
+    #[test]
+    fn the_realised_human_share_is_the_target() {
+        let (preset, world) = tiny_world();
+        let city = &preset.city;
+        let cell = city.accessible_cells().next().unwrap();
+        for target in [0.3, 0.76, 0.9] {
+            let env = WorldEnv::new(city, &world, target);
+            let mut total = PassengerCounts::default();
+            for seed in 0..40 {
+                let t0 = TimeSlot { slot: 96, day: 0 };
+                let (_, c) = env.run_counted(&mut Idle, &[cell], t0, seed);
+                total.arrived += c.arrived;
+                total.taken_by_humans += c.taken_by_humans;
+            }
+            assert!(total.arrived > 2_000, "{total:?}");
+            // Passengers still waiting at the end have not had their full wait: a small bias downwards.
+            let realised = total.taken_by_humans as f64 / total.arrived as f64;
+            assert!(
+                (realised - target).abs() < 0.02,
+                "target {target}, realised {realised:.3} ({total:?})"
+            );
         }
     }
 

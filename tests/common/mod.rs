@@ -171,7 +171,8 @@ pub fn center(row: u32, col: u32) -> (f64, f64) {
     tiny_city().cell_center(cac_serve::city::Cell { row, col })
 }
 
-/// Writes a prepared data set folder (`city.json`, `traffic.safetensors`) for [`tiny_city`]: Monday
+/// Writes a prepared data set folder (`city.json`, the train days' `traffic-train.safetensors`, which is what
+/// `cac-server import` reads) for [`tiny_city`]: Monday
 /// (day 0) slots 90..=100 observed except every 5th state, with values that differ per state.
 pub fn write_dataset(dir: &Path) -> PathBuf {
     let city = tiny_city();
@@ -197,7 +198,9 @@ pub fn write_dataset(dir: &Path) -> PathBuf {
     let o = tch::Tensor::from_slice(&observed).reshape([states as i64]);
     tch::Tensor::write_safetensors(
         &[("traffic", t), ("observed", o)],
-        dir.join("traffic.safetensors"),
+        dir.join(cac_serve::dataset::traffic_file(
+            cac_serve::dataset::Split::Train,
+        )),
     )
     .unwrap();
     dir.to_path_buf()

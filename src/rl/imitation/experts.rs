@@ -3,8 +3,9 @@
 use std::collections::{BTreeSet, HashMap};
 
 use crate::dataset::Dataset;
+use crate::dataset::Split;
 use crate::features::{Normalization, FEATURE_LEN};
-use crate::rl::from_dataset::{feature_rows, TRAIN_SPLIT};
+use crate::rl::from_dataset::feature_rows;
 use crate::sim::data_env::MAX_STEPS;
 
 /// One expert trajectory, cut to the evaluation horizon.
@@ -34,15 +35,16 @@ impl Demonstrations {
 /// trajectories.
 pub fn select(ds: &Dataset, experts: usize) -> Result<Demonstrations, String> {
     let tj = &ds.trajectories;
-    let usable = |j: usize| tj.split[j] == TRAIN_SPLIT && tj.success[j] == 1 && tj.len[j] > 0;
+    let usable = |j: usize| tj.split[j] == Split::Train.id() && tj.success[j] == 1 && tj.len[j] > 0;
     let drivers: BTreeSet<usize> = (0..tj.len())
         .filter(|&j| usable(j))
         .map(|j| tj.driver[j] as usize)
         .collect();
+    // Ranked by what they earned on the train days only.
+    let train = ds.meta.splits.get(&Split::Train);
     let earnings = |d: usize| {
-        ds.meta
-            .driver_earnings_per_hour
-            .get(d)
+        train
+            .and_then(|m| m.driver_earnings_per_hour.get(d))
             .copied()
             .unwrap_or(0.0)
     };

@@ -13,6 +13,7 @@ use super::rollout;
 use crate::action::NUM_ACTIONS;
 use crate::checkpoint::PolicyHead;
 use crate::city::{Cell, TimeSlot};
+use crate::dataset::Split;
 use crate::dataset::{decode_state, Dataset};
 use crate::features::FEATURE_LEN;
 use crate::rl::adam::Adam;
@@ -21,7 +22,7 @@ use crate::rl::config::HyperParams;
 use crate::rl::losses;
 use crate::rl::trainer::{Learner, RunSpec};
 use crate::sim::data_env::{DataEnv, MAX_STEPS};
-use crate::sim::eval::DatasetGoals;
+use crate::sim::eval_set::SplitGoals;
 use crate::sim::metrics::Failure;
 
 pub struct Imitation<'a> {
@@ -178,7 +179,7 @@ impl Learner for Imitation<'_> {
             .collect();
         let starts: Vec<(Cell, TimeSlot)> = picks.iter().map(|&i| self.starts[i].0).collect();
         let conditions: Vec<i64> = picks.iter().map(|&i| self.starts[i].1).collect();
-        let goals = DatasetGoals(self.ds);
+        let goals = SplitGoals::new(self.ds, Split::Train);
         let env = DataEnv {
             city: &self.ds.city,
             goals: &goals,
@@ -186,7 +187,7 @@ impl Learner for Imitation<'_> {
         let roll = rollout::collect(
             &env,
             &self.policy,
-            &self.ds.traffic,
+            self.ds.profile(),
             &self.demos.normalization,
             &starts,
             &conditions,

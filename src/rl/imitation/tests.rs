@@ -8,6 +8,7 @@ use tch::{nn, Device, Kind};
 
 use super::conditioned::{CondNet, Conditioning};
 use super::{ppo, rollout, select_experts};
+use crate::dataset::Split;
 use crate::dataset::{decode_state, Dataset};
 use crate::nn::EncoderKind;
 use crate::rl::adam::Adam;
@@ -15,7 +16,8 @@ use crate::rl::config::{Algo, HyperArgs, HyperParams};
 use crate::rl::fit::{run as fit, FitArgs};
 use crate::rl::losses;
 use crate::sim::data_env::DataEnv;
-use crate::sim::eval::{evaluate, DatasetGoals};
+use crate::sim::eval::evaluate;
+use crate::sim::eval_set::SplitGoals;
 
 /// libtorch's generator is process-wide: these tests take turns.
 static TORCH: Mutex<()> = Mutex::new(());
@@ -42,7 +44,8 @@ fn world() -> &'static (tempfile::TempDir, PathBuf) {
             city: root.join("synth/city.json"),
             out: root.join("data"),
             alpha: 0.8,
-            seed: 4,
+            validation_days: 0,
+            test_days: 1,
             max_speed_kmh: 150.0,
             max_gap_min: 10.0,
         })
@@ -86,7 +89,7 @@ fn discriminator_separates_experts_from_a_random_policy() {
             let _ = v.zero_();
         }
     });
-    let goals = DatasetGoals(&ds);
+    let goals = SplitGoals::new(&ds, Split::Train);
     let env = DataEnv {
         city: &ds.city,
         goals: &goals,
@@ -100,7 +103,7 @@ fn discriminator_separates_experts_from_a_random_policy() {
     let random = rollout::collect(
         &env,
         &uniform,
-        &ds.traffic,
+        ds.profile(),
         &demos.normalization,
         &starts,
         &vec![0; starts.len()],
@@ -138,6 +141,7 @@ fn fit_args(algo: Algo, data: &Path, out: &Path, steps: u64, rollouts: usize) ->
         algo,
         seed: 3,
         out: out.to_path_buf(),
+        name: None,
         resume: false,
         config: None,
         device: "cpu".into(),
@@ -205,7 +209,8 @@ fn each_learner_beats_the_uniform_random_policy() {
         train(*algo, data, out);
     }
     let ds = Dataset::load(data).unwrap();
-    let rows = evaluate(&ds, &models, 2, 300, false).unwrap();
+    // Scored on the days they learned from: this tests the learners, not how far they generalise.
+    let (_, rows) = evaluate(&ds, &models, Split::Train, 2, 300).unwrap();
     let seek = |name: &str| {
         rows.iter()
             .find(|r| r.name == name)

@@ -1,9 +1,10 @@
-//! `cac-server import --data DATA`: loads a prepared data set's traffic table into the store's profile.
+//! `cac-server import --data DATA`: loads a prepared data set's train-days traffic table into the store's
+//! profile.
 use std::path::Path;
 
 use super::{ProfileRow, Store, StoreError};
 use crate::city::{City, SLOTS_PER_DAY};
-use crate::dataset::TrafficTable;
+use crate::dataset::{Split, TrafficTable};
 
 pub const CITY_FILE: &str = "city.json";
 
@@ -38,11 +39,12 @@ pub struct ImportReport {
     pub profile_version: i64,
 }
 
-/// Reads `DATA/city.json` and `DATA/traffic.safetensors` and writes every observed state into the profile.
+/// Reads `DATA/city.json` and the train days' traffic table (the profile the data set's models were trained
+/// and evaluated with) and writes every observed state into the store's profile.
 pub async fn import_profile(store: &Store, data_dir: &Path) -> Result<ImportReport, StoreError> {
     let city =
         City::load(&data_dir.join(CITY_FILE)).map_err(|e| StoreError::Invalid(e.to_string()))?;
-    let table = TrafficTable::load(data_dir, &city)
+    let table = TrafficTable::load(data_dir, &city, Split::Train)
         .map_err(|e| StoreError::Invalid(format!("{}: {e:#}", data_dir.display())))?;
     let rows = profile_rows(&city, &table)?;
     let version = store
