@@ -29,7 +29,8 @@ IL_SEEDS="${CAC_REPRO_IL_SEEDS:-3}"
 if [ $QUICK = 1 ]; then
   SYNTH=(--preset tiny --drivers 40 --days 3)
   SPLIT=(--validation-days 1 --test-days 1)
-  SWEEP_COMMON="--steps 300 --save-every 150 --target-update-every 100"
+  SWEEP=(--steps 300 --save-every 150)
+  SWEEP_COMMON="--target-update-every 100"
   IL=(--steps 5 --save-every 0 --log-every 1 --rollout-episodes 32 --experts 10)
   EVAL=(--seeds 2 --episodes 500 --fleet 1,10,50)
   SEEDS="${CAC_REPRO_SEEDS:-2}"
@@ -39,9 +40,13 @@ else
   # 16 passengers per driver-day keeps the humans' mean seek near the paper's 24 minutes.
   SYNTH=(--preset shenzhen --drivers 3000 --days 28 --passengers-per-driver-day 16)
   SPLIT=(--validation-days 7 --test-days 7)
-  SWEEP_COMMON="--steps ${CAC_REPRO_SWEEP_STEPS:-20000} --save-every 5000"
+  # The training regime every candidate shares, chosen in exploratory sweeps on the validation week
+  # (docs/results/sweep-exploration.md): with the paper's learning rates and a target copy every 8,000 steps
+  # no learner gets far in a budget that fits this machine.
+  SWEEP=(--steps "${CAC_REPRO_SWEEP_STEPS:-20000}" --save-every 5000)
+  SWEEP_COMMON="--target-update-every 2000 --critic-lr 2.5e-4 --actor-lr 2.5e-4"
   # Imitation learners: a step is one iteration (256 DataEnv rollouts, a discriminator step, 4 PPO epochs).
-  IL=(--steps "${CAC_REPRO_IL_STEPS:-30}" --save-every 0 --log-every 5)
+  IL=(--steps "${CAC_REPRO_IL_STEPS:-20}" --save-every 0 --log-every 5)
   EVAL=(--seeds 3 --episodes 10000)
 fi
 stage() { printf '\n[reproduce %s] %s\n' "$(date +%T)" "$*" >&2; }
@@ -56,17 +61,15 @@ timed "$BIN" synth "${SYNTH[@]}" --seed "$SEED" --out "$OUT/synth"
 stage "prepare ${SPLIT[*]} -> $OUT/data"
 timed "$BIN" prepare --gps "$OUT/synth/gps.csv.gz" --city "$OUT/synth/city.json" --out "$OUT/data" "${SPLIT[@]}"
 
-# Model selection on the validation week only: the paper's settings and the variants that matter here (the
-# conservative weight, a fixed or learned temperature), each algorithm's best candidate and checkpoint.
-stage "sweep on the validation week (${SWEEP_COMMON})"
-timed "$BIN" sweep --data "$OUT/data" --out "$OUT/sweep" --seed 1 --common "$SWEEP_COMMON" \
-  --candidate "cac-b01=--algo cac --beta 0.1" \
-  --candidate "cac-b1=--algo cac --beta 1.0" \
+# Model selection on the validation week only: the conservative weight and the learned temperature's target,
+# each algorithm's best candidate and checkpoint.
+stage "sweep on the validation week (${SWEEP[*]} ${SWEEP_COMMON})"
+timed "$BIN" sweep --data "$OUT/data" --out "$OUT/sweep" --seed 1 "${SWEEP[@]}" --common "$SWEEP_COMMON" \
   --candidate "cac-b1-h02=--algo cac --beta 1.0 --auto-entropy true --target-entropy-ratio 0.2" \
-  --candidate "cac-b5-h02=--algo cac --beta 5.0 --auto-entropy true --target-entropy-ratio 0.2" \
-  --candidate "cql-b01=--algo cql --beta 0.1" \
+  --candidate "cac-b01-h02=--algo cac --beta 0.1 --auto-entropy true --target-entropy-ratio 0.2" \
+  --candidate "cac-b1-h05=--algo cac --beta 1.0 --auto-entropy true --target-entropy-ratio 0.5" \
   --candidate "cql-b1=--algo cql --beta 1.0" \
-  --candidate "sac=--algo sac" \
+  --candidate "cql-b01=--algo cql --beta 0.1" \
   --candidate "sac-h02=--algo sac --auto-entropy true --target-entropy-ratio 0.2" \
   --candidate "bc=--algo bc"
 

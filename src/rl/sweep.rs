@@ -23,9 +23,15 @@ pub struct SweepArgs {
     /// `LABEL=FIT FLAGS`, e.g. `cac-b1=--algo cac --beta 1.0`; the flags are `cac-train fit`'s.
     #[arg(long = "candidate", required = true)]
     pub candidates: Vec<String>,
-    /// Flags every candidate gets before its own (e.g. `--steps 20000 --save-every 5000`).
+    /// Flags every candidate gets before its own (the shared training regime, e.g. `--target-update-every
+    /// 2000`); they are part of the chosen flags.
     #[arg(long, default_value = "", allow_hyphen_values = true)]
     pub common: String,
+    /// Gradient steps (iterations) of each candidate, and a checkpoint to score every this many.
+    #[arg(long)]
+    pub steps: u64,
+    #[arg(long)]
+    pub save_every: u64,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// Evaluation seeds and validation start states per checkpoint.
@@ -50,6 +56,15 @@ pub struct Scored {
     pub flags: String,
     pub step: u64,
     pub validation: MetricSpread,
+}
+
+impl Scored {
+    /// The flags that train this candidate to this checkpoint: the common ones, its own, its step count.
+    pub fn fit_flags(&self, common: &str) -> String {
+        format!("{common} {} --steps {}", self.flags, self.step)
+            .trim()
+            .to_string()
+    }
 }
 
 fn parse_candidate(text: &str) -> anyhow::Result<(String, String)> {
@@ -77,12 +92,14 @@ pub fn run(args: SweepArgs) -> anyhow::Result<()> {
         let (label, flags) = parse_candidate(text)?;
         let out = args.out.join("models").join(&label);
         let line = format!(
-            "fit --data {} --out {} --seed {} --no-progress {} {}",
+            "fit --data {} --out {} --seed {} --no-progress --save-every {} {} {} --steps {}",
             args.data.display(),
             out.display(),
             args.seed,
+            args.save_every,
             args.common,
-            flags
+            flags,
+            args.steps
         );
         let fit = FitLine::try_parse_from(line.split_whitespace())
             .with_context(|| format!("candidate {label}: {line}"))?
@@ -121,7 +138,7 @@ pub fn run(args: SweepArgs) -> anyhow::Result<()> {
     for best in chosen.values() {
         std::fs::write(
             args.out.join("chosen").join(format!("{}.args", best.algo)),
-            format!("{} --steps {}\n", best.flags, best.step),
+            format!("{}\n", best.fit_flags(&args.common)),
         )?;
     }
     let table = markdown(&all, &chosen);
@@ -132,6 +149,8 @@ pub fn run(args: SweepArgs) -> anyhow::Result<()> {
             "split": "validation",
             "seed": args.seed,
             "common": args.common,
+            "steps": args.steps,
+            "save_every": args.save_every,
             "scored": all,
             "chosen": chosen,
         }))?,
@@ -220,6 +239,11 @@ mod tests {
         let table = markdown(&all, &c);
         assert_eq!(table.matches("| yes |").count(), 2, "{table}");
         assert_eq!(step_of("step-00020000"), Some(20_000));
+        // The chosen flags carry the shared regime, so every seed trains as the candidate did.
+        assert_eq!(
+            c["cac"].fit_flags("--critic-lr 1e-3"),
+            "--critic-lr 1e-3 --algo cac --steps 10000"
+        );
         assert!(parse_candidate("no-flags").is_err());
         assert!(parse_candidate("../x=--algo cac").is_err());
     }

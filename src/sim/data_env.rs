@@ -81,12 +81,7 @@ impl DataEnv<'_> {
                         continue;
                     }
                 }
-                let next = if a.is_move() {
-                    self.city.enter(cell, a)
-                } else {
-                    Some(cell)
-                };
-                match next {
+                match crate::mdp::transition(self.city, cell, t, a) {
                     None => {
                         done[i] = Some(Outcome {
                             seek_minutes: elapsed + SLOT_MINUTES + FAILURE_PENALTY_MINUTES,
@@ -94,8 +89,8 @@ impl DataEnv<'_> {
                             failure: Some(Failure::Inaccessible),
                         });
                     }
-                    Some(c) => {
-                        state[i] = (c, t.next());
+                    Some((c, next)) => {
+                        state[i] = (c, next);
                         if keep_paths {
                             paths[i].push(c);
                         }

@@ -49,6 +49,12 @@ pub struct EvalSet {
     pub starts_at_goal: f64,
     /// The split's trajectories the starts were drawn from.
     pub trajectories: usize,
+    /// Share of the split's goal states that are train goal states too (the same (cell, slot, weekday) had a
+    /// pickup on a train day): how far the train days' answer key carries over.
+    pub goals_also_in_train: f64,
+    /// Of the starts already at a goal, the share where the train profile shows pickups in that state: what
+    /// the policy's demand feature can tell it.
+    pub goal_starts_with_train_demand: f64,
 }
 
 /// A human trajectory of `len` steps (PICKUP last when `success`) on the step clock.
@@ -95,12 +101,26 @@ impl EvalSet {
             human_paths: Vec::new(),
             starts_at_goal: 0.0,
             trajectories: all.len(),
+            goals_also_in_train: 0.0,
+            goal_starts_with_train_demand: 0.0,
         };
+        let (evaluated, train) = (&ds.tables(split).goals, &ds.tables(Split::Train).goals);
+        let shared = evaluated
+            .state
+            .iter()
+            .filter(|&&s| train.fare_at(s).is_some())
+            .count();
+        set.goals_also_in_train = shared as f64 / evaluated.state.len().max(1) as f64;
+        let mut with_demand = 0usize;
         let mut at_goal = 0usize;
         for &j in &picked {
             let (a, n) = (tj.start[j] as usize, tj.len[j] as usize);
             let start = decode_state(&ds.city, tr.state[a] as u32);
-            at_goal += goals.fare(start.0, start.1).is_some() as usize;
+            if goals.fare(start.0, start.1).is_some() {
+                at_goal += 1;
+                let demand = ds.profile().get(tr.state[a] as u32).map_or(0.0, |v| v[0]);
+                with_demand += (demand > 0.0) as usize;
+            }
             set.starts.push(start);
             let success = tj.success[j] == 1;
             let fare = tj.fare[j] as f64;
@@ -120,6 +140,7 @@ impl EvalSet {
             }
         }
         set.starts_at_goal = at_goal as f64 / picked.len().max(1) as f64;
+        set.goal_starts_with_train_demand = with_demand as f64 / at_goal.max(1) as f64;
         set
     }
 }

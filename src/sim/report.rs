@@ -76,6 +76,8 @@ pub fn protocol(ds: &Dataset, set: &EvalSet, seeds: u64) -> serde_json::Value {
         "starts": set.starts.len(),
         "trajectories_in_split": set.trajectories,
         "starts_at_goal": set.starts_at_goal,
+        "goals_also_in_train": set.goals_also_in_train,
+        "goal_starts_with_train_demand": set.goal_starts_with_train_demand,
         "evaluation_seeds": seeds,
         "policies": "as served (impossible moves masked); the unmasked columns are the paper's protocol",
         "spread": "checkpoint rows: mean ± std over training seeds (over evaluation seeds when one seed)",
@@ -93,11 +95,13 @@ fn protocol_line(p: &serde_json::Value) -> String {
         _ => "-".into(),
     };
     format!(
-        "DataEnv on the {} split ({span}): {} starts sampled from {} trajectories, {:.1} % of them already at a goal; goals from those days only, features from {}.\n\n",
+        "DataEnv on the {} split ({span}): {} starts sampled from {} trajectories, {:.1} % of them already at a goal (the train profile shows pickups at {:.1} % of those); goals from those days only ({:.1} % of them are train goals too), features from {}.\n\n",
         p["split"].as_str().unwrap_or(""),
         p["starts"],
         p["trajectories_in_split"],
         100.0 * p["starts_at_goal"].as_f64().unwrap_or(0.0),
+        100.0 * p["goal_starts_with_train_demand"].as_f64().unwrap_or(0.0),
+        100.0 * p["goals_also_in_train"].as_f64().unwrap_or(0.0),
         p["features"].as_str().unwrap_or(""),
     )
 }
