@@ -44,10 +44,11 @@ BIN=target/release
 LOADGEN=target/release/examples/loadgen
 
 mkdir -p "$OUT"
-if [ ! -f "$OUT/data/dataset.json" ]; then
+if [ ! -f "$OUT/data/traffic-train.safetensors" ]; then  # data set format 2
   step "a week of synthetic traffic for the default model's city -> $OUT/data"
   "$BIN/cac-train" synth --preset shenzhen --drivers 300 --days 7 --seed 7 --out "$OUT/synth"
-  "$BIN/cac-train" prepare --gps "$OUT/synth/gps.csv.gz" --city "$OUT/synth/city.json" --out "$OUT/data" --seed 7
+  "$BIN/cac-train" prepare --gps "$OUT/synth/gps.csv.gz" --city "$OUT/synth/city.json" --out "$OUT/data" \
+    --validation-days 0 --test-days 0
 fi
 step "two serving versions of models/default (the hot swap alternates them) and a fresh SQLite store"
 rm -rf "$OUT/models" "$OUT/traffic.sqlite"*

@@ -96,19 +96,9 @@ mod tests {
     #[test]
     fn server_mask_and_environments_agree_everywhere() {
         use crate::sim::metrics::Failure;
-        let preset = crate::synth::preset::tiny();
+        let (preset, world) = crate::sim::testing::tiny_world(10);
         let city = &preset.city;
         assert!(city.accessible_cells().count() < city.num_cells() as usize);
-        let cfg = crate::synth::world::WorldConfig {
-            preset: "tiny".into(),
-            seed: 1,
-            drivers: 10,
-            days: 1,
-            sample_secs: 30,
-            defect_rate: 0.0,
-            passengers_per_driver_day: 24.0,
-        };
-        let world = crate::synth::world::build(&preset, &cfg);
         let world_env = crate::sim::world_env::WorldEnv::new(city, &world, 0.5);
         let data_env = crate::sim::data_env::DataEnv {
             city,

@@ -333,39 +333,14 @@ impl<'a> MixedWorld<'a> {
 mod tests {
     use super::*;
     use crate::sim::metrics::Metrics;
-
-    /// Always PICKUP where it stands.
-    struct Camp;
-    impl EvalPolicy for Camp {
-        fn name(&self) -> String {
-            "camp".into()
-        }
-        fn act(
-            &mut self,
-            _: &[usize],
-            states: &[(Cell, TimeSlot)],
-            _: &mut ChaCha8Rng,
-        ) -> Vec<Action> {
-            vec![Action::Pickup; states.len()]
-        }
-    }
+    use crate::sim::testing::{tiny_world, Constant};
 
     #[test]
     fn humans_and_robotaxis_share_one_world() {
-        let preset = crate::synth::preset::tiny();
-        let cfg = crate::synth::world::WorldConfig {
-            preset: "tiny".into(),
-            seed: 1,
-            drivers: 40,
-            days: 1,
-            sample_secs: 30,
-            defect_rate: 0.0,
-            passengers_per_driver_day: 24.0,
-        };
-        let world = crate::synth::world::build(&preset, &cfg);
+        let (preset, world) = tiny_world(40);
         let env = MixedWorld::new(&preset.city, &world);
         let start = TimeSlot { slot: 120, day: 2 };
-        let humans_only = env.run(&mut Camp, 0.0, start, 1);
+        let humans_only = env.run(&mut Constant(Action::Pickup), 0.0, start, 1);
         assert!(humans_only.robotaxis.is_empty());
         assert!(
             humans_only.humans.len() > 20,
@@ -379,11 +354,11 @@ mod tests {
             p.taken_by_humans > 0 && p.taken_by_humans <= p.arrived,
             "{p:?}"
         );
-        let mixed = env.run(&mut Camp, 0.5, start, 1);
+        let mixed = env.run(&mut Constant(Action::Pickup), 0.5, start, 1);
         assert!(!mixed.robotaxis.is_empty() && !mixed.humans.is_empty());
         assert!(mixed.passengers.taken_by_robotaxis > 0);
         // Deterministic for a seed.
-        let again = env.run(&mut Camp, 0.5, start, 1);
+        let again = env.run(&mut Constant(Action::Pickup), 0.5, start, 1);
         assert_eq!(again.robotaxis, mixed.robotaxis);
         assert_eq!(again.humans, mixed.humans);
     }

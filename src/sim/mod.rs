@@ -8,4 +8,6 @@ pub mod mixed_world;
 pub mod policies;
 pub mod reference;
 pub mod report;
+#[cfg(test)]
+pub mod testing;
 pub mod world_env;

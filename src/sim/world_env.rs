@@ -145,58 +145,11 @@ impl<'a> WorldEnv<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// Everyone picks up in place from the same cell: with one vehicle a passenger usually comes soon, while a
-    /// crowd in one cell must share the same arrivals, so the average wait grows with the crowd.
-    struct AlwaysPickup;
-    impl EvalPolicy for AlwaysPickup {
-        fn name(&self) -> String {
-            "pickup".into()
-        }
-        fn act(
-            &mut self,
-            _: &[usize],
-            states: &[(Cell, TimeSlot)],
-            _: &mut ChaCha8Rng,
-        ) -> Vec<Action> {
-            vec![Action::Pickup; states.len()]
-        }
-    }
-
-    fn tiny_world() -> (crate::synth::preset::Preset, World) {
-        let preset = crate::synth::preset::tiny();
-        let cfg = crate::synth::world::WorldConfig {
-            preset: "tiny".into(),
-            seed: 1,
-            drivers: 30,
-            days: 1,
-            sample_secs: 30,
-            defect_rate: 0.0,
-            passengers_per_driver_day: 24.0,
-        };
-        let world = crate::synth::world::build(&preset, &cfg);
-        (preset, world)
-    }
-
-    /// Never picks anyone up: every passenger is the humans' or expires.
-    struct Idle;
-    impl EvalPolicy for Idle {
-        fn name(&self) -> String {
-            "idle".into()
-        }
-        fn act(
-            &mut self,
-            _: &[usize],
-            states: &[(Cell, TimeSlot)],
-            _: &mut ChaCha8Rng,
-        ) -> Vec<Action> {
-            vec![Action::Stay; states.len()]
-        }
-    }
+    use crate::sim::testing::{tiny_world, Constant};
 
     #[test]
     fn the_realised_human_share_is_the_target() {
-        let (preset, world) = tiny_world();
+        let (preset, world) = tiny_world(30);
         let city = &preset.city;
         let cell = city.accessible_cells().next().unwrap();
         for target in [0.3, 0.76, 0.9] {
@@ -204,7 +157,7 @@ mod tests {
             let mut total = PassengerCounts::default();
             for seed in 0..40 {
                 let t0 = TimeSlot { slot: 96, day: 0 };
-                let (_, c) = env.run_counted(&mut Idle, &[cell], t0, seed);
+                let (_, c) = env.run_counted(&mut Constant(Action::Stay), &[cell], t0, seed);
                 total.arrived += c.arrived;
                 total.taken_by_humans += c.taken_by_humans;
             }
@@ -218,19 +171,11 @@ mod tests {
         }
     }
 
+    /// Everyone picks up in place from the same cell: with one vehicle a passenger usually comes soon, while a
+    /// crowd in one cell must share the same arrivals, so the average wait grows with the crowd.
     #[test]
     fn one_passenger_one_taxi_so_crowds_wait_longer() {
-        let preset = crate::synth::preset::tiny();
-        let cfg = crate::synth::world::WorldConfig {
-            preset: "tiny".into(),
-            seed: 1,
-            drivers: 30,
-            days: 1,
-            sample_secs: 30,
-            defect_rate: 0.0,
-            passengers_per_driver_day: 24.0,
-        };
-        let world = crate::synth::world::build(&preset, &cfg);
+        let (preset, world) = tiny_world(30);
         let city = &preset.city;
         let env = WorldEnv::new(city, &world, 0.0);
         let rates = world.demand.rates_per_slot(96, 0);
@@ -241,7 +186,7 @@ mod tests {
         let t0 = TimeSlot { slot: 96, day: 0 };
         let mean = |n: usize| {
             let o: Vec<Outcome> = (0..20)
-                .flat_map(|seed| env.run(&mut AlwaysPickup, &vec![cell; n], t0, seed))
+                .flat_map(|seed| env.run(&mut Constant(Action::Pickup), &vec![cell; n], t0, seed))
                 .collect();
             crate::sim::metrics::Metrics::of(&o)
         };
@@ -253,8 +198,8 @@ mod tests {
         assert!(crowd.failed_timeout > one.failed_timeout);
         // Deterministic for a seed.
         assert_eq!(
-            env.run(&mut AlwaysPickup, &[cell; 5], t0, 3),
-            env.run(&mut AlwaysPickup, &[cell; 5], t0, 3)
+            env.run(&mut Constant(Action::Pickup), &[cell; 5], t0, 3),
+            env.run(&mut Constant(Action::Pickup), &[cell; 5], t0, 3)
         );
     }
 }
