@@ -493,7 +493,7 @@ fn no_test_day_reaches_a_train_or_validation_table() {
     let first_test = days(Split::Test)[0].clone();
     let mut text = String::new();
     std::io::Read::read_to_string(
-        &mut flate2::read::GzDecoder::new(std::fs::File::open(&gps).unwrap()),
+        &mut flate2::read::MultiGzDecoder::new(std::fs::File::open(&gps).unwrap()),
         &mut text,
     )
     .unwrap();
