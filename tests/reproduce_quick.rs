@@ -93,6 +93,7 @@ fn synth_prepare_fit_eval_export() {
         world: Some(root.join("synth/world.json")),
         fleet: vec![1, 10, 50],
         human_share: None,
+        hail: false,
     })
     .unwrap();
     let table = std::fs::read_to_string(report.join("table1.md")).unwrap();

@@ -51,6 +51,9 @@ pub struct EvalArgs {
     /// summary.json beside world.json.
     #[arg(long)]
     pub human_share: Option<f64>,
+    /// In the mixed world, robotaxis also take a passenger they notice in their cell, as humans do.
+    #[arg(long)]
+    pub hail: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]

@@ -164,7 +164,7 @@ pub fn evaluate_mixed(
     world_path: &std::path::Path,
 ) -> anyhow::Result<Vec<MixedRow>> {
     let world = load_world(world_path)?;
-    let env = crate::sim::mixed_world::MixedWorld::new(&ds.city, &world);
+    let env = crate::sim::mixed_world::MixedWorld::new(&ds.city, &world).with_hail(args.hail);
     let starts = EvalSet::new(ds, args.split.split(), usize::MAX, 0).starts;
     anyhow::ensure!(!starts.is_empty(), "the data set has no start states");
     let mut rows = Vec::new();

@@ -63,6 +63,9 @@ pub struct MixedWorld<'a> {
     wait_slots: u32,
     /// Chance that a seeking human notices a waiting passenger in their cell during one step.
     notice: f64,
+    /// Robotaxis, too, take a passenger they notice in their cell whatever their policy chose (a hail), as
+    /// humans do: the comparison of routing alone, without the policy's blindness to waiting passengers.
+    hail: bool,
 }
 
 impl<'a> MixedWorld<'a> {
@@ -80,7 +83,14 @@ impl<'a> MixedWorld<'a> {
                 .collect(),
             wait_slots: ((world.passenger_max_wait_min / SLOT_MINUTES).ceil() as u32).max(1),
             notice: 1.0 - (1.0 - world.pickup_prob_per_min.clamp(0.0, 1.0)).powf(ticks_per_step),
+            hail: false,
         }
+    }
+
+    /// The same world where robotaxis take hails (see [`MixedWorld`]'s `hail`).
+    pub fn with_hail(mut self, hail: bool) -> MixedWorld<'a> {
+        self.hail = hail;
+        self
     }
 
     fn on_shift(&self, driver: usize, t: TimeSlot) -> bool {
@@ -201,7 +211,7 @@ impl<'a> MixedWorld<'a> {
                 };
                 let here = cell[i];
                 let takes = if robot[i] {
-                    action[i] == Action::Pickup
+                    action[i] == Action::Pickup || (self.hail && rng.random::<f64>() < self.notice)
                 } else {
                     rng.random::<f64>() < self.notice
                 };
@@ -361,5 +371,15 @@ mod tests {
         let again = env.run(&mut Constant(Action::Pickup), 0.5, start, 1);
         assert_eq!(again.robotaxis, mixed.robotaxis);
         assert_eq!(again.humans, mixed.humans);
+        // Robotaxis that never choose PICKUP take passengers only when they take hails.
+        let blind = env.run(&mut Constant(Action::Stay), 0.5, start, 1);
+        assert_eq!(blind.passengers.taken_by_robotaxis, 0);
+        let hailed = MixedWorld::new(&preset.city, &world).with_hail(true);
+        let seen = hailed.run(&mut Constant(Action::Stay), 0.5, start, 1);
+        assert!(
+            seen.passengers.taken_by_robotaxis > 0,
+            "{:?}",
+            seen.passengers
+        );
     }
 }
