@@ -260,11 +260,11 @@ pub fn evaluate(
         let mut labels = vec![head.label.clone()];
         labels.extend(members.map(|s| s.label));
         rows.push(Row {
+            labels,
             per_seed_seek_minutes: masked.iter().map(|m| m.avg_seek_minutes).collect(),
             unmasked: Some(unmasked),
             ..Row::reference(&name, &algorithm, metrics, head.first)
         });
-        rows.last_mut().expect("pushed").labels = labels;
     }
     Ok((set, rows))
 }

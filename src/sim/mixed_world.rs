@@ -46,6 +46,17 @@ enum Mode {
     },
 }
 
+impl Mode {
+    /// A seek that begins at `step` in cell `here`, with no spot chosen yet.
+    fn seeking(step: u32, here: u32) -> Mode {
+        Mode::Seeking {
+            since: step,
+            target: here,
+            wait_left: 0,
+        }
+    }
+}
+
 /// The outcomes of one run.
 #[derive(Debug, Clone, Default)]
 pub struct MixedRun {
@@ -150,13 +161,13 @@ impl<'a> MixedWorld<'a> {
                         } else {
                             zone[rng.random_range(0..zone.len())]
                         };
-                        mode[i] = self.seeking(i, step, cell[i]);
+                        mode[i] = Mode::seeking(step, cell[i]);
                     }
                     Mode::Seeking { .. } if !working => mode[i] = Mode::Off,
                     Mode::Occupied { until, dest } if until <= step => {
                         cell[i] = dest;
                         mode[i] = if working {
-                            self.seeking(i, step, dest)
+                            Mode::seeking(step, dest)
                         } else {
                             Mode::Off
                         };
@@ -181,7 +192,7 @@ impl<'a> MixedWorld<'a> {
                             }
                             .push(o);
                         }
-                        mode[i] = self.seeking(i, step, cell[i]);
+                        mode[i] = Mode::seeking(step, cell[i]);
                     }
                 }
             }
@@ -249,7 +260,7 @@ impl<'a> MixedWorld<'a> {
                                     failure: Some(Failure::Inaccessible),
                                 });
                             }
-                            mode[i] = self.seeking(i, step + 1, here);
+                            mode[i] = Mode::seeking(step + 1, here);
                         }
                     }
                 } else {
@@ -261,14 +272,6 @@ impl<'a> MixedWorld<'a> {
             t = t.next();
         }
         out
-    }
-
-    fn seeking(&self, _driver: usize, step: u32, here: u32) -> Mode {
-        Mode::Seeking {
-            since: step,
-            target: here,
-            wait_left: 0,
-        }
     }
 
     /// A human who found nobody: waits at the chosen spot while patient, else picks the next spot by habit

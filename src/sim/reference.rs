@@ -21,7 +21,7 @@ pub const HEURISTIC_DISCOUNT: f64 = 0.7;
 
 /// Accessible cells reachable from `start` in each number of steps (layer k: first reached after k steps),
 /// with the first action on a shortest path to each, within `steps` steps.
-fn layers(city: &City, start: Cell, steps: usize) -> Vec<Vec<(Cell, Action)>> {
+fn layers(city: &City, start: Cell, t: TimeSlot, steps: usize) -> Vec<Vec<(Cell, Action)>> {
     let mut first: HashMap<Cell, Action> = HashMap::new();
     first.insert(start, Action::Stay);
     let mut out = vec![vec![(start, Action::Stay)]];
@@ -29,7 +29,7 @@ fn layers(city: &City, start: Cell, steps: usize) -> Vec<Vec<(Cell, Action)>> {
         let mut next = Vec::new();
         for &(c, a0) in &out[k] {
             for a in Action::ALL[..8].iter().copied() {
-                if let Some(n) = city.enter(c, a) {
+                if let Some((n, _)) = mdp::transition(city, c, t, a) {
                     if let std::collections::hash_map::Entry::Vacant(e) = first.entry(n) {
                         let first_move = if k == 0 { a } else { a0 };
                         e.insert(first_move);
@@ -56,7 +56,7 @@ impl Heuristic<'_> {
     fn choose(&self, cell: Cell, t: TimeSlot) -> Action {
         let mut best = (f64::MIN, Action::Pickup);
         let mut arrival = t;
-        for (k, layer) in layers(self.city, cell, HEURISTIC_RADIUS as usize)
+        for (k, layer) in layers(self.city, cell, t, HEURISTIC_RADIUS as usize)
             .iter()
             .enumerate()
         {
