@@ -11,7 +11,10 @@ WORKDIR /src
 COPY scripts/setup-libtorch.sh scripts/setup-libtorch.sh
 RUN CAC_LIBTORCH_DIR=/opt/libtorch CAC_WHEEL_CACHE=/tmp/wheels bash scripts/setup-libtorch.sh && rm -rf /tmp/wheels
 ENV LIBTORCH=/opt/libtorch
+# The whole workspace: the root manifest names every member and the facade's tests, benches and examples.
 COPY Cargo.toml Cargo.lock ./
+COPY build build
+COPY crates crates
 COPY proto proto
 # sqlx::migrate! embeds the migrations at compile time.
 COPY migrations migrations
@@ -19,7 +22,9 @@ COPY src src
 COPY benches benches
 COPY examples examples
 COPY tests tests
-RUN cargo build --release --locked --bin cac-server --bin cac-train
+# Each binary from its own crate: the server's build compiles no trainer code, and the other way round.
+RUN cargo build --release --locked -p cac-server --bin cac-server \
+ && cargo build --release --locked -p cac-train --bin cac-train
 
 FROM debian:bookworm-slim AS runtime
 RUN apt-get update \

@@ -128,7 +128,7 @@ fn bench(c: &mut Criterion) {
 
     // The public router in process (no socket): what the HTTP adapter adds around the core path, against the
     // static reply the load script uses as its ceiling.
-    let router = cac_serve::serve::http::router(core.clone(), 64 * 1024);
+    let router = cac_serve::serve::server::public_router(core.clone(), 64 * 1024);
     let bodies: Vec<String> = qs
         .iter()
         .map(|q| {

@@ -19,7 +19,7 @@ if [ -z "${CAC_TEST_POSTGRES_URL:-}" ] && [ "${CAC_SKIP_POSTGRES:-0}" != 1 ]; th
   }
   trap stop_pg EXIT
 fi
-echo "[test] cargo test --all-targets" >&2
-cargo test --all-targets "$@"
-echo "[test] cargo test --doc" >&2
-cargo test --doc
+echo "[test] cargo test --workspace --all-targets" >&2
+cargo test --workspace --all-targets "$@"
+echo "[test] cargo test --workspace --doc" >&2
+cargo test --workspace --doc

@@ -346,3 +346,69 @@ async fn shutdown_drains_in_flight_requests_and_streams() {
         .await
         .is_err());
 }
+
+/// The value of the Prometheus sample `name` whose labels include every one of `labels` (0 when absent).
+fn sample(text: &str, name: &str, labels: &[&str]) -> f64 {
+    text.lines()
+        .filter(|l| l.starts_with(&format!("{name}{{")))
+        .filter(|l| labels.iter().all(|want| l.contains(want)))
+        .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
+        .sum()
+}
+
+/// The metrics layer counts every call once, by method and final code: a unary success, a unary failure,
+/// and a whole stream (whose messages are counted apart, by their own codes).
+#[tokio::test]
+async fn every_grpc_call_is_counted_once_by_its_final_code() {
+    let s = common::start_server(|_, _| {}).await;
+    let scrape = || async {
+        reqwest::get(format!("{}/metrics", s.http))
+            .await
+            .unwrap()
+            .text()
+            .await
+            .unwrap()
+    };
+    let calls = "cac_grpc_requests_total";
+    let before = scrape().await;
+    let mut client = PolicyServiceClient::connect(s.grpc.clone()).await.unwrap();
+    client.get_action(request("ok", 2, 1)).await.unwrap();
+    let bad = ActionRequest {
+        lat: 1000.0,
+        ..request("bad", 2, 1)
+    };
+    let err = client.get_action(bad.clone()).await.unwrap_err();
+    assert_eq!(err.code(), tonic::Code::InvalidArgument);
+    let msgs = vec![request("1", 0, 0), bad];
+    let mut replies = client
+        .stream_actions(tokio_stream::iter(msgs))
+        .await
+        .unwrap()
+        .into_inner();
+    while let Some(r) = replies.next().await {
+        r.unwrap();
+    }
+    // The stream's call ends with its trailers, which the client has read; the server records it then.
+    let after = common::eventually(|| async {
+        let t = scrape().await;
+        (sample(&t, calls, &["StreamActions", "\"OK\""])
+            > sample(&before, calls, &["StreamActions", "\"OK\""]))
+        .then_some(t)
+    })
+    .await;
+    let grew = |labels: &[&str]| sample(&after, calls, labels) - sample(&before, calls, labels);
+    // Other tests of this binary share the process's recorder: at least this test's calls.
+    assert!(grew(&["\"GetAction\"", "\"OK\""]) >= 1.0, "{after}");
+    assert!(
+        grew(&["\"GetAction\"", "\"INVALID_ARGUMENT\""]) >= 1.0,
+        "{after}"
+    );
+    let messages = "cac_grpc_stream_messages_total";
+    let bad_messages = sample(&after, messages, &["\"INVALID_ARGUMENT\""])
+        - sample(&before, messages, &["\"INVALID_ARGUMENT\""]);
+    assert!(bad_messages >= 1.0, "{after}");
+    assert!(
+        after.contains("cac_grpc_request_duration_seconds_bucket{method=\"GetAction\""),
+        "{after}"
+    );
+}

@@ -3,6 +3,9 @@ mod common;
 
 use serde_json::{json, Value};
 
+/// The body limit of the original `/v1/action` contract.
+const BODY_LIMIT_BYTES: usize = 64 * 1024;
+
 /// Posts each body and checks its status and the `{error, field}` body's field.
 async fn expect_errors<'a>(
     client: &reqwest::Client,
@@ -19,7 +22,7 @@ async fn expect_errors<'a>(
 }
 
 async fn start() -> common::TestServer {
-    common::start_server(|_, c| c.body_limit_bytes = cac_serve::serve::http::BODY_LIMIT_BYTES).await
+    common::start_server(|_, c| c.body_limit_bytes = BODY_LIMIT_BYTES).await
 }
 
 #[tokio::test]

@@ -109,40 +109,38 @@ async fn eventually_profile(
     .await
 }
 
+/// The real `cac-server` command line, run in-process: `cac-server ARGS...`.
+async fn cli(args: &[&str]) -> anyhow::Result<()> {
+    use clap::Parser;
+    let argv = std::iter::once("cac-server").chain(args.iter().copied());
+    cac_serve::serve::cli::run(cac_serve::serve::cli::Cli::try_parse_from(argv)?).await
+}
+
 #[tokio::test]
 async fn imported_profile_is_served_without_skew() {
     let s = common::start_server(|_, _| {}).await;
     let data = common::write_dataset(&s.dir.path().join("data"));
     // The real command line, against the running server's store.
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_cac-server"))
-        .args([
-            "import",
-            "--data",
-            data.to_str().unwrap(),
-            "--database-url",
-            &s.db_url,
-        ])
-        .env_remove("CAC_DATABASE_URL")
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "import failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let out = cli(&[
+        "import",
+        "--data",
+        data.to_str().unwrap(),
+        "--database-url",
+        &s.db_url,
+    ])
+    .await;
+    out.expect("import failed");
     no_skew(&s, &data).await;
     // Importing again is idempotent: same rows, a new profile version, same features.
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_cac-server"))
-        .args([
-            "import",
-            "--data",
-            data.to_str().unwrap(),
-            "--database-url",
-            &s.db_url,
-        ])
-        .output()
-        .unwrap();
-    assert!(out.status.success());
+    let out = cli(&[
+        "import",
+        "--data",
+        data.to_str().unwrap(),
+        "--database-url",
+        &s.db_url,
+    ])
+    .await;
+    out.unwrap();
     let store = Store::connect(&s.db_url).await.unwrap();
     assert_eq!(store.profile_version().await.unwrap(), 2);
     let rows = store.load_profile().await.unwrap();
@@ -160,18 +158,15 @@ async fn import_refuses_a_mismatched_table() {
     city["rows"] = json!(7);
     std::fs::write(data.join("city.json"), city.to_string()).unwrap();
     let url = format!("sqlite://{}", dir.path().join("t.sqlite").display());
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_cac-server"))
-        .args([
-            "import",
-            "--data",
-            data.to_str().unwrap(),
-            "--database-url",
-            &url,
-        ])
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    let out = cli(&[
+        "import",
+        "--data",
+        data.to_str().unwrap(),
+        "--database-url",
+        &url,
+    ])
+    .await;
+    let err = format!("{:#}", out.unwrap_err());
     assert!(err.contains("expected [112896, 4]"), "{err}");
 }
 

@@ -122,6 +122,10 @@ fn cac_cql_and_sac_learn_the_best_path() {
             &dir.path().join(algo.name()),
             false,
         );
+        // The manifest records the device the learner ran on (this test's buffer is on the CPU), not the
+        // device the machine could offer.
+        let policy = Policy::load(&model, Device::Cpu).unwrap();
+        assert_eq!(policy.manifest.training["device"], "cpu");
         let acts = best_actions(&model);
         let want: Vec<Action> = (0..8)
             .map(|c| {

@@ -1,0 +1,319 @@
+//! Versioned checkpoints (DESIGN.md §5): `models/<name>/<version>/` with safetensors weights and a
+//! `manifest.json` that records the sha256 of every weight file. A version is written into a temporary folder
+//! and renamed into place, and `models/<name>/latest` names the newest one.
+use std::collections::BTreeMap;
+use std::fs;
+use std::io::Write;
+use std::path::{Component, Path, PathBuf};
+
+use chrono::{DateTime, Utc};
+use serde::{Deserialize, Serialize};
+
+use crate::city::City;
+use crate::features::{FeatureSchema, Normalization};
+use crate::nn::NetConfig;
+
+pub const FORMAT_VERSION: u32 = 1;
+pub const MANIFEST: &str = "manifest.json";
+pub const LATEST: &str = "latest";
+pub const ACTOR_FILE: &str = "actor.safetensors";
+
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    #[error("{path}: {source}")]
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("{path}: invalid manifest: {reason}")]
+    Manifest { path: String, reason: String },
+    #[error("{path}: sha256 mismatch for {file}: manifest says {expected}, file has {actual}")]
+    Tampered {
+        path: String,
+        file: String,
+        expected: String,
+        actual: String,
+    },
+    #[error("{path}: feature schema hash {found} differs from this build's {expected}")]
+    SchemaMismatch {
+        path: String,
+        found: String,
+        expected: String,
+    },
+    #[error(
+        "{path}: {algorithm} is history-conditioned: its actions depend on the vehicle's trajectory so far, \
+         which a request (position and time) does not carry; evaluate it with `cac-train eval` and serve a \
+         state-conditioned model (e.g. gail, cgail, cac)"
+    )]
+    HistoryConditioned { path: String, algorithm: String },
+    #[error("{path}: weights do not match the manifest's network: {reason}")]
+    Weights { path: String, reason: String },
+    #[error("{0}")]
+    Invalid(String),
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
+    move |source| CheckpointError::Io {
+        path: path.display().to_string(),
+        source,
+    }
+}
+
+/// How a served distribution is made from the network's 10 outputs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PolicyHead {
+    /// Softmax of logits (CAC, SAC, BC).
+    Softmax,
+    /// One-hot on the largest Q value (CQL).
+    Greedy,
+    /// Softmax of logits conditioned on the vehicle's trajectory so far through a GRU of width
+    /// `history_hidden` (TrajGAIL): a stateless request cannot supply that, so [`crate::policy::Policy`]
+    /// refuses it and [`crate::policy::HistoryPolicy`] (the evaluator's) loads it.
+    HistorySoftmax { history_hidden: i64 },
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub format_version: u32,
+    pub name: String,
+    pub version: String,
+    pub algorithm: String,
+    pub created_at: DateTime<Utc>,
+    pub feature_schema: FeatureSchema,
+    pub normalization: Normalization,
+    pub network: NetConfig,
+    pub policy_head: PolicyHead,
+    pub actions: Vec<String>,
+    /// The effective training configuration (every hyper-parameter), step count and data set hash.
+    #[serde(default)]
+    pub training: serde_json::Value,
+    #[serde(default)]
+    pub dataset_hash: Option<String>,
+    #[serde(default)]
+    pub evaluation: Option<serde_json::Value>,
+    /// sha256 (hex) of every weight file in the folder.
+    pub files: BTreeMap<String, String>,
+    pub city: City,
+}
+
+impl Manifest {
+    fn check(&self, path: &Path) -> Result<(), CheckpointError> {
+        let bad = |reason: String| CheckpointError::Manifest {
+            path: path.display().to_string(),
+            reason,
+        };
+        if self.format_version != FORMAT_VERSION {
+            return Err(bad(format!(
+                "format_version {} (this build reads {FORMAT_VERSION})",
+                self.format_version
+            )));
+        }
+        if self.actions != crate::action::Action::names() {
+            return Err(bad(format!(
+                "action list {:?} differs from this build's",
+                self.actions
+            )));
+        }
+        self.normalization.validate().map_err(bad)?;
+        self.network
+            .validate()
+            .map_err(|e| bad(format!("network: {e}")))?;
+        if !self.files.contains_key(ACTOR_FILE) {
+            return Err(bad(format!("no {ACTOR_FILE} listed")));
+        }
+        for name in self.files.keys() {
+            if !is_plain_file_name(name) {
+                return Err(bad(format!("file name {name:?} is not a plain file name")));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A single path component without separators or dots: the only names allowed for files, models and versions.
+pub fn is_plain_file_name(name: &str) -> bool {
+    let mut comps = Path::new(name).components();
+    matches!(comps.next(), Some(Component::Normal(_)))
+        && comps.next().is_none()
+        && !name.starts_with('.')
+}
+
+pub fn sha256_file(path: &Path) -> Result<String, CheckpointError> {
+    crate::files::sha256_file(path).map_err(io_err(path))
+}
+
+fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
+    let mut f = fs::File::create(path).map_err(io_err(path))?;
+    f.write_all(bytes).map_err(io_err(path))?;
+    f.sync_all().map_err(io_err(path))
+}
+
+/// Writes one checkpoint version. `save` puts the weight files into the (temporary) folder it is given and
+/// returns their names; their sha256 go into the manifest. The folder appears under `model_dir/<version>`
+/// only when complete, and `latest` is then pointed at it.
+pub fn write_version(
+    model_dir: &Path,
+    manifest: &mut Manifest,
+    save: impl FnOnce(&Path) -> Result<Vec<String>, String>,
+) -> Result<PathBuf, CheckpointError> {
+    if !is_plain_file_name(&manifest.version) {
+        return Err(CheckpointError::Invalid(format!(
+            "version {:?} is not a plain name",
+            manifest.version
+        )));
+    }
+    fs::create_dir_all(model_dir).map_err(io_err(model_dir))?;
+    let final_dir = model_dir.join(&manifest.version);
+    if final_dir.exists() {
+        return Err(CheckpointError::Invalid(format!(
+            "{} already exists; versions are immutable",
+            final_dir.display()
+        )));
+    }
+    let tmp = tempfile::Builder::new()
+        .prefix(&format!(".tmp-{}-", manifest.version))
+        .tempdir_in(model_dir)
+        .map_err(io_err(model_dir))?;
+    let names = save(tmp.path()).map_err(CheckpointError::Invalid)?;
+    manifest.files.clear();
+    for name in names {
+        if !is_plain_file_name(&name) {
+            return Err(CheckpointError::Invalid(format!(
+                "weight file name {name:?} is not plain"
+            )));
+        }
+        let digest = sha256_file(&tmp.path().join(&name))?;
+        manifest.files.insert(name, digest);
+    }
+    manifest.check(tmp.path())?;
+    let text = serde_json::to_vec_pretty(manifest).expect("manifest serialises");
+    write_synced(&tmp.path().join(MANIFEST), &text)?;
+    let tmp_path = tmp.keep();
+    fs::rename(&tmp_path, &final_dir).map_err(io_err(&final_dir))?;
+    set_latest(model_dir, &manifest.version)?;
+    Ok(final_dir)
+}
+
+/// Points `model_dir/latest` at `version` atomically (write a temporary file, then rename over).
+pub fn set_latest(model_dir: &Path, version: &str) -> Result<(), CheckpointError> {
+    let tmp = model_dir.join(format!(".{LATEST}.tmp"));
+    write_synced(&tmp, format!("{version}\n").as_bytes())?;
+    fs::rename(&tmp, model_dir.join(LATEST)).map_err(io_err(model_dir))
+}
+
+/// A version folder from either a version folder itself or a model folder with a `latest` pointer.
+pub fn resolve(path: &Path) -> Result<PathBuf, CheckpointError> {
+    if path.join(MANIFEST).is_file() {
+        return Ok(path.to_path_buf());
+    }
+    let latest = path.join(LATEST);
+    let version = fs::read_to_string(&latest).map_err(|_| {
+        CheckpointError::Invalid(format!(
+            "{} holds neither {MANIFEST} nor a {LATEST} pointer",
+            path.display()
+        ))
+    })?;
+    let version = version.trim();
+    if !is_plain_file_name(version) {
+        return Err(CheckpointError::Invalid(format!(
+            "{}: {LATEST} names {version:?}, not a plain name",
+            latest.display()
+        )));
+    }
+    let dir = path.join(version);
+    if !dir.join(MANIFEST).is_file() {
+        return Err(CheckpointError::Invalid(format!(
+            "{}: {LATEST} names {version}, which has no {MANIFEST}",
+            path.display()
+        )));
+    }
+    Ok(dir)
+}
+
+/// Reads and checks a manifest, and verifies the sha256 of every weight file it lists.
+pub fn read_verified(version_dir: &Path) -> Result<Manifest, CheckpointError> {
+    let path = version_dir.join(MANIFEST);
+    let text = fs::read_to_string(&path).map_err(io_err(&path))?;
+    let manifest: Manifest =
+        serde_json::from_str(&text).map_err(|e| CheckpointError::Manifest {
+            path: path.display().to_string(),
+            reason: e.to_string(),
+        })?;
+    let city = manifest
+        .city
+        .clone()
+        .validated()
+        .map_err(|e| CheckpointError::Manifest {
+            path: path.display().to_string(),
+            reason: e.to_string(),
+        })?;
+    let manifest = Manifest { city, ..manifest };
+    manifest.check(version_dir)?;
+    for (file, expected) in &manifest.files {
+        let actual = sha256_file(&version_dir.join(file))?;
+        if &actual != expected {
+            return Err(CheckpointError::Tampered {
+                path: version_dir.display().to_string(),
+                file: file.clone(),
+                expected: expected.clone(),
+                actual,
+            });
+        }
+    }
+    let expected = crate::features::schema_hash();
+    if manifest.feature_schema.hash != expected {
+        return Err(CheckpointError::SchemaMismatch {
+            path: version_dir.display().to_string(),
+            found: manifest.feature_schema.hash.clone(),
+            expected,
+        });
+    }
+    Ok(manifest)
+}
+
+/// Versions in a model folder (folders with a manifest), oldest name first.
+pub fn list_versions(model_dir: &Path) -> Result<Vec<String>, CheckpointError> {
+    let mut out = Vec::new();
+    for entry in fs::read_dir(model_dir).map_err(io_err(model_dir))? {
+        let entry = entry.map_err(io_err(model_dir))?;
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if is_plain_file_name(&name) && entry.path().join(MANIFEST).is_file() {
+            out.push(name);
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+/// Copies the served network of a checkpoint into a new serving-only version (no critics or optimiser state)
+/// under `to_model_dir`, keeping the manifest's training record and adding `evaluation` when given.
+pub fn export_serving(
+    from: &Path,
+    to_model_dir: &Path,
+    version: &str,
+    evaluation: Option<serde_json::Value>,
+) -> Result<PathBuf, CheckpointError> {
+    let src = resolve(from)?;
+    let mut manifest = read_verified(&src)?;
+    manifest.name = to_model_dir
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or("model")
+        .to_string();
+    manifest.version = version.to_string();
+    manifest.created_at = Utc::now();
+    if evaluation.is_some() {
+        manifest.evaluation = evaluation;
+    }
+    if let serde_json::Value::Object(t) = &mut manifest.training {
+        t.insert(
+            "exported_from".into(),
+            serde_json::Value::String(src.display().to_string()),
+        );
+    }
+    write_version(to_model_dir, &mut manifest, |dir| {
+        fs::copy(src.join(ACTOR_FILE), dir.join(ACTOR_FILE)).map_err(|e| e.to_string())?;
+        Ok(vec![ACTOR_FILE.to_string()])
+    })
+}

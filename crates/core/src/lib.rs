@@ -1,0 +1,17 @@
+//! cac-core: what training, evaluation and serving share, written once (docs/design.md).
+//!
+//! [`city`] maps positions and times to states, [`action`] fixes the 10 moves, [`mdp`] says where a move leads
+//! and what it earns, [`features`] builds a state's tensor, [`nn`] holds the networks, [`checkpoint`] the
+//! on-disk format of a trained model, [`policy`] loads and runs a served actor, [`tables`] the state-indexed
+//! tables the trainer writes and the server imports, [`files`] hashing and atomic folder writes, [`device`]
+//! the `--device` flag.
+pub mod action;
+pub mod checkpoint;
+pub mod city;
+pub mod device;
+pub mod features;
+pub mod files;
+pub mod mdp;
+pub mod nn;
+pub mod policy;
+pub mod tables;

@@ -1,0 +1,225 @@
+//! The admin listener: HTTP admin routes and gRPC `cac.v1.AdminService` on one port (HTTP/1 and h2c), all
+//! behind `Authorization: Bearer $CAC_ADMIN_TOKEN`, compared in constant time.
+use std::sync::Arc;
+
+use axum::extract::rejection::JsonRejection;
+use axum::extract::{Request, State};
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use subtle::ConstantTimeEq;
+use tonic::Status;
+
+use crate::api::{self, ApiError, RouteTable};
+use crate::grpc_metrics::GrpcMetricsLayer;
+use crate::models::{AdminError, ModelInfo, ModelRegistry};
+use crate::proto as pb;
+
+#[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct LoadModelBody {
+    /// A folder under `--model-dir`.
+    pub name: String,
+    /// A version folder of that model, or `latest`.
+    pub version: String,
+}
+
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct ModelList {
+    pub models: Vec<ModelInfo>,
+}
+
+impl From<AdminError> for ApiError {
+    fn from(e: AdminError) -> ApiError {
+        match &e {
+            AdminError::BadName { field, .. } => {
+                ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, e.to_string(), Some(field))
+            }
+            AdminError::NotFound(_) => ApiError::new(StatusCode::NOT_FOUND, e.to_string(), None),
+            AdminError::Rejected(_) => {
+                ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, e.to_string(), None)
+            }
+            AdminError::NothingToRollBack(_) => {
+                ApiError::new(StatusCode::CONFLICT, e.to_string(), None)
+            }
+            AdminError::Internal(_) => {
+                ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string(), None)
+            }
+        }
+    }
+}
+
+fn status_of(e: &AdminError) -> Status {
+    match e {
+        AdminError::BadName { .. } => Status::invalid_argument(e.to_string()),
+        AdminError::NotFound(_) => Status::not_found(e.to_string()),
+        AdminError::Rejected(_) | AdminError::NothingToRollBack(_) => {
+            Status::failed_precondition(e.to_string())
+        }
+        AdminError::Internal(_) => Status::internal(e.to_string()),
+    }
+}
+
+/// Every model version under `--model-dir`, and which one is serving.
+#[utoipa::path(get, path = "/admin/v1/models", tag = "admin", security(("bearer" = [])), responses(
+    (status = 200, body = ModelList), (status = 401, body = api::ErrorBody)))]
+pub async fn list(State(models): State<Arc<ModelRegistry>>) -> Result<Json<ModelList>, ApiError> {
+    Ok(Json(ModelList {
+        models: models.list()?,
+    }))
+}
+
+/// Validates a checkpoint from `--model-dir` and swaps it in; a refused one leaves the old model serving.
+#[utoipa::path(post, path = "/admin/v1/models/load", tag = "admin", security(("bearer" = [])),
+    request_body = LoadModelBody, responses(
+    (status = 200, body = ModelInfo), (status = 401, body = api::ErrorBody), (status = 404, body = api::ErrorBody),
+    (status = 422, body = api::ErrorBody, description = "bad name, or checkpoint refused (sha256, schema, shapes)")))]
+pub async fn load(
+    State(models): State<Arc<ModelRegistry>>,
+    body: Result<Json<LoadModelBody>, JsonRejection>,
+) -> Result<Json<ModelInfo>, ApiError> {
+    let Json(b) = body?;
+    Ok(Json(models.load(&b.name, &b.version).await?))
+}
+
+/// Serves the previously loaded model again.
+#[utoipa::path(post, path = "/admin/v1/models/rollback", tag = "admin", security(("bearer" = [])), responses(
+    (status = 200, body = ModelInfo), (status = 401, body = api::ErrorBody), (status = 409, body = api::ErrorBody),
+    (status = 422, body = api::ErrorBody)))]
+pub async fn rollback(
+    State(models): State<Arc<ModelRegistry>>,
+) -> Result<Json<ModelInfo>, ApiError> {
+    Ok(Json(models.rollback().await?))
+}
+
+fn admin_routes() -> RouteTable<Arc<ModelRegistry>> {
+    RouteTable::new()
+        .add("get", "/admin/v1/models", get(list))
+        .add("post", "/admin/v1/models/load", post(load))
+        .add("post", "/admin/v1/models/rollback", post(rollback))
+}
+
+/// (method, path) of every admin HTTP route.
+pub fn route_table() -> Vec<(&'static str, &'static str)> {
+    admin_routes().routes
+}
+
+pub struct AdminGrpc {
+    models: Arc<ModelRegistry>,
+}
+
+fn info_pb(m: ModelInfo) -> pb::ModelInfo {
+    pb::ModelInfo {
+        name: m.name,
+        version: m.version,
+        algorithm: m.algorithm,
+        created_at: m.created_at,
+        active: m.active,
+    }
+}
+
+#[tonic::async_trait]
+impl pb::admin_service_server::AdminService for AdminGrpc {
+    async fn load_model(
+        &self,
+        request: tonic::Request<pb::LoadModelRequest>,
+    ) -> Result<tonic::Response<pb::ModelInfo>, Status> {
+        let r = request.into_inner();
+        let version = if r.version.is_empty() {
+            "latest"
+        } else {
+            &r.version
+        };
+        self.models
+            .load(&r.name, version)
+            .await
+            .map(|m| tonic::Response::new(info_pb(m)))
+            .map_err(|e| status_of(&e))
+    }
+
+    async fn list_models(
+        &self,
+        _request: tonic::Request<pb::ListModelsRequest>,
+    ) -> Result<tonic::Response<pb::ListModelsResponse>, Status> {
+        self.models
+            .list()
+            .map(|ms| {
+                tonic::Response::new(pb::ListModelsResponse {
+                    models: ms.into_iter().map(info_pb).collect(),
+                })
+            })
+            .map_err(|e| status_of(&e))
+    }
+
+    async fn rollback(
+        &self,
+        _request: tonic::Request<pb::RollbackRequest>,
+    ) -> Result<tonic::Response<pb::ModelInfo>, Status> {
+        self.models
+            .rollback()
+            .await
+            .map(|m| tonic::Response::new(info_pb(m)))
+            .map_err(|e| status_of(&e))
+    }
+}
+
+/// The sha256 of the expected token (so the comparison is constant-time and length-independent).
+#[derive(Clone)]
+struct Token([u8; 32]);
+
+fn digest(s: &[u8]) -> [u8; 32] {
+    Sha256::digest(s).into()
+}
+
+async fn require_token(State(token): State<Token>, req: Request, next: Next) -> Response {
+    let presented = req
+        .headers()
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "))
+        .map(|t| digest(t.trim().as_bytes()));
+    let ok = presented.is_some_and(|d| bool::from(d.ct_eq(&token.0)));
+    if ok {
+        return next.run(req).await;
+    }
+    let why = if presented.is_none() {
+        "missing bearer token"
+    } else {
+        "invalid bearer token"
+    };
+    tracing::warn!(uri = %req.uri(), why, "admin request refused");
+    let is_grpc = req
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.starts_with("application/grpc"));
+    if is_grpc {
+        return Status::unauthenticated(why).into_http::<axum::body::Body>();
+    }
+    let mut resp =
+        ApiError::new(StatusCode::UNAUTHORIZED, why, Some("authorization")).into_response();
+    resp.headers_mut()
+        .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+    resp
+}
+
+/// The admin router: HTTP admin routes plus the gRPC AdminService, all behind the token.
+pub fn router(models: Arc<ModelRegistry>, token: &str, body_limit: usize) -> Router {
+    let grpc = tonic::service::Routes::new(pb::admin_service_server::AdminServiceServer::new(
+        AdminGrpc {
+            models: models.clone(),
+        },
+    ))
+    .into_axum_router()
+    .layer(GrpcMetricsLayer);
+    let http = admin_routes().tracked().with_state(models);
+    let guarded = http.merge(grpc).layer(middleware::from_fn_with_state(
+        Token(digest(token.as_bytes())),
+        require_token,
+    ));
+    api::with_common_layers(guarded, body_limit)
+}

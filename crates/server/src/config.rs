@@ -1,0 +1,228 @@
+//! The server's configuration: one struct that is both the `cac-server` command line (every flag also from
+//! `CAC_` + the flag in upper case) and what tests build directly.
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+/// `cac-server [serve]` flags. [`ServeConfig::default`] equals the command line with no flags and no env.
+#[derive(clap::Args, Debug, Clone, PartialEq)]
+pub struct ServeConfig {
+    /// Checkpoint served at start: a version folder, or a model folder whose `latest` names one.
+    #[arg(long, env = "CAC_MODEL", default_value = "models/default")]
+    pub model: PathBuf,
+    /// The only folder admin `LoadModel` loads from (`<model-dir>/<name>/<version>`).
+    #[arg(long, env = "CAC_MODEL_DIR", default_value = "models")]
+    pub model_dir: PathBuf,
+    /// Traffic-feature store: `sqlite://PATH` or `postgres://...`; default a SQLite file under `--data-dir`.
+    #[arg(long, env = "CAC_DATABASE_URL")]
+    pub database_url: Option<String>,
+    /// Folder for the default SQLite store.
+    #[arg(long, env = "CAC_DATA_DIR", default_value = "data")]
+    pub data_dir: PathBuf,
+    #[arg(long, env = "CAC_HTTP_ADDR", default_value = "127.0.0.1:8080")]
+    pub http_addr: SocketAddr,
+    #[arg(long, env = "CAC_GRPC_ADDR", default_value = "127.0.0.1:50051")]
+    pub grpc_addr: SocketAddr,
+    /// Admin listener (HTTP admin routes and gRPC AdminService); keep it on loopback or a private network.
+    #[arg(long, env = "CAC_ADMIN_ADDR", default_value = "127.0.0.1:9090")]
+    pub admin_addr: SocketAddr,
+    /// Bearer token for the admin listener; admin is disabled when unset.
+    #[arg(long, env = "CAC_ADMIN_TOKEN", hide_env_values = true)]
+    pub admin_token: Option<String>,
+    /// Most states in one forward pass (1 turns batching off).
+    #[arg(long, env = "CAC_MAX_BATCH", default_value_t = 64)]
+    pub max_batch: usize,
+    /// How long the inference thread waits to fill a batch, in microseconds (0 = run what is queued).
+    #[arg(long, env = "CAC_MAX_WAIT_US", default_value_t = 0)]
+    pub max_wait_us: u64,
+    /// Queued states beyond which requests are refused with 429 / RESOURCE_EXHAUSTED.
+    #[arg(long, env = "CAC_QUEUE_CAPACITY", default_value_t = 4096)]
+    pub queue_capacity: usize,
+    /// Requests of at most this many states run the actor inline on their own worker (CPU only: the actor's
+    /// host form), for latency; larger ones, and every one when 0, are batched on the inference thread,
+    /// which serves more states per second at saturation.
+    #[arg(long, env = "CAC_INLINE_STATES", default_value_t = 8)]
+    pub inline_states: usize,
+    /// Per-request deadline for inference, in milliseconds (504 / DEADLINE_EXCEEDED past it).
+    #[arg(long, env = "CAC_REQUEST_TIMEOUT_MS", default_value_t = 2000)]
+    pub request_timeout_ms: u64,
+    /// libtorch intra-op threads of the inference thread.
+    #[arg(long, env = "CAC_TORCH_THREADS", default_value_t = 1)]
+    pub torch_threads: i32,
+    /// `cpu`, `cuda` or `auto` (CUDA when available).
+    #[arg(long, env = "CAC_DEVICE", default_value = "auto")]
+    pub device: String,
+    /// Most states in one `POST /v1/actions`.
+    #[arg(long, env = "CAC_MAX_STATES_PER_REQUEST", default_value_t = 256)]
+    pub max_states_per_request: usize,
+    /// Most observations in one `POST /v1/traffic` / `IngestTraffic`.
+    #[arg(
+        long,
+        env = "CAC_MAX_OBSERVATIONS_PER_REQUEST",
+        default_value_t = 10_000
+    )]
+    pub max_observations_per_request: usize,
+    /// Request body limit of the HTTP listeners, in bytes.
+    #[arg(long, env = "CAC_BODY_LIMIT_BYTES", default_value_t = 1 << 20)]
+    pub body_limit_bytes: usize,
+    /// How often the in-memory traffic snapshot is refreshed from the store, in milliseconds.
+    #[arg(long, env = "CAC_REFRESH_INTERVAL_MS", default_value_t = 1000)]
+    pub refresh_interval_ms: u64,
+    /// Live values older than this fall back to the historical profile.
+    #[arg(long, env = "CAC_MAX_LIVE_AGE_SECS", default_value_t = 900)]
+    pub max_live_age_secs: u64,
+    /// Serve the raw distribution, without masking moves that leave the grid or enter inaccessible cells.
+    #[arg(long, env = "CAC_NO_ACTION_MASK")]
+    pub no_action_mask: bool,
+    /// How long shutdown waits for in-flight requests and streams before closing them.
+    #[arg(long, env = "CAC_SHUTDOWN_GRACE_SECS", default_value_t = 10)]
+    pub shutdown_grace_secs: u64,
+    /// Log as JSON lines.
+    #[arg(long, env = "CAC_LOG_JSON")]
+    pub log_json: bool,
+}
+
+impl Default for ServeConfig {
+    fn default() -> Self {
+        ServeConfig {
+            model: "models/default".into(),
+            model_dir: "models".into(),
+            database_url: None,
+            data_dir: "data".into(),
+            http_addr: ([127, 0, 0, 1], 8080).into(),
+            grpc_addr: ([127, 0, 0, 1], 50051).into(),
+            admin_addr: ([127, 0, 0, 1], 9090).into(),
+            admin_token: None,
+            max_batch: 64,
+            max_wait_us: 0,
+            queue_capacity: 4096,
+            inline_states: 8,
+            request_timeout_ms: 2000,
+            torch_threads: 1,
+            device: "auto".into(),
+            max_states_per_request: 256,
+            max_observations_per_request: 10_000,
+            body_limit_bytes: 1 << 20,
+            refresh_interval_ms: 1000,
+            max_live_age_secs: 900,
+            no_action_mask: false,
+            shutdown_grace_secs: 10,
+            log_json: false,
+        }
+    }
+}
+
+impl ServeConfig {
+    /// Ephemeral loopback ports everywhere: what tests start from.
+    pub fn ephemeral(model: impl Into<PathBuf>, database_url: impl Into<String>) -> ServeConfig {
+        let any = ([127, 0, 0, 1], 0).into();
+        ServeConfig {
+            model: model.into(),
+            database_url: Some(database_url.into()),
+            http_addr: any,
+            grpc_addr: any,
+            admin_addr: any,
+            ..ServeConfig::default()
+        }
+    }
+
+    /// The store URL: `--database-url`, or the default SQLite file under `--data-dir`.
+    pub fn store_url(&self) -> String {
+        match &self.database_url {
+            Some(u) => u.clone(),
+            None => format!(
+                "sqlite://{}",
+                self.data_dir.join("cac-traffic.sqlite").display()
+            ),
+        }
+    }
+
+    pub fn device(&self) -> Result<tch::Device, String> {
+        cac_core::device::parse(&self.device)
+    }
+
+    pub fn request_timeout(&self) -> Duration {
+        Duration::from_millis(self.request_timeout_ms.max(1))
+    }
+
+    /// Checks what clap cannot: ranges and combinations. Start-up fails with this message.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.max_batch == 0 {
+            return Err("--max-batch must be at least 1".into());
+        }
+        if self.queue_capacity == 0 {
+            return Err("--queue-capacity must be at least 1".into());
+        }
+        if self.max_wait_us > 1_000_000 {
+            return Err("--max-wait-us must be at most 1000000 (1 s)".into());
+        }
+        if self.torch_threads < 1 {
+            return Err("--torch-threads must be at least 1".into());
+        }
+        if self.max_states_per_request == 0 || self.max_observations_per_request == 0 {
+            return Err(
+                "--max-states-per-request and --max-observations-per-request must be >= 1".into(),
+            );
+        }
+        if self.refresh_interval_ms == 0 {
+            return Err("--refresh-interval-ms must be at least 1".into());
+        }
+        if self.body_limit_bytes < 1024 {
+            return Err("--body-limit-bytes must be at least 1024".into());
+        }
+        if let Some(t) = &self.admin_token {
+            if t.len() < 16 {
+                return Err("CAC_ADMIN_TOKEN must be at least 16 characters".into());
+            }
+        }
+        let url = self.store_url();
+        if !(url.starts_with("sqlite:")
+            || url.starts_with("postgres://")
+            || url.starts_with("postgresql://"))
+        {
+            return Err(format!(
+                "--database-url must start with sqlite:// or postgres://, got {}",
+                crate::store::redact(&url)
+            ));
+        }
+        self.device().map(|_| ())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        serve: ServeConfig,
+    }
+
+    #[test]
+    fn default_matches_the_command_line_defaults() {
+        // Only meaningful when no CAC_ variable is set in the environment running the tests.
+        if std::env::vars().any(|(k, _)| k.starts_with("CAC_") && k != "CAC_TEST_POSTGRES_URL") {
+            eprintln!("skipping: CAC_ variables set");
+            return;
+        }
+        let cli = Cli::parse_from(["cac-server"]);
+        assert_eq!(cli.serve, ServeConfig::default());
+        assert!(ServeConfig::default().validate().is_ok());
+    }
+
+    #[test]
+    fn validation_names_the_flag() {
+        let c = ServeConfig {
+            max_batch: 0,
+            ..ServeConfig::default()
+        };
+        assert!(c.validate().unwrap_err().contains("--max-batch"));
+        let c = ServeConfig {
+            database_url: Some("mysql://x".into()),
+            ..ServeConfig::default()
+        };
+        assert!(c.validate().unwrap_err().contains("--database-url"));
+    }
+}

@@ -1,0 +1,528 @@
+//! The one request path behind every adapter (HTTP and gRPC alike): validate a vehicle's state, map it to
+//! (cell, slot, day) with the city of the model that will answer, build its features from the traffic
+//! snapshot, mask impossible moves, infer (the inference module decides inline or batched), and optionally
+//! sample. Traffic ingest and readiness live here too; the model registry ([`crate::models`]) owns the model.
+use std::borrow::Cow;
+use std::sync::Arc;
+use std::time::Duration;
+
+use chrono::{DateTime, Utc};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::inference::{ActiveModel, InferenceError, Inferred};
+use crate::metrics;
+use crate::models::ModelRegistry;
+use crate::snapshot::{FeatureSource, TrafficFeed};
+use crate::store::{IngestOutcome, LiveRow};
+use cac_core::action::{Action, NUM_ACTIONS};
+use cac_core::city::{Cell, City, TimeSlot};
+use cac_core::features::{build_raw, FEATURE_LEN, TRAFFIC_CHANNELS, TRAFFIC_NAMES};
+
+/// Event times further ahead of the server clock than this are refused (they would shadow real data).
+pub const MAX_FUTURE_SKEW: Duration = Duration::from_secs(300);
+
+/// A vehicle's state as the adapters hand it over (already decoded from JSON or protobuf).
+#[derive(Debug, Clone)]
+pub struct StateQuery {
+    pub lat: f64,
+    pub lng: f64,
+    pub time: DateTime<Utc>,
+    pub sample: bool,
+    pub seed: Option<u64>,
+}
+
+impl StateQuery {
+    /// The state at (`lat`, `lng`) and `time`, asking for the distribution only (no sampled action).
+    pub fn unsampled(lat: f64, lng: f64, time: DateTime<Utc>) -> StateQuery {
+        StateQuery {
+            lat,
+            lng,
+            time,
+            sample: false,
+            seed: None,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct ActionProb {
+    /// An action name (`Action::name`); borrowed, so a response allocates no names.
+    #[schema(value_type = String)]
+    pub action: Cow<'static, str>,
+    pub prob: f32,
+    /// Target cell id (`row * cols + col`), absent when the move leaves the grid.
+    pub target_cell: Option<u32>,
+    /// True when the move was masked because it leads into an inaccessible or out-of-grid cell.
+    pub masked: bool,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct FeatureReport {
+    /// Neighbourhood cells (of 25) without traffic data (outside the grid, or no live and no profile value).
+    pub missing: u32,
+    /// Neighbourhood cells whose live value was older than the live age limit and fell back to the profile.
+    pub stale: u32,
+    /// `live`, `profile`, `mixed` or `none`: what the neighbourhood's traffic values came from.
+    pub source: FeatureSource,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct Decision {
+    /// `name/version` of the model that computed this distribution.
+    pub model_version: String,
+    pub cell: u32,
+    pub row: u32,
+    pub col: u32,
+    pub slot: u32,
+    pub day: u32,
+    pub actions: Vec<ActionProb>,
+    /// The drawn move, when the request asked for one (its name in JSON, its index in protobuf).
+    #[schema(value_type = Option<String>, example = "NE")]
+    pub sampled_action: Option<Action>,
+    pub features: FeatureReport,
+}
+
+/// One live observation as the adapters decode it (the time already parsed).
+#[derive(Debug, Clone)]
+pub struct ObservationInput {
+    pub row: i64,
+    pub col: i64,
+    pub event_time: DateTime<Utc>,
+    /// demand, volume, speed_kmh, wait_minutes; `None` = not observed.
+    pub values: [Option<f64>; TRAFFIC_CHANNELS],
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error("{message}")]
+    BadInput { field: String, message: String },
+    #[error("{message}")]
+    TooLarge { field: String, message: String },
+    #[error("the server is overloaded; retry later")]
+    Overloaded,
+    #[error("inference did not finish within the request deadline")]
+    Timeout,
+    #[error("{0}")]
+    Unavailable(String),
+}
+
+impl ServeError {
+    pub fn bad(field: impl Into<String>, message: impl Into<String>) -> ServeError {
+        ServeError::BadInput {
+            field: field.into(),
+            message: message.into(),
+        }
+    }
+
+    /// The same error with its field prefixed (`states[3].` + `lat`).
+    pub fn within(self, prefix: &str) -> ServeError {
+        match self {
+            ServeError::BadInput { field, message } => ServeError::BadInput {
+                field: format!("{prefix}.{field}"),
+                message,
+            },
+            other => other,
+        }
+    }
+
+    pub fn field(&self) -> Option<&str> {
+        match self {
+            ServeError::BadInput { field, .. } | ServeError::TooLarge { field, .. } => Some(field),
+            _ => None,
+        }
+    }
+}
+
+impl From<InferenceError> for ServeError {
+    fn from(e: InferenceError) -> ServeError {
+        match e {
+            InferenceError::Overloaded => ServeError::Overloaded,
+            InferenceError::Timeout => ServeError::Timeout,
+            InferenceError::Stopped => ServeError::Unavailable(e.to_string()),
+        }
+    }
+}
+
+/// A state ready for inference: the model that will answer it, its features (raw, before normalisation),
+/// its action mask and what the features were built from.
+#[derive(Debug, Clone)]
+pub struct PreparedState {
+    pub model: Arc<ActiveModel>,
+    pub cell: Cell,
+    pub time: TimeSlot,
+    pub features: Vec<f32>,
+    pub mask: [bool; NUM_ACTIONS],
+    pub targets: [Option<u32>; NUM_ACTIONS],
+    pub report: FeatureReport,
+}
+
+#[derive(Debug, Clone)]
+pub struct CoreOptions {
+    /// Mask moves that leave the grid or enter inaccessible cells (on by default).
+    pub mask_actions: bool,
+    pub request_timeout: Duration,
+    pub max_states_per_request: usize,
+    pub max_observations_per_request: usize,
+}
+
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct Readiness {
+    pub ready: bool,
+    pub model_version: String,
+    pub city: String,
+    pub store: String,
+    pub store_error: Option<String>,
+}
+
+pub struct PolicyCore {
+    models: Arc<ModelRegistry>,
+    traffic: Arc<TrafficFeed>,
+    options: CoreOptions,
+}
+
+/// Maps a query to its cell and slot in `city`, or says which field is wrong.
+pub fn locate(city: &City, q: &StateQuery) -> Result<(Cell, TimeSlot), ServeError> {
+    for (field, v) in [("lat", q.lat), ("lng", q.lng)] {
+        if !v.is_finite() {
+            return Err(ServeError::bad(
+                field,
+                format!("{field} must be a finite number"),
+            ));
+        }
+    }
+    if !(-90.0..=90.0).contains(&q.lat) {
+        return Err(ServeError::bad("lat", "lat must lie in [-90, 90]"));
+    }
+    if !(-180.0..=180.0).contains(&q.lng) {
+        return Err(ServeError::bad("lng", "lng must lie in [-180, 180]"));
+    }
+    let cell = city.cell_at(q.lat, q.lng).ok_or_else(|| {
+        ServeError::bad(
+            "lat",
+            format!(
+                "({}, {}) lies outside the city {} that the model was trained for",
+                q.lat, q.lng, city.name
+            ),
+        )
+    })?;
+    Ok((cell, city.time_slot(q.time)))
+}
+
+/// Allowed actions from `cell` (the MDP's rule, [`cac_core::mdp::allowed_actions`]) and each action's target
+/// cell id.
+pub fn action_mask(city: &City, cell: Cell) -> ([bool; NUM_ACTIONS], [Option<u32>; NUM_ACTIONS]) {
+    let mut target = [None; NUM_ACTIONS];
+    for a in Action::ALL {
+        target[a.index()] = city.step(cell, a).map(|c| city.cell_id(c));
+    }
+    (cac_core::mdp::allowed_actions(city, cell), target)
+}
+
+/// A state in an inaccessible cell whose in-grid neighbours are all inaccessible (the middle of the sea) has
+/// no allowed action: an error that says so, rather than a distribution over moves that are all masked.
+fn some_action_allowed(
+    q: &StateQuery,
+    cell: Cell,
+    mask: &[bool; NUM_ACTIONS],
+) -> Result<(), ServeError> {
+    if mask.iter().any(|&allowed| allowed) {
+        return Ok(());
+    }
+    Err(ServeError::bad(
+        "lat",
+        format!(
+            "({}, {}) lies in cell (row {}, col {}), which is inaccessible and has no accessible neighbour: \
+             no action is allowed there",
+            q.lat, q.lng, cell.row, cell.col
+        ),
+    ))
+}
+
+impl PolicyCore {
+    pub fn new(
+        models: Arc<ModelRegistry>,
+        traffic: Arc<TrafficFeed>,
+        options: CoreOptions,
+    ) -> PolicyCore {
+        PolicyCore {
+            models,
+            traffic,
+            options,
+        }
+    }
+
+    /// The model new requests are admitted under.
+    pub fn active_model(&self) -> Arc<ActiveModel> {
+        self.models.active()
+    }
+
+    /// The registry that owns the active model (the admin API's).
+    pub fn models(&self) -> &Arc<ModelRegistry> {
+        &self.models
+    }
+
+    pub fn options(&self) -> &CoreOptions {
+        &self.options
+    }
+
+    pub fn traffic(&self) -> &Arc<TrafficFeed> {
+        &self.traffic
+    }
+
+    /// Locates a query, builds its raw features from the current snapshot with the active model's city and
+    /// computes its mask. What is built here is exactly what the model is fed.
+    pub fn prepare(&self, q: &StateQuery) -> Result<PreparedState, ServeError> {
+        let model = self.active_model();
+        let (cell, time) = locate(&model.city, q)?;
+        let snapshot = self.traffic.snapshot();
+        let view = snapshot.view(Utc::now().timestamp_millis());
+        let mut features = vec![0f32; FEATURE_LEN];
+        let gaps = build_raw(&model.city, &view, cell, time, &mut features);
+        let (mask, targets) = action_mask(&model.city, cell);
+        if self.options.mask_actions {
+            some_action_allowed(q, cell, &mask)?;
+        }
+        let report = FeatureReport {
+            missing: gaps.missing,
+            stale: view.stale(),
+            source: view.source(),
+        };
+        metrics::features(report.missing, report.stale, report.source);
+        Ok(PreparedState {
+            model,
+            cell,
+            time,
+            features,
+            mask,
+            targets,
+            report,
+        })
+    }
+
+    /// The raw (un-normalised) feature vector the server would feed the model for `q`, and its report.
+    pub fn raw_features(&self, q: &StateQuery) -> Result<(Vec<f32>, FeatureReport), ServeError> {
+        let p = self.prepare(q)?;
+        Ok((p.features, p.report))
+    }
+
+    /// Infers the prepared states (their features move to the inference module; the decision needs the
+    /// rest), inline or queued as the inference module decides.
+    async fn infer(&self, prepared: &mut [PreparedState]) -> Result<Vec<Inferred>, ServeError> {
+        let states = prepared
+            .iter_mut()
+            .map(|p| {
+                let mask = self.options.mask_actions.then_some(p.mask);
+                (p.model.clone(), std::mem::take(&mut p.features), mask)
+            })
+            .collect();
+        let inference = self.models.inference();
+        Ok(inference
+            .infer(states, self.options.request_timeout)
+            .await?)
+    }
+
+    fn decision(&self, q: &StateQuery, p: PreparedState, inferred: Inferred) -> Decision {
+        let city = &p.model.city;
+        let sampled_action = q.sample.then(|| {
+            let mut rng = match q.seed {
+                Some(s) => ChaCha8Rng::seed_from_u64(s),
+                None => ChaCha8Rng::from_os_rng(),
+            };
+            Action::ALL[cac_core::policy::sample_index(&inferred.probs, rng.random::<f32>())]
+        });
+        let masking = self.options.mask_actions;
+        Decision {
+            model_version: inferred.model_version,
+            cell: city.cell_id(p.cell),
+            row: p.cell.row,
+            col: p.cell.col,
+            slot: p.time.slot,
+            day: p.time.day,
+            actions: Action::ALL
+                .iter()
+                .map(|a| ActionProb {
+                    action: Cow::Borrowed(a.name()),
+                    prob: inferred.probs[a.index()],
+                    target_cell: p.targets[a.index()],
+                    masked: masking && !p.mask[a.index()],
+                })
+                .collect(),
+            sampled_action,
+            features: p.report,
+        }
+    }
+
+    pub async fn decide(&self, q: &StateQuery) -> Result<Decision, ServeError> {
+        let mut p = self.prepare(q)?;
+        let inferred = self.infer(std::slice::from_mut(&mut p)).await?;
+        let one = inferred.into_iter().next().expect("one state inferred");
+        Ok(self.decision(q, p, one))
+    }
+
+    /// Several states at once (they join the same batches); all or nothing.
+    pub async fn decide_many(&self, qs: &[StateQuery]) -> Result<Vec<Decision>, ServeError> {
+        let limit = self.options.max_states_per_request;
+        if qs.is_empty() {
+            return Err(ServeError::bad("states", "at least one state is required"));
+        }
+        if qs.len() > limit {
+            return Err(ServeError::TooLarge {
+                field: "states".into(),
+                message: format!("{} states in one request; the limit is {limit}", qs.len()),
+            });
+        }
+        let mut prepared = qs
+            .iter()
+            .enumerate()
+            .map(|(i, q)| {
+                self.prepare(q)
+                    .map_err(|e| e.within(&format!("states[{i}]")))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let inferred = self.infer(&mut prepared).await?;
+        let decided = qs.iter().zip(prepared).zip(inferred);
+        Ok(decided.map(|((q, p), i)| self.decision(q, p, i)).collect())
+    }
+
+    /// Validates live observations against the active model's city and writes them (idempotent; older events
+    /// never overwrite newer ones), then asks the snapshot to refresh.
+    pub async fn ingest(&self, obs: &[ObservationInput]) -> Result<IngestOutcome, ServeError> {
+        let limit = self.options.max_observations_per_request;
+        if obs.is_empty() {
+            return Err(ServeError::bad(
+                "observations",
+                "at least one observation is required",
+            ));
+        }
+        if obs.len() > limit {
+            return Err(ServeError::TooLarge {
+                field: "observations".into(),
+                message: format!(
+                    "{} observations in one request; the limit is {limit}",
+                    obs.len()
+                ),
+            });
+        }
+        let model = self.active_model();
+        let city = &model.city;
+        let latest_ok = Utc::now() + MAX_FUTURE_SKEW;
+        let mut rows = Vec::with_capacity(obs.len());
+        for (i, o) in obs.iter().enumerate() {
+            let at = |f: &str| format!("observations[{i}].{f}");
+            if o.row < 0 || o.row >= city.rows as i64 {
+                return Err(ServeError::bad(
+                    at("row"),
+                    format!("row {} outside the {}-row grid", o.row, city.rows),
+                ));
+            }
+            if o.col < 0 || o.col >= city.cols as i64 {
+                return Err(ServeError::bad(
+                    at("col"),
+                    format!("col {} outside the {}-column grid", o.col, city.cols),
+                ));
+            }
+            if o.event_time > latest_ok {
+                return Err(ServeError::bad(
+                    at("event_time"),
+                    format!(
+                        "event time {} lies in the future",
+                        o.event_time.to_rfc3339()
+                    ),
+                ));
+            }
+            let mut values = [None; TRAFFIC_CHANNELS];
+            for (ch, v) in o.values.iter().enumerate() {
+                if let Some(v) = *v {
+                    if !v.is_finite() || v < 0.0 || v > f32::MAX as f64 {
+                        return Err(ServeError::bad(
+                            at(TRAFFIC_NAMES[ch]),
+                            format!("{} must be a finite non-negative number", TRAFFIC_NAMES[ch]),
+                        ));
+                    }
+                    values[ch] = Some(v as f32);
+                }
+            }
+            if values.iter().all(Option::is_none) {
+                return Err(ServeError::bad(
+                    at("demand"),
+                    "an observation needs at least one of demand, volume, speed_kmh, wait_minutes",
+                ));
+            }
+            let t = city.time_slot(o.event_time);
+            rows.push(LiveRow {
+                row: o.row as u32,
+                col: o.col as u32,
+                slot: t.slot,
+                day: t.day,
+                event_time_ms: o.event_time.timestamp_millis(),
+                values,
+            });
+        }
+        let outcome = self
+            .traffic
+            .store()
+            .upsert_live(&rows)
+            .await
+            .map_err(|e| ServeError::Unavailable(e.to_string()))?;
+        metrics::traffic_ingested(outcome.accepted, outcome.ignored_older);
+        self.traffic.poke();
+        Ok(outcome)
+    }
+
+    /// Ready when a model is serving and the store answers within a second.
+    pub async fn readiness(&self) -> Readiness {
+        let model = self.active_model();
+        let store = self.traffic.store();
+        let err = match tokio::time::timeout(Duration::from_secs(1), store.ping()).await {
+            Ok(Ok(())) => None,
+            Ok(Err(e)) => Some(e.to_string()),
+            Err(_) => Some("store did not answer within 1 s".to_string()),
+        };
+        Readiness {
+            ready: err.is_none(),
+            model_version: model.label(),
+            city: model.city.name.clone(),
+            store: store.backend().into(),
+            store_error: err,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cac_core::city::fixtures::tiny_city_blocking;
+
+    /// The 4 x 5 test city with the 3 x 3 block around (1, 1) inaccessible.
+    fn city_with_a_lake() -> City {
+        tiny_city_blocking(vec![0, 1, 2, 5, 6, 7, 10, 11, 12])
+    }
+
+    fn query_at(city: &City, cell: Cell) -> StateQuery {
+        let (lat, lng) = city.cell_center(cell);
+        StateQuery::unsampled(lat, lng, Utc::now())
+    }
+
+    #[test]
+    fn a_cell_with_no_allowed_action_is_refused_and_its_shore_is_served() {
+        let city = city_with_a_lake();
+        let middle = Cell { row: 1, col: 1 };
+        let (mask, _) = action_mask(&city, middle);
+        assert!(mask.iter().all(|&allowed| !allowed));
+        let err = some_action_allowed(&query_at(&city, middle), middle, &mask).unwrap_err();
+        assert_eq!(err.field(), Some("lat"));
+        assert!(err.to_string().contains("no accessible neighbour"), "{err}");
+        // In the lake but at its shore: the moves onto land are allowed, STAY and PICKUP are not.
+        let shore = Cell { row: 2, col: 2 };
+        let (mask, _) = action_mask(&city, shore);
+        let allowed: Vec<&str> = Action::ALL
+            .iter()
+            .filter(|a| mask[a.index()])
+            .map(|a| a.name())
+            .collect();
+        assert_eq!(allowed, ["N", "NE", "E", "SE", "NW"]);
+        assert!(some_action_allowed(&query_at(&city, shore), shore, &mask).is_ok());
+    }
+}

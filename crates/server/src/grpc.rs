@@ -1,0 +1,231 @@
+//! gRPC adapter (tonic) for `cac.v1.PolicyService`: protobuf in, core call, protobuf out. Health and
+//! reflection are added by [`crate::server`], and every call is counted and timed by [`crate::grpc_metrics`].
+use std::pin::Pin;
+use std::sync::Arc;
+use std::time::Instant;
+
+use chrono::{DateTime, Utc};
+use futures::StreamExt;
+use tokio::sync::watch;
+use tonic::{Code, Request, Response, Status, Streaming};
+
+use crate::core::{Decision, ObservationInput, PolicyCore, ServeError, StateQuery};
+use crate::metrics;
+use crate::proto as pb;
+use crate::shutdown;
+
+/// Messages of one stream in progress at once (their replies still leave in order).
+pub const STREAM_PIPELINE: usize = 16;
+
+pub struct PolicyGrpc {
+    core: Arc<PolicyCore>,
+    shutdown: watch::Receiver<bool>,
+}
+
+impl PolicyGrpc {
+    pub fn new(core: Arc<PolicyCore>, shutdown: watch::Receiver<bool>) -> PolicyGrpc {
+        PolicyGrpc { core, shutdown }
+    }
+}
+
+pub fn status_of(e: &ServeError) -> Status {
+    match e {
+        ServeError::BadInput { field, message } | ServeError::TooLarge { field, message } => {
+            let mut s = Status::invalid_argument(format!("{field}: {message}"));
+            if let Ok(v) = field.parse() {
+                s.metadata_mut().insert("x-field", v);
+            }
+            s
+        }
+        ServeError::Overloaded => {
+            let mut s = Status::resource_exhausted(e.to_string());
+            s.metadata_mut().insert("retry-after", "1".parse().unwrap());
+            s
+        }
+        ServeError::Timeout => Status::deadline_exceeded(e.to_string()),
+        ServeError::Unavailable(m) => Status::unavailable(m.clone()),
+    }
+}
+
+pub fn query_of(m: &pb::ActionRequest) -> Result<StateQuery, ServeError> {
+    let time = if !m.timestamp_rfc3339.is_empty() {
+        DateTime::parse_from_rfc3339(&m.timestamp_rfc3339)
+            .map(|d| d.with_timezone(&Utc))
+            .map_err(|e| ServeError::bad("timestamp_rfc3339", format!("not RFC 3339: {e}")))?
+    } else if m.unix_seconds != 0 {
+        DateTime::<Utc>::from_timestamp(m.unix_seconds, 0)
+            .ok_or_else(|| ServeError::bad("unix_seconds", "out of range"))?
+    } else {
+        return Err(ServeError::bad(
+            "unix_seconds",
+            "either unix_seconds or timestamp_rfc3339 must be set",
+        ));
+    };
+    Ok(StateQuery {
+        lat: m.lat,
+        lng: m.lng,
+        time,
+        sample: m.sample,
+        seed: m.seed,
+    })
+}
+
+pub fn response_of(request_id: String, d: Decision) -> pb::ActionResponse {
+    pb::ActionResponse {
+        request_id,
+        model_version: d.model_version,
+        cell: d.cell as i32,
+        row: d.row,
+        col: d.col,
+        slot: d.slot,
+        day: d.day,
+        actions: d
+            .actions
+            .iter()
+            .enumerate()
+            .map(|(i, a)| pb::ActionProb {
+                action: i as u32,
+                name: a.action.to_string(),
+                prob: a.prob,
+                target_cell: a.target_cell.map_or(-1, |c| c as i32),
+                masked: a.masked,
+            })
+            .collect(),
+        sampled_action: d.sampled_action.map(|a| a.index() as u32),
+        features: Some(pb::FeatureReport {
+            missing: d.features.missing,
+            stale: d.features.stale,
+            source: d.features.source.as_str().to_string(),
+        }),
+    }
+}
+
+/// The observations of an ingest request, or which one is wrong.
+pub fn observations_of(
+    req: &pb::IngestTrafficRequest,
+) -> Result<Vec<ObservationInput>, ServeError> {
+    req.observations
+        .iter()
+        .enumerate()
+        .map(|(i, o)| {
+            let event_time =
+                DateTime::<Utc>::from_timestamp(o.event_unix_seconds, 0).ok_or_else(|| {
+                    ServeError::bad(
+                        format!("observations[{i}].event_unix_seconds"),
+                        "out of range",
+                    )
+                })?;
+            Ok(ObservationInput {
+                row: o.row as i64,
+                col: o.col as i64,
+                event_time,
+                values: [o.demand, o.volume, o.speed_kmh, o.wait_minutes].map(|v| v.map(f64::from)),
+            })
+        })
+        .collect()
+}
+
+async fn one(core: &PolicyCore, m: &pb::ActionRequest) -> Result<Decision, ServeError> {
+    core.decide(&query_of(m)?).await
+}
+
+fn stream_reply(res: Result<Decision, ServeError>, request_id: String) -> pb::StreamActionReply {
+    let reply = match res {
+        Ok(d) => pb::stream_action_reply::Reply::Action(response_of(request_id, d)),
+        Err(e) => {
+            let status = status_of(&e);
+            pb::stream_action_reply::Reply::Error(pb::StreamError {
+                request_id,
+                code: metrics::grpc_code_name(status.code()).to_string(),
+                message: e.to_string(),
+                field: e.field().unwrap_or("").to_string(),
+            })
+        }
+    };
+    pb::StreamActionReply { reply: Some(reply) }
+}
+
+type ReplyStream =
+    Pin<Box<dyn tokio_stream::Stream<Item = Result<pb::StreamActionReply, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl pb::policy_service_server::PolicyService for PolicyGrpc {
+    async fn get_action(
+        &self,
+        request: Request<pb::ActionRequest>,
+    ) -> Result<Response<pb::ActionResponse>, Status> {
+        let m = request.into_inner();
+        one(&self.core, &m)
+            .await
+            .map(|d| Response::new(response_of(m.request_id.clone(), d)))
+            .map_err(|e| status_of(&e))
+    }
+
+    type StreamActionsStream = ReplyStream;
+
+    /// One reply per message, in order; a bad message gets a `StreamError` and the stream goes on. Up to
+    /// [`STREAM_PIPELINE`] messages of a stream are worked on at once (so one vehicle's states can share a
+    /// batch); replies are produced only as fast as the client reads them, so a slow reader slows its sender.
+    /// On shutdown no new message is read, and those in progress are answered before the stream ends.
+    async fn stream_actions(
+        &self,
+        request: Request<Streaming<pb::ActionRequest>>,
+    ) -> Result<Response<Self::StreamActionsStream>, Status> {
+        let core = self.core.clone();
+        let mut stop = self.shutdown.clone();
+        let stopped = async move { shutdown::wait(&mut stop).await };
+        let replies = request
+            .into_inner()
+            .take_until(stopped)
+            .map(move |next| {
+                let core = core.clone();
+                async move {
+                    let m = next?;
+                    let started = Instant::now();
+                    let res = one(&core, &m).await;
+                    let code = res
+                        .as_ref()
+                        .map_or_else(|e| status_of(e).code(), |_| Code::Ok);
+                    metrics::stream_message(code, started.elapsed());
+                    Ok(stream_reply(res, m.request_id))
+                }
+            })
+            .buffered(STREAM_PIPELINE);
+        Ok(Response::new(Box::pin(replies)))
+    }
+
+    async fn ingest_traffic(
+        &self,
+        request: Request<pb::IngestTrafficRequest>,
+    ) -> Result<Response<pb::IngestTrafficResponse>, Status> {
+        let req = request.into_inner();
+        let inputs = observations_of(&req);
+        let res = match inputs {
+            Ok(inputs) => self.core.ingest(&inputs).await,
+            Err(e) => Err(e),
+        };
+        res.map(|o| {
+            Response::new(pb::IngestTrafficResponse {
+                accepted: o.accepted,
+                ignored_older: o.ignored_older,
+            })
+        })
+        .map_err(|e| status_of(&e))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::metrics::grpc_code_name;
+    use tonic::Code;
+
+    #[test]
+    fn code_names_are_grpc_style() {
+        assert_eq!(grpc_code_name(Code::InvalidArgument), "INVALID_ARGUMENT");
+        assert_eq!(
+            grpc_code_name(Code::ResourceExhausted),
+            "RESOURCE_EXHAUSTED"
+        );
+        assert_eq!(grpc_code_name(Code::Ok), "OK");
+    }
+}

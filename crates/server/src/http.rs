@@ -1,0 +1,256 @@
+//! Public HTTP adapter (axum): decodes JSON into core calls and encodes the results. No policy logic here.
+use std::sync::Arc;
+
+use axum::extract::rejection::JsonRejection;
+use axum::extract::State;
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::Json;
+use chrono::{DateTime, Utc};
+use serde::{Deserialize, Serialize};
+
+use crate::api::{ApiError, ErrorBody, RouteTable};
+use crate::core::{Decision, ObservationInput, PolicyCore, Readiness, ServeError, StateQuery};
+use crate::metrics;
+use crate::store::IngestOutcome;
+
+/// A timestamp as RFC 3339 text or unix seconds.
+#[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
+#[serde(untagged)]
+pub enum Timestamp {
+    Unix(i64),
+    Text(String),
+}
+
+impl Timestamp {
+    pub fn to_utc(&self, field: &str) -> Result<DateTime<Utc>, ServeError> {
+        match self {
+            Timestamp::Unix(s) => DateTime::<Utc>::from_timestamp(*s, 0)
+                .ok_or_else(|| ServeError::bad(field, format!("unix seconds {s} out of range"))),
+            Timestamp::Text(t) => DateTime::parse_from_rfc3339(t)
+                .map(|d| d.with_timezone(&Utc))
+                .map_err(|e| ServeError::bad(field, format!("not RFC 3339 ({e}): {t:?}"))),
+        }
+    }
+}
+
+/// One vehicle state.
+#[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ActionRequest {
+    pub vehicle_id: Option<String>,
+    pub lat: f64,
+    pub lng: f64,
+    /// RFC 3339 text or unix seconds.
+    pub timestamp: Timestamp,
+    /// Draw one action from the distribution.
+    #[serde(default)]
+    pub sample: bool,
+    /// Makes the draw reproducible.
+    pub seed: Option<u64>,
+}
+
+impl ActionRequest {
+    pub fn to_query(&self) -> Result<StateQuery, ServeError> {
+        Ok(StateQuery {
+            lat: self.lat,
+            lng: self.lng,
+            time: self.timestamp.to_utc("timestamp")?,
+            sample: self.sample,
+            seed: self.seed,
+        })
+    }
+}
+
+#[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ActionsRequest {
+    pub states: Vec<ActionRequest>,
+}
+
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct ActionsResponse {
+    /// One decision per state, in request order.
+    pub decisions: Vec<Decision>,
+}
+
+/// A live traffic observation of one cell at an event time.
+#[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct TrafficObservation {
+    pub row: i64,
+    pub col: i64,
+    /// Event time (RFC 3339 or unix seconds): fixes the (slot, day) and which write is newer.
+    pub event_time: Timestamp,
+    pub demand: Option<f64>,
+    pub volume: Option<f64>,
+    pub speed_kmh: Option<f64>,
+    pub wait_minutes: Option<f64>,
+}
+
+#[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct TrafficBatch {
+    pub observations: Vec<TrafficObservation>,
+}
+
+impl TrafficBatch {
+    pub fn to_inputs(&self) -> Result<Vec<ObservationInput>, ServeError> {
+        self.observations
+            .iter()
+            .enumerate()
+            .map(|(i, o)| {
+                Ok(ObservationInput {
+                    row: o.row,
+                    col: o.col,
+                    event_time: o
+                        .event_time
+                        .to_utc(&format!("observations[{i}].event_time"))?,
+                    values: [o.demand, o.volume, o.speed_kmh, o.wait_minutes],
+                })
+            })
+            .collect()
+    }
+}
+
+#[derive(Debug, Serialize, utoipa::ToSchema)]
+pub struct Health {
+    pub status: String,
+}
+
+/// Liveness: the process answers.
+#[utoipa::path(get, path = "/healthz", tag = "operations", responses((status = 200, body = Health)))]
+pub async fn healthz() -> Json<Health> {
+    Json(Health {
+        status: "ok".into(),
+    })
+}
+
+/// Readiness: a model is loaded and the traffic store is reachable.
+#[utoipa::path(get, path = "/readyz", tag = "operations", responses(
+    (status = 200, body = Readiness), (status = 503, body = Readiness)))]
+pub async fn readyz(State(core): State<Arc<PolicyCore>>) -> (StatusCode, Json<Readiness>) {
+    let r = core.readiness().await;
+    let status = if r.ready {
+        StatusCode::OK
+    } else {
+        StatusCode::SERVICE_UNAVAILABLE
+    };
+    (status, Json(r))
+}
+
+/// Prometheus metrics (text exposition format).
+#[utoipa::path(get, path = "/metrics", tag = "operations", responses((status = 200, body = String, content_type = "text/plain")))]
+pub async fn metrics_text() -> impl IntoResponse {
+    (
+        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
+        metrics::render(),
+    )
+}
+
+/// The action distribution for one vehicle state.
+#[utoipa::path(post, path = "/v1/action", tag = "policy", request_body = ActionRequest, responses(
+    (status = 200, body = Decision),
+    (status = 400, body = ErrorBody, description = "malformed JSON"),
+    (status = 413, body = ErrorBody, description = "body too large"),
+    (status = 415, body = ErrorBody, description = "not application/json"),
+    (status = 422, body = ErrorBody, description = "invalid field"),
+    (status = 429, body = ErrorBody, description = "queue full; Retry-After"),
+    (status = 503, body = ErrorBody), (status = 504, body = ErrorBody, description = "deadline passed")))]
+pub async fn action(
+    State(core): State<Arc<PolicyCore>>,
+    body: Result<Json<ActionRequest>, JsonRejection>,
+) -> Result<Response, ApiError> {
+    let Json(req) = body?;
+    let query = req.to_query()?;
+    json_sized(&core.decide(&query).await?, DECISION_JSON_BYTES)
+}
+
+/// About what one decision's JSON takes (10 actions: 800-900 bytes), so its buffer is allocated once.
+const DECISION_JSON_BYTES: usize = 1024;
+
+/// A JSON response written into a buffer of `capacity` bytes: axum's `Json` starts at 128 and grows (a
+/// decision's reply would be copied three times on the way).
+fn json_sized<T: Serialize>(value: &T, capacity: usize) -> Result<Response, ApiError> {
+    let mut buf = Vec::with_capacity(capacity);
+    serde_json::to_writer(&mut buf, value).map_err(|e| {
+        tracing::error!(error = %e, "response serialization failed");
+        ApiError::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            "response serialization failed",
+            None,
+        )
+    })?;
+    let json = HeaderValue::from_static("application/json");
+    Ok(([(header::CONTENT_TYPE, json)], buf).into_response())
+}
+
+/// Distributions for a batch of states (at most `--max-states-per-request`), all or nothing.
+#[utoipa::path(post, path = "/v1/actions", tag = "policy", request_body = ActionsRequest, responses(
+    (status = 200, body = ActionsResponse),
+    (status = 400, body = ErrorBody), (status = 413, body = ErrorBody), (status = 415, body = ErrorBody),
+    (status = 422, body = ErrorBody), (status = 429, body = ErrorBody), (status = 503, body = ErrorBody),
+    (status = 504, body = ErrorBody)))]
+pub async fn actions(
+    State(core): State<Arc<PolicyCore>>,
+    body: Result<Json<ActionsRequest>, JsonRejection>,
+) -> Result<Response, ApiError> {
+    let Json(req) = body?;
+    let queries = req
+        .states
+        .iter()
+        .enumerate()
+        .map(|(i, s)| s.to_query().map_err(|e| e.within(&format!("states[{i}]"))))
+        .collect::<Result<Vec<_>, _>>()?;
+    let decisions = core.decide_many(&queries).await?;
+    let capacity = 16 + DECISION_JSON_BYTES * decisions.len();
+    json_sized(&ActionsResponse { decisions }, capacity)
+}
+
+/// Live traffic observations (idempotent upserts; an older event never overwrites a newer one).
+#[utoipa::path(post, path = "/v1/traffic", tag = "traffic", request_body = TrafficBatch, responses(
+    (status = 200, body = IngestOutcome),
+    (status = 400, body = ErrorBody), (status = 413, body = ErrorBody), (status = 415, body = ErrorBody),
+    (status = 422, body = ErrorBody), (status = 503, body = ErrorBody)))]
+pub async fn traffic(
+    State(core): State<Arc<PolicyCore>>,
+    body: Result<Json<TrafficBatch>, JsonRejection>,
+) -> Result<Json<IngestOutcome>, ApiError> {
+    let Json(req) = body?;
+    let inputs = req.to_inputs()?;
+    Ok(Json(core.ingest(&inputs).await?))
+}
+
+/// A router that remembers which (method, path) it serves, so the OpenAPI test can compare.
+/// Every public route but `/openapi.json` (the server assembly adds that one: `openapi`).
+pub fn routes() -> RouteTable<Arc<PolicyCore>> {
+    RouteTable::new()
+        .add("get", "/healthz", get(healthz))
+        .add("get", "/readyz", get(readyz))
+        .add("get", "/metrics", get(metrics_text))
+        .add("post", "/v1/action", post(action))
+        .add("post", "/v1/actions", post(actions))
+        .add("post", "/v1/traffic", post(traffic))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::json_sized;
+    use crate::api::ErrorBody;
+
+    #[tokio::test]
+    async fn a_sized_json_reply_is_the_value_as_serde_json_writes_it() {
+        let value = ErrorBody {
+            error: "x".repeat(300),
+            field: Some("lat".into()),
+        };
+        // A buffer smaller than the reply still gets all of it.
+        let resp = json_sized(&value, 16).unwrap_or_else(|_| panic!("serializes"));
+        assert_eq!(resp.headers()["content-type"], "application/json");
+        let body = axum::body::to_bytes(resp.into_body(), usize::MAX)
+            .await
+            .unwrap();
+        assert_eq!(body, serde_json::to_vec(&value).unwrap());
+    }
+}

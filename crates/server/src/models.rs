@@ -1,0 +1,260 @@
+//! The model registry behind the request path and the admin API: it owns the active model, loads a
+//! checkpoint from `--model-dir` (validated off the request path), installs it on the inference thread, swaps
+//! it in atomically, lists versions and rolls back. A failed load keeps the old model serving.
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+
+use serde::{Deserialize, Serialize};
+
+use arc_swap::ArcSwap;
+
+use crate::inference::{ActiveModel, InferenceHandle};
+use crate::metrics;
+use cac_core::checkpoint::{self, is_plain_file_name, Manifest, LATEST, MANIFEST};
+use cac_core::policy::Policy;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+pub struct ModelInfo {
+    pub name: String,
+    pub version: String,
+    pub algorithm: String,
+    pub created_at: String,
+    /// True for the model new requests are served with.
+    pub active: bool,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum AdminError {
+    #[error("{field}: {message}")]
+    BadName {
+        field: &'static str,
+        message: String,
+    },
+    #[error("{0}")]
+    NotFound(String),
+    /// The checkpoint exists but failed validation (sha256, schema hash, shapes, sanity forward pass).
+    #[error("checkpoint refused, the previous model keeps serving: {0}")]
+    Rejected(String),
+    #[error("{0}")]
+    NothingToRollBack(String),
+    #[error("{0}")]
+    Internal(String),
+}
+
+/// The model registry: the active model, the loaded versions (newest last) and the generation counter. It
+/// is the one owner of installs: a checkpoint is validated off the request path, installed on the inference
+/// thread, then swapped in; loads are serialised. The core holds a handle to it and asks it which model new
+/// requests are admitted under.
+pub struct ModelRegistry {
+    active: ArcSwap<ActiveModel>,
+    inference: InferenceHandle,
+    model_dir: PathBuf,
+    device: tch::Device,
+    history: Mutex<Vec<PathBuf>>,
+    next_generation: AtomicU64,
+    load_lock: tokio::sync::Mutex<()>,
+}
+
+/// Validates and loads a checkpoint on a blocking thread; returns the policy and its [`ActiveModel`].
+pub async fn load_checkpoint(
+    path: PathBuf,
+    generation: u64,
+    device: tch::Device,
+) -> Result<(Policy, Arc<ActiveModel>), AdminError> {
+    tokio::task::spawn_blocking(move || {
+        let dir = checkpoint::resolve(&path).map_err(|e| AdminError::NotFound(e.to_string()))?;
+        let policy = Policy::load(&dir, device).map_err(|e| AdminError::Rejected(e.to_string()))?;
+        let active = Arc::new(ActiveModel::of(&policy, generation, dir));
+        Ok((policy, active))
+    })
+    .await
+    .map_err(|e| AdminError::Internal(format!("load task failed: {e}")))?
+}
+
+fn info_of(m: &ActiveModel, active: bool) -> ModelInfo {
+    ModelInfo {
+        name: m.name.clone(),
+        version: m.version.clone(),
+        algorithm: m.algorithm.clone(),
+        created_at: m.created_at.clone(),
+        active,
+    }
+}
+
+/// The manifest of a version folder without verifying weights (for listing only).
+fn peek_manifest(dir: &Path) -> Option<Manifest> {
+    let text = std::fs::read_to_string(dir.join(MANIFEST)).ok()?;
+    serde_json::from_str(&text).ok()
+}
+
+impl ModelRegistry {
+    /// Loads the first model (`path`, generation 0) and installs it on `inference`.
+    pub async fn start(
+        path: PathBuf,
+        model_dir: PathBuf,
+        device: tch::Device,
+        inference: InferenceHandle,
+    ) -> Result<ModelRegistry, AdminError> {
+        let (policy, first) = load_checkpoint(path, 0, device).await?;
+        inference
+            .install(&first, policy)
+            .await
+            .map_err(|e| AdminError::Internal(e.to_string()))?;
+        metrics::model_active(&first.name, &first.version, &first.algorithm, None);
+        Ok(ModelRegistry {
+            history: Mutex::new(vec![first.path.clone()]),
+            next_generation: AtomicU64::new(first.generation + 1),
+            active: ArcSwap::new(first),
+            inference,
+            model_dir,
+            device,
+            load_lock: tokio::sync::Mutex::new(()),
+        })
+    }
+
+    /// The model new requests are admitted under.
+    pub fn active(&self) -> Arc<ActiveModel> {
+        self.active.load_full()
+    }
+
+    /// The inference thread the models are installed on.
+    pub fn inference(&self) -> &InferenceHandle {
+        &self.inference
+    }
+
+    fn model_path(&self, name: &str, version: &str) -> Result<PathBuf, AdminError> {
+        if !is_plain_file_name(name) {
+            return Err(AdminError::BadName {
+                field: "name",
+                message: format!("{name:?} is not a plain folder name"),
+            });
+        }
+        if !is_plain_file_name(version) {
+            return Err(AdminError::BadName {
+                field: "version",
+                message: format!("{version:?} is not a plain folder name (or \"latest\")"),
+            });
+        }
+        let model_dir = self.model_dir.join(name);
+        if !model_dir.is_dir() {
+            return Err(AdminError::NotFound(format!(
+                "no model {name:?} in {}",
+                self.model_dir.display()
+            )));
+        }
+        if version == LATEST {
+            return Ok(model_dir);
+        }
+        let dir = model_dir.join(version);
+        if !dir.is_dir() {
+            return Err(AdminError::NotFound(format!(
+                "model {name:?} has no version {version:?}"
+            )));
+        }
+        Ok(dir)
+    }
+
+    /// Validates `path` off the request path, installs it on the inference thread, then swaps it in. Requests
+    /// admitted before the swap finish on the model they started with.
+    async fn activate(&self, path: PathBuf) -> Result<Arc<ActiveModel>, AdminError> {
+        let generation = self.next_generation.fetch_add(1, Ordering::Relaxed);
+        let loaded = load_checkpoint(path, generation, self.device).await;
+        let (policy, model) = match loaded {
+            Ok(x) => x,
+            Err(e) => {
+                metrics::model_load("rejected");
+                tracing::warn!(error = %e, "model load refused; the previous model keeps serving");
+                return Err(e);
+            }
+        };
+        self.inference
+            .install(&model, policy)
+            .await
+            .map_err(|e| AdminError::Internal(e.to_string()))?;
+        let previous = self.active.swap(model.clone());
+        metrics::model_load("ok");
+        metrics::model_active(
+            &model.name,
+            &model.version,
+            &model.algorithm,
+            Some((&previous.name, &previous.version, &previous.algorithm)),
+        );
+        tracing::info!(
+            from = %previous.label(),
+            to = %model.label(),
+            generation = model.generation,
+            "model swapped in"
+        );
+        Ok(model)
+    }
+
+    /// Loads `<model-dir>/<name>/<version>` (`version` may be `latest`) and serves it.
+    pub async fn load(&self, name: &str, version: &str) -> Result<ModelInfo, AdminError> {
+        let path = self.model_path(name, version)?;
+        let _guard = self.load_lock.lock().await;
+        let model = self.activate(path).await?;
+        self.history.lock().unwrap().push(model.path.clone());
+        Ok(info_of(&model, true))
+    }
+
+    /// Serves the model loaded before the current one again (re-validated from disk).
+    pub async fn rollback(&self) -> Result<ModelInfo, AdminError> {
+        let _guard = self.load_lock.lock().await;
+        let previous = {
+            let h = self.history.lock().unwrap();
+            if h.len() < 2 {
+                return Err(AdminError::NothingToRollBack(
+                    "no earlier model was served by this process".into(),
+                ));
+            }
+            h[h.len() - 2].clone()
+        };
+        let model = self.activate(previous).await?;
+        self.history.lock().unwrap().pop();
+        Ok(info_of(&model, true))
+    }
+
+    /// Every version under `--model-dir` (and the serving model, wherever it came from).
+    pub fn list(&self) -> Result<Vec<ModelInfo>, AdminError> {
+        let active = self.active();
+        let mut out = Vec::new();
+        let root = &self.model_dir;
+        let mut names: Vec<String> = match std::fs::read_dir(root) {
+            Ok(rd) => rd
+                .filter_map(|e| e.ok())
+                .filter(|e| e.path().is_dir())
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| is_plain_file_name(n))
+                .collect(),
+            Err(e) => return Err(AdminError::Internal(format!("{}: {e}", root.display()))),
+        };
+        names.sort();
+        let mut seen_active = false;
+        for name in names {
+            let dir = root.join(&name);
+            let Ok(versions) = checkpoint::list_versions(&dir) else {
+                continue;
+            };
+            for v in versions {
+                let vdir = dir.join(&v);
+                let Some(m) = peek_manifest(&vdir) else {
+                    continue;
+                };
+                let is_active = m.name == active.name && m.version == active.version;
+                seen_active |= is_active;
+                out.push(ModelInfo {
+                    name: m.name,
+                    version: m.version,
+                    algorithm: m.algorithm,
+                    created_at: m.created_at.to_rfc3339(),
+                    active: is_active,
+                });
+            }
+        }
+        if !seen_active {
+            out.push(info_of(&active, true));
+        }
+        Ok(out)
+    }
+}

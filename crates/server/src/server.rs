@@ -1,0 +1,256 @@
+//! Assembles and starts the whole server from a [`ServeConfig`]: store, snapshot feed, model, inference
+//! thread, core, and the HTTP, gRPC and admin listeners. Used by the binary and by the integration tests.
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{anyhow, Context};
+use axum::serve::ListenerExt;
+use tokio::net::TcpListener;
+use tokio::sync::watch;
+use tokio::task::JoinHandle;
+use tonic::transport::server::TcpIncoming;
+
+use crate::config::ServeConfig;
+use crate::core::{CoreOptions, PolicyCore};
+use crate::grpc::PolicyGrpc;
+use crate::grpc_metrics::GrpcMetricsLayer;
+use crate::inference::{BatchConfig, InferenceHandle};
+use crate::models::ModelRegistry;
+use crate::proto::{self, policy_service_server::PolicyServiceServer};
+use crate::snapshot::TrafficFeed;
+use crate::store::{redact, Store};
+use crate::{admin, api, http, metrics, openapi, shutdown};
+
+pub struct Server;
+
+/// A running server: its bound addresses, its core, and the means to stop it.
+pub struct ServerHandle {
+    pub http_addr: SocketAddr,
+    pub grpc_addr: SocketAddr,
+    /// None when admin is disabled (no token).
+    pub admin_addr: Option<SocketAddr>,
+    pub core: Arc<PolicyCore>,
+    stop: watch::Sender<bool>,
+    tasks: Vec<(&'static str, JoinHandle<anyhow::Result<()>>)>,
+    grace: Duration,
+    health: tonic_health::server::HealthReporter,
+}
+
+async fn bind(addr: SocketAddr, what: &str) -> anyhow::Result<TcpListener> {
+    TcpListener::bind(addr)
+        .await
+        .with_context(|| format!("cannot listen for {what} on {addr}"))
+}
+
+impl Server {
+    /// Starts everything, failing fast (with a message naming the cause) on a bad config, a missing or
+    /// invalid model, an unreachable store or a busy port.
+    pub async fn start(config: ServeConfig) -> anyhow::Result<ServerHandle> {
+        config
+            .validate()
+            .map_err(|e| anyhow!("invalid configuration: {e}"))?;
+        metrics::install();
+        let device = config.device().map_err(|e| anyhow!(e))?;
+
+        let url = config.store_url();
+        if config.database_url.is_none() {
+            std::fs::create_dir_all(&config.data_dir)
+                .with_context(|| format!("creating data dir {}", config.data_dir.display()))?;
+        }
+        let store = Store::connect(&url).await?;
+        tracing::info!(store = %redact(&url), backend = store.backend(), "traffic store ready");
+        let max_age = Duration::from_secs(config.max_live_age_secs);
+        let feed = TrafficFeed::start(store.clone(), max_age)
+            .await
+            .context("reading the traffic store")?;
+
+        let inference = InferenceHandle::start(BatchConfig {
+            max_batch: config.max_batch,
+            max_wait: Duration::from_micros(config.max_wait_us),
+            queue_capacity: config.queue_capacity,
+            torch_threads: config.torch_threads,
+            inline_states: config.inline_states,
+        });
+        let models = ModelRegistry::start(
+            config.model.clone(),
+            config.model_dir.clone(),
+            device,
+            inference,
+        )
+        .await
+        .map_err(|e| anyhow!("cannot serve model {}: {e}", config.model.display()))?;
+        let model = models.active();
+        tracing::info!(model = %model.label(), algorithm = %model.algorithm, city = %model.city.name, "model loaded");
+        if let Some(city) = store.meta("profile_city").await? {
+            if city != model.city.name {
+                tracing::warn!(profile_city = %city, model_city = %model.city.name,
+                    "the traffic profile was imported for another city than the model's");
+            }
+        }
+        let core = Arc::new(PolicyCore::new(
+            Arc::new(models),
+            feed.clone(),
+            CoreOptions {
+                mask_actions: !config.no_action_mask,
+                request_timeout: config.request_timeout(),
+                max_states_per_request: config.max_states_per_request,
+                max_observations_per_request: config.max_observations_per_request,
+            },
+        ));
+
+        let http_listener = bind(config.http_addr, "HTTP").await?;
+        let grpc_listener = bind(config.grpc_addr, "gRPC").await?;
+        let admin_listener = match &config.admin_token {
+            Some(_) => Some(bind(config.admin_addr, "admin").await?),
+            None => {
+                tracing::warn!("admin API disabled: CAC_ADMIN_TOKEN is not set (models cannot be swapped at runtime)");
+                None
+            }
+        };
+        let http_addr = http_listener.local_addr()?;
+        let grpc_addr = grpc_listener.local_addr()?;
+        let admin_addr = admin_listener
+            .as_ref()
+            .map(|l| l.local_addr())
+            .transpose()?;
+
+        let (stop, stop_rx) = watch::channel(false);
+        let mut tasks: Vec<(&'static str, JoinHandle<anyhow::Result<()>>)> = Vec::new();
+
+        let refresh = Duration::from_millis(config.refresh_interval_ms);
+        let feed_task = feed.clone();
+        let rx = stop_rx.clone();
+        tasks.push((
+            "traffic-refresh",
+            tokio::spawn(async move {
+                feed_task.run(refresh, rx).await;
+                Ok(())
+            }),
+        ));
+
+        let app = public_router(core.clone(), config.body_limit_bytes);
+        let mut rx = stop_rx.clone();
+        tasks.push((
+            "http",
+            tokio::spawn(async move {
+                axum::serve(no_delay(http_listener), app)
+                    .with_graceful_shutdown(async move { shutdown::wait(&mut rx).await })
+                    .await
+                    .context("HTTP server")
+            }),
+        ));
+
+        let (health, health_service) = tonic_health::server::health_reporter();
+        health
+            .set_serving::<PolicyServiceServer<PolicyGrpc>>()
+            .await;
+        let reflection = tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+            .build_v1()
+            .context("building gRPC reflection")?;
+        let policy_service =
+            PolicyServiceServer::new(PolicyGrpc::new(core.clone(), stop_rx.clone()))
+                .max_decoding_message_size(config.body_limit_bytes);
+        let mut rx = stop_rx.clone();
+        tasks.push((
+            "grpc",
+            tokio::spawn(async move {
+                tonic::transport::Server::builder()
+                    .layer(GrpcMetricsLayer)
+                    .add_service(health_service)
+                    .add_service(reflection)
+                    .add_service(policy_service)
+                    .serve_with_incoming_shutdown(
+                        TcpIncoming::from(grpc_listener).with_nodelay(Some(true)),
+                        async move { shutdown::wait(&mut rx).await },
+                    )
+                    .await
+                    .context("gRPC server")
+            }),
+        ));
+
+        if let (Some(listener), Some(token)) = (admin_listener, config.admin_token.as_deref()) {
+            let app = admin::router(core.models().clone(), token, config.body_limit_bytes);
+            let mut rx = stop_rx.clone();
+            tasks.push((
+                "admin",
+                tokio::spawn(async move {
+                    axum::serve(no_delay(listener), app)
+                        .with_graceful_shutdown(async move { shutdown::wait(&mut rx).await })
+                        .await
+                        .context("admin server")
+                }),
+            ));
+        }
+        tracing::info!(%http_addr, %grpc_addr, admin_addr = ?admin_addr, "cac-server listening");
+        Ok(ServerHandle {
+            http_addr,
+            grpc_addr,
+            admin_addr,
+            core,
+            stop,
+            tasks,
+            grace: Duration::from_secs(config.shutdown_grace_secs),
+            health,
+        })
+    }
+}
+
+/// Replies leave at once: without TCP_NODELAY, Nagle's algorithm can hold a small reply back until the
+/// client's delayed ACK (40 ms on Linux).
+fn no_delay(listener: TcpListener) -> impl axum::serve::Listener<Addr = SocketAddr> {
+    listener.tap_io(|tcp| {
+        if let Err(e) = tcp.set_nodelay(true) {
+            tracing::debug!(error = %e, "TCP_NODELAY not set");
+        }
+    })
+}
+
+impl ServerHandle {
+    /// Stops accepting, lets in-flight HTTP requests and gRPC streams finish (up to the grace period), then
+    /// returns. Streams end after the reply to the message they are working on.
+    pub async fn shutdown(self) -> anyhow::Result<()> {
+        self.health
+            .set_not_serving::<PolicyServiceServer<PolicyGrpc>>()
+            .await;
+        let _ = self.stop.send(true);
+        let deadline = tokio::time::Instant::now() + self.grace;
+        let mut first_err = None;
+        for (name, mut task) in self.tasks {
+            match tokio::time::timeout_at(deadline, &mut task).await {
+                Ok(Ok(Ok(()))) => {}
+                Ok(Ok(Err(e))) => {
+                    tracing::error!(task = name, error = %e, "task failed");
+                    first_err.get_or_insert(e);
+                }
+                Ok(Err(e)) => {
+                    first_err.get_or_insert(anyhow!("{name} task panicked: {e}"));
+                }
+                Err(_) => {
+                    tracing::warn!(
+                        task = name,
+                        "grace period over; closing remaining connections"
+                    );
+                    task.abort();
+                }
+            }
+        }
+        self.core.traffic().store().close().await;
+        tracing::info!("cac-server stopped");
+        first_err.map_or(Ok(()), Err)
+    }
+
+    /// Serves until ctrl-c or SIGTERM, then shuts down gracefully.
+    pub async fn run_until_signal(self) -> anyhow::Result<()> {
+        shutdown::os_signal().await;
+        self.shutdown().await
+    }
+}
+
+/// The public HTTP router: the policy, traffic and operations routes and the OpenAPI document, each route
+/// counted and timed, with request ids and a tracing span per request.
+pub fn public_router(core: Arc<PolicyCore>, body_limit: usize) -> axum::Router {
+    let routes = http::routes().merge(openapi::routes()).tracked();
+    api::with_common_layers(routes.with_state(core), body_limit)
+}

@@ -1,0 +1,434 @@
+//! The in-memory traffic snapshot the request path reads (never one database query per request), and the
+//! background task that keeps it current from the store.
+//!
+//! A snapshot is the store's historical profile (reloaded only when an import bumps `profile_version`) plus
+//! the newest live observation per (cell, slot, day) (read incrementally by write time). A lookup prefers a
+//! live value younger than `max_live_age`, falls back to the profile when the live one is older (counted as
+//! stale), and reports what it used.
+use std::cell::Cell as StdCell;
+// Keys are packed integers of our own, so a fast non-keyed hash is safe; a request does 50 lookups.
+use rustc_hash::FxHashMap as HashMap;
+use std::sync::Arc;
+use std::time::Duration;
+
+use arc_swap::ArcSwap;
+use chrono::Utc;
+use tokio::sync::{watch, Notify};
+
+use crate::metrics;
+use crate::store::{LiveRow, ProfileRow, Store, StoreError};
+pub use crate::types::FeatureSource;
+use cac_core::city::{Cell, TimeSlot};
+use cac_core::features::{Traffic, TrafficLookup};
+
+fn key(row: u32, col: u32, slot: u32, day: u32) -> u64 {
+    ((row as u64) << 32) | ((col as u64) << 16) | ((slot as u64) << 3) | day as u64
+}
+
+fn key_of(cell: Cell, t: TimeSlot) -> u64 {
+    key(cell.row, cell.col, t.slot, t.day)
+}
+
+/// The historical profile of one `profile_version`.
+#[derive(Debug, Default, Clone)]
+pub struct Profile {
+    values: HashMap<u64, Traffic>,
+    pub version: i64,
+}
+
+impl Profile {
+    pub fn from_rows(rows: &[ProfileRow], version: i64) -> Profile {
+        Profile {
+            values: rows
+                .iter()
+                .map(|r| (key(r.row, r.col, r.slot, r.day), r.traffic))
+                .collect(),
+            version,
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.values.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.values.is_empty()
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct LiveEntry {
+    event_time_ms: i64,
+    values: [Option<f32>; 4],
+}
+
+/// The newest live observation per (cell, slot, day).
+#[derive(Debug, Clone, Default)]
+pub struct LiveMap(HashMap<u64, LiveEntry>);
+
+impl LiveMap {
+    pub fn from_rows<'a>(rows: impl IntoIterator<Item = &'a LiveRow>) -> LiveMap {
+        let mut m = LiveMap::default();
+        m.merge(rows);
+        m
+    }
+
+    /// Keeps, per key, the row with the newest event time (merging the same rows twice changes nothing).
+    pub fn merge<'a>(&mut self, rows: impl IntoIterator<Item = &'a LiveRow>) {
+        for r in rows {
+            let k = key(r.row, r.col, r.slot, r.day);
+            let e = LiveEntry {
+                event_time_ms: r.event_time_ms,
+                values: r.values,
+            };
+            match self.0.get(&k) {
+                Some(old) if old.event_time_ms >= e.event_time_ms => {}
+                _ => {
+                    self.0.insert(k, e);
+                }
+            }
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.0.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.0.is_empty()
+    }
+}
+
+/// Where one neighbourhood cell's traffic came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Origin {
+    Live,
+    Profile,
+    /// A live value existed but was older than the live age limit; the profile (if any) was used.
+    StaleProfile,
+    /// A live value existed but was too old and there was no profile either.
+    StaleMissing,
+    Missing,
+}
+
+/// Traffic per (cell, slot, day); cells without an entry count as missing.
+#[derive(Debug, Clone)]
+pub struct TrafficSnapshot {
+    profile: Arc<Profile>,
+    live: Arc<LiveMap>,
+    max_live_age_ms: i64,
+    pub source: &'static str,
+}
+
+impl Default for TrafficSnapshot {
+    fn default() -> Self {
+        TrafficSnapshot::empty()
+    }
+}
+
+impl TrafficSnapshot {
+    pub fn empty() -> TrafficSnapshot {
+        TrafficSnapshot {
+            profile: Arc::new(Profile::default()),
+            live: Arc::new(LiveMap::default()),
+            max_live_age_ms: 900_000,
+            source: "none",
+        }
+    }
+
+    pub fn new(
+        profile: Arc<Profile>,
+        live: Arc<LiveMap>,
+        max_live_age: Duration,
+        source: &'static str,
+    ) -> Self {
+        TrafficSnapshot {
+            profile,
+            live,
+            max_live_age_ms: max_live_age.as_millis() as i64,
+            source,
+        }
+    }
+
+    /// Adds a profile value (tests and tools; the server builds snapshots from the store).
+    pub fn insert(&mut self, cell: Cell, t: TimeSlot, v: Traffic) {
+        Arc::make_mut(&mut self.profile)
+            .values
+            .insert(key_of(cell, t), v);
+    }
+
+    pub fn profile(&self) -> &Arc<Profile> {
+        &self.profile
+    }
+
+    /// Profile entries.
+    pub fn len(&self) -> usize {
+        self.profile.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.profile.is_empty() && self.live.is_empty()
+    }
+
+    pub fn live_len(&self) -> usize {
+        self.live.len()
+    }
+
+    /// The traffic of (cell, slot, day) as of `now_ms`, and where it came from.
+    pub fn lookup(&self, cell: Cell, t: TimeSlot, now_ms: i64) -> (Option<Traffic>, Origin) {
+        let k = key_of(cell, t);
+        let profile = self.profile.values.get(&k).copied();
+        match self.live.0.get(&k) {
+            Some(l) if now_ms - l.event_time_ms <= self.max_live_age_ms => {
+                let base = profile.unwrap_or([0.0; 4]);
+                let v = std::array::from_fn(|i| l.values[i].unwrap_or(base[i]));
+                (Some(v), Origin::Live)
+            }
+            Some(_) => match profile {
+                Some(p) => (Some(p), Origin::StaleProfile),
+                None => (None, Origin::StaleMissing),
+            },
+            None => match profile {
+                Some(p) => (Some(p), Origin::Profile),
+                None => (None, Origin::Missing),
+            },
+        }
+    }
+
+    /// A lookup for one request at `now_ms` that tallies what it used.
+    pub fn view(&self, now_ms: i64) -> SnapshotView<'_> {
+        SnapshotView {
+            snapshot: self,
+            now_ms,
+            live: StdCell::new(0),
+            profile: StdCell::new(0),
+            stale: StdCell::new(0),
+        }
+    }
+}
+
+impl TrafficLookup for TrafficSnapshot {
+    fn traffic(&self, cell: Cell, t: TimeSlot) -> Option<Traffic> {
+        self.lookup(cell, t, Utc::now().timestamp_millis()).0
+    }
+}
+
+/// One request's view of a snapshot: a [`TrafficLookup`] that counts live, profile and stale cells.
+pub struct SnapshotView<'a> {
+    snapshot: &'a TrafficSnapshot,
+    now_ms: i64,
+    live: StdCell<u32>,
+    profile: StdCell<u32>,
+    stale: StdCell<u32>,
+}
+
+impl SnapshotView<'_> {
+    pub fn stale(&self) -> u32 {
+        self.stale.get()
+    }
+
+    /// Where the values looked up so far came from.
+    pub fn source(&self) -> FeatureSource {
+        match (self.live.get() > 0, self.profile.get() > 0) {
+            (true, false) => FeatureSource::Live,
+            (false, true) => FeatureSource::Profile,
+            (true, true) => FeatureSource::Mixed,
+            (false, false) => FeatureSource::None,
+        }
+    }
+}
+
+impl TrafficLookup for SnapshotView<'_> {
+    fn traffic(&self, cell: Cell, t: TimeSlot) -> Option<Traffic> {
+        let (v, origin) = self.snapshot.lookup(cell, t, self.now_ms);
+        let bump = |c: &StdCell<u32>| c.set(c.get() + 1);
+        match origin {
+            Origin::Live => bump(&self.live),
+            Origin::Profile => bump(&self.profile),
+            Origin::StaleProfile => {
+                bump(&self.stale);
+                bump(&self.profile)
+            }
+            Origin::StaleMissing => bump(&self.stale),
+            Origin::Missing => {}
+        }
+        v
+    }
+}
+
+/// Re-read this much of the live table's write history on every refresh, so rows committed slightly out of
+/// order (or by a server whose clock lags) are not missed.
+const OVERLAP_MS: i64 = 30_000;
+/// Every this many refreshes the live table is read in full (heals anything the overlap missed).
+const FULL_RELOAD_EVERY: u64 = 300;
+
+#[derive(Default)]
+struct FeedCursor {
+    /// Newest `received_ms` seen; None before the first (full) load.
+    received_ms: Option<i64>,
+    refreshes: u64,
+}
+
+/// The current snapshot, refreshed from the store by [`TrafficFeed::run`]: the profile when its version
+/// changes, and live rows written since the last refresh (merged, newest event time wins).
+pub struct TrafficFeed {
+    store: Store,
+    current: ArcSwap<TrafficSnapshot>,
+    max_live_age: Duration,
+    wake: Notify,
+    cursor: tokio::sync::Mutex<FeedCursor>,
+}
+
+impl TrafficFeed {
+    /// Builds the first snapshot; fails when the store cannot be read.
+    pub async fn start(
+        store: Store,
+        max_live_age: Duration,
+    ) -> Result<Arc<TrafficFeed>, StoreError> {
+        let feed = Arc::new(TrafficFeed {
+            store,
+            current: ArcSwap::from_pointee(TrafficSnapshot::empty()),
+            max_live_age,
+            wake: Notify::new(),
+            cursor: Default::default(),
+        });
+        feed.refresh().await?;
+        Ok(feed)
+    }
+
+    pub fn snapshot(&self) -> Arc<TrafficSnapshot> {
+        self.current.load_full()
+    }
+
+    pub fn store(&self) -> &Store {
+        &self.store
+    }
+
+    pub fn max_live_age(&self) -> Duration {
+        self.max_live_age
+    }
+
+    /// Asks the refresh task to reload now (after an ingest, so this server sees its own writes at once).
+    pub fn poke(&self) {
+        self.wake.notify_one();
+    }
+
+    /// Reloads what changed and swaps the new snapshot in.
+    pub async fn refresh(&self) -> Result<(), StoreError> {
+        let mut cursor = self.cursor.lock().await;
+        let old = self.current.load_full();
+        let version = self.store.profile_version().await?;
+        let profile = if version != old.profile.version {
+            let rows = self.store.load_profile().await?;
+            tracing::info!(version, rows = rows.len(), "traffic profile loaded");
+            Arc::new(Profile::from_rows(&rows, version))
+        } else {
+            old.profile.clone()
+        };
+        let since = match cursor.received_ms {
+            Some(r) if cursor.refreshes % FULL_RELOAD_EVERY != 0 => r - OVERLAP_MS,
+            _ => i64::MIN,
+        };
+        let full = since == i64::MIN;
+        let rows = self.store.load_live_received_since(since).await?;
+        let newest = rows.iter().map(|(_, r)| *r).max();
+        let live = if full {
+            Arc::new(LiveMap::from_rows(rows.iter().map(|(r, _)| r)))
+        } else if rows.is_empty() {
+            old.live.clone()
+        } else {
+            let mut m = LiveMap::clone(&old.live);
+            m.merge(rows.iter().map(|(r, _)| r));
+            Arc::new(m)
+        };
+        cursor.received_ms = match (cursor.received_ms, newest) {
+            (Some(a), Some(b)) => Some(a.max(b)),
+            (a, b) => a.or(b).or(Some(0)),
+        };
+        cursor.refreshes += 1;
+        let snap = TrafficSnapshot::new(profile, live, self.max_live_age, self.store.backend());
+        metrics::snapshot_refreshed(snap.len(), snap.live_len());
+        self.current.store(Arc::new(snap));
+        Ok(())
+    }
+
+    /// Refreshes every `interval` (or when poked) until `shutdown` turns true. A failed refresh keeps the old
+    /// snapshot serving and is logged and counted.
+    pub async fn run(self: Arc<Self>, interval: Duration, mut shutdown: watch::Receiver<bool>) {
+        loop {
+            tokio::select! {
+                _ = tokio::time::sleep(interval) => {}
+                _ = self.wake.notified() => {}
+                _ = shutdown.changed() => {}
+            }
+            if *shutdown.borrow() {
+                return;
+            }
+            if let Err(e) = self.refresh().await {
+                metrics::snapshot_refresh_failed();
+                tracing::warn!(error = %e, "traffic snapshot refresh failed; serving the previous snapshot");
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn live(row: u32, t_ms: i64, demand: f32) -> LiveRow {
+        LiveRow {
+            row,
+            col: 0,
+            slot: 1,
+            day: 2,
+            event_time_ms: t_ms,
+            values: [Some(demand), None, None, None],
+        }
+    }
+
+    #[test]
+    fn fresh_live_wins_stale_falls_back_to_profile() {
+        let profile = Profile::from_rows(
+            &[ProfileRow {
+                row: 0,
+                col: 0,
+                slot: 1,
+                day: 2,
+                traffic: [1.0, 2.0, 3.0, 4.0],
+            }],
+            1,
+        );
+        let snap = TrafficSnapshot::new(
+            Arc::new(profile),
+            Arc::new(LiveMap::from_rows(&[
+                live(0, 10_000, 9.0),
+                live(0, 5_000, 7.0),
+                live(1, 10_000, 5.0),
+            ])),
+            Duration::from_secs(60),
+            "test",
+        );
+        let t = TimeSlot { slot: 1, day: 2 };
+        let c0 = Cell { row: 0, col: 0 };
+        let c1 = Cell { row: 1, col: 0 };
+        // Newest live value, unobserved channels from the profile.
+        assert_eq!(
+            snap.lookup(c0, t, 20_000),
+            (Some([9.0, 2.0, 3.0, 4.0]), Origin::Live)
+        );
+        assert_eq!(
+            snap.lookup(c0, t, 100_000),
+            (Some([1.0, 2.0, 3.0, 4.0]), Origin::StaleProfile)
+        );
+        assert_eq!(
+            snap.lookup(c1, t, 20_000),
+            (Some([5.0, 0.0, 0.0, 0.0]), Origin::Live)
+        );
+        assert_eq!(snap.lookup(c1, t, 100_000), (None, Origin::StaleMissing));
+        let view = snap.view(100_000);
+        let _ = view.traffic(c0, t);
+        let _ = view.traffic(c1, t);
+        assert_eq!((view.stale(), view.source().as_str()), (2, "profile"));
+    }
+}

@@ -1,0 +1,232 @@
+//! The traffic-feature store (DESIGN.md §6): a historical profile per (cell, slot, day) and live observations
+//! with event times, in SQLite (embedded default, WAL) or PostgreSQL. Migrations run at connect. The request
+//! path never queries it: [`crate::snapshot`] keeps an in-memory copy.
+pub mod import;
+mod pg;
+mod sqlite;
+
+use std::str::FromStr;
+use std::time::Duration;
+
+use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions};
+use sqlx::sqlite::{
+    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
+};
+use sqlx::{ConnectOptions, Connection};
+
+use cac_core::features::{Traffic, TRAFFIC_CHANNELS};
+
+/// One profile row: the traffic of (row, col) at (slot, day).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ProfileRow {
+    pub row: u32,
+    pub col: u32,
+    pub slot: u32,
+    pub day: u32,
+    pub traffic: Traffic,
+}
+
+/// One live observation, already validated and mapped to its (slot, day). A `None` channel is not observed
+/// and falls back to the profile at read time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LiveRow {
+    pub row: u32,
+    pub col: u32,
+    pub slot: u32,
+    pub day: u32,
+    pub event_time_ms: i64,
+    pub values: [Option<f32>; TRAFFIC_CHANNELS],
+}
+
+/// What an ingest batch did: rows written, and rows ignored because the store holds the same or a newer event.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, utoipa::ToSchema)]
+pub struct IngestOutcome {
+    pub accepted: u32,
+    pub ignored_older: u32,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("cannot open the traffic store {url}: {source}")]
+    Connect { url: String, source: sqlx::Error },
+    #[error("migrating the traffic store {url}: {source}")]
+    Migrate {
+        url: String,
+        source: sqlx::migrate::MigrateError,
+    },
+    #[error("traffic store query failed: {0}")]
+    Query(#[from] sqlx::Error),
+    #[error("{0}")]
+    Invalid(String),
+}
+
+/// A connection pool to either backend; every query exists once per dialect in `sqlite.rs` / `pg.rs`.
+#[derive(Clone, Debug)]
+pub enum Store {
+    Sqlite(SqlitePool),
+    Postgres(PgPool),
+}
+
+static SQLITE_MIGRATIONS: sqlx::migrate::Migrator = sqlx::migrate!("../../migrations/sqlite");
+static PG_MIGRATIONS: sqlx::migrate::Migrator = sqlx::migrate!("../../migrations/postgres");
+
+/// A database URL with any password replaced, for logs and error messages.
+pub fn redact(url: &str) -> String {
+    let Some((scheme, rest)) = url.split_once("://") else {
+        return url.to_string();
+    };
+    match rest.split_once('@') {
+        Some((userinfo, host)) => {
+            let user = userinfo.split(':').next().unwrap_or("");
+            format!("{scheme}://{user}:***@{host}")
+        }
+        None => url.to_string(),
+    }
+}
+
+impl Store {
+    /// Opens (creating a SQLite file if needed) and migrates. Fails fast when the database is unreachable.
+    pub async fn connect(url: &str) -> Result<Store, StoreError> {
+        let shown = redact(url);
+        let connect_err = |source| StoreError::Connect {
+            url: shown.clone(),
+            source,
+        };
+        let migrate_err = |source| StoreError::Migrate {
+            url: shown.clone(),
+            source,
+        };
+        if url.starts_with("postgres://") || url.starts_with("postgresql://") {
+            let opts = PgConnectOptions::from_str(url).map_err(connect_err)?;
+            // One direct connection first: a pool would only report "timed out", not why.
+            let probe = tokio::time::timeout(Duration::from_secs(5), opts.connect())
+                .await
+                .map_err(|_| connect_err(sqlx::Error::PoolTimedOut))?
+                .map_err(connect_err)?;
+            let _ = probe.close().await;
+            let pool = PgPoolOptions::new()
+                .max_connections(8)
+                .acquire_timeout(Duration::from_secs(5))
+                .connect_with(opts)
+                .await
+                .map_err(connect_err)?;
+            PG_MIGRATIONS.run(&pool).await.map_err(migrate_err)?;
+            Ok(Store::Postgres(pool))
+        } else if url.starts_with("sqlite:") {
+            let opts = SqliteConnectOptions::from_str(url)
+                .map_err(connect_err)?
+                .create_if_missing(true)
+                .journal_mode(SqliteJournalMode::Wal)
+                .synchronous(SqliteSynchronous::Normal)
+                .busy_timeout(Duration::from_secs(5));
+            let pool = SqlitePoolOptions::new()
+                .max_connections(4)
+                .acquire_timeout(Duration::from_secs(5))
+                .connect_with(opts)
+                .await
+                .map_err(connect_err)?;
+            SQLITE_MIGRATIONS.run(&pool).await.map_err(migrate_err)?;
+            Ok(Store::Sqlite(pool))
+        } else {
+            Err(StoreError::Invalid(format!(
+                "database URL {shown} is neither sqlite:// nor postgres://"
+            )))
+        }
+    }
+
+    pub fn backend(&self) -> &'static str {
+        match self {
+            Store::Sqlite(_) => "sqlite",
+            Store::Postgres(_) => "postgres",
+        }
+    }
+
+    /// A trivial round trip: what `/readyz` calls "store reachable".
+    pub async fn ping(&self) -> Result<(), StoreError> {
+        match self {
+            Store::Sqlite(p) => sqlx::query("SELECT 1").execute(p).await.map(|_| ())?,
+            Store::Postgres(p) => sqlx::query("SELECT 1").execute(p).await.map(|_| ())?,
+        }
+        Ok(())
+    }
+
+    /// Writes profile rows (replacing existing values of the same key) and bumps `profile_version`, in one
+    /// transaction; returns the new version.
+    pub async fn import_profile(
+        &self,
+        rows: &[ProfileRow],
+        city: &str,
+        source: &str,
+    ) -> Result<i64, StoreError> {
+        match self {
+            Store::Sqlite(p) => sqlite::import_profile(p, rows, city, source).await,
+            Store::Postgres(p) => pg::import_profile(p, rows, city, source).await,
+        }
+    }
+
+    /// Upserts live rows; an observation never overwrites one with the same or a newer event time.
+    pub async fn upsert_live(&self, rows: &[LiveRow]) -> Result<IngestOutcome, StoreError> {
+        let received_ms = chrono::Utc::now().timestamp_millis();
+        match self {
+            Store::Sqlite(p) => sqlite::upsert_live(p, rows, received_ms).await,
+            Store::Postgres(p) => pg::upsert_live(p, rows, received_ms).await,
+        }
+    }
+
+    /// The profile's version (0 before any import); the snapshot reloads the profile when it changes.
+    pub async fn profile_version(&self) -> Result<i64, StoreError> {
+        let v = self.meta("profile_version").await?;
+        Ok(v.and_then(|s| s.parse().ok()).unwrap_or(0))
+    }
+
+    pub async fn meta(&self, key: &str) -> Result<Option<String>, StoreError> {
+        match self {
+            Store::Sqlite(p) => sqlite::meta(p, key).await,
+            Store::Postgres(p) => pg::meta(p, key).await,
+        }
+    }
+
+    pub async fn load_profile(&self) -> Result<Vec<ProfileRow>, StoreError> {
+        match self {
+            Store::Sqlite(p) => sqlite::load_profile(p).await,
+            Store::Postgres(p) => pg::load_profile(p).await,
+        }
+    }
+
+    /// Live rows written (by any server) at or after `min_received_ms`, each with its `received_ms`.
+    pub async fn load_live_received_since(
+        &self,
+        min_received_ms: i64,
+    ) -> Result<Vec<(LiveRow, i64)>, StoreError> {
+        match self {
+            Store::Sqlite(p) => sqlite::load_live_received_since(p, min_received_ms).await,
+            Store::Postgres(p) => pg::load_live_received_since(p, min_received_ms).await,
+        }
+    }
+
+    pub async fn close(&self) {
+        match self {
+            Store::Sqlite(p) => p.close().await,
+            Store::Postgres(p) => p.close().await,
+        }
+    }
+}
+
+/// Converts a stored integer column to `u32`, refusing negative values.
+fn to_u32(v: i64, what: &str) -> Result<u32, StoreError> {
+    u32::try_from(v).map_err(|_| StoreError::Invalid(format!("stored {what} {v} is out of range")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::redact;
+
+    #[test]
+    fn passwords_never_reach_logs() {
+        assert_eq!(
+            redact("postgres://cac:secret@127.0.0.1:5432/cac"),
+            "postgres://cac:***@127.0.0.1:5432/cac"
+        );
+        assert_eq!(redact("sqlite://data/x.db"), "sqlite://data/x.db");
+    }
+}

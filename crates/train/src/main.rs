@@ -1,0 +1,111 @@
+//! `cac-train`: synthesise, prepare, fit, select on validation, evaluate and export.
+use std::path::PathBuf;
+
+use clap::{Parser, Subcommand};
+
+/// jemalloc for Rust and, unprefixed, for libtorch, which allocates for every tensor op (glibc's malloc was a
+/// fifth of the request path's CPU under load).
+#[global_allocator]
+static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
+
+#[derive(Parser)]
+#[command(
+    name = "cac-train",
+    version,
+    about = "Offline RL trainer for passenger-seeking policies"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Generate a synthetic city, its ground-truth world and a GPS log.
+    Synth(cac_train::synth::SynthArgs),
+    /// Turn a GPS CSV into the processed data set (trajectories, traffic table, goals, split).
+    Prepare(cac_train::prepare::PrepareArgs),
+    /// Train CAC or a baseline on a prepared data set: offline (CQL, SAC, BC) or, for the imitation learners
+    /// (GAIL, cGAIL, TrajGAIL), from the top earners' demonstrations by acting on the DataEnv.
+    Fit(Box<cac_train::rl::fit::FitArgs>),
+    /// Score checkpoints on the test (or validation) days against the humans, a random policy, a heuristic and
+    /// an oracle; writes Table I and the figures.
+    Eval(cac_train::sim::eval::EvalArgs),
+    /// Model selection on the validation days: train candidates, score every checkpoint, write the chosen
+    /// flags per algorithm.
+    Sweep(cac_train::rl::sweep::SweepArgs),
+    /// Copy a checkpoint's served network into a serving-only version (e.g. models/default).
+    Export {
+        /// Source checkpoint (version folder, or model folder with `latest`).
+        #[arg(long)]
+        from: PathBuf,
+        /// Destination model folder.
+        #[arg(long)]
+        to: PathBuf,
+        #[arg(long)]
+        version: String,
+        /// A Table I JSON (`eval` output) whose row for this checkpoint goes into the manifest.
+        #[arg(long)]
+        evaluation: Option<PathBuf>,
+    },
+    /// Write an untrained, randomly initialised actor for a city (wiring and smoke tests; not a policy).
+    Init {
+        #[arg(long)]
+        city: PathBuf,
+        /// Model folder; the version is written beneath it.
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value = "init")]
+        version: String,
+        #[arg(long, default_value_t = 0)]
+        seed: i64,
+    },
+    /// Print the feature schema (version, hash, shape) this build produces.
+    Schema,
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match Cli::parse().command {
+        Command::Synth(args) => cac_train::synth::run(args)?,
+        Command::Prepare(args) => cac_train::prepare::run(args)?,
+        Command::Fit(args) => cac_train::rl::fit::run(*args)?,
+        Command::Eval(args) => cac_train::sim::eval::run(args)?,
+        Command::Sweep(args) => cac_train::rl::sweep::run(args)?,
+        Command::Export {
+            from,
+            to,
+            version,
+            evaluation,
+        } => {
+            let evaluation = match evaluation {
+                Some(path) => Some(cac_train::sim::eval::row_for(&path, &from)?),
+                None => None,
+            };
+            let path = cac_core::checkpoint::export_serving(&from, &to, &version, evaluation)?;
+            println!("exported {} to {}", from.display(), path.display());
+        }
+        Command::Init {
+            city,
+            out,
+            version,
+            seed,
+        } => {
+            let city = cac_core::city::City::load(&city)?;
+            let path = cac_core::policy::write_initialised(&out, &version, city, seed)?;
+            println!("wrote untrained actor to {}", path.display());
+        }
+        Command::Schema => {
+            println!(
+                "{}",
+                serde_json::to_string_pretty(&cac_core::features::FeatureSchema::current())?
+            );
+        }
+    }
+    Ok(())
+}

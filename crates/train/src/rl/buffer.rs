@@ -1,0 +1,144 @@
+//! The static offline buffer, resident on the training device: one normalised feature row per distinct state
+//! and the transitions as index tensors into it. A minibatch is a gather by index — no per-step host copies.
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tch::{Device, Kind, Tensor};
+
+use cac_core::features::{Normalization, CHANNELS, FEATURE_LEN, SIDE};
+
+/// Transitions as host vectors, with states already mapped to rows of a feature table.
+#[derive(Debug, Clone, Default)]
+pub struct TransitionRows {
+    pub state: Vec<i64>,
+    pub action: Vec<i64>,
+    pub reward: Vec<f32>,
+    pub next_state: Vec<i64>,
+    pub done: Vec<f32>,
+}
+
+impl TransitionRows {
+    pub fn len(&self) -> usize {
+        self.state.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.state.is_empty()
+    }
+    pub fn push(&mut self, s: i64, a: i64, r: f32, s2: i64, done: bool) {
+        self.state.push(s);
+        self.action.push(a);
+        self.reward.push(r);
+        self.next_state.push(s2);
+        self.done.push(if done { 1.0 } else { 0.0 });
+    }
+}
+
+/// One minibatch: states `[B, 5, 5, 5]` (channels-last), actions `[B]`, rewards, next states, done flags.
+pub struct Batch {
+    pub s: Tensor,
+    pub a: Tensor,
+    pub r: Tensor,
+    pub s2: Tensor,
+    pub done: Tensor,
+}
+
+pub struct OfflineBuffer {
+    features: Tensor,
+    state: Tensor,
+    action: Tensor,
+    reward: Tensor,
+    next_state: Tensor,
+    done: Tensor,
+    len: i64,
+    pub device: Device,
+}
+
+impl OfflineBuffer {
+    /// `raw_features` holds one un-normalised 125-float row per table row; `norm` is applied once here.
+    pub fn new(
+        raw_features: &[f32],
+        norm: &Normalization,
+        rows: &TransitionRows,
+        device: Device,
+    ) -> Result<OfflineBuffer, String> {
+        if raw_features.is_empty() || raw_features.len() % FEATURE_LEN != 0 {
+            return Err(format!(
+                "feature table must be a non-empty multiple of {FEATURE_LEN} floats"
+            ));
+        }
+        if rows.is_empty() {
+            return Err("no transitions to train on".into());
+        }
+        let n_rows = (raw_features.len() / FEATURE_LEN) as i64;
+        if let Some(bad) = rows
+            .state
+            .iter()
+            .chain(&rows.next_state)
+            .find(|&&i| i < 0 || i >= n_rows)
+        {
+            return Err(format!(
+                "transition references feature row {bad}, table has {n_rows}"
+            ));
+        }
+        if let Some(bad) = rows.action.iter().find(|&&a| !(0..10).contains(&a)) {
+            return Err(format!("action {bad} outside 0..10"));
+        }
+        let mean = Tensor::from_slice(&norm.mean).reshape([1, FEATURE_LEN as i64]);
+        let std = Tensor::from_slice(&norm.std).reshape([1, FEATURE_LEN as i64]);
+        let features =
+            ((Tensor::from_slice(raw_features).reshape([n_rows, FEATURE_LEN as i64]) - mean) / std)
+                .reshape([n_rows, CHANNELS as i64, SIDE as i64, SIDE as i64])
+                .to_device(device);
+        Ok(OfflineBuffer {
+            features,
+            state: Tensor::from_slice(&rows.state).to_device(device),
+            action: Tensor::from_slice(&rows.action).to_device(device),
+            reward: Tensor::from_slice(&rows.reward).to_device(device),
+            next_state: Tensor::from_slice(&rows.next_state).to_device(device),
+            done: Tensor::from_slice(&rows.done).to_device(device),
+            len: rows.len() as i64,
+            device,
+        })
+    }
+
+    pub fn len(&self) -> i64 {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// The minibatch of step `step`, drawn from a generator seeded by (seed, step) alone, so a resumed run
+    /// draws exactly the batches an uninterrupted one would, whatever else uses libtorch's global generator.
+    /// Only the `batch` indices cross from the host; the rows are gathered on the device.
+    pub fn sample(&self, batch: i64, seed: u64, step: u64) -> Batch {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        rng.set_stream(step);
+        let idx: Vec<i64> = (0..batch).map(|_| rng.random_range(0..self.len)).collect();
+        self.gather(&Tensor::from_slice(&idx).to_device(self.device))
+    }
+
+    /// The transitions at `idx`, with their states gathered from the feature table.
+    pub fn gather(&self, idx: &Tensor) -> Batch {
+        let rows =
+            |t: &Tensor| channels_last(&self.features.index_select(0, &t.index_select(0, idx)));
+        Batch {
+            s: rows(&self.state),
+            a: self.action.index_select(0, idx),
+            r: self.reward.index_select(0, idx),
+            s2: rows(&self.next_state),
+            done: self.done.index_select(0, idx),
+        }
+    }
+
+    /// Every transition in order (for evaluation of losses on a whole small buffer).
+    pub fn all(&self) -> Batch {
+        self.gather(&Tensor::arange(self.len, (Kind::Int64, self.device)))
+    }
+}
+
+/// The same values with channels-last strides (NHWC in memory), which speeds up conv backward and pooling
+/// (PERF-NOTES); tch has no memory-format argument, so permute, copy, permute back.
+fn channels_last(x: &Tensor) -> Tensor {
+    x.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2])
+}

@@ -1,0 +1,260 @@
+//! `cac-train sweep`: model selection on the validation days only. Each candidate (an algorithm with its
+//! flags) is trained with one seed, every checkpoint it saves is scored on the validation split as served,
+//! and the best candidate and checkpoint per algorithm (lowest validation seeking time) are written as the
+//! flags the reproduction trains every seed with. The test split is never read here.
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use clap::Parser;
+use serde::Serialize;
+
+use crate::dataset::{Dataset, Split};
+use crate::rl::fit::FitArgs;
+use crate::sim::metrics::MetricSpread;
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct SweepArgs {
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Folder for the candidates' models, `sweep.md`, `sweep.json` and `chosen/ALGO.args`.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// `LABEL=FIT FLAGS`, e.g. `cac-b1=--algo cac --beta 1.0`; the flags are `cac-train fit`'s.
+    #[arg(long = "candidate", required = true)]
+    pub candidates: Vec<String>,
+    /// Flags every candidate gets before its own (the shared training regime, e.g. `--target-update-every
+    /// 2000`); they are part of the chosen flags.
+    #[arg(long, default_value = "", allow_hyphen_values = true)]
+    pub common: String,
+    /// Gradient steps (iterations) of each candidate, and a checkpoint to score every this many.
+    #[arg(long)]
+    pub steps: u64,
+    #[arg(long)]
+    pub save_every: u64,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Evaluation seeds and validation start states per checkpoint.
+    #[arg(long, default_value_t = 2)]
+    pub eval_seeds: u64,
+    #[arg(long, default_value_t = 5_000)]
+    pub episodes: usize,
+}
+
+/// `cac-train fit`'s flags as a command line, for parsing a candidate.
+#[derive(Parser)]
+struct FitLine {
+    #[command(flatten)]
+    fit: FitArgs,
+}
+
+/// One scored checkpoint of one candidate.
+#[derive(Debug, Clone, Serialize)]
+pub struct Scored {
+    pub label: String,
+    pub algo: String,
+    pub flags: String,
+    pub step: u64,
+    pub validation: MetricSpread,
+}
+
+impl Scored {
+    /// The flags that train this candidate to this checkpoint: the common ones, its own, its step count.
+    pub fn fit_flags(&self, common: &str) -> String {
+        format!("{common} {} --steps {}", self.flags, self.step)
+            .trim()
+            .to_string()
+    }
+}
+
+fn parse_candidate(text: &str) -> anyhow::Result<(String, String)> {
+    let (label, flags) = text
+        .split_once('=')
+        .with_context(|| format!("--candidate {text:?}: expected LABEL=FLAGS"))?;
+    anyhow::ensure!(
+        cac_core::checkpoint::is_plain_file_name(label.trim()),
+        "--candidate label {label:?} must be a plain file name"
+    );
+    Ok((label.trim().to_string(), flags.trim().to_string()))
+}
+
+/// The step a version folder `step-NNNNNNNN` holds.
+fn step_of(version: &str) -> Option<u64> {
+    version.strip_prefix("step-")?.parse().ok()
+}
+
+pub fn run(args: SweepArgs) -> anyhow::Result<()> {
+    let ds = Dataset::load(&args.data)
+        .with_context(|| format!("loading data set {}", args.data.display()))?;
+    std::fs::create_dir_all(args.out.join("chosen"))?;
+    let mut all: Vec<Scored> = Vec::new();
+    for text in &args.candidates {
+        let (label, flags) = parse_candidate(text)?;
+        let out = args.out.join("models").join(&label);
+        let line = format!(
+            "fit --data {} --out {} --seed {} --no-progress --save-every {} {} {} --steps {}",
+            args.data.display(),
+            out.display(),
+            args.seed,
+            args.save_every,
+            args.common,
+            flags,
+            args.steps
+        );
+        let fit = FitLine::try_parse_from(line.split_whitespace())
+            .with_context(|| format!("candidate {label}: {line}"))?
+            .fit;
+        let algo = fit.algo.name().to_string();
+        eprintln!("sweep: {label}: {flags}");
+        if out.exists() {
+            std::fs::remove_dir_all(&out)?;
+        }
+        crate::rl::fit::run(fit)?;
+        let versions = cac_core::checkpoint::list_versions(&out)?;
+        let paths: Vec<PathBuf> = versions.iter().map(|v| out.join(v)).collect();
+        let scores = crate::sim::eval::score_each(
+            &ds,
+            &paths,
+            Split::Validation,
+            args.eval_seeds,
+            args.episodes,
+        )?;
+        for (v, validation) in versions.iter().zip(scores) {
+            let step = step_of(v).with_context(|| format!("{label}: version {v}"))?;
+            eprintln!(
+                "sweep: {label} step {step}: validation seek {:.2} min",
+                validation.mean.avg_seek_minutes
+            );
+            all.push(Scored {
+                label: label.clone(),
+                algo: algo.clone(),
+                flags: flags.clone(),
+                step,
+                validation,
+            });
+        }
+    }
+    let chosen = choose(&all);
+    for best in chosen.values() {
+        std::fs::write(
+            args.out.join("chosen").join(format!("{}.args", best.algo)),
+            format!("{}\n", best.fit_flags(&args.common)),
+        )?;
+    }
+    let table = markdown(&all, &chosen);
+    std::fs::write(args.out.join("sweep.md"), &table)?;
+    std::fs::write(
+        args.out.join("sweep.json"),
+        serde_json::to_string_pretty(&serde_json::json!({
+            "split": "validation",
+            "seed": args.seed,
+            "common": args.common,
+            "steps": args.steps,
+            "save_every": args.save_every,
+            "scored": all,
+            "chosen": chosen,
+        }))?,
+    )?;
+    println!("{table}");
+    Ok(())
+}
+
+/// Per algorithm, the candidate and checkpoint with the lowest validation seeking time (as served).
+pub fn choose(all: &[Scored]) -> BTreeMap<String, Scored> {
+    let mut best: BTreeMap<String, Scored> = BTreeMap::new();
+    for s in all {
+        let better = best.get(&s.algo).is_none_or(|b| {
+            s.validation.mean.avg_seek_minutes < b.validation.mean.avg_seek_minutes
+        });
+        if better {
+            best.insert(s.algo.clone(), s.clone());
+        }
+    }
+    best
+}
+
+fn markdown(all: &[Scored], chosen: &BTreeMap<String, Scored>) -> String {
+    let mut s = String::from(
+        "| Candidate | Flags | Step | Validation seek (min) | EE (Yuan/hour) | Success rate | Chosen |\n|---|---|---|---|---|---|---|\n",
+    );
+    for r in all {
+        let m = &r.validation.mean;
+        let is_chosen = chosen
+            .get(&r.algo)
+            .is_some_and(|c| c.label == r.label && c.step == r.step);
+        s += &format!(
+            "| {} | `{}` | {} | {:.2} | {:.2} | {:.3} | {} |\n",
+            r.label,
+            r.flags,
+            r.step,
+            m.avg_seek_minutes,
+            m.earning_efficiency,
+            m.success_rate,
+            if is_chosen { "yes" } else { "" }
+        );
+    }
+    s
+}
+
+/// The chosen flags for `algo` written by a sweep in `dir`, if any.
+pub fn chosen_flags(dir: &Path, algo: &str) -> Option<String> {
+    std::fs::read_to_string(dir.join("chosen").join(format!("{algo}.args"))).ok()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::metrics::Metrics;
+
+    fn scored(label: &str, algo: &str, step: u64, seek: f64) -> Scored {
+        let m = Metrics {
+            episodes: 1,
+            avg_seek_minutes: seek,
+            earning_efficiency: 0.0,
+            success_rate: 1.0,
+            mean_fare: 0.0,
+            failed_inaccessible: 0.0,
+            failed_timeout: 0.0,
+        };
+        Scored {
+            label: label.into(),
+            algo: algo.into(),
+            flags: format!("--algo {algo}"),
+            step,
+            validation: MetricSpread::of(&[m]),
+        }
+    }
+
+    #[test]
+    fn the_lowest_validation_seek_per_algorithm_wins() {
+        let all = [
+            scored("a", "cac", 5000, 12.0),
+            scored("a", "cac", 10000, 11.0),
+            scored("b", "cac", 5000, 11.5),
+            scored("c", "cql", 5000, 20.0),
+        ];
+        let c = choose(&all);
+        assert_eq!((c["cac"].label.as_str(), c["cac"].step), ("a", 10000));
+        assert_eq!(c["cql"].label, "c");
+        let table = markdown(&all, &c);
+        assert_eq!(table.matches("| yes |").count(), 2, "{table}");
+        assert_eq!(step_of("step-00020000"), Some(20_000));
+        // The chosen flags carry the shared regime, so every seed trains as the candidate did.
+        assert_eq!(
+            c["cac"].fit_flags("--critic-lr 1e-3"),
+            "--critic-lr 1e-3 --algo cac --steps 10000"
+        );
+        assert!(parse_candidate("no-flags").is_err());
+        assert!(parse_candidate("../x=--algo cac").is_err());
+    }
+
+    #[test]
+    fn a_candidate_parses_as_fit_flags() {
+        let line = "fit --data d --out o --algo cac --beta 1.0 --steps 10";
+        let fit = FitLine::try_parse_from(line.split_whitespace())
+            .unwrap()
+            .fit;
+        assert_eq!(fit.algo.name(), "cac");
+        assert_eq!(fit.hyper.beta, Some(1.0));
+    }
+}

@@ -1,0 +1,270 @@
+//! `cac-train eval`: scores checkpoints on one split's days (the test week by default; the validation week for
+//! model selection) in the DataEnv, beside the humans of those days, a uniform-random policy, a heuristic and
+//! an oracle (`reference`), and writes Table I (markdown and JSON), the Fig. 4 distributions, a map of example
+//! trajectories (Fig. 5) and the per-training-seed seeking times.
+//!
+//! The protocol: the DataEnv's goals are the evaluated days' pickups only; the policies' features come from the
+//! train days' profile (what a server would have imported), never from the evaluated days; the starts are
+//! sampled uniformly from the evaluated days' trajectories. Checkpoints are scored as served (impossible moves
+//! masked) and, in a second column, unmasked (the paper's protocol). Checkpoints that share a model name are
+//! training seeds of one configuration: their row is the mean and std over those seeds.
+use anyhow::Context;
+use std::path::PathBuf;
+
+use crate::dataset::{Dataset, Split};
+use crate::sim::data_env::{DataEnv, Episode, EvalPolicy, UniformPolicy};
+pub use crate::sim::eval_args::{EvalArgs, EvalSplit};
+use crate::sim::eval_set::{EvalSet, SplitGoals};
+use crate::sim::metrics::{MetricSpread, Metrics, Outcome};
+use crate::sim::policies::{CheckpointPolicy, Model};
+use crate::sim::reference::{Heuristic, Oracle};
+use crate::sim::report;
+use crate::sim::table::MAP_PATHS;
+pub use crate::sim::table::{row_name, Row};
+use cac_core::city::Cell;
+
+fn reference_row(name: &str, kind: &str, metrics: MetricSpread, first: Vec<Episode>) -> Row {
+    let outcomes = first.iter().map(|e| e.outcome).collect();
+    Row {
+        name: name.into(),
+        labels: vec![kind.into()],
+        algorithm: kind.into(),
+        metrics,
+        unmasked: None,
+        per_seed_seek_minutes: Vec::new(),
+        outcomes,
+        paths: first.into_iter().take(MAP_PATHS).map(|e| e.path).collect(),
+    }
+}
+
+/// Scores one policy over `seeds` seeds; returns the spread over seeds and the first seed's episodes.
+pub fn score(
+    env: &DataEnv,
+    policy: &mut dyn EvalPolicy,
+    starts: &[(Cell, cac_core::city::TimeSlot)],
+    seeds: u64,
+) -> (MetricSpread, Vec<Episode>) {
+    let mut per_seed = Vec::new();
+    let mut first = Vec::new();
+    for seed in 0..seeds.max(1) {
+        let episodes = env.run(policy, starts, seed, seed == 0);
+        per_seed.push(Metrics::of(
+            &episodes.iter().map(|e| e.outcome).collect::<Vec<_>>(),
+        ));
+        if seed == 0 {
+            first = episodes;
+        }
+    }
+    (MetricSpread::of(&per_seed), first)
+}
+
+/// The checkpoints of one row: training seeds of one configuration.
+struct Group {
+    name: String,
+    algorithm: String,
+    members: Vec<Scored>,
+}
+
+/// A checkpoint scored as served and unmasked.
+struct Scored {
+    label: String,
+    masked: MetricSpread,
+    unmasked: MetricSpread,
+    first: Vec<Episode>,
+}
+
+fn score_checkpoint(
+    ds: &Dataset,
+    env: &DataEnv,
+    set: &EvalSet,
+    model: Model,
+    seeds: u64,
+) -> Scored {
+    let label = model.version();
+    let mut p = CheckpointPolicy {
+        label: label.clone(),
+        model,
+        traffic: ds.profile(),
+        mask: true,
+    };
+    let (masked, first) = score(env, &mut p, &set.starts, seeds);
+    p.mask = false;
+    let (unmasked, _) = score(env, &mut p, &set.starts, seeds);
+    Scored {
+        label,
+        masked,
+        unmasked,
+        first,
+    }
+}
+
+pub fn evaluate(
+    ds: &Dataset,
+    models: &[PathBuf],
+    split: Split,
+    seeds: u64,
+    episodes: usize,
+) -> anyhow::Result<(EvalSet, Vec<Row>)> {
+    let set = EvalSet::new(ds, split, episodes, MAP_PATHS);
+    anyhow::ensure!(
+        !set.starts.is_empty(),
+        "the data set has no {} trajectories",
+        split.name()
+    );
+    let goals = SplitGoals::new(ds, split);
+    let env = DataEnv {
+        city: &ds.city,
+        goals: &goals,
+    };
+    let one = |outcomes: &[Outcome]| MetricSpread::of(&[Metrics::of(outcomes)]);
+    let human = |name: &str, outcomes: &[Outcome], paths: &[Vec<Cell>]| Row {
+        name: name.into(),
+        labels: vec!["human".into()],
+        algorithm: "human".into(),
+        metrics: one(outcomes),
+        unmasked: None,
+        per_seed_seek_minutes: Vec::new(),
+        outcomes: outcomes.to_vec(),
+        paths: paths.to_vec(),
+    };
+    let mut rows = vec![
+        human("Humans (GPS clock)", &set.human, &set.human_paths),
+        human("Humans (step clock)", &set.human_steps, &set.human_paths),
+    ];
+    let (m, first) = score(&env, &mut UniformPolicy, &set.starts, seeds);
+    rows.push(reference_row("Random", "random", m, first));
+    let mut heuristic = Heuristic {
+        city: &ds.city,
+        profile: ds.profile(),
+    };
+    let (m, first) = score(&env, &mut heuristic, &set.starts, 1);
+    rows.push(reference_row("Heuristic", "heuristic", m, first));
+    let mut oracle = Oracle::new(&ds.city, &goals);
+    let (m, first) = score(&env, &mut oracle, &set.starts, 1);
+    rows.push(reference_row("Oracle", "oracle", m, first));
+
+    // Checkpoints grouped by row name (algorithm and model name), in the order first given.
+    let mut groups: Vec<Group> = Vec::new();
+    for path in models {
+        let model = Model::load(path, tch::Device::Cpu)
+            .with_context(|| format!("loading {}", path.display()))?;
+        anyhow::ensure!(
+            model.manifest().city == ds.city,
+            "{} was trained for city {}, the data set is {}",
+            path.display(),
+            model.manifest().city.name,
+            ds.city.name
+        );
+        let name = row_name(model.manifest());
+        let algorithm = model.manifest().algorithm.clone();
+        let scored = score_checkpoint(ds, &env, &set, model, seeds);
+        match groups.iter_mut().find(|g| g.name == name) {
+            Some(g) => g.members.push(scored),
+            None => groups.push(Group {
+                name,
+                algorithm,
+                members: vec![scored],
+            }),
+        }
+    }
+    for Group {
+        name,
+        algorithm,
+        members,
+    } in groups
+    {
+        let masked: Vec<Metrics> = members.iter().map(|s| s.masked.mean).collect();
+        let unmasked: Vec<Metrics> = members.iter().map(|s| s.unmasked.mean).collect();
+        // With one training seed, the spread shown is over evaluation seeds.
+        let (metrics, unmasked) = if members.len() == 1 {
+            (members[0].masked.clone(), members[0].unmasked.clone())
+        } else {
+            (MetricSpread::of(&masked), MetricSpread::of(&unmasked))
+        };
+        let mut members = members.into_iter();
+        let head = members.next().expect("a group has a member");
+        let mut labels = vec![head.label.clone()];
+        labels.extend(members.map(|s| s.label));
+        rows.push(Row {
+            labels,
+            per_seed_seek_minutes: masked.iter().map(|m| m.avg_seek_minutes).collect(),
+            unmasked: Some(unmasked),
+            ..reference_row(&name, &algorithm, metrics, head.first)
+        });
+    }
+    Ok((set, rows))
+}
+
+/// Each checkpoint on its own (no grouping), as served: the validation score of a sweep's candidates.
+pub fn score_each(
+    ds: &Dataset,
+    models: &[PathBuf],
+    split: Split,
+    seeds: u64,
+    episodes: usize,
+) -> anyhow::Result<Vec<MetricSpread>> {
+    let set = EvalSet::new(ds, split, episodes, 0);
+    let goals = SplitGoals::new(ds, split);
+    let env = DataEnv {
+        city: &ds.city,
+        goals: &goals,
+    };
+    models
+        .iter()
+        .map(|path| {
+            let model = Model::load(path, tch::Device::Cpu)
+                .with_context(|| format!("loading {}", path.display()))?;
+            Ok(score_checkpoint(ds, &env, &set, model, seeds).masked)
+        })
+        .collect()
+}
+
+pub fn run(args: EvalArgs) -> anyhow::Result<()> {
+    let ds = Dataset::load(&args.data)
+        .with_context(|| format!("loading data set {}", args.data.display()))?;
+    let split = args.split.split();
+    let (set, rows) = evaluate(&ds, &args.model, split, args.seeds, args.episodes)?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let table = report::write_all(&args.out, &ds, &set, args.seeds, &rows)?;
+    println!("{table}");
+    if let Some(world) = &args.world {
+        let mixed = crate::sim::fleet::evaluate_mixed(&ds, &args, world)?;
+        println!("{}", report::write_mixed(&args.out, &mixed)?);
+        let fleet = crate::sim::fleet::evaluate_fleet(&ds, &args, world)?;
+        println!("{}", report::write_fleet(&args.out, &fleet)?);
+    }
+    println!("report written to {}", args.out.display());
+    Ok(())
+}
+
+/// The Table I JSON row of the checkpoint at `model` (matched by its `name/version`), with the table's
+/// protocol, for a manifest's `evaluation` field.
+pub fn row_for(
+    table_json: &std::path::Path,
+    model: &std::path::Path,
+) -> anyhow::Result<serde_json::Value> {
+    let version = cac_core::checkpoint::read_verified(&cac_core::checkpoint::resolve(model)?)?;
+    let label = format!("{}/{}", version.name, version.version);
+    let text = std::fs::read_to_string(table_json)
+        .with_context(|| format!("reading {}", table_json.display()))?;
+    let table: serde_json::Value = serde_json::from_str(&text)?;
+    let rows = table["rows"].as_array().cloned().unwrap_or_default();
+    let human = rows
+        .iter()
+        .find(|r| r["name"] == "Humans (step clock)")
+        .cloned();
+    let row = rows
+        .into_iter()
+        .find(|r| {
+            r["labels"]
+                .as_array()
+                .is_some_and(|l| l.iter().any(|v| v == label.as_str()))
+        })
+        .with_context(|| format!("{} has no row for {label}", table_json.display()))?;
+    Ok(serde_json::json!({
+        "protocol": table["protocol"],
+        "policy": row,
+        "humans": human,
+    }))
+}

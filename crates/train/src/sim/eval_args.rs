@@ -1,0 +1,53 @@
+//! The settings of `cac-train eval`, which the DataEnv table and the world runs (`fleet`) both read.
+use std::path::PathBuf;
+
+use crate::dataset::Split;
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct EvalArgs {
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Checkpoints to score (version folders or model folders with a `latest`); several with one model name
+    /// are training seeds of one configuration.
+    #[arg(long, num_args = 1.., required = true)]
+    pub model: Vec<PathBuf>,
+    /// The days to score on: test (the final score, once) or validation (model selection).
+    #[arg(long, value_enum, default_value_t = EvalSplit::Test)]
+    pub split: EvalSplit,
+    /// Evaluation seeds (the policies' draws) per checkpoint.
+    #[arg(long, default_value_t = 10)]
+    pub seeds: u64,
+    /// Start states, sampled uniformly (seeded) from the split's trajectories.
+    #[arg(long, default_value_t = 10_000)]
+    pub episodes: usize,
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The synthetic world's ground truth (`synth`'s world.json): also run the multi-vehicle WorldEnv.
+    #[arg(long)]
+    pub world: Option<PathBuf>,
+    /// Fleet sizes for the WorldEnv.
+    #[arg(long, value_delimiter = ',', default_values_t = [1, 10, 100, 1000])]
+    pub fleet: Vec<usize>,
+    /// Share of passengers the world's human drivers take; default: pickups / passengers from the synth run's
+    /// summary.json beside world.json.
+    #[arg(long)]
+    pub human_share: Option<f64>,
+    /// In the mixed world, robotaxis also take a passenger they notice in their cell, as humans do.
+    #[arg(long)]
+    pub hail: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum EvalSplit {
+    Validation,
+    Test,
+}
+
+impl EvalSplit {
+    pub fn split(self) -> Split {
+        match self {
+            EvalSplit::Validation => Split::Validation,
+            EvalSplit::Test => Split::Test,
+        }
+    }
+}

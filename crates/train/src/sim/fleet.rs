@@ -1,0 +1,181 @@
+//! The world tables of `cac-train eval --world`, every policy as served (masked), in worlds that start at
+//! times drawn from the evaluated split's start states:
+//! - the mixed world (primary): the synthetic humans themselves as agents, a share of them replaced by
+//!   robotaxis, both scored in the same run;
+//! - the WorldEnv: a robotaxi fleet of each size among humans modelled as a hazard.
+use anyhow::Context;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::dataset::Dataset;
+use crate::sim::data_env::EvalPolicy;
+use crate::sim::eval_args::EvalArgs;
+use crate::sim::eval_set::EvalSet;
+use crate::sim::metrics::{MetricSpread, Metrics};
+use crate::sim::policies::{CheckpointPolicy, Model};
+use crate::sim::reference::Heuristic;
+use crate::sim::table::row_name;
+pub use crate::sim::table::{FleetRow, MixedRow};
+use crate::sim::world_env::WorldEnv;
+use cac_core::city::{Cell, TimeSlot};
+
+/// Vehicle-episodes per seed and fleet size in the WorldEnv (a fleet of n runs in ceil(200 / n) worlds).
+const FLEET_EPISODES: usize = 200;
+
+/// The share of passengers the synthetic humans served: pickups / passengers of the synth run's summary.
+fn human_share(args: &EvalArgs, world_path: &std::path::Path) -> anyhow::Result<f64> {
+    if let Some(v) = args.human_share {
+        return Ok(v);
+    }
+    let summary = world_path.with_file_name("summary.json");
+    let text = std::fs::read_to_string(&summary)
+        .with_context(|| format!("reading {} (or pass --human-share)", summary.display()))?;
+    let v: serde_json::Value = serde_json::from_str(&text)?;
+    let (p, n) = (v["pickups"].as_f64(), v["passengers"].as_f64());
+    p.zip(n)
+        .filter(|(_, n)| *n > 0.0)
+        .map(|(p, n)| p / n)
+        .with_context(|| format!("{} lacks pickups/passengers", summary.display()))
+}
+
+fn load_world(path: &std::path::Path) -> anyhow::Result<crate::synth::world::World> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
+}
+
+/// The heuristic and one checkpoint per model name (its first: the worlds are the slow part), as served.
+fn policies<'a>(
+    ds: &'a Dataset,
+    args: &EvalArgs,
+) -> anyhow::Result<Vec<(String, Box<dyn EvalPolicy + 'a>)>> {
+    let mut policies: Vec<(String, Box<dyn EvalPolicy + 'a>)> = vec![(
+        "Heuristic".into(),
+        Box::new(Heuristic {
+            city: &ds.city,
+            profile: ds.profile(),
+        }),
+    )];
+    for path in &args.model {
+        let model = Model::load(path, tch::Device::Cpu)
+            .with_context(|| format!("loading {}", path.display()))?;
+        let name = row_name(model.manifest());
+        if policies.iter().any(|(n, _)| *n == name) {
+            continue;
+        }
+        policies.push((
+            name,
+            Box::new(CheckpointPolicy {
+                label: model.version(),
+                model,
+                traffic: ds.profile(),
+                mask: true,
+            }),
+        ));
+    }
+    Ok(policies)
+}
+
+/// Runs every policy on the WorldEnv at each fleet size, `seeds` times each.
+pub fn evaluate_fleet(
+    ds: &Dataset,
+    args: &EvalArgs,
+    world_path: &std::path::Path,
+) -> anyhow::Result<Vec<FleetRow>> {
+    let world = load_world(world_path)?;
+    let share = human_share(args, world_path)?;
+    eprintln!(
+        "WorldEnv: human drivers take {:.1}% of passengers",
+        100.0 * share
+    );
+    let env = WorldEnv::new(&ds.city, &world, share);
+    let split = args.split.split();
+    let starts = EvalSet::new(ds, split, usize::MAX, 0).starts;
+    anyhow::ensure!(
+        !starts.is_empty(),
+        "the data set has no {} trajectories",
+        split.name()
+    );
+    let mut policies = policies(ds, args)?;
+    let mut rows = Vec::new();
+    for (name, policy) in policies.iter_mut() {
+        for &n in &args.fleet {
+            // Each world starts at the time of a randomly drawn start state, its vehicles in the cells of
+            // others drawn at that time of week, so small and large fleets differ only in crowding.
+            let replicas = FLEET_EPISODES.div_ceil(n.max(1));
+            let per_seed: Vec<Metrics> = (0..args.seeds.max(1))
+                .map(|seed| {
+                    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xF1EE7);
+                    let mut outcomes = Vec::with_capacity(replicas * n);
+                    for r in 0..replicas {
+                        let t0: TimeSlot = starts[rng.random_range(0..starts.len())].1;
+                        let cells: Vec<Cell> = (0..n)
+                            .map(|_| starts[rng.random_range(0..starts.len())].0)
+                            .collect();
+                        outcomes.extend(env.run(
+                            policy.as_mut(),
+                            &cells,
+                            t0,
+                            seed * 1_000_003 + r as u64,
+                        ));
+                    }
+                    Metrics::of(&outcomes)
+                })
+                .collect();
+            rows.push(FleetRow {
+                name: name.clone(),
+                fleet: n,
+                metrics: MetricSpread::of(&per_seed),
+            });
+        }
+    }
+    Ok(rows)
+}
+
+/// Shares of the drivers replaced by robotaxis.
+pub const MIXED_SHARES: [f64; 3] = [0.01, 0.1, 0.5];
+/// Runs (two-hour windows at start times drawn from the split's starts) per seed.
+const MIXED_WINDOWS: usize = 2;
+
+/// Runs every policy in the mixed world at each robotaxi share: `seeds` x `MIXED_WINDOWS` runs each; the
+/// spread is over seeds (each seed pooling its windows).
+pub fn evaluate_mixed(
+    ds: &Dataset,
+    args: &EvalArgs,
+    world_path: &std::path::Path,
+) -> anyhow::Result<Vec<MixedRow>> {
+    let world = load_world(world_path)?;
+    let env = crate::sim::mixed_world::MixedWorld::new(&ds.city, &world).with_hail(args.hail);
+    let starts = EvalSet::new(ds, args.split.split(), usize::MAX, 0).starts;
+    anyhow::ensure!(!starts.is_empty(), "the data set has no start states");
+    let mut rows = Vec::new();
+    for (name, policy) in policies(ds, args)?.iter_mut() {
+        for &share in &MIXED_SHARES {
+            let (mut robot, mut human) = (Vec::new(), Vec::new());
+            let (mut n_robot, mut n_human) = (0, 0);
+            for seed in 0..args.seeds.max(1) {
+                let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x313D);
+                let (mut r, mut h) = (Vec::new(), Vec::new());
+                for w in 0..MIXED_WINDOWS {
+                    let start = starts[rng.random_range(0..starts.len())].1;
+                    let run = env.run(policy.as_mut(), share, start, seed * 7_919 + w as u64);
+                    r.extend(run.robotaxis);
+                    h.extend(run.humans);
+                }
+                n_robot += r.len();
+                n_human += h.len();
+                robot.push(Metrics::of(&r));
+                human.push(Metrics::of(&h));
+            }
+            rows.push(MixedRow {
+                name: name.clone(),
+                robotaxi_share: share,
+                robotaxis: MetricSpread::of(&robot),
+                humans: MetricSpread::of(&human),
+                robotaxi_seeks: n_robot,
+                human_seeks: n_human,
+            });
+        }
+    }
+    Ok(rows)
+}

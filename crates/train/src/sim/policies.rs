@@ -1,0 +1,104 @@
+//! A trained checkpoint as an [`EvalPolicy`]: features from the same builder and distribution from the same
+//! [`Policy::distribution_raw`] the server uses, then a draw (a greedy head yields one-hot rows, so CQL acts
+//! greedily). A history-conditioned checkpoint (TrajGAIL), which the server refuses, runs through
+//! [`HistoryPolicy`], fed each episode's states and the actions drawn.
+use std::path::Path;
+
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::sim::data_env::EvalPolicy;
+use cac_core::action::{Action, NUM_ACTIONS};
+use cac_core::checkpoint::{CheckpointError, Manifest, PolicyHead};
+use cac_core::city::{Cell, TimeSlot};
+use cac_core::features::{build_raw, TrafficLookup, FEATURE_LEN};
+use cac_core::policy::{sample_index, HistoryPolicy, Policy};
+
+/// A loaded checkpoint: stateless (what the server serves) or history-conditioned.
+// One per evaluated checkpoint: the size difference between variants does not matter.
+#[allow(clippy::large_enum_variant)]
+pub enum Model {
+    Stateless(Policy),
+    History(HistoryPolicy),
+}
+
+impl Model {
+    /// Loads either kind, as its manifest's policy head says.
+    pub fn load(path: &Path, device: tch::Device) -> Result<Model, CheckpointError> {
+        let dir = cac_core::checkpoint::resolve(path)?;
+        let manifest = cac_core::checkpoint::read_verified(&dir)?;
+        Ok(match manifest.policy_head {
+            PolicyHead::HistorySoftmax { .. } => Model::History(HistoryPolicy::load(&dir, device)?),
+            _ => Model::Stateless(Policy::load(&dir, device)?),
+        })
+    }
+
+    pub fn manifest(&self) -> &Manifest {
+        match self {
+            Model::Stateless(p) => &p.manifest,
+            Model::History(p) => &p.manifest,
+        }
+    }
+
+    pub fn version(&self) -> String {
+        let m = self.manifest();
+        format!("{}/{}", m.name, m.version)
+    }
+}
+
+pub struct CheckpointPolicy<'a> {
+    pub label: String,
+    pub model: Model,
+    pub traffic: &'a dyn TrafficLookup,
+    /// Mask moves into inaccessible cells as the server does (off for the paper's protocol).
+    pub mask: bool,
+}
+
+impl EvalPolicy for CheckpointPolicy<'_> {
+    fn name(&self) -> String {
+        self.label.clone()
+    }
+
+    fn start(&mut self, episodes: usize) {
+        if let Model::History(p) = &mut self.model {
+            p.start(episodes);
+        }
+    }
+
+    fn act(
+        &mut self,
+        episodes: &[usize],
+        states: &[(Cell, TimeSlot)],
+        rng: &mut ChaCha8Rng,
+    ) -> Vec<Action> {
+        let city = &self.model.manifest().city;
+        let mut feats = vec![0f32; states.len() * FEATURE_LEN];
+        let mut mask = vec![true; states.len() * NUM_ACTIONS];
+        for (i, (cell, t)) in states.iter().enumerate() {
+            build_raw(
+                city,
+                self.traffic,
+                *cell,
+                *t,
+                &mut feats[i * FEATURE_LEN..(i + 1) * FEATURE_LEN],
+            );
+            if self.mask {
+                mask[i * NUM_ACTIONS..(i + 1) * NUM_ACTIONS]
+                    .copy_from_slice(&cac_core::mdp::allowed_actions(city, *cell));
+            }
+        }
+        let mask = self.mask.then_some(mask.as_slice());
+        let probs = match &mut self.model {
+            Model::Stateless(p) => p.distribution_raw(&feats, mask),
+            Model::History(p) => p.distribution_raw(episodes, &feats, mask),
+        };
+        let chosen: Vec<usize> = probs
+            .chunks(NUM_ACTIONS)
+            .map(|p| sample_index(p, rng.random::<f32>()))
+            .collect();
+        if let Model::History(p) = &mut self.model {
+            p.took(&chosen);
+        }
+        chosen.into_iter().map(|a| Action::ALL[a]).collect()
+    }
+}

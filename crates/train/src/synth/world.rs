@@ -1,0 +1,195 @@
+//! The ground truth of a synthetic world (`world.json`): every parameter the simulator draws from, so the same
+//! world can be re-simulated later (e.g. by a multi-vehicle simulator) without this generator.
+use chrono::{NaiveDate, TimeZone};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::demand::{blob_density, DemandModel, Hotspot};
+use super::drivers::{population, Driver};
+use super::preset::Preset;
+use cac_core::city::{City, FareRule, PoiKind, SLOTS_PER_DAY};
+
+pub const WORLD_FORMAT_VERSION: u32 = 1;
+
+/// Which hot spot carries each POI's demand.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PoiDemand {
+    pub name: String,
+    pub kind: PoiKind,
+    pub cell: u32,
+    pub hotspot: usize,
+}
+
+/// Trip destinations: a gravity model, P(j | i) ~ attract_j * exp(-d_ij / scale_i).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TripModel {
+    pub attract: Vec<f64>,
+    pub distance_scale_km: f64,
+    /// Trips from airport cells use this (longer) scale.
+    pub airport_distance_scale_km: f64,
+    pub airport_cells: Vec<u32>,
+}
+
+/// Occupied speed by local hour; seeking taxis cruise at `seeking_factor` of it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SpeedModel {
+    pub occupied_kmh: [f64; 24],
+    pub seeking_factor: f64,
+}
+
+impl SpeedModel {
+    pub fn shenzhen() -> SpeedModel {
+        SpeedModel {
+            occupied_kmh: [
+                40.0, 42.0, 42.0, 42.0, 40.0, 36.0, 30.0, 22.0, 20.0, 24.0, 28.0, 28.0, 27.0, 28.0,
+                28.0, 27.0, 25.0, 21.0, 20.0, 24.0, 28.0, 32.0, 35.0, 38.0,
+            ],
+            seeking_factor: 0.55,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GpsModel {
+    pub sample_secs: u32,
+    pub noise_m: f64,
+    pub defect_rate: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct World {
+    pub format_version: u32,
+    pub preset: String,
+    pub seed: u64,
+    /// First simulated local date (a Monday) and the number of days.
+    pub start_date: NaiveDate,
+    pub days: u32,
+    pub timezone: String,
+    pub fare: FareRule,
+    /// A passenger leaves after waiting this long.
+    pub passenger_max_wait_min: f64,
+    /// Chance per minute that a seeking taxi in a cell notices a waiting passenger there.
+    pub pickup_prob_per_min: f64,
+    pub tick_secs: u32,
+    pub demand: DemandModel,
+    pub pois: Vec<PoiDemand>,
+    pub trips: TripModel,
+    pub speeds: SpeedModel,
+    pub gps: GpsModel,
+    pub drivers: Vec<Driver>,
+}
+
+/// Tunables of `build`, with the defaults the presets are calibrated for.
+#[derive(Debug, Clone)]
+pub struct WorldConfig {
+    pub preset: String,
+    pub seed: u64,
+    pub drivers: usize,
+    pub days: u32,
+    pub sample_secs: u32,
+    pub defect_rate: f64,
+    /// Passengers per working driver and day; sets the overall demand level against the fleet.
+    pub passengers_per_driver_day: f64,
+}
+
+/// Passengers/hour at the peak of each POI kind's hot spot (before calibration) and its profile.
+fn poi_hotspot(kind: PoiKind) -> (f64, &'static str) {
+    match kind {
+        PoiKind::Airport => (160.0, "steady"),
+        PoiKind::TrainStation => (55.0, "steady"),
+        PoiKind::ShoppingMall => (35.0, "evening"),
+        PoiKind::Port => (35.0, "steady"),
+        PoiKind::Hospital => (30.0, "daytime"),
+    }
+}
+
+pub fn build(preset: &Preset, cfg: &WorldConfig) -> World {
+    let city = &preset.city;
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+    let mut hotspots: Vec<Hotspot> = preset.hotspots.clone();
+    let mut pois = Vec::new();
+    for p in &city.pois {
+        let (peak, profile) = poi_hotspot(p.kind);
+        pois.push(PoiDemand {
+            name: p.name.clone(),
+            kind: p.kind,
+            cell: city.cell_id(city.cell_at(p.lat, p.lng).expect("POI in city")),
+            hotspot: hotspots.len(),
+        });
+        hotspots.push(Hotspot {
+            name: p.name.clone(),
+            lat: p.lat,
+            lng: p.lng,
+            radius_km: 0.5,
+            peak_per_hour: peak,
+            profile: profile.into(),
+        });
+    }
+    let background = blob_density(city, &preset.population, 0.05);
+    let mut demand = DemandModel::new(city, background, hotspots);
+    let daily: f64 = demand.weekly_mean_per_hour().iter().sum::<f64>() * 24.0;
+    let working = cfg.drivers as f64 * 6.0 / 7.0;
+    demand.scale(cfg.passengers_per_driver_day * working / daily.max(1e-9));
+
+    let attract = demand.weekly_mean_per_hour();
+    let airport_cells = pois
+        .iter()
+        .filter(|p| p.kind == PoiKind::Airport)
+        .map(|p| p.cell)
+        .collect();
+    let drivers = population(city, &preset.homes, &preset.downtown, cfg.drivers, &mut rng);
+    World {
+        format_version: WORLD_FORMAT_VERSION,
+        preset: cfg.preset.clone(),
+        seed: cfg.seed,
+        start_date: NaiveDate::from_ymd_opt(2016, 7, 4).expect("valid date"),
+        days: cfg.days,
+        timezone: city.timezone.clone(),
+        fare: city.fare.clone(),
+        passenger_max_wait_min: 10.0,
+        pickup_prob_per_min: 0.7,
+        tick_secs: 60,
+        demand,
+        pois,
+        trips: TripModel {
+            attract,
+            distance_scale_km: 4.4,
+            airport_distance_scale_km: 12.0,
+            airport_cells,
+        },
+        speeds: SpeedModel::shenzhen(),
+        gps: GpsModel {
+            sample_secs: cfg.sample_secs,
+            noise_m: 15.0,
+            defect_rate: cfg.defect_rate,
+        },
+        drivers,
+    }
+}
+
+impl World {
+    /// Unix seconds of local midnight starting simulated day `d`.
+    pub fn day_start_unix(&self, city: &City, d: u32) -> i64 {
+        let tz: chrono_tz::Tz = city.timezone.parse().expect("city time zone validated");
+        let date = self.start_date + chrono::Days::new(d as u64);
+        tz.from_local_datetime(&date.and_hms_opt(0, 0, 0).expect("midnight"))
+            .earliest()
+            .expect("local midnight exists")
+            .timestamp()
+    }
+
+    /// Day of the week (0 = Monday) of simulated day `d`.
+    pub fn weekday(&self, d: u32) -> u32 {
+        use chrono::Datelike;
+        (self.start_date + chrono::Days::new(d as u64))
+            .weekday()
+            .num_days_from_monday()
+    }
+
+    /// Expected passengers per slot in a cell, for tests and plots.
+    pub fn rate(&self, cell: u32, slot: u32, day: u32) -> f64 {
+        debug_assert!(slot < SLOTS_PER_DAY);
+        self.demand.rates_per_slot(slot, day)[cell as usize]
+    }
+}
