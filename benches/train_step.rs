@@ -70,18 +70,19 @@ fn bench(c: &mut Criterion) {
                 };
                 // As the trainer does: a split step gives each half its share of the threads.
                 tch::set_num_threads(hp.intra_op_threads(algo, buf.device));
-                let mut a = algos::build(algo, &hp, buf.device);
+                let offline = algo.offline().expect("an offline algorithm");
+                let mut learner = algos::build(offline, &hp, buf.minibatches(batch, 7));
                 let mut step = 0u64;
                 let name = if split_step {
                     algo.name().to_string()
                 } else {
                     format!("{}-unsplit", algo.name())
                 };
-                group.bench_with_input(BenchmarkId::new(name, batch), &batch, |bench, &batch| {
+                group.bench_with_input(BenchmarkId::new(name, batch), &batch, |bench, _| {
                     bench.iter(|| {
+                        // A step as the trainer runs it: the seeded minibatch's gather, then the update.
                         step += 1;
-                        let b = buf.sample(batch, 7, step);
-                        a.update(&b, step)
+                        learner.step(step)
                     })
                 });
             }

@@ -1,4 +1,4 @@
-//! Checkpoint round trip and refusal of tampered or mismatched checkpoints (DESIGN.md §5).
+//! Checkpoint round trip and refusal of tampered or mismatched checkpoints (docs/design.md §5).
 mod common;
 
 use cac_serve::checkpoint::{self, CheckpointError};

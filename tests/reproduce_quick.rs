@@ -54,7 +54,8 @@ fn synth_prepare_fit_eval_export() {
         ..Default::default()
     };
     let runs = [
-        (Algo::Bc, &offline, "critic_loss"),
+        // Each learner plots only the scalars it has (BC has no critic).
+        (Algo::Bc, &offline, "actor_loss"),
         (Algo::Cql, &offline, "critic_loss"),
         (Algo::Sac, &offline, "critic_loss"),
         (Algo::Cac, &offline, "critic_loss"),

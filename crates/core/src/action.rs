@@ -1,4 +1,4 @@
-//! The 10 actions of DESIGN.md §2, in their one fixed order (tensors, JSON and proto all use it).
+//! The 10 actions of docs/design.md §2, in their one fixed order (tensors, JSON and proto all use it).
 use serde::{Deserialize, Serialize};
 
 pub const NUM_ACTIONS: usize = 10;

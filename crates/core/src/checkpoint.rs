@@ -1,4 +1,4 @@
-//! Versioned checkpoints (DESIGN.md §5): `models/<name>/<version>/` with safetensors weights and a
+//! Versioned checkpoints (docs/design.md §5): `models/<name>/<version>/` with safetensors weights and a
 //! `manifest.json` that records the sha256 of every weight file. A version is written into a temporary folder
 //! and renamed into place, and `models/<name>/latest` names the newest one.
 use std::collections::BTreeMap;

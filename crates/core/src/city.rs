@@ -1,4 +1,4 @@
-//! A city (DESIGN.md §2): bounding box, grid, time zone, points of interest, fare rule and inaccessible cells.
+//! A city (docs/design.md §2): bounding box, grid, time zone, points of interest, fare rule and inaccessible cells.
 //! Every mapping from (lat, lng, time) to a state goes through here.
 use std::collections::HashSet;
 use std::path::Path;

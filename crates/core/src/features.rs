@@ -1,4 +1,4 @@
-//! Feature schema v1 (DESIGN.md §3): the `[5, 5, 5]` tensor of a state, built identically by the trainer, the
+//! Feature schema v1 (docs/design.md §3): the `[5, 5, 5]` tensor of a state, built identically by the trainer, the
 //! evaluator and the server from one traffic lookup.
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};

@@ -91,7 +91,7 @@ pub struct PolicyNet {
 }
 
 /// Stride-1 2x2 max pooling as the max of four shifted views: identical output, several times faster forward
-/// than the stock kernel on 5x5 maps (PERF-NOTES), but slower backward, so only used without gradients.
+/// than the stock kernel on 5x5 maps (docs/performance.md), but slower backward, so only used without gradients.
 fn max_pool_shifted(x: &Tensor) -> Tensor {
     let (h, w) = (x.size()[2], x.size()[3]);
     let v = |dh: i64, dw: i64| x.narrow(2, dh, h - 1).narrow(3, dw, w - 1);

@@ -29,7 +29,7 @@ pub struct BatchConfig {
     pub max_wait: Duration,
     /// States that may wait in the queue before new requests are refused (a request is refused whole).
     pub queue_capacity: usize,
-    /// libtorch intra-op threads for the inference thread (PERF-NOTES: leave a core to the async runtime).
+    /// libtorch intra-op threads for the inference thread (docs/performance.md: leave a core to the async runtime).
     pub torch_threads: i32,
     /// Requests of at most this many states run inline on their worker when their model has a host form
     /// (CPU); larger ones, and every one when 0, are batched on the thread.

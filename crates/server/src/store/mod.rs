@@ -1,4 +1,4 @@
-//! The traffic-feature store (DESIGN.md §6): a historical profile per (cell, slot, day) and live observations
+//! The traffic-feature store (docs/design.md §6): a historical profile per (cell, slot, day) and live observations
 //! with event times, in SQLite (embedded default, WAL) or PostgreSQL. Migrations run at connect. The request
 //! path never queries it: [`crate::snapshot`] keeps an in-memory copy.
 pub mod import;

@@ -1,4 +1,4 @@
-//! `cac-train prepare`: GPS CSV to the processed data set of `dataset.rs` (DESIGN.md §4, §8).
+//! `cac-train prepare`: GPS CSV to the processed data set of `dataset.rs` (docs/design.md §4, §8).
 //!
 //! Pipeline: stream and parse in parallel chunks (`reader`) -> per plate, in parallel: sort, dedup, drop
 //! teleports (`clean`), cut seeking trajectories, fares and traffic observations (`trajectories`) -> merge in

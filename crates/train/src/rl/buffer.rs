@@ -41,6 +41,28 @@ pub struct Batch {
     pub done: Tensor,
 }
 
+/// An offline learner's data: step `k`'s minibatch is [`OfflineBuffer::sample`]`(batch, seed, k)`.
+pub struct Minibatches {
+    buffer: OfflineBuffer,
+    batch: i64,
+    seed: u64,
+}
+
+impl Minibatches {
+    pub fn sample(&self, step: u64) -> Batch {
+        self.buffer.sample(self.batch, self.seed, step)
+    }
+
+    /// Transitions in the buffer.
+    pub fn transitions(&self) -> i64 {
+        self.buffer.len
+    }
+
+    pub fn device(&self) -> Device {
+        self.buffer.device
+    }
+}
+
 pub struct OfflineBuffer {
     features: Tensor,
     state: Tensor,
@@ -108,6 +130,25 @@ impl OfflineBuffer {
         self.len == 0
     }
 
+    /// The seeded minibatches of `batch` transitions a learner draws, one per step (handles of this
+    /// buffer's tensors: nothing is copied).
+    pub fn minibatches(&self, batch: i64, seed: u64) -> Minibatches {
+        Minibatches {
+            buffer: OfflineBuffer {
+                features: self.features.shallow_clone(),
+                state: self.state.shallow_clone(),
+                action: self.action.shallow_clone(),
+                reward: self.reward.shallow_clone(),
+                next_state: self.next_state.shallow_clone(),
+                done: self.done.shallow_clone(),
+                len: self.len,
+                device: self.device,
+            },
+            batch,
+            seed,
+        }
+    }
+
     /// The minibatch of step `step`, drawn from a generator seeded by (seed, step) alone, so a resumed run
     /// draws exactly the batches an uninterrupted one would, whatever else uses libtorch's global generator.
     /// Only the `batch` indices cross from the host; the rows are gathered on the device.
@@ -138,7 +179,7 @@ impl OfflineBuffer {
 }
 
 /// The same values with channels-last strides (NHWC in memory), which speeds up conv backward and pooling
-/// (PERF-NOTES); tch has no memory-format argument, so permute, copy, permute back.
+/// (docs/performance.md); tch has no memory-format argument, so permute, copy, permute back.
 fn channels_last(x: &Tensor) -> Tensor {
     x.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2])
 }

@@ -39,8 +39,29 @@ impl Algo {
     /// The adversarial imitation learners, which learn from the experts' demonstrations by interacting
     /// with the DataEnv instead of from the offline buffer.
     pub fn is_imitation(self) -> bool {
-        matches!(self, Algo::Gail | Algo::Cgail | Algo::Trajgail)
+        self.offline().is_none()
     }
+
+    /// The offline algorithm this is, if it learns from the static buffer.
+    pub fn offline(self) -> Option<OfflineAlgo> {
+        match self {
+            Algo::Cac => Some(OfflineAlgo::Cac),
+            Algo::Cql => Some(OfflineAlgo::Cql),
+            Algo::Sac => Some(OfflineAlgo::Sac),
+            Algo::Bc => Some(OfflineAlgo::Bc),
+            Algo::Gail | Algo::Cgail | Algo::Trajgail => None,
+        }
+    }
+}
+
+/// The algorithms that learn from the static buffer (what `rl::algos::build` builds, so it has no case to
+/// refuse).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OfflineAlgo {
+    Cac,
+    Cql,
+    Sac,
+    Bc,
 }
 
 /// Declares the hyper-parameters once: the resolved struct (serde, with defaults) and the clap flags (all

@@ -1,5 +1,5 @@
-//! Offline reinforcement learning: the static buffer, the shared losses and optimiser, the algorithms (CAC,
-//! CQL, SAC, BC) and the training loop.
+//! Learning: the static buffer, the shared losses and optimiser, the offline algorithms (CAC, CQL, SAC, BC),
+//! the imitation learners (GAIL, cGAIL, TrajGAIL), the one `Learner` trait and the training loop.
 pub mod adam;
 pub mod algos;
 pub mod buffer;
@@ -7,6 +7,7 @@ pub mod config;
 pub mod fit;
 pub mod from_dataset;
 pub mod imitation;
+pub mod learner;
 pub mod losses;
 pub mod sweep;
 pub mod trainer;

@@ -10,10 +10,10 @@ use std::time::Instant;
 use indicatif::{ProgressBar, ProgressStyle};
 use tch::{Device, Tensor};
 
-use crate::rl::adam::Adam;
-use crate::rl::algos::{self, Algorithm, NamedTensors, StepStats};
+use crate::rl::algos;
 use crate::rl::buffer::OfflineBuffer;
 use crate::rl::config::{Algo, HyperParams};
+pub use crate::rl::learner::Learner;
 use cac_core::checkpoint::{self, CheckpointError};
 use cac_core::city::City;
 use cac_core::features::Normalization;
@@ -81,79 +81,22 @@ impl RunOutcome {
     }
 }
 
-/// What the loop trains: one step at a time, each reporting named scalars (the first two must stay finite),
-/// and the networks and optimisers a checkpoint saves.
-pub trait Learner {
-    fn stat_names(&self) -> &'static [&'static str];
-    /// One step, counted from 1; the scalars in the order of `stat_names`.
-    fn step(&mut self, step: u64) -> Vec<Tensor>;
-    /// The served network's variables, named `actor.*` as [`cac_core::policy::Policy`] loads them.
-    fn served(&self) -> NamedTensors;
-    fn policy_head(&self) -> checkpoint::PolicyHead;
-    /// Every trainable store by file stem (for resuming); a store named `actor` is the served file.
-    fn stores(&mut self) -> Vec<(&'static str, &mut tch::nn::VarStore)>;
-    fn optimizers(&mut self) -> Vec<(&'static str, &mut Adam)>;
-    /// How many samples (transitions, expert steps) the learner learns from, for the manifest.
-    fn samples(&self) -> i64;
-    /// Anything else the manifest's training record should say about the run.
-    fn notes(&self) -> serde_json::Value {
-        serde_json::Value::Null
-    }
-}
-
-/// An offline algorithm on a static buffer: each step is one update on that step's seeded minibatch.
-struct Offline<'a> {
-    algo: Box<dyn Algorithm>,
-    buffer: &'a OfflineBuffer,
-    batch: i64,
-    seed: u64,
-}
-
-impl Learner for Offline<'_> {
-    fn stat_names(&self) -> &'static [&'static str] {
-        &StepStats::NAMES
-    }
-    fn step(&mut self, step: u64) -> Vec<Tensor> {
-        let batch = self.buffer.sample(self.batch, self.seed, step);
-        self.algo.update(&batch, step).into_vec()
-    }
-    fn served(&self) -> NamedTensors {
-        self.algo.served()
-    }
-    fn policy_head(&self) -> checkpoint::PolicyHead {
-        self.algo.policy_head()
-    }
-    fn stores(&mut self) -> Vec<(&'static str, &mut tch::nn::VarStore)> {
-        self.algo.stores()
-    }
-    fn optimizers(&mut self) -> Vec<(&'static str, &mut Adam)> {
-        self.algo.optimizers()
-    }
-    fn samples(&self) -> i64 {
-        self.buffer.len()
-    }
-}
-
 pub fn version_name(step: u64) -> String {
     format!("step-{step:08}")
 }
 
 /// Trains an offline algorithm on `buffer`.
 pub fn train(buffer: &OfflineBuffer, spec: &RunSpec) -> Result<RunOutcome, TrainError> {
-    if spec.algo.is_imitation() {
+    let Some(algo) = spec.algo.offline() else {
         return Err(TrainError::Config(format!(
             "{} learns online from demonstrations: use rl::imitation::train",
             spec.algo.name()
         )));
-    }
-    seed_run(spec, buffer.device)?;
-    let mut learner = Offline {
-        algo: algos::build(spec.algo, &spec.hp, buffer.device),
-        buffer,
-        batch: spec.hp.batch,
-        seed: spec.seed,
     };
-    run(&mut learner, spec)
+    seed_run(spec, buffer.device)?;
+    let data = buffer.minibatches(spec.hp.batch, spec.seed);
+    let mut learner = algos::build(algo, &spec.hp, data);
+    run(learner.as_mut(), spec)
 }
 
 /// Validates the hyper-parameters, sets libtorch's threads and seeds it; call before building a learner's
@@ -238,7 +181,7 @@ fn check_finite(
     step: u64,
     last_good: &str,
 ) -> Result<(), TrainError> {
-    let watched: Vec<f64> = stats.iter().take(2).map(|t| t.double_value(&[])).collect();
+    let watched: Vec<f64> = stats.iter().map(|t| t.double_value(&[])).collect();
     if watched.iter().all(|v| v.is_finite()) {
         return Ok(());
     }

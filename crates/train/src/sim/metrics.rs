@@ -1,4 +1,4 @@
-//! Episode outcomes and the paper's metrics (DESIGN.md §7): average seeking time, earning efficiency
+//! Episode outcomes and the paper's metrics (docs/design.md §7): average seeking time, earning efficiency
 //! (total fare / total seeking hours), success rate, mean fare and failures by cause.
 use serde::{Deserialize, Serialize};
 

@@ -1,4 +1,4 @@
-//! `cac-train synth`: a synthetic Shenzhen-like taxi world and its GPS log (DESIGN.md §8).
+//! `cac-train synth`: a synthetic Shenzhen-like taxi world and its GPS log (docs/design.md §8).
 //!
 //! Output folder: `gps.csv.gz` (`plate_id,timestamp,lng,lat,occupied`, timestamp = unix seconds, UTC-based;
 //! rows grouped by day, then plate, in time order except for injected defects), `city.json`, `world.json` (the

@@ -1,14 +1,15 @@
 //! CAC (Algorithm 1) and, with beta = 0, discrete SAC: an actor, twin critics with targets, soft targets over
 //! the 10 actions, and the conservative regulariser on each critic.
-use tch::{nn, Device, Kind, Tensor};
+use tch::{nn, Kind, Tensor};
 
 use std::sync::mpsc;
 
 use super::critics::{Critics, Ensemble};
-use super::{renamed, zero, Algorithm, NamedTensors, StepStats};
+use super::{renamed, NamedTensors};
 use crate::rl::adam::Adam;
-use crate::rl::buffer::Batch;
+use crate::rl::buffer::{Batch, Minibatches};
 use crate::rl::config::{Algo, HyperParams};
+use crate::rl::learner::Learner;
 use crate::rl::losses;
 use cac_core::checkpoint::PolicyHead;
 use cac_core::nn::PolicyNet;
@@ -34,6 +35,7 @@ impl Temperature {
 }
 
 pub struct ActorCritic {
+    data: Minibatches,
     actor_vs: nn::VarStore,
     actor: PolicyNet,
     critics: Critics,
@@ -51,8 +53,18 @@ pub struct ActorCritic {
 }
 
 impl ActorCritic {
+    pub const STATS: [&'static str; 6] = [
+        "critic_loss",
+        "actor_loss",
+        "mean_q",
+        "entropy",
+        "conservative",
+        "zeta",
+    ];
+
     /// CAC, or discrete SAC (CAC with beta = 0).
-    pub fn new(hp: &HyperParams, algo: Algo, device: Device) -> ActorCritic {
+    pub fn new(hp: &HyperParams, algo: Algo, data: Minibatches) -> ActorCritic {
+        let device = data.device();
         let beta = if algo == Algo::Sac { 0.0 } else { hp.beta };
         let net = hp.net();
         let actor_vs = nn::VarStore::new(device);
@@ -91,6 +103,7 @@ impl ActorCritic {
                     .build()
                     .expect("spawning the actor's thread")
             }),
+            data,
         }
     }
 }
@@ -130,7 +143,7 @@ impl CriticPass {
                 .map(|(q, qa)| losses::conservative_gap(q, qa))
                 .collect())
         } else {
-            zero().to_device(target.device())
+            Tensor::from(0.0f32).to_device(target.device())
         };
         let total = &td + beta * &gap;
         opt.backward_step(&total);
@@ -202,11 +215,13 @@ impl ActorBatch {
     }
 }
 
-impl Algorithm for ActorCritic {
-    fn update(&mut self, b: &Batch, step: u64) -> StepStats {
+impl ActorCritic {
+    /// One CAC step on `b`: the critics' and the actor's halves (side by side on two threads, or in turn);
+    /// the scalars of [`Self::STATS`].
+    pub fn update(&mut self, b: &Batch, step: u64) -> Vec<Tensor> {
         let zeta = self.temperature.value();
         let Critics { online, targets } = &mut self.critics;
-        let mut side = ActorSide {
+        let actor = ActorSide {
             actor: &mut self.actor,
             opt: &mut self.opt_actor,
             temperature: &mut self.temperature,
@@ -214,51 +229,124 @@ impl Algorithm for ActorCritic {
             zeta: zeta.shallow_clone(),
             gamma: self.gamma,
         };
-        let (beta, opt_critic) = (self.beta, &mut self.opt_critic);
-        let ((critic_loss, gap, q_min), (actor_loss, entropy)) = if let Some(pool) = &self.pool {
-            // The halves meet twice: the critics need the soft target, the actor the critics' values.
-            // Neither waits for the other's backward pass, so the two run side by side.
-            let actor_batch = ActorBatch::of(b);
-            let (q_tx, q_rx) = mpsc::channel::<Tensor>();
-            let (target_tx, target_rx) = mpsc::channel::<Tensor>();
-            let mut actor = None;
-            let actor_slot = &mut actor;
-            let critic = pool.in_place_scope(|scope| {
-                scope.spawn(move |_| {
-                    let _ = target_tx.send(side.soft_target(&actor_batch));
-                    let logits = side.actor.forward(&actor_batch.s, true);
-                    // A closed channel means the critics' half panicked; the scope re-raises that.
-                    if let Ok(q_min) = q_rx.recv() {
-                        *actor_slot = Some(side.update(&logits, &q_min));
-                    }
-                });
-                let pass = CriticPass::new(online, &b.s, &b.a);
-                let q_min = pass.q_min();
-                let _ = q_tx.send(q_min.shallow_clone());
-                let target = target_rx.recv().expect("the actor's half sends the target");
-                let (loss, gap) = pass.update(&target, beta, opt_critic);
-                (loss, gap, q_min)
-            });
-            (critic, actor.expect("the actor's half ran"))
-        } else {
-            let target = side.soft_target(&ActorBatch::of(b));
-            let pass = CriticPass::new(online, &b.s, &b.a);
-            let (loss, gap) = pass.update(&target, beta, opt_critic);
-            let q_min = pass.q_min();
-            let logits = side.actor.forward(&b.s, true);
-            let actor = side.update(&logits, &q_min);
-            ((loss, gap, q_min), actor)
+        let critic = CriticSide {
+            online,
+            opt: &mut self.opt_critic,
+            beta: self.beta,
+        };
+        let (c, a) = match &self.pool {
+            Some(pool) => side_by_side(pool, critic, actor, b),
+            None => in_turn(critic, actor, b),
         };
         self.critics
             .update_targets(step, self.target_every, self.tau);
-        StepStats {
-            critic_loss,
-            actor_loss,
-            mean_q: q_min.mean(Kind::Float),
+        vec![
+            c.loss,
+            a.loss,
+            c.q_min.mean(Kind::Float),
+            a.entropy,
+            c.gap,
+            zeta.reshape([-1]).get(0),
+        ]
+    }
+}
+
+/// The critics' half of a step: their forward pass, then (given the soft target) their update.
+struct CriticSide<'a> {
+    online: &'a Ensemble,
+    opt: &'a mut Adam,
+    beta: f64,
+}
+
+impl CriticSide<'_> {
+    fn values(&self, b: &Batch) -> CriticPass {
+        CriticPass::new(self.online, &b.s, &b.a)
+    }
+
+    fn update(&mut self, pass: &CriticPass, target: &Tensor) -> (Tensor, Tensor) {
+        pass.update(target, self.beta, self.opt)
+    }
+}
+
+/// What the critics' half reports: its loss, the members' conservative gap and the values the actor used.
+struct CriticOut {
+    loss: Tensor,
+    gap: Tensor,
+    q_min: Tensor,
+}
+
+/// What the actor's half reports: its loss and the policy's entropy.
+struct ActorOut {
+    loss: Tensor,
+    entropy: Tensor,
+}
+
+// The scheduler. The halves meet twice: the critics' update needs the soft target (from the actor and the
+// target critics), the actor's update the critics' values. Neither waits for the other's backward pass, so
+// they may run in turn on one thread or side by side on two; the arithmetic is the same either way.
+
+/// Both halves on the calling thread, one after the other.
+fn in_turn(mut critic: CriticSide, mut actor: ActorSide, b: &Batch) -> (CriticOut, ActorOut) {
+    let target = actor.soft_target(&ActorBatch::of(b));
+    let pass = critic.values(b);
+    let (loss, gap) = critic.update(&pass, &target);
+    let q_min = pass.q_min();
+    let logits = actor.actor.forward(&b.s, true);
+    let (actor_loss, entropy) = actor.update(&logits, &q_min);
+    (
+        CriticOut { loss, gap, q_min },
+        ActorOut {
+            loss: actor_loss,
             entropy,
-            conservative: gap,
-            zeta: zeta.reshape([-1]).get(0),
-        }
+        },
+    )
+}
+
+/// The actor's half on `pool`'s thread while the critics' half runs on the calling one; they exchange the
+/// soft target and the critics' values over two channels.
+fn side_by_side(
+    pool: &rayon::ThreadPool,
+    mut critic: CriticSide,
+    mut actor: ActorSide,
+    b: &Batch,
+) -> (CriticOut, ActorOut) {
+    let actor_batch = ActorBatch::of(b);
+    let (q_tx, q_rx) = mpsc::channel::<Tensor>();
+    let (target_tx, target_rx) = mpsc::channel::<Tensor>();
+    let mut actor_out = None;
+    let actor_slot = &mut actor_out;
+    let critic_out = pool.in_place_scope(|scope| {
+        scope.spawn(move |_| {
+            let _ = target_tx.send(actor.soft_target(&actor_batch));
+            let logits = actor.actor.forward(&actor_batch.s, true);
+            // A closed channel means the critics' half panicked; the scope re-raises that.
+            if let Ok(q_min) = q_rx.recv() {
+                let (loss, entropy) = actor.update(&logits, &q_min);
+                *actor_slot = Some(ActorOut { loss, entropy });
+            }
+        });
+        let pass = critic.values(b);
+        let q_min = pass.q_min();
+        let _ = q_tx.send(q_min.shallow_clone());
+        let target = target_rx.recv().expect("the actor's half sends the target");
+        let (loss, gap) = critic.update(&pass, &target);
+        CriticOut { loss, gap, q_min }
+    });
+    (critic_out, actor_out.expect("the actor's half ran"))
+}
+
+impl Learner for ActorCritic {
+    fn stat_names(&self) -> &'static [&'static str] {
+        &Self::STATS
+    }
+
+    fn step(&mut self, step: u64) -> Vec<Tensor> {
+        let b = self.data.sample(step);
+        self.update(&b, step)
+    }
+
+    fn samples(&self) -> i64 {
+        self.data.transitions()
     }
 
     fn served(&self) -> NamedTensors {

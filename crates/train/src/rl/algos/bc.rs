@@ -1,46 +1,57 @@
 //! Behaviour cloning: the actor fitted to the data's actions by cross-entropy.
-use tch::{nn, Device};
+use tch::{nn, Tensor};
 
-use super::{renamed, zero, Algorithm, NamedTensors, StepStats};
+use super::{renamed, NamedTensors};
 use crate::rl::adam::Adam;
-use crate::rl::buffer::Batch;
+use crate::rl::buffer::{Batch, Minibatches};
 use crate::rl::config::HyperParams;
+use crate::rl::learner::Learner;
 use crate::rl::losses;
 use cac_core::checkpoint::PolicyHead;
 use cac_core::nn::PolicyNet;
 
 pub struct BehaviourCloning {
+    data: Minibatches,
     vs: nn::VarStore,
     actor: PolicyNet,
     opt: Adam,
 }
 
 impl BehaviourCloning {
-    pub fn new(hp: &HyperParams, device: Device) -> BehaviourCloning {
-        let vs = nn::VarStore::new(device);
+    pub const STATS: [&'static str; 2] = ["actor_loss", "entropy"];
+
+    pub fn new(hp: &HyperParams, data: Minibatches) -> BehaviourCloning {
+        let vs = nn::VarStore::new(data.device());
         let actor = PolicyNet::new(&(vs.root() / "actor"), &hp.net());
         BehaviourCloning {
             opt: Adam::new(&vs, hp.actor_lr, hp.adam_eps),
             vs,
             actor,
+            data,
         }
     }
-}
 
-impl Algorithm for BehaviourCloning {
-    fn update(&mut self, b: &Batch, _step: u64) -> StepStats {
+    /// One cross-entropy step on `b`; the scalars of [`Self::STATS`].
+    pub fn update(&mut self, b: &Batch) -> Vec<Tensor> {
         let logits = self.actor.forward(&b.s, true);
         let loss = losses::bc_loss(&logits, &b.a);
         self.opt.backward_step(&loss);
-        let device = b.s.device();
-        StepStats {
-            critic_loss: zero().to_device(device),
-            actor_loss: loss.detach(),
-            mean_q: zero().to_device(device),
-            entropy: losses::entropy(&logits.detach()),
-            conservative: zero().to_device(device),
-            zeta: zero().to_device(device),
-        }
+        vec![loss.detach(), losses::entropy(&logits.detach())]
+    }
+}
+
+impl Learner for BehaviourCloning {
+    fn stat_names(&self) -> &'static [&'static str] {
+        &Self::STATS
+    }
+
+    fn step(&mut self, step: u64) -> Vec<Tensor> {
+        let b = self.data.sample(step);
+        self.update(&b)
+    }
+
+    fn samples(&self) -> i64 {
+        self.data.transitions()
     }
 
     fn served(&self) -> NamedTensors {

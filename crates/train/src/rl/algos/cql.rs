@@ -1,15 +1,17 @@
 //! Discrete CQL: double DQN (online argmax, target value) plus the conservative regulariser; served greedily.
-use tch::{nn, Device, Kind};
+use tch::{nn, Kind, Tensor};
 
 use super::critics::Critics;
-use super::{renamed, zero, Algorithm, NamedTensors, StepStats};
+use super::{renamed, NamedTensors};
 use crate::rl::adam::Adam;
-use crate::rl::buffer::Batch;
+use crate::rl::buffer::{Batch, Minibatches};
 use crate::rl::config::HyperParams;
+use crate::rl::learner::Learner;
 use crate::rl::losses;
 use cac_core::checkpoint::PolicyHead;
 
 pub struct DiscreteCql {
+    data: Minibatches,
     q: Critics,
     opt: Adam,
     beta: f64,
@@ -19,8 +21,10 @@ pub struct DiscreteCql {
 }
 
 impl DiscreteCql {
-    pub fn new(hp: &HyperParams, device: Device) -> DiscreteCql {
-        let q = Critics::new(1, &hp.net(), device);
+    pub const STATS: [&'static str; 3] = ["critic_loss", "mean_q", "conservative"];
+
+    pub fn new(hp: &HyperParams, data: Minibatches) -> DiscreteCql {
+        let q = Critics::new(1, &hp.net(), data.device());
         DiscreteCql {
             opt: Adam::new(&q.online.vs, hp.critic_lr, hp.adam_eps),
             q,
@@ -28,12 +32,12 @@ impl DiscreteCql {
             gamma: hp.gamma,
             target_every: hp.target_update_every,
             tau: hp.polyak_tau,
+            data,
         }
     }
-}
 
-impl Algorithm for DiscreteCql {
-    fn update(&mut self, b: &Batch, step: u64) -> StepStats {
+    /// One double-DQN step with the conservative gap on `b`; the scalars of [`Self::STATS`].
+    pub fn update(&mut self, b: &Batch, step: u64) -> Vec<Tensor> {
         let target = tch::no_grad(|| {
             let best = self.q.online.q_first_no_grad(&b.s2).argmax(-1, false);
             let v_next = losses::q_of(&self.q.targets.min_no_grad(&b.s2), &best);
@@ -45,15 +49,22 @@ impl Algorithm for DiscreteCql {
         let loss = losses::td_loss(&q_sa, &target) + self.beta * &gap;
         self.opt.backward_step(&loss);
         self.q.update_targets(step, self.target_every, self.tau);
-        let device = b.s.device();
-        StepStats {
-            critic_loss: loss.detach(),
-            actor_loss: zero().to_device(device),
-            mean_q: q_sa.detach().mean(Kind::Float),
-            entropy: zero().to_device(device),
-            conservative: gap.detach(),
-            zeta: zero().to_device(device),
-        }
+        vec![loss.detach(), q_sa.detach().mean(Kind::Float), gap.detach()]
+    }
+}
+
+impl Learner for DiscreteCql {
+    fn stat_names(&self) -> &'static [&'static str] {
+        &Self::STATS
+    }
+
+    fn step(&mut self, step: u64) -> Vec<Tensor> {
+        let b = self.data.sample(step);
+        self.update(&b, step)
+    }
+
+    fn samples(&self) -> i64 {
+        self.data.transitions()
     }
 
     fn served(&self) -> NamedTensors {

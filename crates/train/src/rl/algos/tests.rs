@@ -1,10 +1,23 @@
 //! The conservative regulariser's effect on a batch where the data only ever takes one action.
 use tch::{Device, Kind, Tensor};
 
-use super::{build, Algorithm};
-use crate::rl::buffer::Batch;
+use super::{ActorCritic, DiscreteCql};
+use crate::rl::buffer::{Batch, Minibatches, OfflineBuffer, TransitionRows};
 use crate::rl::config::{Algo, HyperParams};
+use crate::rl::learner::Learner;
+use cac_core::features::{Normalization, FEATURE_LEN};
 use cac_core::nn::EncoderKind;
+
+/// A one-transition buffer: these tests feed their own batches to `update`, a learner needs some data.
+fn data() -> Minibatches {
+    let features = vec![0.5f32; 2 * FEATURE_LEN];
+    let norm = Normalization::fit(features.chunks(FEATURE_LEN));
+    let mut rows = TransitionRows::default();
+    rows.push(0, 2, 1.0, 1, true);
+    OfflineBuffer::new(&features, &norm, &rows, Device::Cpu)
+        .unwrap()
+        .minibatches(32, 1)
+}
 
 fn batch() -> Batch {
     tch::manual_seed(3);
@@ -18,8 +31,8 @@ fn batch() -> Batch {
     }
 }
 
-/// Mean Q of the actions absent from the data minus the data action's, after `steps` updates.
-fn absent_minus_data(algo: Algo, beta: f64) -> f64 {
+/// CQL's mean Q of the actions absent from the data minus the data action's, after 200 updates.
+fn absent_minus_data(beta: f64) -> f64 {
     tch::manual_seed(0);
     let hp = HyperParams {
         beta,
@@ -28,7 +41,7 @@ fn absent_minus_data(algo: Algo, beta: f64) -> f64 {
         threads: 1,
         ..Default::default()
     };
-    let mut a: Box<dyn Algorithm> = build(algo, &hp, Device::Cpu);
+    let mut a = DiscreteCql::new(&hp, data());
     let b = batch();
     for step in 1..=200 {
         a.update(&b, step);
@@ -53,8 +66,8 @@ fn absent_minus_data(algo: Algo, beta: f64) -> f64 {
 
 #[test]
 fn regulariser_lowers_q_of_actions_absent_from_the_data() {
-    let plain = absent_minus_data(Algo::Cql, 0.0);
-    let conservative = absent_minus_data(Algo::Cql, 1.0);
+    let plain = absent_minus_data(0.0);
+    let conservative = absent_minus_data(1.0);
     assert!(
         conservative < plain - 0.1,
         "absent-action Q gap: beta=1 {conservative:.3}, beta=0 {plain:.3}"
@@ -86,8 +99,8 @@ fn split_matches_unsplit(auto_entropy: bool) {
         ..Default::default()
     };
     assert!(hp(true).splits_step(Algo::Cac, Device::Cpu));
-    let mut split = build(Algo::Cac, &hp(true), Device::Cpu);
-    let mut single = build(Algo::Cac, &hp(false), Device::Cpu);
+    let mut split = ActorCritic::new(&hp(true), Algo::Cac, data());
+    let mut single = ActorCritic::new(&hp(false), Algo::Cac, data());
     // Start from the same weights whatever other tests do to libtorch's global generator meanwhile.
     for ((_, dst), (_, src)) in single.stores().into_iter().zip(split.stores()) {
         dst.copy(src).unwrap();
@@ -97,7 +110,7 @@ fn split_matches_unsplit(auto_entropy: bool) {
         let mut b = batch();
         b.a = Tensor::full([32], (step % 10) as i64, (Kind::Int64, Device::Cpu));
         let (x, y) = (split.update(&b, step), single.update(&b, step));
-        for (u, v) in x.into_vec().iter().zip(y.into_vec()) {
+        for (u, v) in x.iter().zip(y) {
             let (u, v) = (u.double_value(&[]), v.double_value(&[]));
             assert!(
                 (u - v).abs() <= 1e-4 * (1.0 + v.abs()),
