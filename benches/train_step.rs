@@ -60,14 +60,12 @@ fn bench(c: &mut Criterion) {
         ];
         for (algo, split_step) in runs {
             for batch in [64i64, 256] {
-                let hp = HyperParams {
-                    batch,
-                    encoder,
-                    hidden,
-                    threads,
-                    split_step,
-                    ..Default::default()
-                };
+                let mut hp = HyperParams::default();
+                hp.offline.batch = batch;
+                hp.common.encoder = encoder;
+                hp.common.hidden = hidden;
+                hp.runtime.threads = threads;
+                hp.runtime.split_step = split_step;
                 // As the trainer does: a split step gives each half its share of the threads.
                 tch::set_num_threads(hp.intra_op_threads(algo, buf.device));
                 let offline = algo.offline().expect("an offline algorithm");

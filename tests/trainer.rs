@@ -57,22 +57,21 @@ fn corridor() -> (City, Vec<f32>, TransitionRows) {
     (city, feats, rows)
 }
 
-fn quick_params(steps: u64) -> HyperParams {
-    HyperParams {
-        steps,
-        batch: 32,
-        critic_lr: 3e-3,
-        actor_lr: 1e-3,
-        gamma: 0.9,
-        zeta: 0.5,
-        target_update_every: 50,
-        encoder: EncoderKind::Mlp,
-        hidden: 64,
-        save_every: 0,
-        log_every: 50,
-        threads: 1,
-        ..Default::default()
-    }
+fn quick_params(steps: u64, save_every: u64) -> HyperParams {
+    let mut hp = HyperParams::default();
+    hp.runtime.steps = steps;
+    hp.offline.batch = 32;
+    hp.offline.critic_lr = 3e-3;
+    hp.offline.actor_lr = 1e-3;
+    hp.common.gamma = 0.9;
+    hp.offline.zeta = 0.5;
+    hp.offline.target_update_every = 50;
+    hp.common.encoder = EncoderKind::Mlp;
+    hp.common.hidden = 64;
+    hp.runtime.save_every = save_every;
+    hp.runtime.log_every = 50;
+    hp.runtime.threads = 1;
+    hp
 }
 
 /// libtorch's generator (network initialisation) is process-wide: runs in parallel test threads would
@@ -118,7 +117,7 @@ fn cac_cql_and_sac_learn_the_best_path() {
     for algo in [Algo::Cac, Algo::Cql, Algo::Sac] {
         let model = run(
             algo,
-            quick_params(1500),
+            quick_params(1500, 0),
             &dir.path().join(algo.name()),
             false,
         );
@@ -147,31 +146,17 @@ fn resuming_equals_uninterrupted_training() {
     let dir = tempfile::tempdir().unwrap();
     let straight = run(
         Algo::Cac,
-        HyperParams {
-            save_every: 40,
-            ..quick_params(80)
-        },
+        quick_params(80, 40),
         &dir.path().join("a"),
         false,
     );
     run(
         Algo::Cac,
-        HyperParams {
-            save_every: 40,
-            ..quick_params(40)
-        },
+        quick_params(40, 40),
         &dir.path().join("b"),
         false,
     );
-    let resumed = run(
-        Algo::Cac,
-        HyperParams {
-            save_every: 40,
-            ..quick_params(80)
-        },
-        &dir.path().join("b"),
-        true,
-    );
+    let resumed = run(Algo::Cac, quick_params(80, 40), &dir.path().join("b"), true);
     for file in [
         "actor.safetensors",
         "critics.safetensors",

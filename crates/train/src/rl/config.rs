@@ -64,25 +64,53 @@ pub enum OfflineAlgo {
     Bc,
 }
 
-/// Declares the hyper-parameters once: the resolved struct (serde, with defaults) and the clap flags (all
-/// optional, so that an unset flag falls back to the config file and then to the default).
+/// Declares the hyper-parameters once, in their groups: a struct per group (serde, with defaults), the
+/// grouped [`HyperParams`] (flat in JSON: config files and manifests name each parameter alone, and an unknown
+/// name is refused), and the flat clap flags (all optional, so that an unset flag falls back to the config
+/// file and then to the default).
 macro_rules! hyper_params {
-    ($($(#[doc = $doc:literal])* $name:ident : $ty:ty = $default:expr;)*) => {
-        #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-        #[serde(default, deny_unknown_fields)]
-        pub struct HyperParams { $($(#[doc = $doc])* pub $name: $ty,)* }
+    ($($(#[doc = $gdoc:literal])* $group:ident : $gty:ident {
+        $($(#[doc = $doc:literal])* $name:ident : $ty:ty = $default:expr;)*
+    })*) => {
+        $(
+            $(#[doc = $gdoc])*
+            #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+            #[serde(default)]
+            pub struct $gty { $($(#[doc = $doc])* pub $name: $ty,)* }
 
-        impl Default for HyperParams {
-            fn default() -> Self { HyperParams { $($name: $default,)* } }
+            impl Default for $gty {
+                fn default() -> Self { $gty { $($name: $default,)* } }
+            }
+        )*
+
+        /// Every hyper-parameter, in its group.
+        #[derive(Debug, Clone, Default, PartialEq, Serialize)]
+        pub struct HyperParams { $($(#[doc = $gdoc])* #[serde(flatten)] pub $group: $gty,)* }
+
+        impl HyperParams {
+            /// Every parameter's (flat) name.
+            pub const NAMES: &'static [&'static str] = &[$($(stringify!($name),)*)*];
+        }
+
+        impl<'de> Deserialize<'de> for HyperParams {
+            fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+                use serde::de::Error;
+                let map = serde_json::Map::<String, serde_json::Value>::deserialize(d)?;
+                if let Some(k) = map.keys().find(|k| !Self::NAMES.contains(&k.as_str())) {
+                    return Err(D::Error::unknown_field(k, Self::NAMES));
+                }
+                let all = serde_json::Value::Object(map);
+                Ok(HyperParams { $($group: $gty::deserialize(&all).map_err(D::Error::custom)?,)* })
+            }
         }
 
         #[derive(Debug, Clone, Default, clap::Args)]
-        pub struct HyperArgs { $($(#[doc = $doc])* #[arg(long)] pub $name: Option<$ty>,)* }
+        pub struct HyperArgs { $($($(#[doc = $doc])* #[arg(long)] pub $name: Option<$ty>,)*)* }
 
         impl HyperArgs {
             /// Flags over `base` (a config file's values or the defaults).
             pub fn over(&self, mut base: HyperParams) -> HyperParams {
-                $(if let Some(v) = self.$name.clone() { base.$name = v; })*
+                $($(if let Some(v) = self.$name.clone() { base.$group.$name = v; })*)*
                 base
             }
         }
@@ -90,131 +118,147 @@ macro_rules! hyper_params {
 }
 
 hyper_params! {
-    /// Gradient steps (offline algorithms) or iterations (imitation learners).
-    steps: u64 = 90_000;
-    /// Transitions per minibatch.
-    batch: i64 = 64;
-    /// Critic (and CQL Q-network) learning rate.
-    critic_lr: f64 = 6.25e-5;
-    /// Actor (and BC) learning rate.
-    actor_lr: f64 = 1e-4;
-    /// Adam epsilon.
-    adam_eps: f64 = 1e-4;
-    /// Discount factor.
-    gamma: f64 = 0.99;
-    /// Entropy temperature zeta (initial value when auto-tuned). The authors' 1.0 makes the entropy bonus
-    /// (up to zeta * ln 10 = 2.3 per step) outweigh the step penalty alpha = 0.8, so the soft-optimal policy
-    /// wanders instead of picking up; 0.1 keeps the bonus below the penalty.
-    zeta: f64 = 0.1;
-    /// Tune zeta toward a target entropy instead of keeping it fixed.
-    auto_entropy: bool = false;
-    /// Target entropy as a fraction of the uniform policy's entropy ln(10), when auto-tuned.
-    target_entropy_ratio: f64 = 0.5;
-    /// Learning rate of the temperature, when auto-tuned.
-    temperature_lr: f64 = 3e-4;
-    /// Weight beta of the conservative regulariser (CAC, CQL).
-    beta: f64 = 0.1;
-    /// Hard target copy every this many steps.
-    target_update_every: u64 = 8000;
-    /// Polyak averaging factor per step instead of hard copies (0 = hard copies).
-    polyak_tau: f64 = 0.0;
-    /// Network encoder.
-    encoder: EncoderKind = EncoderKind::Conv;
-    /// Width of the encoder's last layer.
-    hidden: i64 = 64;
-    /// Write a checkpoint every this many steps (0 = only the final one).
-    save_every: u64 = 10_000;
-    /// Log losses to the CSV every this many steps.
-    log_every: u64 = 100;
-    /// Add each logged seeking state's PICKUP outcome (fare in a goal state, a STAY elsewhere) to the buffer
-    /// (value-based algorithms; BC always imitates the logged actions only).
-    pickup_outcomes: bool = true;
-    /// CPU threads of a training step (libtorch's intra-op threads, or see `split_step`).
-    threads: i32 = 2;
-    /// CAC and SAC on the CPU with `threads >= 2`: run the critics' half and the actor's half of each step on
-    /// two threads at once, with `threads / 2` intra-op threads each. The small kernels of these networks
-    /// scale poorly within an op, so this is faster; the arithmetic is the same.
-    split_step: bool = true;
-    /// Imitation learners (gail, cgail, trajgail; one `step` is one iteration of rollouts, discriminator
-    /// and PPO epochs): the demonstrations are the train-split trajectories of this many top earners
-    /// (earnings per hour), as in the paper's setting.
-    experts: usize = 50;
-    /// Imitation: DataEnv episodes per iteration, started from expert trajectories' first states.
-    rollout_episodes: usize = 256;
-    /// Imitation: PPO epochs over each iteration's rollouts.
-    ppo_epochs: u64 = 4;
-    /// Imitation: episodes per PPO minibatch.
-    ppo_batch: usize = 64;
-    /// Imitation: PPO's clip range of the probability ratio.
-    ppo_clip: f64 = 0.2;
-    /// Imitation: learning rate of the policy and the value network.
-    ppo_lr: f64 = 3e-4;
-    /// Imitation: lambda of the generalised advantage estimate.
-    gae_lambda: f64 = 0.95;
-    /// Imitation: weight of the value loss.
-    value_coef: f64 = 0.5;
-    /// Imitation: weight of the entropy bonus.
-    entropy_coef: f64 = 0.01;
-    /// Imitation: discriminator learning rate.
-    disc_lr: f64 = 3e-4;
-    /// Imitation: discriminator steps per iteration (each on all rollout steps against as many expert
-    /// episodes).
-    disc_steps: u64 = 1;
-    /// Imitation: floor of the per-step reward log D; a move into an inaccessible cell also charges the floor
-    /// for each step left (the experts never reach that absorbing state).
-    reward_clip: f64 = 5.0;
-    /// TrajGAIL: width of the GRU over the trajectory so far.
-    history_hidden: i64 = 64;
+    /// What every learner shares: the network and the discount.
+    common: CommonParams {
+        /// Network encoder.
+        encoder: EncoderKind = EncoderKind::Conv;
+        /// Width of the encoder's last layer.
+        hidden: i64 = 64;
+        /// Discount factor.
+        gamma: f64 = 0.99;
+        /// Adam epsilon.
+        adam_eps: f64 = 1e-4;
+    }
+    /// The offline learners (CAC, SAC, CQL, BC): minibatches, learning rates, temperature, regulariser, targets.
+    offline: OfflineParams {
+        /// Transitions per minibatch.
+        batch: i64 = 64;
+        /// Critic (and CQL Q-network) learning rate.
+        critic_lr: f64 = 6.25e-5;
+        /// Actor (and BC) learning rate.
+        actor_lr: f64 = 1e-4;
+        /// Entropy temperature zeta (initial value when auto-tuned). The authors' 1.0 makes the entropy bonus
+        /// (up to zeta * ln 10 = 2.3 per step) outweigh the step penalty alpha = 0.8, so the soft-optimal policy
+        /// wanders instead of picking up; 0.1 keeps the bonus below the penalty.
+        zeta: f64 = 0.1;
+        /// Tune zeta toward a target entropy instead of keeping it fixed.
+        auto_entropy: bool = false;
+        /// Target entropy as a fraction of the uniform policy's entropy ln(10), when auto-tuned.
+        target_entropy_ratio: f64 = 0.5;
+        /// Learning rate of the temperature, when auto-tuned.
+        temperature_lr: f64 = 3e-4;
+        /// Weight beta of the conservative regulariser (CAC, CQL).
+        beta: f64 = 0.1;
+        /// Hard target copy every this many steps.
+        target_update_every: u64 = 8000;
+        /// Polyak averaging factor per step instead of hard copies (0 = hard copies).
+        polyak_tau: f64 = 0.0;
+        /// Add each logged seeking state's PICKUP outcome (fare in a goal state, a STAY elsewhere) to the buffer
+        /// (value-based algorithms; BC always imitates the logged actions only).
+        pickup_outcomes: bool = true;
+    }
+    /// The imitation learners (GAIL, cGAIL, TrajGAIL): experts, rollouts, PPO and the discriminator.
+    imitation: ImitationParams {
+        /// Imitation learners (gail, cgail, trajgail; one `step` is one iteration of rollouts, discriminator
+        /// and PPO epochs): the demonstrations are the train-split trajectories of this many top earners
+        /// (earnings per hour), as in the paper's setting.
+        experts: usize = 50;
+        /// Imitation: DataEnv episodes per iteration, started from expert trajectories' first states.
+        rollout_episodes: usize = 256;
+        /// Imitation: PPO epochs over each iteration's rollouts.
+        ppo_epochs: u64 = 4;
+        /// Imitation: episodes per PPO minibatch.
+        ppo_batch: usize = 64;
+        /// Imitation: PPO's clip range of the probability ratio.
+        ppo_clip: f64 = 0.2;
+        /// Imitation: learning rate of the policy and the value network.
+        ppo_lr: f64 = 3e-4;
+        /// Imitation: lambda of the generalised advantage estimate.
+        gae_lambda: f64 = 0.95;
+        /// Imitation: weight of the value loss.
+        value_coef: f64 = 0.5;
+        /// Imitation: weight of the entropy bonus.
+        entropy_coef: f64 = 0.01;
+        /// Imitation: discriminator learning rate.
+        disc_lr: f64 = 3e-4;
+        /// Imitation: discriminator steps per iteration (each on all rollout steps against as many expert
+        /// episodes).
+        disc_steps: u64 = 1;
+        /// Imitation: floor of the per-step reward log D; a move into an inaccessible cell also charges the floor
+        /// for each step left (the experts never reach that absorbing state).
+        reward_clip: f64 = 5.0;
+        /// TrajGAIL: width of the GRU over the trajectory so far.
+        history_hidden: i64 = 64;
+    }
+    /// How a run goes, whatever it learns: its length, its checkpoints and logs, its threads.
+    runtime: RuntimeParams {
+        /// Gradient steps (offline algorithms) or iterations (imitation learners).
+        steps: u64 = 90_000;
+        /// Write a checkpoint every this many steps (0 = only the final one).
+        save_every: u64 = 10_000;
+        /// Log losses to the CSV every this many steps.
+        log_every: u64 = 100;
+        /// CPU threads of a training step (libtorch's intra-op threads, or see `split_step`).
+        threads: i32 = 2;
+        /// CAC and SAC on the CPU with `threads >= 2`: run the critics' half and the actor's half of each step on
+        /// two threads at once, with `threads / 2` intra-op threads each. The small kernels of these networks
+        /// scale poorly within an op, so this is faster; the arithmetic is the same.
+        split_step: bool = true;
+    }
 }
 
 impl HyperParams {
     pub fn validate(&self) -> Result<(), String> {
         let checks = [
-            (self.steps > 0, "steps must be positive"),
-            (self.batch > 0, "batch must be positive"),
+            (self.runtime.steps > 0, "steps must be positive"),
+            (self.offline.batch > 0, "batch must be positive"),
             (
-                self.critic_lr > 0.0 && self.actor_lr > 0.0 && self.temperature_lr > 0.0,
+                self.offline.critic_lr > 0.0
+                    && self.offline.actor_lr > 0.0
+                    && self.offline.temperature_lr > 0.0,
                 "learning rates must be positive",
             ),
-            (self.adam_eps > 0.0, "adam_eps must be positive"),
+            (self.common.adam_eps > 0.0, "adam_eps must be positive"),
             (
-                (0.0..=1.0).contains(&self.gamma),
+                (0.0..=1.0).contains(&self.common.gamma),
                 "gamma must lie in [0, 1]",
             ),
-            (self.zeta > 0.0, "zeta must be positive"),
-            (self.beta >= 0.0, "beta must be non-negative"),
+            (self.offline.zeta > 0.0, "zeta must be positive"),
+            (self.offline.beta >= 0.0, "beta must be non-negative"),
             (
-                (0.0..1.0).contains(&self.target_entropy_ratio),
+                (0.0..1.0).contains(&self.offline.target_entropy_ratio),
                 "target_entropy_ratio must lie in [0, 1)",
             ),
             (
-                self.target_update_every > 0,
+                self.offline.target_update_every > 0,
                 "target_update_every must be positive",
             ),
             (
-                (0.0..=1.0).contains(&self.polyak_tau),
+                (0.0..=1.0).contains(&self.offline.polyak_tau),
                 "polyak_tau must lie in [0, 1]",
             ),
             (
-                (1..=cac_core::nn::MAX_HIDDEN).contains(&self.hidden),
+                (1..=cac_core::nn::MAX_HIDDEN).contains(&self.common.hidden),
                 "hidden must lie in 1..=4096 (what a checkpoint may hold)",
             ),
-            (self.log_every > 0, "log_every must be positive"),
-            (self.threads > 0, "threads must be positive"),
+            (self.runtime.log_every > 0, "log_every must be positive"),
+            (self.runtime.threads > 0, "threads must be positive"),
             (
-                self.experts > 0 && self.rollout_episodes > 0 && self.ppo_batch > 0,
+                self.imitation.experts > 0
+                    && self.imitation.rollout_episodes > 0
+                    && self.imitation.ppo_batch > 0,
                 "experts, rollout_episodes and ppo_batch must be positive",
             ),
             (
-                self.ppo_lr > 0.0 && self.disc_lr > 0.0,
+                self.imitation.ppo_lr > 0.0 && self.imitation.disc_lr > 0.0,
                 "imitation learning rates must be positive",
             ),
             (
-                self.ppo_clip > 0.0 && (0.0..=1.0).contains(&self.gae_lambda),
+                self.imitation.ppo_clip > 0.0 && (0.0..=1.0).contains(&self.imitation.gae_lambda),
                 "ppo_clip must be positive and gae_lambda lie in [0, 1]",
             ),
             (
-                self.reward_clip > 0.0 && self.history_hidden > 0,
+                self.imitation.reward_clip > 0.0 && self.imitation.history_hidden > 0,
                 "reward_clip and history_hidden must be positive",
             ),
         ];
@@ -226,8 +270,8 @@ impl HyperParams {
 
     /// Whether an actor-critic step on `device` runs its two halves on two threads (see `split_step`).
     pub fn splits_step(&self, algo: Algo, device: tch::Device) -> bool {
-        self.split_step
-            && self.threads >= 2
+        self.runtime.split_step
+            && self.runtime.threads >= 2
             && device == tch::Device::Cpu
             && matches!(algo, Algo::Cac | Algo::Sac)
     }
@@ -235,16 +279,16 @@ impl HyperParams {
     /// libtorch's intra-op thread count for training `algo` on `device`.
     pub fn intra_op_threads(&self, algo: Algo, device: tch::Device) -> i32 {
         if self.splits_step(algo, device) {
-            self.threads / 2
+            self.runtime.threads / 2
         } else {
-            self.threads
+            self.runtime.threads
         }
     }
 
     pub fn net(&self) -> cac_core::nn::NetConfig {
         cac_core::nn::NetConfig {
-            encoder: self.encoder,
-            hidden: self.hidden,
+            encoder: self.common.encoder,
+            hidden: self.common.hidden,
             leaky_slope: 0.2,
         }
     }
@@ -262,13 +306,23 @@ mod tests {
             ..Default::default()
         };
         let p = args.over(file);
-        assert_eq!((p.batch, p.gamma, p.critic_lr), (256, 0.5, 6.25e-5));
+        assert_eq!(
+            (p.offline.batch, p.common.gamma, p.offline.critic_lr),
+            (256, 0.5, 6.25e-5)
+        );
         assert!(serde_json::from_str::<HyperParams>(r#"{"bogus": 1}"#).is_err());
-        assert!(HyperParams {
-            gamma: 2.0,
-            ..Default::default()
-        }
-        .validate()
-        .is_err());
+        let mut bad = HyperParams::default();
+        bad.common.gamma = 2.0;
+        assert!(bad.validate().is_err());
+    }
+
+    #[test]
+    fn json_is_flat_and_round_trips() {
+        let mut hp = HyperParams::default();
+        hp.imitation.experts = 7;
+        let v = serde_json::to_value(&hp).unwrap();
+        assert_eq!(v["experts"], 7);
+        assert_eq!(v.as_object().unwrap().len(), HyperParams::NAMES.len());
+        assert_eq!(serde_json::from_value::<HyperParams>(v).unwrap(), hp);
     }
 }

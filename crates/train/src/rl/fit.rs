@@ -52,14 +52,14 @@ pub fn run(args: FitArgs) -> anyhow::Result<()> {
         None => HyperParams::default(),
     };
     let mut hp = args.hyper.over(base);
-    if args.algo == Algo::Bc && hp.pickup_outcomes {
+    if args.algo == Algo::Bc && hp.offline.pickup_outcomes {
         // Imitation learns the logged actions only; counterfactual pickups are for value learning.
         eprintln!("fit bc: pickup outcomes are not added to a behaviour-cloning buffer");
-        hp.pickup_outcomes = false;
+        hp.offline.pickup_outcomes = false;
     }
     hp.validate()
         .map_err(|e| anyhow::anyhow!("invalid hyper-parameters: {e}"))?;
-    if args.algo.is_imitation() && hp.steps == HyperParams::default().steps {
+    if args.algo.is_imitation() && hp.runtime.steps == HyperParams::default().runtime.steps {
         // The default counts offline gradient steps; as many imitation iterations would take days.
         bail!(
             "fit {}: pass --steps (or steps in --config): a step is an iteration of rollouts, discriminator and PPO epochs (the reproduction uses 60)",
@@ -82,7 +82,8 @@ pub fn run(args: FitArgs) -> anyhow::Result<()> {
         progress: !args.no_progress,
     };
     let outcome = if args.algo.is_imitation() {
-        let demos = imitation::select_experts(&ds, spec.hp.experts).map_err(anyhow::Error::msg)?;
+        let demos = imitation::select_experts(&ds, spec.hp.imitation.experts)
+            .map_err(anyhow::Error::msg)?;
         eprintln!(
             "fit {}: {} demonstrations ({} steps) of the top {} earners ({:.1} to {:.1} Yuan/h) on {:?}, {} iterations of {} rollouts",
             args.algo.name(),
@@ -92,22 +93,22 @@ pub fn run(args: FitArgs) -> anyhow::Result<()> {
             demos.earnings_per_hour.last().copied().unwrap_or_default(),
             demos.earnings_per_hour.first().copied().unwrap_or_default(),
             device,
-            spec.hp.steps,
-            spec.hp.rollout_episodes
+            spec.hp.runtime.steps,
+            spec.hp.imitation.rollout_episodes
         );
         spec.normalization = demos.normalization.clone();
         imitation::train(&ds, demos, &spec, device)?
     } else {
-        let prepared =
-            train_buffer(&ds, spec.hp.pickup_outcomes, device).map_err(anyhow::Error::msg)?;
+        let prepared = train_buffer(&ds, spec.hp.offline.pickup_outcomes, device)
+            .map_err(anyhow::Error::msg)?;
         eprintln!(
             "fit {}: {} transitions over {} distinct states on {:?}, {} steps at batch {}",
             args.algo.name(),
             prepared.buffer.len(),
             prepared.states,
             device,
-            spec.hp.steps,
-            spec.hp.batch
+            spec.hp.runtime.steps,
+            spec.hp.offline.batch
         );
         spec.normalization = prepared.normalization;
         train(&prepared.buffer, &spec)?

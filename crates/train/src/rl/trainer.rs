@@ -94,7 +94,7 @@ pub fn train(buffer: &OfflineBuffer, spec: &RunSpec) -> Result<RunOutcome, Train
         )));
     };
     seed_run(spec, buffer.device)?;
-    let data = buffer.minibatches(spec.hp.batch, spec.seed);
+    let data = buffer.minibatches(spec.hp.offline.batch, spec.seed);
     let mut learner = algos::build(algo, &spec.hp, data);
     run(learner.as_mut(), spec)
 }
@@ -108,7 +108,7 @@ pub fn seed_run(spec: &RunSpec, device: tch::Device) -> Result<(), TrainError> {
     Ok(())
 }
 
-/// The loop: `spec.hp.steps` steps of `learner` (continuing the latest checkpoint when resuming).
+/// The loop: `spec.hp.runtime.steps` steps of `learner` (continuing the latest checkpoint when resuming).
 pub fn run(learner: &mut dyn Learner, spec: &RunSpec) -> Result<RunOutcome, TrainError> {
     let names = learner.stat_names();
     let mut step = 0;
@@ -129,11 +129,11 @@ pub fn run(learner: &mut dyn Learner, spec: &RunSpec) -> Result<RunOutcome, Trai
     let first_step = step;
     let mut last = vec![0.0; names.len()];
     let mut final_dir = PathBuf::from(&last_good);
-    while step < spec.hp.steps {
+    while step < spec.hp.runtime.steps {
         step += 1;
         let stats = learner.step(step);
         check_finite(names, &stats, step, &last_good)?;
-        if step % spec.hp.log_every == 0 || step == spec.hp.steps {
+        if step % spec.hp.runtime.log_every == 0 || step == spec.hp.runtime.steps {
             last = stats.iter().map(|t| t.double_value(&[])).collect();
             let rate = (step - first_step) as f64 / started.elapsed().as_secs_f64().max(1e-9);
             let row: Vec<String> = std::iter::once(step.to_string())
@@ -153,8 +153,8 @@ pub fn run(learner: &mut dyn Learner, spec: &RunSpec) -> Result<RunOutcome, Trai
             bar.set_message(format!("{} {rate:.1} steps/s", shown.join(" ")));
         }
         bar.set_position(step);
-        let periodic = spec.hp.save_every > 0 && step % spec.hp.save_every == 0;
-        if periodic || step == spec.hp.steps {
+        let periodic = spec.hp.runtime.save_every > 0 && step % spec.hp.runtime.save_every == 0;
+        if periodic || step == spec.hp.runtime.steps {
             let rate = (step - first_step) as f64 / started.elapsed().as_secs_f64().max(1e-9);
             final_dir = save(learner, spec, step, rate)?;
             last_good = final_dir.display().to_string();
@@ -201,7 +201,7 @@ fn progress_bar(spec: &RunSpec, start: u64) -> ProgressBar {
     if !spec.progress {
         return ProgressBar::hidden();
     }
-    let bar = ProgressBar::new(spec.hp.steps);
+    let bar = ProgressBar::new(spec.hp.runtime.steps);
     bar.set_style(
         ProgressStyle::with_template(
             "{prefix} [{elapsed_precise}] {wide_bar} {pos}/{len} ({eta}) {msg}",

@@ -65,37 +65,42 @@ impl ActorCritic {
     /// CAC, or discrete SAC (CAC with beta = 0).
     pub fn new(hp: &HyperParams, algo: Algo, data: Minibatches) -> ActorCritic {
         let device = data.device();
-        let beta = if algo == Algo::Sac { 0.0 } else { hp.beta };
+        let beta = if algo == Algo::Sac {
+            0.0
+        } else {
+            hp.offline.beta
+        };
         let net = hp.net();
         let actor_vs = nn::VarStore::new(device);
         let actor = PolicyNet::new(&(actor_vs.root() / "actor"), &net);
         let critics = Critics::new(2, &net, device);
-        let temperature = if hp.auto_entropy {
+        let temperature = if hp.offline.auto_entropy {
             let vs = nn::VarStore::new(device);
             let log_zeta = vs
                 .root()
-                .var("log_zeta", &[1], nn::Init::Const(hp.zeta.ln()));
-            let opt = Adam::new(&vs, hp.temperature_lr, hp.adam_eps);
+                .var("log_zeta", &[1], nn::Init::Const(hp.offline.zeta.ln()));
+            let opt = Adam::new(&vs, hp.offline.temperature_lr, hp.common.adam_eps);
             Temperature::Learned {
                 vs,
                 log_zeta,
                 opt,
-                target: hp.target_entropy_ratio * (cac_core::action::NUM_ACTIONS as f64).ln(),
+                target: hp.offline.target_entropy_ratio
+                    * (cac_core::action::NUM_ACTIONS as f64).ln(),
             }
         } else {
-            Temperature::Fixed(Tensor::from(hp.zeta as f32).to_device(device))
+            Temperature::Fixed(Tensor::from(hp.offline.zeta as f32).to_device(device))
         };
         ActorCritic {
-            opt_actor: Adam::new(&actor_vs, hp.actor_lr, hp.adam_eps),
-            opt_critic: Adam::new(&critics.online.vs, hp.critic_lr, hp.adam_eps),
+            opt_actor: Adam::new(&actor_vs, hp.offline.actor_lr, hp.common.adam_eps),
+            opt_critic: Adam::new(&critics.online.vs, hp.offline.critic_lr, hp.common.adam_eps),
             actor_vs,
             actor,
             critics,
             temperature,
             beta,
-            gamma: hp.gamma,
-            target_every: hp.target_update_every,
-            tau: hp.polyak_tau,
+            gamma: hp.common.gamma,
+            target_every: hp.offline.target_update_every,
+            tau: hp.offline.polyak_tau,
             pool: hp.splits_step(algo, device).then(|| {
                 rayon::ThreadPoolBuilder::new()
                     .num_threads(1)

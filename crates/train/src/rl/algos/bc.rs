@@ -24,7 +24,7 @@ impl BehaviourCloning {
         let vs = nn::VarStore::new(data.device());
         let actor = PolicyNet::new(&(vs.root() / "actor"), &hp.net());
         BehaviourCloning {
-            opt: Adam::new(&vs, hp.actor_lr, hp.adam_eps),
+            opt: Adam::new(&vs, hp.offline.actor_lr, hp.common.adam_eps),
             vs,
             actor,
             data,

@@ -26,12 +26,12 @@ impl DiscreteCql {
     pub fn new(hp: &HyperParams, data: Minibatches) -> DiscreteCql {
         let q = Critics::new(1, &hp.net(), data.device());
         DiscreteCql {
-            opt: Adam::new(&q.online.vs, hp.critic_lr, hp.adam_eps),
+            opt: Adam::new(&q.online.vs, hp.offline.critic_lr, hp.common.adam_eps),
             q,
-            beta: hp.beta,
-            gamma: hp.gamma,
-            target_every: hp.target_update_every,
-            tau: hp.polyak_tau,
+            beta: hp.offline.beta,
+            gamma: hp.common.gamma,
+            target_every: hp.offline.target_update_every,
+            tau: hp.offline.polyak_tau,
             data,
         }
     }

@@ -34,13 +34,11 @@ fn batch() -> Batch {
 /// CQL's mean Q of the actions absent from the data minus the data action's, after 200 updates.
 fn absent_minus_data(beta: f64) -> f64 {
     tch::manual_seed(0);
-    let hp = HyperParams {
-        beta,
-        critic_lr: 1e-3,
-        encoder: EncoderKind::Mlp,
-        threads: 1,
-        ..Default::default()
-    };
+    let mut hp = HyperParams::default();
+    hp.offline.beta = beta;
+    hp.offline.critic_lr = 1e-3;
+    hp.common.encoder = EncoderKind::Mlp;
+    hp.runtime.threads = 1;
     let mut a = DiscreteCql::new(&hp, data());
     let b = batch();
     for step in 1..=200 {
@@ -89,14 +87,15 @@ fn a_split_step_computes_the_one_thread_step() {
 }
 
 fn split_matches_unsplit(auto_entropy: bool) {
-    let hp = |split_step| HyperParams {
-        threads: 2,
-        split_step,
-        auto_entropy,
-        critic_lr: 1e-3,
-        actor_lr: 1e-3,
-        target_update_every: 5,
-        ..Default::default()
+    let hp = |split_step| {
+        let mut hp = HyperParams::default();
+        hp.runtime.threads = 2;
+        hp.runtime.split_step = split_step;
+        hp.offline.auto_entropy = auto_entropy;
+        hp.offline.critic_lr = 1e-3;
+        hp.offline.actor_lr = 1e-3;
+        hp.offline.target_update_every = 5;
+        hp
     };
     assert!(hp(true).splits_step(Algo::Cac, Device::Cpu));
     let mut split = ActorCritic::new(&hp(true), Algo::Cac, data());

@@ -69,7 +69,14 @@ impl<'a> Imitation<'a> {
         let net = hp.net();
         let build = |vs: &nn::VarStore, path: &str, outputs: i64| {
             let p = vs.root() / path;
-            CondNet::new(&p, kind, &net, outputs, conditions, hp.history_hidden)
+            CondNet::new(
+                &p,
+                kind,
+                &net,
+                outputs,
+                conditions,
+                hp.imitation.history_hidden,
+            )
         };
         let policy_vs = nn::VarStore::new(device);
         let policy = build(&policy_vs, cac_core::policy::ACTOR_PATH, NUM_ACTIONS as i64);
@@ -84,9 +91,9 @@ impl<'a> Imitation<'a> {
             .map(|d| (decode_state(&ds.city, d.states[0]), d.condition))
             .collect();
         Imitation {
-            opt_policy: Adam::new(&policy_vs, hp.ppo_lr, hp.adam_eps),
-            opt_value: Adam::new(&value_vs, hp.ppo_lr, hp.adam_eps),
-            opt_disc: Adam::new(&disc_vs, hp.disc_lr, hp.adam_eps),
+            opt_policy: Adam::new(&policy_vs, hp.imitation.ppo_lr, hp.common.adam_eps),
+            opt_value: Adam::new(&value_vs, hp.imitation.ppo_lr, hp.common.adam_eps),
+            opt_disc: Adam::new(&disc_vs, hp.imitation.disc_lr, hp.common.adam_eps),
             ds,
             demos,
             expert,
@@ -112,14 +119,17 @@ impl<'a> Imitation<'a> {
     /// Advantages and value targets of every rollout step, from the discriminator's rewards.
     fn advantages(&self, roll: &rollout::Rollouts, all: &Seq) -> (Tensor, Tensor, f64) {
         let (r, v) = tch::no_grad(|| {
-            let r = ppo::reward(&self.disc_logits(all, false), self.hp.reward_clip);
+            let r = ppo::reward(&self.disc_logits(all, false), self.hp.imitation.reward_clip);
             let v = self.value.forward(all, false).squeeze_dim(1);
             (r, v)
         });
         let mean_reward = r.mean(Kind::Float).double_value(&[]);
         let host = |t: Tensor| Vec::<f32>::try_from(t.to_device(Device::Cpu)).expect("floats");
         let (r, v) = (host(r), host(v));
-        let (gamma, clip) = (self.hp.gamma as f32, self.hp.reward_clip as f32);
+        let (gamma, clip) = (
+            self.hp.common.gamma as f32,
+            self.hp.imitation.reward_clip as f32,
+        );
         let (mut adv, mut ret) = (Vec::with_capacity(r.len()), Vec::with_capacity(r.len()));
         for (e, outcome) in roll.outcomes.iter().enumerate() {
             let (a, n) = (roll.episodes.episode_start(e), roll.episodes.episode_len(e));
@@ -135,7 +145,7 @@ impl<'a> Imitation<'a> {
                     -clip * (1.0 - gamma.powi(left)) / (1.0 - gamma).max(1e-6)
                 }
             };
-            let (ea, er) = ppo::gae(re, ve, after, gamma, self.hp.gae_lambda as f32);
+            let (ea, er) = ppo::gae(re, ve, after, gamma, self.hp.imitation.gae_lambda as f32);
             adv.extend(ea);
             ret.extend(er);
         }
@@ -174,7 +184,7 @@ impl Learner for Imitation<'_> {
     fn step(&mut self, step: u64) -> Vec<Tensor> {
         let mut rng = ChaCha8Rng::seed_from_u64(self.seed);
         rng.set_stream(step);
-        let n = self.hp.rollout_episodes;
+        let n = self.hp.imitation.rollout_episodes;
         let picks: Vec<usize> = (0..n)
             .map(|_| rng.random_range(0..self.starts.len()))
             .collect();
@@ -199,7 +209,7 @@ impl Learner for Imitation<'_> {
         let all = roll.episodes.all();
 
         let mut disc_loss = Tensor::from(0.0f32);
-        for _ in 0..self.hp.disc_steps {
+        for _ in 0..self.hp.imitation.disc_steps {
             let ids: Vec<usize> = (0..n)
                 .map(|_| rng.random_range(0..self.expert.len()))
                 .collect();
@@ -225,9 +235,9 @@ impl Learner for Imitation<'_> {
         let (mut policy_loss, mut value_loss) = (Tensor::from(0.0f32), Tensor::from(0.0f32));
         let mut entropies = Vec::new();
         let mut order: Vec<usize> = (0..roll.episodes.len()).collect();
-        for _ in 0..self.hp.ppo_epochs {
+        for _ in 0..self.hp.imitation.ppo_epochs {
             order.shuffle(&mut rng);
-            for chunk in order.chunks(self.hp.ppo_batch) {
+            for chunk in order.chunks(self.hp.imitation.ppo_batch) {
                 let s = roll.episodes.batch(chunk);
                 let logits = self.policy.forward(&s, true);
                 let logp = losses::q_of(&logits.log_softmax(-1, Kind::Float), &s.a);
@@ -236,13 +246,14 @@ impl Learner for Imitation<'_> {
                     &logp,
                     &old_logp.index_select(0, &s.idx),
                     &adv.index_select(0, &s.idx),
-                    self.hp.ppo_clip,
+                    self.hp.imitation.ppo_clip,
                 );
-                let loss = &surrogate - self.hp.entropy_coef * &entropy;
+                let loss = &surrogate - self.hp.imitation.entropy_coef * &entropy;
                 self.opt_policy.backward_step(&loss);
                 let v = self.value.forward(&s, true).squeeze_dim(1);
                 let vl = v.mse_loss(&ret.index_select(0, &s.idx), Reduction::Mean);
-                self.opt_value.backward_step(&(self.hp.value_coef * &vl));
+                self.opt_value
+                    .backward_step(&(self.hp.imitation.value_coef * &vl));
                 policy_loss = surrogate.detach();
                 value_loss = vl.detach();
                 entropies.push(entropy.detach());
@@ -266,7 +277,7 @@ impl Learner for Imitation<'_> {
     fn policy_head(&self) -> PolicyHead {
         match self.kind {
             Conditioning::History => PolicyHead::HistorySoftmax {
-                history_hidden: self.hp.history_hidden,
+                history_hidden: self.hp.imitation.history_hidden,
             },
             _ => PolicyHead::Softmax,
         }

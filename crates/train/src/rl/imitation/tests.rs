@@ -55,15 +55,13 @@ fn world() -> &'static (tempfile::TempDir, PathBuf) {
     })
 }
 
-fn small_net(hp: HyperParams) -> HyperParams {
-    HyperParams {
-        encoder: EncoderKind::Mlp,
-        hidden: 32,
-        history_hidden: 16,
-        threads: 1,
-        experts: 10,
-        ..hp
-    }
+fn small_net(mut hp: HyperParams) -> HyperParams {
+    hp.common.encoder = EncoderKind::Mlp;
+    hp.common.hidden = 32;
+    hp.imitation.history_hidden = 16;
+    hp.runtime.threads = 1;
+    hp.imitation.experts = 10;
+    hp
 }
 
 #[test]
@@ -154,11 +152,11 @@ fn fit_args(algo: Algo, data: &Path, out: &Path, steps: u64, rollouts: usize) ->
             ppo_batch: Some(16),
             ppo_lr: Some(1e-3),
             disc_lr: Some(1e-3),
-            encoder: Some(hp.encoder),
-            hidden: Some(hp.hidden),
-            history_hidden: Some(hp.history_hidden),
+            encoder: Some(hp.common.encoder),
+            hidden: Some(hp.common.hidden),
+            history_hidden: Some(hp.imitation.history_hidden),
             threads: Some(1),
-            experts: Some(hp.experts),
+            experts: Some(hp.imitation.experts),
             ..Default::default()
         },
     }
