@@ -32,7 +32,9 @@ fn bench_store(c: &mut Criterion, name: &str, url: &str, rt: &tokio::runtime::Ru
     });
     g.bench_function("live_rows_2000", |b| {
         b.iter(|| {
-            let live = rt.block_on(store.load_live_received_since(i64::MIN)).unwrap();
+            let live = rt
+                .block_on(store.load_live_received_since(i64::MIN))
+                .unwrap();
             assert!(live.len() >= ROWS as usize);
             live
         })

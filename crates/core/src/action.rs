@@ -70,10 +70,6 @@ impl Action {
         }
     }
 
-    pub fn is_move(self) -> bool {
-        !matches!(self, Action::Stay | Action::Pickup)
-    }
-
     /// The single-cell move from one cell to a neighbouring one (STAY when equal); None if not adjacent.
     pub fn between(from: (i32, i32), to: (i32, i32)) -> Option<Action> {
         let d = (to.0 - from.0, to.1 - from.1);

@@ -14,6 +14,11 @@ use crate::features::{FeatureSchema, Normalization};
 use crate::nn::NetConfig;
 
 pub const FORMAT_VERSION: u32 = 1;
+
+/// `name/version`: how a model version is named in responses, logs, tables and metrics.
+pub fn label(name: &str, version: &str) -> String {
+    format!("{name}/{version}")
+}
 pub const MANIFEST: &str = "manifest.json";
 pub const LATEST: &str = "latest";
 pub const ACTOR_FILE: &str = "actor.safetensors";
@@ -98,6 +103,11 @@ pub struct Manifest {
 }
 
 impl Manifest {
+    /// This version's [`label`].
+    pub fn label(&self) -> String {
+        label(&self.name, &self.version)
+    }
+
     fn check(&self, path: &Path) -> Result<(), CheckpointError> {
         let bad = |reason: String| CheckpointError::Manifest {
             path: path.display().to_string(),

@@ -130,7 +130,7 @@ impl Policy {
     }
 
     pub fn version(&self) -> String {
-        format!("{}/{}", self.manifest.name, self.manifest.version)
+        self.manifest.label()
     }
 
     pub fn device(&self) -> Device {
@@ -313,7 +313,7 @@ impl HistoryPolicy {
     }
 
     pub fn version(&self) -> String {
-        format!("{}/{}", self.manifest.name, self.manifest.version)
+        self.manifest.label()
     }
 
     /// Forgets every trajectory and starts `episodes` empty ones.

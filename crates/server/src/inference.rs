@@ -81,7 +81,7 @@ impl ActiveModel {
 
     /// `name/version`, as every response reports it.
     pub fn label(&self) -> String {
-        format!("{}/{}", self.name, self.version)
+        cac_core::checkpoint::label(&self.name, &self.version)
     }
 }
 

@@ -150,13 +150,6 @@ impl TrafficSnapshot {
         }
     }
 
-    /// Adds a profile value (tests and tools; the server builds snapshots from the store).
-    pub fn insert(&mut self, cell: Cell, t: TimeSlot, v: Traffic) {
-        Arc::make_mut(&mut self.profile)
-            .values
-            .insert(key_of(cell, t), v);
-    }
-
     pub fn profile(&self) -> &Arc<Profile> {
         &self.profile
     }
@@ -302,10 +295,6 @@ impl TrafficFeed {
 
     pub fn store(&self) -> &Store {
         &self.store
-    }
-
-    pub fn max_live_age(&self) -> Duration {
-        self.max_live_age
     }
 
     /// Asks the refresh task to reload now (after an ingest, so this server sees its own writes at once).

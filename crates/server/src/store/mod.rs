@@ -2,8 +2,7 @@
 //! with event times, in SQLite (embedded default, WAL) or PostgreSQL. Migrations run at connect. The request
 //! path never queries it: [`crate::snapshot`] keeps an in-memory copy.
 pub mod import;
-mod pg;
-mod sqlite;
+mod queries;
 
 use std::str::FromStr;
 use std::time::Duration;
@@ -15,6 +14,7 @@ use sqlx::sqlite::{
 use sqlx::{ConnectOptions, Connection};
 
 use cac_core::features::{Traffic, TRAFFIC_CHANNELS};
+use queries::{pg, sqlite};
 
 /// One profile row: the traffic of (row, col) at (slot, day).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -60,7 +60,7 @@ pub enum StoreError {
     Invalid(String),
 }
 
-/// A connection pool to either backend; every query exists once per dialect in `sqlite.rs` / `pg.rs`.
+/// A connection pool to either backend; every query is written once (`queries.rs`) and expanded per dialect.
 #[derive(Clone, Debug)]
 pub enum Store {
     Sqlite(SqlitePool),

@@ -3,7 +3,7 @@
 //! and the best candidate and checkpoint per algorithm (lowest validation seeking time) are written as the
 //! flags the reproduction trains every seed with. The test split is never read here.
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Parser;
@@ -194,11 +194,6 @@ fn markdown(all: &[Scored], chosen: &BTreeMap<String, Scored>) -> String {
         );
     }
     s
-}
-
-/// The chosen flags for `algo` written by a sweep in `dir`, if any.
-pub fn chosen_flags(dir: &Path, algo: &str) -> Option<String> {
-    std::fs::read_to_string(dir.join("chosen").join(format!("{algo}.args"))).ok()
 }
 
 #[cfg(test)]

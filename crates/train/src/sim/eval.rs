@@ -245,7 +245,7 @@ pub fn row_for(
     model: &std::path::Path,
 ) -> anyhow::Result<serde_json::Value> {
     let version = cac_core::checkpoint::read_verified(&cac_core::checkpoint::resolve(model)?)?;
-    let label = format!("{}/{}", version.name, version.version);
+    let label = version.label();
     let text = std::fs::read_to_string(table_json)
         .with_context(|| format!("reading {}", table_json.display()))?;
     let table: serde_json::Value = serde_json::from_str(&text)?;

@@ -42,7 +42,7 @@ impl Model {
 
     pub fn version(&self) -> String {
         let m = self.manifest();
-        format!("{}/{}", m.name, m.version)
+        m.label()
     }
 }
 
