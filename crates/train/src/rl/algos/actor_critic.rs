@@ -341,18 +341,7 @@ fn side_by_side(
 }
 
 impl Learner for ActorCritic {
-    fn stat_names(&self) -> &'static [&'static str] {
-        &Self::STATS
-    }
-
-    fn step(&mut self, step: u64) -> Vec<Tensor> {
-        let b = self.data.sample(step);
-        self.update(&b, step)
-    }
-
-    fn samples(&self) -> i64 {
-        self.data.transitions()
-    }
+    offline_steps!();
 
     fn served(&self) -> NamedTensors {
         renamed(&self.actor_vs, "actor", "actor")

@@ -31,8 +31,8 @@ impl BehaviourCloning {
         }
     }
 
-    /// One cross-entropy step on `b`; the scalars of [`Self::STATS`].
-    pub fn update(&mut self, b: &Batch) -> Vec<Tensor> {
+    /// One cross-entropy step on `b` (BC has no step-dependent schedule); the scalars of [`Self::STATS`].
+    pub fn update(&mut self, b: &Batch, _step: u64) -> Vec<Tensor> {
         let logits = self.actor.forward(&b.s, true);
         let loss = losses::bc_loss(&logits, &b.a);
         self.opt.backward_step(&loss);
@@ -41,18 +41,7 @@ impl BehaviourCloning {
 }
 
 impl Learner for BehaviourCloning {
-    fn stat_names(&self) -> &'static [&'static str] {
-        &Self::STATS
-    }
-
-    fn step(&mut self, step: u64) -> Vec<Tensor> {
-        let b = self.data.sample(step);
-        self.update(&b)
-    }
-
-    fn samples(&self) -> i64 {
-        self.data.transitions()
-    }
+    offline_steps!();
 
     fn served(&self) -> NamedTensors {
         renamed(&self.vs, "actor", "actor")

@@ -54,18 +54,7 @@ impl DiscreteCql {
 }
 
 impl Learner for DiscreteCql {
-    fn stat_names(&self) -> &'static [&'static str] {
-        &Self::STATS
-    }
-
-    fn step(&mut self, step: u64) -> Vec<Tensor> {
-        let b = self.data.sample(step);
-        self.update(&b, step)
-    }
-
-    fn samples(&self) -> i64 {
-        self.data.transitions()
-    }
+    offline_steps!();
 
     fn served(&self) -> NamedTensors {
         renamed(&self.q.online.vs, "q0", "actor")

@@ -1,6 +1,25 @@
 //! The offline algorithms: each is a small update rule over the shared networks ([`cac_core::nn::PolicyNet`]),
 //! critics, losses and optimiser, and a [`Learner`] that applies it to each step's minibatch; the trainer loop,
 //! checkpoints and progress reporting are common to all.
+/// The `Learner` methods every offline algorithm shares, written once: its `STATS`, one `update` on the step's
+/// seeded minibatch, and its buffer's size (each algorithm holds its `data: Minibatches`).
+macro_rules! offline_steps {
+    () => {
+        fn stat_names(&self) -> &'static [&'static str] {
+            &Self::STATS
+        }
+
+        fn step(&mut self, step: u64) -> Vec<Tensor> {
+            let b = self.data.sample(step);
+            self.update(&b, step)
+        }
+
+        fn samples(&self) -> i64 {
+            self.data.transitions()
+        }
+    };
+}
+
 mod actor_critic;
 mod bc;
 mod cql;
