@@ -20,6 +20,7 @@ use cac_serve::serve::core::{ObservationInput, PolicyCore, StateQuery};
 use cac_serve::serve::{ServeConfig, Server};
 
 const MODEL: &str = "models/default";
+const INGEST_TOKEN: &str = "bench-ingest-token-0123456789";
 
 /// Queries spread over the city's accessible cells, at one time.
 fn queries(city: &City, n: usize) -> Vec<StateQuery> {
@@ -44,8 +45,11 @@ async fn fill_live_traffic(core: &PolicyCore, city: &City) {
             values: [Some(3.0), Some(40.0), Some(25.0), Some(6.0)],
         })
         .collect();
-    for chunk in obs.chunks(core.options().max_observations_per_request) {
-        core.ingest(chunk).await.expect("ingest");
+    let authorization = format!("Bearer {INGEST_TOKEN}");
+    for chunk in obs.chunks(ServeConfig::default().max_observations_per_request) {
+        core.ingest(Some(&authorization), chunk)
+            .await
+            .expect("ingest");
     }
     let want = obs.len();
     for _ in 0..200 {
@@ -64,6 +68,7 @@ fn bench(c: &mut Criterion) {
     let db = format!("sqlite://{}", dir.path().join("traffic.sqlite").display());
     let mut config = ServeConfig::ephemeral(MODEL, db);
     config.device = "cpu".into();
+    config.ingest_token = Some(INGEST_TOKEN.parse().unwrap());
     let handle = rt.block_on(Server::start(config)).expect("server starts");
     let core = handle.core.clone();
     let city = core.active_model().city.clone();

@@ -270,16 +270,44 @@ async fn bad_checkpoints_are_refused_and_the_old_model_keeps_serving() {
     assert_eq!(served_version(&s).await, "m/v1");
 }
 
-#[tokio::test]
-async fn load_latest_rollback_and_a_model_for_another_city() {
-    let s = common::start_server(|_, _| {}).await;
-    let models = s.models();
-    // A second model trained for a city 1 degree further north.
+/// A city 1 degree north of the test city, with another grid too.
+fn north_city() -> City {
     let mut city: Value = serde_json::from_str(&common::tiny_city().to_json()).unwrap();
     city["name"] = json!("north");
     city["bbox"]["min_lat"] = json!(23.5);
     city["bbox"]["max_lat"] = json!(23.5 + 6.0 * 0.009);
-    let north = City::from_json(&city.to_string()).unwrap();
+    City::from_json(&city.to_string()).unwrap()
+}
+
+#[tokio::test]
+async fn a_model_for_another_city_is_refused_by_default_naming_what_differs() {
+    let s = common::start_server(|_, _| {}).await;
+    common::write_random_actor_for(&s.models(), "north", "n1", 5, north_city());
+    let (status, body) = load(&s, "north", "n1").await;
+    assert_eq!(status, 422, "{body}");
+    let error = body["error"].as_str().unwrap();
+    assert!(
+        error.contains("bounding box") && error.contains("--allow-other-city"),
+        "{error}"
+    );
+    let mut grpc = admin_grpc(&s).await;
+    let err = grpc
+        .load_model(LoadModelRequest {
+            name: "north".into(),
+            version: "n1".into(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), tonic::Code::FailedPrecondition);
+    assert_eq!(served_version(&s).await, "m/v1");
+}
+
+#[tokio::test]
+async fn load_latest_rollback_and_a_model_for_another_city() {
+    // A server told it serves several cities.
+    let s = common::start_server(|_, c| c.allow_other_city = true).await;
+    let models = s.models();
+    let north = north_city();
     common::write_random_actor_for(&models, "north", "n1", 5, north.clone());
     let mut grpc = admin_grpc(&s).await;
     let info = grpc

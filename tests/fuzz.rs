@@ -291,7 +291,7 @@ proptest! {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn http_server_answers_every_fuzzed_body_without_a_5xx() {
     let server = common::start_server(|_, _| {}).await;
-    let client = reqwest::Client::new();
+    let client = common::ingest_client();
     let mut runner = proptest::test_runner::TestRunner::default();
     let bodies = prop_oneof![
         action_body().prop_map(|v| ("/v1/action", v.to_string().into_bytes())),

@@ -210,7 +210,7 @@ async fn batch_of_states_and_its_limits() {
 async fn bad_input_gets_a_json_error_naming_the_field() {
     let s = start().await;
     let base = &s.http;
-    let client = reqwest::Client::new();
+    let client = common::ingest_client();
     let cases = [
         (
             json!({ "lat": 22.52, "lng": 114.01, "timestamp": "yesterday" }),

@@ -10,7 +10,7 @@ use cac_serve::dataset::{Split, TrafficTable};
 use cac_serve::features::{build_raw, FEATURE_LEN};
 use cac_serve::policy::Policy;
 use cac_serve::serve::core::{action_mask, StateQuery};
-use cac_serve::serve::store::{ProfileRow, Store};
+use cac_serve::serve::store::{LiveRow, ProfileRow, Store};
 use chrono::{DateTime, TimeZone, Utc};
 use serde_json::{json, Value};
 
@@ -198,7 +198,7 @@ async fn live_then_stale(s: &common::TestServer, store: &Store) {
         (2.0, "profile", 0, 0)
     );
 
-    let client = reqwest::Client::new();
+    let client = common::ingest_client();
     let post = |body: Value| {
         let client = client.clone();
         let url = format!("{}/v1/traffic", s.http);
@@ -208,16 +208,31 @@ async fn live_then_stale(s: &common::TestServer, store: &Store) {
             resp.json::<Value>().await.unwrap()
         }
     };
-    // Last week's live value for the same (cell, slot, day) is stale: the profile is used and it is reported.
+    // Last week's value for the same (cell, slot, day) is older than the live retention: not written.
     let week_ago = (t0 - chrono::Duration::days(7)).timestamp();
     let v = post(
-        json!({ "observations": [{ "row": 2, "col": 3, "event_time": week_ago, "demand": 99.0 }] }),
+        json!({ "observations": [{ "row": 2, "col": 3, "event_time": week_ago, "demand": 9.0 }] }),
     )
     .await;
     assert_eq!(
-        (v["accepted"].as_u64(), v["ignored_older"].as_u64()),
-        (Some(1), Some(0))
+        (
+            v["accepted"].as_u64(),
+            v["ignored_older"].as_u64(),
+            v["ignored_expired"].as_u64()
+        ),
+        (Some(0), Some(0), Some(1))
     );
+    // A value that aged past the live age limit (600 s) but not the retention (1200 s) is stale: the
+    // profile is used and it is reported.
+    let aged = LiveRow {
+        row: 2,
+        col: 3,
+        slot: slot.slot,
+        day: slot.day,
+        event_time_ms: (t0 - chrono::Duration::seconds(700)).timestamp_millis(),
+        values: [Some(99.0), None, None, None],
+    };
+    assert_eq!(store.upsert_live(&[aged]).await.unwrap().accepted, 1);
     let (lat, lng) = common::center(2, 3);
     let decision = common::eventually(|| async {
         let v: Value = client
@@ -305,9 +320,9 @@ async fn grpc_ingest_writes_the_same_store() {
         wait_minutes: None,
     };
     let r = client
-        .ingest_traffic(IngestTrafficRequest {
+        .ingest_traffic(common::with_ingest_token(IngestTrafficRequest {
             observations: vec![obs(3.0, 2), obs(1.0, 1)],
-        })
+        }))
         .await
         .unwrap()
         .into_inner();
@@ -320,12 +335,12 @@ async fn grpc_ingest_writes_the_same_store() {
     .await;
     assert_eq!(f[75 + 12], 30.0);
     let bad = client
-        .ingest_traffic(IngestTrafficRequest {
+        .ingest_traffic(common::with_ingest_token(IngestTrafficRequest {
             observations: vec![TrafficObservation {
                 row: 99,
                 ..obs(1.0, 0)
             }],
-        })
+        }))
         .await
         .unwrap_err();
     assert_eq!(bad.code(), tonic::Code::InvalidArgument);

@@ -113,6 +113,26 @@ pub fn write_random_actor_for(
 }
 
 pub const ADMIN_TOKEN: &str = "test-admin-token-0123456789";
+pub const INGEST_TOKEN: &str = "test-ingest-token-0123456789";
+
+/// A gRPC request carrying the test ingest token.
+pub fn with_ingest_token<T>(message: T) -> tonic::Request<T> {
+    let mut r = tonic::Request::new(message);
+    let value = format!("Bearer {INGEST_TOKEN}").parse().unwrap();
+    r.metadata_mut().insert("authorization", value);
+    r
+}
+
+/// An HTTP client that presents the test ingest token on every request.
+pub fn ingest_client() -> reqwest::Client {
+    let mut headers = reqwest::header::HeaderMap::new();
+    let value = format!("Bearer {INGEST_TOKEN}").parse().unwrap();
+    headers.insert(reqwest::header::AUTHORIZATION, value);
+    reqwest::Client::builder()
+        .default_headers(headers)
+        .build()
+        .unwrap()
+}
 
 /// A server on ephemeral loopback ports over a fresh SQLite file, serving `<dir>/models/m/v1`.
 pub struct TestServer {
@@ -149,7 +169,8 @@ pub async fn start_server(
     let db_url = format!("sqlite://{}", dir.path().join("traffic.sqlite").display());
     let mut config = cac_serve::serve::ServeConfig::ephemeral(models.join("m"), db_url.clone());
     config.model_dir = models;
-    config.admin_token = Some(ADMIN_TOKEN.into());
+    config.admin_token = Some(ADMIN_TOKEN.parse().unwrap());
+    config.ingest_token = Some(INGEST_TOKEN.parse().unwrap());
     config.refresh_interval_ms = 50;
     config.device = "cpu".into();
     config.shutdown_grace_secs = 5;

@@ -151,9 +151,12 @@ pub fn build_raw(
         for j in 0..SIDE {
             let dr = 2 - i as i32;
             let dc = j as i32 - 2;
+            // A non-finite value (a broken or hostile store row) is never fed to the network: the cell
+            // counts as missing, as one without data does.
             let value = city
                 .offset(cell, dr, dc)
-                .and_then(|n| traffic.traffic(n, t));
+                .and_then(|n| traffic.traffic(n, t))
+                .filter(|tr| tr.iter().all(|v| v.is_finite()));
             match value {
                 Some(tr) => {
                     for (ch, v) in tr.iter().enumerate() {
@@ -197,6 +200,33 @@ mod tests {
         assert_eq!(f[25 + 2 * 5 + 2], 0.0);
         // Bottom two rows and left two columns are outside the grid: 25 - 9 inside.
         assert_eq!(gaps.missing, 16);
+    }
+
+    #[test]
+    fn a_non_finite_traffic_value_counts_as_missing_and_is_not_written() {
+        struct Poisoned;
+        impl TrafficLookup for Poisoned {
+            fn traffic(&self, cell: Cell, _t: TimeSlot) -> Option<Traffic> {
+                let bad = if cell.row == 1 {
+                    f32::INFINITY
+                } else {
+                    f32::NAN
+                };
+                Some([bad, 1.0, 30.0, 2.0])
+            }
+        }
+        let city = tiny_city();
+        let mut f = vec![0.0; FEATURE_LEN];
+        let gaps = build_raw(
+            &city,
+            &Poisoned,
+            Cell { row: 0, col: 0 },
+            TimeSlot { slot: 10, day: 3 },
+            &mut f,
+        );
+        assert_eq!(gaps.missing, 25);
+        assert!(f.iter().all(|v| v.is_finite()));
+        assert!(f[25..].iter().all(|&v| v == 0.0));
     }
 
     #[test]

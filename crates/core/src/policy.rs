@@ -12,6 +12,8 @@ use crate::nn::{FoldedNet, HistoryEncoder, HostNet, PolicyNet};
 
 mod heads;
 
+pub use heads::non_finite_rows;
+
 /// Variable-store path of the actor (or, for Q-value policies, the Q network that is served).
 pub const ACTOR_PATH: &str = "actor";
 

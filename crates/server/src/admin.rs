@@ -1,20 +1,18 @@
 //! The admin listener: HTTP admin routes and gRPC `cac.v1.AdminService` on one port (HTTP/1 and h2c), all
-//! behind `Authorization: Bearer $CAC_ADMIN_TOKEN`, compared in constant time.
+//! behind `Authorization: Bearer $CAC_ADMIN_TOKEN` ([`crate::auth`]).
 use std::sync::Arc;
 
 use axum::extract::rejection::JsonRejection;
-use axum::extract::{Request, State};
-use axum::http::{header, HeaderValue, StatusCode};
-use axum::middleware::{self, Next};
-use axum::response::{IntoResponse, Response};
+use axum::extract::State;
+use axum::http::StatusCode;
+use axum::middleware;
 use axum::routing::{get, post};
 use axum::{Json, Router};
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
-use subtle::ConstantTimeEq;
 use tonic::Status;
 
 use crate::api::{self, ApiError, RouteTable};
+use crate::auth::{Credential, Secret};
 use crate::grpc_metrics::GrpcMetricsLayer;
 use crate::models::{AdminError, ModelInfo, ModelRegistry};
 use crate::proto as pb;
@@ -167,48 +165,8 @@ impl pb::admin_service_server::AdminService for AdminGrpc {
     }
 }
 
-/// The sha256 of the expected token (so the comparison is constant-time and length-independent).
-#[derive(Clone)]
-struct Token([u8; 32]);
-
-fn digest(s: &[u8]) -> [u8; 32] {
-    Sha256::digest(s).into()
-}
-
-async fn require_token(State(token): State<Token>, req: Request, next: Next) -> Response {
-    let presented = req
-        .headers()
-        .get(header::AUTHORIZATION)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix("Bearer "))
-        .map(|t| digest(t.trim().as_bytes()));
-    let ok = presented.is_some_and(|d| bool::from(d.ct_eq(&token.0)));
-    if ok {
-        return next.run(req).await;
-    }
-    let why = if presented.is_none() {
-        "missing bearer token"
-    } else {
-        "invalid bearer token"
-    };
-    tracing::warn!(uri = %req.uri(), why, "admin request refused");
-    let is_grpc = req
-        .headers()
-        .get(header::CONTENT_TYPE)
-        .and_then(|v| v.to_str().ok())
-        .is_some_and(|v| v.starts_with("application/grpc"));
-    if is_grpc {
-        return Status::unauthenticated(why).into_http::<axum::body::Body>();
-    }
-    let mut resp =
-        ApiError::new(StatusCode::UNAUTHORIZED, why, Some("authorization")).into_response();
-    resp.headers_mut()
-        .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
-    resp
-}
-
 /// The admin router: HTTP admin routes plus the gRPC AdminService, all behind the token.
-pub fn router(models: Arc<ModelRegistry>, token: &str, body_limit: usize) -> Router {
+pub fn router(models: Arc<ModelRegistry>, token: &Secret, body_limit: usize) -> Router {
     let grpc = tonic::service::Routes::new(pb::admin_service_server::AdminServiceServer::new(
         AdminGrpc {
             models: models.clone(),
@@ -218,8 +176,8 @@ pub fn router(models: Arc<ModelRegistry>, token: &str, body_limit: usize) -> Rou
     .layer(GrpcMetricsLayer);
     let http = admin_routes().tracked().with_state(models);
     let guarded = http.merge(grpc).layer(middleware::from_fn_with_state(
-        Token(digest(token.as_bytes())),
-        require_token,
+        Credential::new(token),
+        api::require_credential,
     ));
     api::with_common_layers(guarded, body_limit)
 }

@@ -5,7 +5,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use axum::extract::rejection::JsonRejection;
-use axum::extract::{DefaultBodyLimit, MatchedPath, Request};
+use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
 use axum::http::{header, HeaderValue, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
@@ -16,7 +16,8 @@ use tower::ServiceBuilder;
 use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
 use tower_http::trace::TraceLayer;
 
-use crate::core::ServeError;
+use crate::auth::{Credential, Refusal};
+use crate::error::ServeError;
 use crate::metrics;
 
 #[derive(Debug, Serialize, Deserialize, utoipa::ToSchema)]
@@ -49,11 +50,17 @@ impl From<ServeError> for ApiError {
         let status = match &e {
             ServeError::BadInput { .. } => StatusCode::UNPROCESSABLE_ENTITY,
             ServeError::TooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
-            ServeError::Overloaded => StatusCode::TOO_MANY_REQUESTS,
+            ServeError::Overloaded | ServeError::RateLimited => StatusCode::TOO_MANY_REQUESTS,
+            ServeError::Unauthenticated(_) => StatusCode::UNAUTHORIZED,
+            ServeError::Forbidden(_) => StatusCode::FORBIDDEN,
             ServeError::Timeout => StatusCode::GATEWAY_TIMEOUT,
             ServeError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
         };
-        ApiError::new(status, e.to_string(), e.field())
+        let field = match &e {
+            ServeError::Unauthenticated(_) => Some("authorization"),
+            _ => e.field(),
+        };
+        ApiError::new(status, e.to_string(), field)
     }
 }
 
@@ -109,7 +116,39 @@ impl IntoResponse for ApiError {
             resp.headers_mut()
                 .insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
         }
+        if self.status == StatusCode::UNAUTHORIZED {
+            resp.headers_mut()
+                .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+        }
         resp
+    }
+}
+
+/// A refused credential as the answer to a request: gRPC's UNAUTHENTICATED to a gRPC call, else a 401
+/// JSON error with `WWW-Authenticate: Bearer`.
+fn refusal_response(why: Refusal, headers: &axum::http::HeaderMap) -> Response {
+    let is_grpc = headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.starts_with("application/grpc"));
+    if is_grpc {
+        return why.status().into_http::<axum::body::Body>();
+    }
+    ApiError::from(ServeError::Unauthenticated(why)).into_response()
+}
+
+/// Middleware: lets a request through only with `credential` (axum `from_fn_with_state`).
+pub async fn require_credential(
+    State(credential): State<Credential>,
+    req: Request,
+    next: Next,
+) -> Response {
+    match credential.check_headers(req.headers()) {
+        Ok(()) => next.run(req).await,
+        Err(why) => {
+            tracing::warn!(uri = %req.uri(), why = why.as_str(), "request refused");
+            refusal_response(why, req.headers())
+        }
     }
 }
 

@@ -4,6 +4,8 @@ use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::time::Duration;
 
+use crate::auth::{Secret, MIN_SECRET_LEN};
+
 /// `cac-server [serve]` flags. [`ServeConfig::default`] equals the command line with no flags and no env.
 #[derive(clap::Args, Debug, Clone, PartialEq)]
 pub struct ServeConfig {
@@ -26,9 +28,23 @@ pub struct ServeConfig {
     /// Admin listener (HTTP admin routes and gRPC AdminService); keep it on loopback or a private network.
     #[arg(long, env = "CAC_ADMIN_ADDR", default_value = "127.0.0.1:9090")]
     pub admin_addr: SocketAddr,
-    /// Bearer token for the admin listener; admin is disabled when unset.
+    /// Bearer token for the admin listener; admin is disabled when neither it nor `--admin-token-file` is
+    /// set. Prefer the file (or the environment): a flag's value is visible to anyone who can run `ps`.
     #[arg(long, env = "CAC_ADMIN_TOKEN", hide_env_values = true)]
-    pub admin_token: Option<String>,
+    pub admin_token: Option<Secret>,
+    /// A file holding the admin token (a mounted Secret); wins over `--admin-token`.
+    #[arg(long, env = "CAC_ADMIN_TOKEN_FILE")]
+    pub admin_token_file: Option<PathBuf>,
+    /// Bearer token that `POST /v1/traffic` and gRPC `IngestTraffic` require; ingestion is refused when
+    /// neither it nor `--ingest-token-file` is set.
+    #[arg(long, env = "CAC_INGEST_TOKEN", hide_env_values = true)]
+    pub ingest_token: Option<Secret>,
+    /// A file holding the ingest token; wins over `--ingest-token`.
+    #[arg(long, env = "CAC_INGEST_TOKEN_FILE")]
+    pub ingest_token_file: Option<PathBuf>,
+    /// Observations per second the ingest credential may write (a token bucket holding one full batch).
+    #[arg(long, env = "CAC_INGEST_RATE", default_value_t = 20_000)]
+    pub ingest_rate: u32,
     /// Most states in one forward pass (1 turns batching off).
     #[arg(long, env = "CAC_MAX_BATCH", default_value_t = 64)]
     pub max_batch: usize,
@@ -43,6 +59,10 @@ pub struct ServeConfig {
     /// which serves more states per second at saturation.
     #[arg(long, env = "CAC_INLINE_STATES", default_value_t = 8)]
     pub inline_states: usize,
+    /// States admitted and not yet answered (inline or queued) beyond which requests are refused at once
+    /// with 429 / RESOURCE_EXHAUSTED: the admission limit in front of every inference path.
+    #[arg(long, env = "CAC_MAX_IN_FLIGHT_STATES", default_value_t = 1024)]
+    pub max_in_flight_states: usize,
     /// Per-request deadline for inference, in milliseconds (504 / DEADLINE_EXCEEDED past it).
     #[arg(long, env = "CAC_REQUEST_TIMEOUT_MS", default_value_t = 2000)]
     pub request_timeout_ms: u64,
@@ -71,9 +91,24 @@ pub struct ServeConfig {
     /// Live values older than this fall back to the historical profile.
     #[arg(long, env = "CAC_MAX_LIVE_AGE_SECS", default_value_t = 900)]
     pub max_live_age_secs: u64,
+    /// Let an admin load a model trained for another city (grid, bounding box or time zone) than the
+    /// serving one; by default such a load is refused, since every request of the fleet would then fail.
+    #[arg(long, env = "CAC_ALLOW_OTHER_CITY")]
+    pub allow_other_city: bool,
     /// Serve the raw distribution, without masking moves that leave the grid or enter inaccessible cells.
     #[arg(long, env = "CAC_NO_ACTION_MASK")]
     pub no_action_mask: bool,
+    /// On shutdown, how long the server keeps serving while reporting not ready (so a load balancer takes
+    /// it out of rotation) before it stops accepting.
+    #[arg(long, env = "CAC_SHUTDOWN_DRAIN_SECS", default_value_t = 5)]
+    pub shutdown_drain_secs: u64,
+    /// Most open connections per HTTP listener; further ones wait in the accept backlog.
+    #[arg(long, env = "CAC_MAX_CONNECTIONS", default_value_t = 10_000)]
+    pub max_connections: usize,
+    /// How long a client may take to send a request's headers, and an idle keep-alive connection may
+    /// stay open, in seconds (a slowloris client is cut off after it).
+    #[arg(long, env = "CAC_HEADER_TIMEOUT_SECS", default_value_t = 10)]
+    pub header_timeout_secs: u64,
     /// How long shutdown waits for in-flight requests and streams before closing them.
     #[arg(long, env = "CAC_SHUTDOWN_GRACE_SECS", default_value_t = 10)]
     pub shutdown_grace_secs: u64,
@@ -93,10 +128,15 @@ impl Default for ServeConfig {
             grpc_addr: ([127, 0, 0, 1], 50051).into(),
             admin_addr: ([127, 0, 0, 1], 9090).into(),
             admin_token: None,
+            admin_token_file: None,
+            ingest_token: None,
+            ingest_token_file: None,
+            ingest_rate: 20_000,
             max_batch: 64,
             max_wait_us: 0,
             queue_capacity: 4096,
             inline_states: 8,
+            max_in_flight_states: 1024,
             request_timeout_ms: 2000,
             torch_threads: 1,
             device: "auto".into(),
@@ -105,7 +145,11 @@ impl Default for ServeConfig {
             body_limit_bytes: 1 << 20,
             refresh_interval_ms: 1000,
             max_live_age_secs: 900,
+            allow_other_city: false,
             no_action_mask: false,
+            shutdown_drain_secs: 5,
+            max_connections: 10_000,
+            header_timeout_secs: 10,
             shutdown_grace_secs: 10,
             log_json: false,
         }
@@ -122,6 +166,7 @@ impl ServeConfig {
             http_addr: any,
             grpc_addr: any,
             admin_addr: any,
+            shutdown_drain_secs: 0,
             ..ServeConfig::default()
         }
     }
@@ -139,6 +184,16 @@ impl ServeConfig {
 
     pub fn device(&self) -> Result<tch::Device, String> {
         cac_core::device::parse(&self.device)
+    }
+
+    /// The admin token: from `--admin-token-file` when given, else `--admin-token`.
+    pub fn admin_secret(&self) -> Result<Option<Secret>, String> {
+        secret(&self.admin_token, &self.admin_token_file)
+    }
+
+    /// The ingest token: from `--ingest-token-file` when given, else `--ingest-token`.
+    pub fn ingest_secret(&self) -> Result<Option<Secret>, String> {
+        secret(&self.ingest_token, &self.ingest_token_file)
     }
 
     pub fn request_timeout(&self) -> Duration {
@@ -164,16 +219,30 @@ impl ServeConfig {
                 "--max-states-per-request and --max-observations-per-request must be >= 1".into(),
             );
         }
+        if self.max_in_flight_states < self.max_states_per_request {
+            return Err(
+                "--max-in-flight-states must be at least --max-states-per-request (or a full request could never be admitted)"
+                    .into(),
+            );
+        }
         if self.refresh_interval_ms == 0 {
             return Err("--refresh-interval-ms must be at least 1".into());
         }
         if self.body_limit_bytes < 1024 {
             return Err("--body-limit-bytes must be at least 1024".into());
         }
-        if let Some(t) = &self.admin_token {
-            if t.len() < 16 {
-                return Err("CAC_ADMIN_TOKEN must be at least 16 characters".into());
+        for (name, secret) in [
+            ("the admin token", self.admin_secret()?),
+            ("the ingest token", self.ingest_secret()?),
+        ] {
+            if secret.is_some_and(|s| s.len() < MIN_SECRET_LEN) {
+                return Err(format!(
+                    "{name} must be at least {MIN_SECRET_LEN} characters"
+                ));
             }
+        }
+        if self.ingest_rate == 0 {
+            return Err("--ingest-rate must be at least 1".into());
         }
         let url = self.store_url();
         if !(url.starts_with("sqlite:")
@@ -186,6 +255,13 @@ impl ServeConfig {
             ));
         }
         self.device().map(|_| ())
+    }
+}
+
+fn secret(value: &Option<Secret>, file: &Option<PathBuf>) -> Result<Option<Secret>, String> {
+    match file {
+        Some(path) => Secret::from_file(path).map(Some),
+        None => Ok(value.clone().filter(|s| !s.is_empty())),
     }
 }
 
@@ -224,5 +300,25 @@ mod tests {
             ..ServeConfig::default()
         };
         assert!(c.validate().unwrap_err().contains("--database-url"));
+        let c = ServeConfig {
+            ingest_token: Some("short".parse().unwrap()),
+            ..ServeConfig::default()
+        };
+        assert!(c.validate().unwrap_err().contains("ingest token"));
+    }
+
+    #[test]
+    fn a_token_file_wins_and_is_trimmed() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("token");
+        std::fs::write(&file, "from-the-file-0123456789\n").unwrap();
+        let c = ServeConfig {
+            admin_token: Some("from-the-flag-0123456789".parse().unwrap()),
+            admin_token_file: Some(file),
+            ..ServeConfig::default()
+        };
+        let s = c.admin_secret().unwrap().unwrap();
+        assert_eq!(s.expose(), "from-the-file-0123456789");
+        assert!(!format!("{c:?}").contains("from-the-flag"));
     }
 }

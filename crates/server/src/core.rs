@@ -3,6 +3,7 @@
 //! snapshot, mask impossible moves, infer (the inference module decides inline or batched), and optionally
 //! sample. Traffic ingest and readiness live here too; the model registry ([`crate::models`]) owns the model.
 use std::borrow::Cow;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -11,17 +12,17 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::inference::{ActiveModel, InferenceError, Inferred};
+pub use crate::error::ServeError;
+use crate::inference::{ActiveModel, Inferred};
+pub use crate::ingest::ObservationInput;
+use crate::ingest::{self, IngestGate};
 use crate::metrics;
 use crate::models::ModelRegistry;
 use crate::snapshot::{FeatureSource, TrafficFeed};
-use crate::store::{IngestOutcome, LiveRow};
+use crate::store::IngestOutcome;
 use cac_core::action::{Action, NUM_ACTIONS};
 use cac_core::city::{Cell, City, TimeSlot};
-use cac_core::features::{build_raw, FEATURE_LEN, TRAFFIC_CHANNELS, TRAFFIC_NAMES};
-
-/// Event times further ahead of the server clock than this are refused (they would shadow real data).
-pub const MAX_FUTURE_SKEW: Duration = Duration::from_secs(300);
+use cac_core::features::{build_raw, FEATURE_LEN};
 
 /// A vehicle's state as the adapters hand it over (already decoded from JSON or protobuf).
 #[derive(Debug, Clone)]
@@ -84,67 +85,6 @@ pub struct Decision {
     pub features: FeatureReport,
 }
 
-/// One live observation as the adapters decode it (the time already parsed).
-#[derive(Debug, Clone)]
-pub struct ObservationInput {
-    pub row: i64,
-    pub col: i64,
-    pub event_time: DateTime<Utc>,
-    /// demand, volume, speed_kmh, wait_minutes; `None` = not observed.
-    pub values: [Option<f64>; TRAFFIC_CHANNELS],
-}
-
-#[derive(Debug, thiserror::Error)]
-pub enum ServeError {
-    #[error("{message}")]
-    BadInput { field: String, message: String },
-    #[error("{message}")]
-    TooLarge { field: String, message: String },
-    #[error("the server is overloaded; retry later")]
-    Overloaded,
-    #[error("inference did not finish within the request deadline")]
-    Timeout,
-    #[error("{0}")]
-    Unavailable(String),
-}
-
-impl ServeError {
-    pub fn bad(field: impl Into<String>, message: impl Into<String>) -> ServeError {
-        ServeError::BadInput {
-            field: field.into(),
-            message: message.into(),
-        }
-    }
-
-    /// The same error with its field prefixed (`states[3].` + `lat`).
-    pub fn within(self, prefix: &str) -> ServeError {
-        match self {
-            ServeError::BadInput { field, message } => ServeError::BadInput {
-                field: format!("{prefix}.{field}"),
-                message,
-            },
-            other => other,
-        }
-    }
-
-    pub fn field(&self) -> Option<&str> {
-        match self {
-            ServeError::BadInput { field, .. } | ServeError::TooLarge { field, .. } => Some(field),
-            _ => None,
-        }
-    }
-}
-
-impl From<InferenceError> for ServeError {
-    fn from(e: InferenceError) -> ServeError {
-        match e {
-            InferenceError::Overloaded => ServeError::Overloaded,
-            InferenceError::Timeout => ServeError::Timeout,
-            InferenceError::Stopped => ServeError::Unavailable(e.to_string()),
-        }
-    }
-}
-
 /// A state ready for inference: the model that will answer it, its features (raw, before normalisation),
 /// its action mask and what the features were built from.
 #[derive(Debug, Clone)]
@@ -164,22 +104,42 @@ pub struct CoreOptions {
     pub mask_actions: bool,
     pub request_timeout: Duration,
     pub max_states_per_request: usize,
-    pub max_observations_per_request: usize,
 }
 
+/// What `/readyz` and gRPC health both report (one function decides: [`PolicyCore::readiness`]).
 #[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct Readiness {
+    /// In rotation: a model serves and the inference thread runs, and the server is not draining.
     pub ready: bool,
+    /// `ready`; `degraded` (still ready: serving on the last snapshot because the store cannot be read);
+    /// `not_ready`; or `draining` (shutting down).
+    pub status: ReadyStatus,
     pub model_version: String,
     pub city: String,
     pub store: String,
     pub store_error: Option<String>,
+    /// Seconds since the traffic snapshot last refreshed from the store.
+    pub snapshot_age_seconds: Option<f64>,
+    /// Why the server is not ready or degraded (empty when ready).
+    pub reasons: Vec<String>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, utoipa::ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ReadyStatus {
+    Ready,
+    Degraded,
+    NotReady,
+    Draining,
 }
 
 pub struct PolicyCore {
     models: Arc<ModelRegistry>,
     traffic: Arc<TrafficFeed>,
     options: CoreOptions,
+    ingest: IngestGate,
+    /// Set when shutdown begins: readiness turns false while requests are still served.
+    draining: AtomicBool,
 }
 
 /// Maps a query to its cell and slot in `city`, or says which field is wrong.
@@ -245,12 +205,20 @@ impl PolicyCore {
         models: Arc<ModelRegistry>,
         traffic: Arc<TrafficFeed>,
         options: CoreOptions,
+        ingest: IngestGate,
     ) -> PolicyCore {
         PolicyCore {
             models,
             traffic,
             options,
+            ingest,
+            draining: AtomicBool::new(false),
         }
+    }
+
+    /// Reports not ready from now on (shutdown's drain window), while requests are still answered.
+    pub fn start_draining(&self) {
+        self.draining.store(true, Ordering::Release);
     }
 
     /// The model new requests are admitted under.
@@ -386,106 +354,86 @@ impl PolicyCore {
         Ok(decided.map(|((q, p), i)| self.decision(q, p, i)).collect())
     }
 
-    /// Validates live observations against the active model's city and writes them (idempotent; older events
-    /// never overwrite newer ones), then asks the snapshot to refresh.
-    pub async fn ingest(&self, obs: &[ObservationInput]) -> Result<IngestOutcome, ServeError> {
-        let limit = self.options.max_observations_per_request;
-        if obs.is_empty() {
-            return Err(ServeError::bad(
-                "observations",
-                "at least one observation is required",
-            ));
-        }
-        if obs.len() > limit {
-            return Err(ServeError::TooLarge {
-                field: "observations".into(),
-                message: format!(
-                    "{} observations in one request; the limit is {limit}",
-                    obs.len()
-                ),
-            });
-        }
+    /// Refuses an ingest request before its body is read when its credential is wrong.
+    pub fn authenticate_ingest(&self, authorization: Option<&str>) -> Result<(), ServeError> {
+        self.ingest.authenticate(authorization)
+    }
+
+    /// Writes live observations presented with `authorization` (the ingest credential), after the gate
+    /// ([`IngestGate::admit`]) and validation against the active model's city and the profile's bounds
+    /// ([`ingest::validate`]); idempotent, an older event never overwrites a newer one. Then asks the
+    /// snapshot to refresh.
+    pub async fn ingest(
+        &self,
+        authorization: Option<&str>,
+        obs: &[ObservationInput],
+    ) -> Result<IngestOutcome, ServeError> {
+        self.ingest.admit(authorization, obs.len())?;
         let model = self.active_model();
-        let city = &model.city;
-        let latest_ok = Utc::now() + MAX_FUTURE_SKEW;
-        let mut rows = Vec::with_capacity(obs.len());
-        for (i, o) in obs.iter().enumerate() {
-            let at = |f: &str| format!("observations[{i}].{f}");
-            if o.row < 0 || o.row >= city.rows as i64 {
-                return Err(ServeError::bad(
-                    at("row"),
-                    format!("row {} outside the {}-row grid", o.row, city.rows),
-                ));
-            }
-            if o.col < 0 || o.col >= city.cols as i64 {
-                return Err(ServeError::bad(
-                    at("col"),
-                    format!("col {} outside the {}-column grid", o.col, city.cols),
-                ));
-            }
-            if o.event_time > latest_ok {
-                return Err(ServeError::bad(
-                    at("event_time"),
-                    format!(
-                        "event time {} lies in the future",
-                        o.event_time.to_rfc3339()
-                    ),
-                ));
-            }
-            let mut values = [None; TRAFFIC_CHANNELS];
-            for (ch, v) in o.values.iter().enumerate() {
-                if let Some(v) = *v {
-                    if !v.is_finite() || v < 0.0 || v > f32::MAX as f64 {
-                        return Err(ServeError::bad(
-                            at(TRAFFIC_NAMES[ch]),
-                            format!("{} must be a finite non-negative number", TRAFFIC_NAMES[ch]),
-                        ));
-                    }
-                    values[ch] = Some(v as f32);
-                }
-            }
-            if values.iter().all(Option::is_none) {
-                return Err(ServeError::bad(
-                    at("demand"),
-                    "an observation needs at least one of demand, volume, speed_kmh, wait_minutes",
-                ));
-            }
-            let t = city.time_slot(o.event_time);
-            rows.push(LiveRow {
-                row: o.row as u32,
-                col: o.col as u32,
-                slot: t.slot,
-                day: t.day,
-                event_time_ms: o.event_time.timestamp_millis(),
-                values,
-            });
-        }
-        let outcome = self
-            .traffic
-            .store()
-            .upsert_live(&rows)
-            .await
-            .map_err(|e| ServeError::Unavailable(e.to_string()))?;
-        metrics::traffic_ingested(outcome.accepted, outcome.ignored_older);
+        let snapshot = self.traffic.snapshot();
+        let (rows, expired) = ingest::validate(
+            &model.city,
+            snapshot.profile().bounds(),
+            obs,
+            Utc::now(),
+            self.traffic.retention(),
+        )?;
+        let mut outcome = if rows.is_empty() {
+            IngestOutcome::default()
+        } else {
+            self.traffic
+                .store()
+                .upsert_live(&rows)
+                .await
+                .map_err(|e| ServeError::Unavailable(e.to_string()))?
+        };
+        outcome.ignored_expired = expired;
+        metrics::traffic_ingested(outcome.accepted, outcome.ignored_older + expired);
         self.traffic.poke();
         Ok(outcome)
     }
 
-    /// Ready when a model is serving and the store answers within a second.
+    /// Ready when a model serves, the inference thread runs and the server is not draining; degraded
+    /// (and still ready) when the store does not answer within a second or the last refresh failed, so a
+    /// store outage keeps every replica serving its last snapshot instead of taking them all out of rotation.
     pub async fn readiness(&self) -> Readiness {
         let model = self.active_model();
         let store = self.traffic.store();
-        let err = match tokio::time::timeout(Duration::from_secs(1), store.ping()).await {
+        let ping = match tokio::time::timeout(Duration::from_secs(1), store.ping()).await {
             Ok(Ok(())) => None,
             Ok(Err(e)) => Some(e.to_string()),
             Err(_) => Some("store did not answer within 1 s".to_string()),
         };
+        let feed = self.traffic.health();
+        let store_error = ping.or(feed.last_error);
+        let mut reasons = Vec::new();
+        if !self.models.inference().is_alive() {
+            reasons.push("the inference thread has stopped".to_string());
+        }
+        let draining = self.draining.load(Ordering::Acquire);
+        if draining {
+            reasons.push("shutting down".to_string());
+        }
+        let ready = reasons.is_empty();
+        if let Some(e) = &store_error {
+            reasons.push(format!("serving the last traffic snapshot: {e}"));
+        }
+        let status = match (ready, draining, store_error.is_some()) {
+            (true, _, false) => ReadyStatus::Ready,
+            (true, _, true) => ReadyStatus::Degraded,
+            (false, true, _) => ReadyStatus::Draining,
+            (false, false, _) => ReadyStatus::NotReady,
+        };
+        metrics::degraded(status == ReadyStatus::Degraded);
         Readiness {
-            ready: err.is_none(),
+            ready,
+            status,
             model_version: model.label(),
             city: model.city.name.clone(),
             store: store.backend().into(),
-            store_error: err,
+            store_error,
+            snapshot_age_seconds: feed.last_ok.map(|t| t.elapsed().as_secs_f64()),
+            reasons,
         }
     }
 }

@@ -37,11 +37,13 @@ pub fn status_of(e: &ServeError) -> Status {
             }
             s
         }
-        ServeError::Overloaded => {
+        ServeError::Overloaded | ServeError::RateLimited => {
             let mut s = Status::resource_exhausted(e.to_string());
             s.metadata_mut().insert("retry-after", "1".parse().unwrap());
             s
         }
+        ServeError::Unauthenticated(why) => why.status(),
+        ServeError::Forbidden(m) => Status::permission_denied(m.clone()),
         ServeError::Timeout => Status::deadline_exceeded(e.to_string()),
         ServeError::Unavailable(m) => Status::unavailable(m.clone()),
     }
@@ -198,16 +200,21 @@ impl pb::policy_service_server::PolicyService for PolicyGrpc {
         &self,
         request: Request<pb::IngestTrafficRequest>,
     ) -> Result<Response<pb::IngestTrafficResponse>, Status> {
+        let authorization = request
+            .metadata()
+            .get("authorization")
+            .and_then(|v| v.to_str().ok())
+            .map(str::to_string);
         let req = request.into_inner();
-        let inputs = observations_of(&req);
-        let res = match inputs {
-            Ok(inputs) => self.core.ingest(&inputs).await,
+        let res = match observations_of(&req) {
+            Ok(inputs) => self.core.ingest(authorization.as_deref(), &inputs).await,
             Err(e) => Err(e),
         };
         res.map(|o| {
             Response::new(pb::IngestTrafficResponse {
                 accepted: o.accepted,
                 ignored_older: o.ignored_older,
+                ignored_expired: o.ignored_expired,
             })
         })
         .map_err(|e| status_of(&e))

@@ -3,7 +3,7 @@ use std::sync::Arc;
 
 use axum::extract::rejection::JsonRejection;
 use axum::extract::State;
-use axum::http::{header, HeaderValue, StatusCode};
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::Json;
@@ -208,18 +208,27 @@ pub async fn actions(
     json_sized(&ActionsResponse { decisions }, capacity)
 }
 
-/// Live traffic observations (idempotent upserts; an older event never overwrites a newer one).
-#[utoipa::path(post, path = "/v1/traffic", tag = "traffic", request_body = TrafficBatch, responses(
+/// Live traffic observations (idempotent upserts; an older event never overwrites a newer one). Needs
+/// `Authorization: Bearer $CAC_INGEST_TOKEN`; refused (403) when the server has no ingest token.
+#[utoipa::path(post, path = "/v1/traffic", tag = "traffic", request_body = TrafficBatch,
+    security(("ingest" = [])), responses(
     (status = 200, body = IngestOutcome),
-    (status = 400, body = ErrorBody), (status = 413, body = ErrorBody), (status = 415, body = ErrorBody),
-    (status = 422, body = ErrorBody), (status = 503, body = ErrorBody)))]
+    (status = 400, body = ErrorBody), (status = 401, body = ErrorBody, description = "missing or invalid token"),
+    (status = 403, body = ErrorBody, description = "ingestion disabled"), (status = 413, body = ErrorBody),
+    (status = 415, body = ErrorBody), (status = 422, body = ErrorBody, description = "invalid field or value out of its bounds"),
+    (status = 429, body = ErrorBody, description = "ingest rate limit; Retry-After"), (status = 503, body = ErrorBody)))]
 pub async fn traffic(
     State(core): State<Arc<PolicyCore>>,
+    headers: HeaderMap,
     body: Result<Json<TrafficBatch>, JsonRejection>,
 ) -> Result<Json<IngestOutcome>, ApiError> {
+    let authorization = headers
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok());
+    core.authenticate_ingest(authorization)?;
     let Json(req) = body?;
     let inputs = req.to_inputs()?;
-    Ok(Json(core.ingest(&inputs).await?))
+    Ok(Json(core.ingest(authorization, &inputs).await?))
 }
 
 /// A router that remembers which (method, path) it serves, so the OpenAPI test can compare.

@@ -7,13 +7,14 @@
 //! Hot swap: a request is admitted under an [`ActiveModel`] (it holds an `Arc` of it) and is answered by
 //! exactly that model. A new model is installed on the thread before the core starts admitting requests for
 //! it; a model is dropped from the thread once no request and not the core references its [`ActiveModel`].
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc::{self, Receiver, Sender};
 use std::sync::{Arc, Weak};
 use std::thread;
 use std::time::{Duration, Instant};
 
-use tokio::sync::oneshot;
+use tokio::sync::{oneshot, Semaphore};
 
 use crate::metrics;
 use cac_core::action::NUM_ACTIONS;
@@ -34,6 +35,9 @@ pub struct BatchConfig {
     /// Requests of at most this many states run inline on their worker when their model has a host form
     /// (CPU); larger ones, and every one when 0, are batched on the thread.
     pub inline_states: usize,
+    /// States admitted and not yet answered, inline or queued, beyond which a request is refused at once
+    /// (429): the one admission limit in front of both paths.
+    pub max_in_flight_states: usize,
 }
 
 impl Default for BatchConfig {
@@ -44,6 +48,24 @@ impl Default for BatchConfig {
             queue_capacity: 4096,
             torch_threads: 1,
             inline_states: 8,
+            max_in_flight_states: 1024,
+        }
+    }
+}
+
+/// Hooks that make inference misbehave on purpose, for the chaos tests; inert unless a test sets them.
+#[derive(Debug, Default)]
+pub struct Faults {
+    /// Every admitted request waits this long (microseconds) holding its admission: a slow model.
+    pub delay_us: AtomicU64,
+    /// The next forward pass (inline or on the thread) panics.
+    pub panic_next: AtomicBool,
+}
+
+impl Faults {
+    fn maybe_panic(&self) {
+        if self.panic_next.swap(false, Ordering::AcqRel) {
+            panic!("injected inference fault");
         }
     }
 }
@@ -136,6 +158,8 @@ pub enum InferenceError {
     Overloaded,
     #[error("inference thread has stopped")]
     Stopped,
+    #[error("inference failed (a fault in the forward pass); retry")]
+    Failed,
     #[error("inference did not finish within the request deadline")]
     Timeout,
 }
@@ -150,6 +174,20 @@ pub struct InferenceHandle {
     queued: Arc<AtomicUsize>,
     capacity: usize,
     inline_states: usize,
+    /// One permit per state admitted and not yet answered, on either path.
+    admission: Arc<Semaphore>,
+    /// False once the inference thread has exited (readiness reports it).
+    alive: Arc<AtomicBool>,
+    faults: Arc<Faults>,
+}
+
+/// Clears `alive` when the inference thread ends, however it ends.
+struct AliveGuard(Arc<AtomicBool>);
+
+impl Drop for AliveGuard {
+    fn drop(&mut self) {
+        self.0.store(false, Ordering::Release);
+    }
 }
 
 impl InferenceHandle {
@@ -159,17 +197,38 @@ impl InferenceHandle {
         let queued = Arc::new(AtomicUsize::new(0));
         let capacity = config.queue_capacity.max(1);
         let inline_states = config.inline_states;
-        let taken = queued.clone();
+        let admission = Arc::new(Semaphore::new(config.max_in_flight_states.max(1)));
+        let alive = Arc::new(AtomicBool::new(true));
+        let faults = Arc::new(Faults::default());
+        let (taken, guard, thread_faults) =
+            (queued.clone(), AliveGuard(alive.clone()), faults.clone());
         thread::Builder::new()
             .name("cac-inference".into())
-            .spawn(move || run(rx, &taken, config))
+            .spawn(move || {
+                let _guard = guard;
+                run(rx, &taken, config, &thread_faults)
+            })
             .expect("spawn inference thread");
         InferenceHandle {
             tx,
             queued,
             capacity,
             inline_states,
+            admission,
+            alive,
+            faults,
         }
+    }
+
+    /// Whether the inference thread is running (it survives a panicking batch; this turns false only if
+    /// the thread itself is gone).
+    pub fn is_alive(&self) -> bool {
+        self.alive.load(Ordering::Acquire)
+    }
+
+    /// The fault hooks (chaos tests).
+    pub fn faults(&self) -> &Arc<Faults> {
+        &self.faults
     }
 
     /// The distributions of one request's states, in order, within `deadline`: the one place that decides
@@ -177,15 +236,39 @@ impl InferenceHandle {
     /// the calling worker: no queue and none of the two thread hand-offs, for lower latency (at saturation
     /// the thread's batches serve more states per second: BENCHMARKS.md). Every other request is queued as
     /// one message and joins the thread's batches.
+    ///
+    /// Admission comes first, for both paths: a request whose states would take those in flight past
+    /// `max_in_flight_states` is refused at once (429) instead of waiting behind the others.
     pub async fn infer(
         &self,
         states: Vec<StateInput>,
         deadline: Duration,
     ) -> Result<Vec<Inferred>, InferenceError> {
-        if let Some(done) = self.infer_inline(&states) {
-            return Ok(done);
-        }
         let until = tokio::time::Instant::now() + deadline;
+        let _admitted = u32::try_from(states.len())
+            .ok()
+            .and_then(|n| self.admission.try_acquire_many(n).ok())
+            .ok_or_else(|| {
+                metrics::rejected("admission");
+                InferenceError::Overloaded
+            })?;
+        let delay = self.faults.delay_us.load(Ordering::Relaxed);
+        if delay > 0
+            && tokio::time::timeout_at(until, tokio::time::sleep(Duration::from_micros(delay)))
+                .await
+                .is_err()
+        {
+            metrics::rejected("deadline");
+            return Err(InferenceError::Timeout);
+        }
+        match catch_unwind(AssertUnwindSafe(|| self.infer_inline(&states))) {
+            Ok(Some(done)) => return Ok(done),
+            Ok(None) => {}
+            Err(_) => {
+                metrics::inference_panicked("inline");
+                return Err(InferenceError::Failed);
+            }
+        }
         let pending = self.submit_many(states).inspect_err(|e| {
             if matches!(e, InferenceError::Overloaded) {
                 metrics::rejected("queue_full");
@@ -225,6 +308,7 @@ impl InferenceHandle {
             }
         }
         let started = Instant::now();
+        self.faults.maybe_panic();
         let probs = host.distribution_raw(&feats, masked.then_some(&masks[..]));
         metrics::inference_batch(states.len(), started.elapsed());
         Some(Inferred::rows(&probs, &model.label(), model.generation).collect())
@@ -317,40 +401,67 @@ fn accept(msg: Msg, jobs: &mut Vec<Job>, models: &mut Vec<Loaded>, queued: &Atom
     }
 }
 
-fn run(rx: Receiver<Msg>, queued: &AtomicUsize, config: BatchConfig) {
+/// The thread's loop. A panic in one batch (a bug, or the fault hook) drops that batch's replies (its
+/// requests get 503), is counted, and the loop goes on with the models it holds: a restart that loses
+/// nothing but the failed batch.
+fn run(rx: Receiver<Msg>, queued: &AtomicUsize, config: BatchConfig, faults: &Faults) {
     tch::set_num_threads(config.torch_threads.max(1));
     let max_batch = config.max_batch.max(1);
     let mut models: Vec<Loaded> = Vec::new();
     let mut jobs: Vec<Job> = Vec::with_capacity(max_batch);
     while let Ok(first) = rx.recv() {
-        accept(first, &mut jobs, &mut models, queued);
-        if jobs.is_empty() {
-            continue;
+        let turn = catch_unwind(AssertUnwindSafe(|| {
+            step(first, &rx, queued, &config, faults, &mut jobs, &mut models)
+        }));
+        if turn.is_err() {
+            jobs.clear();
+            metrics::inference_panicked("thread");
+            tracing::error!(
+                "inference batch panicked; its requests were answered 503 and the thread goes on"
+            );
         }
-        // Drain what is queued, then (if configured) wait up to max_wait for the batch to fill.
-        let deadline = Instant::now() + config.max_wait;
-        while jobs.len() < max_batch {
-            let next = match rx.try_recv() {
-                Ok(m) => Some(m),
-                Err(_) if config.max_wait.is_zero() => None,
-                Err(_) => {
-                    let left = deadline.saturating_duration_since(Instant::now());
-                    if left.is_zero() {
-                        None
-                    } else {
-                        rx.recv_timeout(left).ok()
-                    }
-                }
-            };
-            match next {
-                Some(m) => accept(m, &mut jobs, &mut models, queued),
-                None => break,
-            }
-        }
-        run_batch(&mut jobs, &models, max_batch);
-        // Drop models nothing refers to any more (the core swapped them out and their requests are done).
-        models.retain(|m| m.model.strong_count() > 0);
     }
+}
+
+/// One turn of the loop: take `first` and what else is queued, run the batch, drop unused models.
+fn step(
+    first: Msg,
+    rx: &Receiver<Msg>,
+    queued: &AtomicUsize,
+    config: &BatchConfig,
+    faults: &Faults,
+    jobs: &mut Vec<Job>,
+    models: &mut Vec<Loaded>,
+) {
+    let max_batch = config.max_batch.max(1);
+    accept(first, jobs, models, queued);
+    if jobs.is_empty() {
+        return;
+    }
+    // Drain what is queued, then (if configured) wait up to max_wait for the batch to fill.
+    let deadline = Instant::now() + config.max_wait;
+    while jobs.len() < max_batch {
+        let next = match rx.try_recv() {
+            Ok(m) => Some(m),
+            Err(_) if config.max_wait.is_zero() => None,
+            Err(_) => {
+                let left = deadline.saturating_duration_since(Instant::now());
+                if left.is_zero() {
+                    None
+                } else {
+                    rx.recv_timeout(left).ok()
+                }
+            }
+        };
+        match next {
+            Some(m) => accept(m, jobs, models, queued),
+            None => break,
+        }
+    }
+    faults.maybe_panic();
+    run_batch(jobs, models, max_batch);
+    // Drop models nothing refers to any more (the core swapped them out and their requests are done).
+    models.retain(|m| m.model.strong_count() > 0);
 }
 
 /// Answers every queued job: one forward pass per model and per `max_batch` states (a multi-state request

@@ -4,13 +4,18 @@
 //! [`server::Server::start`] wires it all from a [`config::ServeConfig`].
 pub mod admin;
 pub mod api;
+pub mod auth;
+pub mod bounds;
 pub mod cli;
 pub mod config;
 pub mod core;
+pub mod error;
 pub mod grpc;
 pub mod grpc_metrics;
 pub mod http;
 pub mod inference;
+pub mod ingest;
+pub mod listen;
 pub mod metrics;
 pub mod models;
 pub mod openapi;

@@ -66,6 +66,9 @@ fn spawn_upkeep(handle: PrometheusHandle) {
 pub fn render() -> String {
     match install() {
         Some(h) => {
+            // Counted in cac-core's policy head, which records no metrics itself.
+            counter!("cac_policy_non_finite_rows_total")
+                .absolute(cac_core::policy::non_finite_rows());
             h.run_upkeep();
             h.render()
         }
@@ -205,6 +208,22 @@ pub fn snapshot_refreshed(profile_entries: usize, live_entries: usize) {
     gauge!("cac_traffic_snapshot_live_entries").set(live_entries as f64);
     gauge!("cac_traffic_snapshot_refreshed_unix_seconds")
         .set(chrono::Utc::now().timestamp() as f64);
+}
+
+/// Live rows older than the retention, deleted from the store.
+pub fn live_rows_expired(n: u64) {
+    counter!("cac_traffic_live_expired_total").increment(n);
+}
+
+/// A forward pass panicked (`where`: `inline` on a request's worker, or `thread`, whose loop then goes on);
+/// its requests were answered 503.
+pub fn inference_panicked(place: &'static str) {
+    counter!("cac_inference_panics_total", "path" => place).increment(1);
+}
+
+/// 1 while the server serves a snapshot it could not refresh from the store (degraded, still ready).
+pub fn degraded(on: bool) {
+    gauge!("cac_degraded").set(on as u8 as f64);
 }
 
 pub fn snapshot_refresh_failed() {

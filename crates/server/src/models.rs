@@ -12,6 +12,7 @@ use arc_swap::ArcSwap;
 use crate::inference::{ActiveModel, InferenceHandle};
 use crate::metrics;
 use cac_core::checkpoint::{self, is_plain_file_name, Manifest, LATEST, MANIFEST};
+use cac_core::city::City;
 use cac_core::policy::Policy;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
@@ -54,6 +55,41 @@ pub struct ModelRegistry {
     history: Mutex<Vec<PathBuf>>,
     next_generation: AtomicU64,
     load_lock: tokio::sync::Mutex<()>,
+    /// Accept a model whose city differs from the serving one (a server told it serves several cities).
+    allow_other_city: bool,
+}
+
+/// How `next`'s city differs from `serving`'s where it matters to the fleet: the grid its requests map to
+/// and the traffic store's keys (rows, columns, bounding box) and the clock its slots use (time zone).
+pub fn city_difference(serving: &City, next: &City) -> Option<String> {
+    let mut diffs = Vec::new();
+    if (serving.rows, serving.cols) != (next.rows, next.cols) {
+        diffs.push(format!(
+            "grid {} x {} instead of {} x {}",
+            next.rows, next.cols, serving.rows, serving.cols
+        ));
+    }
+    if serving.bbox != next.bbox {
+        diffs.push(format!(
+            "bounding box {:?} instead of {:?}",
+            next.bbox, serving.bbox
+        ));
+    }
+    if serving.timezone != next.timezone {
+        diffs.push(format!(
+            "time zone {} instead of {}",
+            next.timezone, serving.timezone
+        ));
+    }
+    (!diffs.is_empty()).then(|| {
+        format!(
+            "the checkpoint's city {:?} differs from the serving city {:?}: {} (start the server with \
+             --allow-other-city if it serves several cities)",
+            next.name,
+            serving.name,
+            diffs.join("; ")
+        )
+    })
 }
 
 /// Validates and loads a checkpoint on a blocking thread; returns the policy and its [`ActiveModel`].
@@ -95,6 +131,7 @@ impl ModelRegistry {
         model_dir: PathBuf,
         device: tch::Device,
         inference: InferenceHandle,
+        allow_other_city: bool,
     ) -> Result<ModelRegistry, AdminError> {
         let (policy, first) = load_checkpoint(path, 0, device).await?;
         inference
@@ -110,6 +147,7 @@ impl ModelRegistry {
             model_dir,
             device,
             load_lock: tokio::sync::Mutex::new(()),
+            allow_other_city,
         })
     }
 
@@ -160,6 +198,14 @@ impl ModelRegistry {
     async fn activate(&self, path: PathBuf) -> Result<Arc<ActiveModel>, AdminError> {
         let generation = self.next_generation.fetch_add(1, Ordering::Relaxed);
         let loaded = load_checkpoint(path, generation, self.device).await;
+        let serving = self.active();
+        let loaded =
+            loaded.and_then(
+                |(policy, model)| match city_difference(&serving.city, &model.city) {
+                    Some(diff) if !self.allow_other_city => Err(AdminError::Rejected(diff)),
+                    _ => Ok((policy, model)),
+                },
+            );
         let (policy, model) = match loaded {
             Ok(x) => x,
             Err(e) => {

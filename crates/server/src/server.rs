@@ -5,17 +5,19 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{anyhow, Context};
-use axum::serve::ListenerExt;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
 use tokio::task::JoinHandle;
 use tonic::transport::server::TcpIncoming;
+use tonic_health::ServingStatus;
 
 use crate::config::ServeConfig;
 use crate::core::{CoreOptions, PolicyCore};
 use crate::grpc::PolicyGrpc;
 use crate::grpc_metrics::GrpcMetricsLayer;
 use crate::inference::{BatchConfig, InferenceHandle};
+use crate::ingest::IngestGate;
+use crate::listen::{self, HttpLimits};
 use crate::models::ModelRegistry;
 use crate::proto::{self, policy_service_server::PolicyServiceServer};
 use crate::snapshot::TrafficFeed;
@@ -34,6 +36,7 @@ pub struct ServerHandle {
     stop: watch::Sender<bool>,
     tasks: Vec<(&'static str, JoinHandle<anyhow::Result<()>>)>,
     grace: Duration,
+    drain: Duration,
     health: tonic_health::server::HealthReporter,
 }
 
@@ -52,6 +55,11 @@ impl Server {
             .map_err(|e| anyhow!("invalid configuration: {e}"))?;
         metrics::install();
         let device = config.device().map_err(|e| anyhow!(e))?;
+        let admin_secret = config.admin_secret().map_err(|e| anyhow!(e))?;
+        let ingest_secret = config.ingest_secret().map_err(|e| anyhow!(e))?;
+        if ingest_secret.is_none() {
+            tracing::warn!("traffic ingestion disabled: CAC_INGEST_TOKEN is not set");
+        }
 
         let url = config.store_url();
         if config.database_url.is_none() {
@@ -71,12 +79,14 @@ impl Server {
             queue_capacity: config.queue_capacity,
             torch_threads: config.torch_threads,
             inline_states: config.inline_states,
+            max_in_flight_states: config.max_in_flight_states,
         });
         let models = ModelRegistry::start(
             config.model.clone(),
             config.model_dir.clone(),
             device,
             inference,
+            config.allow_other_city,
         )
         .await
         .map_err(|e| anyhow!("cannot serve model {}: {e}", config.model.display()))?;
@@ -95,13 +105,17 @@ impl Server {
                 mask_actions: !config.no_action_mask,
                 request_timeout: config.request_timeout(),
                 max_states_per_request: config.max_states_per_request,
-                max_observations_per_request: config.max_observations_per_request,
             },
+            IngestGate::new(
+                ingest_secret.as_ref(),
+                config.ingest_rate,
+                config.max_observations_per_request,
+            ),
         ));
 
         let http_listener = bind(config.http_addr, "HTTP").await?;
         let grpc_listener = bind(config.grpc_addr, "gRPC").await?;
-        let admin_listener = match &config.admin_token {
+        let admin_listener = match &admin_secret {
             Some(_) => Some(bind(config.admin_addr, "admin").await?),
             None => {
                 tracing::warn!("admin API disabled: CAC_ADMIN_TOKEN is not set (models cannot be swapped at runtime)");
@@ -129,22 +143,30 @@ impl Server {
             }),
         ));
 
+        let limits = HttpLimits {
+            max_connections: config.max_connections,
+            header_timeout: Duration::from_secs(config.header_timeout_secs.max(1)),
+            max_streams: GRPC_MAX_STREAMS,
+        };
         let app = public_router(core.clone(), config.body_limit_bytes);
         let mut rx = stop_rx.clone();
         tasks.push((
             "http",
             tokio::spawn(async move {
-                axum::serve(no_delay(http_listener), app)
-                    .with_graceful_shutdown(async move { shutdown::wait(&mut rx).await })
-                    .await
-                    .context("HTTP server")
+                listen::serve(http_listener, app, limits, async move {
+                    shutdown::wait(&mut rx).await
+                })
+                .await;
+                Ok(())
             }),
         ));
 
         let (health, health_service) = tonic_health::server::health_reporter();
-        health
-            .set_serving::<PolicyServiceServer<PolicyGrpc>>()
-            .await;
+        let (reporter, rx) = (health.clone(), stop_rx.clone());
+        tasks.push((
+            "grpc-health",
+            tokio::spawn(report_health(core.clone(), reporter, rx)),
+        ));
         let reflection = tonic_reflection::server::Builder::configure()
             .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
             .build_v1()
@@ -157,6 +179,11 @@ impl Server {
             "grpc",
             tokio::spawn(async move {
                 tonic::transport::Server::builder()
+                    .max_concurrent_streams(GRPC_MAX_STREAMS)
+                    .concurrency_limit_per_connection(GRPC_MAX_STREAMS as usize)
+                    .http2_keepalive_interval(Some(limits.header_timeout))
+                    .http2_keepalive_timeout(Some(limits.header_timeout))
+                    .tcp_keepalive(Some(Duration::from_secs(60)))
                     .layer(GrpcMetricsLayer)
                     .add_service(health_service)
                     .add_service(reflection)
@@ -170,16 +197,17 @@ impl Server {
             }),
         ));
 
-        if let (Some(listener), Some(token)) = (admin_listener, config.admin_token.as_deref()) {
+        if let (Some(listener), Some(token)) = (admin_listener, admin_secret.as_ref()) {
             let app = admin::router(core.models().clone(), token, config.body_limit_bytes);
             let mut rx = stop_rx.clone();
             tasks.push((
                 "admin",
                 tokio::spawn(async move {
-                    axum::serve(no_delay(listener), app)
-                        .with_graceful_shutdown(async move { shutdown::wait(&mut rx).await })
-                        .await
-                        .context("admin server")
+                    listen::serve(listener, app, limits, async move {
+                        shutdown::wait(&mut rx).await
+                    })
+                    .await;
+                    Ok(())
                 }),
             ));
         }
@@ -192,28 +220,65 @@ impl Server {
             stop,
             tasks,
             grace: Duration::from_secs(config.shutdown_grace_secs),
+            drain: Duration::from_secs(config.shutdown_drain_secs),
             health,
         })
     }
 }
 
-/// Replies leave at once: without TCP_NODELAY, Nagle's algorithm can hold a small reply back until the
-/// client's delayed ACK (40 ms on Linux).
-fn no_delay(listener: TcpListener) -> impl axum::serve::Listener<Addr = SocketAddr> {
-    listener.tap_io(|tcp| {
-        if let Err(e) = tcp.set_nodelay(true) {
-            tracing::debug!(error = %e, "TCP_NODELAY not set");
+/// HTTP/2 streams in flight on one connection (gRPC and h2c alike).
+const GRPC_MAX_STREAMS: u32 = 256;
+
+/// Keeps gRPC health equal to `/readyz`: both come from [`PolicyCore::readiness`], checked every second
+/// (a degraded server stays SERVING, as it stays in rotation), until shutdown.
+async fn report_health(
+    core: Arc<PolicyCore>,
+    health: tonic_health::server::HealthReporter,
+    mut stop: watch::Receiver<bool>,
+) -> anyhow::Result<()> {
+    loop {
+        let ready = core.readiness().await.ready;
+        if ready {
+            health
+                .set_serving::<PolicyServiceServer<PolicyGrpc>>()
+                .await;
+            health.set_service_status("", ServingStatus::Serving).await;
+        } else {
+            health
+                .set_not_serving::<PolicyServiceServer<PolicyGrpc>>()
+                .await;
+            health
+                .set_service_status("", ServingStatus::NotServing)
+                .await;
         }
-    })
+        tokio::select! {
+            _ = tokio::time::sleep(Duration::from_secs(1)) => {}
+            _ = shutdown::wait(&mut stop) => return Ok(()),
+        }
+    }
 }
 
 impl ServerHandle {
     /// Stops accepting, lets in-flight HTTP requests and gRPC streams finish (up to the grace period), then
     /// returns. Streams end after the reply to the message they are working on.
+    ///
+    /// First the drain window: readiness and gRPC health turn not-ready while requests are still served, so
+    /// a load balancer takes the replica out of rotation without a failed request.
     pub async fn shutdown(self) -> anyhow::Result<()> {
+        self.core.start_draining();
         self.health
             .set_not_serving::<PolicyServiceServer<PolicyGrpc>>()
             .await;
+        self.health
+            .set_service_status("", ServingStatus::NotServing)
+            .await;
+        if !self.drain.is_zero() {
+            tracing::info!(
+                drain_secs = self.drain.as_secs(),
+                "draining: reporting not ready"
+            );
+            tokio::time::sleep(self.drain).await;
+        }
         let _ = self.stop.send(true);
         let deadline = tokio::time::Instant::now() + self.grace;
         let mut first_err = None;

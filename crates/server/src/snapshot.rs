@@ -15,6 +15,7 @@ use arc_swap::ArcSwap;
 use chrono::Utc;
 use tokio::sync::{watch, Notify};
 
+use crate::bounds::TrafficBounds;
 use crate::metrics;
 use crate::store::{LiveRow, ProfileRow, Store, StoreError};
 pub use crate::types::FeatureSource;
@@ -29,10 +30,11 @@ fn key_of(cell: Cell, t: TimeSlot) -> u64 {
     key(cell.row, cell.col, t.slot, t.day)
 }
 
-/// The historical profile of one `profile_version`.
+/// The historical profile of one `profile_version`, and the ingestion bounds it implies.
 #[derive(Debug, Default, Clone)]
 pub struct Profile {
     values: HashMap<u64, Traffic>,
+    bounds: TrafficBounds,
     pub version: i64,
 }
 
@@ -43,8 +45,14 @@ impl Profile {
                 .iter()
                 .map(|r| (key(r.row, r.col, r.slot, r.day), r.traffic))
                 .collect(),
+            bounds: TrafficBounds::from_profile(rows),
             version,
         }
+    }
+
+    /// What a live observation's channels may hold.
+    pub fn bounds(&self) -> &TrafficBounds {
+        &self.bounds
     }
 
     pub fn len(&self) -> usize {
@@ -73,13 +81,14 @@ impl LiveMap {
         m
     }
 
-    /// Keeps, per key, the row with the newest event time (merging the same rows twice changes nothing).
+    /// Keeps, per key, the row with the newest event time (merging the same rows twice changes nothing). A
+    /// non-finite value (a row written around the server's validation) counts as not observed.
     pub fn merge<'a>(&mut self, rows: impl IntoIterator<Item = &'a LiveRow>) {
         for r in rows {
             let k = key(r.row, r.col, r.slot, r.day);
             let e = LiveEntry {
                 event_time_ms: r.event_time_ms,
-                values: r.values,
+                values: r.values.map(|v| v.filter(|x| x.is_finite())),
             };
             match self.0.get(&k) {
                 Some(old) if old.event_time_ms >= e.event_time_ms => {}
@@ -88,6 +97,16 @@ impl LiveMap {
                 }
             }
         }
+    }
+
+    /// Drops entries whose event is older than `min_event_ms`.
+    pub fn expire(&mut self, min_event_ms: i64) {
+        self.0.retain(|_, e| e.event_time_ms >= min_event_ms);
+    }
+
+    /// The oldest event time held.
+    fn oldest_event_ms(&self) -> Option<i64> {
+        self.0.values().map(|e| e.event_time_ms).min()
     }
 
     pub fn len(&self) -> usize {
@@ -254,6 +273,9 @@ impl TrafficLookup for SnapshotView<'_> {
 const OVERLAP_MS: i64 = 30_000;
 /// Every this many refreshes the live table is read in full (heals anything the overlap missed).
 const FULL_RELOAD_EVERY: u64 = 300;
+/// Every this many refreshes, live rows older than the retention are deleted from the store and the
+/// snapshot, so that an ingestion flood cannot grow memory and refresh time without bound.
+const EXPIRE_EVERY: u64 = 10;
 
 #[derive(Default)]
 struct FeedCursor {
@@ -270,6 +292,17 @@ pub struct TrafficFeed {
     max_live_age: Duration,
     wake: Notify,
     cursor: tokio::sync::Mutex<FeedCursor>,
+    health: std::sync::Mutex<FeedHealth>,
+}
+
+/// How the last refreshes went: what readiness reports as *degraded* (serving a snapshot the store could
+/// not refresh).
+#[derive(Debug, Clone, Default)]
+pub struct FeedHealth {
+    /// When the snapshot last refreshed from the store.
+    pub last_ok: Option<std::time::Instant>,
+    /// The error of the last refresh, when it failed.
+    pub last_error: Option<String>,
 }
 
 impl TrafficFeed {
@@ -284,9 +317,20 @@ impl TrafficFeed {
             max_live_age,
             wake: Notify::new(),
             cursor: Default::default(),
+            health: Default::default(),
         });
         feed.refresh().await?;
         Ok(feed)
+    }
+
+    /// How long live rows are kept: two live age limits, so that a value that aged past the limit is
+    /// reported as stale for a while before it is deleted.
+    pub fn retention(&self) -> Duration {
+        self.max_live_age * 2
+    }
+
+    pub fn health(&self) -> FeedHealth {
+        self.health.lock().unwrap().clone()
     }
 
     pub fn snapshot(&self) -> Arc<TrafficSnapshot> {
@@ -302,8 +346,21 @@ impl TrafficFeed {
         self.wake.notify_one();
     }
 
-    /// Reloads what changed and swaps the new snapshot in.
+    /// Reloads what changed and swaps the new snapshot in (and records how it went).
     pub async fn refresh(&self) -> Result<(), StoreError> {
+        let res = self.reload().await;
+        let mut health = self.health.lock().unwrap();
+        match &res {
+            Ok(()) => {
+                health.last_ok = Some(std::time::Instant::now());
+                health.last_error = None;
+            }
+            Err(e) => health.last_error = Some(e.to_string()),
+        }
+        res
+    }
+
+    async fn reload(&self) -> Result<(), StoreError> {
         let mut cursor = self.cursor.lock().await;
         let old = self.current.load_full();
         let version = self.store.profile_version().await?;
@@ -314,6 +371,12 @@ impl TrafficFeed {
         } else {
             old.profile.clone()
         };
+        let oldest_kept = Utc::now().timestamp_millis() - self.retention().as_millis() as i64;
+        let expire = cursor.refreshes % EXPIRE_EVERY == 0;
+        if expire {
+            let gone = self.store.expire_live(oldest_kept).await?;
+            metrics::live_rows_expired(gone);
+        }
         let since = match cursor.received_ms {
             Some(r) if cursor.refreshes % FULL_RELOAD_EVERY != 0 => r - OVERLAP_MS,
             _ => i64::MIN,
@@ -321,13 +384,17 @@ impl TrafficFeed {
         let full = since == i64::MIN;
         let rows = self.store.load_live_received_since(since).await?;
         let newest = rows.iter().map(|(_, r)| *r).max();
+        let outdated = |m: &LiveMap| expire && m.oldest_event_ms().is_some_and(|t| t < oldest_kept);
         let live = if full {
-            Arc::new(LiveMap::from_rows(rows.iter().map(|(r, _)| r)))
-        } else if rows.is_empty() {
+            let mut m = LiveMap::from_rows(rows.iter().map(|(r, _)| r));
+            m.expire(oldest_kept);
+            Arc::new(m)
+        } else if rows.is_empty() && !outdated(&old.live) {
             old.live.clone()
         } else {
             let mut m = LiveMap::clone(&old.live);
             m.merge(rows.iter().map(|(r, _)| r));
+            m.expire(oldest_kept);
             Arc::new(m)
         };
         cursor.received_ms = match (cursor.received_ms, newest) {

@@ -1,7 +1,21 @@
 //! A policy head turns each state's 10 network outputs into a distribution over the moves, on the host: the
 //! outputs are copied out anyway, and 10 values a row cost less here than the half-dozen libtorch calls of
 //! a masked softmax on a tensor (a fixed cost per batch that dominates small serving batches).
+//!
+//! Whatever the network gives, every row comes out a distribution: finite, summing to 1, zero on every
+//! masked move. A row whose allowed outputs are not all finite (hostile or broken inputs can overflow the
+//! network) gets the uniform distribution over its allowed moves instead, and is counted.
+use std::sync::atomic::{AtomicU64, Ordering};
+
 use crate::action::NUM_ACTIONS;
+
+/// Rows whose network outputs were not finite and were answered uniformly over their allowed moves.
+static NON_FINITE_ROWS: AtomicU64 = AtomicU64::new(0);
+
+/// How many rows, since the process started, had non-finite outputs (the server exports it as a metric).
+pub fn non_finite_rows() -> u64 {
+    NON_FINITE_ROWS.load(Ordering::Relaxed)
+}
 
 /// Replaces each row of `out` (`n * 10` values) by its distribution over the allowed moves (`mask`,
 /// `n * 10`, true = allowed; a row with nothing allowed keeps every move): a softmax, or for a `greedy`
@@ -15,7 +29,10 @@ pub fn distributions(out: &mut [f32], mask: Option<&[bool]>, greedy: bool) {
                 allowed.copy_from_slice(m);
             }
         }
-        if greedy {
+        if row.iter().zip(&allowed).any(|(v, &a)| a && !v.is_finite()) {
+            NON_FINITE_ROWS.fetch_add(1, Ordering::Relaxed);
+            uniform(row, &allowed);
+        } else if greedy {
             one_hot_best(row, &allowed);
         } else {
             softmax(row, &allowed);
@@ -36,6 +53,13 @@ fn softmax(row: &mut [f32], allowed: &[bool; NUM_ACTIONS]) {
         sum += *v;
     }
     row.iter_mut().for_each(|v| *v /= sum);
+}
+
+fn uniform(row: &mut [f32], allowed: &[bool; NUM_ACTIONS]) {
+    let n = allowed.iter().filter(|&&a| a).count() as f32;
+    for (v, &a) in row.iter_mut().zip(allowed) {
+        *v = if a { 1.0 / n } else { 0.0 };
+    }
 }
 
 fn one_hot_best(row: &mut [f32], allowed: &[bool; NUM_ACTIONS]) {
@@ -81,6 +105,29 @@ mod tests {
         let mut tie = row(&[5.0, 5.0]);
         distributions(&mut tie, None, true);
         assert_eq!(tie, row(&[1.0]));
+    }
+
+    #[test]
+    fn non_finite_outputs_give_the_uniform_distribution_over_allowed_moves() {
+        let mut allowed = [true; 10];
+        allowed[0] = false;
+        allowed[9] = false;
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            for greedy in [false, true] {
+                let before = non_finite_rows();
+                let mut p = row(&[1.0, bad, 3.0]);
+                distributions(&mut p, Some(&allowed), greedy);
+                assert_eq!(p[0], 0.0);
+                assert_eq!(p[9], 0.0);
+                assert!(p[1..9].iter().all(|&v| v == 0.125), "{p:?}");
+                assert!(non_finite_rows() > before);
+            }
+        }
+        // A non-finite output on a masked move does not matter: it gets 0 and the rest a softmax.
+        let mut p = row(&[f32::NAN, 1.0, 2.0]);
+        distributions(&mut p, Some(&allowed), false);
+        assert_eq!(p[0], 0.0);
+        assert!((p.iter().sum::<f32>() - 1.0).abs() < 1e-6 && p[2] > p[1]);
     }
 
     #[test]

@@ -38,11 +38,13 @@ pub struct LiveRow {
     pub values: [Option<f32>; TRAFFIC_CHANNELS],
 }
 
-/// What an ingest batch did: rows written, and rows ignored because the store holds the same or a newer event.
+/// What an ingest batch did: rows written, rows ignored because the store holds the same or a newer event,
+/// and rows ignored because their event is older than the live retention.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, utoipa::ToSchema)]
 pub struct IngestOutcome {
     pub accepted: u32,
     pub ignored_older: u32,
+    pub ignored_expired: u32,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -201,6 +203,23 @@ impl Store {
         match self {
             Store::Sqlite(p) => sqlite::load_live_received_since(p, min_received_ms).await,
             Store::Postgres(p) => pg::load_live_received_since(p, min_received_ms).await,
+        }
+    }
+
+    /// Deletes live rows whose event is older than `min_event_ms` (they can no longer be served); returns
+    /// how many.
+    pub async fn expire_live(&self, min_event_ms: i64) -> Result<u64, StoreError> {
+        match self {
+            Store::Sqlite(p) => sqlite::expire_live(p, min_event_ms).await,
+            Store::Postgres(p) => pg::expire_live(p, min_event_ms).await,
+        }
+    }
+
+    /// Live rows in the store.
+    pub async fn count_live(&self) -> Result<i64, StoreError> {
+        match self {
+            Store::Sqlite(p) => sqlite::count_live(p).await,
+            Store::Postgres(p) => pg::count_live(p).await,
         }
     }
 

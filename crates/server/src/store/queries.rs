@@ -121,6 +121,18 @@ macro_rules! queries {
             Ok(out)
         }
 
+        pub(in crate::store) async fn expire_live(pool: &$pool, min_event_ms: i64) -> Result<u64, StoreError> {
+            let done = sqlx::query(concat!("DELETE FROM traffic_live WHERE event_time_ms < ", $p1))
+                .bind(min_event_ms)
+                .execute(pool)
+                .await?;
+            Ok(done.rows_affected())
+        }
+
+        pub(in crate::store) async fn count_live(pool: &$pool) -> Result<i64, StoreError> {
+            Ok(sqlx::query_scalar("SELECT COUNT(*) FROM traffic_live").fetch_one(pool).await?)
+        }
+
         pub(in crate::store) async fn meta(pool: &$pool, key: &str) -> Result<Option<String>, StoreError> {
             Ok(
                 sqlx::query_scalar(concat!("SELECT value FROM store_meta WHERE key = ", $p1))

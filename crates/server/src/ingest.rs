@@ -1,0 +1,212 @@
+//! Live traffic ingestion, the server's one write path: who may write (the ingest credential; without one
+//! configured ingestion is off), how much (a batch limit and a token bucket in observations per second), and
+//! what (a cell of the grid, an event time at most [`MAX_FUTURE_SKEW`] ahead and within the live retention,
+//! every channel within its [`TrafficBounds`]).
+use std::num::NonZeroU32;
+use std::time::Duration;
+
+use chrono::{DateTime, Utc};
+use governor::{DefaultDirectRateLimiter, Quota, RateLimiter};
+
+use crate::auth::{Credential, Secret};
+use crate::bounds::TrafficBounds;
+use crate::error::ServeError;
+use crate::store::LiveRow;
+use cac_core::city::City;
+use cac_core::features::TRAFFIC_CHANNELS;
+
+/// Event times further ahead of the server clock than this are refused: a forged future event would
+/// otherwise shadow real data for its whole slot.
+pub const MAX_FUTURE_SKEW: Duration = Duration::from_secs(60);
+
+/// One live observation as the adapters decode it (the time already parsed).
+#[derive(Debug, Clone)]
+pub struct ObservationInput {
+    pub row: i64,
+    pub col: i64,
+    pub event_time: DateTime<Utc>,
+    /// demand, volume, speed_kmh, wait_minutes; `None` = not observed.
+    pub values: [Option<f64>; TRAFFIC_CHANNELS],
+}
+
+/// Who may ingest and how fast.
+pub struct IngestGate {
+    credential: Option<Credential>,
+    limiter: DefaultDirectRateLimiter,
+    max_batch: usize,
+}
+
+impl IngestGate {
+    /// `rate` observations per second, in bursts of up to one full batch of `max_batch`.
+    pub fn new(secret: Option<&Secret>, rate: u32, max_batch: usize) -> IngestGate {
+        let per_second = NonZeroU32::new(rate.max(1)).unwrap();
+        let burst = NonZeroU32::new(max_batch.clamp(1, u32::MAX as usize) as u32).unwrap();
+        IngestGate {
+            credential: secret.map(Credential::new),
+            limiter: RateLimiter::direct(Quota::per_second(per_second).allow_burst(burst)),
+            max_batch,
+        }
+    }
+
+    /// Whether `authorization` (an HTTP header or gRPC metadata value) may ingest: refused when ingestion is
+    /// off or the credential is missing or wrong.
+    pub fn authenticate(&self, authorization: Option<&str>) -> Result<(), ServeError> {
+        let credential = self.credential.as_ref().ok_or_else(|| {
+            ServeError::Forbidden(
+                "traffic ingestion is disabled on this server: set CAC_INGEST_TOKEN (or CAC_INGEST_TOKEN_FILE)"
+                    .into(),
+            )
+        })?;
+        credential
+            .check(authorization)
+            .map_err(ServeError::Unauthenticated)
+    }
+
+    /// Admits a batch of `n` observations presented with `authorization`, or says why not: off,
+    /// unauthenticated, empty, too large, or over the rate.
+    pub fn admit(&self, authorization: Option<&str>, n: usize) -> Result<(), ServeError> {
+        self.authenticate(authorization)?;
+        if n == 0 {
+            return Err(ServeError::bad(
+                "observations",
+                "at least one observation is required",
+            ));
+        }
+        if n > self.max_batch {
+            return Err(ServeError::TooLarge {
+                field: "observations".into(),
+                message: format!(
+                    "{n} observations in one request; the limit is {}",
+                    self.max_batch
+                ),
+            });
+        }
+        let cells = NonZeroU32::new(n as u32).expect("n > 0");
+        match self.limiter.check_n(cells) {
+            Ok(Ok(())) => Ok(()),
+            _ => Err(ServeError::RateLimited),
+        }
+    }
+}
+
+/// The rows of a batch, or the first observation field that is wrong. Events older than `retention` are
+/// dropped (they could never be served) and counted in the second value.
+pub fn validate(
+    city: &City,
+    bounds: &TrafficBounds,
+    obs: &[ObservationInput],
+    now: DateTime<Utc>,
+    retention: Duration,
+) -> Result<(Vec<LiveRow>, u32), ServeError> {
+    let latest_ok = now + MAX_FUTURE_SKEW;
+    let oldest_kept = now - retention;
+    let mut rows = Vec::with_capacity(obs.len());
+    let mut expired = 0;
+    for (i, o) in obs.iter().enumerate() {
+        let at = |f: &str| format!("observations[{i}].{f}");
+        if o.row < 0 || o.row >= city.rows as i64 {
+            return Err(ServeError::bad(
+                at("row"),
+                format!("row {} outside the {}-row grid", o.row, city.rows),
+            ));
+        }
+        if o.col < 0 || o.col >= city.cols as i64 {
+            return Err(ServeError::bad(
+                at("col"),
+                format!("col {} outside the {}-column grid", o.col, city.cols),
+            ));
+        }
+        if o.event_time > latest_ok {
+            return Err(ServeError::bad(
+                at("event_time"),
+                format!(
+                    "event time {} lies more than {} s ahead of the server clock",
+                    o.event_time.to_rfc3339(),
+                    MAX_FUTURE_SKEW.as_secs()
+                ),
+            ));
+        }
+        let (row, col) = (o.row as u32, o.col as u32);
+        let mut values = [None; TRAFFIC_CHANNELS];
+        for (ch, v) in o.values.iter().enumerate() {
+            if let Some(v) = *v {
+                let name = cac_core::features::TRAFFIC_NAMES[ch];
+                values[ch] = Some(
+                    bounds
+                        .check(row, col, ch, v)
+                        .map_err(|m| ServeError::bad(at(name), m))?,
+                );
+            }
+        }
+        if values.iter().all(Option::is_none) {
+            return Err(ServeError::bad(
+                at("demand"),
+                "an observation needs at least one of demand, volume, speed_kmh, wait_minutes",
+            ));
+        }
+        if o.event_time < oldest_kept {
+            expired += 1;
+            continue;
+        }
+        let t = city.time_slot(o.event_time);
+        rows.push(LiveRow {
+            row,
+            col,
+            slot: t.slot,
+            day: t.day,
+            event_time_ms: o.event_time.timestamp_millis(),
+            values,
+        });
+    }
+    Ok((rows, expired))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cac_core::city::fixtures::tiny_city;
+
+    fn obs(dt_secs: i64, demand: f64) -> ObservationInput {
+        ObservationInput {
+            row: 1,
+            col: 1,
+            event_time: Utc::now() + chrono::Duration::seconds(dt_secs),
+            values: [Some(demand), None, None, None],
+        }
+    }
+
+    #[test]
+    fn hostile_values_future_events_and_expired_events_are_handled() {
+        let city = tiny_city();
+        let b = TrafficBounds::default();
+        let week = Duration::from_secs(7 * 86_400);
+        let check = |o: ObservationInput| validate(&city, &b, &[o], Utc::now(), week);
+        let e = check(obs(0, 3e38)).unwrap_err();
+        assert_eq!(e.field(), Some("observations[0].demand"));
+        let e = check(obs(120, 1.0)).unwrap_err();
+        assert_eq!(e.field(), Some("observations[0].event_time"));
+        assert!(check(obs(30, 1.0)).is_ok());
+        let (rows, expired) = check(obs(-8 * 86_400, 1.0)).unwrap();
+        assert_eq!((rows.len(), expired), (0, 1));
+    }
+
+    #[test]
+    fn the_gate_is_off_without_a_token_and_rate_limits_with_one() {
+        let off = IngestGate::new(None, 10, 5);
+        assert!(matches!(off.admit(None, 1), Err(ServeError::Forbidden(_))));
+        let secret = Secret::new("ingest-token-0123456789");
+        let gate = IngestGate::new(Some(&secret), 10, 5);
+        assert!(matches!(
+            gate.admit(None, 1),
+            Err(ServeError::Unauthenticated(_))
+        ));
+        let auth = Some("Bearer ingest-token-0123456789");
+        assert!(matches!(
+            gate.admit(auth, 6),
+            Err(ServeError::TooLarge { .. })
+        ));
+        // A burst of one full batch, then the bucket is empty.
+        assert!(gate.admit(auth, 5).is_ok());
+        assert!(matches!(gate.admit(auth, 5), Err(ServeError::RateLimited)));
+    }
+}
