@@ -303,6 +303,26 @@ async fn a_model_for_another_city_is_refused_by_default_naming_what_differs() {
 }
 
 #[tokio::test]
+async fn a_model_folder_linked_from_outside_the_model_dir_is_refused() {
+    let s = common::start_server(|_, _| {}).await;
+    let outside = tempfile::tempdir().unwrap();
+    common::write_random_actor(outside.path(), "evil", "v1", 9);
+    std::os::unix::fs::symlink(outside.path().join("evil"), s.models().join("evil")).unwrap();
+    for version in ["v1", "latest"] {
+        let (status, body) = load(&s, "evil", version).await;
+        assert_eq!(status, 422, "{body}");
+        assert!(
+            body["error"]
+                .as_str()
+                .unwrap()
+                .contains("outside --model-dir"),
+            "{body}"
+        );
+    }
+    assert_eq!(served_version(&s).await, "m/v1");
+}
+
+#[tokio::test]
 async fn load_latest_rollback_and_a_model_for_another_city() {
     // A server told it serves several cities.
     let s = common::start_server(|_, c| c.allow_other_city = true).await;
@@ -375,4 +395,33 @@ async fn load_latest_rollback_and_a_model_for_another_city() {
     .await
     .unwrap();
     assert_eq!(resp.status(), 409);
+}
+
+#[tokio::test]
+async fn the_model_an_admin_loaded_is_served_after_a_restart_and_rollback_survives_it() {
+    let shared = tempfile::tempdir().unwrap();
+    let models = shared.path().join("models");
+    common::write_random_actor(&models, "m", "v1", 11);
+    common::write_random_actor(&models, "m", "v2", 12);
+    let point = |c: &mut cac_serve::serve::ServeConfig| {
+        c.model = models.join("m").join("v1");
+        c.model_dir = models.clone();
+    };
+    let mut s = common::start_server(|_, c| point(c)).await;
+    assert_eq!(load(&s, "m", "v2").await.0, 200);
+    assert_eq!(served_version(&s).await, "m/v2");
+    s.shutdown().await;
+    // A restart serves what the admin loaded, not --model ...
+    let s = common::start_server(|_, c| point(c)).await;
+    assert_eq!(served_version(&s).await, "m/v2");
+    // ... and can still roll back to what served before it.
+    let resp = auth(reqwest::Client::new().post(format!(
+        "{}/admin/v1/models/rollback",
+        s.admin.as_ref().unwrap()
+    )))
+    .send()
+    .await
+    .unwrap();
+    assert_eq!(resp.status(), 200);
+    assert_eq!(served_version(&s).await, "m/v1");
 }

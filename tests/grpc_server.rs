@@ -139,6 +139,37 @@ async fn get_action_health_and_reflection() {
         names.contains(&"cac.v1.PolicyService".to_string()),
         "{names:?}"
     );
+    assert!(
+        names.contains(&"grpc.health.v1.Health".to_string()),
+        "{names:?}"
+    );
+
+    // The older v1alpha protocol, which many clients still speak, answers too.
+    use tonic_reflection::pb::v1alpha::{
+        server_reflection_client::ServerReflectionClient as AlphaClient,
+        server_reflection_request::MessageRequest as AlphaRequest,
+        server_reflection_response::MessageResponse as AlphaResponse,
+        ServerReflectionRequest as AlphaReflectionRequest,
+    };
+    let mut alpha = AlphaClient::new(channel(&s.grpc).await);
+    let req = AlphaReflectionRequest {
+        host: String::new(),
+        message_request: Some(AlphaRequest::ListServices(String::new())),
+    };
+    let mut replies = alpha
+        .server_reflection_info(tokio_stream::iter(vec![req]))
+        .await
+        .unwrap()
+        .into_inner();
+    let Some(AlphaResponse::ListServicesResponse(list)) =
+        replies.next().await.unwrap().unwrap().message_response
+    else {
+        panic!("no v1alpha service list")
+    };
+    assert!(list
+        .service
+        .iter()
+        .any(|s| s.name == "cac.v1.PolicyService"));
 }
 
 #[tokio::test]

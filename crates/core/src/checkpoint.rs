@@ -193,14 +193,19 @@ pub fn write_version(
                 "weight file name {name:?} is not plain"
             )));
         }
-        let digest = sha256_file(&tmp.path().join(&name))?;
+        let path = tmp.path().join(&name);
+        let digest = sha256_file(&path)?;
+        crate::files::sync_file(&path).map_err(io_err(&path))?;
         manifest.files.insert(name, digest);
     }
     manifest.check(tmp.path())?;
     let text = serde_json::to_vec_pretty(manifest).expect("manifest serialises");
     write_synced(&tmp.path().join(MANIFEST), &text)?;
+    crate::files::sync_dir(tmp.path()).map_err(io_err(tmp.path()))?;
     let tmp_path = tmp.keep();
     fs::rename(&tmp_path, &final_dir).map_err(io_err(&final_dir))?;
+    // The rename is durable only once the parent folder is: before `latest` may name the version.
+    crate::files::sync_dir(model_dir).map_err(io_err(model_dir))?;
     set_latest(model_dir, &manifest.version)?;
     Ok(final_dir)
 }
@@ -209,7 +214,8 @@ pub fn write_version(
 pub fn set_latest(model_dir: &Path, version: &str) -> Result<(), CheckpointError> {
     let tmp = model_dir.join(format!(".{LATEST}.tmp"));
     write_synced(&tmp, format!("{version}\n").as_bytes())?;
-    fs::rename(&tmp, model_dir.join(LATEST)).map_err(io_err(model_dir))
+    fs::rename(&tmp, model_dir.join(LATEST)).map_err(io_err(model_dir))?;
+    crate::files::sync_dir(model_dir).map_err(io_err(model_dir))
 }
 
 /// A version folder from either a version folder itself or a model folder with a `latest` pointer.
@@ -243,6 +249,25 @@ pub fn resolve(path: &Path) -> Result<PathBuf, CheckpointError> {
 
 /// Reads and checks a manifest, and verifies the sha256 of every weight file it lists.
 pub fn read_verified(version_dir: &Path) -> Result<Manifest, CheckpointError> {
+    read_verified_files(version_dir).map(|(manifest, _)| manifest)
+}
+
+/// The bytes of a version's weight files as they were hashed: whoever builds a network from these parses
+/// exactly what was verified, however the files change on disk meanwhile.
+#[derive(Debug, Clone, Default)]
+pub struct VerifiedFiles(std::collections::BTreeMap<String, Vec<u8>>);
+
+impl VerifiedFiles {
+    pub fn get(&self, name: &str) -> Option<&[u8]> {
+        self.0.get(name).map(Vec::as_slice)
+    }
+}
+
+/// [`read_verified`], keeping each weight file's bytes: every file is read once, hashed, and handed over.
+/// A weight file that is a symbolic link is refused (it could point anywhere).
+pub fn read_verified_files(
+    version_dir: &Path,
+) -> Result<(Manifest, VerifiedFiles), CheckpointError> {
     let path = version_dir.join(MANIFEST);
     let text = fs::read_to_string(&path).map_err(io_err(&path))?;
     let manifest: Manifest =
@@ -260,8 +285,18 @@ pub fn read_verified(version_dir: &Path) -> Result<Manifest, CheckpointError> {
         })?;
     let manifest = Manifest { city, ..manifest };
     manifest.check(version_dir)?;
+    let mut files = VerifiedFiles::default();
     for (file, expected) in &manifest.files {
-        let actual = sha256_file(&version_dir.join(file))?;
+        let path = version_dir.join(file);
+        let meta = fs::symlink_metadata(&path).map_err(io_err(&path))?;
+        if !meta.file_type().is_file() {
+            return Err(CheckpointError::Invalid(format!(
+                "{}: weight file {file} is not a plain file (a link or a folder)",
+                version_dir.display()
+            )));
+        }
+        let bytes = fs::read(&path).map_err(io_err(&path))?;
+        let actual = crate::files::sha256_bytes(&bytes);
         if &actual != expected {
             return Err(CheckpointError::Tampered {
                 path: version_dir.display().to_string(),
@@ -270,6 +305,7 @@ pub fn read_verified(version_dir: &Path) -> Result<Manifest, CheckpointError> {
                 actual,
             });
         }
+        files.0.insert(file.clone(), bytes);
     }
     let expected = crate::features::schema_hash();
     if manifest.feature_schema.hash != expected {
@@ -279,7 +315,7 @@ pub fn read_verified(version_dir: &Path) -> Result<Manifest, CheckpointError> {
             expected,
         });
     }
-    Ok(manifest)
+    Ok((manifest, files))
 }
 
 /// Versions in a model folder (folders with a manifest), oldest name first.

@@ -20,6 +20,33 @@ pub fn sha256_file(path: &Path) -> std::io::Result<String> {
     Ok(hex::encode(h.finalize()))
 }
 
+/// The sha256 (hex) of bytes in memory.
+pub fn sha256_bytes(bytes: &[u8]) -> String {
+    hex::encode(Sha256::digest(bytes))
+}
+
+/// Flushes a file's contents to disk.
+pub fn sync_file(path: &Path) -> std::io::Result<()> {
+    std::fs::File::open(path)?.sync_all()
+}
+
+/// Flushes a folder's entries (a rename into it, a new file) to disk: without it a crash can lose a rename
+/// whose file contents were already synced.
+pub fn sync_dir(path: &Path) -> std::io::Result<()> {
+    std::fs::File::open(path)?.sync_all()
+}
+
+/// Every plain file directly in `dir`, then `dir` itself, flushed to disk.
+pub fn sync_tree(dir: &Path) -> std::io::Result<()> {
+    for entry in std::fs::read_dir(dir)? {
+        let entry = entry?;
+        if entry.file_type()?.is_file() {
+            sync_file(&entry.path())?;
+        }
+    }
+    sync_dir(dir)
+}
+
 /// Writes `dir` through a temporary sibling folder that is renamed into place, so a failure leaves no partial
 /// folder; an existing `dir` is replaced only after the new one is complete.
 pub fn write_dir_atomic(dir: &Path, fill: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
@@ -36,6 +63,7 @@ pub fn write_dir_atomic(dir: &Path, fill: impl FnOnce(&Path) -> Result<()>) -> R
         .prefix(&format!(".{name}.tmp-"))
         .tempdir_in(&parent)?;
     fill(tmp.path())?;
+    sync_tree(tmp.path()).with_context(|| format!("syncing {}", tmp.path().display()))?;
     let tmp = tmp.keep();
     if dir.exists() {
         let old = parent.join(format!(".{name}.old-{}", std::process::id()));
@@ -45,5 +73,6 @@ pub fn write_dir_atomic(dir: &Path, fill: impl FnOnce(&Path) -> Result<()>) -> R
     } else {
         std::fs::rename(&tmp, dir).with_context(|| format!("renaming into {}", dir.display()))?;
     }
+    sync_dir(&parent).with_context(|| format!("syncing {}", parent.display()))?;
     Ok(())
 }

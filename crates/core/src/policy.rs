@@ -6,7 +6,7 @@ use std::sync::Arc;
 
 use tch::{nn, Device, Tensor};
 
-use crate::checkpoint::{self, CheckpointError, Manifest, PolicyHead, ACTOR_FILE};
+use crate::checkpoint::{self, CheckpointError, Manifest, PolicyHead, VerifiedFiles, ACTOR_FILE};
 use crate::features::{Normalization, FEATURE_LEN};
 use crate::nn::{FoldedNet, HistoryEncoder, HostNet, PolicyNet};
 
@@ -76,7 +76,7 @@ impl Policy {
     /// tensor names and shapes, and a finite forward pass on a sanity batch. A history-conditioned
     /// checkpoint (TrajGAIL) is refused: it cannot answer a request that carries no trajectory.
     pub fn load(path: &Path, device: Device) -> Result<Policy, CheckpointError> {
-        let (dir, manifest) = read_dir(path)?;
+        let (dir, manifest, files) = read_dir(path)?;
         if let PolicyHead::HistorySoftmax { .. } = manifest.policy_head {
             return Err(CheckpointError::HistoryConditioned {
                 path: dir.display().to_string(),
@@ -85,7 +85,7 @@ impl Policy {
         }
         let mut vs = nn::VarStore::new(device);
         let net = PolicyNet::new(&(vs.root() / ACTOR_PATH), &manifest.network);
-        load_weights(&dir, &mut vs)?;
+        load_weights(&dir, &files, &mut vs)?;
         let mut policy = Policy {
             manifest,
             net: FoldedNet::new(&net),
@@ -210,23 +210,45 @@ fn first_apart(a: &[f32], b: &[f32], tol: f32) -> Option<(usize, f32, f32)> {
         .map(|(i, (x, y))| (i, *x, *y))
 }
 
-fn read_dir(path: &Path) -> Result<(std::path::PathBuf, Manifest), CheckpointError> {
+fn read_dir(path: &Path) -> Result<(std::path::PathBuf, Manifest, VerifiedFiles), CheckpointError> {
     let dir = checkpoint::resolve(path)?;
-    let manifest = checkpoint::read_verified(&dir)?;
-    Ok((dir, manifest))
+    let (manifest, files) = checkpoint::read_verified_files(&dir)?;
+    Ok((dir, manifest, files))
 }
 
-/// Loads `actor.safetensors` into `vs`, whose variables must match its tensors exactly in names and shapes.
-fn load_weights(dir: &Path, vs: &mut nn::VarStore) -> Result<(), CheckpointError> {
-    let weights_path = dir.join(ACTOR_FILE);
+/// The f32 tensors of a safetensors file's bytes.
+fn parse_safetensors(bytes: &[u8]) -> Result<HashMap<String, Tensor>, String> {
+    let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| e.to_string())?;
+    st.tensors()
+        .into_iter()
+        .map(|(name, view)| {
+            if view.dtype() != safetensors::Dtype::F32 {
+                return Err(format!("tensor {name} is {:?}, not F32", view.dtype()));
+            }
+            let shape: Vec<i64> = view.shape().iter().map(|&d| d as i64).collect();
+            Ok((
+                name,
+                Tensor::from_data_size(view.data(), &shape, tch::Kind::Float),
+            ))
+        })
+        .collect()
+}
+
+/// Loads `actor.safetensors` (its verified bytes, never the file again) into `vs`, whose variables must
+/// match its tensors exactly in names and shapes.
+fn load_weights(
+    dir: &Path,
+    files: &VerifiedFiles,
+    vs: &mut nn::VarStore,
+) -> Result<(), CheckpointError> {
     let weights_err = |reason: String| CheckpointError::Weights {
         path: dir.display().to_string(),
         reason,
     };
-    let stored: HashMap<String, Tensor> = Tensor::read_safetensors(&weights_path)
-        .map_err(|e| weights_err(e.to_string()))?
-        .into_iter()
-        .collect();
+    let bytes = files
+        .get(ACTOR_FILE)
+        .ok_or_else(|| weights_err(format!("the manifest lists no {ACTOR_FILE}")))?;
+    let stored = parse_safetensors(bytes).map_err(weights_err)?;
     // VarStore::load copies with broadcasting, so a wrongly shaped tensor could slip through: check first.
     let vars = vs.variables();
     for (name, var) in &vars {
@@ -244,8 +266,12 @@ fn load_weights(dir: &Path, vs: &mut nn::VarStore) -> Result<(), CheckpointError
     if let Some(extra) = stored.keys().find(|k| !vars.contains_key(*k)) {
         return Err(weights_err(format!("unexpected tensor {extra}")));
     }
-    vs.load(&weights_path)
-        .map_err(|e| weights_err(e.to_string()))?;
+    tch::no_grad(|| {
+        for (name, var) in &vars {
+            let mut var = var.shallow_clone();
+            var.copy_(&stored[name]);
+        }
+    });
     vs.freeze();
     Ok(())
 }
@@ -286,7 +312,7 @@ pub struct HistoryPolicy {
 
 impl HistoryPolicy {
     pub fn load(path: &Path, device: Device) -> Result<HistoryPolicy, CheckpointError> {
-        let (dir, manifest) = read_dir(path)?;
+        let (dir, manifest, files) = read_dir(path)?;
         let PolicyHead::HistorySoftmax { history_hidden } = manifest.policy_head else {
             return Err(CheckpointError::Invalid(format!(
                 "{}: not a history-conditioned checkpoint; load it with Policy::load",
@@ -298,7 +324,7 @@ impl HistoryPolicy {
         let net = PolicyNet::new(&p, &manifest.network);
         let history =
             HistoryEncoder::new(&(&p / "history"), manifest.network.hidden, history_hidden);
-        load_weights(&dir, &mut vs)?;
+        load_weights(&dir, &files, &mut vs)?;
         let mut policy = HistoryPolicy {
             h: history.start(0),
             device,
@@ -490,6 +516,38 @@ pub fn sample_index(probs: &[f32], u: f32) -> usize {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_network_is_built_from_the_verified_bytes_not_the_file_read_again() {
+        let dir = tempfile::tempdir().unwrap();
+        let city = crate::city::fixtures::tiny_city();
+        let path = write_initialised(&dir.path().join("m"), "v1", city.clone(), 3).unwrap();
+        let other = write_initialised(&dir.path().join("o"), "v1", city, 4).unwrap();
+        let probe = probe_rows(3);
+        let want = Policy::load(&path, Device::Cpu)
+            .unwrap()
+            .distribution_raw(&probe, None);
+        let (vdir, manifest, files) = read_dir(&path).unwrap();
+        // The weights are swapped on disk after they were verified.
+        std::fs::copy(other.join(ACTOR_FILE), path.join(ACTOR_FILE)).unwrap();
+        let mut vs = nn::VarStore::new(Device::Cpu);
+        let net = PolicyNet::new(&(vs.root() / ACTOR_PATH), &manifest.network);
+        load_weights(&vdir, &files, &mut vs).unwrap();
+        let policy = Policy {
+            manifest,
+            net: FoldedNet::new(&net),
+            host: None,
+            device: Device::Cpu,
+        };
+        // (`want` came through the host form: equal up to float rounding.)
+        let got = policy.distribution_raw(&probe, None);
+        assert_eq!(first_apart(&got, &want, 1e-5), None, "{got:?} vs {want:?}");
+        // Loading afresh sees the swapped file and refuses it.
+        let Err(err) = Policy::load(&path, Device::Cpu) else {
+            panic!("a swapped weight file was accepted");
+        };
+        assert!(matches!(err, CheckpointError::Tampered { .. }), "{err}");
+    }
 
     #[test]
     fn a_host_form_that_disagrees_with_libtorch_is_refused() {

@@ -124,8 +124,46 @@ fn peek_manifest(dir: &Path) -> Option<Manifest> {
     serde_json::from_str(&text).ok()
 }
 
+/// The file in `--model-dir` that records what the registry serves (its load history, newest last), so a
+/// restart serves what an admin last loaded and can still roll back, as TF Serving's model config does.
+pub const SERVING_STATE: &str = ".cac-serving.json";
+/// Load history entries kept in [`SERVING_STATE`].
+const HISTORY_KEPT: usize = 16;
+
+#[derive(Debug, Default, Serialize, Deserialize)]
+struct ServingState {
+    history: Vec<PathBuf>,
+}
+
+fn read_state(model_dir: &Path) -> Option<ServingState> {
+    let text = std::fs::read_to_string(model_dir.join(SERVING_STATE)).ok()?;
+    serde_json::from_str(&text)
+        .inspect_err(|e| tracing::warn!(error = %e, "ignoring an unreadable {SERVING_STATE}"))
+        .ok()
+}
+
+/// Writes the history atomically (temporary file, fsync, rename, fsync of the folder). A read-only model
+/// folder is not an error: the model serves, only a restart will not remember it.
+fn write_state(model_dir: &Path, history: &[PathBuf]) {
+    let keep = &history[history.len().saturating_sub(HISTORY_KEPT)..];
+    let text = serde_json::to_vec_pretty(&ServingState {
+        history: keep.to_vec(),
+    })
+    .expect("state serialises");
+    let tmp = model_dir.join(format!("{SERVING_STATE}.tmp"));
+    let written = std::fs::write(&tmp, text)
+        .and_then(|()| cac_core::files::sync_file(&tmp))
+        .and_then(|()| std::fs::rename(&tmp, model_dir.join(SERVING_STATE)))
+        .and_then(|()| cac_core::files::sync_dir(model_dir));
+    if let Err(e) = written {
+        tracing::warn!(error = %e, dir = %model_dir.display(),
+            "cannot record the serving model; a restart will serve --model");
+    }
+}
+
 impl ModelRegistry {
-    /// Loads the first model (`path`, generation 0) and installs it on `inference`.
+    /// Loads the first model (generation 0) and installs it on `inference`: the one an admin last loaded
+    /// ([`SERVING_STATE`]) when it still validates, else `path` (`--model`).
     pub async fn start(
         path: PathBuf,
         model_dir: PathBuf,
@@ -133,14 +171,38 @@ impl ModelRegistry {
         inference: InferenceHandle,
         allow_other_city: bool,
     ) -> Result<ModelRegistry, AdminError> {
-        let (policy, first) = load_checkpoint(path, 0, device).await?;
+        let mut history = read_state(&model_dir)
+            .map(|s| s.history)
+            .unwrap_or_default();
+        let remembered = match history.last() {
+            Some(last) => match load_checkpoint(last.clone(), 0, device).await {
+                Ok(loaded) => {
+                    tracing::info!(path = %last.display(), "serving the model an admin last loaded");
+                    Some(loaded)
+                }
+                Err(e) => {
+                    tracing::warn!(path = %last.display(), error = %e,
+                        "the model an admin last loaded no longer validates; serving --model");
+                    None
+                }
+            },
+            None => None,
+        };
+        let (policy, first) = match remembered {
+            Some(loaded) => loaded,
+            None => {
+                let loaded = load_checkpoint(path, 0, device).await?;
+                history = vec![loaded.1.path.clone()];
+                loaded
+            }
+        };
         inference
             .install(&first, policy)
             .await
             .map_err(|e| AdminError::Internal(e.to_string()))?;
         metrics::model_active(&first.name, &first.version, &first.algorithm, None);
         Ok(ModelRegistry {
-            history: Mutex::new(vec![first.path.clone()]),
+            history: Mutex::new(history),
             next_generation: AtomicU64::new(first.generation + 1),
             active: ArcSwap::new(first),
             inference,
@@ -181,16 +243,38 @@ impl ModelRegistry {
                 self.model_dir.display()
             )));
         }
-        if version == LATEST {
-            return Ok(model_dir);
-        }
-        let dir = model_dir.join(version);
-        if !dir.is_dir() {
-            return Err(AdminError::NotFound(format!(
-                "model {name:?} has no version {version:?}"
+        let dir = if version == LATEST {
+            checkpoint::resolve(&model_dir).map_err(|e| AdminError::NotFound(e.to_string()))?
+        } else {
+            let dir = model_dir.join(version);
+            if !dir.is_dir() {
+                return Err(AdminError::NotFound(format!(
+                    "model {name:?} has no version {version:?}"
+                )));
+            }
+            dir
+        };
+        self.inside_model_dir(&dir)
+    }
+
+    /// `dir` with every link resolved, refused when it lies outside `--model-dir` (a link that leaves it
+    /// would let an admin call load whatever the process can read).
+    fn inside_model_dir(&self, dir: &Path) -> Result<PathBuf, AdminError> {
+        let canonical = |p: &Path| {
+            p.canonicalize()
+                .map_err(|e| AdminError::NotFound(format!("{}: {e}", p.display())))
+        };
+        let root = canonical(&self.model_dir)?;
+        let real = canonical(dir)?;
+        if !real.starts_with(&root) {
+            return Err(AdminError::Rejected(format!(
+                "{} resolves to {}, outside --model-dir {}",
+                dir.display(),
+                real.display(),
+                root.display()
             )));
         }
-        Ok(dir)
+        Ok(real)
     }
 
     /// Validates `path` off the request path, installs it on the inference thread, then swaps it in. Requests
@@ -240,7 +324,9 @@ impl ModelRegistry {
         let path = self.model_path(name, version)?;
         let _guard = self.load_lock.lock().await;
         let model = self.activate(path).await?;
-        self.history.lock().unwrap().push(model.path.clone());
+        let mut history = self.history.lock().unwrap();
+        history.push(model.path.clone());
+        write_state(&self.model_dir, &history);
         Ok(info_of(&model, true))
     }
 
@@ -257,7 +343,9 @@ impl ModelRegistry {
             h[h.len() - 2].clone()
         };
         let model = self.activate(previous).await?;
-        self.history.lock().unwrap().pop();
+        let mut history = self.history.lock().unwrap();
+        history.pop();
+        write_state(&self.model_dir, &history);
         Ok(info_of(&model, true))
     }
 

@@ -167,9 +167,17 @@ impl Server {
             "grpc-health",
             tokio::spawn(report_health(core.clone(), reporter, rx)),
         ));
-        let reflection = tonic_reflection::server::Builder::configure()
-            .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+        // Reflection in both versions (many clients still speak only v1alpha), listing health too.
+        let reflection = || {
+            tonic_reflection::server::Builder::configure()
+                .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+                .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        };
+        let reflection_v1 = reflection()
             .build_v1()
+            .context("building gRPC reflection")?;
+        let reflection_v1alpha = reflection()
+            .build_v1alpha()
             .context("building gRPC reflection")?;
         let policy_service =
             PolicyServiceServer::new(PolicyGrpc::new(core.clone(), stop_rx.clone()))
@@ -186,7 +194,8 @@ impl Server {
                     .tcp_keepalive(Some(Duration::from_secs(60)))
                     .layer(GrpcMetricsLayer)
                     .add_service(health_service)
-                    .add_service(reflection)
+                    .add_service(reflection_v1)
+                    .add_service(reflection_v1alpha)
                     .add_service(policy_service)
                     .serve_with_incoming_shutdown(
                         TcpIncoming::from(grpc_listener).with_nodelay(Some(true)),
