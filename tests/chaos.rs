@@ -4,7 +4,7 @@
 //! to 1, zero on masked moves, a sampled move never masked), and what it acknowledged is not lost.
 //!
 //! Covered here: poisoned traffic (through the API and written around it), an ingestion flood, slow
-//! sockets, overload, a panicking forward pass, and a store that breaks mid-run.
+//! sockets, overload, a panicking forward pass, a store that breaks mid-run, and one that is down at start.
 mod common;
 
 use std::sync::atomic::Ordering;
@@ -521,4 +521,70 @@ async fn an_ingest_rate_past_the_limit_is_refused_with_429() {
     let resp = client.post(&url).json(&body).send().await.unwrap();
     assert_eq!(resp.status(), 429);
     assert_eq!(resp.headers()["retry-after"], "1");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_store_down_at_start_starts_degraded_from_the_snapshot_kept_on_disk() {
+    let kept = tempfile::tempdir().unwrap();
+    let snapshot = kept.path().join("traffic-snapshot.json");
+    let now = chrono::Utc::now().timestamp();
+    let (lat, lng) = common::center(2, 3);
+    let action = json!({ "lat": lat, "lng": lng, "timestamp": now });
+    let file = snapshot.clone();
+    let mut s = common::start_server(move |_, c| c.snapshot_file = Some(file)).await;
+    let resp = common::ingest_client()
+        .post(format!("{}/v1/traffic", s.http))
+        .json(
+            &json!({ "observations": [{ "row": 2, "col": 3, "event_time": now, "demand": 4.0 }] }),
+        )
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status(), 200);
+    let before = common::eventually(|| async {
+        let v: Value = reqwest::Client::new()
+            .post(format!("{}/v1/action", s.http))
+            .json(&action)
+            .send()
+            .await
+            .ok()?
+            .json()
+            .await
+            .ok()?;
+        (v["features"]["source"] != "none").then_some(v)
+    })
+    .await;
+    let models = s.models();
+    s.shutdown().await;
+    assert!(
+        snapshot.is_file(),
+        "shutdown keeps the last snapshot on disk"
+    );
+
+    // The store is unreachable now (its folder does not exist): the server starts degraded from the file.
+    let unreachable = format!("sqlite://{}/no/such/dir/t.sqlite", kept.path().display());
+    let mut cfg = cac_serve::serve::ServeConfig::ephemeral(models.join("m"), unreachable);
+    cfg.snapshot_file = Some(snapshot.clone());
+    cfg.device = "cpu".into();
+    let handle = cac_serve::serve::Server::start(cfg)
+        .await
+        .expect("starts degraded");
+    let http = format!("http://{}", handle.http_addr);
+    let r = reqwest::get(format!("{http}/readyz")).await.unwrap();
+    assert_eq!(r.status(), 200);
+    let ready: Value = r.json().await.unwrap();
+    assert_eq!(ready["status"], "degraded", "{ready}");
+    let after: Value = reqwest::Client::new()
+        .post(format!("{http}/v1/action"))
+        .json(&action)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    // The same features, hence the same distribution, as before the restart.
+    assert_eq!(after["features"], before["features"]);
+    assert_eq!(after["actions"], before["actions"]);
+    handle.shutdown().await.unwrap();
 }

@@ -18,9 +18,16 @@ pub struct ServeConfig {
     /// Traffic-feature store: `sqlite://PATH` or `postgres://...`; default a SQLite file under `--data-dir`.
     #[arg(long, env = "CAC_DATABASE_URL")]
     pub database_url: Option<String>,
-    /// Folder for the default SQLite store.
+    /// Folder for the default SQLite store and the snapshot's copy on local disk.
     #[arg(long, env = "CAC_DATA_DIR", default_value = "data")]
     pub data_dir: PathBuf,
+    /// Where the traffic snapshot is kept on local disk (default `<data-dir>/traffic-snapshot.json`): when
+    /// the store cannot be reached at start, the server starts from it, degraded.
+    #[arg(long, env = "CAC_SNAPSHOT_FILE")]
+    pub snapshot_file: Option<PathBuf>,
+    /// Keep no snapshot on local disk (a store that is down at start then stops the start).
+    #[arg(long, env = "CAC_NO_SNAPSHOT_FILE")]
+    pub no_snapshot_file: bool,
     #[arg(long, env = "CAC_HTTP_ADDR", default_value = "127.0.0.1:8080")]
     pub http_addr: SocketAddr,
     #[arg(long, env = "CAC_GRPC_ADDR", default_value = "127.0.0.1:50051")]
@@ -124,6 +131,8 @@ impl Default for ServeConfig {
             model_dir: "models".into(),
             database_url: None,
             data_dir: "data".into(),
+            snapshot_file: None,
+            no_snapshot_file: false,
             http_addr: ([127, 0, 0, 1], 8080).into(),
             grpc_addr: ([127, 0, 0, 1], 50051).into(),
             admin_addr: ([127, 0, 0, 1], 9090).into(),
@@ -167,6 +176,8 @@ impl ServeConfig {
             grpc_addr: any,
             admin_addr: any,
             shutdown_drain_secs: 0,
+            // Tests share the working directory: none keeps a snapshot unless it asks for one.
+            no_snapshot_file: true,
             ..ServeConfig::default()
         }
     }
@@ -180,6 +191,18 @@ impl ServeConfig {
                 self.data_dir.join("cac-traffic.sqlite").display()
             ),
         }
+    }
+
+    /// The snapshot's file on local disk, unless turned off.
+    pub fn snapshot_path(&self) -> Option<PathBuf> {
+        if self.no_snapshot_file && self.snapshot_file.is_none() {
+            return None;
+        }
+        Some(
+            self.snapshot_file
+                .clone()
+                .unwrap_or_else(|| self.data_dir.join("traffic-snapshot.json")),
+        )
     }
 
     pub fn device(&self) -> Result<tch::Device, String> {

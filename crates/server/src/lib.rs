@@ -19,6 +19,7 @@ pub mod listen;
 pub mod metrics;
 pub mod models;
 pub mod openapi;
+pub mod persist;
 pub mod server;
 pub mod shutdown;
 pub mod snapshot;

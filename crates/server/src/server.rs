@@ -66,12 +66,9 @@ impl Server {
             std::fs::create_dir_all(&config.data_dir)
                 .with_context(|| format!("creating data dir {}", config.data_dir.display()))?;
         }
-        let store = Store::connect(&url).await?;
-        tracing::info!(store = %redact(&url), backend = store.backend(), "traffic store ready");
         let max_age = Duration::from_secs(config.max_live_age_secs);
-        let feed = TrafficFeed::start(store.clone(), max_age)
-            .await
-            .context("reading the traffic store")?;
+        let feed = open_feed(&url, max_age, config.snapshot_path()).await?;
+        let store = feed.store().clone();
 
         let inference = InferenceHandle::start(BatchConfig {
             max_batch: config.max_batch,
@@ -92,7 +89,7 @@ impl Server {
         .map_err(|e| anyhow!("cannot serve model {}: {e}", config.model.display()))?;
         let model = models.active();
         tracing::info!(model = %model.label(), algorithm = %model.algorithm, city = %model.city.name, "model loaded");
-        if let Some(city) = store.meta("profile_city").await? {
+        if let Ok(Some(city)) = store.meta("profile_city").await {
             if city != model.city.name {
                 tracing::warn!(profile_city = %city, model_city = %model.city.name,
                     "the traffic profile was imported for another city than the model's");
@@ -235,6 +232,42 @@ impl Server {
     }
 }
 
+/// The traffic feed: from the store, or, when the store cannot be reached or read at start and a snapshot was
+/// kept on local disk, from that snapshot (degraded) with a store that connects once it is back.
+async fn open_feed(
+    url: &str,
+    max_age: Duration,
+    snapshot: Option<std::path::PathBuf>,
+) -> anyhow::Result<Arc<TrafficFeed>> {
+    let failed = match Store::connect(url).await {
+        Ok(store) => {
+            tracing::info!(store = %redact(url), backend = store.backend(), "traffic store ready");
+            match TrafficFeed::start(store, max_age, snapshot.clone()).await {
+                Ok(feed) => return Ok(feed),
+                Err(e) => anyhow!(e).context("reading the traffic store"),
+            }
+        }
+        Err(e) => anyhow!(e),
+    };
+    let kept = snapshot
+        .as_deref()
+        .and_then(crate::persist::read)
+        .map(|k| crate::snapshot::TrafficSnapshot::from_kept(&k, max_age, "disk"));
+    let Some(kept) = kept else {
+        return Err(failed);
+    };
+    tracing::warn!(error = %format!("{failed:#}"), profile_entries = kept.len(), live_entries = kept.live_len(),
+        "traffic store unavailable at start: serving the snapshot kept on local disk (degraded)");
+    let store = Store::connect_lazy(url)?;
+    Ok(TrafficFeed::start_degraded(
+        store,
+        max_age,
+        snapshot,
+        kept,
+        format!("{failed:#}"),
+    ))
+}
+
 /// HTTP/2 streams in flight on one connection (gRPC and h2c alike).
 const GRPC_MAX_STREAMS: u32 = 256;
 
@@ -310,6 +343,8 @@ impl ServerHandle {
                 }
             }
         }
+        // The last snapshot stays on local disk for a start while the store is down.
+        self.core.traffic().persist().await;
         self.core.traffic().store().close().await;
         tracing::info!("cac-server stopped");
         first_err.map_or(Ok(()), Err)

@@ -17,6 +17,7 @@ use tokio::sync::{watch, Notify};
 
 use crate::bounds::TrafficBounds;
 use crate::metrics;
+use crate::persist::Kept;
 use crate::store::{LiveRow, ProfileRow, Store, StoreError};
 pub use crate::types::FeatureSource;
 use cac_core::city::{Cell, TimeSlot};
@@ -24,6 +25,16 @@ use cac_core::features::{Traffic, TrafficLookup};
 
 fn key(row: u32, col: u32, slot: u32, day: u32) -> u64 {
     ((row as u64) << 32) | ((col as u64) << 16) | ((slot as u64) << 3) | day as u64
+}
+
+/// (row, col, slot, day) of a key.
+fn unkey(k: u64) -> (u32, u32, u32, u32) {
+    (
+        (k >> 32) as u32,
+        ((k >> 16) & 0xffff) as u32,
+        ((k >> 3) & 0x1fff) as u32,
+        (k & 7) as u32,
+    )
 }
 
 fn key_of(cell: Cell, t: TimeSlot) -> u64 {
@@ -48,6 +59,23 @@ impl Profile {
             bounds: TrafficBounds::from_profile(rows),
             version,
         }
+    }
+
+    /// The profile as rows again (for the copy on local disk).
+    pub fn rows(&self) -> Vec<ProfileRow> {
+        self.values
+            .iter()
+            .map(|(&k, &traffic)| {
+                let (row, col, slot, day) = unkey(k);
+                ProfileRow {
+                    row,
+                    col,
+                    slot,
+                    day,
+                    traffic,
+                }
+            })
+            .collect()
     }
 
     /// What a live observation's channels may hold.
@@ -97,6 +125,24 @@ impl LiveMap {
                 }
             }
         }
+    }
+
+    /// The entries as rows again (for the copy on local disk).
+    pub fn rows(&self) -> Vec<LiveRow> {
+        self.0
+            .iter()
+            .map(|(&k, e)| {
+                let (row, col, slot, day) = unkey(k);
+                LiveRow {
+                    row,
+                    col,
+                    slot,
+                    day,
+                    event_time_ms: e.event_time_ms,
+                    values: e.values,
+                }
+            })
+            .collect()
     }
 
     /// Drops entries whose event is older than `min_event_ms`.
@@ -171,6 +217,20 @@ impl TrafficSnapshot {
 
     pub fn profile(&self) -> &Arc<Profile> {
         &self.profile
+    }
+
+    pub fn live(&self) -> &Arc<LiveMap> {
+        &self.live
+    }
+
+    /// A snapshot of what was kept on local disk.
+    pub fn from_kept(kept: &Kept, max_live_age: Duration, source: &'static str) -> TrafficSnapshot {
+        TrafficSnapshot::new(
+            Arc::new(Profile::from_rows(&kept.profile, kept.profile_version)),
+            Arc::new(LiveMap::from_rows(&kept.live)),
+            max_live_age,
+            source,
+        )
     }
 
     /// Profile entries.
@@ -276,6 +336,8 @@ const FULL_RELOAD_EVERY: u64 = 300;
 /// Every this many refreshes, live rows older than the retention are deleted from the store and the
 /// snapshot, so that an ingestion flood cannot grow memory and refresh time without bound.
 const EXPIRE_EVERY: u64 = 10;
+/// Every this many successful refreshes the snapshot is written to local disk (when configured).
+const PERSIST_EVERY: u64 = 30;
 
 #[derive(Default)]
 struct FeedCursor {
@@ -293,6 +355,10 @@ pub struct TrafficFeed {
     wake: Notify,
     cursor: tokio::sync::Mutex<FeedCursor>,
     health: std::sync::Mutex<FeedHealth>,
+    /// Where the snapshot is kept on local disk (started from when the store is down at start).
+    persist_to: Option<std::path::PathBuf>,
+    /// Set when the feed started from the disk copy: the store's migrations have not run yet.
+    unmigrated: std::sync::atomic::AtomicBool,
 }
 
 /// How the last refreshes went: what readiness reports as *degraded* (serving a snapshot the store could
@@ -306,21 +372,80 @@ pub struct FeedHealth {
 }
 
 impl TrafficFeed {
-    /// Builds the first snapshot; fails when the store cannot be read.
-    pub async fn start(
+    fn new(
         store: Store,
         max_live_age: Duration,
-    ) -> Result<Arc<TrafficFeed>, StoreError> {
-        let feed = Arc::new(TrafficFeed {
+        persist_to: Option<std::path::PathBuf>,
+        first: TrafficSnapshot,
+    ) -> TrafficFeed {
+        TrafficFeed {
             store,
-            current: ArcSwap::from_pointee(TrafficSnapshot::empty()),
+            current: ArcSwap::from_pointee(first),
             max_live_age,
             wake: Notify::new(),
             cursor: Default::default(),
             health: Default::default(),
-        });
+            persist_to,
+            unmigrated: Default::default(),
+        }
+    }
+
+    /// Builds the first snapshot from the store; fails when the store cannot be read. With `persist_to`,
+    /// the snapshot is kept there on local disk ([`crate::persist`]).
+    pub async fn start(
+        store: Store,
+        max_live_age: Duration,
+        persist_to: Option<std::path::PathBuf>,
+    ) -> Result<Arc<TrafficFeed>, StoreError> {
+        let feed = Arc::new(Self::new(
+            store,
+            max_live_age,
+            persist_to,
+            TrafficSnapshot::empty(),
+        ));
         feed.refresh().await?;
+        feed.persist().await;
         Ok(feed)
+    }
+
+    /// Starts from `snapshot` (the copy on local disk) with a store that is down (`store` connects lazily):
+    /// degraded, serving that snapshot, until a refresh reaches the store (which then migrates it first).
+    pub fn start_degraded(
+        store: Store,
+        max_live_age: Duration,
+        persist_to: Option<std::path::PathBuf>,
+        snapshot: TrafficSnapshot,
+        why: String,
+    ) -> Arc<TrafficFeed> {
+        let feed = Self::new(store, max_live_age, persist_to, snapshot);
+        feed.unmigrated
+            .store(true, std::sync::atomic::Ordering::Release);
+        feed.health.lock().unwrap().last_error = Some(why);
+        Arc::new(feed)
+    }
+
+    /// Writes the current snapshot to local disk (atomically, off the async runtime), when configured.
+    pub async fn persist(&self) {
+        let Some(path) = self.persist_to.clone() else {
+            return;
+        };
+        let snap = self.snapshot();
+        let written = tokio::task::spawn_blocking(move || {
+            let kept = Kept {
+                profile_version: snap.profile.version,
+                profile: snap.profile.rows(),
+                live: snap.live.rows(),
+            };
+            crate::persist::write(&path, &kept)
+        })
+        .await;
+        match written {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => {
+                tracing::warn!(error = %e, "cannot keep the traffic snapshot on local disk")
+            }
+            Err(e) => tracing::warn!(error = %e, "snapshot persistence task failed"),
+        }
     }
 
     /// How long live rows are kept: two live age limits, so that a value that aged past the limit is
@@ -362,6 +487,12 @@ impl TrafficFeed {
 
     async fn reload(&self) -> Result<(), StoreError> {
         let mut cursor = self.cursor.lock().await;
+        if self.unmigrated.load(std::sync::atomic::Ordering::Acquire) {
+            self.store.migrate().await?;
+            self.unmigrated
+                .store(false, std::sync::atomic::Ordering::Release);
+            tracing::info!("traffic store reachable again; leaving the snapshot from local disk");
+        }
         let old = self.current.load_full();
         let version = self.store.profile_version().await?;
         let profile = if version != old.profile.version {
@@ -411,6 +542,7 @@ impl TrafficFeed {
     /// Refreshes every `interval` (or when poked) until `shutdown` turns true. A failed refresh keeps the old
     /// snapshot serving and is logged and counted.
     pub async fn run(self: Arc<Self>, interval: Duration, mut shutdown: watch::Receiver<bool>) {
+        let mut persisted = 0u64;
         loop {
             tokio::select! {
                 _ = tokio::time::sleep(interval) => {}
@@ -420,9 +552,17 @@ impl TrafficFeed {
             if *shutdown.borrow() {
                 return;
             }
-            if let Err(e) = self.refresh().await {
-                metrics::snapshot_refresh_failed();
-                tracing::warn!(error = %e, "traffic snapshot refresh failed; serving the previous snapshot");
+            match self.refresh().await {
+                Ok(()) => {
+                    persisted += 1;
+                    if persisted % PERSIST_EVERY == 0 {
+                        self.persist().await;
+                    }
+                }
+                Err(e) => {
+                    metrics::snapshot_refresh_failed();
+                    tracing::warn!(error = %e, "traffic snapshot refresh failed; serving the previous snapshot");
+                }
             }
         }
     }

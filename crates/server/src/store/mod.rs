@@ -69,6 +69,51 @@ pub enum Store {
     Postgres(PgPool),
 }
 
+/// Parsed connection options of either backend.
+enum Options {
+    Sqlite(SqliteConnectOptions),
+    Postgres(PgConnectOptions),
+}
+
+impl Options {
+    fn parse(url: &str) -> Result<Options, StoreError> {
+        let shown = redact(url);
+        let connect_err = |source| StoreError::Connect {
+            url: shown.clone(),
+            source,
+        };
+        if url.starts_with("postgres://") || url.starts_with("postgresql://") {
+            Ok(Options::Postgres(
+                PgConnectOptions::from_str(url).map_err(connect_err)?,
+            ))
+        } else if url.starts_with("sqlite:") {
+            let opts = SqliteConnectOptions::from_str(url)
+                .map_err(connect_err)?
+                .create_if_missing(true)
+                .journal_mode(SqliteJournalMode::Wal)
+                .synchronous(SqliteSynchronous::Normal)
+                .busy_timeout(Duration::from_secs(5));
+            Ok(Options::Sqlite(opts))
+        } else {
+            Err(StoreError::Invalid(format!(
+                "database URL {shown} is neither sqlite:// nor postgres://"
+            )))
+        }
+    }
+}
+
+fn pg_pool() -> PgPoolOptions {
+    PgPoolOptions::new()
+        .max_connections(8)
+        .acquire_timeout(Duration::from_secs(5))
+}
+
+fn sqlite_pool() -> SqlitePoolOptions {
+    SqlitePoolOptions::new()
+        .max_connections(4)
+        .acquire_timeout(Duration::from_secs(5))
+}
+
 static SQLITE_MIGRATIONS: sqlx::migrate::Migrator = sqlx::migrate!("../../migrations/sqlite");
 static PG_MIGRATIONS: sqlx::migrate::Migrator = sqlx::migrate!("../../migrations/postgres");
 
@@ -94,45 +139,46 @@ impl Store {
             url: shown.clone(),
             source,
         };
+        let store = match Options::parse(url)? {
+            Options::Postgres(opts) => {
+                // One direct connection first: a pool would only report "timed out", not why.
+                let probe = tokio::time::timeout(Duration::from_secs(5), opts.connect())
+                    .await
+                    .map_err(|_| connect_err(sqlx::Error::PoolTimedOut))?
+                    .map_err(connect_err)?;
+                let _ = probe.close().await;
+                let pool = pg_pool().connect_with(opts).await.map_err(connect_err)?;
+                Store::Postgres(pool)
+            }
+            Options::Sqlite(opts) => Store::Sqlite(
+                sqlite_pool()
+                    .connect_with(opts)
+                    .await
+                    .map_err(connect_err)?,
+            ),
+        };
+        store.migrate().await?;
+        Ok(store)
+    }
+
+    /// A pool that connects on first use, for a server starting while its database is down; run
+    /// [`Store::migrate`] once it answers.
+    pub fn connect_lazy(url: &str) -> Result<Store, StoreError> {
+        Ok(match Options::parse(url)? {
+            Options::Postgres(opts) => Store::Postgres(pg_pool().connect_lazy_with(opts)),
+            Options::Sqlite(opts) => Store::Sqlite(sqlite_pool().connect_lazy_with(opts)),
+        })
+    }
+
+    /// Runs the migrations (idempotent).
+    pub async fn migrate(&self) -> Result<(), StoreError> {
         let migrate_err = |source| StoreError::Migrate {
-            url: shown.clone(),
+            url: self.backend().to_string(),
             source,
         };
-        if url.starts_with("postgres://") || url.starts_with("postgresql://") {
-            let opts = PgConnectOptions::from_str(url).map_err(connect_err)?;
-            // One direct connection first: a pool would only report "timed out", not why.
-            let probe = tokio::time::timeout(Duration::from_secs(5), opts.connect())
-                .await
-                .map_err(|_| connect_err(sqlx::Error::PoolTimedOut))?
-                .map_err(connect_err)?;
-            let _ = probe.close().await;
-            let pool = PgPoolOptions::new()
-                .max_connections(8)
-                .acquire_timeout(Duration::from_secs(5))
-                .connect_with(opts)
-                .await
-                .map_err(connect_err)?;
-            PG_MIGRATIONS.run(&pool).await.map_err(migrate_err)?;
-            Ok(Store::Postgres(pool))
-        } else if url.starts_with("sqlite:") {
-            let opts = SqliteConnectOptions::from_str(url)
-                .map_err(connect_err)?
-                .create_if_missing(true)
-                .journal_mode(SqliteJournalMode::Wal)
-                .synchronous(SqliteSynchronous::Normal)
-                .busy_timeout(Duration::from_secs(5));
-            let pool = SqlitePoolOptions::new()
-                .max_connections(4)
-                .acquire_timeout(Duration::from_secs(5))
-                .connect_with(opts)
-                .await
-                .map_err(connect_err)?;
-            SQLITE_MIGRATIONS.run(&pool).await.map_err(migrate_err)?;
-            Ok(Store::Sqlite(pool))
-        } else {
-            Err(StoreError::Invalid(format!(
-                "database URL {shown} is neither sqlite:// nor postgres://"
-            )))
+        match self {
+            Store::Sqlite(p) => SQLITE_MIGRATIONS.run(p).await.map_err(migrate_err),
+            Store::Postgres(p) => PG_MIGRATIONS.run(p).await.map_err(migrate_err),
         }
     }
 
