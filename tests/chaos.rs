@@ -50,6 +50,19 @@ fn check_distribution(cell: Cell, probs: &[f32], sampled: Option<usize>, what: &
     }
 }
 
+/// The JSON reply to `body` posted to `url` (any status).
+async fn post_json(url: &str, body: &Value) -> Value {
+    reqwest::Client::new()
+        .post(url)
+        .json(body)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap()
+}
+
 /// A decision's JSON as (probabilities, sampled index).
 fn parse_http(v: &Value) -> (Vec<f32>, Option<usize>) {
     let probs = v["actions"]
@@ -138,15 +151,8 @@ async fn poisoned_traffic_never_yields_an_invalid_distribution_on_either_transpo
             };
             let (lat, lng) = common::center(cell.row, cell.col);
             let what = format!("round {round} state {i} {cell:?}");
-            let v: Value = client
-                .post(format!("{}/v1/action", s.http))
-                .json(&json!({ "lat": lat, "lng": lng, "timestamp": now.timestamp(), "sample": true, "seed": i }))
-                .send()
-                .await
-                .unwrap()
-                .json()
-                .await
-                .unwrap();
+            let body = json!({ "lat": lat, "lng": lng, "timestamp": now.timestamp(), "sample": true, "seed": i });
+            let v = post_json(&format!("{}/v1/action", s.http), &body).await;
             let (probs, sampled) = parse_http(&v);
             check_distribution(cell, &probs, sampled, &format!("HTTP {what}"));
             let r = grpc
@@ -389,15 +395,8 @@ async fn a_store_that_breaks_mid_run_leaves_the_server_degraded_but_serving() {
     );
     // Requests are still answered from the last snapshot.
     let (lat, lng) = common::center(2, 3);
-    let v: Value = reqwest::Client::new()
-        .post(format!("{}/v1/action", s.http))
-        .json(&json!({ "lat": lat, "lng": lng, "timestamp": 1_467_590_400 }))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let body = json!({ "lat": lat, "lng": lng, "timestamp": 1_467_590_400 });
+    let v = post_json(&format!("{}/v1/action", s.http), &body).await;
     let (probs, _) = parse_http(&v);
     check_distribution(Cell { row: 2, col: 3 }, &probs, None, "degraded");
 }
@@ -542,15 +541,7 @@ async fn a_store_down_at_start_starts_degraded_from_the_snapshot_kept_on_disk() 
         .unwrap();
     assert_eq!(resp.status(), 200);
     let before = common::eventually(|| async {
-        let v: Value = reqwest::Client::new()
-            .post(format!("{}/v1/action", s.http))
-            .json(&action)
-            .send()
-            .await
-            .ok()?
-            .json()
-            .await
-            .ok()?;
+        let v = post_json(&format!("{}/v1/action", s.http), &action).await;
         (v["features"]["source"] != "none").then_some(v)
     })
     .await;
@@ -574,15 +565,7 @@ async fn a_store_down_at_start_starts_degraded_from_the_snapshot_kept_on_disk() 
     assert_eq!(r.status(), 200);
     let ready: Value = r.json().await.unwrap();
     assert_eq!(ready["status"], "degraded", "{ready}");
-    let after: Value = reqwest::Client::new()
-        .post(format!("{http}/v1/action"))
-        .json(&action)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let after = post_json(&format!("{http}/v1/action"), &action).await;
     // The same features, hence the same distribution, as before the restart.
     assert_eq!(after["features"], before["features"]);
     assert_eq!(after["actions"], before["actions"]);
