@@ -37,13 +37,19 @@ COPY --from=build /opt/libtorch/lib/libtorch_cpu.so /opt/libtorch/lib/libc10.so 
 COPY --from=build /src/target/release/cac-server /src/target/release/cac-train /usr/local/bin/
 COPY --chown=cac:cac models /srv/cac/models
 COPY migrations /srv/cac/migrations
+# The SQLite store, the kept traffic snapshot and the versions the fleet deploys live in volumes the
+# non-root user owns (Kubernetes mounts emptyDirs there, under a read-only root file system).
+RUN mkdir -p /srv/cac/data /srv/cac/fleet-models && chown cac:cac /srv/cac/data /srv/cac/fleet-models
+VOLUME ["/srv/cac/data", "/srv/cac/fleet-models"]
 WORKDIR /srv/cac
 USER cac
 ENV CAC_MODEL=/srv/cac/models/default \
+    CAC_MODEL_DIR=/srv/cac/fleet-models \
     CAC_HTTP_ADDR=0.0.0.0:8080 \
     CAC_GRPC_ADDR=0.0.0.0:50051 \
+    CAC_DATA_DIR=/srv/cac/data \
     CAC_DATABASE_URL=sqlite:///srv/cac/data/features.db
-EXPOSE 8080 50051
+EXPOSE 8080 50051 9090
 # bash's /dev/tcp keeps the image free of curl.
 HEALTHCHECK --interval=10s --timeout=3s --start-period=20s --retries=3 \
   CMD bash -c 'exec 3<>/dev/tcp/127.0.0.1/8080 && printf "GET /healthz HTTP/1.0\r\n\r\n" >&3 && grep -q "200 OK" <&3'

@@ -47,9 +47,10 @@ async fn fill_live_traffic(core: &PolicyCore, city: &City) {
         .collect();
     let authorization = format!("Bearer {INGEST_TOKEN}");
     for chunk in obs.chunks(ServeConfig::default().max_observations_per_request) {
-        core.ingest(Some(&authorization), chunk)
-            .await
-            .expect("ingest");
+        let permit = core
+            .authenticate_ingest(Some(&authorization))
+            .expect("the bench's token");
+        core.ingest(permit, chunk).await.expect("ingest");
     }
     let want = obs.len();
     for _ in 0..200 {
@@ -118,7 +119,7 @@ fn bench(c: &mut Criterion) {
     g.bench_function("decide_one_state", |b| {
         b.iter(|| {
             i = (i + 1) % qs.len();
-            rt.block_on(core.decide(&qs[i])).unwrap()
+            rt.block_on(core.decide(&qs[i], "bench")).unwrap()
         })
     });
     g.throughput(Throughput::Elements(64));
@@ -126,7 +127,8 @@ fn bench(c: &mut Criterion) {
     g.bench_function("decide_64_states", |b| {
         b.iter(|| {
             i = (i + 64) % (qs.len() - 64);
-            rt.block_on(core.decide_many(&qs[i..i + 64])).unwrap()
+            rt.block_on(core.decide_many(&qs[i..i + 64], "bench"))
+                .unwrap()
         })
     });
     g.finish();

@@ -15,7 +15,9 @@
 #   7. a soak of CAC_LOAD_SOAK_REQUESTS requests (default 1 M) with the server's RSS sampled throughout.
 # Knobs: CAC_LOAD_SECONDS (per wrk run and per paced run, default 5), CAC_LOAD_ROUNDS (alternating
 # /healthz-/v1/action pairs per concurrency, and paced runs; default 5), CAC_LOAD_CONCURRENCY ("16 64 256"), CAC_LOAD_PORT_BASE
-# (18080: HTTP, +1 gRPC, +2 admin), CAC_LOAD_DIR (runs/load), CAC_LOAD_SKIP (any of "http sweep grpc swap soak": steps to skip).
+# (18080: HTTP, +1 gRPC, +2 admin), CAC_LOAD_DIR (runs/load), CAC_LOAD_SKIP (any of "http sweep grpc swap soak": steps to skip),
+# CAC_LOAD_SERVER (another cac-server binary to measure, e.g. an older commit's release build for an A/B run:
+# the clients, data and flags stay this tree's).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
@@ -42,6 +44,7 @@ step "building cac-server, cac-train and the load clients (release)"
 cargo build --release --bin cac-server --bin cac-train --example loadgen
 BIN=target/release
 LOADGEN=target/release/examples/loadgen
+SERVER_BIN="${CAC_LOAD_SERVER:-$BIN/cac-server}"
 
 mkdir -p "$OUT"
 if [ ! -f "$OUT/data/traffic-train.safetensors" ]; then  # data set format 2
@@ -60,7 +63,7 @@ DB="sqlite://$OUT/traffic.sqlite"
 TOKEN="load-$(head -c 16 /dev/urandom | od -An -tx1 | tr -d " \n")"
 step "starting cac-server on $HTTP (gRPC $GRPC, admin $ADMIN)"
 # `timeout` bounds the server's life even if this script is killed before its trap runs.
-CAC_ADMIN_TOKEN="$TOKEN" timeout 3600 "$BIN/cac-server" --model "$OUT/models/default/load-a" \
+CAC_ADMIN_TOKEN="$TOKEN" timeout 3600 "$SERVER_BIN" --model "$OUT/models/default/load-a" \
   --model-dir "$OUT/models" --database-url "$DB" --http-addr "127.0.0.1:$PORT" \
   --grpc-addr "127.0.0.1:$((PORT + 1))" --admin-addr "127.0.0.1:$((PORT + 2))" > "$OUT/server.log" 2>&1 &
 SERVER=$!
@@ -71,7 +74,7 @@ PID=$(pgrep -P $SERVER cac-server || echo $SERVER)
 rss_mb() { awk '/VmRSS/ {printf "%.1f", $2 / 1024}' "/proc/$PID/status"; }
 SUMMARY="$OUT/summary.md"
 {
-  echo "# scripts/load.sh, $(date -u +%FT%TZ), $(nproc) cores, ${SECS} s per wrk run"
+  echo "# scripts/load.sh, $(date -u +%FT%TZ), $(nproc) cores, ${SECS} s per wrk run, server $SERVER_BIN"
   echo
   echo "| endpoint | connections | round | req/s | p50 ms | p99 ms | p99.9 ms | failed | ratio to /healthz |"
   echo "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"

@@ -2,6 +2,7 @@
 # Every test: installs what it needs (libtorch; PostgreSQL from Debian's packages for the store tests), starts a
 # throw-away PostgreSQL on loopback, runs the unit, integration and doc tests, and stops the database again.
 # CAC_TEST_POSTGRES_URL=postgres://... uses an existing database instead; CAC_SKIP_POSTGRES=1 skips those tests.
+# Then the API conformance run (scripts/api-fuzz.sh: schemathesis from PyPI; CAC_SKIP_API_FUZZ=1 skips it).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
@@ -23,3 +24,7 @@ echo "[test] cargo test --workspace --all-targets" >&2
 cargo test --workspace --all-targets "$@"
 echo "[test] cargo test --workspace --doc" >&2
 cargo test --workspace --doc
+if [ "${CAC_SKIP_API_FUZZ:-0}" != 1 ]; then
+  echo "[test] scripts/api-fuzz.sh (schemathesis against both listeners)" >&2
+  bash scripts/api-fuzz.sh
+fi

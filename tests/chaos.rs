@@ -4,7 +4,8 @@
 //! to 1, zero on masked moves, a sampled move never masked), and what it acknowledged is not lost.
 //!
 //! Covered here: poisoned traffic (through the API and written around it), an ingestion flood, slow
-//! sockets, overload, a panicking forward pass, a store that breaks mid-run, and one that is down at start.
+//! sockets, overload, a panicking forward pass, a store that breaks mid-run, one that is down at start, and a
+//! PostgreSQL outage and recovery.
 mod common;
 
 use std::sync::atomic::Ordering;
@@ -357,11 +358,17 @@ async fn a_store_that_breaks_mid_run_leaves_the_server_degraded_but_serving() {
         .await
         .unwrap();
     assert_eq!(ready["status"], "ready");
-    // Overwrite the SQLite file with junk under the open pool.
-    let path = s.db_url.trim_start_matches("sqlite://").to_string();
-    std::fs::write(&path, vec![0x5au8; 64 * 1024]).unwrap();
-    let _ = std::fs::remove_file(format!("{path}-wal"));
-    let _ = std::fs::remove_file(format!("{path}-shm"));
+    // Break the store under the open pool: its live table goes away, so every refresh fails. (Junk
+    // written over the file is not reliable: open connections keep reading the pages of their WAL.)
+    let store = Store::connect(&s.db_url).await.unwrap();
+    let Store::Sqlite(pool) = &store else {
+        panic!("the test server runs on SQLite")
+    };
+    sqlx::query("DROP TABLE traffic_live")
+        .execute(pool)
+        .await
+        .unwrap();
+    store.close().await;
     let degraded = common::eventually(|| async {
         let r = reqwest::get(format!("{}/readyz", s.http)).await.unwrap();
         let status = r.status();
@@ -552,8 +559,10 @@ async fn a_store_down_at_start_starts_degraded_from_the_snapshot_kept_on_disk() 
         "shutdown keeps the last snapshot on disk"
     );
 
-    // The store is unreachable now (its folder does not exist): the server starts degraded from the file.
-    let unreachable = format!("sqlite://{}/no/such/dir/t.sqlite", kept.path().display());
+    // The store cannot be opened now (its folder would have to be made under a plain file): the server
+    // starts degraded from the file.
+    std::fs::write(kept.path().join("blocker"), b"not a folder").unwrap();
+    let unreachable = format!("sqlite://{}/blocker/t.sqlite", kept.path().display());
     let mut cfg = cac_serve::serve::ServeConfig::ephemeral(models.join("m"), unreachable);
     cfg.snapshot_file = Some(snapshot.clone());
     cfg.device = "cpu".into();
@@ -570,4 +579,86 @@ async fn a_store_down_at_start_starts_degraded_from_the_snapshot_kept_on_disk() 
     assert_eq!(after["features"], before["features"]);
     assert_eq!(after["actions"], before["actions"]);
     handle.shutdown().await.unwrap();
+}
+
+/// PostgreSQL going away mid-run (every connection closed, new ones refused, as a stopped server or a
+/// partition would) and coming back: degraded and serving while it is away, ingestion refused with 503 and
+/// nothing claimed as stored, then ready again and ingestion landing once it is back. Runs when
+/// `CAC_TEST_POSTGRES_URL` is set (`scripts/test.sh` starts a throw-away server).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_postgres_outage_degrades_then_recovers() {
+    let Ok(url) = std::env::var("CAC_TEST_POSTGRES_URL") else {
+        eprintln!("note: CAC_TEST_POSTGRES_URL is not set; skipping the PostgreSQL outage test");
+        return;
+    };
+    let mut via_proxy = reqwest::Url::parse(&url).unwrap();
+    let target = tokio::net::lookup_host(format!(
+        "{}:{}",
+        via_proxy.host_str().unwrap(),
+        via_proxy.port().unwrap_or(5432)
+    ))
+    .await
+    .unwrap()
+    .next()
+    .unwrap();
+    let proxy = common::proxy::CutProxy::start(target).await;
+    via_proxy.set_port(Some(proxy.addr.port())).unwrap();
+    let u = via_proxy.to_string();
+    let s = common::start_server(move |_, c| {
+        c.database_url = Some(u);
+        c.no_snapshot_file = true;
+    })
+    .await;
+    let status = || async {
+        let v: Value = reqwest::get(format!("{}/readyz", s.http))
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        v
+    };
+    assert_eq!(status().await["status"], "ready");
+    let ingest = |demand: f64| {
+        let now = chrono::Utc::now().timestamp();
+        reqwest::Client::new()
+            .post(format!("{}/v1/traffic", s.http))
+            .bearer_auth(common::INGEST_TOKEN)
+            .json(&json!({ "observations": [
+                { "row": 3, "col": 4, "event_time": now, "demand": demand }
+            ] }))
+            .send()
+    };
+    let (lat, lng) = common::center(3, 4);
+    let body = json!({ "lat": lat, "lng": lng, "timestamp": chrono::Utc::now().timestamp() });
+
+    proxy.cut();
+    let degraded = common::eventually(|| async {
+        let v = status().await;
+        (v["status"] == "degraded").then_some(v)
+    })
+    .await;
+    assert!(degraded["store_error"].is_string(), "{degraded}");
+    for _ in 0..20 {
+        let v = post_json(&format!("{}/v1/action", s.http), &body).await;
+        let (probs, _) = parse_http(&v);
+        check_distribution(Cell { row: 3, col: 4 }, &probs, None, "postgres away");
+    }
+    let refused = ingest(2.0).await.unwrap();
+    assert_eq!(refused.status(), 503, "{:?}", refused.text().await);
+
+    proxy.restore();
+    common::eventually(|| async { (status().await["status"] == "ready").then_some(()) }).await;
+    let landed = common::eventually(|| async {
+        let r = ingest(3.0).await.unwrap();
+        (r.status() == 200).then_some(r.json::<Value>().await.unwrap())
+    })
+    .await;
+    assert_eq!(landed["accepted"], 1, "{landed}");
+    // What landed is served: the live row reaches the features within the refresh interval.
+    common::eventually(|| async {
+        let v = post_json(&format!("{}/v1/action", s.http), &body).await;
+        matches!(v["features"]["source"].as_str(), Some("live" | "mixed")).then_some(())
+    })
+    .await;
 }

@@ -167,3 +167,57 @@ async fn history_conditioned_checkpoints_are_refused_for_serving() {
         "different histories act differently"
     );
 }
+
+/// The child half of [`a_crash_at_any_point_of_a_write_leaves_latest_servable`]: writes version `v2` and is
+/// killed inside the write by `CAC_FAULT_CRASH_AT`. Run on its own (no `CAC_CRASH_CHILD_DIR`), it does nothing.
+#[test]
+fn crash_child_writes_a_version() {
+    let Some(dir) = std::env::var_os("CAC_CRASH_CHILD_DIR") else {
+        return;
+    };
+    common::write_random_actor(std::path::Path::new(&dir), "m", "v2", 8);
+}
+
+/// A writer killed at each point of `write_version` (before the manifest, before the folder's rename, before
+/// `latest` is renamed over): what `latest` names still loads and verifies, and the next write succeeds.
+#[test]
+fn a_crash_at_any_point_of_a_write_leaves_latest_servable() {
+    let me = std::env::current_exe().unwrap();
+    for (point, latest_after) in [
+        ("weights-written", "v1"),
+        ("manifest-written", "v1"),
+        ("version-renamed", "v1"),
+        ("latest-written", "v1"),
+    ] {
+        let dir = tempfile::tempdir().unwrap();
+        common::write_random_actor(dir.path(), "m", "v1", 7);
+        let out = std::process::Command::new(&me)
+            .args(["--exact", "crash_child_writes_a_version", "--nocapture"])
+            .env("CAC_CRASH_CHILD_DIR", dir.path())
+            .env("CAC_FAULT_CRASH_AT", point)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && stderr.contains(&format!("CAC_FAULT_CRASH_AT={point}")),
+            "{point}: the child did not die there: {:?}\n{stderr}",
+            out.status
+        );
+        let model = dir.path().join("m");
+        let served = checkpoint::resolve(&model).unwrap();
+        assert_eq!(served, model.join(latest_after), "{point}");
+        checkpoint::read_verified(&served).unwrap();
+        Policy::load(&model, Device::Cpu).unwrap();
+        // Leftover temporary folders are not versions, and do not block writing v2 again.
+        let listed = checkpoint::list_versions(&model).unwrap();
+        if point == "version-renamed" || point == "latest-written" {
+            // v2 is complete on disk (renamed, synced) but was never made latest: an admin may load it.
+            assert_eq!(listed, ["v1", "v2"], "{point}");
+            checkpoint::read_verified(&model.join("v2")).unwrap();
+        } else {
+            assert_eq!(listed, ["v1"], "{point}");
+            common::write_random_actor(dir.path(), "m", "v2", 8);
+            assert_eq!(checkpoint::resolve(&model).unwrap(), model.join("v2"));
+        }
+    }
+}

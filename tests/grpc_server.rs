@@ -173,6 +173,60 @@ async fn get_action_health_and_reflection() {
 }
 
 #[tokio::test]
+async fn a_stream_over_its_message_budget_gets_resource_exhausted_and_goes_on() {
+    let s = common::start_server(|_, c| c.stream_message_rate = 10).await;
+    let mut client = PolicyServiceClient::connect(s.grpc.clone()).await.unwrap();
+    let (tx, rx) = tokio::sync::mpsc::channel(64);
+    let mut replies = client
+        .stream_actions(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    // 40 at once: the burst of 10 is served, the rest refused without inference, each still answered.
+    for i in 0..40 {
+        tx.send(request(&i.to_string(), 1, 1)).await.unwrap();
+    }
+    let (mut ok, mut refused) = (0, 0);
+    for i in 0..40 {
+        match replies.next().await.unwrap().unwrap().reply.unwrap() {
+            Reply::Action(a) => {
+                assert_eq!(a.request_id, i.to_string());
+                ok += 1;
+            }
+            Reply::Error(e) => {
+                assert_eq!(e.code, "RESOURCE_EXHAUSTED", "{e:?}");
+                assert!(e.message.contains("stream message"), "{e:?}");
+                refused += 1;
+            }
+        }
+    }
+    assert!(
+        (10..20).contains(&ok) && refused == 40 - ok,
+        "{ok} ok, {refused} refused"
+    );
+    // The budget refills: after a second the same stream is served again.
+    tokio::time::sleep(Duration::from_millis(1100)).await;
+    tx.send(request("later", 1, 1)).await.unwrap();
+    let Some(Reply::Action(a)) = replies.next().await.unwrap().unwrap().reply else {
+        panic!("still refused after the budget refilled")
+    };
+    assert_eq!(a.request_id, "later");
+    // Another stream has its own budget.
+    let fresh: Vec<_> = (0..10).map(|i| request(&i.to_string(), 1, 1)).collect();
+    let mut other = client
+        .stream_actions(tokio_stream::iter(fresh))
+        .await
+        .unwrap()
+        .into_inner();
+    let mut n = 0;
+    while let Some(r) = other.next().await {
+        assert!(matches!(r.unwrap().reply, Some(Reply::Action(_))));
+        n += 1;
+    }
+    assert_eq!(n, 10);
+}
+
+#[tokio::test]
 async fn stream_errors_do_not_end_the_stream() {
     let s = common::start_server(|_, _| {}).await;
     let mut client = PolicyServiceClient::connect(s.grpc.clone()).await.unwrap();

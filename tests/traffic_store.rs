@@ -355,8 +355,10 @@ async fn grpc_ingest_writes_the_same_store() {
 async fn start_up_fails_fast_on_an_unreachable_store_or_missing_model() {
     let dir = tempfile::tempdir().unwrap();
     common::write_random_actor(&dir.path().join("models"), "m", "v1", 3);
-    let missing_dir = format!("sqlite://{}/no/such/dir/t.sqlite", dir.path().display());
-    let cfg = cac_serve::serve::ServeConfig::ephemeral(dir.path().join("models/m"), missing_dir);
+    // A store whose folder cannot be made (a plain file is in the way); a merely missing folder is created.
+    std::fs::write(dir.path().join("blocker"), b"a file").unwrap();
+    let blocked = format!("sqlite://{}/blocker/t.sqlite", dir.path().display());
+    let cfg = cac_serve::serve::ServeConfig::ephemeral(dir.path().join("models/m"), blocked);
     let err = cac_serve::serve::Server::start(cfg).await.err().unwrap();
     assert!(
         format!("{err:#}").contains("cannot open the traffic store"),

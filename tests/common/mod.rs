@@ -1,5 +1,7 @@
 //! Shared fixtures for the integration tests: a tiny city and a freshly initialised checkpoint.
 #![allow(dead_code)]
+pub mod proxy;
+
 use std::path::{Path, PathBuf};
 
 use cac_serve::checkpoint::PolicyHead;

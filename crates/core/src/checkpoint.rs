@@ -153,6 +153,15 @@ pub fn sha256_file(path: &Path) -> Result<String, CheckpointError> {
     crate::files::sha256_file(path).map_err(io_err(path))
 }
 
+/// Fault injection for the crash test (`tests/checkpoint.rs`): with `CAC_FAULT_CRASH_AT` naming this point,
+/// the process aborts here, as a power cut or `kill -9` would stop it (no destructors, no cleanup).
+fn crash_point(point: &str) {
+    if std::env::var_os("CAC_FAULT_CRASH_AT").is_some_and(|p| p == point) {
+        eprintln!("CAC_FAULT_CRASH_AT={point}: aborting");
+        std::process::abort();
+    }
+}
+
 fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
     let mut f = fs::File::create(path).map_err(io_err(path))?;
     f.write_all(bytes).map_err(io_err(path))?;
@@ -186,6 +195,7 @@ pub fn write_version(
         .tempdir_in(model_dir)
         .map_err(io_err(model_dir))?;
     let names = save(tmp.path()).map_err(CheckpointError::Invalid)?;
+    crash_point("weights-written");
     manifest.files.clear();
     for name in names {
         if !is_plain_file_name(&name) {
@@ -202,10 +212,12 @@ pub fn write_version(
     let text = serde_json::to_vec_pretty(manifest).expect("manifest serialises");
     write_synced(&tmp.path().join(MANIFEST), &text)?;
     crate::files::sync_dir(tmp.path()).map_err(io_err(tmp.path()))?;
+    crash_point("manifest-written");
     let tmp_path = tmp.keep();
     fs::rename(&tmp_path, &final_dir).map_err(io_err(&final_dir))?;
     // The rename is durable only once the parent folder is: before `latest` may name the version.
     crate::files::sync_dir(model_dir).map_err(io_err(model_dir))?;
+    crash_point("version-renamed");
     set_latest(model_dir, &manifest.version)?;
     Ok(final_dir)
 }
@@ -214,6 +226,7 @@ pub fn write_version(
 pub fn set_latest(model_dir: &Path, version: &str) -> Result<(), CheckpointError> {
     let tmp = model_dir.join(format!(".{LATEST}.tmp"));
     write_synced(&tmp, format!("{version}\n").as_bytes())?;
+    crash_point("latest-written");
     fs::rename(&tmp, model_dir.join(LATEST)).map_err(io_err(model_dir))?;
     crate::files::sync_dir(model_dir).map_err(io_err(model_dir))
 }

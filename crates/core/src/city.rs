@@ -297,19 +297,19 @@ impl City {
         (self.bbox.max_lng - self.bbox.min_lng) / self.cols as f64
     }
 
-    /// The cell containing (lat, lng); None outside the bounding box or for non-finite input.
+    /// The cell containing (lat, lng): the bounding box is half open, `min <= lat < max` (and so for lng),
+    /// which is what the OpenAPI document states; None outside it or for non-finite input.
     pub fn cell_at(&self, lat: f64, lng: f64) -> Option<Cell> {
-        if !lat.is_finite() || !lng.is_finite() {
+        let b = &self.bbox;
+        if !(b.min_lat..b.max_lat).contains(&lat) || !(b.min_lng..b.max_lng).contains(&lng) {
             return None;
         }
-        let r = ((lat - self.bbox.min_lat) / self.lat_step()).floor();
-        let c = ((lng - self.bbox.min_lng) / self.lng_step()).floor();
-        if r < 0.0 || c < 0.0 || r >= self.rows as f64 || c >= self.cols as f64 {
-            return None;
-        }
+        // Just below `max` the division can round up to `rows`: that point is still in the last row.
+        let r = ((lat - b.min_lat) / self.lat_step()).floor() as u32;
+        let c = ((lng - b.min_lng) / self.lng_step()).floor() as u32;
         Some(Cell {
-            row: r as u32,
-            col: c as u32,
+            row: r.min(self.rows - 1),
+            col: c.min(self.cols - 1),
         })
     }
 
@@ -446,6 +446,20 @@ mod tests {
         assert_eq!(c.cell_at(lat, lng), Some(cell));
         assert_eq!(c.cell_at(22.4, 114.01), None);
         assert_eq!(c.cell_at(f64::NAN, 114.01), None);
+        // Half open: min is in, max is out, and everything just below max is in the last row / column.
+        let b = c.bbox;
+        let last = Cell {
+            row: c.rows - 1,
+            col: c.cols - 1,
+        };
+        let below = |x: f64| f64::from_bits(x.to_bits() - 1);
+        assert_eq!(c.cell_at(below(b.max_lat), below(b.max_lng)), Some(last));
+        assert_eq!(
+            c.cell_at(b.min_lat, b.min_lng),
+            Some(Cell { row: 0, col: 0 })
+        );
+        assert_eq!(c.cell_at(b.max_lat, b.min_lng), None);
+        assert_eq!(c.cell_at(b.min_lat, b.max_lng), None);
         assert!(!c.is_accessible(c.cell_of_id(7)));
         assert_eq!(c.step(Cell { row: 3, col: 0 }, Action::N), None);
         assert_eq!(

@@ -496,6 +496,18 @@ pub fn write_initialised(
     )
 }
 
+/// The most likely action (the first of equals): the greedy move a vehicle is told when it does not ask for a
+/// draw.
+pub fn argmax(probs: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, &p) in probs.iter().enumerate() {
+        if p > probs[best] {
+            best = i;
+        }
+    }
+    best
+}
+
 /// Inverse-CDF draw from a distribution with a uniform `u` in [0, 1); never picks a zero-probability action.
 pub fn sample_index(probs: &[f32], u: f32) -> usize {
     let total: f32 = probs.iter().sum();

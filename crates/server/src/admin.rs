@@ -1,21 +1,43 @@
 //! The admin listener: HTTP admin routes and gRPC `cac.v1.AdminService` on one port (HTTP/1 and h2c), all
-//! behind `Authorization: Bearer $CAC_ADMIN_TOKEN` ([`crate::auth`]).
+//! behind `Authorization: Bearer $CAC_ADMIN_TOKEN` ([`crate::auth`]). Model routes act on this process;
+//! fleet routes (publish, deploy, the fleet view) on the store every replica follows ([`crate::fleet`]).
 use std::sync::Arc;
 
 use axum::extract::rejection::JsonRejection;
-use axum::extract::State;
+use axum::extract::{FromRef, Path, State};
 use axum::http::StatusCode;
 use axum::middleware;
-use axum::routing::{get, post};
+use axum::routing::{get, post, put};
 use axum::{Json, Router};
 use serde::{Deserialize, Serialize};
 use tonic::Status;
 
 use crate::api::{self, ApiError, RouteTable};
 use crate::auth::{Credential, Secret};
+use crate::fleet::{Fleet, REPLICA_TIMEOUT};
 use crate::grpc_metrics::GrpcMetricsLayer;
 use crate::models::{AdminError, ModelInfo, ModelRegistry};
 use crate::proto as pb;
+use crate::store::fleet::{Deployment, PublishedInfo, ReplicaBeat};
+
+/// What the admin routes act on: this process's models and its part in the fleet.
+#[derive(Clone)]
+pub struct AdminState {
+    pub models: Arc<ModelRegistry>,
+    pub fleet: Arc<Fleet>,
+}
+
+impl FromRef<AdminState> for Arc<ModelRegistry> {
+    fn from_ref(s: &AdminState) -> Self {
+        s.models.clone()
+    }
+}
+
+impl FromRef<AdminState> for Arc<Fleet> {
+    fn from_ref(s: &AdminState) -> Self {
+        s.fleet.clone()
+    }
+}
 
 #[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
@@ -41,7 +63,7 @@ impl From<AdminError> for ApiError {
             AdminError::Rejected(_) => {
                 ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, e.to_string(), None)
             }
-            AdminError::NothingToRollBack(_) => {
+            AdminError::NothingToRollBack(_) | AdminError::Conflict(_) => {
                 ApiError::new(StatusCode::CONFLICT, e.to_string(), None)
             }
             AdminError::Internal(_) => {
@@ -55,7 +77,7 @@ fn status_of(e: &AdminError) -> Status {
     match e {
         AdminError::BadName { .. } => Status::invalid_argument(e.to_string()),
         AdminError::NotFound(_) => Status::not_found(e.to_string()),
-        AdminError::Rejected(_) | AdminError::NothingToRollBack(_) => {
+        AdminError::Rejected(_) | AdminError::NothingToRollBack(_) | AdminError::Conflict(_) => {
             Status::failed_precondition(e.to_string())
         }
         AdminError::Internal(_) => Status::internal(e.to_string()),
@@ -74,7 +96,9 @@ pub async fn list(State(models): State<Arc<ModelRegistry>>) -> Result<Json<Model
 /// Validates a checkpoint from `--model-dir` and swaps it in; a refused one leaves the old model serving.
 #[utoipa::path(post, path = "/admin/v1/models/load", tag = "admin", security(("bearer" = [])),
     request_body = LoadModelBody, responses(
-    (status = 200, body = ModelInfo), (status = 401, body = api::ErrorBody), (status = 404, body = api::ErrorBody),
+    (status = 200, body = ModelInfo), (status = 400, body = api::ErrorBody, description = "malformed JSON"),
+    (status = 401, body = api::ErrorBody), (status = 404, body = api::ErrorBody),
+    (status = 413, body = api::ErrorBody), (status = 415, body = api::ErrorBody, description = "not application/json"),
     (status = 422, body = api::ErrorBody, description = "bad name, or checkpoint refused (sha256, schema, shapes)")))]
 pub async fn load(
     State(models): State<Arc<ModelRegistry>>,
@@ -94,11 +118,100 @@ pub async fn rollback(
     Ok(Json(models.rollback().await?))
 }
 
-fn admin_routes() -> RouteTable<Arc<ModelRegistry>> {
+/// Publishes a version folder of `--model-dir` into the store, where every replica can deploy it from.
+#[utoipa::path(post, path = "/admin/v1/models/publish", tag = "admin", security(("bearer" = [])),
+    request_body = LoadModelBody, responses(
+    (status = 200, body = PublishedInfo), (status = 400, body = api::ErrorBody, description = "malformed JSON"),
+    (status = 401, body = api::ErrorBody), (status = 404, body = api::ErrorBody),
+    (status = 409, body = api::ErrorBody, description = "published already with another manifest"),
+    (status = 413, body = api::ErrorBody), (status = 415, body = api::ErrorBody, description = "not application/json"),
+    (status = 422, body = api::ErrorBody, description = "bad name, or checkpoint refused")))]
+pub async fn publish(
+    State(fleet): State<Arc<Fleet>>,
+    body: Result<Json<LoadModelBody>, JsonRejection>,
+) -> Result<Json<PublishedInfo>, ApiError> {
+    let Json(b) = body?;
+    let v = fleet.publish(&b.name, &b.version, "admin").await?;
+    Ok(Json(PublishedInfo {
+        name: v.name,
+        version: v.version,
+        published_by: v.published_by,
+        published_at_ms: v.published_at_ms,
+    }))
+}
+
+#[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct DeployBody {
+    /// A published version of the model.
+    pub version: String,
+    /// Who asks (recorded in the deployment row).
+    #[serde(default)]
+    pub by: Option<String>,
+}
+
+/// Sets what every replica serving model `name` serves; each follows within its poll interval (at once
+/// on PostgreSQL), validating the published bytes as a local load does.
+#[utoipa::path(put, path = "/admin/v1/deployments/{name}", tag = "admin", security(("bearer" = [])),
+    params(("name" = String, Path, description = "model name")), request_body = DeployBody, responses(
+    (status = 200, body = Deployment), (status = 400, body = api::ErrorBody, description = "malformed JSON"),
+    (status = 401, body = api::ErrorBody), (status = 404, body = api::ErrorBody, description = "the version is not published"),
+    (status = 413, body = api::ErrorBody), (status = 415, body = api::ErrorBody, description = "not application/json"),
+    (status = 422, body = api::ErrorBody, description = "bad name")))]
+pub async fn deploy(
+    State(fleet): State<Arc<Fleet>>,
+    Path(name): Path<String>,
+    body: Result<Json<DeployBody>, JsonRejection>,
+) -> Result<Json<Deployment>, ApiError> {
+    let Json(b) = body?;
+    let d = Deployment {
+        name,
+        version: b.version,
+        canary_version: None,
+        canary_share: 0.0,
+        revision: 0,
+        updated_by: b.by.unwrap_or_else(|| "admin".into()),
+        updated_at_ms: chrono::Utc::now().timestamp_millis(),
+    };
+    Ok(Json(fleet.deploy(&d).await?))
+}
+
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct FleetView {
+    /// The replica that answered.
+    pub replica_id: String,
+    pub deployments: Vec<Deployment>,
+    /// Every replica heard from within the last 30 s, by id.
+    pub replicas: Vec<ReplicaBeat>,
+    pub published: Vec<PublishedInfo>,
+}
+
+/// Every live replica with its active version, deployment revision, readiness, snapshot age and last
+/// heartbeat (a replica that could not follow the deployment says why), the deployments, and the
+/// published versions.
+#[utoipa::path(get, path = "/admin/v1/fleet", tag = "admin", security(("bearer" = [])), responses(
+    (status = 200, body = FleetView), (status = 401, body = api::ErrorBody)))]
+pub async fn fleet_view(State(fleet): State<Arc<Fleet>>) -> Result<Json<FleetView>, ApiError> {
+    let store = fleet.store();
+    let internal =
+        |e: crate::store::StoreError| ApiError::from(AdminError::Internal(e.to_string()));
+    let since = chrono::Utc::now().timestamp_millis() - REPLICA_TIMEOUT.as_millis() as i64;
+    Ok(Json(FleetView {
+        replica_id: fleet.replica_id().to_string(),
+        deployments: store.deployments().await.map_err(internal)?,
+        replicas: store.replicas(since).await.map_err(internal)?,
+        published: store.list_published().await.map_err(internal)?,
+    }))
+}
+
+fn admin_routes() -> RouteTable<AdminState> {
     RouteTable::new()
         .add("get", "/admin/v1/models", get(list))
         .add("post", "/admin/v1/models/load", post(load))
         .add("post", "/admin/v1/models/rollback", post(rollback))
+        .add("post", "/admin/v1/models/publish", post(publish))
+        .add("put", "/admin/v1/deployments/{name}", put(deploy))
+        .add("get", "/admin/v1/fleet", get(fleet_view))
 }
 
 /// (method, path) of every admin HTTP route.
@@ -166,7 +279,12 @@ impl pb::admin_service_server::AdminService for AdminGrpc {
 }
 
 /// The admin router: HTTP admin routes plus the gRPC AdminService, all behind the token.
-pub fn router(models: Arc<ModelRegistry>, token: &Secret, body_limit: usize) -> Router {
+pub fn router(
+    models: Arc<ModelRegistry>,
+    fleet: Arc<Fleet>,
+    token: &Secret,
+    body_limit: usize,
+) -> Router {
     let grpc = tonic::service::Routes::new(pb::admin_service_server::AdminServiceServer::new(
         AdminGrpc {
             models: models.clone(),
@@ -174,7 +292,9 @@ pub fn router(models: Arc<ModelRegistry>, token: &Secret, body_limit: usize) -> 
     ))
     .into_axum_router()
     .layer(GrpcMetricsLayer);
-    let http = admin_routes().tracked().with_state(models);
+    let http = admin_routes()
+        .tracked()
+        .with_state(AdminState { models, fleet });
     let guarded = http.merge(grpc).layer(middleware::from_fn_with_state(
         Credential::new(token),
         api::require_credential,

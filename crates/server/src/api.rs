@@ -50,7 +50,7 @@ impl From<ServeError> for ApiError {
         let status = match &e {
             ServeError::BadInput { .. } => StatusCode::UNPROCESSABLE_ENTITY,
             ServeError::TooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
-            ServeError::Overloaded | ServeError::RateLimited => StatusCode::TOO_MANY_REQUESTS,
+            ServeError::Overloaded | ServeError::RateLimited(_) => StatusCode::TOO_MANY_REQUESTS,
             ServeError::Unauthenticated(_) => StatusCode::UNAUTHORIZED,
             ServeError::Forbidden(_) => StatusCode::FORBIDDEN,
             ServeError::Timeout => StatusCode::GATEWAY_TIMEOUT,

@@ -1,8 +1,12 @@
-//! The `cac-server` command line: `serve` (the default with no subcommand) and `import`.
+//! The `cac-server` command line: `serve` (the default with no subcommand), `import`, `publish` and
+//! `deploy`.
 //!
 //! `cac-server [serve] --model models/default --database-url sqlite://PATH|postgres://... --http-addr ...`
 //! serves; `cac-server import --data DATA --database-url ...` loads a data set's train-days traffic table
-//! into the store's historical profile. The binary parses and calls [`run`]; tests call it in-process.
+//! into the store's historical profile; `cac-server publish --from models/NAME/VERSION --database-url ...`
+//! writes a checkpoint version into the store and `cac-server deploy --name NAME --version VERSION
+//! --database-url ...` makes every replica serve it. The binary parses and calls [`run`]; tests call it
+//! in-process.
 use std::io::IsTerminal;
 use std::path::PathBuf;
 
@@ -32,6 +36,61 @@ pub enum Command {
     Serve(Box<ServeConfig>),
     /// Import a prepared data set's traffic table (`DATA/traffic.safetensors`) as the historical profile.
     Import(ImportArgs),
+    /// Publish a checkpoint version folder into the store (manifest, weight files, sha256), verified first.
+    Publish(PublishArgs),
+    /// Set the fleet's deployment of a model name to a published version.
+    Deploy(DeployArgs),
+    /// The decision log.
+    #[command(subcommand)]
+    Decisions(DecisionsCommand),
+}
+
+#[derive(Subcommand, Debug)]
+pub enum DecisionsCommand {
+    /// Write the decisions made in a time range to a file (JSON lines or CSV), oldest first.
+    Export(ExportArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct ExportArgs {
+    #[arg(long, env = "CAC_DATABASE_URL")]
+    database_url: String,
+    /// From this time on (RFC 3339, e.g. 2026-12-16T00:00:00Z).
+    #[arg(long)]
+    since: chrono::DateTime<chrono::FixedOffset>,
+    /// Before this time (default: now).
+    #[arg(long)]
+    until: Option<chrono::DateTime<chrono::FixedOffset>>,
+    #[arg(long)]
+    out: PathBuf,
+    /// Default: csv for a `.csv` file, JSON lines otherwise.
+    #[arg(long, value_enum)]
+    format: Option<crate::decisions::ExportFormat>,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct PublishArgs {
+    /// A checkpoint version folder (or a model folder, for its `latest`).
+    #[arg(long)]
+    from: PathBuf,
+    /// `sqlite://PATH` or `postgres://...`.
+    #[arg(long, env = "CAC_DATABASE_URL")]
+    database_url: String,
+    /// Who publishes (recorded with the version).
+    #[arg(long, default_value = "cli")]
+    by: String,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct DeployArgs {
+    #[arg(long)]
+    name: String,
+    #[arg(long)]
+    version: String,
+    #[arg(long, env = "CAC_DATABASE_URL")]
+    database_url: String,
+    #[arg(long, default_value = "cli")]
+    by: String,
 }
 
 #[derive(clap::Args, Debug)]
@@ -51,6 +110,7 @@ impl Cli {
     pub fn log_json(&self) -> bool {
         match &self.command {
             Some(Command::Import(args)) => args.log_json,
+            Some(Command::Publish(_) | Command::Deploy(_) | Command::Decisions(_)) => false,
             Some(Command::Serve(config)) => config.log_json,
             None => self.serve.log_json,
         }
@@ -92,6 +152,60 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
                 store = %redact(&args.database_url),
                 "traffic profile imported"
             );
+            store.close().await;
+            Ok(())
+        }
+        Some(Command::Publish(args)) => {
+            let dir = cac_core::checkpoint::resolve(&args.from)?;
+            let v = crate::fleet::read_for_publish(&dir, &args.by)?;
+            let store = Store::connect(&args.database_url).await?;
+            let new = store.publish(&v).await?;
+            tracing::info!(name = %v.name, version = %v.version, files = v.files.len(), new,
+                store = %redact(&args.database_url), "published");
+            store.close().await;
+            Ok(())
+        }
+        Some(Command::Deploy(args)) => {
+            let store = Store::connect(&args.database_url).await?;
+            let d = store
+                .deploy(&crate::store::fleet::Deployment {
+                    name: args.name,
+                    version: args.version,
+                    canary_version: None,
+                    canary_share: 0.0,
+                    revision: 0,
+                    updated_by: args.by,
+                    updated_at_ms: chrono::Utc::now().timestamp_millis(),
+                })
+                .await?;
+            tracing::info!(name = %d.name, version = %d.version, revision = d.revision, "deployed");
+            store.close().await;
+            Ok(())
+        }
+        Some(Command::Decisions(DecisionsCommand::Export(args))) => {
+            use crate::decisions::{export, ExportFormat};
+            let store = Store::connect(&args.database_url).await?;
+            let until = args.until.map_or_else(
+                || chrono::Utc::now().timestamp_millis(),
+                |t| t.timestamp_millis(),
+            );
+            let rows = store
+                .decisions_between(args.since.timestamp_millis(), until)
+                .await?;
+            let format =
+                args.format
+                    .unwrap_or(if args.out.extension().is_some_and(|e| e == "csv") {
+                        ExportFormat::Csv
+                    } else {
+                        ExportFormat::Jsonl
+                    });
+            // Written beside the target and renamed over it: a reader never sees half a file.
+            let dir = args.out.parent().filter(|p| !p.as_os_str().is_empty());
+            let mut tmp =
+                tempfile::NamedTempFile::new_in(dir.unwrap_or(std::path::Path::new(".")))?;
+            let n = export(&rows, format, tmp.as_file_mut())?;
+            tmp.persist(&args.out)?;
+            tracing::info!(rows = n, out = %args.out.display(), ?format, "decisions exported");
             store.close().await;
             Ok(())
         }

@@ -112,6 +112,29 @@ pub struct ServeConfig {
     /// Most open connections per HTTP listener; further ones wait in the accept backlog.
     #[arg(long, env = "CAC_MAX_CONNECTIONS", default_value_t = 10_000)]
     pub max_connections: usize,
+    /// Do not record served decisions in the store's `decisions` table.
+    #[arg(long, env = "CAC_NO_DECISION_LOG")]
+    pub no_decision_log: bool,
+    /// Decisions queued for the log at most; beyond it a decision is dropped from the log (counted in
+    /// `cac_decisions_dropped_total`), never waited for.
+    #[arg(long, env = "CAC_DECISION_BUFFER", default_value_t = 65_536)]
+    pub decision_buffer: usize,
+    /// Decisions older than this are deleted from the log.
+    #[arg(long, env = "CAC_DECISION_RETENTION_HOURS", default_value_t = 168)]
+    pub decision_retention_hours: u64,
+    /// This replica's name in the fleet view (`GET /admin/v1/fleet`); default: the host name (a
+    /// Kubernetes pod's name) and a random suffix.
+    #[arg(long, env = "CAC_REPLICA_ID")]
+    pub replica_id: Option<String>,
+    /// How often the replica checks the fleet deployment and writes its heartbeat, in milliseconds
+    /// (on PostgreSQL a NOTIFY wakes it at once as well).
+    #[arg(long, env = "CAC_FLEET_POLL_MS", default_value_t = 2000)]
+    pub fleet_poll_ms: u64,
+    /// Messages per second one gRPC `StreamActions` stream may send (burst the same); a message over the
+    /// budget is answered with a RESOURCE_EXHAUSTED `StreamError` and the stream goes on. 0 = no budget.
+    /// A vehicle sends about one a second; the default leaves room for gateways that multiplex many.
+    #[arg(long, env = "CAC_STREAM_MESSAGE_RATE", default_value_t = 2000)]
+    pub stream_message_rate: u32,
     /// How long a client may take to send a request's headers, and an idle keep-alive connection may
     /// stay open, in seconds (a slowloris client is cut off after it).
     #[arg(long, env = "CAC_HEADER_TIMEOUT_SECS", default_value_t = 10)]
@@ -158,6 +181,12 @@ impl Default for ServeConfig {
             no_action_mask: false,
             shutdown_drain_secs: 5,
             max_connections: 10_000,
+            stream_message_rate: 2000,
+            replica_id: None,
+            fleet_poll_ms: 2000,
+            no_decision_log: false,
+            decision_buffer: 65_536,
+            decision_retention_hours: 168,
             header_timeout_secs: 10,
             shutdown_grace_secs: 10,
             log_json: false,
@@ -180,6 +209,25 @@ impl ServeConfig {
             no_snapshot_file: true,
             ..ServeConfig::default()
         }
+    }
+
+    /// `--replica-id`, or the host name (`HOSTNAME`, which Kubernetes sets to the pod's name) with a
+    /// random suffix, so that several processes on one host are told apart.
+    pub fn replica_id(&self) -> String {
+        if let Some(id) = &self.replica_id {
+            return id.clone();
+        }
+        let host = std::env::var("HOSTNAME")
+            .ok()
+            .or_else(|| std::fs::read_to_string("/etc/hostname").ok())
+            .map(|h| h.trim().to_string())
+            .filter(|h| !h.is_empty())
+            .unwrap_or_else(|| "cac-server".into());
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.subsec_nanos());
+        let salt = (nanos ^ std::process::id().rotate_left(16)) & 0xff_ffff;
+        format!("{host}-{salt:06x}")
     }
 
     /// The store URL: `--database-url`, or the default SQLite file under `--data-dir`.

@@ -12,13 +12,15 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::decisions::DecisionLog;
 pub use crate::error::ServeError;
 use crate::inference::{ActiveModel, Inferred};
 pub use crate::ingest::ObservationInput;
-use crate::ingest::{self, IngestGate};
+use crate::ingest::{self, IngestGate, IngestPermit};
 use crate::metrics;
 use crate::models::ModelRegistry;
 use crate::snapshot::{FeatureSource, TrafficFeed};
+use crate::store::decisions::DecisionRow;
 use crate::store::IngestOutcome;
 use cac_core::action::{Action, NUM_ACTIONS};
 use cac_core::city::{Cell, City, TimeSlot};
@@ -32,12 +34,33 @@ pub struct StateQuery {
     pub time: DateTime<Utc>,
     pub sample: bool,
     pub seed: Option<u64>,
+    /// Who asks (kept in the decision log; a canary share will be sticky by it).
+    pub vehicle_id: Option<String>,
+}
+
+/// The last second of year 9999 (as far as RFC 3339 goes): the latest unix time a request may name.
+pub const MAX_UNIX_SECONDS: i64 = 253_402_300_799;
+
+/// A request's unix seconds as a time, or a 422 naming `field` outside 1970 ..= [`MAX_UNIX_SECONDS`] (what
+/// the OpenAPI document states, and the same on both transports).
+pub fn time_of_unix(field: &str, secs: i64) -> Result<DateTime<Utc>, ServeError> {
+    (0..=MAX_UNIX_SECONDS)
+        .contains(&secs)
+        .then(|| DateTime::<Utc>::from_timestamp(secs, 0))
+        .flatten()
+        .ok_or_else(|| {
+            ServeError::bad(
+                field,
+                format!("unix seconds {secs} outside 0 ..= {MAX_UNIX_SECONDS}"),
+            )
+        })
 }
 
 impl StateQuery {
     /// The state at (`lat`, `lng`) and `time`, asking for the distribution only (no sampled action).
     pub fn unsampled(lat: f64, lng: f64, time: DateTime<Utc>) -> StateQuery {
         StateQuery {
+            vehicle_id: None,
             lat,
             lng,
             time,
@@ -133,11 +156,25 @@ pub enum ReadyStatus {
     Draining,
 }
 
+impl ReadyStatus {
+    /// As it is written in JSON.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ReadyStatus::Ready => "ready",
+            ReadyStatus::Degraded => "degraded",
+            ReadyStatus::NotReady => "not_ready",
+            ReadyStatus::Draining => "draining",
+        }
+    }
+}
+
 pub struct PolicyCore {
     models: Arc<ModelRegistry>,
     traffic: Arc<TrafficFeed>,
     options: CoreOptions,
     ingest: IngestGate,
+    /// Where served decisions go (`None`: `--no-decision-log`).
+    decisions: Option<DecisionLog>,
     /// Set when shutdown begins: readiness turns false while requests are still served.
     draining: AtomicBool,
 }
@@ -206,12 +243,14 @@ impl PolicyCore {
         traffic: Arc<TrafficFeed>,
         options: CoreOptions,
         ingest: IngestGate,
+        decisions: Option<DecisionLog>,
     ) -> PolicyCore {
         PolicyCore {
             models,
             traffic,
             options,
             ingest,
+            decisions,
             draining: AtomicBool::new(false),
         }
     }
@@ -322,15 +361,58 @@ impl PolicyCore {
         }
     }
 
-    pub async fn decide(&self, q: &StateQuery) -> Result<Decision, ServeError> {
+    /// The decision for one state of request `request_id` (logged under that id).
+    pub async fn decide(&self, q: &StateQuery, request_id: &str) -> Result<Decision, ServeError> {
         let mut p = self.prepare(q)?;
         let inferred = self.infer(std::slice::from_mut(&mut p)).await?;
         let one = inferred.into_iter().next().expect("one state inferred");
-        Ok(self.decision(q, p, one))
+        let d = self.decision(q, p, one);
+        self.log(request_id, 0, q, &d);
+        Ok(d)
+    }
+
+    /// Hands a served decision to the decision log, if there is one (a queue push, never a wait).
+    fn log(&self, request_id: &str, index: usize, q: &StateQuery, d: &Decision) {
+        let Some(log) = &self.decisions else {
+            return;
+        };
+        let mut probs = [0f32; NUM_ACTIONS];
+        for (p, a) in probs.iter_mut().zip(&d.actions) {
+            *p = a.prob;
+        }
+        let action = d
+            .sampled_action
+            .map_or_else(|| cac_core::policy::argmax(&probs), |a| a.index());
+        let (model_name, model_version) = d
+            .model_version
+            .split_once('/')
+            .unwrap_or(("", &d.model_version));
+        log.record(DecisionRow {
+            decided_at_ms: Utc::now().timestamp_millis(),
+            request_id: request_id.to_string(),
+            state_index: index as u32,
+            vehicle_id: q.vehicle_id.clone(),
+            cell: d.cell,
+            slot: d.slot,
+            day: d.day,
+            feature_source: d.features.source.as_str().to_string(),
+            features_missing: d.features.missing,
+            features_stale: d.features.stale,
+            model_name: model_name.to_string(),
+            model_version: model_version.to_string(),
+            probs,
+            action: action as u32,
+            sampled: d.sampled_action.is_some(),
+            propensity: probs[action],
+        });
     }
 
     /// Several states at once (they join the same batches); all or nothing.
-    pub async fn decide_many(&self, qs: &[StateQuery]) -> Result<Vec<Decision>, ServeError> {
+    pub async fn decide_many(
+        &self,
+        qs: &[StateQuery],
+        request_id: &str,
+    ) -> Result<Vec<Decision>, ServeError> {
         let limit = self.options.max_states_per_request;
         if qs.is_empty() {
             return Err(ServeError::bad("states", "at least one state is required"));
@@ -350,25 +432,39 @@ impl PolicyCore {
             })
             .collect::<Result<Vec<_>, _>>()?;
         let inferred = self.infer(&mut prepared).await?;
-        let decided = qs.iter().zip(prepared).zip(inferred);
-        Ok(decided.map(|((q, p), i)| self.decision(q, p, i)).collect())
+        let decided = qs.iter().zip(prepared).zip(inferred).enumerate();
+        Ok(decided
+            .map(|(k, ((q, p), i))| {
+                let d = self.decision(q, p, i);
+                self.log(request_id, k, q, &d);
+                d
+            })
+            .collect())
+    }
+
+    /// The most states and observations one request may carry (the OpenAPI document states them).
+    pub fn request_limits(&self) -> (usize, usize) {
+        (self.options.max_states_per_request, self.ingest.max_batch())
     }
 
     /// Refuses an ingest request before its body is read when its credential is wrong.
-    pub fn authenticate_ingest(&self, authorization: Option<&str>) -> Result<(), ServeError> {
+    pub fn authenticate_ingest(
+        &self,
+        authorization: Option<&str>,
+    ) -> Result<IngestPermit, ServeError> {
         self.ingest.authenticate(authorization)
     }
 
-    /// Writes live observations presented with `authorization` (the ingest credential), after the gate
-    /// ([`IngestGate::admit`]) and validation against the active model's city and the profile's bounds
+    /// Writes live observations of an authenticated request, after the gate ([`IngestGate::admit`]: batch
+    /// size and rate) and validation against the active model's city and the profile's bounds
     /// ([`ingest::validate`]); idempotent, an older event never overwrites a newer one. Then asks the
     /// snapshot to refresh.
     pub async fn ingest(
         &self,
-        authorization: Option<&str>,
+        permit: IngestPermit,
         obs: &[ObservationInput],
     ) -> Result<IngestOutcome, ServeError> {
-        self.ingest.admit(authorization, obs.len())?;
+        self.ingest.admit(&permit, obs.len())?;
         let model = self.active_model();
         let snapshot = self.traffic.snapshot();
         let (rows, expired) = ingest::validate(

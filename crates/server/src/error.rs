@@ -11,8 +11,9 @@ pub enum ServeError {
     TooLarge { field: String, message: String },
     #[error("the server is overloaded; retry later")]
     Overloaded,
-    #[error("ingest rate limit reached; retry later")]
-    RateLimited,
+    /// A rate limit (which one: "ingest", "stream message") was reached.
+    #[error("{0} rate limit reached; retry later")]
+    RateLimited(&'static str),
     #[error("{}", .0.as_str())]
     Unauthenticated(Refusal),
     #[error("{0}")]

@@ -1,11 +1,13 @@
 //! gRPC adapter (tonic) for `cac.v1.PolicyService`: protobuf in, core call, protobuf out. Health and
 //! reflection are added by [`crate::server`], and every call is counted and timed by [`crate::grpc_metrics`].
+use std::num::NonZeroU32;
 use std::pin::Pin;
 use std::sync::Arc;
 use std::time::Instant;
 
 use chrono::{DateTime, Utc};
 use futures::StreamExt;
+use governor::{DefaultDirectRateLimiter, Quota, RateLimiter};
 use tokio::sync::watch;
 use tonic::{Code, Request, Response, Status, Streaming};
 
@@ -20,11 +22,22 @@ pub const STREAM_PIPELINE: usize = 16;
 pub struct PolicyGrpc {
     core: Arc<PolicyCore>,
     shutdown: watch::Receiver<bool>,
+    /// Each stream's message budget (messages per second, burst the same); `None`: no budget.
+    stream_quota: Option<Quota>,
 }
 
 impl PolicyGrpc {
-    pub fn new(core: Arc<PolicyCore>, shutdown: watch::Receiver<bool>) -> PolicyGrpc {
-        PolicyGrpc { core, shutdown }
+    /// `stream_message_rate`: messages per second one stream may send; 0 = no budget.
+    pub fn new(
+        core: Arc<PolicyCore>,
+        shutdown: watch::Receiver<bool>,
+        stream_message_rate: u32,
+    ) -> PolicyGrpc {
+        PolicyGrpc {
+            core,
+            shutdown,
+            stream_quota: NonZeroU32::new(stream_message_rate).map(Quota::per_second),
+        }
     }
 }
 
@@ -37,7 +50,7 @@ pub fn status_of(e: &ServeError) -> Status {
             }
             s
         }
-        ServeError::Overloaded | ServeError::RateLimited => {
+        ServeError::Overloaded | ServeError::RateLimited(_) => {
             let mut s = Status::resource_exhausted(e.to_string());
             s.metadata_mut().insert("retry-after", "1".parse().unwrap());
             s
@@ -55,8 +68,7 @@ pub fn query_of(m: &pb::ActionRequest) -> Result<StateQuery, ServeError> {
             .map(|d| d.with_timezone(&Utc))
             .map_err(|e| ServeError::bad("timestamp_rfc3339", format!("not RFC 3339: {e}")))?
     } else if m.unix_seconds != 0 {
-        DateTime::<Utc>::from_timestamp(m.unix_seconds, 0)
-            .ok_or_else(|| ServeError::bad("unix_seconds", "out of range"))?
+        crate::core::time_of_unix("unix_seconds", m.unix_seconds)?
     } else {
         return Err(ServeError::bad(
             "unix_seconds",
@@ -69,6 +81,7 @@ pub fn query_of(m: &pb::ActionRequest) -> Result<StateQuery, ServeError> {
         time,
         sample: m.sample,
         seed: m.seed,
+        vehicle_id: (!m.vehicle_id.is_empty()).then(|| m.vehicle_id.clone()),
     })
 }
 
@@ -110,13 +123,10 @@ pub fn observations_of(
         .iter()
         .enumerate()
         .map(|(i, o)| {
-            let event_time =
-                DateTime::<Utc>::from_timestamp(o.event_unix_seconds, 0).ok_or_else(|| {
-                    ServeError::bad(
-                        format!("observations[{i}].event_unix_seconds"),
-                        "out of range",
-                    )
-                })?;
+            let event_time = crate::core::time_of_unix(
+                &format!("observations[{i}].event_unix_seconds"),
+                o.event_unix_seconds,
+            )?;
             Ok(ObservationInput {
                 row: o.row as i64,
                 col: o.col as i64,
@@ -128,7 +138,7 @@ pub fn observations_of(
 }
 
 async fn one(core: &PolicyCore, m: &pb::ActionRequest) -> Result<Decision, ServeError> {
-    core.decide(&query_of(m)?).await
+    core.decide(&query_of(m)?, &m.request_id).await
 }
 
 fn stream_reply(res: Result<Decision, ServeError>, request_id: String) -> pb::StreamActionReply {
@@ -168,12 +178,15 @@ impl pb::policy_service_server::PolicyService for PolicyGrpc {
     /// One reply per message, in order; a bad message gets a `StreamError` and the stream goes on. Up to
     /// [`STREAM_PIPELINE`] messages of a stream are worked on at once (so one vehicle's states can share a
     /// batch); replies are produced only as fast as the client reads them, so a slow reader slows its sender.
+    /// A message over the stream's budget is answered RESOURCE_EXHAUSTED at once, without inference.
     /// On shutdown no new message is read, and those in progress are answered before the stream ends.
     async fn stream_actions(
         &self,
         request: Request<Streaming<pb::ActionRequest>>,
     ) -> Result<Response<Self::StreamActionsStream>, Status> {
         let core = self.core.clone();
+        let budget: Option<Arc<DefaultDirectRateLimiter>> =
+            self.stream_quota.map(|q| Arc::new(RateLimiter::direct(q)));
         let mut stop = self.shutdown.clone();
         let stopped = async move { shutdown::wait(&mut stop).await };
         let replies = request
@@ -181,10 +194,16 @@ impl pb::policy_service_server::PolicyService for PolicyGrpc {
             .take_until(stopped)
             .map(move |next| {
                 let core = core.clone();
+                let budget = budget.clone();
                 async move {
                     let m = next?;
                     let started = Instant::now();
-                    let res = one(&core, &m).await;
+                    let res = match budget {
+                        Some(b) if b.check().is_err() => {
+                            Err(ServeError::RateLimited("stream message"))
+                        }
+                        _ => one(&core, &m).await,
+                    };
                     let code = res
                         .as_ref()
                         .map_or_else(|e| status_of(e).code(), |_| Code::Ok);
@@ -205,9 +224,13 @@ impl pb::policy_service_server::PolicyService for PolicyGrpc {
             .get("authorization")
             .and_then(|v| v.to_str().ok())
             .map(str::to_string);
+        let permit = self
+            .core
+            .authenticate_ingest(authorization.as_deref())
+            .map_err(|e| status_of(&e))?;
         let req = request.into_inner();
         let res = match observations_of(&req) {
-            Ok(inputs) => self.core.ingest(authorization.as_deref(), &inputs).await,
+            Ok(inputs) => self.core.ingest(permit, &inputs).await,
             Err(e) => Err(e),
         };
         res.map(|o| {

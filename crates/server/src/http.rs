@@ -15,19 +15,39 @@ use crate::core::{Decision, ObservationInput, PolicyCore, Readiness, ServeError,
 use crate::metrics;
 use crate::store::IngestOutcome;
 
-/// A timestamp as RFC 3339 text or unix seconds.
-#[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
+/// A timestamp as RFC 3339 text or unix seconds (from 1970 to the end of year 9999, as RFC 3339 allows).
+#[derive(Debug, Clone, Deserialize)]
 #[serde(untagged)]
 pub enum Timestamp {
     Unix(i64),
     Text(String),
 }
 
+impl utoipa::PartialSchema for Timestamp {
+    fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+        use utoipa::openapi::schema::{
+            KnownFormat, ObjectBuilder, OneOfBuilder, SchemaFormat, Type,
+        };
+        let unix = ObjectBuilder::new()
+            .schema_type(Type::Integer)
+            .format(Some(SchemaFormat::KnownFormat(KnownFormat::Int64)))
+            .minimum(Some(0))
+            .maximum(Some(crate::core::MAX_UNIX_SECONDS))
+            .description(Some("unix seconds"));
+        let text = ObjectBuilder::new()
+            .schema_type(Type::String)
+            .format(Some(SchemaFormat::KnownFormat(KnownFormat::DateTime)))
+            .description(Some("RFC 3339 date-time, e.g. 2016-07-04T08:00:00+08:00"));
+        OneOfBuilder::new().item(unix).item(text).into()
+    }
+}
+
+impl utoipa::ToSchema for Timestamp {}
+
 impl Timestamp {
     pub fn to_utc(&self, field: &str) -> Result<DateTime<Utc>, ServeError> {
         match self {
-            Timestamp::Unix(s) => DateTime::<Utc>::from_timestamp(*s, 0)
-                .ok_or_else(|| ServeError::bad(field, format!("unix seconds {s} out of range"))),
+            Timestamp::Unix(s) => crate::core::time_of_unix(field, *s),
             Timestamp::Text(t) => DateTime::parse_from_rfc3339(t)
                 .map(|d| d.with_timezone(&Utc))
                 .map_err(|e| ServeError::bad(field, format!("not RFC 3339 ({e}): {t:?}"))),
@@ -59,6 +79,7 @@ impl ActionRequest {
             time: self.timestamp.to_utc("timestamp")?,
             sample: self.sample,
             seed: self.seed,
+            vehicle_id: self.vehicle_id.clone(),
         })
     }
 }
@@ -160,11 +181,21 @@ pub async fn metrics_text() -> impl IntoResponse {
     (status = 503, body = ErrorBody), (status = 504, body = ErrorBody, description = "deadline passed")))]
 pub async fn action(
     State(core): State<Arc<PolicyCore>>,
+    headers: HeaderMap,
     body: Result<Json<ActionRequest>, JsonRejection>,
 ) -> Result<Response, ApiError> {
     let Json(req) = body?;
     let query = req.to_query()?;
-    json_sized(&core.decide(&query).await?, DECISION_JSON_BYTES)
+    let decision = core.decide(&query, request_id(&headers)).await?;
+    json_sized(&decision, DECISION_JSON_BYTES)
+}
+
+/// The request's `x-request-id` (the request-id layer sets one on every request).
+fn request_id(headers: &HeaderMap) -> &str {
+    headers
+        .get("x-request-id")
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
 }
 
 /// About what one decision's JSON takes (10 actions: 800-900 bytes), so its buffer is allocated once.
@@ -194,6 +225,7 @@ fn json_sized<T: Serialize>(value: &T, capacity: usize) -> Result<Response, ApiE
     (status = 504, body = ErrorBody)))]
 pub async fn actions(
     State(core): State<Arc<PolicyCore>>,
+    headers: HeaderMap,
     body: Result<Json<ActionsRequest>, JsonRejection>,
 ) -> Result<Response, ApiError> {
     let Json(req) = body?;
@@ -203,7 +235,7 @@ pub async fn actions(
         .enumerate()
         .map(|(i, s)| s.to_query().map_err(|e| e.within(&format!("states[{i}]"))))
         .collect::<Result<Vec<_>, _>>()?;
-    let decisions = core.decide_many(&queries).await?;
+    let decisions = core.decide_many(&queries, request_id(&headers)).await?;
     let capacity = 16 + DECISION_JSON_BYTES * decisions.len();
     json_sized(&ActionsResponse { decisions }, capacity)
 }
@@ -225,10 +257,10 @@ pub async fn traffic(
     let authorization = headers
         .get(header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok());
-    core.authenticate_ingest(authorization)?;
+    let permit = core.authenticate_ingest(authorization)?;
     let Json(req) = body?;
     let inputs = req.to_inputs()?;
-    Ok(Json(core.ingest(authorization, &inputs).await?))
+    Ok(Json(core.ingest(permit, &inputs).await?))
 }
 
 /// A router that remembers which (method, path) it serves, so the OpenAPI test can compare.

@@ -29,6 +29,11 @@ pub struct ObservationInput {
     pub values: [Option<f64>; TRAFFIC_CHANNELS],
 }
 
+/// Proof that a request's ingest credential was checked: made only by [`IngestGate::authenticate`], and
+/// what [`IngestGate::admit`] takes, so a credential is checked once per request and never skipped.
+#[derive(Debug)]
+pub struct IngestPermit(());
+
 /// Who may ingest and how fast.
 pub struct IngestGate {
     credential: Option<Credential>,
@@ -50,7 +55,7 @@ impl IngestGate {
 
     /// Whether `authorization` (an HTTP header or gRPC metadata value) may ingest: refused when ingestion is
     /// off or the credential is missing or wrong.
-    pub fn authenticate(&self, authorization: Option<&str>) -> Result<(), ServeError> {
+    pub fn authenticate(&self, authorization: Option<&str>) -> Result<IngestPermit, ServeError> {
         let credential = self.credential.as_ref().ok_or_else(|| {
             ServeError::Forbidden(
                 "traffic ingestion is disabled on this server: set CAC_INGEST_TOKEN (or CAC_INGEST_TOKEN_FILE)"
@@ -59,13 +64,18 @@ impl IngestGate {
         })?;
         credential
             .check(authorization)
+            .map(|()| IngestPermit(()))
             .map_err(ServeError::Unauthenticated)
     }
 
-    /// Admits a batch of `n` observations presented with `authorization`, or says why not: off,
-    /// unauthenticated, empty, too large, or over the rate.
-    pub fn admit(&self, authorization: Option<&str>, n: usize) -> Result<(), ServeError> {
-        self.authenticate(authorization)?;
+    /// The most observations one request may carry.
+    pub fn max_batch(&self) -> usize {
+        self.max_batch
+    }
+
+    /// Admits a batch of `n` observations of an authenticated request, or says why not: empty, too large,
+    /// or over the rate.
+    pub fn admit(&self, _: &IngestPermit, n: usize) -> Result<(), ServeError> {
         if n == 0 {
             return Err(ServeError::bad(
                 "observations",
@@ -84,7 +94,7 @@ impl IngestGate {
         let cells = NonZeroU32::new(n as u32).expect("n > 0");
         match self.limiter.check_n(cells) {
             Ok(Ok(())) => Ok(()),
-            _ => Err(ServeError::RateLimited),
+            _ => Err(ServeError::RateLimited("ingest")),
         }
     }
 }
@@ -193,20 +203,28 @@ mod tests {
     #[test]
     fn the_gate_is_off_without_a_token_and_rate_limits_with_one() {
         let off = IngestGate::new(None, 10, 5);
-        assert!(matches!(off.admit(None, 1), Err(ServeError::Forbidden(_))));
+        assert!(matches!(
+            off.authenticate(Some("Bearer anything-0123456789")),
+            Err(ServeError::Forbidden(_))
+        ));
         let secret = Secret::new("ingest-token-0123456789");
         let gate = IngestGate::new(Some(&secret), 10, 5);
         assert!(matches!(
-            gate.admit(None, 1),
+            gate.authenticate(None),
             Err(ServeError::Unauthenticated(_))
         ));
-        let auth = Some("Bearer ingest-token-0123456789");
+        let permit = gate
+            .authenticate(Some("Bearer ingest-token-0123456789"))
+            .unwrap();
         assert!(matches!(
-            gate.admit(auth, 6),
+            gate.admit(&permit, 6),
             Err(ServeError::TooLarge { .. })
         ));
         // A burst of one full batch, then the bucket is empty.
-        assert!(gate.admit(auth, 5).is_ok());
-        assert!(matches!(gate.admit(auth, 5), Err(ServeError::RateLimited)));
+        assert!(gate.admit(&permit, 5).is_ok());
+        assert!(matches!(
+            gate.admit(&permit, 5),
+            Err(ServeError::RateLimited(_))
+        ));
     }
 }

@@ -222,6 +222,16 @@ pub fn inference_panicked(place: &'static str) {
 }
 
 /// 1 while the server serves a snapshot it could not refresh from the store (degraded, still ready).
+/// Decisions appended to the log.
+pub fn decisions_logged(n: usize) {
+    counter!("cac_decisions_logged_total").increment(n as u64);
+}
+
+/// Decisions the log could not keep (its queue was full, or the store refused the append).
+pub fn decisions_dropped(n: usize) {
+    counter!("cac_decisions_dropped_total").increment(n as u64);
+}
+
 pub fn degraded(on: bool) {
     gauge!("cac_degraded").set(on as u8 as f64);
 }

@@ -39,6 +39,9 @@ pub enum AdminError {
     Rejected(String),
     #[error("{0}")]
     NothingToRollBack(String),
+    /// A write that contradicts what is stored (a published version is immutable).
+    #[error("{0}")]
+    Conflict(String),
     #[error("{0}")]
     Internal(String),
 }
@@ -223,7 +226,9 @@ impl ModelRegistry {
         &self.inference
     }
 
-    fn model_path(&self, name: &str, version: &str) -> Result<PathBuf, AdminError> {
+    /// `<model-dir>/<name>/<version>` (`version` may be `latest`), refused when a name is not a plain folder
+    /// name, is missing, or leads outside `--model-dir`.
+    pub fn version_dir(&self, name: &str, version: &str) -> Result<PathBuf, AdminError> {
         if !is_plain_file_name(name) {
             return Err(AdminError::BadName {
                 field: "name",
@@ -321,7 +326,7 @@ impl ModelRegistry {
 
     /// Loads `<model-dir>/<name>/<version>` (`version` may be `latest`) and serves it.
     pub async fn load(&self, name: &str, version: &str) -> Result<ModelInfo, AdminError> {
-        let path = self.model_path(name, version)?;
+        let path = self.version_dir(name, version)?;
         let _guard = self.load_lock.lock().await;
         let model = self.activate(path).await?;
         let mut history = self.history.lock().unwrap();

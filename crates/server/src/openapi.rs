@@ -1,13 +1,22 @@
 //! The OpenAPI document of the public and admin HTTP routes, and the `/openapi.json` route that serves it.
-//! It sits above both routers (it lists their handlers), so neither router imports it.
+//! It sits above both routers (it lists their handlers), so neither router imports it. The served document
+//! is exact for this server: it carries the serving city's bounding box and grid, the physical bounds of
+//! traffic values and the request size limits, so a request valid by it is answered 200.
+use std::sync::Arc;
+
+use axum::extract::State;
 use axum::response::IntoResponse;
 use axum::routing::get;
 use axum::Json;
+use serde_json::{json, Value};
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 
 use crate::api::RouteTable;
+use crate::bounds::{MAX_SPEED_KMH, MAX_WAIT_MINUTES};
+use crate::core::PolicyCore;
 use crate::{admin, http};
+use cac_core::city::City;
 
 struct BearerAuth;
 
@@ -45,6 +54,9 @@ impl Modify for BearerAuth {
         admin::list,
         admin::load,
         admin::rollback,
+        admin::publish,
+        admin::deploy,
+        admin::fleet_view,
     ),
     modifiers(&BearerAuth),
     tags(
@@ -60,14 +72,94 @@ pub fn spec() -> utoipa::openapi::OpenApi {
     ApiDoc::openapi()
 }
 
-/// This document.
+/// [`spec`] for a server serving `city` with at most `max_states` states and `max_observations`
+/// observations per request. Admin operations carry `x-listener: admin` (they are served on the admin
+/// listener only, not where this document is).
+pub fn spec_for(city: &City, max_states: usize, max_observations: usize) -> Value {
+    let mut doc = serde_json::to_value(spec()).expect("the document serialises");
+    let b = city.bbox;
+    let schemas = &mut doc["components"]["schemas"];
+    let state = &mut schemas["ActionRequest"]["properties"];
+    for (name, min, max) in [("lat", b.min_lat, b.max_lat), ("lng", b.min_lng, b.max_lng)] {
+        let p = &mut state[name];
+        p["minimum"] = json!(min);
+        p["exclusiveMaximum"] = json!(max);
+        p["description"] = json!(format!(
+            "inside the city {}: {min} <= {name} < {max}",
+            city.name
+        ));
+    }
+    let obs = &mut schemas["TrafficObservation"]["properties"];
+    for (name, max) in [("row", city.rows), ("col", city.cols)] {
+        obs[name]["minimum"] = json!(0);
+        obs[name]["maximum"] = json!(max - 1);
+    }
+    let bounded = |max: Option<f32>, what: &str| {
+        let mut s = json!({ "type": ["number", "null"], "format": "double", "minimum": 0.0, "description": what });
+        if let Some(m) = max {
+            s["maximum"] = json!(m);
+        }
+        s
+    };
+    obs["speed_kmh"] = bounded(Some(MAX_SPEED_KMH), "km/h");
+    obs["wait_minutes"] = bounded(Some(MAX_WAIT_MINUTES), "minutes");
+    for name in ["demand", "volume"] {
+        obs[name] = bounded(
+            None,
+            "per slot; at most 50 x the cell's historical p99 (422 above it)",
+        );
+    }
+    for (schema, field, max) in [
+        ("ActionsRequest", "states", max_states),
+        ("TrafficBatch", "observations", max_observations),
+    ] {
+        let p = &mut schemas[schema]["properties"][field];
+        p["minItems"] = json!(1);
+        p["maxItems"] = json!(max);
+    }
+    for (schema, field) in [
+        ("LoadModelBody", "name"),
+        ("LoadModelBody", "version"),
+        ("DeployBody", "version"),
+    ] {
+        schemas[schema]["properties"][field]["pattern"] = json!(PLAIN_NAME);
+    }
+    if let Some(paths) = doc["paths"].as_object_mut() {
+        for (path, item) in paths.iter_mut() {
+            let admin = path.starts_with("/admin/");
+            let ops = item
+                .as_object_mut()
+                .into_iter()
+                .flat_map(|o| o.values_mut());
+            for op in ops.filter_map(Value::as_object_mut) {
+                if admin {
+                    op.insert("x-listener".into(), json!("admin"));
+                }
+                let params = op.get_mut("parameters").and_then(Value::as_array_mut);
+                for p in params.into_iter().flatten() {
+                    if p["in"] == "path" {
+                        p["schema"]["pattern"] = json!(PLAIN_NAME);
+                    }
+                }
+            }
+        }
+    }
+    doc
+}
+
+/// A model or version name: one plain folder name (`checkpoint::is_plain_file_name`: no `/`, no NUL, not
+/// starting with `.`) of at most 201 characters.
+const PLAIN_NAME: &str = r"^[^./\x00][^/\x00]{0,200}$";
+
+/// This document, for the city this server serves now.
 #[utoipa::path(get, path = "/openapi.json", tag = "operations", responses((status = 200, description = "OpenAPI 3.1 document")))]
-pub async fn openapi_json() -> impl IntoResponse {
-    Json(spec())
+pub async fn openapi_json(State(core): State<Arc<PolicyCore>>) -> impl IntoResponse {
+    let (states, observations) = core.request_limits();
+    Json(spec_for(&core.active_model().city, states, observations))
 }
 
 /// The route serving this document, for the public router.
-pub fn routes<S: Clone + Send + Sync + 'static>() -> RouteTable<S> {
+pub fn routes() -> RouteTable<Arc<PolicyCore>> {
     RouteTable::new().add("get", "/openapi.json", get(openapi_json))
 }
 
@@ -92,7 +184,7 @@ pub fn served_routes() -> Vec<(String, String)> {
     let mut out: Vec<(String, String)> = http::routes()
         .routes
         .into_iter()
-        .chain(routes::<()>().routes)
+        .chain(routes().routes)
         .chain(admin::route_table())
         .map(|(m, p)| (m.to_string(), p.to_string()))
         .collect();

@@ -13,6 +13,8 @@ use tonic_health::ServingStatus;
 
 use crate::config::ServeConfig;
 use crate::core::{CoreOptions, PolicyCore};
+use crate::decisions::DecisionLog;
+use crate::fleet::Fleet;
 use crate::grpc::PolicyGrpc;
 use crate::grpc_metrics::GrpcMetricsLayer;
 use crate::inference::{BatchConfig, InferenceHandle};
@@ -33,6 +35,8 @@ pub struct ServerHandle {
     /// None when admin is disabled (no token).
     pub admin_addr: Option<SocketAddr>,
     pub core: Arc<PolicyCore>,
+    /// This replica's part in the fleet (deployment follower and heartbeat).
+    pub fleet: Arc<Fleet>,
     stop: watch::Sender<bool>,
     tasks: Vec<(&'static str, JoinHandle<anyhow::Result<()>>)>,
     grace: Duration,
@@ -95,6 +99,27 @@ impl Server {
                     "the traffic profile was imported for another city than the model's");
             }
         }
+        let (stop, stop_rx) = watch::channel(false);
+        let mut tasks: Vec<(&'static str, JoinHandle<anyhow::Result<()>>)> = Vec::new();
+        let decisions = if config.no_decision_log {
+            None
+        } else {
+            let retention = Duration::from_secs(config.decision_retention_hours * 3600);
+            let (log, task) = DecisionLog::start(
+                store.clone(),
+                config.decision_buffer,
+                retention,
+                stop_rx.clone(),
+            );
+            tasks.push((
+                "decision-log",
+                tokio::spawn(async move {
+                    task.await?;
+                    Ok(())
+                }),
+            ));
+            Some(log)
+        };
         let core = Arc::new(PolicyCore::new(
             Arc::new(models),
             feed.clone(),
@@ -108,7 +133,23 @@ impl Server {
                 config.ingest_rate,
                 config.max_observations_per_request,
             ),
+            decisions,
         ));
+
+        let fleet = Arc::new(Fleet::new(
+            store.clone(),
+            core.models().clone(),
+            config.model_dir.clone(),
+            config.replica_id(),
+            model.name.clone(),
+        ));
+        // Come up on what the fleet serves: a replica started after a rollout takes the deployed version
+        // before it listens (a store that does not answer is retried by the follower task).
+        match tokio::time::timeout(Duration::from_secs(10), fleet.follow_once()).await {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => tracing::warn!(error = %e, "cannot read the fleet deployment at start"),
+            Err(_) => tracing::warn!("the fleet deployment did not answer within 10 s at start"),
+        }
 
         let http_listener = bind(config.http_addr, "HTTP").await?;
         let grpc_listener = bind(config.grpc_addr, "gRPC").await?;
@@ -126,9 +167,6 @@ impl Server {
             .map(|l| l.local_addr())
             .transpose()?;
 
-        let (stop, stop_rx) = watch::channel(false);
-        let mut tasks: Vec<(&'static str, JoinHandle<anyhow::Result<()>>)> = Vec::new();
-
         let refresh = Duration::from_millis(config.refresh_interval_ms);
         let feed_task = feed.clone();
         let rx = stop_rx.clone();
@@ -136,6 +174,16 @@ impl Server {
             "traffic-refresh",
             tokio::spawn(async move {
                 feed_task.run(refresh, rx).await;
+                Ok(())
+            }),
+        ));
+
+        let (fleet_task, fleet_core, rx) = (fleet.clone(), core.clone(), stop_rx.clone());
+        let poll = Duration::from_millis(config.fleet_poll_ms.max(10));
+        tasks.push((
+            "fleet",
+            tokio::spawn(async move {
+                fleet_task.run(fleet_core, poll, rx).await;
                 Ok(())
             }),
         ));
@@ -176,9 +224,12 @@ impl Server {
         let reflection_v1alpha = reflection()
             .build_v1alpha()
             .context("building gRPC reflection")?;
-        let policy_service =
-            PolicyServiceServer::new(PolicyGrpc::new(core.clone(), stop_rx.clone()))
-                .max_decoding_message_size(config.body_limit_bytes);
+        let policy_service = PolicyServiceServer::new(PolicyGrpc::new(
+            core.clone(),
+            stop_rx.clone(),
+            config.stream_message_rate,
+        ))
+        .max_decoding_message_size(config.body_limit_bytes);
         let mut rx = stop_rx.clone();
         tasks.push((
             "grpc",
@@ -204,7 +255,12 @@ impl Server {
         ));
 
         if let (Some(listener), Some(token)) = (admin_listener, admin_secret.as_ref()) {
-            let app = admin::router(core.models().clone(), token, config.body_limit_bytes);
+            let app = admin::router(
+                core.models().clone(),
+                fleet.clone(),
+                token,
+                config.body_limit_bytes,
+            );
             let mut rx = stop_rx.clone();
             tasks.push((
                 "admin",
@@ -223,6 +279,7 @@ impl Server {
             grpc_addr,
             admin_addr,
             core,
+            fleet,
             stop,
             tasks,
             grace: Duration::from_secs(config.shutdown_grace_secs),

@@ -1,6 +1,9 @@
-//! The traffic-feature store (docs/design.md §6): a historical profile per (cell, slot, day) and live observations
-//! with event times, in SQLite (embedded default, WAL) or PostgreSQL. Migrations run at connect. The request
+//! The store (docs/design.md §6), in SQLite (embedded default, WAL) or PostgreSQL: traffic features (a historical
+//! profile per (cell, slot, day) and live observations with event times) and the fleet's shared state ([`fleet`]:
+//! published checkpoints, deployments, heartbeats). Migrations run at connect. The request
 //! path never queries it: [`crate::snapshot`] keeps an in-memory copy.
+pub mod decisions;
+pub mod fleet;
 pub mod import;
 mod queries;
 
@@ -60,6 +63,12 @@ pub enum StoreError {
     Query(#[from] sqlx::Error),
     #[error("{0}")]
     Invalid(String),
+    /// A published version or deployment that is not there.
+    #[error("{0}")]
+    NotFound(String),
+    /// A write that contradicts what is stored (a published version is immutable).
+    #[error("{0}")]
+    Conflict(String),
 }
 
 /// A connection pool to either backend; every query is written once (`queries.rs`) and expanded per dialect.
@@ -150,12 +159,27 @@ impl Store {
                 let pool = pg_pool().connect_with(opts).await.map_err(connect_err)?;
                 Store::Postgres(pool)
             }
-            Options::Sqlite(opts) => Store::Sqlite(
-                sqlite_pool()
-                    .connect_with(opts)
-                    .await
-                    .map_err(connect_err)?,
-            ),
+            Options::Sqlite(opts) => {
+                // The file is created if missing, and so is its folder (an image's data volume, say).
+                let parent = opts
+                    .get_filename()
+                    .parent()
+                    .map(std::path::Path::to_path_buf);
+                if let Some(dir) = parent.filter(|d| !d.as_os_str().is_empty()) {
+                    std::fs::create_dir_all(&dir).map_err(|e| {
+                        StoreError::Invalid(format!(
+                            "cannot open the traffic store {shown}: cannot create its folder {}: {e}",
+                            dir.display()
+                        ))
+                    })?;
+                }
+                Store::Sqlite(
+                    sqlite_pool()
+                        .connect_with(opts)
+                        .await
+                        .map_err(connect_err)?,
+                )
+            }
         };
         store.migrate().await?;
         Ok(store)

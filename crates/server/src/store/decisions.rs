@@ -1,0 +1,271 @@
+//! The decision log's table (migration 0003): batched appends (COPY on PostgreSQL, multi-row INSERT on
+//! SQLite), reads in time order for export, and deletion by age.
+use futures::TryStreamExt;
+use sqlx::postgres::PgPoolCopyExt;
+use sqlx::{QueryBuilder, Row};
+
+use super::{Store, StoreError};
+use cac_core::action::NUM_ACTIONS;
+
+/// One served state as the log keeps it (and as `cac-server decisions export` writes it).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct DecisionRow {
+    pub decided_at_ms: i64,
+    pub request_id: String,
+    /// The state's place in its request (0 for a single state).
+    pub state_index: u32,
+    pub vehicle_id: Option<String>,
+    pub cell: u32,
+    pub slot: u32,
+    pub day: u32,
+    pub feature_source: String,
+    pub features_missing: u32,
+    pub features_stale: u32,
+    pub model_name: String,
+    pub model_version: String,
+    /// The served distribution, in action order.
+    pub probs: [f32; NUM_ACTIONS],
+    /// The move the vehicle was told: the sampled one when `sampled`, else the most likely.
+    pub action: u32,
+    pub sampled: bool,
+    /// `probs[action]`.
+    pub propensity: f32,
+}
+
+const COLUMNS: &str = "decided_at_ms, request_id, state_index, vehicle_id, cell, slot, day, feature_source, \
+     features_missing, features_stale, model_name, model_version, p0, p1, p2, p3, p4, p5, p6, p7, p8, p9, \
+     action, sampled, propensity";
+
+/// Rows per SQLite INSERT (25 parameters each, under SQLite's 32766).
+const SQLITE_CHUNK: usize = 1000;
+
+/// A CSV field for PostgreSQL's COPY: quoted text (quotes doubled), or nothing for NULL.
+fn csv_text(out: &mut String, v: Option<&str>) {
+    if let Some(s) = v {
+        out.push('"');
+        out.push_str(&s.replace('"', "\"\""));
+        out.push('"');
+    }
+}
+
+/// The rows as COPY ... (FORMAT csv) input.
+fn copy_csv(rows: &[DecisionRow]) -> String {
+    use std::fmt::Write;
+    let mut out = String::with_capacity(rows.len() * 200);
+    for r in rows {
+        write!(out, "{},", r.decided_at_ms).unwrap();
+        csv_text(&mut out, Some(&r.request_id));
+        write!(out, ",{},", r.state_index).unwrap();
+        csv_text(&mut out, r.vehicle_id.as_deref());
+        write!(out, ",{},{},{},", r.cell, r.slot, r.day).unwrap();
+        csv_text(&mut out, Some(&r.feature_source));
+        write!(out, ",{},{},", r.features_missing, r.features_stale).unwrap();
+        csv_text(&mut out, Some(&r.model_name));
+        out.push(',');
+        csv_text(&mut out, Some(&r.model_version));
+        for p in r.probs {
+            // `{:?}` writes the shortest text that reads back as the same f32.
+            write!(out, ",{p:?}").unwrap();
+        }
+        writeln!(out, ",{},{},{:?}", r.action, r.sampled, r.propensity).unwrap();
+    }
+    out
+}
+
+/// A row of [`Store::decisions_between`]'s query as a [`DecisionRow`] (a macro: the same code for either
+/// backend's row type).
+macro_rules! decision_of {
+    ($r:expr) => {{
+        let r = $r;
+        let int = |c: &str| -> Result<u32, sqlx::Error> {
+            let v: i64 = r.try_get(c)?;
+            u32::try_from(v).map_err(|e| sqlx::Error::Decode(Box::new(e)))
+        };
+        let mut probs = [0f32; NUM_ACTIONS];
+        for (i, p) in probs.iter_mut().enumerate() {
+            *p = r.try_get::<f64, _>(format!("p{i}").as_str())? as f32;
+        }
+        DecisionRow {
+            decided_at_ms: r.try_get("decided_at_ms")?,
+            request_id: r.try_get("request_id")?,
+            state_index: int("state_index")?,
+            vehicle_id: r.try_get("vehicle_id")?,
+            cell: int("cell")?,
+            slot: int("slot")?,
+            day: int("day")?,
+            feature_source: r.try_get("feature_source")?,
+            features_missing: int("features_missing")?,
+            features_stale: int("features_stale")?,
+            model_name: r.try_get("model_name")?,
+            model_version: r.try_get("model_version")?,
+            probs,
+            action: int("action")?,
+            sampled: r.try_get("sampled")?,
+            propensity: r.try_get::<f64, _>("propensity")? as f32,
+        }
+    }};
+}
+
+impl Store {
+    /// Appends decisions in one round trip per batch: COPY on PostgreSQL, multi-row INSERTs on SQLite.
+    pub async fn append_decisions(&self, rows: &[DecisionRow]) -> Result<(), StoreError> {
+        if rows.is_empty() {
+            return Ok(());
+        }
+        match self {
+            Store::Postgres(pool) => {
+                let mut copy = pool
+                    .copy_in_raw(&format!(
+                        "COPY decisions ({COLUMNS}) FROM STDIN WITH (FORMAT csv)"
+                    ))
+                    .await?;
+                copy.send(copy_csv(rows).into_bytes()).await?;
+                copy.finish().await?;
+            }
+            Store::Sqlite(pool) => {
+                let mut tx = pool.begin().await?;
+                for chunk in rows.chunks(SQLITE_CHUNK) {
+                    let mut q: QueryBuilder<sqlx::Sqlite> =
+                        QueryBuilder::new(format!("INSERT INTO decisions ({COLUMNS}) "));
+                    q.push_values(chunk, |mut b, r| {
+                        b.push_bind(r.decided_at_ms)
+                            .push_bind(r.request_id.clone())
+                            .push_bind(r.state_index as i64)
+                            .push_bind(r.vehicle_id.clone())
+                            .push_bind(r.cell as i64)
+                            .push_bind(r.slot as i64)
+                            .push_bind(r.day as i64)
+                            .push_bind(r.feature_source.clone())
+                            .push_bind(r.features_missing as i64)
+                            .push_bind(r.features_stale as i64)
+                            .push_bind(r.model_name.clone())
+                            .push_bind(r.model_version.clone());
+                        for p in r.probs {
+                            b.push_bind(p as f64);
+                        }
+                        b.push_bind(r.action as i64)
+                            .push_bind(r.sampled)
+                            .push_bind(r.propensity as f64);
+                    });
+                    q.build().execute(&mut *tx).await?;
+                }
+                tx.commit().await?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Decisions made at or after `since_ms` and before `until_ms`, oldest first.
+    pub async fn decisions_between(
+        &self,
+        since_ms: i64,
+        until_ms: i64,
+    ) -> Result<Vec<DecisionRow>, StoreError> {
+        // Integer and REAL columns are read as 64-bit on both backends (PostgreSQL casts them up).
+        let select = format!(
+            "SELECT decided_at_ms, request_id, CAST(state_index AS BIGINT) AS state_index, vehicle_id, \
+             CAST(cell AS BIGINT) AS cell, CAST(slot AS BIGINT) AS slot, CAST(day AS BIGINT) AS day, \
+             feature_source, CAST(features_missing AS BIGINT) AS features_missing, \
+             CAST(features_stale AS BIGINT) AS features_stale, model_name, model_version, {}, \
+             CAST(action AS BIGINT) AS action, sampled, CAST(propensity AS DOUBLE PRECISION) AS propensity \
+             FROM decisions WHERE decided_at_ms >= {{a}} AND decided_at_ms < {{b}} \
+             ORDER BY decided_at_ms, request_id, state_index",
+            (0..NUM_ACTIONS)
+                .map(|i| format!("CAST(p{i} AS DOUBLE PRECISION) AS p{i}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+        let mut out = Vec::new();
+        match self {
+            Store::Postgres(p) => {
+                let sql = select.replace("{a}", "$1").replace("{b}", "$2");
+                let mut rows = sqlx::query(&sql).bind(since_ms).bind(until_ms).fetch(p);
+                while let Some(r) = rows.try_next().await? {
+                    out.push(decision_of!(&r));
+                }
+            }
+            Store::Sqlite(p) => {
+                // SQLite has no DOUBLE PRECISION type name to cast to, but REAL is already 64-bit.
+                let sql = select
+                    .replace("DOUBLE PRECISION", "REAL")
+                    .replace("{a}", "?")
+                    .replace("{b}", "?");
+                let mut rows = sqlx::query(&sql).bind(since_ms).bind(until_ms).fetch(p);
+                while let Some(r) = rows.try_next().await? {
+                    out.push(decision_of!(&r));
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    /// Deletes decisions made before `before_ms`; returns how many.
+    pub async fn expire_decisions(&self, before_ms: i64) -> Result<u64, StoreError> {
+        let done = match self {
+            Store::Postgres(p) => sqlx::query("DELETE FROM decisions WHERE decided_at_ms < $1")
+                .bind(before_ms)
+                .execute(p)
+                .await?
+                .rows_affected(),
+            Store::Sqlite(p) => sqlx::query("DELETE FROM decisions WHERE decided_at_ms < ?")
+                .bind(before_ms)
+                .execute(p)
+                .await?
+                .rows_affected(),
+        };
+        Ok(done)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    pub fn row(at: i64, request: &str, vehicle: Option<&str>) -> DecisionRow {
+        DecisionRow {
+            decided_at_ms: at,
+            request_id: request.into(),
+            state_index: 0,
+            vehicle_id: vehicle.map(str::to_string),
+            cell: 17,
+            slot: 96,
+            day: 0,
+            feature_source: "mixed".into(),
+            features_missing: 3,
+            features_stale: 1,
+            model_name: "m".into(),
+            model_version: "v1".into(),
+            probs: [0.1, 0.2, 0.0, 0.05, 0.05, 0.1, 0.1, 0.1, 0.2, 0.1],
+            action: 1,
+            sampled: true,
+            propensity: 0.2,
+        }
+    }
+
+    #[test]
+    fn copy_csv_quotes_text_and_writes_null_as_nothing() {
+        let csv = copy_csv(&[row(5, "a\"b,c", None)]);
+        assert!(
+            csv.starts_with("5,\"a\"\"b,c\",0,,17,96,0,\"mixed\",3,1,\"m\",\"v1\",0.1,0.2,0.0,"),
+            "{csv}"
+        );
+        assert!(csv.ends_with(",1,true,0.2\n"), "{csv}");
+    }
+
+    #[tokio::test]
+    async fn appended_decisions_read_back_in_time_order_and_expire_by_age() {
+        let dir = tempfile::tempdir().unwrap();
+        let url = format!("sqlite://{}", dir.path().join("d.sqlite").display());
+        let store = Store::connect(&url).await.unwrap();
+        let rows = vec![row(20, "b", Some("taxi,7")), row(10, "a", None)];
+        store.append_decisions(&rows).await.unwrap();
+        let back = store.decisions_between(0, 100).await.unwrap();
+        assert_eq!(back, vec![rows[1].clone(), rows[0].clone()]);
+        assert_eq!(store.decisions_between(15, 100).await.unwrap().len(), 1);
+        assert_eq!(store.expire_decisions(15).await.unwrap(), 1);
+        assert_eq!(
+            store.decisions_between(0, 100).await.unwrap(),
+            vec![rows[0].clone()]
+        );
+    }
+}
