@@ -17,7 +17,8 @@
 # /healthz-/v1/action pairs per concurrency, and paced runs; default 5), CAC_LOAD_CONCURRENCY ("16 64 256"), CAC_LOAD_PORT_BASE
 # (18080: HTTP, +1 gRPC, +2 admin), CAC_LOAD_DIR (runs/load), CAC_LOAD_SKIP (any of "http sweep grpc swap soak": steps to skip),
 # CAC_LOAD_SERVER (another cac-server binary to measure, e.g. an older commit's release build for an A/B run:
-# the clients, data and flags stay this tree's).
+# the clients, data and flags stay this tree's), CAC_LOAD_SERVER_ARGS (extra server flags, e.g.
+# "--no-decision-log").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
@@ -65,7 +66,8 @@ step "starting cac-server on $HTTP (gRPC $GRPC, admin $ADMIN)"
 # `timeout` bounds the server's life even if this script is killed before its trap runs.
 CAC_ADMIN_TOKEN="$TOKEN" timeout 3600 "$SERVER_BIN" --model "$OUT/models/default/load-a" \
   --model-dir "$OUT/models" --database-url "$DB" --http-addr "127.0.0.1:$PORT" \
-  --grpc-addr "127.0.0.1:$((PORT + 1))" --admin-addr "127.0.0.1:$((PORT + 2))" > "$OUT/server.log" 2>&1 &
+  --grpc-addr "127.0.0.1:$((PORT + 1))" --admin-addr "127.0.0.1:$((PORT + 2))" ${CAC_LOAD_SERVER_ARGS:-} \
+  > "$OUT/server.log" 2>&1 &
 SERVER=$!
 trap 'kill $SERVER 2>/dev/null || true' EXIT
 for _ in $(seq 100); do curl -sf "$HTTP/readyz" >/dev/null 2>&1 && break; sleep 0.2; done
@@ -74,7 +76,7 @@ PID=$(pgrep -P $SERVER cac-server || echo $SERVER)
 rss_mb() { awk '/VmRSS/ {printf "%.1f", $2 / 1024}' "/proc/$PID/status"; }
 SUMMARY="$OUT/summary.md"
 {
-  echo "# scripts/load.sh, $(date -u +%FT%TZ), $(nproc) cores, ${SECS} s per wrk run, server $SERVER_BIN"
+  echo "# scripts/load.sh, $(date -u +%FT%TZ), $(nproc) cores, ${SECS} s per wrk run, server $SERVER_BIN ${CAC_LOAD_SERVER_ARGS:-}"
   echo
   echo "| endpoint | connections | round | req/s | p50 ms | p99 ms | p99.9 ms | failed | ratio to /healthz |"
   echo "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"

@@ -51,19 +51,6 @@ fn check_distribution(cell: Cell, probs: &[f32], sampled: Option<usize>, what: &
     }
 }
 
-/// The JSON reply to `body` posted to `url` (any status).
-async fn post_json(url: &str, body: &Value) -> Value {
-    reqwest::Client::new()
-        .post(url)
-        .json(body)
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap()
-}
-
 /// A decision's JSON as (probabilities, sampled index).
 fn parse_http(v: &Value) -> (Vec<f32>, Option<usize>) {
     let probs = v["actions"]
@@ -153,7 +140,7 @@ async fn poisoned_traffic_never_yields_an_invalid_distribution_on_either_transpo
             let (lat, lng) = common::center(cell.row, cell.col);
             let what = format!("round {round} state {i} {cell:?}");
             let body = json!({ "lat": lat, "lng": lng, "timestamp": now.timestamp(), "sample": true, "seed": i });
-            let v = post_json(&format!("{}/v1/action", s.http), &body).await;
+            let v = common::post_json(&format!("{}/v1/action", s.http), &body).await;
             let (probs, sampled) = parse_http(&v);
             check_distribution(cell, &probs, sampled, &format!("HTTP {what}"));
             let r = grpc
@@ -403,7 +390,7 @@ async fn a_store_that_breaks_mid_run_leaves_the_server_degraded_but_serving() {
     // Requests are still answered from the last snapshot.
     let (lat, lng) = common::center(2, 3);
     let body = json!({ "lat": lat, "lng": lng, "timestamp": 1_467_590_400 });
-    let v = post_json(&format!("{}/v1/action", s.http), &body).await;
+    let v = common::post_json(&format!("{}/v1/action", s.http), &body).await;
     let (probs, _) = parse_http(&v);
     check_distribution(Cell { row: 2, col: 3 }, &probs, None, "degraded");
 }
@@ -548,7 +535,7 @@ async fn a_store_down_at_start_starts_degraded_from_the_snapshot_kept_on_disk() 
         .unwrap();
     assert_eq!(resp.status(), 200);
     let before = common::eventually(|| async {
-        let v = post_json(&format!("{}/v1/action", s.http), &action).await;
+        let v = common::post_json(&format!("{}/v1/action", s.http), &action).await;
         (v["features"]["source"] != "none").then_some(v)
     })
     .await;
@@ -574,7 +561,7 @@ async fn a_store_down_at_start_starts_degraded_from_the_snapshot_kept_on_disk() 
     assert_eq!(r.status(), 200);
     let ready: Value = r.json().await.unwrap();
     assert_eq!(ready["status"], "degraded", "{ready}");
-    let after = post_json(&format!("{http}/v1/action"), &action).await;
+    let after = common::post_json(&format!("{http}/v1/action"), &action).await;
     // The same features, hence the same distribution, as before the restart.
     assert_eq!(after["features"], before["features"]);
     assert_eq!(after["actions"], before["actions"]);
@@ -609,15 +596,8 @@ async fn a_postgres_outage_degrades_then_recovers() {
         c.no_snapshot_file = true;
     })
     .await;
-    let status = || async {
-        let v: Value = reqwest::get(format!("{}/readyz", s.http))
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        v
-    };
+    let readyz = format!("{}/readyz", s.http);
+    let status = || common::get_json(&readyz);
     assert_eq!(status().await["status"], "ready");
     let ingest = |demand: f64| {
         let now = chrono::Utc::now().timestamp();
@@ -640,7 +620,7 @@ async fn a_postgres_outage_degrades_then_recovers() {
     .await;
     assert!(degraded["store_error"].is_string(), "{degraded}");
     for _ in 0..20 {
-        let v = post_json(&format!("{}/v1/action", s.http), &body).await;
+        let v = common::post_json(&format!("{}/v1/action", s.http), &body).await;
         let (probs, _) = parse_http(&v);
         check_distribution(Cell { row: 3, col: 4 }, &probs, None, "postgres away");
     }
@@ -657,7 +637,7 @@ async fn a_postgres_outage_degrades_then_recovers() {
     assert_eq!(landed["accepted"], 1, "{landed}");
     // What landed is served: the live row reaches the features within the refresh interval.
     common::eventually(|| async {
-        let v = post_json(&format!("{}/v1/action", s.http), &body).await;
+        let v = common::post_json(&format!("{}/v1/action", s.http), &body).await;
         matches!(v["features"]["source"].as_str(), Some("live" | "mixed")).then_some(())
     })
     .await;

@@ -202,17 +202,7 @@ async fn every_answered_state_is_logged_on_postgres_with_copy() {
         );
         return;
     };
-    {
-        let store = Store::connect(&url).await.unwrap();
-        let Store::Postgres(pool) = &store else {
-            panic!("not PostgreSQL")
-        };
-        sqlx::query("TRUNCATE decisions")
-            .execute(pool)
-            .await
-            .unwrap();
-        store.close().await;
-    }
+    common::truncate_postgres(&url, "decisions").await;
     let u = url.clone();
     let s = common::start_server(move |_, c| {
         c.database_url = Some(u);

@@ -76,12 +76,7 @@ async fn admin_json(
 }
 
 async fn serving(s: &common::TestServer) -> String {
-    let v: Value = reqwest::get(format!("{}/readyz", s.http))
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let v = common::get_json(&format!("{}/readyz", s.http)).await;
     v["model_version"].as_str().unwrap().to_string()
 }
 
@@ -171,6 +166,37 @@ async fn one_process_on_sqlite_follows_its_deployment_and_refuses_a_corrupt_vers
     );
     common::eventually(|| async { (serving(&s).await == "m/v2").then_some(()) }).await;
 
+    // A canary in the deployment: every replica lets v3 answer half of the vehicles; taken away again.
+    let canary = json!({ "version": "v2", "canary_version": "v3", "canary_share": 0.5 });
+    let (st, d) = admin_json(&s, Method::PUT, "/admin/v1/deployments/m", Some(canary)).await;
+    assert_eq!(st, 200, "{d}");
+    let c = common::eventually(|| async {
+        let (st, c) = admin_json(&s, Method::GET, "/admin/v1/models/candidate", None).await;
+        (st == 200).then_some(c)
+    })
+    .await;
+    assert_eq!(
+        (
+            c["role"].as_str(),
+            c["model"]["version"].as_str(),
+            c["share"].as_f64()
+        ),
+        (Some("canary"), Some("v3"), Some(0.5))
+    );
+    let (st, _) = admin_json(
+        &s,
+        Method::PUT,
+        "/admin/v1/deployments/m",
+        Some(json!({ "version": "v2" })),
+    )
+    .await;
+    assert_eq!(st, 200);
+    common::eventually(|| async {
+        let (st, _) = admin_json(&s, Method::GET, "/admin/v1/models/candidate", None).await;
+        (st == 404).then_some(())
+    })
+    .await;
+
     let store = cac_serve::serve::store::Store::connect(&url).await.unwrap();
     corrupt_published(&store, "v3").await;
     // Deleting the local v3 makes the replica take the published (corrupt) bytes.
@@ -186,7 +212,7 @@ async fn one_process_on_sqlite_follows_its_deployment_and_refuses_a_corrupt_vers
     let view = common::eventually(|| async {
         let v = fleet(&s).await;
         let r = &v["replicas"][0];
-        (r["revision"] == 2 && r["error"].is_string()).then_some(v)
+        (r["revision"] == 4 && r["error"].is_string()).then_some(v)
     })
     .await;
     let r = &view["replicas"][0];
@@ -214,17 +240,11 @@ async fn three_replicas_on_postgres_roll_out_together() {
         eprintln!("note: CAC_TEST_POSTGRES_URL is not set; skipping the three-replica fleet test");
         return;
     };
-    {
-        let store = cac_serve::serve::store::Store::connect(&url).await.unwrap();
-        let cac_serve::serve::store::Store::Postgres(pool) = &store else {
-            panic!("not PostgreSQL")
-        };
-        sqlx::query("TRUNCATE model_files, model_versions, deployments, replicas, traffic_live")
-            .execute(pool)
-            .await
-            .unwrap();
-        store.close().await;
-    }
+    common::truncate_postgres(
+        &url,
+        "model_files, model_versions, deployments, replicas, traffic_live",
+    )
+    .await;
     let src = versions();
     let r1 = replica(src.path(), &url, "r1", &["v1", "v2"]).await;
     let r2 = replica(src.path(), &url, "r2", &["v1"]).await;
@@ -354,15 +374,8 @@ async fn three_replicas_on_postgres_roll_out_together() {
         .unwrap();
     assert_eq!(resp.status(), 200);
     common::eventually(|| async {
-        let v: Value = reqwest::Client::new()
-            .post(format!("{}/v1/action", r3.http))
-            .json(&json!({ "lat": lat, "lng": lng, "timestamp": now }))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
+        let state = json!({ "lat": lat, "lng": lng, "timestamp": now });
+        let v = common::post_json(&format!("{}/v1/action", r3.http), &state).await;
         matches!(v["features"]["source"].as_str(), Some("live" | "mixed")).then_some(())
     })
     .await;

@@ -403,19 +403,7 @@ async fn postgres_backend_end_to_end() {
         eprintln!("note: CAC_TEST_POSTGRES_URL is not set; skipping the PostgreSQL test (scripts/start-postgres.sh starts one)");
         return;
     };
-    {
-        let store = Store::connect(&url)
-            .await
-            .expect("connect to CAC_TEST_POSTGRES_URL");
-        let Store::Postgres(pool) = &store else {
-            panic!("not a PostgreSQL store")
-        };
-        sqlx::query("TRUNCATE traffic_profile, traffic_live, store_meta")
-            .execute(pool)
-            .await
-            .unwrap();
-        store.close().await;
-    }
+    common::truncate_postgres(&url, "traffic_profile, traffic_live, store_meta").await;
     let u = url.clone();
     let s = common::start_server(move |_, c| {
         c.database_url = Some(u);

@@ -286,3 +286,36 @@ pub async fn post_actions_until(
     }
     out
 }
+
+/// `GET url`'s JSON reply (any status).
+pub async fn get_json(url: &str) -> serde_json::Value {
+    reqwest::get(url).await.unwrap().json().await.unwrap()
+}
+
+/// The JSON reply to `body` posted to `url` (any status).
+pub async fn post_json(url: &str, body: &serde_json::Value) -> serde_json::Value {
+    reqwest::Client::new()
+        .post(url)
+        .json(body)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap()
+}
+
+/// Connects to the throw-away PostgreSQL at `url` (migrating it) and empties `tables` (comma-separated).
+pub async fn truncate_postgres(url: &str, tables: &str) {
+    let store = cac_serve::serve::store::Store::connect(url)
+        .await
+        .expect("connect to CAC_TEST_POSTGRES_URL");
+    let cac_serve::serve::store::Store::Postgres(pool) = &store else {
+        panic!("{url} is not a PostgreSQL store")
+    };
+    sqlx::query(&format!("TRUNCATE {tables}"))
+        .execute(pool)
+        .await
+        .unwrap();
+    store.close().await;
+}

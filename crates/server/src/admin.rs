@@ -7,13 +7,14 @@ use axum::extract::rejection::JsonRejection;
 use axum::extract::{FromRef, Path, State};
 use axum::http::StatusCode;
 use axum::middleware;
-use axum::routing::{get, post, put};
+use axum::routing::{delete, get, post, put};
 use axum::{Json, Router};
 use serde::{Deserialize, Serialize};
 use tonic::Status;
 
 use crate::api::{self, ApiError, RouteTable};
 use crate::auth::{Credential, Secret};
+use crate::candidate::Role;
 use crate::fleet::{Fleet, REPLICA_TIMEOUT};
 use crate::grpc_metrics::GrpcMetricsLayer;
 use crate::models::{AdminError, ModelInfo, ModelRegistry};
@@ -145,6 +146,13 @@ pub async fn publish(
 pub struct DeployBody {
     /// A published version of the model.
     pub version: String,
+    /// A published version that answers `canary_share` of the vehicles (sticky by vehicle id) on every
+    /// replica; absent: no canary.
+    #[serde(default)]
+    pub canary_version: Option<String>,
+    /// In [0, 1]; 0 when absent.
+    #[serde(default)]
+    pub canary_share: Option<f64>,
     /// Who asks (recorded in the deployment row).
     #[serde(default)]
     pub by: Option<String>,
@@ -164,11 +172,19 @@ pub async fn deploy(
     body: Result<Json<DeployBody>, JsonRejection>,
 ) -> Result<Json<Deployment>, ApiError> {
     let Json(b) = body?;
+    let share = b.canary_share.unwrap_or(0.0);
+    if !(0.0..=1.0).contains(&share) {
+        return Err(AdminError::BadName {
+            field: "canary_share",
+            message: format!("{share} is not in [0, 1]"),
+        }
+        .into());
+    }
     let d = Deployment {
         name,
         version: b.version,
-        canary_version: None,
-        canary_share: 0.0,
+        canary_version: b.canary_version,
+        canary_share: share,
         revision: 0,
         updated_by: b.by.unwrap_or_else(|| "admin".into()),
         updated_at_ms: chrono::Utc::now().timestamp_millis(),
@@ -204,6 +220,98 @@ pub async fn fleet_view(State(fleet): State<Arc<Fleet>>) -> Result<Json<FleetVie
     }))
 }
 
+#[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CanaryBody {
+    /// A folder under `--model-dir`.
+    pub name: String,
+    /// A version folder of that model, or `latest`.
+    pub version: String,
+    /// The share of vehicles (by a hash of their `vehicle_id`) the canary answers, in [0, 1].
+    pub share: f64,
+}
+
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct CandidateInfo {
+    pub model: ModelInfo,
+    #[serde(flatten)]
+    pub role: Role,
+}
+
+/// Validates a checkpoint as a load does and scores every state on it beside the live model, off the
+/// response path (`cac_shadow_*` in `/metrics`, its distribution in the decision log). Replaces any
+/// candidate; the live model keeps answering.
+#[utoipa::path(post, path = "/admin/v1/models/shadow", tag = "admin", security(("bearer" = [])),
+    request_body = LoadModelBody, responses(
+    (status = 200, body = ModelInfo), (status = 400, body = api::ErrorBody, description = "malformed JSON"),
+    (status = 401, body = api::ErrorBody), (status = 404, body = api::ErrorBody), (status = 413, body = api::ErrorBody),
+    (status = 415, body = api::ErrorBody, description = "not application/json"),
+    (status = 422, body = api::ErrorBody, description = "bad name, or checkpoint refused")))]
+pub async fn shadow(
+    State(models): State<Arc<ModelRegistry>>,
+    body: Result<Json<LoadModelBody>, JsonRejection>,
+) -> Result<Json<ModelInfo>, ApiError> {
+    let Json(b) = body?;
+    Ok(Json(
+        models
+            .set_candidate(&b.name, &b.version, Role::Shadow)
+            .await?,
+    ))
+}
+
+/// Validates a checkpoint as a load does and lets it answer `share` of the vehicles (sticky by vehicle id;
+/// the response's `model_version` and the decision log say which model answered). Replaces any candidate.
+#[utoipa::path(post, path = "/admin/v1/models/canary", tag = "admin", security(("bearer" = [])),
+    request_body = CanaryBody, responses(
+    (status = 200, body = ModelInfo), (status = 400, body = api::ErrorBody, description = "malformed JSON"),
+    (status = 401, body = api::ErrorBody), (status = 404, body = api::ErrorBody), (status = 413, body = api::ErrorBody),
+    (status = 415, body = api::ErrorBody, description = "not application/json"),
+    (status = 422, body = api::ErrorBody, description = "bad name or share, or checkpoint refused")))]
+pub async fn canary(
+    State(models): State<Arc<ModelRegistry>>,
+    body: Result<Json<CanaryBody>, JsonRejection>,
+) -> Result<Json<ModelInfo>, ApiError> {
+    let Json(b) = body?;
+    let role = Role::Canary { share: b.share };
+    Ok(Json(models.set_candidate(&b.name, &b.version, role).await?))
+}
+
+/// The shadow or canary beside the live model.
+#[utoipa::path(get, path = "/admin/v1/models/candidate", tag = "admin", security(("bearer" = [])), responses(
+    (status = 200, body = CandidateInfo), (status = 401, body = api::ErrorBody),
+    (status = 404, body = api::ErrorBody, description = "none is set")))]
+pub async fn candidate(
+    State(models): State<Arc<ModelRegistry>>,
+) -> Result<Json<CandidateInfo>, ApiError> {
+    let c = models
+        .candidate()
+        .ok_or_else(|| AdminError::NotFound("no shadow or canary is set".into()))?;
+    Ok(Json(CandidateInfo {
+        model: crate::models::info_of(&c.model, false),
+        role: c.role,
+    }))
+}
+
+/// Makes the candidate the live model (re-validated from its folder, recorded for restarts and rollback).
+#[utoipa::path(post, path = "/admin/v1/models/candidate/promote", tag = "admin", security(("bearer" = [])), responses(
+    (status = 200, body = ModelInfo), (status = 401, body = api::ErrorBody),
+    (status = 404, body = api::ErrorBody, description = "none is set"), (status = 422, body = api::ErrorBody)))]
+pub async fn promote(
+    State(models): State<Arc<ModelRegistry>>,
+) -> Result<Json<ModelInfo>, ApiError> {
+    Ok(Json(models.promote_candidate().await?))
+}
+
+/// Drops the candidate; the live model keeps answering everyone.
+#[utoipa::path(delete, path = "/admin/v1/models/candidate", tag = "admin", security(("bearer" = [])), responses(
+    (status = 200, body = ModelInfo), (status = 401, body = api::ErrorBody),
+    (status = 404, body = api::ErrorBody, description = "none is set")))]
+pub async fn drop_candidate(
+    State(models): State<Arc<ModelRegistry>>,
+) -> Result<Json<ModelInfo>, ApiError> {
+    Ok(Json(models.drop_candidate()?))
+}
+
 fn admin_routes() -> RouteTable<AdminState> {
     RouteTable::new()
         .add("get", "/admin/v1/models", get(list))
@@ -212,6 +320,15 @@ fn admin_routes() -> RouteTable<AdminState> {
         .add("post", "/admin/v1/models/publish", post(publish))
         .add("put", "/admin/v1/deployments/{name}", put(deploy))
         .add("get", "/admin/v1/fleet", get(fleet_view))
+        .add("post", "/admin/v1/models/shadow", post(shadow))
+        .add("post", "/admin/v1/models/canary", post(canary))
+        .add("get", "/admin/v1/models/candidate", get(candidate))
+        .add(
+            "delete",
+            "/admin/v1/models/candidate",
+            delete(drop_candidate),
+        )
+        .add("post", "/admin/v1/models/candidate/promote", post(promote))
 }
 
 /// (method, path) of every admin HTTP route.

@@ -12,15 +12,16 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::candidate::{self, Role};
 use crate::decisions::DecisionLog;
 pub use crate::error::ServeError;
-use crate::inference::{ActiveModel, Inferred};
+use crate::inference::{ActiveModel, Inferred, StateInput};
 pub use crate::ingest::ObservationInput;
 use crate::ingest::{self, IngestGate, IngestPermit};
 use crate::metrics;
 use crate::models::ModelRegistry;
 use crate::snapshot::{FeatureSource, TrafficFeed};
-use crate::store::decisions::DecisionRow;
+use crate::store::decisions::{DecisionRow, ShadowRow};
 use crate::store::IngestOutcome;
 use cac_core::action::{Action, NUM_ACTIONS};
 use cac_core::city::{Cell, City, TimeSlot};
@@ -281,7 +282,23 @@ impl PolicyCore {
     /// Locates a query, builds its raw features from the current snapshot with the active model's city and
     /// computes its mask. What is built here is exactly what the model is fed.
     pub fn prepare(&self, q: &StateQuery) -> Result<PreparedState, ServeError> {
-        let model = self.active_model();
+        self.prepare_for(q, self.model_for(q))
+    }
+
+    /// The model that answers `q`: the canary when one is set and `q`'s vehicle falls in its share, else the
+    /// live model.
+    fn model_for(&self, q: &StateQuery) -> Arc<ActiveModel> {
+        match self.models.candidate() {
+            Some(c) if c.answers(q.vehicle_id.as_deref()) => c.model.clone(),
+            _ => self.active_model(),
+        }
+    }
+
+    fn prepare_for(
+        &self,
+        q: &StateQuery,
+        model: Arc<ActiveModel>,
+    ) -> Result<PreparedState, ServeError> {
         let (cell, time) = locate(&model.city, q)?;
         let snapshot = self.traffic.snapshot();
         let view = snapshot.view(Utc::now().timestamp_millis());
@@ -364,18 +381,89 @@ impl PolicyCore {
     /// The decision for one state of request `request_id` (logged under that id).
     pub async fn decide(&self, q: &StateQuery, request_id: &str) -> Result<Decision, ServeError> {
         let mut p = self.prepare(q)?;
+        let shadow = self.shadow_inputs(std::slice::from_ref(&p));
         let inferred = self.infer(std::slice::from_mut(&mut p)).await?;
         let one = inferred.into_iter().next().expect("one state inferred");
         let d = self.decision(q, p, one);
-        self.log(request_id, 0, q, &d);
+        let row = self.log_row(request_id, 0, q, &d);
+        self.after_answer(shadow, row.into_iter().collect());
         Ok(d)
     }
 
-    /// Hands a served decision to the decision log, if there is one (a queue push, never a wait).
-    fn log(&self, request_id: &str, index: usize, q: &StateQuery, d: &Decision) {
-        let Some(log) = &self.decisions else {
+    /// When a shadow is set, its inputs for `prepared` (the same features and masks; a canary or a shadow
+    /// of another city is not compared), taken before inference consumes the features.
+    fn shadow_inputs(&self, prepared: &[PreparedState]) -> Option<Vec<StateInput>> {
+        let c = self.models.candidate()?;
+        if c.role != Role::Shadow || prepared.iter().any(|p| p.model.city != c.model.city) {
+            return None;
+        }
+        let masking = self.options.mask_actions;
+        Some(
+            prepared
+                .iter()
+                .map(|p| {
+                    (
+                        c.model.clone(),
+                        p.features.clone(),
+                        masking.then_some(p.mask),
+                    )
+                })
+                .collect(),
+        )
+    }
+
+    /// After the answer is built: with a shadow, a task scores the same states on it (off the response
+    /// path), counts the comparison and logs the rows with both distributions; without one, the rows go
+    /// to the log at once.
+    fn after_answer(&self, shadow: Option<Vec<StateInput>>, rows: Vec<DecisionRow>) {
+        let Some(inputs) = shadow else {
+            if let Some(log) = &self.decisions {
+                rows.into_iter().for_each(|r| log.record(r));
+            }
             return;
         };
+        let inference = self.models.inference().clone();
+        let (log, timeout) = (self.decisions.clone(), self.options.request_timeout);
+        let live: Vec<[f32; NUM_ACTIONS]> = rows.iter().map(|r| r.probs).collect();
+        tokio::spawn(async move {
+            let scored = inference.infer(inputs, timeout).await;
+            let shadows = match scored {
+                Ok(s) => s,
+                Err(_) => {
+                    (0..rows.len()).for_each(|_| metrics::shadow_skipped());
+                    Vec::new()
+                }
+            };
+            for (i, mut row) in rows.into_iter().enumerate() {
+                if let Some(s) = shadows.get(i) {
+                    candidate::record_comparison(&live[i], &s.probs);
+                    let (_, version) = s
+                        .model_version
+                        .split_once('/')
+                        .unwrap_or(("", &s.model_version));
+                    row.shadow = Some(ShadowRow {
+                        model_version: version.to_string(),
+                        probs: s.probs,
+                    });
+                }
+                if let Some(log) = &log {
+                    log.record(row);
+                }
+            }
+        });
+    }
+
+    /// A served decision as a decision-log row (`None` without a log and without a shadow to compare).
+    fn log_row(
+        &self,
+        request_id: &str,
+        index: usize,
+        q: &StateQuery,
+        d: &Decision,
+    ) -> Option<DecisionRow> {
+        if self.decisions.is_none() && self.models.candidate().is_none() {
+            return None;
+        }
         let mut probs = [0f32; NUM_ACTIONS];
         for (p, a) in probs.iter_mut().zip(&d.actions) {
             *p = a.prob;
@@ -387,7 +475,7 @@ impl PolicyCore {
             .model_version
             .split_once('/')
             .unwrap_or(("", &d.model_version));
-        log.record(DecisionRow {
+        Some(DecisionRow {
             decided_at_ms: Utc::now().timestamp_millis(),
             request_id: request_id.to_string(),
             state_index: index as u32,
@@ -404,7 +492,8 @@ impl PolicyCore {
             action: action as u32,
             sampled: d.sampled_action.is_some(),
             propensity: probs[action],
-        });
+            shadow: None,
+        })
     }
 
     /// Several states at once (they join the same batches); all or nothing.
@@ -431,15 +520,19 @@ impl PolicyCore {
                     .map_err(|e| e.within(&format!("states[{i}]")))
             })
             .collect::<Result<Vec<_>, _>>()?;
+        let shadow = self.shadow_inputs(&prepared);
         let inferred = self.infer(&mut prepared).await?;
+        let mut rows = Vec::new();
         let decided = qs.iter().zip(prepared).zip(inferred).enumerate();
-        Ok(decided
+        let decisions = decided
             .map(|(k, ((q, p), i))| {
                 let d = self.decision(q, p, i);
-                self.log(request_id, k, q, &d);
+                rows.extend(self.log_row(request_id, k, q, &d));
                 d
             })
-            .collect())
+            .collect();
+        self.after_answer(shadow, rows);
+        Ok(decisions)
     }
 
     /// The most states and observations one request may carry (the OpenAPI document states them).

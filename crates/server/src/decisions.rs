@@ -97,7 +97,7 @@ async fn write(store: &Store, batch: &mut Vec<DecisionRow>) {
 pub enum ExportFormat {
     /// One JSON object per line, the fields of [`DecisionRow`] (`probs` an array in action order).
     Jsonl,
-    /// A header row, then one row per decision, `probs` as columns `p0` .. `p9`.
+    /// A header row, then one row per decision, `probs` as columns `p0` .. `p9` (a shadow's as `s0` .. `s9`).
     Csv,
 }
 
@@ -120,7 +120,8 @@ pub fn csv_header() -> Vec<String> {
     .map(String::from)
     .to_vec();
     h.extend((0..cac_core::action::NUM_ACTIONS).map(|i| format!("p{i}")));
-    h.extend(["action", "sampled", "propensity"].map(String::from));
+    h.extend(["action", "sampled", "propensity", "shadow_model_version"].map(String::from));
+    h.extend((0..cac_core::action::NUM_ACTIONS).map(|i| format!("s{i}")));
     h
 }
 
@@ -163,6 +164,16 @@ pub fn export(
                     r.sampled.to_string(),
                     format!("{:?}", r.propensity),
                 ]);
+                match &r.shadow {
+                    Some(s) => {
+                        rec.push(s.model_version.clone());
+                        rec.extend(s.probs.iter().map(|p| format!("{p:?}")));
+                    }
+                    None => rec.extend(std::iter::repeat_n(
+                        String::new(),
+                        1 + cac_core::action::NUM_ACTIONS,
+                    )),
+                }
                 w.write_record(rec)?;
             }
             w.flush()?;

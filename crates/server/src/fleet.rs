@@ -9,6 +9,7 @@ use std::time::Duration;
 
 use tokio::sync::{watch, Notify};
 
+use crate::candidate::Role;
 use crate::core::PolicyCore;
 use crate::models::{AdminError, ModelRegistry};
 use crate::shutdown;
@@ -167,7 +168,11 @@ impl Fleet {
 
     /// Sets the deployment (every replica follows it; this one at once).
     pub async fn deploy(&self, d: &Deployment) -> Result<Deployment, AdminError> {
-        for (field, name) in [("name", &d.name), ("version", &d.version)] {
+        let canary = d.canary_version.iter().map(|v| ("canary_version", v));
+        for (field, name) in [("name", &d.name), ("version", &d.version)]
+            .into_iter()
+            .chain(canary)
+        {
             if !checkpoint::is_plain_file_name(name) {
                 return Err(AdminError::BadName {
                     field,
@@ -197,6 +202,10 @@ impl Fleet {
         } else {
             self.switch_to(&d).await?
         };
+        let outcome = match outcome {
+            Ok(()) => self.follow_canary(&d).await?,
+            refused => refused,
+        };
         let error = outcome.err().map(|e| e.to_string());
         match &error {
             Some(e) => {
@@ -215,20 +224,63 @@ impl Fleet {
 
     /// `Err` only for a store error (retried); `Ok(Err)` for a version this replica refuses.
     async fn switch_to(&self, d: &Deployment) -> Result<Result<(), AdminError>, StoreError> {
-        let Some(v) = self.store.published(&d.name, &d.version).await? else {
+        let version = d.version.clone();
+        self.with_published(&d.name, &d.version, || async move {
+            self.models.load(&d.name, &version).await.map(|_| ())
+        })
+        .await
+    }
+
+    /// Sets, replaces or drops this replica's canary as the deployment says (a shadow set by an admin on
+    /// this replica alone is left as it is).
+    async fn follow_canary(&self, d: &Deployment) -> Result<Result<(), AdminError>, StoreError> {
+        let current = self.models.candidate();
+        let Some(version) = d.canary_version.clone() else {
+            if current.is_some_and(|c| matches!(c.role, Role::Canary { .. })) {
+                return Ok(self.models.drop_candidate().map(|_| ()));
+            }
+            return Ok(Ok(()));
+        };
+        let role = Role::Canary {
+            share: d.canary_share,
+        };
+        if current.is_some_and(|c| c.model.version == version && c.role == role) {
+            return Ok(Ok(()));
+        }
+        let v = version.clone();
+        self.with_published(&d.name, &version, || async move {
+            self.models
+                .set_candidate(&d.name, &v, role)
+                .await
+                .map(|_| ())
+        })
+        .await
+    }
+
+    /// Writes published `name/version` into `--model-dir` and runs `load` on it; a folder this replica
+    /// wrote and `load` refused is removed again, so no later load finds it.
+    async fn with_published<F, Fut>(
+        &self,
+        name: &str,
+        version: &str,
+        load: F,
+    ) -> Result<Result<(), AdminError>, StoreError>
+    where
+        F: FnOnce() -> Fut,
+        Fut: std::future::Future<Output = Result<(), AdminError>>,
+    {
+        let Some(v) = self.store.published(name, version).await? else {
             return Ok(Err(AdminError::NotFound(format!(
-                "{}/{} is deployed but not published",
-                d.name, d.version
+                "{name}/{version} is deployed but not published"
             ))));
         };
         let written = match materialize(&self.model_dir, &v) {
             Ok(w) => w,
             Err(e) => return Ok(Err(e)),
         };
-        let loaded = self.models.load(&d.name, &d.version).await.map(|_| ());
+        let loaded = load().await;
         if loaded.is_err() && written {
-            // What this replica wrote and refused is not left where a later load would find it.
-            let _ = std::fs::remove_dir_all(self.model_dir.join(&d.name).join(&d.version));
+            let _ = std::fs::remove_dir_all(self.model_dir.join(name).join(version));
         }
         Ok(loaded)
     }

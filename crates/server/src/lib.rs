@@ -6,6 +6,7 @@ pub mod admin;
 pub mod api;
 pub mod auth;
 pub mod bounds;
+pub mod candidate;
 pub mod cli;
 pub mod config;
 pub mod core;

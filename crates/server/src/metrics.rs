@@ -222,6 +222,21 @@ pub fn inference_panicked(place: &'static str) {
 }
 
 /// 1 while the server serves a snapshot it could not refresh from the store (degraded, still ready).
+/// One state scored by both the live model and the shadow: whether their greedy moves agree, the KL
+/// divergence of the shadow's distribution from the live one, and each one's greedy move.
+pub fn shadow_compared(agree: bool, kl: f64, live: &'static str, shadow: &'static str) {
+    counter!("cac_shadow_compared_total", "agree" => if agree { "true" } else { "false" })
+        .increment(1);
+    histogram!("cac_shadow_kl").record(kl);
+    counter!("cac_shadow_action_total", "model" => "live", "action" => live).increment(1);
+    counter!("cac_shadow_action_total", "model" => "shadow", "action" => shadow).increment(1);
+}
+
+/// A state the shadow could not score (its inference was refused or failed).
+pub fn shadow_skipped() {
+    counter!("cac_shadow_skipped_total").increment(1);
+}
+
 /// Decisions appended to the log.
 pub fn decisions_logged(n: usize) {
     counter!("cac_decisions_logged_total").increment(n as u64);

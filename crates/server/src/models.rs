@@ -7,8 +7,9 @@ use std::sync::{Arc, Mutex};
 
 use serde::{Deserialize, Serialize};
 
-use arc_swap::ArcSwap;
+use arc_swap::{ArcSwap, ArcSwapOption};
 
+use crate::candidate::{Candidate, Role};
 use crate::inference::{ActiveModel, InferenceHandle};
 use crate::metrics;
 use cac_core::checkpoint::{self, is_plain_file_name, Manifest, LATEST, MANIFEST};
@@ -60,6 +61,8 @@ pub struct ModelRegistry {
     load_lock: tokio::sync::Mutex<()>,
     /// Accept a model whose city differs from the serving one (a server told it serves several cities).
     allow_other_city: bool,
+    /// A shadow or canary beside the live model ([`crate::candidate`]).
+    candidate: ArcSwapOption<Candidate>,
 }
 
 /// How `next`'s city differs from `serving`'s where it matters to the fleet: the grid its requests map to
@@ -111,7 +114,7 @@ pub async fn load_checkpoint(
     .map_err(|e| AdminError::Internal(format!("load task failed: {e}")))?
 }
 
-fn info_of(m: &ActiveModel, active: bool) -> ModelInfo {
+pub fn info_of(m: &ActiveModel, active: bool) -> ModelInfo {
     ModelInfo {
         name: m.name.clone(),
         version: m.version.clone(),
@@ -213,6 +216,7 @@ impl ModelRegistry {
             device,
             load_lock: tokio::sync::Mutex::new(()),
             allow_other_city,
+            candidate: ArcSwapOption::empty(),
         })
     }
 
@@ -282,9 +286,9 @@ impl ModelRegistry {
         Ok(real)
     }
 
-    /// Validates `path` off the request path, installs it on the inference thread, then swaps it in. Requests
-    /// admitted before the swap finish on the model they started with.
-    async fn activate(&self, path: PathBuf) -> Result<Arc<ActiveModel>, AdminError> {
+    /// Validates `path` off the request path and installs it on the inference thread (as the live model or
+    /// a candidate: the checks are the same, the city included).
+    async fn validate_and_install(&self, path: PathBuf) -> Result<Arc<ActiveModel>, AdminError> {
         let generation = self.next_generation.fetch_add(1, Ordering::Relaxed);
         let loaded = load_checkpoint(path, generation, self.device).await;
         let serving = self.active();
@@ -307,6 +311,13 @@ impl ModelRegistry {
             .install(&model, policy)
             .await
             .map_err(|e| AdminError::Internal(e.to_string()))?;
+        Ok(model)
+    }
+
+    /// Validates and installs `path`, then swaps it in. Requests admitted before the swap finish on the
+    /// model they started with.
+    async fn activate(&self, path: PathBuf) -> Result<Arc<ActiveModel>, AdminError> {
+        let model = self.validate_and_install(path).await?;
         let previous = self.active.swap(model.clone());
         metrics::model_load("ok");
         metrics::model_active(
@@ -333,6 +344,58 @@ impl ModelRegistry {
         history.push(model.path.clone());
         write_state(&self.model_dir, &history);
         Ok(info_of(&model, true))
+    }
+
+    /// Validates `<model-dir>/<name>/<version>` as a load would and sets it as the candidate (a shadow or a
+    /// canary, replacing any earlier one); the live model is unchanged. Not remembered across a restart.
+    pub async fn set_candidate(
+        &self,
+        name: &str,
+        version: &str,
+        role: Role,
+    ) -> Result<ModelInfo, AdminError> {
+        if let Role::Canary { share } = role {
+            if !(0.0..=1.0).contains(&share) {
+                return Err(AdminError::BadName {
+                    field: "share",
+                    message: format!("{share} is not in [0, 1]"),
+                });
+            }
+        }
+        let path = self.version_dir(name, version)?;
+        let _guard = self.load_lock.lock().await;
+        let model = self.validate_and_install(path).await?;
+        tracing::info!(candidate = %model.label(), ?role, "candidate set");
+        let info = info_of(&model, false);
+        self.candidate
+            .store(Some(Arc::new(Candidate { model, role })));
+        Ok(info)
+    }
+
+    /// The shadow or canary beside the live model, if any.
+    pub fn candidate(&self) -> Option<Arc<Candidate>> {
+        self.candidate.load_full()
+    }
+
+    /// Drops the candidate; the live model is unchanged.
+    pub fn drop_candidate(&self) -> Result<ModelInfo, AdminError> {
+        let c = self
+            .candidate
+            .swap(None)
+            .ok_or_else(|| AdminError::NotFound("no shadow or canary is set".into()))?;
+        tracing::info!(candidate = %c.model.label(), "candidate dropped");
+        Ok(info_of(&c.model, false))
+    }
+
+    /// Makes the candidate the live model (a load of its folder, re-validated, so the history and the
+    /// persisted serving state record it), then drops it.
+    pub async fn promote_candidate(&self) -> Result<ModelInfo, AdminError> {
+        let c = self
+            .candidate()
+            .ok_or_else(|| AdminError::NotFound("no shadow or canary is set".into()))?;
+        let info = self.load(&c.model.name, &c.model.version).await?;
+        self.candidate.swap(None);
+        Ok(info)
     }
 
     /// Serves the model loaded before the current one again (re-validated from disk).

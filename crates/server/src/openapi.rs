@@ -57,6 +57,11 @@ impl Modify for BearerAuth {
         admin::publish,
         admin::deploy,
         admin::fleet_view,
+        admin::shadow,
+        admin::canary,
+        admin::candidate,
+        admin::promote,
+        admin::drop_candidate,
     ),
     modifiers(&BearerAuth),
     tags(
@@ -121,8 +126,16 @@ pub fn spec_for(city: &City, max_states: usize, max_observations: usize) -> Valu
         ("LoadModelBody", "name"),
         ("LoadModelBody", "version"),
         ("DeployBody", "version"),
+        ("DeployBody", "canary_version"),
+        ("CanaryBody", "name"),
+        ("CanaryBody", "version"),
     ] {
         schemas[schema]["properties"][field]["pattern"] = json!(PLAIN_NAME);
+    }
+    for (schema, field) in [("DeployBody", "canary_share"), ("CanaryBody", "share")] {
+        let p = &mut schemas[schema]["properties"][field];
+        p["minimum"] = json!(0.0);
+        p["maximum"] = json!(1.0);
     }
     if let Some(paths) = doc["paths"].as_object_mut() {
         for (path, item) in paths.iter_mut() {

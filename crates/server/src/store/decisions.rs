@@ -30,14 +30,23 @@ pub struct DecisionRow {
     pub sampled: bool,
     /// `probs[action]`.
     pub propensity: f32,
+    /// The shadow's distribution of the same state, when a shadow scored it.
+    pub shadow: Option<ShadowRow>,
+}
+
+/// A shadow model's answer to a logged state.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ShadowRow {
+    pub model_version: String,
+    pub probs: [f32; NUM_ACTIONS],
 }
 
 const COLUMNS: &str = "decided_at_ms, request_id, state_index, vehicle_id, cell, slot, day, feature_source, \
      features_missing, features_stale, model_name, model_version, p0, p1, p2, p3, p4, p5, p6, p7, p8, p9, \
-     action, sampled, propensity";
+     action, sampled, propensity, shadow_model_version, s0, s1, s2, s3, s4, s5, s6, s7, s8, s9";
 
-/// Rows per SQLite INSERT (25 parameters each, under SQLite's 32766).
-const SQLITE_CHUNK: usize = 1000;
+/// Rows per SQLite INSERT (36 parameters each, under SQLite's 32766).
+const SQLITE_CHUNK: usize = 800;
 
 /// A CSV field for PostgreSQL's COPY: quoted text (quotes doubled), or nothing for NULL.
 fn csv_text(out: &mut String, v: Option<&str>) {
@@ -67,7 +76,18 @@ fn copy_csv(rows: &[DecisionRow]) -> String {
             // `{:?}` writes the shortest text that reads back as the same f32.
             write!(out, ",{p:?}").unwrap();
         }
-        writeln!(out, ",{},{},{:?}", r.action, r.sampled, r.propensity).unwrap();
+        write!(out, ",{},{},{:?},", r.action, r.sampled, r.propensity).unwrap();
+        csv_text(
+            &mut out,
+            r.shadow.as_ref().map(|s| s.model_version.as_str()),
+        );
+        for i in 0..NUM_ACTIONS {
+            out.push(',');
+            if let Some(s) = &r.shadow {
+                write!(out, "{:?}", s.probs[i]).unwrap();
+            }
+        }
+        out.push('\n');
     }
     out
 }
@@ -102,6 +122,19 @@ macro_rules! decision_of {
             action: int("action")?,
             sampled: r.try_get("sampled")?,
             propensity: r.try_get::<f64, _>("propensity")? as f32,
+            shadow: match r.try_get::<Option<String>, _>("shadow_model_version")? {
+                None => None,
+                Some(model_version) => {
+                    let mut probs = [0f32; NUM_ACTIONS];
+                    for (i, p) in probs.iter_mut().enumerate() {
+                        *p = r.try_get::<f64, _>(format!("s{i}").as_str())? as f32;
+                    }
+                    Some(ShadowRow {
+                        model_version,
+                        probs,
+                    })
+                }
+            },
         }
     }};
 }
@@ -145,7 +178,11 @@ impl Store {
                         }
                         b.push_bind(r.action as i64)
                             .push_bind(r.sampled)
-                            .push_bind(r.propensity as f64);
+                            .push_bind(r.propensity as f64)
+                            .push_bind(r.shadow.as_ref().map(|s| s.model_version.clone()));
+                        for i in 0..NUM_ACTIONS {
+                            b.push_bind(r.shadow.as_ref().map(|s| s.probs[i] as f64));
+                        }
                     });
                     q.build().execute(&mut *tx).await?;
                 }
@@ -167,11 +204,16 @@ impl Store {
              CAST(cell AS BIGINT) AS cell, CAST(slot AS BIGINT) AS slot, CAST(day AS BIGINT) AS day, \
              feature_source, CAST(features_missing AS BIGINT) AS features_missing, \
              CAST(features_stale AS BIGINT) AS features_stale, model_name, model_version, {}, \
-             CAST(action AS BIGINT) AS action, sampled, CAST(propensity AS DOUBLE PRECISION) AS propensity \
+             CAST(action AS BIGINT) AS action, sampled, CAST(propensity AS DOUBLE PRECISION) AS propensity, \
+             shadow_model_version, {} \
              FROM decisions WHERE decided_at_ms >= {{a}} AND decided_at_ms < {{b}} \
              ORDER BY decided_at_ms, request_id, state_index",
             (0..NUM_ACTIONS)
                 .map(|i| format!("CAST(p{i} AS DOUBLE PRECISION) AS p{i}"))
+                .collect::<Vec<_>>()
+                .join(", "),
+            (0..NUM_ACTIONS)
+                .map(|i| format!("CAST(s{i} AS DOUBLE PRECISION) AS s{i}"))
                 .collect::<Vec<_>>()
                 .join(", ")
         );
@@ -239,6 +281,7 @@ mod tests {
             action: 1,
             sampled: true,
             propensity: 0.2,
+            shadow: None,
         }
     }
 
@@ -249,7 +292,7 @@ mod tests {
             csv.starts_with("5,\"a\"\"b,c\",0,,17,96,0,\"mixed\",3,1,\"m\",\"v1\",0.1,0.2,0.0,"),
             "{csv}"
         );
-        assert!(csv.ends_with(",1,true,0.2\n"), "{csv}");
+        assert!(csv.ends_with(",1,true,0.2,,,,,,,,,,,\n"), "{csv}");
     }
 
     #[tokio::test]
@@ -257,7 +300,12 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let url = format!("sqlite://{}", dir.path().join("d.sqlite").display());
         let store = Store::connect(&url).await.unwrap();
-        let rows = vec![row(20, "b", Some("taxi,7")), row(10, "a", None)];
+        let mut shadowed = row(20, "b", Some("taxi,7"));
+        shadowed.shadow = Some(ShadowRow {
+            model_version: "v2".into(),
+            probs: [0.0, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.25, 0.25],
+        });
+        let rows = vec![shadowed, row(10, "a", None)];
         store.append_decisions(&rows).await.unwrap();
         let back = store.decisions_between(0, 100).await.unwrap();
         assert_eq!(back, vec![rows[1].clone(), rows[0].clone()]);
