@@ -58,7 +58,7 @@ step "two serving versions of models/default (the hot swap alternates them) and 
 rm -rf "$OUT/models" "$OUT/traffic.sqlite"*
 for v in load-a load-b; do "$BIN/cac-train" export --from models/default --to "$OUT/models/default" --version "$v"; done
 DB="sqlite://$OUT/traffic.sqlite"
-"$BIN/cac-server" import --data "$OUT/data" --database-url "$DB"
+"$SERVER_BIN" import --data "$OUT/data" --database-url "$DB"  # the server under test migrates its own store
 "$LOADGEN" bodies --model models/default --count 512 > "$OUT/bodies.jsonl"
 
 TOKEN="load-$(head -c 16 /dev/urandom | od -An -tx1 | tr -d " \n")"

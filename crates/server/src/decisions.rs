@@ -13,6 +13,10 @@ use crate::store::Store;
 
 /// Most rows one append writes.
 const BATCH: usize = 4096;
+/// How often the writer takes what has queued. The request path never wakes it (a woken writer per
+/// decision cost a cross-thread wake-up per request, and small appends cost more per row than large ones):
+/// it sleeps, then drains the queue into appends of up to [`BATCH`] rows.
+const FLUSH_EVERY: Duration = Duration::from_millis(100);
 /// How often rows past the retention are deleted.
 const EXPIRE_EVERY: Duration = Duration::from_secs(60);
 
@@ -51,14 +55,15 @@ async fn write_batches(
     mut stop: watch::Receiver<bool>,
 ) {
     let mut batch = Vec::with_capacity(BATCH);
+    let mut flush = tokio::time::interval(FLUSH_EVERY);
+    flush.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut expire = tokio::time::interval(EXPIRE_EVERY);
     loop {
         tokio::select! {
-            n = rx.recv_many(&mut batch, BATCH) => {
-                if n == 0 {
-                    return; // every sender is gone
+            _ = flush.tick() => {
+                if !drain(&store, &mut rx, &mut batch).await {
+                    return; // every sender is gone and the queue is empty
                 }
-                write(&store, &mut batch).await;
             }
             _ = expire.tick() => {
                 let before = chrono::Utc::now().timestamp_millis() - retention.as_millis() as i64;
@@ -71,11 +76,38 @@ async fn write_batches(
             _ = shutdown::wait(&mut stop) => {
                 // What was queued before the stop is still written; later records are dropped (counted).
                 rx.close();
-                while rx.recv_many(&mut batch, BATCH).await > 0 {
-                    write(&store, &mut batch).await;
-                }
+                drain(&store, &mut rx, &mut batch).await;
                 return;
             }
+        }
+    }
+}
+
+/// Appends everything queued now, [`BATCH`] rows at a time, without waiting for more; false once the
+/// queue is closed and empty.
+async fn drain(
+    store: &Store,
+    rx: &mut mpsc::Receiver<DecisionRow>,
+    batch: &mut Vec<DecisionRow>,
+) -> bool {
+    loop {
+        while batch.len() < BATCH {
+            match rx.try_recv() {
+                Ok(row) => batch.push(row),
+                Err(mpsc::error::TryRecvError::Empty) => break,
+                Err(mpsc::error::TryRecvError::Disconnected) => {
+                    write(store, batch).await;
+                    return false;
+                }
+            }
+        }
+        if batch.is_empty() {
+            return true;
+        }
+        let full = batch.len() == BATCH;
+        write(store, batch).await;
+        if !full {
+            return true;
         }
     }
 }
