@@ -41,27 +41,13 @@ async fn ask(s: &common::TestServer, i: u32, vehicle: Option<&str>) -> Value {
     common::post_json(&format!("{}/v1/action", s.http), &state).await
 }
 
-/// The value of the Prometheus sample whose line starts with `prefix` (0 when absent).
-async fn sample(s: &common::TestServer, prefix: &str) -> f64 {
-    let text = reqwest::get(format!("{}/metrics", s.http))
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
-    text.lines()
-        .filter(|l| l.starts_with(prefix))
-        .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
-        .sum()
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_shadow_is_compared_off_the_response_path_and_logged() {
     let s = server().await;
     let compared = "cac_shadow_compared_total";
     let (before, kl_before) = (
-        sample(&s, compared).await,
-        sample(&s, "cac_shadow_kl_sum").await,
+        common::metric_sum(&s.http, compared).await,
+        common::metric_sum(&s.http, "cac_shadow_kl_sum").await,
     );
     let (st, body) = admin(
         &s,
@@ -80,17 +66,20 @@ async fn a_shadow_is_compared_off_the_response_path_and_logged() {
         let v = ask(&s, i, Some("taxi-1")).await;
         assert_eq!(v["model_version"], "m/v1", "a shadow never answers");
     }
-    common::eventually(|| async { (sample(&s, compared).await - before >= 60.0).then_some(()) })
-        .await;
-    let agree = sample(&s, "cac_shadow_compared_total{agree=\"true\"}").await;
-    let shares_live = sample(&s, "cac_shadow_action_total{model=\"live\"").await;
-    let shares_shadow = sample(&s, "cac_shadow_action_total{model=\"shadow\"").await;
+    common::eventually(|| async {
+        (common::metric_sum(&s.http, compared).await - before >= 60.0).then_some(())
+    })
+    .await;
+    let agree = common::metric_sum(&s.http, "cac_shadow_compared_total{agree=\"true\"}").await;
+    let shares_live = common::metric_sum(&s.http, "cac_shadow_action_total{model=\"live\"").await;
+    let shares_shadow =
+        common::metric_sum(&s.http, "cac_shadow_action_total{model=\"shadow\"").await;
     assert!(shares_live >= 60.0 && shares_shadow >= 60.0);
     assert!(
-        sample(&s, "cac_shadow_kl_sum").await > kl_before,
+        common::metric_sum(&s.http, "cac_shadow_kl_sum").await > kl_before,
         "two different networks differ"
     );
-    assert!(agree <= sample(&s, compared).await);
+    assert!(agree <= common::metric_sum(&s.http, compared).await);
     // The decision log has both distributions.
     let rows = common::eventually(|| async {
         let store = cac_serve::serve::store::Store::connect(&s.db_url)
@@ -116,7 +105,7 @@ async fn a_shadow_is_compared_off_the_response_path_and_logged() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_shadow_of_the_live_model_agrees_everywhere() {
     let s = server().await;
-    let before = sample(&s, "cac_shadow_compared_total{agree=\"false\"}").await;
+    let before = common::metric_sum(&s.http, "cac_shadow_compared_total{agree=\"false\"}").await;
     let (st, _) = admin(
         &s,
         Method::POST,
@@ -144,7 +133,7 @@ async fn a_shadow_of_the_live_model_agrees_everywhere() {
         );
     }
     assert_eq!(
-        sample(&s, "cac_shadow_compared_total{agree=\"false\"}").await,
+        common::metric_sum(&s.http, "cac_shadow_compared_total{agree=\"false\"}").await,
         before
     );
 }

@@ -217,18 +217,7 @@ async fn every_answered_state_is_logged_on_postgres_with_copy() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_log_that_cannot_keep_up_drops_and_counts_without_slowing_answers() {
     let s = common::start_server(|_, c| c.decision_buffer = 4).await;
-    let dropped = || async {
-        let text = reqwest::get(format!("{}/metrics", s.http))
-            .await
-            .unwrap()
-            .text()
-            .await
-            .unwrap();
-        text.lines()
-            .find(|l| l.starts_with("cac_decisions_dropped_total"))
-            .and_then(|l| l.rsplit(' ').next())
-            .map_or(0.0, |v| v.parse::<f64>().unwrap())
-    };
+    let dropped = || common::metric_sum(&s.http, "cac_decisions_dropped_total");
     let before = dropped().await;
     // Another connection holds SQLite's write lock: the log's appends wait on it.
     let path = s.db_url.trim_start_matches("sqlite://").to_string();

@@ -319,3 +319,18 @@ pub async fn truncate_postgres(url: &str, tables: &str) {
         .unwrap();
     store.close().await;
 }
+
+/// The sum of the Prometheus samples of `http`'s `/metrics` whose lines start with `prefix` (a metric name,
+/// or a name with the start of its labels); 0 when there are none.
+pub async fn metric_sum(http: &str, prefix: &str) -> f64 {
+    let text = reqwest::get(format!("{http}/metrics"))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    text.lines()
+        .filter(|l| l.starts_with(prefix))
+        .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
+        .sum()
+}

@@ -209,8 +209,7 @@ pub struct FleetView {
     (status = 200, body = FleetView), (status = 401, body = api::ErrorBody)))]
 pub async fn fleet_view(State(fleet): State<Arc<Fleet>>) -> Result<Json<FleetView>, ApiError> {
     let store = fleet.store();
-    let internal =
-        |e: crate::store::StoreError| ApiError::from(AdminError::Internal(e.to_string()));
+    let internal = |e| ApiError::from(crate::fleet::store_err(e));
     let since = chrono::Utc::now().timestamp_millis() - REPLICA_TIMEOUT.as_millis() as i64;
     Ok(Json(FleetView {
         replica_id: fleet.replica_id().to_string(),

@@ -12,7 +12,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::candidate::{self, Role};
+use crate::candidate::{self, Candidate, Role};
 use crate::decisions::DecisionLog;
 pub use crate::error::ServeError;
 use crate::inference::{ActiveModel, Inferred, StateInput};
@@ -282,23 +282,20 @@ impl PolicyCore {
     /// Locates a query, builds its raw features from the current snapshot with the active model's city and
     /// computes its mask. What is built here is exactly what the model is fed.
     pub fn prepare(&self, q: &StateQuery) -> Result<PreparedState, ServeError> {
-        self.prepare_for(q, self.model_for(q))
+        self.prepare_with(q, self.models.candidate().as_deref())
     }
 
-    /// The model that answers `q`: the canary when one is set and `q`'s vehicle falls in its share, else the
-    /// live model.
-    fn model_for(&self, q: &StateQuery) -> Arc<ActiveModel> {
-        match self.models.candidate() {
-            Some(c) if c.answers(q.vehicle_id.as_deref()) => c.model.clone(),
-            _ => self.active_model(),
-        }
-    }
-
-    fn prepare_for(
+    /// [`PolicyCore::prepare`] under `candidate` (read once per request): the canary answers `q` when its
+    /// vehicle falls in the canary's share, else the live model does.
+    fn prepare_with(
         &self,
         q: &StateQuery,
-        model: Arc<ActiveModel>,
+        candidate: Option<&Candidate>,
     ) -> Result<PreparedState, ServeError> {
+        let model = match candidate {
+            Some(c) if c.answers(q.vehicle_id.as_deref()) => c.model.clone(),
+            _ => self.active_model(),
+        };
         let (cell, time) = locate(&model.city, q)?;
         let snapshot = self.traffic.snapshot();
         let view = snapshot.view(Utc::now().timestamp_millis());
@@ -380,20 +377,27 @@ impl PolicyCore {
 
     /// The decision for one state of request `request_id` (logged under that id).
     pub async fn decide(&self, q: &StateQuery, request_id: &str) -> Result<Decision, ServeError> {
-        let mut p = self.prepare(q)?;
-        let shadow = self.shadow_inputs(std::slice::from_ref(&p));
+        let candidate = self.models.candidate();
+        let mut p = self.prepare_with(q, candidate.as_deref())?;
+        let shadow = self.shadow_inputs(candidate.as_deref(), std::slice::from_ref(&p));
         let inferred = self.infer(std::slice::from_mut(&mut p)).await?;
         let one = inferred.into_iter().next().expect("one state inferred");
         let d = self.decision(q, p, one);
-        let row = self.log_row(request_id, 0, q, &d);
-        self.after_answer(shadow, row.into_iter().collect());
+        if self.decisions.is_some() || shadow.is_some() {
+            let row = self.log_row(request_id, 0, q, &d);
+            self.after_answer(shadow, vec![row]);
+        }
         Ok(d)
     }
 
-    /// When a shadow is set, its inputs for `prepared` (the same features and masks; a canary or a shadow
-    /// of another city is not compared), taken before inference consumes the features.
-    fn shadow_inputs(&self, prepared: &[PreparedState]) -> Option<Vec<StateInput>> {
-        let c = self.models.candidate()?;
+    /// When `candidate` is a shadow, its inputs for `prepared` (the same features and masks; a shadow of
+    /// another city is not compared), taken before inference consumes the features.
+    fn shadow_inputs(
+        &self,
+        candidate: Option<&Candidate>,
+        prepared: &[PreparedState],
+    ) -> Option<Vec<StateInput>> {
+        let c = candidate?;
         if c.role != Role::Shadow || prepared.iter().any(|p| p.model.city != c.model.city) {
             return None;
         }
@@ -453,17 +457,8 @@ impl PolicyCore {
         });
     }
 
-    /// A served decision as a decision-log row (`None` without a log and without a shadow to compare).
-    fn log_row(
-        &self,
-        request_id: &str,
-        index: usize,
-        q: &StateQuery,
-        d: &Decision,
-    ) -> Option<DecisionRow> {
-        if self.decisions.is_none() && self.models.candidate().is_none() {
-            return None;
-        }
+    /// A served decision as a decision-log row.
+    fn log_row(&self, request_id: &str, index: usize, q: &StateQuery, d: &Decision) -> DecisionRow {
         let mut probs = [0f32; NUM_ACTIONS];
         for (p, a) in probs.iter_mut().zip(&d.actions) {
             *p = a.prob;
@@ -475,7 +470,7 @@ impl PolicyCore {
             .model_version
             .split_once('/')
             .unwrap_or(("", &d.model_version));
-        Some(DecisionRow {
+        DecisionRow {
             decided_at_ms: Utc::now().timestamp_millis(),
             request_id: request_id.to_string(),
             state_index: index as u32,
@@ -493,7 +488,7 @@ impl PolicyCore {
             sampled: d.sampled_action.is_some(),
             propensity: probs[action],
             shadow: None,
-        })
+        }
     }
 
     /// Several states at once (they join the same batches); all or nothing.
@@ -512,26 +507,32 @@ impl PolicyCore {
                 message: format!("{} states in one request; the limit is {limit}", qs.len()),
             });
         }
+        let candidate = self.models.candidate();
         let mut prepared = qs
             .iter()
             .enumerate()
             .map(|(i, q)| {
-                self.prepare(q)
+                self.prepare_with(q, candidate.as_deref())
                     .map_err(|e| e.within(&format!("states[{i}]")))
             })
             .collect::<Result<Vec<_>, _>>()?;
-        let shadow = self.shadow_inputs(&prepared);
+        let shadow = self.shadow_inputs(candidate.as_deref(), &prepared);
+        let logged = self.decisions.is_some() || shadow.is_some();
         let inferred = self.infer(&mut prepared).await?;
         let mut rows = Vec::new();
         let decided = qs.iter().zip(prepared).zip(inferred).enumerate();
         let decisions = decided
             .map(|(k, ((q, p), i))| {
                 let d = self.decision(q, p, i);
-                rows.extend(self.log_row(request_id, k, q, &d));
+                if logged {
+                    rows.push(self.log_row(request_id, k, q, &d));
+                }
                 d
             })
             .collect();
-        self.after_answer(shadow, rows);
+        if logged {
+            self.after_answer(shadow, rows);
+        }
         Ok(decisions)
     }
 

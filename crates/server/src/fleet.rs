@@ -11,7 +11,7 @@ use tokio::sync::{watch, Notify};
 
 use crate::candidate::Role;
 use crate::core::PolicyCore;
-use crate::models::{AdminError, ModelRegistry};
+use crate::models::{plain_name, AdminError, ModelRegistry};
 use crate::shutdown;
 use crate::store::fleet::{
     Deployment, PublishedFile, PublishedVersion, ReplicaBeat, DEPLOYMENTS_CHANNEL,
@@ -59,14 +59,8 @@ pub fn read_for_publish(version_dir: &Path, by: &str) -> Result<PublishedVersion
 /// into place) unless it is there already; `Ok(true)` when written. A folder of that name with another
 /// manifest is refused: versions are immutable, and the local one is not what the fleet deployed.
 pub fn materialize(model_dir: &Path, v: &PublishedVersion) -> Result<bool, AdminError> {
-    for (field, name) in [("name", &v.name), ("version", &v.version)] {
-        if !checkpoint::is_plain_file_name(name) {
-            return Err(AdminError::BadName {
-                field,
-                message: format!("published {field} {name:?} is not a plain folder name"),
-            });
-        }
-    }
+    plain_name("name", &v.name)?;
+    plain_name("version", &v.version)?;
     let dir = model_dir.join(&v.name).join(&v.version);
     if dir.exists() {
         let local = std::fs::read_to_string(dir.join(MANIFEST)).unwrap_or_default();
@@ -168,17 +162,10 @@ impl Fleet {
 
     /// Sets the deployment (every replica follows it; this one at once).
     pub async fn deploy(&self, d: &Deployment) -> Result<Deployment, AdminError> {
-        let canary = d.canary_version.iter().map(|v| ("canary_version", v));
-        for (field, name) in [("name", &d.name), ("version", &d.version)]
-            .into_iter()
-            .chain(canary)
-        {
-            if !checkpoint::is_plain_file_name(name) {
-                return Err(AdminError::BadName {
-                    field,
-                    message: format!("{name:?} is not a plain folder name"),
-                });
-            }
+        plain_name("name", &d.name)?;
+        plain_name("version", &d.version)?;
+        if let Some(v) = &d.canary_version {
+            plain_name("canary_version", v)?;
         }
         let stored = self.store.deploy(d).await.map_err(store_err)?;
         self.wake.notify_one();
@@ -375,7 +362,8 @@ impl Fleet {
     }
 }
 
-fn store_err(e: StoreError) -> AdminError {
+/// A store error as the admin API reports it.
+pub fn store_err(e: StoreError) -> AdminError {
     match e {
         StoreError::Invalid(m) => AdminError::Rejected(m),
         StoreError::NotFound(m) => AdminError::NotFound(m),

@@ -114,6 +114,17 @@ pub async fn load_checkpoint(
     .map_err(|e| AdminError::Internal(format!("load task failed: {e}")))?
 }
 
+/// Refuses a model or version name that is not one plain folder name (`field` names it in the error).
+pub fn plain_name(field: &'static str, name: &str) -> Result<(), AdminError> {
+    if is_plain_file_name(name) {
+        return Ok(());
+    }
+    Err(AdminError::BadName {
+        field,
+        message: format!("{name:?} is not a plain folder name"),
+    })
+}
+
 pub fn info_of(m: &ActiveModel, active: bool) -> ModelInfo {
     ModelInfo {
         name: m.name.clone(),
@@ -233,18 +244,8 @@ impl ModelRegistry {
     /// `<model-dir>/<name>/<version>` (`version` may be `latest`), refused when a name is not a plain folder
     /// name, is missing, or leads outside `--model-dir`.
     pub fn version_dir(&self, name: &str, version: &str) -> Result<PathBuf, AdminError> {
-        if !is_plain_file_name(name) {
-            return Err(AdminError::BadName {
-                field: "name",
-                message: format!("{name:?} is not a plain folder name"),
-            });
-        }
-        if !is_plain_file_name(version) {
-            return Err(AdminError::BadName {
-                field: "version",
-                message: format!("{version:?} is not a plain folder name (or \"latest\")"),
-            });
-        }
+        plain_name("name", name)?;
+        plain_name("version", version)?;
         let model_dir = self.model_dir.join(name);
         if !model_dir.is_dir() {
             return Err(AdminError::NotFound(format!(
