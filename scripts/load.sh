@@ -18,7 +18,8 @@
 # (18080: HTTP, +1 gRPC, +2 admin), CAC_LOAD_DIR (runs/load), CAC_LOAD_SKIP (any of "http sweep grpc swap soak": steps to skip),
 # CAC_LOAD_SERVER (another cac-server binary to measure, e.g. an older commit's release build for an A/B run:
 # the clients, data and flags stay this tree's), CAC_LOAD_SERVER_ARGS (extra server flags, e.g.
-# "--no-decision-log").
+# "--no-decision-log"), CAC_LOAD_DATABASE_URL (a PostgreSQL URL to serve from instead of the fresh SQLite file:
+# the traffic is imported into it; its decision log grows from run to run).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
@@ -54,10 +55,10 @@ if [ ! -f "$OUT/data/traffic-train.safetensors" ]; then  # data set format 2
   "$BIN/cac-train" prepare --gps "$OUT/synth/gps.csv.gz" --city "$OUT/synth/city.json" --out "$OUT/data" \
     --validation-days 0 --test-days 0
 fi
-step "two serving versions of models/default (the hot swap alternates them) and a fresh SQLite store"
+step "two serving versions of models/default (the hot swap alternates them) and a fresh store"
 rm -rf "$OUT/models" "$OUT/traffic.sqlite"*
 for v in load-a load-b; do "$BIN/cac-train" export --from models/default --to "$OUT/models/default" --version "$v"; done
-DB="sqlite://$OUT/traffic.sqlite"
+DB="${CAC_LOAD_DATABASE_URL:-sqlite://$OUT/traffic.sqlite}"
 "$SERVER_BIN" import --data "$OUT/data" --database-url "$DB"  # the server under test migrates its own store
 "$LOADGEN" bodies --model models/default --count 512 > "$OUT/bodies.jsonl"
 
@@ -76,7 +77,7 @@ PID=$(pgrep -P $SERVER cac-server || echo $SERVER)
 rss_mb() { awk '/VmRSS/ {printf "%.1f", $2 / 1024}' "/proc/$PID/status"; }
 SUMMARY="$OUT/summary.md"
 {
-  echo "# scripts/load.sh, $(date -u +%FT%TZ), $(nproc) cores, ${SECS} s per wrk run, server $SERVER_BIN ${CAC_LOAD_SERVER_ARGS:-}"
+  echo "# scripts/load.sh, $(date -u +%FT%TZ), $(nproc) cores, ${SECS} s per wrk run, server $SERVER_BIN ${CAC_LOAD_SERVER_ARGS:-}, store ${DB%%:*}"
   echo
   echo "| endpoint | connections | round | req/s | p50 ms | p99 ms | p99.9 ms | failed | ratio to /healthz |"
   echo "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"

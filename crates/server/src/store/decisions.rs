@@ -2,7 +2,7 @@
 //! SQLite), reads in time order for export, and deletion by age.
 use futures::TryStreamExt;
 use sqlx::postgres::PgPoolCopyExt;
-use sqlx::{QueryBuilder, Row};
+use sqlx::Row;
 
 use super::{Store, StoreError};
 use cac_core::action::NUM_ACTIONS;
@@ -45,8 +45,43 @@ const COLUMNS: &str = "decided_at_ms, request_id, state_index, vehicle_id, cell,
      features_missing, features_stale, model_name, model_version, p0, p1, p2, p3, p4, p5, p6, p7, p8, p9, \
      action, sampled, propensity, shadow_model_version, s0, s1, s2, s3, s4, s5, s6, s7, s8, s9";
 
-/// Rows per SQLite INSERT (36 parameters each, under SQLite's 32766).
-const SQLITE_CHUNK: usize = 800;
+/// Rows per SQLite INSERT: a batch is cut into statements of 128, 64, 32, ... 1 rows, so there are only
+/// eight distinct statements, each prepared once and then taken from the connection's statement cache
+/// (preparing a fresh multi-row INSERT per batch was ~40 % of the log's cost). 128 x 36 parameters stays
+/// well under SQLite's limit of 32766.
+const SQLITE_CHUNKS: [usize; 8] = [128, 64, 32, 16, 8, 4, 2, 1];
+
+/// The SQLite INSERT of `rows` rows (one text per chunk size, built once).
+fn sqlite_insert(rows: usize) -> &'static str {
+    static TEXTS: std::sync::OnceLock<Vec<String>> = std::sync::OnceLock::new();
+    let texts = TEXTS.get_or_init(|| {
+        let row = format!("({})", vec!["?"; COLUMNS.split(',').count()].join(","));
+        SQLITE_CHUNKS
+            .iter()
+            .map(|&n| {
+                format!(
+                    "INSERT INTO decisions ({COLUMNS}) VALUES {}",
+                    vec![row.as_str(); n].join(",")
+                )
+            })
+            .collect()
+    });
+    let at = SQLITE_CHUNKS
+        .iter()
+        .position(|&n| n == rows)
+        .expect("a chunk size");
+    &texts[at]
+}
+
+/// `rows` cut into the sizes of [`SQLITE_CHUNKS`], largest first.
+fn sqlite_chunks(mut rows: &[DecisionRow]) -> impl Iterator<Item = &[DecisionRow]> {
+    std::iter::from_fn(move || {
+        let n = *SQLITE_CHUNKS.iter().find(|&&n| n <= rows.len())?;
+        let (chunk, rest) = rows.split_at(n);
+        rows = rest;
+        Some(chunk)
+    })
+}
 
 /// A CSV field for PostgreSQL's COPY: quoted text (quotes doubled), or nothing for NULL.
 fn csv_text(out: &mut String, v: Option<&str>) {
@@ -157,34 +192,36 @@ impl Store {
             }
             Store::Sqlite(pool) => {
                 let mut tx = pool.begin().await?;
-                for chunk in rows.chunks(SQLITE_CHUNK) {
-                    let mut q: QueryBuilder<sqlx::Sqlite> =
-                        QueryBuilder::new(format!("INSERT INTO decisions ({COLUMNS}) "));
-                    q.push_values(chunk, |mut b, r| {
-                        b.push_bind(r.decided_at_ms)
-                            .push_bind(r.request_id.clone())
-                            .push_bind(r.state_index as i64)
-                            .push_bind(r.vehicle_id.clone())
-                            .push_bind(r.cell as i64)
-                            .push_bind(r.slot as i64)
-                            .push_bind(r.day as i64)
-                            .push_bind(r.feature_source.clone())
-                            .push_bind(r.features_missing as i64)
-                            .push_bind(r.features_stale as i64)
-                            .push_bind(r.model_name.clone())
-                            .push_bind(r.model_version.clone());
+                for chunk in sqlite_chunks(rows) {
+                    let mut q = sqlx::query(sqlite_insert(chunk.len()));
+                    for r in chunk {
+                        // Borrowed text: the rows outlive the statement, nothing is copied to bind.
+                        q = q
+                            .bind(r.decided_at_ms)
+                            .bind(r.request_id.as_str())
+                            .bind(r.state_index as i64)
+                            .bind(r.vehicle_id.as_deref())
+                            .bind(r.cell as i64)
+                            .bind(r.slot as i64)
+                            .bind(r.day as i64)
+                            .bind(r.feature_source.as_str())
+                            .bind(r.features_missing as i64)
+                            .bind(r.features_stale as i64)
+                            .bind(r.model_name.as_str())
+                            .bind(r.model_version.as_str());
                         for p in r.probs {
-                            b.push_bind(p as f64);
+                            q = q.bind(p as f64);
                         }
-                        b.push_bind(r.action as i64)
-                            .push_bind(r.sampled)
-                            .push_bind(r.propensity as f64)
-                            .push_bind(r.shadow.as_ref().map(|s| s.model_version.clone()));
+                        q = q
+                            .bind(r.action as i64)
+                            .bind(r.sampled)
+                            .bind(r.propensity as f64)
+                            .bind(r.shadow.as_ref().map(|s| s.model_version.as_str()));
                         for i in 0..NUM_ACTIONS {
-                            b.push_bind(r.shadow.as_ref().map(|s| s.probs[i] as f64));
+                            q = q.bind(r.shadow.as_ref().map(|s| s.probs[i] as f64));
                         }
-                    });
-                    q.build().execute(&mut *tx).await?;
+                    }
+                    q.execute(&mut *tx).await?;
                 }
                 tx.commit().await?;
             }
@@ -293,6 +330,15 @@ mod tests {
             "{csv}"
         );
         assert!(csv.ends_with(",1,true,0.2,,,,,,,,,,,\n"), "{csv}");
+    }
+
+    #[test]
+    fn a_batch_is_cut_into_the_cached_statement_sizes_largest_first() {
+        let rows: Vec<DecisionRow> = (0..300).map(|i| row(i, "r", None)).collect();
+        let sizes: Vec<usize> = sqlite_chunks(&rows).map(<[_]>::len).collect();
+        assert_eq!(sizes, vec![128, 128, 32, 8, 4]);
+        assert_eq!(sqlite_insert(2).matches('(').count(), 1 + 2);
+        assert_eq!(sqlite_insert(1).matches('?').count(), 36);
     }
 
     #[tokio::test]
