@@ -1,7 +1,8 @@
 //! The serving request path, piece by piece, on the bundled model (`models/default`) with a live traffic
 //! value in every cell: building one state's features (locate, snapshot lookup, 5x5x5 tensor, mask); the
 //! actor's batched forward pass at batch 1, 8, 64 and 256; and the whole core path (features + queue +
-//! batching thread + inference + decision) for one state and for 64 states in one call; and the public HTTP
+//! batching thread + inference + decision) for one state and for 64 states in one call; the operator console's
+//! map of the whole city (one forward pass over every accessible cell); and the public HTTP
 //! router in process for `/v1/action` against `/healthz`.
 use std::time::Duration;
 
@@ -17,6 +18,7 @@ use cac_serve::city::{Cell, City};
 use cac_serve::features::FEATURE_LEN;
 use cac_serve::policy::Policy;
 use cac_serve::serve::core::{ObservationInput, PolicyCore, StateQuery};
+use cac_serve::serve::map::{policy_map, MapTime};
 use cac_serve::serve::{ServeConfig, Server};
 
 const MODEL: &str = "models/default";
@@ -130,6 +132,19 @@ fn bench(c: &mut Criterion) {
             rt.block_on(core.decide_many(&qs[i..i + 64], "bench"))
                 .unwrap()
         })
+    });
+    g.finish();
+
+    // The operator console's map of the whole city (2,000 cells of the default model's city, 1,449 of them
+    // accessible): features and masks of every accessible cell, one forward pass, the per-cell summary.
+    let mut g = c.benchmark_group("serve/console_map");
+    g.throughput(Throughput::Elements(city.num_cells() as u64));
+    g.bench_function("whole_city_one_pass", |b| {
+        let at = MapTime {
+            slot: Some(96),
+            day: Some(2),
+        };
+        b.iter(|| rt.block_on(policy_map(&core, at)).unwrap())
     });
     g.finish();
 

@@ -2,6 +2,8 @@
 # Every test: installs what it needs (libtorch; PostgreSQL from Debian's packages for the store tests), starts a
 # throw-away PostgreSQL on loopback, runs the unit, integration and doc tests, and stops the database again.
 # CAC_TEST_POSTGRES_URL=postgres://... uses an existing database instead; CAC_SKIP_POSTGRES=1 skips those tests.
+# Headless Chromium for the console's browser test (scripts/install-browser.sh, Debian's packages): once it is
+# installed the test must run (CAC_REQUIRE_BROWSER=1); CAC_SKIP_BROWSER=1 skips the install and lets it skip.
 # Then the API conformance run (scripts/api-fuzz.sh: schemathesis from PyPI; CAC_SKIP_API_FUZZ=1 skips it).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -19,6 +21,9 @@ if [ -z "${CAC_TEST_POSTGRES_URL:-}" ] && [ "${CAC_SKIP_POSTGRES:-0}" != 1 ]; th
     rm -rf "$PG_ROOT"
   }
   trap stop_pg EXIT
+fi
+if [ "${CAC_SKIP_BROWSER:-0}" != 1 ] && bash scripts/install-browser.sh; then
+  export CAC_REQUIRE_BROWSER=1
 fi
 echo "[test] cargo test --workspace --all-targets" >&2
 cargo test --workspace --all-targets "$@"

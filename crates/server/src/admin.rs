@@ -15,17 +15,35 @@ use tonic::Status;
 use crate::api::{self, ApiError, RouteTable};
 use crate::auth::{Credential, Secret};
 use crate::candidate::Role;
+use crate::console;
+use crate::core::PolicyCore;
 use crate::fleet::{Fleet, REPLICA_TIMEOUT};
 use crate::grpc_metrics::GrpcMetricsLayer;
-use crate::models::{AdminError, ModelInfo, ModelRegistry};
+use crate::models::{AdminError, CandidateInfo, ModelInfo, ModelRegistry};
 use crate::proto as pb;
+use crate::stats::StatsWindow;
 use crate::store::fleet::{Deployment, PublishedInfo, ReplicaBeat};
 
-/// What the admin routes act on: this process's models and its part in the fleet.
+/// What the admin routes act on: this process's models and its part in the fleet, and what the
+/// operator console reads (the request path's core, the window of serving statistics).
 #[derive(Clone)]
 pub struct AdminState {
     pub models: Arc<ModelRegistry>,
     pub fleet: Arc<Fleet>,
+    pub core: Arc<PolicyCore>,
+    pub stats: Arc<StatsWindow>,
+}
+
+impl FromRef<AdminState> for Arc<PolicyCore> {
+    fn from_ref(s: &AdminState) -> Self {
+        s.core.clone()
+    }
+}
+
+impl FromRef<AdminState> for Arc<StatsWindow> {
+    fn from_ref(s: &AdminState) -> Self {
+        s.stats.clone()
+    }
 }
 
 impl FromRef<AdminState> for Arc<ModelRegistry> {
@@ -230,13 +248,6 @@ pub struct CanaryBody {
     pub share: f64,
 }
 
-#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
-pub struct CandidateInfo {
-    pub model: ModelInfo,
-    #[serde(flatten)]
-    pub role: Role,
-}
-
 /// Validates a checkpoint as a load does and scores every state on it beside the live model, off the
 /// response path (`cac_shadow_*` in `/metrics`, its distribution in the decision log). Replaces any
 /// candidate; the live model keeps answering.
@@ -285,10 +296,7 @@ pub async fn candidate(
     let c = models
         .candidate()
         .ok_or_else(|| AdminError::NotFound("no shadow or canary is set".into()))?;
-    Ok(Json(CandidateInfo {
-        model: crate::models::info_of(&c.model, false),
-        role: c.role,
-    }))
+    Ok(Json(CandidateInfo::of(&c)))
 }
 
 /// Makes the candidate the live model (re-validated from its folder, recorded for restarts and rollback).
@@ -328,6 +336,7 @@ fn admin_routes() -> RouteTable<AdminState> {
             delete(drop_candidate),
         )
         .add("post", "/admin/v1/models/candidate/promote", post(promote))
+        .merge(console::routes())
 }
 
 /// (method, path) of every admin HTTP route.
@@ -394,13 +403,15 @@ impl pb::admin_service_server::AdminService for AdminGrpc {
     }
 }
 
-/// The admin router: HTTP admin routes plus the gRPC AdminService, all behind the token.
+/// The admin router: HTTP admin routes plus the gRPC AdminService, all behind the token, and the operator
+/// console's static files beside them (without it: they hold no data).
 pub fn router(
-    models: Arc<ModelRegistry>,
+    core: Arc<PolicyCore>,
     fleet: Arc<Fleet>,
     token: &Secret,
     body_limit: usize,
 ) -> Router {
+    let models = core.models().clone();
     let grpc = tonic::service::Routes::new(pb::admin_service_server::AdminServiceServer::new(
         AdminGrpc {
             models: models.clone(),
@@ -408,12 +419,15 @@ pub fn router(
     ))
     .into_axum_router()
     .layer(GrpcMetricsLayer);
-    let http = admin_routes()
-        .tracked()
-        .with_state(AdminState { models, fleet });
+    let http = admin_routes().tracked().with_state(AdminState {
+        models,
+        fleet,
+        core,
+        stats: Arc::new(StatsWindow::default()),
+    });
     let guarded = http.merge(grpc).layer(middleware::from_fn_with_state(
         Credential::new(token),
         api::require_credential,
     ));
-    api::with_common_layers(guarded, body_limit)
+    api::with_common_layers(guarded.merge(console::asset_router()), body_limit)
 }

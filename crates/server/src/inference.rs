@@ -81,6 +81,8 @@ pub struct ActiveModel {
     pub created_at: String,
     pub path: std::path::PathBuf,
     pub city: City,
+    /// The evaluation summary its manifest carries (`cac-train export --evaluation`), if any.
+    pub evaluation: Option<serde_json::Value>,
     /// The policy's host form (CPU), which small requests run on their own worker.
     pub host: Option<Arc<HostPolicy>>,
 }
@@ -97,6 +99,7 @@ impl ActiveModel {
             created_at: m.created_at.to_rfc3339(),
             path: dir,
             city: m.city.clone(),
+            evaluation: m.evaluation.clone(),
             host: policy.host_form(),
         }
     }
@@ -144,6 +147,13 @@ struct Job {
 enum Msg {
     /// One request's states, queued together so that they share a forward pass.
     Jobs(Vec<Job>),
+    /// Many states in one forward pass whatever `max_batch` says (the operator console's map).
+    Pass {
+        model: Arc<ActiveModel>,
+        features: Vec<f32>,
+        masks: Option<Vec<bool>>,
+        reply: oneshot::Sender<Vec<f32>>,
+    },
     Install {
         model: Weak<ActiveModel>,
         generation: u64,
@@ -332,6 +342,28 @@ impl InferenceHandle {
         rx.await.map_err(|_| InferenceError::Stopped)
     }
 
+    /// The distributions of `features.len() / FEATURE_LEN` states of `model` in one forward pass on the
+    /// inference thread (not split by `max_batch`, not counted by admission: the admin console's map of
+    /// every cell, which the caller bounds). Returns `n * NUM_ACTIONS` probabilities.
+    pub async fn forward_pass(
+        &self,
+        model: Arc<ActiveModel>,
+        features: Vec<f32>,
+        masks: Option<Vec<bool>>,
+    ) -> Result<Vec<f32>, InferenceError> {
+        assert_eq!(features.len() % FEATURE_LEN, 0, "whole feature rows");
+        let (reply, rx) = oneshot::channel();
+        let msg = Msg::Pass {
+            model,
+            features,
+            masks,
+            reply,
+        };
+        self.tx.send(msg).map_err(|_| InferenceError::Stopped)?;
+        // A dropped reply is a panic in the pass (the thread goes on).
+        rx.await.map_err(|_| InferenceError::Failed)
+    }
+
     /// Queues the states of one request as one message, so the thread takes them into the same batch;
     /// refused as a whole when they would take the queue past its capacity (counted in states).
     fn submit_many(&self, states: Vec<StateInput>) -> Result<Vec<Pending>, InferenceError> {
@@ -384,6 +416,22 @@ fn accept(msg: Msg, jobs: &mut Vec<Job>, models: &mut Vec<Loaded>, queued: &Atom
         Msg::Jobs(js) => {
             queued.fetch_sub(js.len(), Ordering::AcqRel);
             jobs.extend(js);
+        }
+        Msg::Pass {
+            model,
+            features,
+            masks,
+            reply,
+        } => {
+            let Some(loaded) = models.iter().find(|m| m.generation == model.generation) else {
+                tracing::error!(
+                    generation = model.generation,
+                    "no model installed for a forward pass"
+                );
+                return;
+            };
+            // Not in the serving metrics: these are no vehicles' states.
+            let _ = reply.send(loaded.policy.distribution_raw(&features, masks.as_deref()));
         }
         Msg::Install {
             model,

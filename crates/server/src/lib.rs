@@ -1,6 +1,7 @@
 //! The policy server (docs/design.md). One core ([`core::PolicyCore`]) serves the HTTP ([`http`]), gRPC
 //! ([`grpc`]) and admin ([`admin`]) adapters; an inference thread ([`inference`]) owns the models and batches
 //! requests; features come from an in-memory snapshot ([`snapshot`]) of the traffic store ([`store`]).
+//! The operator console ([`console`]) draws the policy's [`map`] and serving [`stats`] on the admin listener.
 //! [`server::Server::start`] wires it all from a [`config::ServeConfig`].
 pub mod admin;
 pub mod api;
@@ -9,6 +10,7 @@ pub mod bounds;
 pub mod candidate;
 pub mod cli;
 pub mod config;
+pub mod console;
 pub mod core;
 pub mod decisions;
 pub mod error;
@@ -19,6 +21,7 @@ pub mod http;
 pub mod inference;
 pub mod ingest;
 pub mod listen;
+pub mod map;
 pub mod metrics;
 pub mod models;
 pub mod openapi;
@@ -26,6 +29,7 @@ pub mod persist;
 pub mod server;
 pub mod shutdown;
 pub mod snapshot;
+pub mod stats;
 pub mod store;
 pub mod types;
 

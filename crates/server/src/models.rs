@@ -26,6 +26,23 @@ pub struct ModelInfo {
     pub active: bool,
 }
 
+/// A shadow or canary as the admin API reports it: its model and its role (`role`, and a canary's `share`).
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct CandidateInfo {
+    pub model: ModelInfo,
+    #[serde(flatten)]
+    pub role: Role,
+}
+
+impl CandidateInfo {
+    pub fn of(c: &Candidate) -> CandidateInfo {
+        CandidateInfo {
+            model: info_of(&c.model, false),
+            role: c.role,
+        }
+    }
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum AdminError {
     #[error("{field}: {message}")]
@@ -416,6 +433,22 @@ impl ModelRegistry {
         history.pop();
         write_state(&self.model_dir, &history);
         Ok(info_of(&model, true))
+    }
+
+    /// The model a rollback would serve again (read from its folder's manifest), if there is one.
+    pub fn previous(&self) -> Option<ModelInfo> {
+        let dir = {
+            let h = self.history.lock().unwrap();
+            h.len().checked_sub(2).map(|i| h[i].clone())?
+        };
+        let m = peek_manifest(&dir)?;
+        Some(ModelInfo {
+            name: m.name,
+            version: m.version,
+            algorithm: m.algorithm,
+            created_at: m.created_at.to_rfc3339(),
+            active: false,
+        })
     }
 
     /// Every version under `--model-dir` (and the serving model, wherever it came from).

@@ -15,7 +15,7 @@ use utoipa::{Modify, OpenApi};
 use crate::api::RouteTable;
 use crate::bounds::{MAX_SPEED_KMH, MAX_WAIT_MINUTES};
 use crate::core::PolicyCore;
-use crate::{admin, http};
+use crate::{admin, console, http};
 use cac_core::city::City;
 
 struct BearerAuth;
@@ -62,13 +62,16 @@ impl Modify for BearerAuth {
         admin::candidate,
         admin::promote,
         admin::drop_candidate,
+        console::policy_map,
+        console::stats,
+        console::models,
     ),
     modifiers(&BearerAuth),
     tags(
         (name = "policy", description = "Action distributions for vehicle states"),
         (name = "traffic", description = "Live traffic ingest"),
         (name = "operations", description = "Health, readiness, metrics"),
-        (name = "admin", description = "Model management (admin listener, bearer token)")
+        (name = "admin", description = "Model management and the operator console's data (admin listener, bearer token)")
     )
 )]
 pub struct ApiDoc;

@@ -255,12 +255,7 @@ impl Server {
         ));
 
         if let (Some(listener), Some(token)) = (admin_listener, admin_secret.as_ref()) {
-            let app = admin::router(
-                core.models().clone(),
-                fleet.clone(),
-                token,
-                config.body_limit_bytes,
-            );
+            let app = admin::router(core.clone(), fleet.clone(), token, config.body_limit_bytes);
             let mut rx = stop_rx.clone();
             tasks.push((
                 "admin",

@@ -1,0 +1,323 @@
+//! The operator console in a real browser: headless Chromium (Debian's `chromium` and `chromium-driver`)
+//! driven over WebDriver (fantoccini) against a real server on loopback. Skipped with a message when no
+//! browser is installed, unless `CAC_REQUIRE_BROWSER=1` (scripts/test.sh sets it once it installed one).
+//! Screenshots are written under `target/tmp/console/` as test artefacts.
+mod common;
+
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use chrono::Utc;
+use fantoccini::{Client, ClientBuilder, Locator};
+use serde_json::{json, Value};
+
+/// A chromedriver child process on a free loopback port, killed when dropped.
+struct Driver {
+    child: Child,
+    url: String,
+    chromium: PathBuf,
+}
+
+impl Drop for Driver {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn find(env: &str, names: &[&str]) -> Option<PathBuf> {
+    if let Some(p) = std::env::var_os(env) {
+        return Some(PathBuf::from(p));
+    }
+    let path = std::env::var_os("PATH").unwrap_or_default();
+    std::env::split_paths(&path)
+        .chain([
+            PathBuf::from("/usr/bin"),
+            PathBuf::from("/usr/lib/chromium"),
+        ])
+        .flat_map(|d| names.iter().map(move |n| d.join(n)))
+        .find(|p| p.is_file())
+}
+
+/// The driver, or None (with the reason printed) when no browser is installed and none is required.
+async fn driver() -> Option<Driver> {
+    let required = std::env::var("CAC_REQUIRE_BROWSER").is_ok_and(|v| v == "1");
+    let found = (
+        find("CAC_CHROMEDRIVER", &["chromedriver"]),
+        find("CAC_CHROMIUM", &["chromium", "chromium-browser"]),
+    );
+    let (Some(driver), Some(chromium)) = found else {
+        let why =
+            "skipped: no chromium / chromedriver found (apt-get install chromium chromium-driver, \
+                   or set CAC_CHROMIUM and CAC_CHROMEDRIVER)";
+        assert!(!required, "CAC_REQUIRE_BROWSER=1 but {why}");
+        eprintln!("{why}");
+        return None;
+    };
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let child = Command::new(&driver)
+        .arg(format!("--port={port}"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap_or_else(|e| panic!("{}: {e}", driver.display()));
+    let d = Driver {
+        child,
+        url: format!("http://127.0.0.1:{port}"),
+        chromium,
+    };
+    let until = Instant::now() + Duration::from_secs(20);
+    while reqwest::get(format!("{}/status", d.url)).await.is_err() {
+        assert!(Instant::now() < until, "chromedriver did not start");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    Some(d)
+}
+
+async fn browser(d: &Driver) -> Client {
+    let mut caps = serde_json::Map::new();
+    caps.insert(
+        "goog:chromeOptions".into(),
+        json!({
+            "binary": d.chromium,
+            "args": ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+                     "--window-size=1500,1000", "--hide-scrollbars"],
+        }),
+    );
+    let connector = hyper_util::client::legacy::connect::HttpConnector::new();
+    ClientBuilder::new(connector)
+        .capabilities(caps)
+        .connect(&d.url)
+        .await
+        .expect("a chromium session")
+}
+
+/// Evaluates `script` (a JavaScript expression) in the page until `ok` holds, for up to 20 s.
+async fn wait_for(c: &Client, script: &str, ok: impl Fn(&Value) -> bool) -> Value {
+    let until = Instant::now() + Duration::from_secs(20);
+    loop {
+        let v = c
+            .execute(&format!("return {script};"), vec![])
+            .await
+            .unwrap();
+        if ok(&v) {
+            return v;
+        }
+        assert!(Instant::now() < until, "{script} stayed {v}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+const FILLS: &str =
+    "Array.from(document.querySelectorAll('#cells rect')).map(r => getComputedStyle(r).fill)";
+
+async fn screenshot(c: &Client, name: &str) -> PathBuf {
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("console");
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join(name);
+    std::fs::write(&path, c.screenshot().await.unwrap()).unwrap();
+    eprintln!("screenshot: {}", path.display());
+    path
+}
+
+/// Live observations for `cells` at `at` (values that differ per cell), until the snapshot holds them.
+async fn ingest(s: &common::TestServer, cells: &[(u32, u32)], at: chrono::DateTime<Utc>) {
+    let obs: Vec<Value> = cells
+        .iter()
+        .map(|&(row, col)| {
+            let wave = ((row as f32 * 0.35).sin() + (col as f32 * 0.25).cos() + 2.0) * 3.0;
+            json!({ "row": row, "col": col, "event_time": at, "demand": wave, "volume": 3.0 * wave,
+                    "speed_kmh": 60.0 - 4.0 * wave, "wait_minutes": wave })
+        })
+        .collect();
+    for chunk in obs.chunks(500) {
+        let resp = common::ingest_client()
+            .post(format!("{}/v1/traffic", s.http))
+            .json(&json!({ "observations": chunk }))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(resp.status(), 200, "{:?}", resp.text().await);
+    }
+    let (core, want) = (s.core().clone(), cells.len());
+    common::eventually(|| {
+        let core = core.clone();
+        async move { (core.traffic().snapshot().live_len() >= want).then_some(()) }
+    })
+    .await;
+}
+
+async fn active_version(s: &common::TestServer) -> String {
+    let resp = reqwest::Client::new()
+        .get(format!("{}/admin/v1/models", s.admin.as_ref().unwrap()))
+        .bearer_auth(common::ADMIN_TOKEN)
+        .send()
+        .await
+        .unwrap();
+    let list: Value = resp.json().await.unwrap();
+    let active = list["models"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|m| m["active"] == true);
+    active.unwrap()["version"].as_str().unwrap().to_string()
+}
+
+#[tokio::test]
+async fn the_console_draws_the_grid_switches_layers_rolls_back_and_needs_the_token() {
+    let Some(d) = driver().await else { return };
+    let s = common::start_server(|_, _| {}).await;
+    let admin = s.admin.clone().unwrap();
+    common::write_random_actor(&s.models(), "m", "v2", 12);
+    let loaded = reqwest::Client::new()
+        .post(format!("{admin}/admin/v1/models/load"))
+        .bearer_auth(common::ADMIN_TOKEN)
+        .json(&json!({ "name": "m", "version": "v2" }))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(loaded.status(), 200);
+    ingest(&s, &[(2, 2), (2, 3), (3, 4), (4, 5)], Utc::now()).await;
+
+    let c = browser(&d).await;
+    c.goto(&format!("{admin}/admin/#token={}", common::ADMIN_TOKEN))
+        .await
+        .unwrap();
+    // One element per cell of the 6 x 8 grid, and the token left the address bar.
+    wait_for(&c, "document.querySelectorAll('#cells rect').length", |v| {
+        v == 48
+    })
+    .await;
+    assert!(!c.current_url().await.unwrap().as_str().contains("token"));
+    // The inaccessible cell (row 1, col 1) is shaded and has no arrow.
+    let blocked = wait_for(
+        &c,
+        "(() => { const r = document.querySelector('#cells rect[data-cell=\"9\"]'); \
+         return [r.classList.contains('blocked'), getComputedStyle(r).fill]; })()",
+        |v| v[0] == true,
+    )
+    .await;
+    assert_eq!(blocked[1], "rgb(158, 158, 158)");
+    let arrows = c
+        .execute(
+            "return document.querySelectorAll('#arrows > *').length;",
+            vec![],
+        )
+        .await
+        .unwrap();
+    assert_eq!(arrows, 47, "one mark per accessible cell");
+
+    // Switching the layer recolours the cells: to demand (live cells shaded, the rest white), to origin.
+    let entropy: Value = c
+        .execute(&format!("return {FILLS};"), vec![])
+        .await
+        .unwrap();
+    c.find(Locator::Css("#layer"))
+        .await
+        .unwrap()
+        .select_by_value("demand")
+        .await
+        .unwrap();
+    let demand = wait_for(&c, FILLS, |v| *v != entropy).await;
+    assert_eq!(demand[40], "rgb(255, 255, 255)", "no traffic in cell 40");
+    assert_ne!(demand[18], "rgb(255, 255, 255)", "live demand in cell 18");
+    c.find(Locator::Css("#layer"))
+        .await
+        .unwrap()
+        .select_by_value("origin")
+        .await
+        .unwrap();
+    let origin = wait_for(&c, FILLS, |v| *v != demand).await;
+    assert_eq!(origin[18], "rgb(26, 152, 80)", "live");
+    assert_eq!(origin[40], "rgb(215, 48, 39)", "missing");
+    screenshot(&c, "console-tiny.png").await;
+
+    // The rollback button serves the previous model again, as the admin API reports.
+    assert_eq!(active_version(&s).await, "v2");
+    wait_for(&c, "document.getElementById('rollback').disabled", |v| {
+        v == false
+    })
+    .await;
+    c.find(Locator::Css("#rollback"))
+        .await
+        .unwrap()
+        .click()
+        .await
+        .unwrap();
+    wait_for(
+        &c,
+        "document.getElementById('rollback-result').textContent",
+        |v| v.as_str().is_some_and(|t| t.contains("m/v1")),
+    )
+    .await;
+    assert_eq!(active_version(&s).await, "v1");
+
+    // With a wrong token the page's calls are refused, and it says so.
+    c.goto("about:blank").await.unwrap();
+    c.goto(&format!("{admin}/admin/#token=not-the-admin-token"))
+        .await
+        .unwrap();
+    wait_for(&c, "document.getElementById('status').textContent", |v| {
+        v.as_str().is_some_and(|t| t.contains("refused (401)"))
+    })
+    .await;
+    let cells = c
+        .execute(
+            "return document.querySelectorAll('#cells rect').length;",
+            vec![],
+        )
+        .await
+        .unwrap();
+    assert_eq!(cells, 0, "no map without the token");
+    c.close().await.unwrap();
+}
+
+#[tokio::test]
+async fn the_console_draws_the_default_city_with_live_traffic() {
+    let Some(d) = driver().await else { return };
+    let default = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/default");
+    let s = common::start_server(|_, c| {
+        c.model = default;
+    })
+    .await;
+    let city = s.core().active_model().city.clone();
+    // Live traffic in two thirds of the accessible cells; the rest falls back to missing.
+    let live: Vec<(u32, u32)> = city
+        .accessible_cells()
+        .filter(|c| (c.row + c.col) % 3 != 0)
+        .map(|c| (c.row, c.col))
+        .collect();
+    ingest(&s, &live, Utc::now()).await;
+    let c = browser(&d).await;
+    c.goto(&format!(
+        "{}/admin/#token={}",
+        s.admin.as_ref().unwrap(),
+        common::ADMIN_TOKEN
+    ))
+    .await
+    .unwrap();
+    let n = city.num_cells() as u64;
+    wait_for(&c, "document.querySelectorAll('#cells rect').length", |v| {
+        *v == n
+    })
+    .await;
+    wait_for(&c, "document.getElementById('stats').textContent", |v| {
+        v.as_str().is_some_and(|t| t.contains("requests/s"))
+    })
+    .await;
+    let caption = c
+        .find(Locator::Id("map-caption"))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(caption.contains("one forward pass"), "{caption}");
+    screenshot(&c, "console-default.png").await;
+    c.close().await.unwrap();
+}
