@@ -5,20 +5,9 @@
 mod common;
 
 use chrono::Utc;
-use serde_json::{json, Value};
+use serde_json::json;
 
 use cac_serve::city::Cell;
-
-async fn admin_get(s: &common::TestServer, path: &str) -> (u16, Value) {
-    let resp = reqwest::Client::new()
-        .get(format!("{}{path}", s.admin.as_ref().unwrap()))
-        .bearer_auth(common::ADMIN_TOKEN)
-        .send()
-        .await
-        .unwrap();
-    let status = resp.status().as_u16();
-    (status, resp.json().await.unwrap_or(Value::Null))
-}
 
 /// Live traffic for cells (2, 2) and (2, 3) at `at`, until the snapshot holds it.
 async fn ingest_two_cells(s: &common::TestServer, at: chrono::DateTime<Utc>) {
@@ -48,7 +37,7 @@ async fn the_map_is_what_a_vehicle_in_each_cell_would_be_told() {
     let now = Utc::now();
     ingest_two_cells(&s, now).await;
     let t = city.time_slot(now);
-    let (status, map) = admin_get(
+    let (status, map) = common::admin_get(
         &s,
         &format!("/admin/v1/console/map?slot={}&day={}", t.slot, t.day),
     )
@@ -113,12 +102,30 @@ async fn the_map_is_what_a_vehicle_in_each_cell_would_be_told() {
     assert!(map["inference_ms"].as_f64().unwrap() >= 0.0);
 
     // Now (no time asked for), and times out of range.
-    let (status, now_map) = admin_get(&s, "/admin/v1/console/map").await;
+    let (status, now_map) = common::admin_get(&s, "/admin/v1/console/map").await;
     assert_eq!((status, &now_map["now"]), (200, &json!(true)));
-    assert_eq!(admin_get(&s, "/admin/v1/console/map?slot=288").await.0, 422);
-    assert_eq!(admin_get(&s, "/admin/v1/console/map?day=7").await.0, 422);
-    assert_eq!(admin_get(&s, "/admin/v1/console/map?slot=-1").await.0, 400);
-    assert_eq!(admin_get(&s, "/admin/v1/console/map?hour=3").await.0, 400);
+    assert_eq!(
+        common::admin_get(&s, "/admin/v1/console/map?slot=288")
+            .await
+            .0,
+        422
+    );
+    assert_eq!(
+        common::admin_get(&s, "/admin/v1/console/map?day=7").await.0,
+        422
+    );
+    assert_eq!(
+        common::admin_get(&s, "/admin/v1/console/map?slot=-1")
+            .await
+            .0,
+        400
+    );
+    assert_eq!(
+        common::admin_get(&s, "/admin/v1/console/map?hour=3")
+            .await
+            .0,
+        400
+    );
 }
 
 #[tokio::test]
@@ -132,7 +139,7 @@ async fn the_stats_count_what_was_served() {
         )
         .await;
     }
-    let (status, stats) = admin_get(&s, "/admin/v1/console/stats").await;
+    let (status, stats) = common::admin_get(&s, "/admin/v1/console/stats").await;
     assert_eq!(status, 200, "{stats}");
     let serving = &stats["serving"];
     // The process-wide recorder is shared by every server of this test binary: at least ours.
@@ -153,7 +160,7 @@ async fn the_stats_count_what_was_served() {
 async fn the_models_view_names_the_rollback_target() {
     let s = common::start_server(|_, _| {}).await;
     common::write_random_actor(&s.models(), "m", "v2", 12);
-    let (_, first) = admin_get(&s, "/admin/v1/console/models").await;
+    let (_, first) = common::admin_get(&s, "/admin/v1/console/models").await;
     assert_eq!(first["active"]["version"], "v1");
     assert!(first["previous"].is_null() && first["candidate"].is_null());
     let resp = reqwest::Client::new()
@@ -167,7 +174,7 @@ async fn the_models_view_names_the_rollback_target() {
         .await
         .unwrap();
     assert_eq!(resp.status(), 200);
-    let (_, after) = admin_get(&s, "/admin/v1/console/models").await;
+    let (_, after) = common::admin_get(&s, "/admin/v1/console/models").await;
     assert_eq!(after["active"]["version"], "v2");
     assert_eq!(after["previous"]["version"], "v1");
     assert_eq!(after["previous"]["active"], false);

@@ -113,6 +113,11 @@ async fn wait_for(c: &Client, script: &str, ok: impl Fn(&Value) -> bool) -> Valu
     }
 }
 
+async fn select_layer(c: &Client, layer: &str) {
+    let select = c.find(Locator::Css("#layer")).await.unwrap();
+    select.select_by_value(layer).await.unwrap();
+}
+
 const FILLS: &str =
     "Array.from(document.querySelectorAll('#cells rect')).map(r => getComputedStyle(r).fill)";
 
@@ -153,13 +158,7 @@ async fn ingest(s: &common::TestServer, cells: &[(u32, u32)], at: chrono::DateTi
 }
 
 async fn active_version(s: &common::TestServer) -> String {
-    let resp = reqwest::Client::new()
-        .get(format!("{}/admin/v1/models", s.admin.as_ref().unwrap()))
-        .bearer_auth(common::ADMIN_TOKEN)
-        .send()
-        .await
-        .unwrap();
-    let list: Value = resp.json().await.unwrap();
+    let (_, list) = common::admin_get(s, "/admin/v1/models").await;
     let active = list["models"]
         .as_array()
         .unwrap()
@@ -217,21 +216,11 @@ async fn the_console_draws_the_grid_switches_layers_rolls_back_and_needs_the_tok
         .execute(&format!("return {FILLS};"), vec![])
         .await
         .unwrap();
-    c.find(Locator::Css("#layer"))
-        .await
-        .unwrap()
-        .select_by_value("demand")
-        .await
-        .unwrap();
+    select_layer(&c, "demand").await;
     let demand = wait_for(&c, FILLS, |v| *v != entropy).await;
     assert_eq!(demand[40], "rgb(255, 255, 255)", "no traffic in cell 40");
     assert_ne!(demand[18], "rgb(255, 255, 255)", "live demand in cell 18");
-    c.find(Locator::Css("#layer"))
-        .await
-        .unwrap()
-        .select_by_value("origin")
-        .await
-        .unwrap();
+    select_layer(&c, "origin").await;
     let origin = wait_for(&c, FILLS, |v| *v != demand).await;
     assert_eq!(origin[18], "rgb(26, 152, 80)", "live");
     assert_eq!(origin[40], "rgb(215, 48, 39)", "missing");

@@ -292,6 +292,18 @@ pub async fn get_json(url: &str) -> serde_json::Value {
     reqwest::get(url).await.unwrap().json().await.unwrap()
 }
 
+/// `GET path` on the admin listener with the test admin token: the status and the JSON reply (null if none).
+pub async fn admin_get(s: &TestServer, path: &str) -> (u16, serde_json::Value) {
+    let resp = reqwest::Client::new()
+        .get(format!("{}{path}", s.admin.as_ref().unwrap()))
+        .bearer_auth(ADMIN_TOKEN)
+        .send()
+        .await
+        .unwrap();
+    let status = resp.status().as_u16();
+    (status, resp.json().await.unwrap_or(serde_json::Value::Null))
+}
+
 /// The JSON reply to `body` posted to `url` (any status).
 pub async fn post_json(url: &str, body: &serde_json::Value) -> serde_json::Value {
     reqwest::Client::new()

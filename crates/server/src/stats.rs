@@ -59,24 +59,11 @@ impl Counts {
                     }
                 }
                 ("cac_grpc_requests_total", Value::Counter(v)) => {
-                    let code = label("code");
-                    if POLICY_METHODS.contains(&label("method")) {
-                        c.requests += v;
-                    }
-                    if code == "RESOURCE_EXHAUSTED" {
-                        c.rejected_429 += v;
-                    } else if GRPC_5XX.contains(&code) {
-                        c.errors_5xx += v;
-                    }
+                    let policy = POLICY_METHODS.contains(&label("method"));
+                    c.add_grpc(policy, label("code"), *v);
                 }
                 ("cac_grpc_stream_messages_total", Value::Counter(v)) => {
-                    let code = label("code");
-                    c.requests += v;
-                    if code == "RESOURCE_EXHAUSTED" {
-                        c.rejected_429 += v;
-                    } else if GRPC_5XX.contains(&code) {
-                        c.errors_5xx += v;
-                    }
+                    c.add_grpc(true, label("code"), *v);
                 }
                 ("cac_http_request_duration_seconds", Value::Histogram(buckets))
                     if POLICY_ROUTES.contains(&label("route")) =>
@@ -93,6 +80,18 @@ impl Counts {
         }
         c.latency.sort_by(|a, b| a.0.total_cmp(&b.0));
         c
+    }
+
+    /// `n` gRPC answers with status `code` (policy answers count as requests).
+    fn add_grpc(&mut self, policy: bool, code: &str, n: f64) {
+        if policy {
+            self.requests += n;
+        }
+        if code == "RESOURCE_EXHAUSTED" {
+            self.rejected_429 += n;
+        } else if GRPC_5XX.contains(&code) {
+            self.errors_5xx += n;
+        }
     }
 
     /// `self - base`, bucket by bucket.
