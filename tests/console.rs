@@ -163,17 +163,11 @@ async fn the_models_view_names_the_rollback_target() {
     let (_, first) = common::admin_get(&s, "/admin/v1/console/models").await;
     assert_eq!(first["active"]["version"], "v1");
     assert!(first["previous"].is_null() && first["candidate"].is_null());
-    let resp = reqwest::Client::new()
-        .post(format!(
-            "{}/admin/v1/models/load",
-            s.admin.as_ref().unwrap()
-        ))
-        .bearer_auth(common::ADMIN_TOKEN)
-        .json(&json!({ "name": "m", "version": "v2" }))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(resp.status(), 200);
+    let load = json!({ "name": "m", "version": "v2" });
+    assert_eq!(
+        common::admin_post(&s, "/admin/v1/models/load", &load).await,
+        200
+    );
     let (_, after) = common::admin_get(&s, "/admin/v1/console/models").await;
     assert_eq!(after["active"]["version"], "v2");
     assert_eq!(after["previous"]["version"], "v1");

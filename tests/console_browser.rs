@@ -173,14 +173,11 @@ async fn the_console_draws_the_grid_switches_layers_rolls_back_and_needs_the_tok
     let s = common::start_server(|_, _| {}).await;
     let admin = s.admin.clone().unwrap();
     common::write_random_actor(&s.models(), "m", "v2", 12);
-    let loaded = reqwest::Client::new()
-        .post(format!("{admin}/admin/v1/models/load"))
-        .bearer_auth(common::ADMIN_TOKEN)
-        .json(&json!({ "name": "m", "version": "v2" }))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(loaded.status(), 200);
+    let load = json!({ "name": "m", "version": "v2" });
+    assert_eq!(
+        common::admin_post(&s, "/admin/v1/models/load", &load).await,
+        200
+    );
     ingest(&s, &[(2, 2), (2, 3), (3, 4), (4, 5)], Utc::now()).await;
 
     let c = browser(&d).await;

@@ -304,6 +304,18 @@ pub async fn admin_get(s: &TestServer, path: &str) -> (u16, serde_json::Value) {
     (status, resp.json().await.unwrap_or(serde_json::Value::Null))
 }
 
+/// `POST path` with `body` on the admin listener with the test admin token: the status (the body is dropped).
+pub async fn admin_post(s: &TestServer, path: &str, body: &serde_json::Value) -> u16 {
+    let resp = reqwest::Client::new()
+        .post(format!("{}{path}", s.admin.as_ref().unwrap()))
+        .bearer_auth(ADMIN_TOKEN)
+        .json(body)
+        .send()
+        .await
+        .unwrap();
+    resp.status().as_u16()
+}
+
 /// The JSON reply to `body` posted to `url` (any status).
 pub async fn post_json(url: &str, body: &serde_json::Value) -> serde_json::Value {
     reqwest::Client::new()

@@ -15,6 +15,9 @@ use crate::metrics;
 /// How far back the rates and percentiles reach.
 pub const WINDOW: Duration = Duration::from_secs(60);
 
+/// The closest two kept samples may be.
+const MIN_SPACING: Duration = Duration::from_secs(1);
+
 /// HTTP routes and gRPC methods that answer vehicles.
 const POLICY_ROUTES: [&str; 2] = ["/v1/action", "/v1/actions"];
 const POLICY_METHODS: [&str; 1] = ["GetAction"];
@@ -199,7 +202,13 @@ impl StatsWindow {
             Some((at, c)) => (*at, c.clone()),
             None => (self.started, Counts::default()),
         };
-        samples.push_back((now, counts.clone()));
+        // At most one sample a second is kept: a caller polling in a loop cannot grow the window's memory.
+        if samples
+            .back()
+            .is_none_or(|(last, _)| now.duration_since(*last) >= MIN_SPACING)
+        {
+            samples.push_back((now, counts.clone()));
+        }
         let d = counts.since(&base);
         let secs = now.duration_since(base_at).as_secs_f64().max(1e-3);
         let ms = |q| quantile(&d.latency, q).map(|s| s * 1e3);
@@ -267,6 +276,18 @@ mod tests {
             quantile(&[(0.001, 0.0), (f64::INFINITY, 4.0)], 0.5),
             Some(0.001)
         );
+    }
+
+    #[test]
+    fn polling_in_a_loop_keeps_at_most_one_sample_a_second() {
+        let w = StatsWindow::default();
+        for ms in (0..5_000).step_by(10) {
+            w.observe_text(
+                w.started + Duration::from_millis(ms),
+                &exposition(1, 0, 1, 0),
+            );
+        }
+        assert_eq!(w.samples.lock().unwrap().len(), 5);
     }
 
     #[test]
