@@ -1,9 +1,60 @@
 //! The snapshot's hot refresh path against a real store: the profile-version check and the read of the live
-//! rows written since a moment (here, all 2,000 of them: the periodic full reload, the largest read). SQLite in
-//! a temporary file always; PostgreSQL too when `CAC_TEST_POSTGRES_URL` names one.
-use criterion::{criterion_group, criterion_main, Criterion};
+//! rows written since a moment (here, all 2,000 of them: the periodic full reload, the largest read); and the
+//! decision log's append of one flush (1,400 rows: 100 ms at 14k decisions/s) through the log writer's
+//! [`Appender`] and through the pool's multi-row INSERT side by side. SQLite in a temporary file always;
+//! PostgreSQL too when `CAC_TEST_POSTGRES_URL` names one.
+use criterion::{criterion_group, criterion_main, BatchSize, Criterion, Throughput};
 
+use cac_serve::serve::store::decisions::{Appender, DecisionRow};
 use cac_serve::serve::store::{LiveRow, Store};
+
+const FLUSH_ROWS: usize = 1_400;
+
+fn decision(i: usize) -> DecisionRow {
+    DecisionRow {
+        decided_at_ms: 1_700_000_000_000 + i as i64,
+        request_id: format!("{i:032x}"),
+        state_index: 0,
+        vehicle_id: Some(format!("taxi-{}", i % 500)),
+        cell: (i % 2_000) as u32,
+        slot: 96,
+        day: 2,
+        feature_source: "live".into(),
+        features_missing: 0,
+        features_stale: 0,
+        model_name: "default".into(),
+        model_version: "v1".into(),
+        probs: [0.1, 0.2, 0.0, 0.05, 0.05, 0.1, 0.1, 0.1, 0.2, 0.1],
+        action: 1,
+        sampled: true,
+        propensity: 0.2,
+        shadow: None,
+    }
+}
+
+fn bench_decisions(c: &mut Criterion, name: &str, store: &Store, rt: &tokio::runtime::Runtime) {
+    let rows: Vec<DecisionRow> = (0..FLUSH_ROWS).map(decision).collect();
+    let mut appender = Appender::open(store, rt.handle().clone()).unwrap();
+    // Each append goes into an emptied table (the delete is not timed): both ways write the same pages.
+    let empty = || rt.block_on(store.expire_decisions(i64::MAX)).unwrap();
+    let mut g = c.benchmark_group(format!("decision_log/{name}"));
+    g.throughput(Throughput::Elements(FLUSH_ROWS as u64));
+    g.bench_function("append_1400_rows/log_writer", |b| {
+        b.iter_batched(
+            empty,
+            |_| appender.append(&rows).unwrap(),
+            BatchSize::PerIteration,
+        )
+    });
+    g.bench_function("append_1400_rows/pool", |b| {
+        b.iter_batched(
+            empty,
+            |_| rt.block_on(store.append_decisions(&rows)).unwrap(),
+            BatchSize::PerIteration,
+        )
+    });
+    g.finish();
+}
 
 const ROWS: u32 = 2_000;
 
@@ -40,6 +91,7 @@ fn bench_store(c: &mut Criterion, name: &str, url: &str, rt: &tokio::runtime::Ru
         })
     });
     g.finish();
+    bench_decisions(c, name, &store, rt);
     rt.block_on(store.close());
 }
 

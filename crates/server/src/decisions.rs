@@ -1,14 +1,17 @@
 //! The decision log: every served state is handed, on the request path, to a bounded queue (a `try_send`,
-//! never a wait), and one background task appends what has queued to the store's `decisions` table in
-//! batches (COPY on PostgreSQL). A full queue drops the record and counts it
+//! never a wait), and one writer thread of its own appends what has queued to the store's `decisions` table
+//! in batches (COPY on PostgreSQL, rusqlite on SQLite). A full queue drops the record and counts it
 //! (`cac_decisions_dropped_total`) instead of slowing the answer; rows older than the retention are deleted.
-use std::time::Duration;
+//!
+//! The writer runs at a lower CPU priority than the request workers ([`WRITER_NICE`]): below saturation it
+//! uses the cores the workers leave idle, so its bursts no longer queue requests behind them; at
+//! saturation the log, not serving, falls behind, and what no longer fits the queue is dropped and counted.
+use std::time::{Duration, Instant};
 
-use tokio::sync::{mpsc, watch};
+use tokio::sync::{mpsc, oneshot, watch};
 
 use crate::metrics;
-use crate::shutdown;
-use crate::store::decisions::DecisionRow;
+use crate::store::decisions::{Appender, DecisionRow};
 use crate::store::Store;
 
 /// Most rows one append writes.
@@ -19,6 +22,11 @@ const BATCH: usize = 4096;
 const FLUSH_EVERY: Duration = Duration::from_millis(100);
 /// How often rows past the retention are deleted.
 const EXPIRE_EVERY: Duration = Duration::from_secs(60);
+/// The writer thread's nice value (Linux: per thread). 10 weighs it at ~1/9 of a request worker when all
+/// want a core, enough for the log to keep up near the peak and little enough not to slow the answers.
+pub const WRITER_NICE: i32 = 10;
+/// The writer thread's name (`top -H`, /proc/PID/task/*/comm).
+pub const WRITER_THREAD: &str = "cac-decisions";
 
 /// The request path's handle: cheap to clone, never blocks.
 #[derive(Clone)]
@@ -27,8 +35,9 @@ pub struct DecisionLog {
 }
 
 impl DecisionLog {
-    /// A log of at most `capacity` queued records, written to `store` by a task that stops (after writing
-    /// what is queued) when `stop` flips; rows older than `retention` are deleted every minute.
+    /// A log of at most `capacity` queued records, written to `store` by a thread that stops (after writing
+    /// what is queued) when `stop` flips; rows older than `retention` are deleted every minute. The task
+    /// returned ends when the thread has.
     pub fn start(
         store: Store,
         capacity: usize,
@@ -36,7 +45,19 @@ impl DecisionLog {
         stop: watch::Receiver<bool>,
     ) -> (DecisionLog, tokio::task::JoinHandle<()>) {
         let (tx, rx) = mpsc::channel(capacity.max(1));
-        let task = tokio::spawn(write_batches(store, rx, retention, stop));
+        let rt = tokio::runtime::Handle::current();
+        let (done, finished) = oneshot::channel::<()>();
+        std::thread::Builder::new()
+            .name(WRITER_THREAD.into())
+            .spawn(move || {
+                lower_priority();
+                write_batches(store, rx, retention, stop, rt);
+                let _ = done.send(());
+            })
+            .expect("cannot start the decision log's writer thread");
+        let task = tokio::spawn(async move {
+            let _ = finished.await;
+        });
         (DecisionLog { tx }, task)
     }
 
@@ -48,45 +69,63 @@ impl DecisionLog {
     }
 }
 
-async fn write_batches(
+/// Lowers the calling thread's CPU priority to [`WRITER_NICE`] (Linux's nice is per thread; raising a
+/// nice value needs no privilege). Elsewhere the writer keeps the process's priority.
+fn lower_priority() {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: setpriority reads no memory of ours; `who` 0 is the calling thread.
+        let rc = unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, WRITER_NICE) };
+        if rc != 0 {
+            tracing::warn!(error = %std::io::Error::last_os_error(),
+                "cannot lower the decision log writer's priority");
+        }
+    }
+}
+
+fn write_batches(
     store: Store,
     mut rx: mpsc::Receiver<DecisionRow>,
     retention: Duration,
-    mut stop: watch::Receiver<bool>,
+    stop: watch::Receiver<bool>,
+    rt: tokio::runtime::Handle,
 ) {
+    let mut appender = Appender::open(&store, rt.clone()).unwrap_or_else(|e| {
+        tracing::warn!(error = %e, "decision log: own SQLite connection refused; appending through the pool");
+        Appender::Store(store.clone(), rt.clone())
+    });
     let mut batch = Vec::with_capacity(BATCH);
-    let mut flush = tokio::time::interval(FLUSH_EVERY);
-    flush.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    let mut expire = tokio::time::interval(EXPIRE_EVERY);
+    let mut next_expire = Instant::now();
     loop {
-        tokio::select! {
-            _ = flush.tick() => {
-                if !drain(&store, &mut rx, &mut batch).await {
-                    return; // every sender is gone and the queue is empty
+        // A dropped sender counts as a stop, like `shutdown::wait`.
+        if *stop.borrow() || stop.has_changed().is_err() {
+            // What was queued before the stop is still written; later records are dropped (counted).
+            rx.close();
+            drain(&mut appender, &mut rx, &mut batch);
+            return;
+        }
+        if Instant::now() >= next_expire {
+            next_expire += EXPIRE_EVERY;
+            let before = chrono::Utc::now().timestamp_millis() - retention.as_millis() as i64;
+            match rt.block_on(store.expire_decisions(before)) {
+                Ok(n) if n > 0 => {
+                    tracing::debug!(deleted = n, "decisions past the retention deleted")
                 }
-            }
-            _ = expire.tick() => {
-                let before = chrono::Utc::now().timestamp_millis() - retention.as_millis() as i64;
-                match store.expire_decisions(before).await {
-                    Ok(n) if n > 0 => tracing::debug!(deleted = n, "decisions past the retention deleted"),
-                    Ok(_) => {}
-                    Err(e) => tracing::warn!(error = %e, "cannot delete old decisions"),
-                }
-            }
-            _ = shutdown::wait(&mut stop) => {
-                // What was queued before the stop is still written; later records are dropped (counted).
-                rx.close();
-                drain(&store, &mut rx, &mut batch).await;
-                return;
+                Ok(_) => {}
+                Err(e) => tracing::warn!(error = %e, "cannot delete old decisions"),
             }
         }
+        if !drain(&mut appender, &mut rx, &mut batch) {
+            return; // every sender is gone and the queue is empty
+        }
+        std::thread::sleep(FLUSH_EVERY);
     }
 }
 
 /// Appends everything queued now, [`BATCH`] rows at a time, without waiting for more; false once the
 /// queue is closed and empty.
-async fn drain(
-    store: &Store,
+fn drain(
+    appender: &mut Appender,
     rx: &mut mpsc::Receiver<DecisionRow>,
     batch: &mut Vec<DecisionRow>,
 ) -> bool {
@@ -96,7 +135,7 @@ async fn drain(
                 Ok(row) => batch.push(row),
                 Err(mpsc::error::TryRecvError::Empty) => break,
                 Err(mpsc::error::TryRecvError::Disconnected) => {
-                    write(store, batch).await;
+                    write(appender, batch);
                     return false;
                 }
             }
@@ -105,7 +144,7 @@ async fn drain(
             return true;
         }
         let full = batch.len() == BATCH;
-        write(store, batch).await;
+        write(appender, batch);
         if !full {
             return true;
         }
@@ -113,8 +152,11 @@ async fn drain(
 }
 
 /// Appends `batch` and empties it; a failed append is dropped and counted (the log never holds up serving).
-async fn write(store: &Store, batch: &mut Vec<DecisionRow>) {
-    match store.append_decisions(batch).await {
+fn write(appender: &mut Appender, batch: &mut Vec<DecisionRow>) {
+    if batch.is_empty() {
+        return;
+    }
+    match appender.append(batch) {
         Ok(()) => metrics::decisions_logged(batch.len()),
         Err(e) => {
             tracing::warn!(error = %e, rows = batch.len(), "cannot append decisions; dropped");
@@ -212,4 +254,75 @@ pub fn export(
         }
     }
     Ok(rows.len())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(i: i64) -> DecisionRow {
+        DecisionRow {
+            decided_at_ms: 1_000 + i,
+            request_id: format!("r{i}"),
+            state_index: 0,
+            vehicle_id: None,
+            cell: 3,
+            slot: 10,
+            day: 1,
+            feature_source: "live".into(),
+            features_missing: 0,
+            features_stale: 0,
+            model_name: "m".into(),
+            model_version: "v1".into(),
+            probs: [0.1; cac_core::action::NUM_ACTIONS],
+            action: 0,
+            sampled: false,
+            propensity: 0.1,
+            shadow: None,
+        }
+    }
+
+    /// The nice values of this process's threads called [`WRITER_THREAD`] (Linux's /proc).
+    #[cfg(target_os = "linux")]
+    fn writer_nice_values() -> Vec<i32> {
+        std::fs::read_dir("/proc/self/task")
+            .unwrap()
+            .filter_map(|t| {
+                let dir = t.ok()?.path();
+                let comm = std::fs::read_to_string(dir.join("comm")).ok()?;
+                (comm.trim() == WRITER_THREAD).then_some(())?;
+                let stat = std::fs::read_to_string(dir.join("stat")).ok()?;
+                // Fields after the parenthesised name: state is field 3, nice field 19.
+                let after = stat.rsplit_once(')')?.1;
+                after.split_whitespace().nth(16)?.parse().ok()
+            })
+            .collect()
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn the_writer_thread_yields_to_serving_and_writes_every_queued_row_before_it_stops() {
+        let dir = tempfile::tempdir().unwrap();
+        let url = format!("sqlite://{}", dir.path().join("d.sqlite").display());
+        let store = Store::connect(&url).await.unwrap();
+        let (stop, stop_rx) = watch::channel(false);
+        let (log, task) =
+            DecisionLog::start(store.clone(), 10_000, Duration::from_secs(3600), stop_rx);
+        for i in 0..5_000 {
+            log.record(row(i));
+        }
+        #[cfg(target_os = "linux")]
+        assert!(
+            writer_nice_values().contains(&WRITER_NICE),
+            "{:?}",
+            writer_nice_values()
+        );
+        stop.send(true).unwrap();
+        tokio::time::timeout(Duration::from_secs(10), task)
+            .await
+            .expect("the writer stops")
+            .unwrap();
+        let rows = store.decisions_between(0, i64::MAX).await.unwrap();
+        assert_eq!(rows.len(), 5_000);
+        assert_eq!(rows[4_999], row(4_999));
+    }
 }

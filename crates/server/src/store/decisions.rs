@@ -1,5 +1,5 @@
 //! The decision log's table (migration 0003): batched appends (COPY on PostgreSQL, multi-row INSERT on
-//! SQLite), reads in time order for export, and deletion by age.
+//! SQLite; [`Appender`], the log writer's own connection), reads in time order for export, and deletion by age.
 use futures::TryStreamExt;
 use sqlx::postgres::PgPoolCopyExt;
 use sqlx::Row;
@@ -125,6 +125,88 @@ fn copy_csv(rows: &[DecisionRow]) -> String {
         out.push('\n');
     }
     out
+}
+
+/// What the decision log's writer appends through, on its own thread (`crate::decisions`).
+pub enum Appender {
+    /// A file-backed SQLite store: the writer's own rusqlite connection and one cached single-row INSERT.
+    /// sqlx boxes, copies and re-binds every argument on its worker thread; at 36 arguments a row that was
+    /// ~13 us of CPU per row against ~9 us here (BENCHMARKS.md, twelfth session), and all of it now runs on
+    /// the writer's thread, none on the request workers.
+    Sqlite(rusqlite::Connection),
+    /// Any other store (PostgreSQL's COPY, an in-memory SQLite): the store's own append, run on `rt`.
+    Store(Store, tokio::runtime::Handle),
+}
+
+impl Appender {
+    /// The appender for `store`; `rt` runs the async appends of [`Appender::Store`].
+    pub fn open(store: &Store, rt: tokio::runtime::Handle) -> Result<Appender, StoreError> {
+        if let Store::Sqlite(pool) = store {
+            let path = pool.connect_options().get_filename().to_path_buf();
+            if path.is_file() {
+                let conn = rusqlite::Connection::open(&path)?;
+                // The same settings as the pool's connections (journal_mode=WAL is the file's own).
+                conn.busy_timeout(std::time::Duration::from_secs(5))?;
+                conn.pragma_update(None, "synchronous", "NORMAL")?;
+                return Ok(Appender::Sqlite(conn));
+            }
+        }
+        Ok(Appender::Store(store.clone(), rt))
+    }
+
+    /// Appends `rows` in one transaction (SQLite) or one COPY (PostgreSQL).
+    pub fn append(&mut self, rows: &[DecisionRow]) -> Result<(), StoreError> {
+        match self {
+            Appender::Store(store, rt) => rt.block_on(store.append_decisions(rows)),
+            Appender::Sqlite(conn) => {
+                // IMMEDIATE: take the write lock at the start, so a concurrent ingest waits (busy_timeout)
+                // instead of failing the upgrade half-way.
+                let tx =
+                    conn.transaction_with_behavior(rusqlite::TransactionBehavior::Immediate)?;
+                {
+                    let mut insert = tx.prepare_cached(sqlite_insert(1))?;
+                    for r in rows {
+                        bind_row(&mut insert, r)?;
+                        insert.raw_execute()?;
+                    }
+                }
+                tx.commit()?;
+                Ok(())
+            }
+        }
+    }
+}
+
+/// Binds `r` to the single-row INSERT, in [`COLUMNS`] order.
+fn bind_row(insert: &mut rusqlite::CachedStatement<'_>, r: &DecisionRow) -> rusqlite::Result<()> {
+    let mut at = 0;
+    let mut bind = |v: &dyn rusqlite::ToSql| {
+        at += 1;
+        insert.raw_bind_parameter(at, v)
+    };
+    bind(&r.decided_at_ms)?;
+    bind(&r.request_id)?;
+    bind(&r.state_index)?;
+    bind(&r.vehicle_id)?;
+    bind(&r.cell)?;
+    bind(&r.slot)?;
+    bind(&r.day)?;
+    bind(&r.feature_source)?;
+    bind(&r.features_missing)?;
+    bind(&r.features_stale)?;
+    bind(&r.model_name)?;
+    bind(&r.model_version)?;
+    for p in r.probs {
+        bind(&(p as f64))?;
+    }
+    bind(&r.action)?;
+    bind(&r.sampled)?;
+    bind(&(r.propensity as f64))?;
+    bind(&r.shadow.as_ref().map(|s| s.model_version.as_str()))?;
+    for i in 0..NUM_ACTIONS {
+        bind(&r.shadow.as_ref().map(|s| s.probs[i] as f64))?;
+    }
+    Ok(())
 }
 
 /// A row of [`Store::decisions_between`]'s query as a [`DecisionRow`] (a macro: the same code for either
@@ -339,6 +421,39 @@ mod tests {
         assert_eq!(sizes, vec![128, 128, 32, 8, 4]);
         assert_eq!(sqlite_insert(2).matches('(').count(), 1 + 2);
         assert_eq!(sqlite_insert(1).matches('?').count(), 36);
+    }
+
+    #[test]
+    fn the_sqlite_appender_writes_what_the_store_reads_back() {
+        let rt = tokio::runtime::Runtime::new().unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let url = format!("sqlite://{}", dir.path().join("d.sqlite").display());
+        let store = rt.block_on(Store::connect(&url)).unwrap();
+        let mut appender = Appender::open(&store, rt.handle().clone()).unwrap();
+        assert!(matches!(appender, Appender::Sqlite(_)));
+        let mut shadowed = row(20, "b\"'", Some("taxi,7"));
+        shadowed.shadow = Some(ShadowRow {
+            model_version: "v2".into(),
+            probs: [0.0, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.25, 0.25],
+        });
+        let rows: Vec<DecisionRow> = std::iter::once(shadowed)
+            .chain((0..300).map(|i| row(21 + i, "c", None)))
+            .collect();
+        appender.append(&rows).unwrap();
+        assert_eq!(rt.block_on(store.decisions_between(0, 1000)).unwrap(), rows);
+    }
+
+    #[test]
+    fn an_in_memory_store_is_appended_through_the_pool() {
+        let rt = tokio::runtime::Runtime::new().unwrap();
+        let store = rt.block_on(Store::connect("sqlite::memory:")).unwrap();
+        let mut appender = Appender::open(&store, rt.handle().clone()).unwrap();
+        assert!(matches!(appender, Appender::Store(..)));
+        appender.append(&[row(5, "a", None)]).unwrap();
+        assert_eq!(
+            rt.block_on(store.decisions_between(0, 10)).unwrap().len(),
+            1
+        );
     }
 
     #[tokio::test]

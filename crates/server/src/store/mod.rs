@@ -61,6 +61,9 @@ pub enum StoreError {
     },
     #[error("traffic store query failed: {0}")]
     Query(#[from] sqlx::Error),
+    /// The decision log's own SQLite connection (`decisions::Appender`).
+    #[error("decision log append failed: {0}")]
+    Append(#[from] rusqlite::Error),
     #[error("{0}")]
     Invalid(String),
     /// A published version or deployment that is not there.
