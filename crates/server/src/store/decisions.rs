@@ -87,31 +87,54 @@ fn sqlite_chunks(mut rows: &[DecisionRow]) -> impl Iterator<Item = &[DecisionRow
 fn csv_text(out: &mut String, v: Option<&str>) {
     if let Some(s) = v {
         out.push('"');
-        out.push_str(&s.replace('"', "\"\""));
+        if s.contains('"') {
+            out.push_str(&s.replace('"', "\"\""));
+        } else {
+            out.push_str(s);
+        }
         out.push('"');
     }
 }
 
-/// The rows as COPY ... (FORMAT csv) input.
+/// The rows as COPY ... (FORMAT csv) input. Numbers go through `itoa` / `ryu` (the shortest text that reads
+/// back as the same f32): with `core::fmt` the encoding was ~6 us of the writer's CPU per row, most of it
+/// in float formatting (BENCHMARKS.md, twelfth session).
 fn copy_csv(rows: &[DecisionRow]) -> String {
-    use std::fmt::Write;
-    let mut out = String::with_capacity(rows.len() * 200);
+    let mut ints = itoa::Buffer::new();
+    let mut floats = ryu::Buffer::new();
+    let mut out = String::with_capacity(rows.len() * 240);
     for r in rows {
-        write!(out, "{},", r.decided_at_ms).unwrap();
+        let mut int = |out: &mut String, v: i64| out.push_str(ints.format(v));
+        int(&mut out, r.decided_at_ms);
+        out.push(',');
         csv_text(&mut out, Some(&r.request_id));
-        write!(out, ",{},", r.state_index).unwrap();
+        out.push(',');
+        int(&mut out, r.state_index.into());
+        out.push(',');
         csv_text(&mut out, r.vehicle_id.as_deref());
-        write!(out, ",{},{},{},", r.cell, r.slot, r.day).unwrap();
+        for v in [r.cell, r.slot, r.day] {
+            out.push(',');
+            int(&mut out, v.into());
+        }
+        out.push(',');
         csv_text(&mut out, Some(&r.feature_source));
-        write!(out, ",{},{},", r.features_missing, r.features_stale).unwrap();
+        for v in [r.features_missing, r.features_stale] {
+            out.push(',');
+            int(&mut out, v.into());
+        }
+        out.push(',');
         csv_text(&mut out, Some(&r.model_name));
         out.push(',');
         csv_text(&mut out, Some(&r.model_version));
         for p in r.probs {
-            // `{:?}` writes the shortest text that reads back as the same f32.
-            write!(out, ",{p:?}").unwrap();
+            out.push(',');
+            out.push_str(floats.format(p));
         }
-        write!(out, ",{},{},{:?},", r.action, r.sampled, r.propensity).unwrap();
+        out.push(',');
+        int(&mut out, r.action.into());
+        out.push_str(if r.sampled { ",true," } else { ",false," });
+        out.push_str(floats.format(r.propensity));
+        out.push(',');
         csv_text(
             &mut out,
             r.shadow.as_ref().map(|s| s.model_version.as_str()),
@@ -119,7 +142,7 @@ fn copy_csv(rows: &[DecisionRow]) -> String {
         for i in 0..NUM_ACTIONS {
             out.push(',');
             if let Some(s) = &r.shadow {
-                write!(out, "{:?}", s.probs[i]).unwrap();
+                out.push_str(floats.format(s.probs[i]));
             }
         }
         out.push('\n');
@@ -412,6 +435,19 @@ mod tests {
             "{csv}"
         );
         assert!(csv.ends_with(",1,true,0.2,,,,,,,,,,,\n"), "{csv}");
+        let mut shadowed = row(-7, "b", Some("taxi"));
+        shadowed.sampled = false;
+        shadowed.probs[9] = 1e-7;
+        shadowed.shadow = Some(ShadowRow {
+            model_version: "v2".into(),
+            probs: [0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.25, 0.25],
+        });
+        let csv = copy_csv(&[shadowed]);
+        assert!(csv.starts_with("-7,\"b\",0,\"taxi\",17,96,0,"), "{csv}");
+        assert!(
+            csv.ends_with(",1e-7,1,false,0.2,\"v2\",0.5,0.0,0.0,0.0,0.0,0.0,0.0,0.0,0.25,0.25\n"),
+            "{csv}"
+        );
     }
 
     #[test]
