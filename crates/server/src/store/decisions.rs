@@ -45,6 +45,47 @@ const COLUMNS: &str = "decided_at_ms, request_id, state_index, vehicle_id, cell,
      features_missing, features_stale, model_name, model_version, p0, p1, p2, p3, p4, p5, p6, p7, p8, p9, \
      action, sampled, propensity, shadow_model_version, s0, s1, s2, s3, s4, s5, s6, s7, s8, s9";
 
+/// One column's value of a [`DecisionRow`].
+enum Value<'a> {
+    Int(i64),
+    /// Kept as f32: the COPY text is the shortest one that reads back as the same f32.
+    Real(Option<f32>),
+    Text(Option<&'a str>),
+    Bool(bool),
+}
+
+impl DecisionRow {
+    /// The row's values in [`COLUMNS`] order: the one place that order is written, read by the three
+    /// encoders (COPY text, sqlx's bindings, rusqlite's bindings).
+    fn values(&self) -> impl Iterator<Item = Value<'_>> {
+        use Value::*;
+        let shadow = self.shadow.as_ref();
+        [
+            Int(self.decided_at_ms),
+            Text(Some(&self.request_id)),
+            Int(self.state_index.into()),
+            Text(self.vehicle_id.as_deref()),
+            Int(self.cell.into()),
+            Int(self.slot.into()),
+            Int(self.day.into()),
+            Text(Some(&self.feature_source)),
+            Int(self.features_missing.into()),
+            Int(self.features_stale.into()),
+            Text(Some(&self.model_name)),
+            Text(Some(&self.model_version)),
+        ]
+        .into_iter()
+        .chain(self.probs.iter().map(|&p| Real(Some(p))))
+        .chain([
+            Int(self.action.into()),
+            Bool(self.sampled),
+            Real(Some(self.propensity)),
+            Text(shadow.map(|s| s.model_version.as_str())),
+        ])
+        .chain((0..NUM_ACTIONS).map(move |i| Real(shadow.map(|s| s.probs[i]))))
+    }
+}
+
 /// Rows per SQLite INSERT: a batch is cut into statements of 128, 64, 32, ... 1 rows, so there are only
 /// eight distinct statements, each prepared once and then taken from the connection's statement cache
 /// (preparing a fresh multi-row INSERT per batch was ~40 % of the log's cost). 128 x 36 parameters stays
@@ -104,45 +145,15 @@ fn copy_csv(rows: &[DecisionRow]) -> String {
     let mut floats = ryu::Buffer::new();
     let mut out = String::with_capacity(rows.len() * 240);
     for r in rows {
-        let mut int = |out: &mut String, v: i64| out.push_str(ints.format(v));
-        int(&mut out, r.decided_at_ms);
-        out.push(',');
-        csv_text(&mut out, Some(&r.request_id));
-        out.push(',');
-        int(&mut out, r.state_index.into());
-        out.push(',');
-        csv_text(&mut out, r.vehicle_id.as_deref());
-        for v in [r.cell, r.slot, r.day] {
-            out.push(',');
-            int(&mut out, v.into());
-        }
-        out.push(',');
-        csv_text(&mut out, Some(&r.feature_source));
-        for v in [r.features_missing, r.features_stale] {
-            out.push(',');
-            int(&mut out, v.into());
-        }
-        out.push(',');
-        csv_text(&mut out, Some(&r.model_name));
-        out.push(',');
-        csv_text(&mut out, Some(&r.model_version));
-        for p in r.probs {
-            out.push(',');
-            out.push_str(floats.format(p));
-        }
-        out.push(',');
-        int(&mut out, r.action.into());
-        out.push_str(if r.sampled { ",true," } else { ",false," });
-        out.push_str(floats.format(r.propensity));
-        out.push(',');
-        csv_text(
-            &mut out,
-            r.shadow.as_ref().map(|s| s.model_version.as_str()),
-        );
-        for i in 0..NUM_ACTIONS {
-            out.push(',');
-            if let Some(s) = &r.shadow {
-                out.push_str(floats.format(s.probs[i]));
+        for (i, v) in r.values().enumerate() {
+            if i > 0 {
+                out.push(',');
+            }
+            match v {
+                Value::Int(n) => out.push_str(ints.format(n)),
+                Value::Real(x) => out.push_str(x.map_or("", |x| floats.format(x))),
+                Value::Text(t) => csv_text(&mut out, t),
+                Value::Bool(b) => out.push_str(if b { "true" } else { "false" }),
             }
         }
         out.push('\n');
@@ -200,34 +211,16 @@ impl Appender {
     }
 }
 
-/// Binds `r` to the single-row INSERT, in [`COLUMNS`] order.
+/// Binds `r` to the single-row INSERT.
 fn bind_row(insert: &mut rusqlite::CachedStatement<'_>, r: &DecisionRow) -> rusqlite::Result<()> {
-    let mut at = 0;
-    let mut bind = |v: &dyn rusqlite::ToSql| {
-        at += 1;
-        insert.raw_bind_parameter(at, v)
-    };
-    bind(&r.decided_at_ms)?;
-    bind(&r.request_id)?;
-    bind(&r.state_index)?;
-    bind(&r.vehicle_id)?;
-    bind(&r.cell)?;
-    bind(&r.slot)?;
-    bind(&r.day)?;
-    bind(&r.feature_source)?;
-    bind(&r.features_missing)?;
-    bind(&r.features_stale)?;
-    bind(&r.model_name)?;
-    bind(&r.model_version)?;
-    for p in r.probs {
-        bind(&(p as f64))?;
-    }
-    bind(&r.action)?;
-    bind(&r.sampled)?;
-    bind(&(r.propensity as f64))?;
-    bind(&r.shadow.as_ref().map(|s| s.model_version.as_str()))?;
-    for i in 0..NUM_ACTIONS {
-        bind(&r.shadow.as_ref().map(|s| s.probs[i] as f64))?;
+    for (i, v) in r.values().enumerate() {
+        let at = i + 1;
+        match v {
+            Value::Int(n) => insert.raw_bind_parameter(at, n)?,
+            Value::Real(x) => insert.raw_bind_parameter(at, x.map(f64::from))?,
+            Value::Text(t) => insert.raw_bind_parameter(at, t)?,
+            Value::Bool(b) => insert.raw_bind_parameter(at, b)?,
+        }
     }
     Ok(())
 }
@@ -299,32 +292,14 @@ impl Store {
                 let mut tx = pool.begin().await?;
                 for chunk in sqlite_chunks(rows) {
                     let mut q = sqlx::query(sqlite_insert(chunk.len()));
-                    for r in chunk {
+                    for v in chunk.iter().flat_map(DecisionRow::values) {
                         // Borrowed text: the rows outlive the statement, nothing is copied to bind.
-                        q = q
-                            .bind(r.decided_at_ms)
-                            .bind(r.request_id.as_str())
-                            .bind(r.state_index as i64)
-                            .bind(r.vehicle_id.as_deref())
-                            .bind(r.cell as i64)
-                            .bind(r.slot as i64)
-                            .bind(r.day as i64)
-                            .bind(r.feature_source.as_str())
-                            .bind(r.features_missing as i64)
-                            .bind(r.features_stale as i64)
-                            .bind(r.model_name.as_str())
-                            .bind(r.model_version.as_str());
-                        for p in r.probs {
-                            q = q.bind(p as f64);
-                        }
-                        q = q
-                            .bind(r.action as i64)
-                            .bind(r.sampled)
-                            .bind(r.propensity as f64)
-                            .bind(r.shadow.as_ref().map(|s| s.model_version.as_str()));
-                        for i in 0..NUM_ACTIONS {
-                            q = q.bind(r.shadow.as_ref().map(|s| s.probs[i] as f64));
-                        }
+                        q = match v {
+                            Value::Int(n) => q.bind(n),
+                            Value::Real(x) => q.bind(x.map(f64::from)),
+                            Value::Text(t) => q.bind(t),
+                            Value::Bool(b) => q.bind(b),
+                        };
                     }
                     q.execute(&mut *tx).await?;
                 }
@@ -425,6 +400,14 @@ mod tests {
             propensity: 0.2,
             shadow: None,
         }
+    }
+
+    #[test]
+    fn a_row_has_one_value_per_column() {
+        assert_eq!(
+            row(1, "a", None).values().count(),
+            COLUMNS.split(',').count()
+        );
     }
 
     #[test]
