@@ -17,8 +17,8 @@ use tower::ServiceExt;
 use cac_serve::city::{Cell, City};
 use cac_serve::features::FEATURE_LEN;
 use cac_serve::policy::Policy;
-use cac_serve::serve::core::{ObservationInput, PolicyCore, StateQuery};
-use cac_serve::serve::map::{policy_map, MapTime};
+use cac_serve::serve::control::map::{policy_map, MapTime};
+use cac_serve::serve::serving::core::{ObservationInput, PolicyCore, StateQuery};
 use cac_serve::serve::{ServeConfig, Server};
 
 const MODEL: &str = "models/default";

@@ -23,7 +23,7 @@ def fail(msg):
 
 
 flags = set(re.findall(r'env = "(CAC_[A-Z0-9_]+)"', (ROOT / "crates/server/src/config.rs").read_text()))
-routes = set(re.findall(r'\.add\("get", "([^"]+)"', (ROOT / "crates/server/src/http.rs").read_text()))
+routes = set(re.findall(r'\.add\("get", "([^"]+)"', (ROOT / "crates/server/src/transport/http.rs").read_text()))
 
 kustomization = yaml.safe_load((K8S / "kustomization.yaml").read_text())
 docs = {}

@@ -49,7 +49,10 @@ fn server_mask_and_environments_agree_everywhere() {
         let cell = city.cell_of_id(id);
         let allowed = allowed_actions(city, cell);
         kinds.insert(allowed);
-        assert_eq!(cac_serve::serve::core::action_mask(city, cell).0, allowed);
+        assert_eq!(
+            cac_serve::serve::serving::core::action_mask(city, cell).0,
+            allowed
+        );
         for a in Action::ALL {
             let ok = allowed[a.index()];
             let d = data_env.run(&mut Once(a, false), &[(cell, t)], 0, false)[0].outcome;

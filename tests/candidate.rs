@@ -165,7 +165,7 @@ async fn a_canary_answers_a_sticky_share_of_vehicles() {
         assert_eq!(first, again, "{id} is sticky");
         assert_eq!(
             first == "m/v2",
-            cac_serve::serve::candidate::bucket(&id) < 0.3,
+            cac_serve::serve::serving::candidate::bucket(&id) < 0.3,
             "{id}: the share is the hash's"
         );
         on_canary += (first == "m/v2") as u32;

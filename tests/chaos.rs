@@ -15,7 +15,7 @@ use cac_serve::action::{Action, NUM_ACTIONS};
 use cac_serve::city::Cell;
 use cac_serve::proto::policy_service_client::PolicyServiceClient;
 use cac_serve::proto::ActionRequest;
-use cac_serve::serve::core::action_mask;
+use cac_serve::serve::serving::core::action_mask;
 use cac_serve::serve::store::{LiveRow, Store};
 use proptest::prelude::*;
 use proptest::strategy::ValueTree;

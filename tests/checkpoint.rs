@@ -146,7 +146,7 @@ async fn history_conditioned_checkpoints_are_refused_for_serving() {
         matches!(err, CheckpointError::HistoryConditioned { .. }),
         "{err}"
     );
-    let err = cac_serve::serve::models::load_checkpoint(path.clone(), 2, Device::Cpu)
+    let err = cac_serve::serve::serving::models::load_checkpoint(path.clone(), 2, Device::Cpu)
         .await
         .err()
         .unwrap();

@@ -179,7 +179,7 @@ async fn check_log(s: &common::TestServer, url: &str) {
     let mut reader = csv::Reader::from_path(&csv).unwrap();
     assert_eq!(
         reader.headers().unwrap().iter().collect::<Vec<_>>(),
-        cac_serve::serve::decisions::csv_header()
+        cac_serve::serve::serving::decisions::csv_header()
     );
     let records: Vec<csv::StringRecord> = reader.records().map(Result::unwrap).collect();
     assert_eq!(records.len(), rows.len());

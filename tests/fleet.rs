@@ -336,7 +336,8 @@ async fn three_replicas_on_postgres_roll_out_together() {
 
     // A corrupt published version is refused everywhere; v2 keeps serving.
     let store = cac_serve::serve::store::Store::connect(&url).await.unwrap();
-    let v3 = cac_serve::serve::fleet::read_for_publish(&src.path().join("m/v3"), "test").unwrap();
+    let v3 = cac_serve::serve::control::fleet::read_for_publish(&src.path().join("m/v3"), "test")
+        .unwrap();
     store.publish(&v3).await.unwrap();
     corrupt_published(&store, "v3").await;
     let (st, d) = admin_json(

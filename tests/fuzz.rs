@@ -10,9 +10,9 @@ use std::sync::OnceLock;
 
 use cac_serve::city::{Cell, City};
 use cac_serve::prepare::reader::{parse_chunk, Columns, ParseCtx};
-use cac_serve::serve::core::locate;
-use cac_serve::serve::grpc::{observations_of, query_of};
-use cac_serve::serve::http::{ActionRequest, ActionsRequest, TrafficBatch};
+use cac_serve::serve::serving::core::locate;
+use cac_serve::serve::transport::grpc::{observations_of, query_of};
+use cac_serve::serve::transport::http::{ActionRequest, ActionsRequest, TrafficBatch};
 use cac_serve::{checkpoint, policy::Policy, proto as pb};
 use proptest::prelude::*;
 use proptest::strategy::ValueTree;
@@ -20,7 +20,7 @@ use prost::Message;
 use serde_json::{json, Value};
 
 /// What `locate` accepted lies on the grid.
-fn check_located(city: &City, q: &cac_serve::serve::core::StateQuery) {
+fn check_located(city: &City, q: &cac_serve::serve::serving::core::StateQuery) {
     if let Ok((cell, _)) = locate(city, q) {
         assert!(cell.row < city.rows && cell.col < city.cols, "{cell:?}");
     }

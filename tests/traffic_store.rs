@@ -9,7 +9,7 @@ use cac_serve::city::{Cell, TimeSlot};
 use cac_serve::dataset::{Split, TrafficTable};
 use cac_serve::features::{build_raw, FEATURE_LEN};
 use cac_serve::policy::Policy;
-use cac_serve::serve::core::{action_mask, StateQuery};
+use cac_serve::serve::serving::core::{action_mask, StateQuery};
 use cac_serve::serve::store::{LiveRow, ProfileRow, Store};
 use chrono::{DateTime, TimeZone, Utc};
 use serde_json::{json, Value};
@@ -101,7 +101,7 @@ async fn no_skew(s: &common::TestServer, data: &std::path::Path) {
 async fn eventually_profile(
     s: &common::TestServer,
     q: &StateQuery,
-) -> (Vec<f32>, cac_serve::serve::core::FeatureReport) {
+) -> (Vec<f32>, cac_serve::serve::serving::core::FeatureReport) {
     common::eventually(|| async {
         let (f, r) = s.core().raw_features(q).unwrap();
         (s.core().traffic().snapshot().profile().version > 0).then_some((f, r))

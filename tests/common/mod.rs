@@ -150,7 +150,7 @@ impl TestServer {
     pub fn handle(&self) -> &cac_serve::serve::ServerHandle {
         self.handle.as_ref().unwrap()
     }
-    pub fn core(&self) -> &std::sync::Arc<cac_serve::serve::core::PolicyCore> {
+    pub fn core(&self) -> &std::sync::Arc<cac_serve::serve::serving::core::PolicyCore> {
         &self.handle().core
     }
     pub fn models(&self) -> PathBuf {

@@ -65,7 +65,7 @@ pub struct ExportArgs {
     out: PathBuf,
     /// Default: csv for a `.csv` file, JSON lines otherwise.
     #[arg(long, value_enum)]
-    format: Option<crate::decisions::ExportFormat>,
+    format: Option<crate::serving::decisions::ExportFormat>,
 }
 
 #[derive(clap::Args, Debug)]
@@ -157,7 +157,7 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Some(Command::Publish(args)) => {
             let dir = cac_core::checkpoint::resolve(&args.from)?;
-            let v = crate::fleet::read_for_publish(&dir, &args.by)?;
+            let v = crate::control::fleet::read_for_publish(&dir, &args.by)?;
             let store = Store::connect(&args.database_url).await?;
             let new = store.publish(&v).await?;
             tracing::info!(name = %v.name, version = %v.version, files = v.files.len(), new,
@@ -183,7 +183,7 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Some(Command::Decisions(DecisionsCommand::Export(args))) => {
-            use crate::decisions::{export, ExportFormat};
+            use crate::serving::decisions::{export, ExportFormat};
             let store = Store::connect(&args.database_url).await?;
             let until = args.until.map_or_else(
                 || chrono::Utc::now().timestamp_millis(),

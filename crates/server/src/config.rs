@@ -4,7 +4,7 @@ use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::time::Duration;
 
-use crate::auth::{Secret, MIN_SECRET_LEN};
+use crate::ops::auth::{Secret, MIN_SECRET_LEN};
 
 /// `cac-server [serve]` flags. [`ServeConfig::default`] equals the command line with no flags and no env.
 #[derive(clap::Args, Debug, Clone, PartialEq)]

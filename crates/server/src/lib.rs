@@ -1,37 +1,30 @@
-//! The policy server (docs/design.md). One core ([`core::PolicyCore`]) serves the HTTP ([`http`]), gRPC
-//! ([`grpc`]) and admin ([`admin`]) adapters; an inference thread ([`inference`]) owns the models and batches
-//! requests; features come from an in-memory snapshot ([`snapshot`]) of the traffic store ([`store`]).
-//! The operator console ([`console`]) draws the policy's [`map`] and serving [`stats`] on the admin listener.
-//! [`server::Server::start`] wires it all from a [`config::ServeConfig`].
-pub mod admin;
-pub mod api;
-pub mod auth;
-pub mod bounds;
-pub mod candidate;
+//! The policy server (docs/design.md), in folders by layer, each importing only the layers below it
+//! (`scripts/check-layers.py` enforces the order):
+//!
+//! 1. [`ops`]: metrics, credentials, shutdown, listener limits: process plumbing.
+//! 2. [`store`]: the traffic store, model versions, deployments and the decision log's tables (sqlx).
+//! 3. [`features`]: the in-memory traffic snapshot the request path reads, its disk copy and bounds.
+//! 4. [`serving`]: the one request core ([`serving::core::PolicyCore`]), inference, models, ingestion and
+//!    the decision log.
+//! 5. [`transport`]: the HTTP ([`transport::http`]) and gRPC ([`transport::grpc`]) adapters.
+//! 6. [`control`]: the admin listener, the fleet follower and the operator console.
+//! 7. The wiring at the top: [`openapi`], [`config`], [`server::Server::start`] and the [`cli`].
+pub mod ops;
+
+pub mod store;
+
+pub mod features;
+
+pub mod serving;
+
+pub mod transport;
+
+pub mod control;
+
 pub mod cli;
 pub mod config;
-pub mod console;
-pub mod core;
-pub mod decisions;
-pub mod error;
-pub mod fleet;
-pub mod grpc;
-pub mod grpc_metrics;
-pub mod http;
-pub mod inference;
-pub mod ingest;
-pub mod listen;
-pub mod map;
-pub mod metrics;
-pub mod models;
 pub mod openapi;
-pub mod persist;
 pub mod server;
-pub mod shutdown;
-pub mod snapshot;
-pub mod stats;
-pub mod store;
-pub mod types;
 
 /// Generated gRPC types and services of `proto/cac/v1/policy.proto`.
 pub mod proto {

@@ -12,10 +12,11 @@ use serde_json::{json, Value};
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 
-use crate::api::RouteTable;
-use crate::bounds::{MAX_SPEED_KMH, MAX_WAIT_MINUTES};
-use crate::core::PolicyCore;
-use crate::{admin, console, http};
+use crate::control::{admin, console};
+use crate::features::bounds::{MAX_SPEED_KMH, MAX_WAIT_MINUTES};
+use crate::serving::core::PolicyCore;
+use crate::transport::api::RouteTable;
+use crate::transport::http;
 use cac_core::city::City;
 
 struct BearerAuth;

@@ -12,19 +12,22 @@ use tonic::transport::server::TcpIncoming;
 use tonic_health::ServingStatus;
 
 use crate::config::ServeConfig;
-use crate::core::{CoreOptions, PolicyCore};
-use crate::decisions::DecisionLog;
-use crate::fleet::Fleet;
-use crate::grpc::PolicyGrpc;
-use crate::grpc_metrics::GrpcMetricsLayer;
-use crate::inference::{BatchConfig, InferenceHandle};
-use crate::ingest::IngestGate;
-use crate::listen::{self, HttpLimits};
-use crate::models::ModelRegistry;
+use crate::control::admin;
+use crate::control::fleet::Fleet;
+use crate::features::snapshot::TrafficFeed;
+use crate::openapi;
+use crate::ops::listen::{self, HttpLimits};
+use crate::ops::{metrics, shutdown};
 use crate::proto::{self, policy_service_server::PolicyServiceServer};
-use crate::snapshot::TrafficFeed;
+use crate::serving::core::{CoreOptions, PolicyCore};
+use crate::serving::decisions::DecisionLog;
+use crate::serving::inference::{BatchConfig, InferenceHandle};
+use crate::serving::ingest::IngestGate;
+use crate::serving::models::ModelRegistry;
 use crate::store::{redact, Store};
-use crate::{admin, api, http, metrics, openapi, shutdown};
+use crate::transport::grpc::PolicyGrpc;
+use crate::transport::grpc_metrics::GrpcMetricsLayer;
+use crate::transport::{api, http};
 
 pub struct Server;
 
@@ -303,8 +306,8 @@ async fn open_feed(
     };
     let kept = snapshot
         .as_deref()
-        .and_then(crate::persist::read)
-        .map(|k| crate::snapshot::TrafficSnapshot::from_kept(&k, max_age, "disk"));
+        .and_then(crate::features::persist::read)
+        .map(|k| crate::features::snapshot::TrafficSnapshot::from_kept(&k, max_age, "disk"));
     let Some(kept) = kept else {
         return Err(failed);
     };

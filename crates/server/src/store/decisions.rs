@@ -161,7 +161,7 @@ fn copy_csv(rows: &[DecisionRow]) -> String {
     out
 }
 
-/// What the decision log's writer appends through, on its own thread (`crate::decisions`).
+/// What the decision log's writer appends through, on its own thread (`crate::serving::decisions`).
 pub enum Appender {
     /// A file-backed SQLite store: the writer's own rusqlite connection and one cached single-row INSERT.
     /// sqlx boxes, copies and re-binds every argument on its worker thread; at 36 arguments a row that was

@@ -1,7 +1,7 @@
 //! The store (docs/design.md §6), in SQLite (embedded default, WAL) or PostgreSQL: traffic features (a historical
 //! profile per (cell, slot, day) and live observations with event times) and the fleet's shared state ([`fleet`]:
 //! published checkpoints, deployments, heartbeats). Migrations run at connect. The request
-//! path never queries it: [`crate::snapshot`] keeps an in-memory copy.
+//! path never queries it: [`crate::features::snapshot`] keeps an in-memory copy.
 pub mod decisions;
 pub mod fleet;
 pub mod import;

@@ -1,7 +1,7 @@
 //! The one request path behind every adapter (HTTP and gRPC alike): validate a vehicle's state, map it to
 //! (cell, slot, day) with the city of the model that will answer, build its features from the traffic
 //! snapshot, mask impossible moves, infer (the inference module decides inline or batched), and optionally
-//! sample. Traffic ingest and readiness live here too; the model registry ([`crate::models`]) owns the model.
+//! sample. Traffic ingest and readiness live here too; the model registry ([`crate::serving::models`]) owns the model.
 use std::borrow::Cow;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -12,15 +12,15 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::candidate::{self, Candidate, Role};
-use crate::decisions::DecisionLog;
-pub use crate::error::ServeError;
-use crate::inference::{ActiveModel, Inferred, StateInput};
-pub use crate::ingest::ObservationInput;
-use crate::ingest::{self, IngestGate, IngestPermit};
-use crate::metrics;
-use crate::models::ModelRegistry;
-use crate::snapshot::{FeatureSource, TrafficFeed};
+use crate::features::snapshot::{FeatureSource, TrafficFeed};
+use crate::ops::metrics;
+use crate::serving::candidate::{self, Candidate, Role};
+use crate::serving::decisions::DecisionLog;
+pub use crate::serving::error::ServeError;
+use crate::serving::inference::{ActiveModel, Inferred, StateInput};
+pub use crate::serving::ingest::ObservationInput;
+use crate::serving::ingest::{self, IngestGate, IngestPermit};
+use crate::serving::models::ModelRegistry;
 use crate::store::decisions::{DecisionRow, ShadowRow};
 use crate::store::IngestOutcome;
 use cac_core::action::{Action, NUM_ACTIONS};

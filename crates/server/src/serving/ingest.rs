@@ -8,9 +8,9 @@ use std::time::Duration;
 use chrono::{DateTime, Utc};
 use governor::{DefaultDirectRateLimiter, Quota, RateLimiter};
 
-use crate::auth::{Credential, Secret};
-use crate::bounds::TrafficBounds;
-use crate::error::ServeError;
+use crate::features::bounds::TrafficBounds;
+use crate::ops::auth::{Credential, Secret};
+use crate::serving::error::ServeError;
 use crate::store::LiveRow;
 use cac_core::city::City;
 use cac_core::features::TRAFFIC_CHANNELS;

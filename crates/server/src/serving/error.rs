@@ -1,7 +1,7 @@
 //! The request path's one error type, which every adapter maps to its status codes (HTTP in `api`, gRPC in
 //! `grpc`).
-use crate::auth::Refusal;
-use crate::inference::InferenceError;
+use crate::ops::auth::Refusal;
+use crate::serving::inference::InferenceError;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ServeError {

@@ -8,8 +8,8 @@ use std::sync::Arc;
 
 use serde::Serialize;
 
-use crate::inference::ActiveModel;
-use crate::metrics;
+use crate::ops::metrics;
+use crate::serving::inference::ActiveModel;
 use cac_core::action::Action;
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, utoipa::ToSchema)]

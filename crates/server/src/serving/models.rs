@@ -9,9 +9,9 @@ use serde::{Deserialize, Serialize};
 
 use arc_swap::{ArcSwap, ArcSwapOption};
 
-use crate::candidate::{Candidate, Role};
-use crate::inference::{ActiveModel, InferenceHandle};
-use crate::metrics;
+use crate::ops::metrics;
+use crate::serving::candidate::{Candidate, Role};
+use crate::serving::inference::{ActiveModel, InferenceHandle};
 use cac_core::checkpoint::{self, is_plain_file_name, Manifest, LATEST, MANIFEST};
 use cac_core::city::City;
 use cac_core::policy::Policy;
@@ -78,7 +78,7 @@ pub struct ModelRegistry {
     load_lock: tokio::sync::Mutex<()>,
     /// Accept a model whose city differs from the serving one (a server told it serves several cities).
     allow_other_city: bool,
-    /// A shadow or canary beside the live model ([`crate::candidate`]).
+    /// A shadow or canary beside the live model ([`crate::serving::candidate`]).
     candidate: ArcSwapOption<Candidate>,
 }
 

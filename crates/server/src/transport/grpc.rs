@@ -1,5 +1,5 @@
 //! gRPC adapter (tonic) for `cac.v1.PolicyService`: protobuf in, core call, protobuf out. Health and
-//! reflection are added by [`crate::server`], and every call is counted and timed by [`crate::grpc_metrics`].
+//! reflection are added by [`crate::server`], and every call is counted and timed by [`crate::transport::grpc_metrics`].
 use std::num::NonZeroU32;
 use std::pin::Pin;
 use std::sync::Arc;
@@ -11,10 +11,10 @@ use governor::{DefaultDirectRateLimiter, Quota, RateLimiter};
 use tokio::sync::watch;
 use tonic::{Code, Request, Response, Status, Streaming};
 
-use crate::core::{Decision, ObservationInput, PolicyCore, ServeError, StateQuery};
-use crate::metrics;
+use crate::ops::metrics;
+use crate::ops::shutdown;
 use crate::proto as pb;
-use crate::shutdown;
+use crate::serving::core::{Decision, ObservationInput, PolicyCore, ServeError, StateQuery};
 
 /// Messages of one stream in progress at once (their replies still leave in order).
 pub const STREAM_PIPELINE: usize = 16;
@@ -68,7 +68,7 @@ pub fn query_of(m: &pb::ActionRequest) -> Result<StateQuery, ServeError> {
             .map(|d| d.with_timezone(&Utc))
             .map_err(|e| ServeError::bad("timestamp_rfc3339", format!("not RFC 3339: {e}")))?
     } else if m.unix_seconds != 0 {
-        crate::core::time_of_unix("unix_seconds", m.unix_seconds)?
+        crate::serving::core::time_of_unix("unix_seconds", m.unix_seconds)?
     } else {
         return Err(ServeError::bad(
             "unix_seconds",
@@ -123,7 +123,7 @@ pub fn observations_of(
         .iter()
         .enumerate()
         .map(|(i, o)| {
-            let event_time = crate::core::time_of_unix(
+            let event_time = crate::serving::core::time_of_unix(
                 &format!("observations[{i}].event_unix_seconds"),
                 o.event_unix_seconds,
             )?;
@@ -246,7 +246,7 @@ impl pb::policy_service_server::PolicyService for PolicyGrpc {
 
 #[cfg(test)]
 mod tests {
-    use crate::metrics::grpc_code_name;
+    use crate::ops::metrics::grpc_code_name;
     use tonic::Code;
 
     #[test]

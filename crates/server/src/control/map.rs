@@ -1,14 +1,14 @@
 //! The policy map the operator console draws: every cell of the serving city at one time slot, with the
 //! active model's distribution for each accessible cell (all of them in one forward pass), its entropy,
 //! and the traffic the cell's own features come from. The features and masks are built exactly as the
-//! request path builds them ([`crate::core`]), so the map shows what a vehicle there would be told.
+//! request path builds them ([`crate::serving::core`]), so the map shows what a vehicle there would be told.
 use std::time::Instant;
 
 use chrono::Utc;
 use serde::{Deserialize, Serialize};
 
-use crate::core::{action_mask, PolicyCore, ServeError};
-use crate::snapshot::Origin;
+use crate::features::snapshot::Origin;
+use crate::serving::core::{action_mask, PolicyCore, ServeError};
 use cac_core::action::{Action, NUM_ACTIONS};
 use cac_core::city::{Cell, TimeSlot, SLOTS_PER_DAY};
 use cac_core::features::{build_raw, FEATURE_LEN};

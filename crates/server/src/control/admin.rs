@@ -1,6 +1,6 @@
 //! The admin listener: HTTP admin routes and gRPC `cac.v1.AdminService` on one port (HTTP/1 and h2c), all
-//! behind `Authorization: Bearer $CAC_ADMIN_TOKEN` ([`crate::auth`]). Model routes act on this process;
-//! fleet routes (publish, deploy, the fleet view) on the store every replica follows ([`crate::fleet`]).
+//! behind `Authorization: Bearer $CAC_ADMIN_TOKEN` ([`crate::ops::auth`]). Model routes act on this process;
+//! fleet routes (publish, deploy, the fleet view) on the store every replica follows ([`crate::control::fleet`]).
 use std::sync::Arc;
 
 use axum::extract::rejection::JsonRejection;
@@ -12,17 +12,17 @@ use axum::{Json, Router};
 use serde::{Deserialize, Serialize};
 use tonic::Status;
 
-use crate::api::{self, ApiError, RouteTable};
-use crate::auth::{Credential, Secret};
-use crate::candidate::Role;
-use crate::console;
-use crate::core::PolicyCore;
-use crate::fleet::{Fleet, REPLICA_TIMEOUT};
-use crate::grpc_metrics::GrpcMetricsLayer;
-use crate::models::{AdminError, CandidateInfo, ModelInfo, ModelRegistry};
+use crate::control::console;
+use crate::control::fleet::{Fleet, REPLICA_TIMEOUT};
+use crate::ops::auth::{Credential, Secret};
+use crate::ops::stats::StatsWindow;
 use crate::proto as pb;
-use crate::stats::StatsWindow;
+use crate::serving::candidate::Role;
+use crate::serving::core::PolicyCore;
+use crate::serving::models::{AdminError, CandidateInfo, ModelInfo, ModelRegistry};
 use crate::store::fleet::{Deployment, PublishedInfo, ReplicaBeat};
+use crate::transport::api::{self, ApiError, RouteTable};
+use crate::transport::grpc_metrics::GrpcMetricsLayer;
 
 /// What the admin routes act on: this process's models and its part in the fleet, and what the
 /// operator console reads (the request path's core, the window of serving statistics).
@@ -227,7 +227,7 @@ pub struct FleetView {
     (status = 200, body = FleetView), (status = 401, body = api::ErrorBody)))]
 pub async fn fleet_view(State(fleet): State<Arc<Fleet>>) -> Result<Json<FleetView>, ApiError> {
     let store = fleet.store();
-    let internal = |e| ApiError::from(crate::fleet::store_err(e));
+    let internal = |e| ApiError::from(crate::control::fleet::store_err(e));
     let since = chrono::Utc::now().timestamp_millis() - REPLICA_TIMEOUT.as_millis() as i64;
     Ok(Json(FleetView {
         replica_id: fleet.replica_id().to_string(),

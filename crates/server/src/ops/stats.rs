@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use prometheus_parse::{Scrape, Value};
 use serde::Serialize;
 
-use crate::metrics;
+use crate::ops::metrics;
 
 /// How far back the rates and percentiles reach.
 pub const WINDOW: Duration = Duration::from_secs(60);

@@ -10,10 +10,12 @@ use axum::Json;
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
 
-use crate::api::{ApiError, ErrorBody, RouteTable};
-use crate::core::{Decision, ObservationInput, PolicyCore, Readiness, ServeError, StateQuery};
-use crate::metrics;
+use crate::ops::metrics;
+use crate::serving::core::{
+    Decision, ObservationInput, PolicyCore, Readiness, ServeError, StateQuery,
+};
 use crate::store::IngestOutcome;
+use crate::transport::api::{ApiError, ErrorBody, RouteTable};
 
 /// A timestamp as RFC 3339 text or unix seconds (from 1970 to the end of year 9999, as RFC 3339 allows).
 #[derive(Debug, Clone, Deserialize)]
@@ -32,7 +34,7 @@ impl utoipa::PartialSchema for Timestamp {
             .schema_type(Type::Integer)
             .format(Some(SchemaFormat::KnownFormat(KnownFormat::Int64)))
             .minimum(Some(0))
-            .maximum(Some(crate::core::MAX_UNIX_SECONDS))
+            .maximum(Some(crate::serving::core::MAX_UNIX_SECONDS))
             .description(Some("unix seconds"));
         let text = ObjectBuilder::new()
             .schema_type(Type::String)
@@ -47,7 +49,7 @@ impl utoipa::ToSchema for Timestamp {}
 impl Timestamp {
     pub fn to_utc(&self, field: &str) -> Result<DateTime<Utc>, ServeError> {
         match self {
-            Timestamp::Unix(s) => crate::core::time_of_unix(field, *s),
+            Timestamp::Unix(s) => crate::serving::core::time_of_unix(field, *s),
             Timestamp::Text(t) => DateTime::parse_from_rfc3339(t)
                 .map(|d| d.with_timezone(&Utc))
                 .map_err(|e| ServeError::bad(field, format!("not RFC 3339 ({e}): {t:?}"))),
@@ -278,7 +280,7 @@ pub fn routes() -> RouteTable<Arc<PolicyCore>> {
 #[cfg(test)]
 mod tests {
     use super::json_sized;
-    use crate::api::ErrorBody;
+    use crate::transport::api::ErrorBody;
 
     #[tokio::test]
     async fn a_sized_json_reply_is_the_value_as_serde_json_writes_it() {

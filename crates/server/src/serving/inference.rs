@@ -16,7 +16,7 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::{oneshot, Semaphore};
 
-use crate::metrics;
+use crate::ops::metrics;
 use cac_core::action::NUM_ACTIONS;
 use cac_core::city::City;
 use cac_core::features::FEATURE_LEN;
@@ -568,7 +568,7 @@ mod tests {
     use super::*;
 
     async fn handle(config: BatchConfig) -> (InferenceHandle, Arc<ActiveModel>) {
-        let (policy, model) = crate::models::load_checkpoint(
+        let (policy, model) = crate::serving::models::load_checkpoint(
             concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/default").into(),
             1,
             tch::Device::Cpu,

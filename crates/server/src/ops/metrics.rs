@@ -7,7 +7,7 @@ use axum::http::{Method, StatusCode};
 use metrics::{counter, gauge, histogram, Counter, Histogram, SharedString};
 use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
 
-use crate::types::FeatureSource;
+use crate::ops::types::FeatureSource;
 
 static HANDLE: OnceLock<Option<PrometheusHandle>> = OnceLock::new();
 

@@ -15,11 +15,11 @@ use arc_swap::ArcSwap;
 use chrono::Utc;
 use tokio::sync::{watch, Notify};
 
-use crate::bounds::TrafficBounds;
-use crate::metrics;
-use crate::persist::Kept;
+use crate::features::bounds::TrafficBounds;
+use crate::features::persist::Kept;
+use crate::ops::metrics;
+pub use crate::ops::types::FeatureSource;
 use crate::store::{LiveRow, ProfileRow, Store, StoreError};
-pub use crate::types::FeatureSource;
 use cac_core::city::{Cell, TimeSlot};
 use cac_core::features::{Traffic, TrafficLookup};
 
@@ -391,7 +391,7 @@ impl TrafficFeed {
     }
 
     /// Builds the first snapshot from the store; fails when the store cannot be read. With `persist_to`,
-    /// the snapshot is kept there on local disk ([`crate::persist`]).
+    /// the snapshot is kept there on local disk ([`crate::features::persist`]).
     pub async fn start(
         store: Store,
         max_live_age: Duration,
@@ -436,7 +436,7 @@ impl TrafficFeed {
                 profile: snap.profile.rows(),
                 live: snap.live.rows(),
             };
-            crate::persist::write(&path, &kept)
+            crate::features::persist::write(&path, &kept)
         })
         .await;
         match written {

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::{mpsc, oneshot, watch};
 
-use crate::metrics;
+use crate::ops::metrics;
 use crate::store::decisions::{Appender, DecisionRow};
 use crate::store::Store;
 

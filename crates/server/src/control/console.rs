@@ -15,28 +15,28 @@ use serde::Serialize;
 
 use axum::extract::FromRef;
 
-use crate::api::{self, ApiError};
-use crate::core::PolicyCore;
-use crate::map::{self, MapTime, PolicyMap};
-use crate::models::{info_of, CandidateInfo, ModelInfo};
-use crate::stats::{ServingStats, StatsWindow};
+use crate::control::map::{self, MapTime, PolicyMap};
+use crate::ops::stats::{ServingStats, StatsWindow};
+use crate::serving::core::PolicyCore;
+use crate::serving::models::{info_of, CandidateInfo, ModelInfo};
+use crate::transport::api::{self, ApiError};
 
 /// The page and its two files, as `(path, content type, bytes)`.
 const ASSETS: [(&str, &str, &str); 3] = [
     (
         "/admin/",
         "text/html; charset=utf-8",
-        include_str!("../console/index.html"),
+        include_str!("../../console/index.html"),
     ),
     (
         "/admin/console.js",
         "text/javascript; charset=utf-8",
-        include_str!("../console/console.js"),
+        include_str!("../../console/console.js"),
     ),
     (
         "/admin/console.css",
         "text/css; charset=utf-8",
-        include_str!("../console/console.css"),
+        include_str!("../../console/console.css"),
     ),
 ];
 
@@ -95,7 +95,7 @@ pub async fn stats(
 #[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct ConsoleStats {
     pub serving: ServingStats,
-    pub readiness: crate::core::Readiness,
+    pub readiness: crate::serving::core::Readiness,
 }
 
 #[derive(Debug, Clone, Serialize, utoipa::ToSchema)]

@@ -9,10 +9,10 @@ use std::time::Duration;
 
 use tokio::sync::{watch, Notify};
 
-use crate::candidate::Role;
-use crate::core::PolicyCore;
-use crate::models::{plain_name, AdminError, ModelRegistry};
-use crate::shutdown;
+use crate::ops::shutdown;
+use crate::serving::candidate::Role;
+use crate::serving::core::PolicyCore;
+use crate::serving::models::{plain_name, AdminError, ModelRegistry};
 use crate::store::fleet::{
     Deployment, PublishedFile, PublishedVersion, ReplicaBeat, DEPLOYMENTS_CHANNEL,
 };

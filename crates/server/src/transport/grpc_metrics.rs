@@ -8,7 +8,7 @@ use std::time::Instant;
 use http_body::{Body, Frame, SizeHint};
 use tower::{Layer, Service};
 
-use crate::metrics;
+use crate::ops::metrics;
 
 #[derive(Debug, Clone, Copy, Default)]
 pub struct GrpcMetricsLayer;

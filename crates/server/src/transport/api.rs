@@ -16,9 +16,9 @@ use tower::ServiceBuilder;
 use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
 use tower_http::trace::TraceLayer;
 
-use crate::auth::{Credential, Refusal};
-use crate::error::ServeError;
-use crate::metrics;
+use crate::ops::auth::{Credential, Refusal};
+use crate::ops::metrics;
+use crate::serving::error::ServeError;
 
 #[derive(Debug, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct ErrorBody {

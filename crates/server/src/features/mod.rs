@@ -1,0 +1,5 @@
+//! The traffic features the request path reads: the in-memory snapshot of the store's profile and live
+//! observations, its copy on local disk, and the plausible bounds of each traffic channel.
+pub mod bounds;
+pub mod persist;
+pub mod snapshot;

@@ -1,0 +1,9 @@
+//! The request core every transport calls: state validation, features, masking, inference (inline or
+//! batched), candidate models, the model registry, traffic ingestion and the decision log.
+pub mod candidate;
+pub mod core;
+pub mod decisions;
+pub mod error;
+pub mod inference;
+pub mod ingest;
+pub mod models;
