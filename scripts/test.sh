@@ -5,6 +5,8 @@
 # Headless Chromium for the console's browser test (scripts/install-browser.sh, Debian's packages): once it is
 # installed the test must run (CAC_REQUIRE_BROWSER=1); CAC_SKIP_BROWSER=1 skips the install and lets it skip.
 # Then the API conformance run (scripts/api-fuzz.sh: schemathesis from PyPI; CAC_SKIP_API_FUZZ=1 skips it).
+# Every step runs even when an earlier one failed (`--no-fail-fast`: one red test binary does not hide the
+# others, nor the doc tests and the API run); the script exits non-zero at the end, naming each failed step.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
@@ -25,11 +27,16 @@ fi
 if [ "${CAC_SKIP_BROWSER:-0}" != 1 ] && bash scripts/install-browser.sh; then
   export CAC_REQUIRE_BROWSER=1
 fi
-echo "[test] cargo test --workspace --all-targets" >&2
-cargo test --workspace --all-targets "$@"
-echo "[test] cargo test --workspace --doc" >&2
-cargo test --workspace --doc
+failed=()
+echo "[test] cargo test --workspace --all-targets --no-fail-fast" >&2
+cargo test --workspace --all-targets --no-fail-fast "$@" || failed+=("cargo test --workspace --all-targets")
+echo "[test] cargo test --workspace --doc --no-fail-fast" >&2
+cargo test --workspace --doc --no-fail-fast || failed+=("cargo test --workspace --doc")
 if [ "${CAC_SKIP_API_FUZZ:-0}" != 1 ]; then
   echo "[test] scripts/api-fuzz.sh (schemathesis against both listeners)" >&2
-  bash scripts/api-fuzz.sh
+  bash scripts/api-fuzz.sh || failed+=("scripts/api-fuzz.sh")
+fi
+if [ "${#failed[@]}" -gt 0 ]; then
+  printf '[test] failed: %s\n' "${failed[@]}" >&2
+  exit 1
 fi

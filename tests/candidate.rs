@@ -3,6 +3,7 @@
 //! promotes or drops either.
 mod common;
 
+use cac_core::testing::{assert_close, assert_not_close};
 use reqwest::Method;
 use serde_json::{json, Value};
 
@@ -92,7 +93,11 @@ async fn a_shadow_is_compared_off_the_response_path_and_logged() {
     let shadow = rows[0].shadow.as_ref().unwrap();
     assert_eq!(shadow.model_version, "v2");
     assert!((shadow.probs.iter().sum::<f32>() - 1.0).abs() < 1e-4);
-    assert_ne!(shadow.probs, rows[0].probs);
+    assert_not_close(
+        &shadow.probs,
+        &rows[0].probs,
+        "the shadow's and the live model's distributions",
+    );
 
     // Promote: v2 answers from now on and is what /admin/v1/models calls active; the candidate is gone.
     let (st, _) = admin(&s, Method::POST, "/admin/v1/models/candidate/promote", None).await;
@@ -126,10 +131,10 @@ async fn a_shadow_of_the_live_model_agrees_everywhere() {
     })
     .await;
     for r in &rows {
-        assert_eq!(
-            r.shadow.as_ref().unwrap().probs,
-            r.probs,
-            "the same network, the same answer"
+        assert_close(
+            &r.shadow.as_ref().unwrap().probs,
+            &r.probs,
+            "the same network, the same answer",
         );
     }
     assert_eq!(

@@ -35,6 +35,7 @@ fn check_distribution(cell: Cell, probs: &[f32], sampled: Option<usize>, what: &
     assert!((sum - 1.0).abs() < 1e-4, "{what}: sums to {sum}: {probs:?}");
     for a in Action::ALL {
         if !allowed[a.index()] {
+            // Bit-exact by promise: a masked move gets exactly zero mass, not a rounded one.
             assert_eq!(
                 probs[a.index()],
                 0.0,
@@ -563,6 +564,7 @@ async fn a_store_down_at_start_starts_degraded_from_the_snapshot_kept_on_disk() 
     assert_eq!(ready["status"], "degraded", "{ready}");
     let after = common::post_json(&format!("{http}/v1/action"), &action).await;
     // The same features, hence the same distribution, as before the restart.
+    // Bit-exact by promise: the same request through the same code path on the same machine.
     assert_eq!(after["features"], before["features"]);
     assert_eq!(after["actions"], before["actions"]);
     handle.shutdown().await.unwrap();

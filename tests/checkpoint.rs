@@ -1,6 +1,7 @@
 //! Checkpoint round trip and refusal of tampered or mismatched checkpoints (docs/design.md §5).
 mod common;
 
+use cac_core::testing::{assert_close, assert_not_close};
 use cac_serve::checkpoint::{self, CheckpointError};
 use cac_serve::features::FEATURE_LEN;
 use cac_serve::policy::Policy;
@@ -34,6 +35,7 @@ fn check_round_trip(
     let via_latest = Policy::load(&dir.join("m"), Device::Cpu)
         .unwrap()
         .distribution_raw(&raw, None);
+    // Bit-exact by promise: the same files through the same form on the same batch give the same numbers.
     assert_eq!(
         served, via_latest,
         "the version folder and the latest pointer load different weights"
@@ -42,14 +44,10 @@ fn check_round_trip(
     // network's own distribution up to float rounding.
     let direct = tch::no_grad(|| net.forward(&x, false).softmax(-1, Kind::Float));
     let direct: Vec<f32> = Vec::try_from(&direct.reshape([-1])).unwrap();
-    let worst = served
-        .iter()
-        .zip(&direct)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0f32, f32::max);
-    assert!(
-        worst < 1e-6,
-        "{rows} rows: served distribution differs from the saved network's by {worst}"
+    assert_close(
+        &served,
+        &direct,
+        &format!("{rows} rows: served vs the saved network's distribution"),
     );
     for row in served.chunks(10) {
         assert!((row.iter().sum::<f32>() - 1.0).abs() < 1e-5);
@@ -157,14 +155,15 @@ async fn history_conditioned_checkpoints_are_refused_for_serving() {
     let mut policy = HistoryPolicy::load(&path, Device::Cpu).unwrap();
     policy.start(2);
     let raw = vec![0.5f32; 2 * FEATURE_LEN];
+    // Two rows of one libtorch batch: equal up to the rounding of the row they sit in.
     let first = policy.distribution_raw(&[0, 1], &raw, None);
-    assert_eq!(first[..10], first[10..], "empty histories act alike");
+    assert_close(&first[..10], &first[10..], "empty histories act alike");
     policy.took(&[0, 4]);
     let second = policy.distribution_raw(&[0, 1], &raw, None);
-    assert_ne!(
-        second[..10],
-        second[10..],
-        "different histories act differently"
+    assert_not_close(
+        &second[..10],
+        &second[10..],
+        "different histories act differently",
     );
 }
 

@@ -66,6 +66,7 @@ async fn the_map_is_what_a_vehicle_in_each_cell_would_be_told() {
     // Cell 0 is the south-west corner: S, SW and W leave the grid, so they are masked to zero.
     let corner: Vec<f64> = serde_json::from_value(cells[0]["probs"].clone()).unwrap();
     for a in [4, 5, 6] {
+        // Bit-exact by promise: a masked move gets exactly zero mass, not a rounded one.
         assert_eq!(corner[a], 0.0, "{corner:?}");
     }
 

@@ -115,11 +115,13 @@ async fn check_log(s: &common::TestServer, url: &str) {
         .iter()
         .map(|a| a["prob"].as_f64().unwrap() as f32)
         .collect();
+    // Bit-exact by promise: the log keeps the very floats that were served, not a recomputation.
     assert_eq!(row.probs.to_vec(), probs);
     assert_eq!(row.vehicle_id.as_deref(), Some("taxi-3"));
     assert!(row.sampled, "state 3 asked for a draw");
     let told = cac_serve::action::Action::ALL[row.action as usize].name();
     assert_eq!(body["sampled_action"], told);
+    // Bit-exact by promise: the propensity is the told move's served probability, copied.
     assert_eq!(row.propensity, probs[row.action as usize]);
     assert_eq!(
         format!("{}/{}", row.model_name, row.model_version),
@@ -146,6 +148,7 @@ async fn check_log(s: &common::TestServer, url: &str) {
     );
     let unsampled = rows.iter().find(|r| !r.sampled).unwrap();
     let best = unsampled.probs.iter().cloned().fold(f32::MIN, f32::max);
+    // Bit-exact by promise: the told move's probability is one of the row's own floats, the largest.
     assert_eq!(
         unsampled.probs[unsampled.action as usize], best,
         "unsampled: the most likely move"
@@ -175,6 +178,7 @@ async fn check_log(s: &common::TestServer, url: &str) {
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
+    // Bit-exact by promise: an export round-trips every stored float (JSON lines here, CSV below).
     assert_eq!(back, rows);
     let mut reader = csv::Reader::from_path(&csv).unwrap();
     assert_eq!(
@@ -184,6 +188,7 @@ async fn check_log(s: &common::TestServer, url: &str) {
     let records: Vec<csv::StringRecord> = reader.records().map(Result::unwrap).collect();
     assert_eq!(records.len(), rows.len());
     assert_eq!(&records[0][1], rows[0].request_id);
+    // Bit-exact by promise: the CSV's shortest round-trip decimal parses back to the stored f32.
     assert_eq!(records[0][12].parse::<f32>().unwrap(), rows[0].probs[0]);
 }
 

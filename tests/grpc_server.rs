@@ -54,6 +54,7 @@ async fn get_action_health_and_reflection() {
     assert_eq!(r.actions.len(), 10);
     let total: f32 = r.actions.iter().map(|a| a.prob).sum();
     assert!((total - 1.0).abs() < 1e-5);
+    // Bit-exact by promise: a masked move gets exactly zero mass, not a rounded one.
     assert!(
         r.actions[4].masked && r.actions[4].prob == 0.0,
         "S of (2, 1) enters the blocked cell"
@@ -81,6 +82,7 @@ async fn get_action_health_and_reflection() {
         .await
         .unwrap();
     for (a, h) in r.actions.iter().zip(v["actions"].as_array().unwrap()) {
+        // Bit-exact by promise: both transports call the one core, which answers a single state the same way.
         assert_eq!(a.prob, h["prob"].as_f64().unwrap() as f32);
     }
     let bad = client

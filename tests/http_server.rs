@@ -1,6 +1,7 @@
 //! The HTTP server on an ephemeral loopback port, spoken to with a real HTTP client.
 mod common;
 
+use cac_core::testing::assert_close;
 use serde_json::{json, Value};
 
 /// The body limit of the original `/v1/action` contract.
@@ -73,6 +74,7 @@ async fn health_ready_and_a_valid_distribution() {
     let total: f64 = actions.iter().map(|a| a["prob"].as_f64().unwrap()).sum();
     assert!((total - 1.0).abs() < 1e-5, "probabilities sum to {total}");
     let south = &actions[4];
+    // Bit-exact by promise: a masked move gets exactly zero mass, not a rounded one.
     assert_eq!(
         (
             south["action"].as_str(),
@@ -105,6 +107,7 @@ async fn health_ready_and_a_valid_distribution() {
             Some(sampled.as_str()),
             "same seed, same draw"
         );
+        // Bit-exact by promise: the same request through the same code path gives the same answer.
         assert_eq!(
             again["actions"], v["actions"],
             "same state, same distribution"
@@ -401,12 +404,12 @@ async fn inline_and_batched_requests_get_the_same_distribution() {
     let inline = start().await;
     let queued = common::start_server(|_, c| c.inline_states = 0).await;
     let client = reqwest::Client::new();
-    let probs = |v: &Value| -> Vec<f64> {
+    let probs = |v: &Value| -> Vec<f32> {
         v["actions"]
             .as_array()
             .unwrap()
             .iter()
-            .map(|a| a["prob"].as_f64().unwrap())
+            .map(|a| a["prob"].as_f64().unwrap() as f32)
             .collect()
     };
     for (row, col) in [(2, 1), (0, 0), (3, 5)] {
@@ -423,13 +426,11 @@ async fn inline_and_batched_requests_get_the_same_distribution() {
             assert_eq!(resp.status(), 200);
             answers.push(resp.json::<Value>().await.unwrap());
         }
-        let (a, b) = (probs(&answers[0]), probs(&answers[1]));
-        let worst = a
-            .iter()
-            .zip(&b)
-            .map(|(x, y)| (x - y).abs())
-            .fold(0.0, f64::max);
-        assert!(worst < 1e-6, "cell ({row}, {col}): paths differ by {worst}");
+        assert_close(
+            &probs(&answers[0]),
+            &probs(&answers[1]),
+            &format!("cell ({row}, {col}): inline vs queued"),
+        );
         assert_eq!(answers[0]["model_version"], answers[1]["model_version"]);
     }
 }

@@ -5,6 +5,7 @@ mod common;
 
 use std::time::Duration;
 
+use cac_core::testing::assert_close;
 use cac_serve::city::{Cell, TimeSlot};
 use cac_serve::dataset::{Split, TrafficTable};
 use cac_serve::features::{build_raw, FEATURE_LEN};
@@ -59,6 +60,7 @@ async fn no_skew(s: &common::TestServer, data: &std::path::Path) {
         let mut expected = vec![0f32; FEATURE_LEN];
         let gaps = build_raw(&city, &table, cell, slot, &mut expected);
         let (served, report) = eventually_profile(s, &q).await;
+        // Bit-exact by promise: no train/serve skew, one `build_raw` (pure Rust) over the same values.
         assert_eq!(served, expected, "features of ({row}, {col}) at {time}");
         assert_eq!(report.missing, gaps.missing);
         assert_eq!(report.stale, 0);
@@ -80,9 +82,7 @@ async fn no_skew(s: &common::TestServer, data: &std::path::Path) {
             .iter()
             .map(|a| a["prob"].as_f64().unwrap() as f32)
             .collect();
-        for (g, w) in got.iter().zip(&want) {
-            assert!((g - w).abs() < 1e-6, "served {got:?} vs evaluated {want:?}");
-        }
+        assert_close(&got, &want, "served vs evaluated distribution");
         assert_eq!(v["features"]["missing"].as_u64(), Some(gaps.missing as u64));
     }
     // A slot without any data: everything missing, source none.

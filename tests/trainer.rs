@@ -165,6 +165,7 @@ fn resuming_equals_uninterrupted_training() {
     ] {
         let a = std::fs::read(straight.join(file)).unwrap();
         let b = std::fs::read(resumed.join(file)).unwrap();
+        // Bit-exact by promise: resuming on the same machine reproduces the uninterrupted run's bytes.
         assert!(
             a == b,
             "{file} differs between uninterrupted and resumed training"
@@ -179,6 +180,7 @@ fn resuming_equals_uninterrupted_training() {
     };
     let (a, b) = (curve("a"), curve("b"));
     assert_eq!(a.len(), 3, "header, step 50 and the final step: {a:?}");
+    // Bit-exact by promise: the same losses, printed alike (as above, resuming repeats the run exactly).
     assert!(a.iter().all(|row| b.contains(row)), "{a:?} vs {b:?}");
     assert!(
         b.iter()

@@ -15,3 +15,5 @@ pub mod mdp;
 pub mod nn;
 pub mod policy;
 pub mod tables;
+#[cfg(any(test, feature = "fixtures"))]
+pub mod testing;

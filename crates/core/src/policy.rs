@@ -581,6 +581,7 @@ mod tests {
         let wrong = policy.host_policy_of(&other);
         assert!(!policy.adopt_host_form(wrong, &probe, &want, &path));
         assert!(policy.host_form().is_none());
+        // Bit-exact by promise: the same batch through the same (libtorch) form gives the same numbers.
         assert_eq!(
             policy.distribution_raw(&probe, None),
             want,

@@ -92,6 +92,7 @@ mod tests {
         allowed[2] = false;
         let mut p = row(&[1.0, 2.0, 3.0]);
         distributions(&mut p, Some(&allowed), false);
+        // Bit-exact by promise: a masked move gets exactly zero mass, not a rounded one.
         assert_eq!(p[2], 0.0);
         assert!((p.iter().sum::<f32>() - 1.0).abs() < 1e-6);
         let mut g = row(&[1.0, 2.0, 3.0]);
@@ -117,6 +118,7 @@ mod tests {
                 let before = non_finite_rows();
                 let mut p = row(&[1.0, bad, 3.0]);
                 distributions(&mut p, Some(&allowed), greedy);
+                // Bit-exact by promise: masked moves get exactly zero, the others exactly 1/8 (pure Rust).
                 assert_eq!(p[0], 0.0);
                 assert_eq!(p[9], 0.0);
                 assert!(p[1..9].iter().all(|&v| v == 0.125), "{p:?}");
@@ -126,6 +128,7 @@ mod tests {
         // A non-finite output on a masked move does not matter: it gets 0 and the rest a softmax.
         let mut p = row(&[f32::NAN, 1.0, 2.0]);
         distributions(&mut p, Some(&allowed), false);
+        // Bit-exact by promise: a masked move gets exactly zero mass, not a rounded one.
         assert_eq!(p[0], 0.0);
         assert!((p.iter().sum::<f32>() - 1.0).abs() < 1e-6 && p[2] > p[1]);
     }
@@ -136,11 +139,6 @@ mod tests {
         let want: Vec<f32> = Vec::try_from(&x.softmax(-1, Kind::Float).reshape([-1])).unwrap();
         let mut got: Vec<f32> = Vec::try_from(&x.reshape([-1])).unwrap();
         distributions(&mut got, None, false);
-        let worst = got
-            .iter()
-            .zip(&want)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0f32, f32::max);
-        assert!(worst < 1e-6, "{worst}");
+        crate::testing::assert_close(&got, &want, "the host softmax vs libtorch's");
     }
 }

@@ -140,6 +140,7 @@ mod tests {
         write(&path, &kept).unwrap();
         let back = read(&path).unwrap();
         assert_eq!(back.profile_version, 7);
+        // Bit-exact by promise: the snapshot file round-trips each f32 (a non-finite value is dropped, not kept).
         assert_eq!(back.profile, kept.profile);
         assert_eq!(back.live[0].values, [Some(9.0), None, None, None]);
         assert!(read(&dir.path().join("none.json")).is_none());

@@ -326,3 +326,4 @@ mod tests {
         assert_eq!(rows[4_999], row(4_999));
     }
 }
+        // Bit-exact by promise: the log writes each row's floats as recorded.

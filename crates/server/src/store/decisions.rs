@@ -139,7 +139,7 @@ fn csv_text(out: &mut String, v: Option<&str>) {
 
 /// The rows as COPY ... (FORMAT csv) input. Numbers go through `itoa` / `ryu` (the shortest text that reads
 /// back as the same f32): with `core::fmt` the encoding was ~6 us of the writer's CPU per row, most of it
-/// in float formatting (BENCHMARKS.md, twelfth session).
+/// in float formatting (BENCHMARKS.md, "Decision log").
 fn copy_csv(rows: &[DecisionRow]) -> String {
     let mut ints = itoa::Buffer::new();
     let mut floats = ryu::Buffer::new();
@@ -165,7 +165,7 @@ fn copy_csv(rows: &[DecisionRow]) -> String {
 pub enum Appender {
     /// A file-backed SQLite store: the writer's own rusqlite connection and one cached single-row INSERT.
     /// sqlx boxes, copies and re-binds every argument on its worker thread; at 36 arguments a row that was
-    /// ~13 us of CPU per row against ~9 us here (BENCHMARKS.md, twelfth session), and all of it now runs on
+    /// ~13 us of CPU per row against ~9 us here (BENCHMARKS.md, "Decision log"), and all of it now runs on
     /// the writer's thread, none on the request workers.
     Sqlite(rusqlite::Connection),
     /// Any other store (PostgreSQL's COPY, an in-memory SQLite): the store's own append, run on `rt`.
@@ -459,6 +459,7 @@ mod tests {
             .chain((0..300).map(|i| row(21 + i, "c", None)))
             .collect();
         appender.append(&rows).unwrap();
+        // Bit-exact by promise: the store gives back every f32 of a row (probabilities, propensity) as written.
         assert_eq!(rt.block_on(store.decisions_between(0, 1000)).unwrap(), rows);
     }
 
@@ -488,6 +489,7 @@ mod tests {
         let rows = vec![shadowed, row(10, "a", None)];
         store.append_decisions(&rows).await.unwrap();
         let back = store.decisions_between(0, 100).await.unwrap();
+        // Bit-exact by promise: the store gives back every f32 of a row (probabilities, propensity) as written.
         assert_eq!(back, vec![rows[1].clone(), rows[0].clone()]);
         assert_eq!(store.decisions_between(15, 100).await.unwrap().len(), 1);
         assert_eq!(store.expire_decisions(15).await.unwrap(), 1);

@@ -85,9 +85,10 @@ mod tests {
         let done = Tensor::from_slice(&[1.0f32, 0.0]);
         let v = Tensor::from_slice(&[5.0f32, 2.0]);
         let y = td_target(&r, &done, 0.99, &v);
-        assert_eq!(
-            Vec::<f32>::try_from(&y).unwrap(),
-            vec![1.0, -0.8 + 0.99 * 2.0]
+        cac_core::testing::assert_close(
+            &Vec::<f32>::try_from(&y).unwrap(),
+            &[1.0, -0.8 + 0.99 * 2.0],
+            "TD targets",
         );
         // ((2 - 1)^2 + (3 - 1.18)^2) / 2
         close(&td_loss(&q_sa, &y), (1.0 + (3.0f64 - 1.18).powi(2)) / 2.0);

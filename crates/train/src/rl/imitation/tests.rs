@@ -189,6 +189,7 @@ fn resuming_equals_uninterrupted_training() {
     ] {
         let read =
             |name: &str| std::fs::read(dir.path().join(name).join("step-00000004").join(file));
+        // Bit-exact by promise: resuming on the same machine reproduces the uninterrupted run's bytes.
         assert!(
             read("straight").unwrap() == read("resumed").unwrap(),
             "{file} differs between uninterrupted and resumed training"
