@@ -75,8 +75,8 @@ impl Case {
             city: city.to_path_buf(),
             out: self.root.join(out),
             alpha: 0.8,
-            validation_days: 0,
-            test_days: 0,
+            validation_days: Some(0),
+            test_days: Some(0),
             max_speed_kmh: 150.0,
             max_gap_min: 10.0,
         }
@@ -469,8 +469,8 @@ fn no_test_day_reaches_a_train_or_validation_table() {
     let cj = case.root.join("w/city.json");
     let gps = case.root.join("w/gps.csv.gz");
     let split_args = |gps: &Path, out: &str| PrepareArgs {
-        validation_days: 1,
-        test_days: 2,
+        validation_days: Some(1),
+        test_days: Some(2),
         ..case.args(gps, &cj, out)
     };
     let full = prepare(&split_args(&gps, "full")).unwrap().meta;
@@ -524,8 +524,8 @@ fn no_test_day_reaches_a_train_or_validation_table() {
     let cut = case.file("cut.csv", kept.as_bytes());
     // Without test days the last day is a validation day: name the same split by its days.
     let without = prepare(&PrepareArgs {
-        validation_days: 0,
-        test_days: 1,
+        validation_days: Some(0),
+        test_days: Some(1),
         ..case.args(&cut, &cj, "cut")
     })
     .unwrap()
@@ -577,4 +577,51 @@ fn no_test_day_reaches_a_train_or_validation_table() {
             assert!(names.contains(&date), "{date} not in {split:?} {names:?}");
         }
     }
+}
+
+/// `cac-train synth` then `cac-train prepare`, each with its command line's defaults (only the output
+/// folders, and fewer drivers to keep the test small, given): the preset's default week splits by the span.
+#[test]
+fn synth_and_prepare_defaults_compose() {
+    use clap::Parser;
+    #[derive(Parser)]
+    struct Synth {
+        #[command(flatten)]
+        args: SynthArgs,
+    }
+    #[derive(Parser)]
+    struct Prepare {
+        #[command(flatten)]
+        args: PrepareArgs,
+    }
+    let case = Case::new();
+    let world = case.root.join("w");
+    let synth = Synth::parse_from(["synth", "--out", world.to_str().unwrap(), "--drivers", "12"]);
+    let summary = generate(&synth.args).unwrap();
+    assert_eq!(summary.days, 7, "the default preset's week");
+    let (gps, city, out) = (
+        world.join("gps.csv.gz"),
+        world.join("city.json"),
+        case.root.join("d"),
+    );
+    let prepare_args = Prepare::parse_from([
+        "prepare",
+        "--gps",
+        gps.to_str().unwrap(),
+        "--city",
+        city.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let meta = prepare(&prepare_args.args).unwrap().meta;
+    let days = |s: Split| meta.splits[&s].days.len();
+    assert_eq!(
+        (
+            days(Split::Train),
+            days(Split::Validation),
+            days(Split::Test)
+        ),
+        (5, 1, 1)
+    );
+    assert!(Dataset::load(&out).is_ok());
 }

@@ -29,8 +29,8 @@ fn synth_prepare_fit_eval_export() {
         city: root.join("synth/city.json"),
         out: root.join("data"),
         alpha: 0.8,
-        validation_days: 1,
-        test_days: 1,
+        validation_days: Some(1),
+        test_days: Some(1),
         max_speed_kmh: 150.0,
         max_gap_min: 10.0,
     })

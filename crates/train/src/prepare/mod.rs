@@ -44,12 +44,14 @@ pub struct PrepareArgs {
     /// Reward trade-off: (2 - alpha) * fare on PICKUP, -alpha per other step.
     #[arg(long, default_value_t = 0.8)]
     pub alpha: f64,
-    /// The last N calendar days of the log are the test split.
-    #[arg(long, default_value_t = 7)]
-    pub test_days: u32,
-    /// The N days before the test days are the validation split (model selection); earlier days train.
-    #[arg(long, default_value_t = 7)]
-    pub validation_days: u32,
+    /// The last N calendar days of the log are the test split [default: a quarter of the log's span, at
+    /// least 1 and at most 7: 7 of a 28-day month, 1 of `cac-train synth`'s default 7-day week].
+    #[arg(long)]
+    pub test_days: Option<u32>,
+    /// The N days before the test days are the validation split (model selection); earlier days train
+    /// [default: as --test-days].
+    #[arg(long)]
+    pub validation_days: Option<u32>,
     /// A fix implying a faster jump from both neighbours is a teleport.
     #[arg(long, default_value_t = 150.0)]
     pub max_speed_kmh: f64,

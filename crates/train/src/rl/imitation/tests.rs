@@ -44,8 +44,8 @@ fn world() -> &'static (tempfile::TempDir, PathBuf) {
             city: root.join("synth/city.json"),
             out: root.join("data"),
             alpha: 0.8,
-            validation_days: 0,
-            test_days: 1,
+            validation_days: Some(0),
+            test_days: Some(1),
             max_speed_kmh: 150.0,
             max_gap_min: 10.0,
         })
