@@ -426,3 +426,43 @@ async fn postgres_backend_end_to_end() {
         .unwrap();
     assert_eq!(ready["store"], "postgres");
 }
+
+/// A fresh server on an empty store answers from the profile its model was trained with: the checkpoint
+/// bundles it (`cac-train export --profile`) and the server seeds the empty store at start. A store that has
+/// a profile already is left alone.
+#[tokio::test]
+async fn an_empty_store_is_seeded_with_the_models_bundled_profile() {
+    use cac_serve::checkpoint;
+    let s = common::start_server(|dir, c| {
+        let data = common::write_dataset(&dir.join("data"));
+        let table = data.join(cac_serve::dataset::traffic_file(Split::Train));
+        let bundled = dir.join("models/bundled");
+        checkpoint::export_serving(&c.model, &bundled, "v1", None, Some(&table)).unwrap();
+        c.model = bundled;
+    })
+    .await;
+    // Monday 08:00 local (slot 96), observed in the bundled profile.
+    let t = Utc.with_ymd_and_hms(2016, 7, 4, 0, 0, 0).unwrap();
+    let (lat, lng) = common::center(2, 2);
+    let v = common::post_json(
+        &format!("{}/v1/action", s.http),
+        &json!({"lat": lat, "lng": lng, "timestamp": t.to_rfc3339()}),
+    )
+    .await;
+    assert_eq!(v["features"]["source"], "profile", "{v}");
+    assert!(v["features"]["missing"].as_u64().unwrap() < 25, "{v}");
+
+    let store = Store::connect(&s.db_url).await.unwrap();
+    let version = store.profile_version().await.unwrap();
+    assert_eq!(version, 1);
+    let source = store.meta("profile_source").await.unwrap().unwrap();
+    assert!(source.ends_with(checkpoint::PROFILE_FILE), "{source}");
+    let again = cac_serve::serve::store::import::seed_from_model(
+        &store,
+        &s.dir.path().join("models/bundled"),
+    )
+    .await
+    .unwrap();
+    assert!(again.is_none(), "a store with a profile is left alone");
+    assert_eq!(store.profile_version().await.unwrap(), version);
+}

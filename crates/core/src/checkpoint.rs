@@ -22,6 +22,10 @@ pub fn label(name: &str, version: &str) -> String {
 pub const MANIFEST: &str = "manifest.json";
 pub const LATEST: &str = "latest";
 pub const ACTOR_FILE: &str = "actor.safetensors";
+/// The traffic profile the model was trained with (its data set's train-days traffic table, gzip), bundled
+/// beside the weights and hashed in the manifest like them, so a server with an empty store can answer with
+/// the features the model knows ([`read_profile`]).
+pub const PROFILE_FILE: &str = "profile.safetensors.gz";
 
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
@@ -346,12 +350,15 @@ pub fn list_versions(model_dir: &Path) -> Result<Vec<String>, CheckpointError> {
 }
 
 /// Copies the served network of a checkpoint into a new serving-only version (no critics or optimiser state)
-/// under `to_model_dir`, keeping the manifest's training record and adding `evaluation` when given.
+/// under `to_model_dir`, keeping the manifest's training record and adding `evaluation` when given. The
+/// traffic profile comes along: `profile_table` (a data set's train-days traffic table file, which the caller
+/// has matched to the checkpoint's data set) or else the source's own bundled one.
 pub fn export_serving(
     from: &Path,
     to_model_dir: &Path,
     version: &str,
     evaluation: Option<serde_json::Value>,
+    profile_table: Option<&Path>,
 ) -> Result<PathBuf, CheckpointError> {
     let src = resolve(from)?;
     let mut manifest = read_verified(&src)?;
@@ -371,8 +378,43 @@ pub fn export_serving(
             serde_json::Value::String(src.display().to_string()),
         );
     }
+    let bundled = manifest.files.contains_key(PROFILE_FILE);
     write_version(to_model_dir, &mut manifest, |dir| {
         fs::copy(src.join(ACTOR_FILE), dir.join(ACTOR_FILE)).map_err(|e| e.to_string())?;
-        Ok(vec![ACTOR_FILE.to_string()])
+        let mut names = vec![ACTOR_FILE.to_string()];
+        if let Some(table) = profile_table {
+            write_profile(table, &dir.join(PROFILE_FILE)).map_err(|e| e.to_string())?;
+            names.push(PROFILE_FILE.to_string());
+        } else if bundled {
+            fs::copy(src.join(PROFILE_FILE), dir.join(PROFILE_FILE)).map_err(|e| e.to_string())?;
+            names.push(PROFILE_FILE.to_string());
+        }
+        Ok(names)
     })
+}
+
+/// Gzips a traffic table file into a checkpoint's [`PROFILE_FILE`] (best compression: it is written once
+/// and shipped in the repository).
+fn write_profile(table: &Path, to: &Path) -> std::io::Result<()> {
+    let bytes = fs::read(table)?;
+    let mut gz = flate2::write::GzEncoder::new(fs::File::create(to)?, flate2::Compression::best());
+    gz.write_all(&bytes)?;
+    gz.finish()?.sync_all()
+}
+
+/// The traffic profile bundled with a checkpoint version, verified against its manifest's sha256 and parsed
+/// for the manifest's city; `None` when the version bundles none.
+pub fn read_profile(
+    version_dir: &Path,
+) -> Result<Option<(Manifest, crate::tables::TrafficTable)>, CheckpointError> {
+    let (manifest, files) = read_verified_files(version_dir)?;
+    let Some(gz) = files.get(PROFILE_FILE) else {
+        return Ok(None);
+    };
+    let mut bytes = Vec::new();
+    std::io::Read::read_to_end(&mut flate2::read::GzDecoder::new(gz), &mut bytes)
+        .map_err(io_err(&version_dir.join(PROFILE_FILE)))?;
+    let table = crate::tables::TrafficTable::from_bytes(&bytes, &manifest.city, PROFILE_FILE)
+        .map_err(|e| CheckpointError::Invalid(format!("{}: {e:#}", version_dir.display())))?;
+    Ok(Some((manifest, table)))
 }

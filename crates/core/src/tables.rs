@@ -105,14 +105,20 @@ impl TrafficTable {
     pub fn load(dir: &Path, city: &City, split: Split) -> Result<TrafficTable> {
         let file = traffic_file(split);
         let bytes = std::fs::read(dir.join(&file)).with_context(|| format!("reading {file}"))?;
-        let st = SafeTensors::deserialize(&bytes).context("traffic: not safetensors")?;
-        let (traffic, shape) = r_f32(&st, &file, "traffic")?;
+        TrafficTable::from_bytes(&bytes, city, &file)
+    }
+
+    /// Parses a traffic table's safetensors bytes (a split's file, or a checkpoint's bundled profile) for
+    /// `city`, checking dtypes and shapes; `file` names it in errors.
+    pub fn from_bytes(bytes: &[u8], city: &City, file: &str) -> Result<TrafficTable> {
+        let st = SafeTensors::deserialize(bytes).context("traffic: not safetensors")?;
+        let (traffic, shape) = r_f32(&st, file, "traffic")?;
         let n = num_states(city);
         ensure!(
             shape == [n, TRAFFIC_CHANNELS],
             "{file}: traffic shape {shape:?}, expected [{n}, {TRAFFIC_CHANNELS}]"
         );
-        let observed = r_u8(&st, &file, "observed")?;
+        let observed = r_u8(&st, file, "observed")?;
         ensure!(
             observed.len() == n,
             "{file}: observed has {} states",

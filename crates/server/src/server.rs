@@ -24,7 +24,7 @@ use crate::serving::decisions::DecisionLog;
 use crate::serving::inference::{BatchConfig, InferenceHandle};
 use crate::serving::ingest::IngestGate;
 use crate::serving::models::ModelRegistry;
-use crate::store::{redact, Store};
+use crate::store::{import, redact, Store};
 use crate::transport::grpc::PolicyGrpc;
 use crate::transport::grpc_metrics::GrpcMetricsLayer;
 use crate::transport::{api, http};
@@ -74,7 +74,7 @@ impl Server {
                 .with_context(|| format!("creating data dir {}", config.data_dir.display()))?;
         }
         let max_age = Duration::from_secs(config.max_live_age_secs);
-        let feed = open_feed(&url, max_age, config.snapshot_path()).await?;
+        let feed = open_feed(&url, max_age, config.snapshot_path(), &config.model).await?;
         let store = feed.store().clone();
 
         let inference = InferenceHandle::start(BatchConfig {
@@ -293,10 +293,21 @@ async fn open_feed(
     url: &str,
     max_age: Duration,
     snapshot: Option<std::path::PathBuf>,
+    model: &std::path::Path,
 ) -> anyhow::Result<Arc<TrafficFeed>> {
     let failed = match Store::connect(url).await {
         Ok(store) => {
             tracing::info!(store = %redact(url), backend = store.backend(), "traffic store ready");
+            match import::seed_from_model(&store, model).await {
+                Ok(Some(r)) => {
+                    tracing::info!(city = %r.city, rows = r.rows, version = r.profile_version,
+                    "empty traffic store seeded with the model's bundled training profile")
+                }
+                Ok(None) => {}
+                Err(e) => {
+                    tracing::warn!(error = %e, "cannot seed the empty traffic store from the model")
+                }
+            }
             match TrafficFeed::start(store, max_age, snapshot.clone()).await {
                 Ok(feed) => return Ok(feed),
                 Err(e) => anyhow!(e).context("reading the traffic store"),

@@ -279,28 +279,7 @@ impl Dataset {
 
     /// Loads and validates a data set folder: file hashes, dtypes and shapes.
     pub fn load(dir: &Path) -> Result<Dataset> {
-        let meta_path = dir.join(META_FILE);
-        let meta: DatasetMeta = serde_json::from_str(
-            &std::fs::read_to_string(&meta_path)
-                .with_context(|| format!("reading {}", meta_path.display()))?,
-        )
-        .with_context(|| format!("parsing {}", meta_path.display()))?;
-        ensure!(
-            meta.format_version == FORMAT_VERSION,
-            "data set format {} is not the supported {FORMAT_VERSION}",
-            meta.format_version
-        );
-        for (file, want) in &meta.files {
-            let got = sha256_file(&dir.join(file)).with_context(|| format!("hashing {file}"))?;
-            ensure!(
-                &got == want,
-                "{file}: sha256 {got} does not match dataset.json"
-            );
-        }
-        ensure!(
-            dataset_hash(&meta.files) == meta.dataset_hash,
-            "dataset_hash does not match the file hashes"
-        );
+        let meta = read_verified_meta(dir)?;
         let city = City::load(&dir.join(CITY_FILE))?;
         let read = |file: &str| -> Result<Vec<u8>> {
             std::fs::read(dir.join(file)).with_context(|| format!("reading {file}"))
@@ -406,6 +385,53 @@ impl Dataset {
             meta,
         })
     }
+}
+
+/// A data set folder's `dataset.json`, with every listed file's sha256 and the data set hash checked.
+pub fn read_verified_meta(dir: &Path) -> Result<DatasetMeta> {
+    let meta_path = dir.join(META_FILE);
+    let meta: DatasetMeta = serde_json::from_str(
+        &std::fs::read_to_string(&meta_path)
+            .with_context(|| format!("reading {}", meta_path.display()))?,
+    )
+    .with_context(|| format!("parsing {}", meta_path.display()))?;
+    ensure!(
+        meta.format_version == FORMAT_VERSION,
+        "data set format {} is not the supported {FORMAT_VERSION}",
+        meta.format_version
+    );
+    for (file, want) in &meta.files {
+        let got = sha256_file(&dir.join(file)).with_context(|| format!("hashing {file}"))?;
+        ensure!(
+            &got == want,
+            "{file}: sha256 {got} does not match dataset.json"
+        );
+    }
+    ensure!(
+        dataset_hash(&meta.files) == meta.dataset_hash,
+        "dataset_hash does not match the file hashes"
+    );
+    Ok(meta)
+}
+
+/// The train-days traffic table of the data set `data` that the checkpoint `checkpoint` was trained on: its
+/// path, for bundling beside the checkpoint's weights; refused when the data set is another one.
+pub fn profile_table_for(data: &Path, checkpoint: &Path) -> Result<std::path::PathBuf> {
+    let meta = read_verified_meta(data)?;
+    let version = cac_core::checkpoint::resolve(checkpoint)?;
+    let manifest = cac_core::checkpoint::read_verified(&version)?;
+    ensure!(
+        manifest.dataset_hash.as_deref() == Some(meta.dataset_hash.as_str()),
+        "{} was trained on data set {}, not {} ({})",
+        version.display(),
+        manifest
+            .dataset_hash
+            .as_deref()
+            .unwrap_or("(none recorded)"),
+        meta.dataset_hash,
+        data.display()
+    );
+    Ok(data.join(cac_core::tables::traffic_file(Split::Train)))
 }
 
 #[cfg(test)]

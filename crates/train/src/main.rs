@@ -47,6 +47,11 @@ enum Command {
         /// A Table I JSON (`eval` output) whose row for this checkpoint goes into the manifest.
         #[arg(long)]
         evaluation: Option<PathBuf>,
+        /// The data set the checkpoint was trained on: its train-days traffic table is bundled beside the
+        /// weights (gzip, hashed in the manifest) and seeds an empty store when the server starts. Refused
+        /// when its hash is not the checkpoint's `dataset_hash`. Without it a bundled profile is kept.
+        #[arg(long)]
+        profile: Option<PathBuf>,
     },
     /// Write an untrained, randomly initialised actor for a city (wiring and smoke tests; not a policy).
     Init {
@@ -82,12 +87,23 @@ fn main() -> anyhow::Result<()> {
             to,
             version,
             evaluation,
+            profile,
         } => {
             let evaluation = match evaluation {
                 Some(path) => Some(cac_train::sim::eval::row_for(&path, &from)?),
                 None => None,
             };
-            let path = cac_core::checkpoint::export_serving(&from, &to, &version, evaluation)?;
+            let table = match &profile {
+                Some(data) => Some(cac_train::dataset::profile_table_for(data, &from)?),
+                None => None,
+            };
+            let path = cac_core::checkpoint::export_serving(
+                &from,
+                &to,
+                &version,
+                evaluation,
+                table.as_deref(),
+            )?;
             println!("exported {} to {}", from.display(), path.display());
         }
         Command::Init {

@@ -1,5 +1,5 @@
 //! `cac-server import --data DATA`: loads a prepared data set's train-days traffic table into the store's
-//! profile.
+//! profile; at start, an empty store is seeded with the served checkpoint's bundled profile instead.
 use std::path::Path;
 
 use super::{ProfileRow, Store, StoreError};
@@ -55,4 +55,33 @@ pub async fn import_profile(store: &Store, data_dir: &Path) -> Result<ImportRepo
         rows: rows.len(),
         profile_version: version,
     })
+}
+
+/// Seeds an empty store with the traffic profile bundled beside the checkpoint `model` (a version folder, or a
+/// model folder with `latest`; `cac_core::checkpoint::PROFILE_FILE`), so that a fresh server answers with the
+/// features its model was trained on. A store that already has a profile is left alone (`Ok(None)`), and so is
+/// a checkpoint that bundles none.
+pub async fn seed_from_model(
+    store: &Store,
+    model: &Path,
+) -> Result<Option<ImportReport>, StoreError> {
+    if store.profile_version().await? > 0 {
+        return Ok(None);
+    }
+    let invalid = |e: cac_core::checkpoint::CheckpointError| StoreError::Invalid(e.to_string());
+    let version = cac_core::checkpoint::resolve(model).map_err(invalid)?;
+    let Some((manifest, table)) = cac_core::checkpoint::read_profile(&version).map_err(invalid)?
+    else {
+        return Ok(None);
+    };
+    let rows = profile_rows(&manifest.city, &table)?;
+    let source = version.join(cac_core::checkpoint::PROFILE_FILE);
+    let version = store
+        .import_profile(&rows, &manifest.city.name, &source.display().to_string())
+        .await?;
+    Ok(Some(ImportReport {
+        city: manifest.city.name,
+        rows: rows.len(),
+        profile_version: version,
+    }))
 }
