@@ -130,6 +130,8 @@ async fn a_shadow_of_the_live_model_agrees_everywhere() {
         (rows.len() >= 30).then_some(rows)
     })
     .await;
+    // A second load of the same files, scored off the response path (in whatever batch the inference thread
+    // makes): the same answer up to the rounding of its batch row.
     for r in &rows {
         assert_close(
             &r.shadow.as_ref().unwrap().probs,
@@ -204,4 +206,47 @@ async fn a_canary_answers_a_sticky_share_of_vehicles() {
             "m/v1"
         );
     }
+}
+
+/// A candidate set through the admin API is set again after a restart (as the live model an admin loaded
+/// is), until it is dropped.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_candidate_survives_a_restart_until_dropped() {
+    let shared = tempfile::tempdir().unwrap();
+    let models = shared.path().join("models");
+    common::write_random_actor(&models, "m", "v1", 11);
+    common::write_random_actor(&models, "m", "v2", 99);
+    let start = || {
+        let models = models.clone();
+        common::start_server(move |_, c| {
+            c.model = models.join("m/v1");
+            c.model_dir = models;
+        })
+    };
+    let mut s = start().await;
+    let (st, body) = admin(
+        &s,
+        Method::POST,
+        "/admin/v1/models/canary",
+        Some(json!({ "name": "m", "version": "v2", "share": 0.25 })),
+    )
+    .await;
+    assert_eq!(st, 200, "{body}");
+    s.shutdown().await;
+
+    let mut s = start().await;
+    let (st, body) = admin(&s, Method::GET, "/admin/v1/models/candidate", None).await;
+    assert_eq!(st, 200, "{body}");
+    assert_eq!(
+        (&body["model"]["version"], &body["role"], &body["share"]),
+        (&json!("v2"), &json!("canary"), &json!(0.25)),
+        "{body}"
+    );
+    let (st, _) = admin(&s, Method::DELETE, "/admin/v1/models/candidate", None).await;
+    assert_eq!(st, 200);
+    s.shutdown().await;
+
+    let s = start().await;
+    let (st, _) = admin(&s, Method::GET, "/admin/v1/models/candidate", None).await;
+    assert_eq!(st, 404, "a dropped candidate stays dropped");
 }

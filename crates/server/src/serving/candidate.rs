@@ -6,13 +6,13 @@
 //! model) or drops it. The rules here are pure; the registry holds the candidate, the core applies it.
 use std::sync::Arc;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::ops::metrics;
 use crate::serving::inference::ActiveModel;
 use cac_core::action::Action;
 
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(tag = "role", rename_all = "snake_case")]
 pub enum Role {
     /// Scores every state off the response path; never answers.

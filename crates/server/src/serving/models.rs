@@ -167,6 +167,16 @@ const HISTORY_KEPT: usize = 16;
 #[derive(Debug, Default, Serialize, Deserialize)]
 struct ServingState {
     history: Vec<PathBuf>,
+    /// The shadow or canary beside the live model (set by an admin or the fleet's deployment), set again at
+    /// start when it still validates.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    candidate: Option<KeptCandidate>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct KeptCandidate {
+    path: PathBuf,
+    role: Role,
 }
 
 fn read_state(model_dir: &Path) -> Option<ServingState> {
@@ -176,12 +186,13 @@ fn read_state(model_dir: &Path) -> Option<ServingState> {
         .ok()
 }
 
-/// Writes the history atomically (temporary file, fsync, rename, fsync of the folder). A read-only model
+/// Writes the state atomically (temporary file, fsync, rename, fsync of the folder). A read-only model
 /// folder is not an error: the model serves, only a restart will not remember it.
-fn write_state(model_dir: &Path, history: &[PathBuf]) {
+fn write_state(model_dir: &Path, history: &[PathBuf], candidate: Option<KeptCandidate>) {
     let keep = &history[history.len().saturating_sub(HISTORY_KEPT)..];
     let text = serde_json::to_vec_pretty(&ServingState {
         history: keep.to_vec(),
+        candidate,
     })
     .expect("state serialises");
     let tmp = model_dir.join(format!("{SERVING_STATE}.tmp"));
@@ -205,9 +216,8 @@ impl ModelRegistry {
         inference: InferenceHandle,
         allow_other_city: bool,
     ) -> Result<ModelRegistry, AdminError> {
-        let mut history = read_state(&model_dir)
-            .map(|s| s.history)
-            .unwrap_or_default();
+        let state = read_state(&model_dir).unwrap_or_default();
+        let mut history = state.history;
         let remembered = match history.last() {
             Some(last) => match load_checkpoint(last.clone(), 0, device).await {
                 Ok(loaded) => {
@@ -235,7 +245,7 @@ impl ModelRegistry {
             .await
             .map_err(|e| AdminError::Internal(e.to_string()))?;
         metrics::model_active(&first.name, &first.version, &first.algorithm, None);
-        Ok(ModelRegistry {
+        let registry = ModelRegistry {
             history: Mutex::new(history),
             next_generation: AtomicU64::new(first.generation + 1),
             active: ArcSwap::new(first),
@@ -245,7 +255,34 @@ impl ModelRegistry {
             load_lock: tokio::sync::Mutex::new(()),
             allow_other_city,
             candidate: ArcSwapOption::empty(),
-        })
+        };
+        if let Some(kept) = state.candidate {
+            match registry.validate_and_install(kept.path.clone()).await {
+                Ok(model) => {
+                    tracing::info!(candidate = %model.label(), role = ?kept.role, "candidate set again");
+                    registry.candidate.store(Some(Arc::new(Candidate {
+                        model,
+                        role: kept.role,
+                    })));
+                }
+                Err(e) => {
+                    tracing::warn!(path = %kept.path.display(), error = %e,
+                        "the candidate set before the restart no longer validates; serving without it");
+                    registry.remember();
+                }
+            }
+        }
+        Ok(registry)
+    }
+
+    /// Records the load history and the candidate for the next start ([`SERVING_STATE`]).
+    fn remember(&self) {
+        let history = self.history.lock().unwrap();
+        let candidate = self.candidate().map(|c| KeptCandidate {
+            path: c.model.path.clone(),
+            role: c.role,
+        });
+        write_state(&self.model_dir, &history, candidate);
     }
 
     /// The model new requests are admitted under.
@@ -358,14 +395,13 @@ impl ModelRegistry {
         let path = self.version_dir(name, version)?;
         let _guard = self.load_lock.lock().await;
         let model = self.activate(path).await?;
-        let mut history = self.history.lock().unwrap();
-        history.push(model.path.clone());
-        write_state(&self.model_dir, &history);
+        self.history.lock().unwrap().push(model.path.clone());
+        self.remember();
         Ok(info_of(&model, true))
     }
 
     /// Validates `<model-dir>/<name>/<version>` as a load would and sets it as the candidate (a shadow or a
-    /// canary, replacing any earlier one); the live model is unchanged. Not remembered across a restart.
+    /// canary, replacing any earlier one); the live model is unchanged. Remembered across a restart.
     pub async fn set_candidate(
         &self,
         name: &str,
@@ -387,6 +423,7 @@ impl ModelRegistry {
         let info = info_of(&model, false);
         self.candidate
             .store(Some(Arc::new(Candidate { model, role })));
+        self.remember();
         Ok(info)
     }
 
@@ -402,6 +439,7 @@ impl ModelRegistry {
             .swap(None)
             .ok_or_else(|| AdminError::NotFound("no shadow or canary is set".into()))?;
         tracing::info!(candidate = %c.model.label(), "candidate dropped");
+        self.remember();
         Ok(info_of(&c.model, false))
     }
 
@@ -413,6 +451,7 @@ impl ModelRegistry {
             .ok_or_else(|| AdminError::NotFound("no shadow or canary is set".into()))?;
         let info = self.load(&c.model.name, &c.model.version).await?;
         self.candidate.swap(None);
+        self.remember();
         Ok(info)
     }
 
@@ -429,9 +468,8 @@ impl ModelRegistry {
             h[h.len() - 2].clone()
         };
         let model = self.activate(previous).await?;
-        let mut history = self.history.lock().unwrap();
-        history.pop();
-        write_state(&self.model_dir, &history);
+        self.history.lock().unwrap().pop();
+        self.remember();
         Ok(info_of(&model, true))
     }
 
