@@ -146,6 +146,7 @@ async fn the_stats_count_what_was_served() {
     // The process-wide recorder is shared by every server of this test binary: at least ours.
     assert!(serving["requests_total"].as_u64().unwrap() >= 25, "{stats}");
     assert!(serving["requests_per_second"].as_f64().unwrap() > 0.0);
+    assert!(serving["decisions_dropped_total"].is_u64(), "{stats}");
     let p = &serving["latency_ms"];
     assert!(
         p["p50"].as_f64().unwrap() <= p["p99"].as_f64().unwrap(),

@@ -293,7 +293,8 @@ async fn the_console_draws_the_default_city_with_live_traffic() {
     })
     .await;
     wait_for(&c, "document.getElementById('stats').textContent", |v| {
-        v.as_str().is_some_and(|t| t.contains("requests/s"))
+        v.as_str()
+            .is_some_and(|t| t.contains("requests/s") && t.contains("decisions dropped"))
     })
     .await;
     let caption = c

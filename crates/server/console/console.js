@@ -185,6 +185,7 @@ function drawStats(s) {
     ["latency p50 / p90 / p99", l ? `${l.p50.toFixed(2)} / ${l.p90.toFixed(2)} / ${l.p99.toFixed(2)} ms` : "no requests"],
     ["429 (minute / total)", `${v.rejected_429} / ${v.rejected_429_total}`],
     ["5xx (minute / total)", `${v.errors_5xx} / ${v.errors_5xx_total}`],
+    ["decisions dropped (minute / total)", `${v.decisions_dropped} / ${v.decisions_dropped_total}`],
     ["snapshot age", r.snapshot_age_seconds == null ? "never refreshed" : `${r.snapshot_age_seconds.toFixed(1)} s`],
     ["window", `${v.window_seconds.toFixed(0)} s`],
   ]);

@@ -242,9 +242,19 @@ pub fn decisions_logged(n: usize) {
     counter!("cac_decisions_logged_total").increment(n as u64);
 }
 
-/// Decisions the log could not keep (its queue was full, or the store refused the append).
+/// Decisions the log could not keep (its queue was full, or the store refused every attempt to append).
 pub fn decisions_dropped(n: usize) {
     counter!("cac_decisions_dropped_total").increment(n as u64);
+}
+
+/// A `StreamActions` message that waited for its stream's message budget to refill.
+pub fn stream_paced() {
+    counter!("cac_grpc_stream_paced_total").increment(1);
+}
+
+/// A failed decision append that the log's writer tries again after a wait.
+pub fn decisions_append_retried() {
+    counter!("cac_decisions_append_retries_total").increment(1);
 }
 
 pub fn degraded(on: bool) {

@@ -1,6 +1,7 @@
 //! Serving statistics for the operator console, read from the server's own Prometheus exposition (the
 //! same numbers `/metrics` shows, so the page and a scraper never disagree): policy requests per second,
-//! latency percentiles of `/v1/action(s)`, 429 and 5xx counts, over the last [`WINDOW`]. Each call takes
+//! latency percentiles of `/v1/action(s)`, 429 and 5xx counts and the decisions the log dropped, over the
+//! last [`WINDOW`]. Each call takes
 //! a sample; rates are the difference to the oldest sample kept inside the window (to the process start
 //! for the first call).
 use std::collections::VecDeque;
@@ -36,6 +37,7 @@ struct Counts {
     requests: f64,
     rejected_429: f64,
     errors_5xx: f64,
+    decisions_dropped: f64,
     /// Latency buckets of the policy routes summed: (upper bound in seconds, cumulative count).
     latency: Vec<(f64, f64)>,
 }
@@ -68,6 +70,7 @@ impl Counts {
                 ("cac_grpc_stream_messages_total", Value::Counter(v)) => {
                     c.add_grpc(true, label("code"), *v);
                 }
+                ("cac_decisions_dropped_total", Value::Counter(v)) => c.decisions_dropped += v,
                 ("cac_http_request_duration_seconds", Value::Histogram(buckets))
                     if POLICY_ROUTES.contains(&label("route")) =>
                 {
@@ -109,6 +112,7 @@ impl Counts {
             requests: self.requests - base.requests,
             rejected_429: self.rejected_429 - base.rejected_429,
             errors_5xx: self.errors_5xx - base.errors_5xx,
+            decisions_dropped: self.decisions_dropped - base.decisions_dropped,
             latency: self
                 .latency
                 .iter()
@@ -168,6 +172,10 @@ pub struct ServingStats {
     pub errors_5xx: u64,
     pub errors_5xx_total: u64,
     pub requests_total: u64,
+    /// Decisions the log dropped (its queue was full, or the store refused every retry) in the window, and
+    /// since the start.
+    pub decisions_dropped: u64,
+    pub decisions_dropped_total: u64,
 }
 
 /// The samples of recent calls.
@@ -225,6 +233,8 @@ impl StatsWindow {
             errors_5xx: d.errors_5xx.round() as u64,
             errors_5xx_total: counts.errors_5xx.round() as u64,
             requests_total: counts.requests.round() as u64,
+            decisions_dropped: d.decisions_dropped.round() as u64,
+            decisions_dropped_total: counts.decisions_dropped.round() as u64,
         }
     }
 }
@@ -247,7 +257,9 @@ mod tests {
              cac_http_request_duration_seconds_sum{{route=\"/v1/action\"}} 1\n\
              cac_http_request_duration_seconds_count{{route=\"/v1/action\"}} {}\n\
              # TYPE cac_grpc_stream_messages_total counter\n\
-             cac_grpc_stream_messages_total{{code=\"OK\"}} 10\n",
+             cac_grpc_stream_messages_total{{code=\"OK\"}} 10\n\
+             # TYPE cac_decisions_dropped_total counter\n\
+             cac_decisions_dropped_total {rejected}\n",
             fast + slow,
             fast + slow,
             fast + slow
@@ -260,6 +272,7 @@ mod tests {
         assert_eq!(c.requests, 90.0 + 10.0 + 10.0);
         assert_eq!(c.rejected_429, 10.0);
         assert_eq!(c.errors_5xx, 2.0);
+        assert_eq!(c.decisions_dropped, 10.0);
         assert_eq!(
             c.latency,
             vec![(0.001, 80.0), (0.01, 100.0), (f64::INFINITY, 100.0)]
@@ -300,6 +313,10 @@ mod tests {
         assert_eq!(later.window_seconds, 20.0);
         assert_eq!(later.requests_per_second, (205.0 - 0.0) / 20.0);
         assert_eq!((later.rejected_429, later.rejected_429_total), (5, 5));
+        assert_eq!(
+            (later.decisions_dropped, later.decisions_dropped_total),
+            (5, 5)
+        );
         let p = later.latency_ms.unwrap();
         assert!(p.p50 <= 1.0 && p.p99 > 1.0, "{p:?}");
         // Past the window the older samples are dropped: the base moves up.

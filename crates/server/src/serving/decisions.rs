@@ -151,19 +151,60 @@ fn drain(
     }
 }
 
-/// Appends `batch` and empties it; a failed append is dropped and counted (the log never holds up serving).
+/// The waits between the attempts of a failed append: a store that blips (a PostgreSQL failover, a busy
+/// SQLite) keeps the rows; one that stays down costs this thread ~1 s per batch, never the request path
+/// (meanwhile the bounded queue drops and counts what does not fit).
+const RETRY_BACKOFF: [Duration; 3] = [
+    Duration::from_millis(50),
+    Duration::from_millis(200),
+    Duration::from_millis(800),
+];
+
+/// Appends `batch` and empties it; a failed append is retried after each of [`RETRY_BACKOFF`]'s waits, then
+/// dropped and counted (the log never holds up serving).
 fn write(appender: &mut Appender, batch: &mut Vec<DecisionRow>) {
     if batch.is_empty() {
         return;
     }
-    match appender.append(batch) {
+    let appended = append_with_retry(
+        |rows| appender.append(rows),
+        batch,
+        &RETRY_BACKOFF,
+        std::thread::sleep,
+    );
+    match appended {
         Ok(()) => metrics::decisions_logged(batch.len()),
         Err(e) => {
-            tracing::warn!(error = %e, rows = batch.len(), "cannot append decisions; dropped");
+            tracing::warn!(error = %e, rows = batch.len(), attempts = RETRY_BACKOFF.len() + 1,
+                "cannot append decisions; dropped");
             metrics::decisions_dropped(batch.len());
         }
     }
     batch.clear();
+}
+
+/// `append(rows)`, tried again after each wait of `backoff` while it fails; the last error when every
+/// attempt failed. Each retry is counted (`cac_decisions_append_retries_total`).
+fn append_with_retry<E: std::fmt::Display>(
+    mut append: impl FnMut(&[DecisionRow]) -> Result<(), E>,
+    rows: &[DecisionRow],
+    backoff: &[Duration],
+    sleep: impl Fn(Duration),
+) -> Result<(), E> {
+    let mut waits = backoff.iter();
+    loop {
+        match append(rows) {
+            Ok(()) => return Ok(()),
+            Err(e) => match waits.next() {
+                Some(&wait) => {
+                    tracing::debug!(error = %e, ?wait, "decision append failed; retrying");
+                    metrics::decisions_append_retried();
+                    sleep(wait);
+                }
+                None => return Err(e),
+            },
+        }
+    }
 }
 
 /// What `cac-server decisions export` writes.
@@ -323,7 +364,47 @@ mod tests {
             .unwrap();
         let rows = store.decisions_between(0, i64::MAX).await.unwrap();
         assert_eq!(rows.len(), 5_000);
+        // Bit-exact by promise: the log writes each row's floats as recorded.
         assert_eq!(rows[4_999], row(4_999));
     }
+
+    #[test]
+    fn a_failed_append_is_retried_with_backoff_before_it_is_dropped() {
+        let rows = vec![row(1), row(2)];
+        let waited = std::cell::RefCell::new(Vec::new());
+        let sleep = |d| waited.borrow_mut().push(d);
+        // Fails twice, then the store is back: nothing is lost.
+        let mut calls = 0;
+        let ok = append_with_retry(
+            |r: &[DecisionRow]| {
+                calls += 1;
+                assert_eq!(r.len(), 2);
+                if calls <= 2 {
+                    Err("store busy")
+                } else {
+                    Ok(())
+                }
+            },
+            &rows,
+            &RETRY_BACKOFF,
+            sleep,
+        );
+        assert!(ok.is_ok());
+        assert_eq!(calls, 3);
+        assert_eq!(*waited.borrow(), RETRY_BACKOFF[..2]);
+        // Down for good: every wait is taken, then the last error comes back (the caller drops and counts).
+        waited.borrow_mut().clear();
+        let mut calls = 0;
+        let err = append_with_retry(
+            |_: &[DecisionRow]| {
+                calls += 1;
+                Err(format!("attempt {calls}"))
+            },
+            &rows,
+            &RETRY_BACKOFF,
+            sleep,
+        );
+        assert_eq!(err.unwrap_err(), "attempt 4");
+        assert_eq!(*waited.borrow(), RETRY_BACKOFF);
+    }
 }
-        // Bit-exact by promise: the log writes each row's floats as recorded.
