@@ -175,7 +175,7 @@ async fn get_action_health_and_reflection() {
 }
 
 #[tokio::test]
-async fn a_stream_over_its_message_budget_gets_resource_exhausted_and_goes_on() {
+async fn a_stream_over_its_message_budget_is_paced_and_every_message_answered() {
     let s = common::start_server(|_, c| c.stream_message_rate = 10).await;
     let mut client = PolicyServiceClient::connect(s.grpc.clone()).await.unwrap();
     let (tx, rx) = tokio::sync::mpsc::channel(64);
@@ -184,35 +184,27 @@ async fn a_stream_over_its_message_budget_gets_resource_exhausted_and_goes_on() 
         .await
         .unwrap()
         .into_inner();
-    // 40 at once: the burst of 10 is served, the rest refused without inference, each still answered.
+    let paced_before = common::metric_sum(&s.http, "cac_grpc_stream_paced_total").await;
+    // 40 at once: the burst of 10 at once, the other 30 as the budget refills (10 a second), every one
+    // answered in order and none refused.
+    let started = std::time::Instant::now();
     for i in 0..40 {
         tx.send(request(&i.to_string(), 1, 1)).await.unwrap();
     }
-    let (mut ok, mut refused) = (0, 0);
     for i in 0..40 {
         match replies.next().await.unwrap().unwrap().reply.unwrap() {
-            Reply::Action(a) => {
-                assert_eq!(a.request_id, i.to_string());
-                ok += 1;
-            }
-            Reply::Error(e) => {
-                assert_eq!(e.code, "RESOURCE_EXHAUSTED", "{e:?}");
-                assert!(e.message.contains("stream message"), "{e:?}");
-                refused += 1;
-            }
+            Reply::Action(a) => assert_eq!(a.request_id, i.to_string()),
+            Reply::Error(e) => panic!("message {i} refused: {e:?}"),
         }
     }
+    // The budget is the floor of the stream's time: 30 messages past the burst need about 3 s.
     assert!(
-        (10..20).contains(&ok) && refused == 40 - ok,
-        "{ok} ok, {refused} refused"
+        started.elapsed() >= Duration::from_secs(2),
+        "{:?} for 40 messages at 10 a second",
+        started.elapsed()
     );
-    // The budget refills: after a second the same stream is served again.
-    tokio::time::sleep(Duration::from_millis(1100)).await;
-    tx.send(request("later", 1, 1)).await.unwrap();
-    let Some(Reply::Action(a)) = replies.next().await.unwrap().unwrap().reply else {
-        panic!("still refused after the budget refilled")
-    };
-    assert_eq!(a.request_id, "later");
+    let paced = common::metric_sum(&s.http, "cac_grpc_stream_paced_total").await - paced_before;
+    assert!(paced >= 25.0, "{paced} paced waits");
     // Another stream has its own budget.
     let fresh: Vec<_> = (0..10).map(|i| request(&i.to_string(), 1, 1)).collect();
     let mut other = client

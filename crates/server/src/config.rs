@@ -130,8 +130,9 @@ pub struct ServeConfig {
     /// (on PostgreSQL a NOTIFY wakes it at once as well).
     #[arg(long, env = "CAC_FLEET_POLL_MS", default_value_t = 2000)]
     pub fleet_poll_ms: u64,
-    /// Messages per second one gRPC `StreamActions` stream may send (burst the same); a message over the
-    /// budget is answered with a RESOURCE_EXHAUSTED `StreamError` and the stream goes on. 0 = no budget.
+    /// Messages per second one gRPC `StreamActions` stream may send (burst the same); a stream over the
+    /// budget is paced (not read until the budget refills; HTTP/2 flow control slows its sender), never
+    /// refused. 0 = no budget.
     /// A vehicle sends about one a second; the default leaves room for gateways that multiplex many.
     #[arg(long, env = "CAC_STREAM_MESSAGE_RATE", default_value_t = 2000)]
     pub stream_message_rate: u32,

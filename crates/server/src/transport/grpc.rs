@@ -178,7 +178,10 @@ impl pb::policy_service_server::PolicyService for PolicyGrpc {
     /// One reply per message, in order; a bad message gets a `StreamError` and the stream goes on. Up to
     /// [`STREAM_PIPELINE`] messages of a stream are worked on at once (so one vehicle's states can share a
     /// batch); replies are produced only as fast as the client reads them, so a slow reader slows its sender.
-    /// A message over the stream's budget is answered RESOURCE_EXHAUSTED at once, without inference.
+    /// A stream over its message budget is paced, never refused: its next message waits until the budget
+    /// refills, and while [`STREAM_PIPELINE`] messages wait the stream is not read, so HTTP/2 flow control
+    /// slows the sender (`cac_grpc_stream_paced_total` counts the waits). Each stream has its own budget, so a
+    /// flooding stream waits on its own and leaves inference to the others.
     /// On shutdown no new message is read, and those in progress are answered before the stream ends.
     async fn stream_actions(
         &self,
@@ -197,13 +200,12 @@ impl pb::policy_service_server::PolicyService for PolicyGrpc {
                 let budget = budget.clone();
                 async move {
                     let m = next?;
+                    if let Some(b) = budget.filter(|b| b.check().is_err()) {
+                        metrics::stream_paced();
+                        b.until_ready().await;
+                    }
                     let started = Instant::now();
-                    let res = match budget {
-                        Some(b) if b.check().is_err() => {
-                            Err(ServeError::RateLimited("stream message"))
-                        }
-                        _ => one(&core, &m).await,
-                    };
+                    let res = one(&core, &m).await;
                     let code = res
                         .as_ref()
                         .map_or_else(|e| status_of(e).code(), |_| Code::Ok);
