@@ -1,10 +1,10 @@
 #!/usr/bin/env python3
-"""The README's Layout section, generated from what is there: every crate's modules with the first line of
+"""docs/layout.md's Layout section, generated from what is there: every crate's modules with the first line of
 their `//!` comment (which says what the module owns), then the other top-level folders.
 
   scripts/layout.py           prints the section
-  scripts/layout.py --write   rewrites it in README.md (between the layout markers)
-  scripts/layout.py --check   fails when README.md's section is not what this prints (CI runs it)
+  scripts/layout.py --write   rewrites it in docs/layout.md (between the layout markers)
+  scripts/layout.py --check   fails when docs/layout.md's section is not what this prints (CI runs it)
 
 A module without a `//!` first line fails every mode: each module opens with one line saying what it owns.
 """
@@ -30,7 +30,7 @@ OTHERS = [
     ("models/", "the bundled default model (`models/default`)"),
     ("build/", "the build script that links libtorch into every package's binaries and tests"),
     ("scripts/", "setup, test, run, load, reproduction and the checks CI runs (`check-layers.py`, `layout.py`)"),
-    ("docs/", "design (`design.md`), evaluation protocol (`evaluation.md`), performance (`performance.md`), results (`results/`)"),
+    ("docs/", "design and layers (`design.md`), this layout (`layout.md`), evaluation protocol (`evaluation.md`), reproduction (`reproduce.md`), serving (`serving.md`), deploy (`deploy.md`), console (`console.md`), testing (`testing.md`), commands (`commands.md`), performance (`performance.md`), results (`results/`)"),
 ]
 
 
@@ -93,17 +93,17 @@ def main():
     if mode not in ("--write", "--check"):
         print(text)
         return
-    readme_path = os.path.join(ROOT, "README.md")
+    readme_path = os.path.join(ROOT, "docs", "layout.md")
     readme = open(readme_path, encoding="utf-8").read()
     if BEGIN not in readme or END not in readme:
-        sys.exit("README.md has no layout markers")
+        sys.exit("docs/layout.md has no layout markers")
     head, rest = readme.split(BEGIN, 1)
     _, tail = rest.split(END, 1)
     new = head + text + tail
     if mode == "--check":
         if new != readme:
-            sys.exit("README.md's Layout is out of date: run scripts/layout.py --write")
-        print("README.md's Layout is current")
+            sys.exit("docs/layout.md is out of date: run scripts/layout.py --write")
+        print("docs/layout.md is current")
         return
     open(readme_path, "w", encoding="utf-8").write(new)
 
