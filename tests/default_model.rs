@@ -1,5 +1,5 @@
-//! The bundled model (`models/default`) is a trained CAC checkpoint that loads, carries its evaluation, and
-//! gives a valid distribution for a state of its city.
+//! The bundled model (`models/default`) is a trained CAC checkpoint that loads, carries its evaluation and
+//! its training profile, and gives a valid distribution for a state of its city.
 use cac_serve::city::{Cell, TimeSlot};
 use cac_serve::features::{build_raw, Traffic, TrafficLookup, FEATURE_LEN};
 use cac_serve::policy::Policy;
@@ -17,7 +17,14 @@ fn bundled_default_model_is_a_trained_cac_actor() {
     let policy = Policy::load(&dir, tch::Device::Cpu).expect("models/default loads");
     let m = &policy.manifest;
     assert_eq!(m.algorithm, "cac");
-    assert_eq!(m.files.len(), 1, "the bundled model is serving-only");
+    assert_eq!(
+        m.files.keys().collect::<Vec<_>>(),
+        [
+            cac_serve::checkpoint::ACTOR_FILE,
+            cac_serve::checkpoint::PROFILE_FILE
+        ],
+        "the bundled model is serving-only: the actor and its training profile"
+    );
     let eval = m
         .evaluation
         .as_ref()
@@ -40,6 +47,17 @@ fn bundled_default_model_is_a_trained_cac_actor() {
     );
     let p = policy.distribution_raw(&f, None);
     assert_eq!(p.len(), 10);
+    // The README's first request (Monday 08:30, slot 102) finds its neighbourhood in the bundled profile.
+    let version = cac_serve::checkpoint::resolve(&dir).unwrap();
+    let (_, profile) = cac_serve::checkpoint::read_profile(&version).unwrap().unwrap();
+    let gaps = build_raw(
+        &m.city,
+        &profile,
+        cell,
+        TimeSlot { slot: 102, day: 0 },
+        &mut f,
+    );
+    assert!(gaps.missing < 25, "{} of 25 cells missing", gaps.missing);
     assert!(
         (p.iter().sum::<f32>() - 1.0).abs() < 1e-5 && p.iter().all(|v| v.is_finite() && *v >= 0.0)
     );
