@@ -49,7 +49,9 @@ fn bundled_default_model_is_a_trained_cac_actor() {
     assert_eq!(p.len(), 10);
     // The README's first request (Monday 08:30, slot 102) finds its neighbourhood in the bundled profile.
     let version = cac_serve::checkpoint::resolve(&dir).unwrap();
-    let (_, profile) = cac_serve::checkpoint::read_profile(&version).unwrap().unwrap();
+    let (_, profile) = cac_serve::checkpoint::read_profile(&version)
+        .unwrap()
+        .unwrap();
     let gaps = build_raw(
         &m.city,
         &profile,
