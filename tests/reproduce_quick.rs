@@ -1,6 +1,8 @@
 //! The quick reproduction, in process: tiny synth -> prepare -> fit BC, CQL, SAC, CAC and a few iterations of
 //! GAIL, cGAIL, TrajGAIL -> eval -> Table I, then export of the CAC checkpoint with its evaluation, which a
-//! server loads.
+//! server loads; the report page opens in a real browser (tests/common/browser.rs).
+mod common;
+
 use cac_serve::checkpoint;
 use cac_serve::policy::Policy;
 use cac_serve::prepare::{prepare, PrepareArgs};
@@ -141,6 +143,7 @@ fn synth_prepare_fit_eval_export() {
             "{png}"
         );
     }
+    the_report_page_reads_in_a_browser(&report.join(cac_serve::sim::page::PAGE_FILE));
     let evaluation = row_for(&report.join("table1.json"), &models[3]).unwrap();
     let data = root.join("data");
     let table = cac_serve::dataset::profile_table_for(&data, &models[3]).unwrap();
@@ -175,4 +178,65 @@ fn synth_prepare_fit_eval_export() {
         ev["policy"]["metrics"]["mean"]["success_rate"].is_number(),
         "{ev}"
     );
+}
+
+/// The one-page report in headless Chromium: the headline table has its rows, every chart is loaded, every
+/// figure has a legend, and the policy maps are drawn. Skipped without a browser unless one is required.
+fn the_report_page_reads_in_a_browser(page: &std::path::Path) {
+    use common::browser::{browser, driver, wait_for};
+    let html = std::fs::read_to_string(page).unwrap();
+    for outside in ["src=\"http", "href=\"http", "<link", "<script"] {
+        assert!(
+            !html.contains(outside),
+            "the page fetches nothing ({outside})"
+        );
+    }
+    tokio::runtime::Runtime::new().unwrap().block_on(async {
+        let Some(d) = driver().await else { return };
+        let c = browser(&d).await;
+        c.goto(&format!("file://{}", page.display())).await.unwrap();
+        let rows = wait_for(&c, "document.querySelectorAll('#headline-table tr').length", |v| {
+            v.as_u64().is_some_and(|n| n > 1)
+        })
+        .await;
+        assert_eq!(rows.as_u64(), Some(1 + 8 * 3), "a header and 8 policies x 3 shares");
+        let images = c
+            .execute(
+                "return [...document.images].map(i => [i.closest('figure').dataset.file, \
+                 i.complete && i.naturalWidth > 0])",
+                vec![],
+            )
+            .await
+            .unwrap();
+        let images = images.as_array().unwrap();
+        let files: Vec<&str> = images.iter().map(|i| i[0].as_str().unwrap()).collect();
+        for want in ["mixed.png", "fig4-log-seek-time.png", "fig4-fare.png", "fig4-joint-cac.png",
+                     "fig5-trajectories.png", "fleet.png", "per-seed-seek-time.png"] {
+            assert!(files.contains(&want), "{want} not in the page: {files:?}");
+        }
+        assert!(files.iter().any(|f| f.starts_with("training-")), "no training curve: {files:?}");
+        for i in images {
+            assert_eq!(i[1], true, "{} did not load", i[0]);
+        }
+        let legends = c
+            .execute(
+                "return [...document.querySelectorAll('figure')].map(f => \
+                 [f.querySelector('figcaption').textContent, f.querySelectorAll('ul.legend li').length])",
+                vec![],
+            )
+            .await
+            .unwrap();
+        for f in legends.as_array().unwrap() {
+            assert!(f[1].as_u64().unwrap() > 0, "no legend for {}", f[0]);
+        }
+        let maps = c
+            .execute("return document.querySelectorAll('.maps svg line, .maps svg circle, .maps svg rect.stay').length", vec![])
+            .await
+            .unwrap();
+        assert!(maps.as_u64().unwrap() > 0, "the policy maps draw no move");
+        let dir = std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("report");
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("page.png"), c.screenshot().await.unwrap()).unwrap();
+        c.close().await.unwrap();
+    });
 }

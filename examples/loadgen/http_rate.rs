@@ -390,16 +390,23 @@ fn plot_over_time(path: &std::path::Path, args: &Args, tally: &Tally) -> anyhow:
     let series = ["p50", "p99", "max"]
         .iter()
         .enumerate()
-        .map(|(k, name)| cac_serve::plot::Series {
-            name: format!("{name} latency (ms) per 50 ms of send time"),
-            points: rows.iter().map(|r| (r[0], r[k + 1])).collect(),
+        .map(|(k, name)| {
+            cac_serve::plot::Series::new(
+                format!("{name} latency (ms) per 50 ms of send time"),
+                rows.iter().map(|r| (r[0], r[k + 1])).collect(),
+            )
         })
         .collect::<Vec<_>>();
     let title = format!(
-        "{} paced at {:.0} req/s, {} connections: latency over the run (s)",
+        "{} paced at {:.0} req/s, {} connections",
         args.path, args.rate, args.connections
     );
-    cac_serve::plot::line_chart(path, &title, &series)
+    let axes = cac_serve::plot::Axes {
+        title: &title,
+        x: "send time (s)",
+        y: "latency (ms)",
+    };
+    cac_serve::plot::line_chart(path, &axes, &series)
 }
 
 /// One paced run, measured.

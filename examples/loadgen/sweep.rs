@@ -63,9 +63,11 @@ fn row(p: &Point) -> String {
 /// p50 and p99 of each endpoint against the offered rate.
 fn series(points: &[Point], reference: &str) -> Vec<Series> {
     let endpoint = |name: String, pick: fn(&Point) -> &Latencies| {
-        [50.0, 99.0].map(|q| Series {
-            name: format!("{name} p{q:.0} (ms)"),
-            points: points.iter().map(|p| (p.rate, pick(p).ms(q))).collect(),
+        [50.0, 99.0].map(|q| {
+            Series::new(
+                format!("{name} p{q:.0} (ms)"),
+                points.iter().map(|p| (p.rate, pick(p).ms(q))).collect(),
+            )
         })
     };
     let reference = endpoint(format!("GET {reference}"), |p| &p.reference.latency);
@@ -107,10 +109,15 @@ fn sweep(args: &Args) -> anyhow::Result<Vec<Point>> {
     }
     if let Some(path) = &args.plot {
         let title = format!(
-            "Latency (ms, log) against offered req/s ({} connections, {} s a run)",
+            "Latency against offered rate ({} connections, {} s a run)",
             args.connections, args.seconds
         );
-        cac_serve::plot::line_chart_log_y(path, &title, &series(&points, &args.reference))?;
+        let axes = cac_serve::plot::Axes {
+            title: &title,
+            x: "offered rate (requests/s)",
+            y: "latency (ms, log scale)",
+        };
+        cac_serve::plot::line_chart_log_y(path, &axes, &series(&points, &args.reference))?;
     }
     Ok(points)
 }

@@ -1,5 +1,6 @@
 //! Shared fixtures for the integration tests: a tiny city and a freshly initialised checkpoint.
 #![allow(dead_code)]
+pub mod browser;
 pub mod proxy;
 
 use std::path::{Path, PathBuf};

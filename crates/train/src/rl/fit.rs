@@ -135,15 +135,14 @@ fn plot_curves(out: &std::path::Path) -> anyhow::Result<()> {
         .filter(|r: &Vec<f64>| r.len() == header.len())
         .collect();
     for (col, name) in header.iter().enumerate().skip(1).take(4) {
-        let series = crate::plot::Series {
-            name: name.to_string(),
-            points: rows.iter().map(|r| (r[0], r[col])).collect(),
+        let series = crate::plot::Series::new(*name, rows.iter().map(|r| (r[0], r[col])).collect());
+        let title = format!("{name} over gradient steps");
+        let axes = crate::plot::Axes {
+            title: &title,
+            x: "gradient step",
+            y: name,
         };
-        crate::plot::line_chart(
-            &out.join(format!("training-{name}.png")),
-            &format!("{name} over gradient steps"),
-            &[series],
-        )?;
+        crate::plot::line_chart(&out.join(format!("training-{name}.png")), &axes, &[series])?;
     }
     Ok(())
 }

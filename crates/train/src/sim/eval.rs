@@ -16,6 +16,7 @@ use crate::sim::data_env::{DataEnv, Episode, EvalPolicy, UniformPolicy};
 pub use crate::sim::eval_args::{EvalArgs, EvalSplit};
 use crate::sim::eval_set::{EvalSet, SplitGoals};
 use crate::sim::metrics::{MetricSpread, Metrics, Outcome};
+use crate::sim::page;
 use crate::sim::policies::{CheckpointPolicy, Model};
 use crate::sim::reference::{Heuristic, Oracle};
 use crate::sim::report;
@@ -226,16 +227,82 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let (set, rows) = evaluate(&ds, &args.model, split, args.seeds, args.episodes)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
-    let table = report::write_all(&args.out, &ds, &set, args.seeds, &rows)?;
+    let mut figures = Vec::new();
+    let table = report::write_all(&args.out, &ds, &set, args.seeds, &rows, &mut figures)?;
     println!("{table}");
+    let (mut mixed, mut fleet) = (Vec::new(), Vec::new());
     if let Some(world) = &args.world {
-        let mixed = crate::sim::fleet::evaluate_mixed(&ds, &args, world)?;
-        println!("{}", report::write_mixed(&args.out, &mixed)?);
-        let fleet = crate::sim::fleet::evaluate_fleet(&ds, &args, world)?;
-        println!("{}", report::write_fleet(&args.out, &fleet)?);
+        mixed = crate::sim::fleet::evaluate_mixed(&ds, &args, world)?;
+        println!("{}", report::write_mixed(&args.out, &mixed, &mut figures)?);
+        fleet = crate::sim::fleet::evaluate_fleet(&ds, &args, world)?;
+        println!("{}", report::write_fleet(&args.out, &fleet, &mut figures)?);
     }
-    println!("report written to {}", args.out.display());
+    let (maps, curves) = maps_and_curves(&args.model, &ds)?;
+    let protocol = report::protocol(&ds, &set, args.seeds);
+    let page = page::write(&page::Page {
+        dir: &args.out,
+        protocol: &protocol,
+        table1: &rows,
+        mixed: &mixed,
+        fleet: &fleet,
+        hail: args.hail,
+        figures: &figures,
+        maps,
+        curves,
+    })?;
+    println!(
+        "report written to {}; open {}",
+        args.out.display(),
+        page.display()
+    );
     Ok(())
+}
+
+/// For the page: the policy maps of the first CAC checkpoint (else the first servable one) at
+/// [`page::MAP_HOURS`], and the training curves found beside the first checkpoint of each row.
+#[allow(clippy::type_complexity)]
+fn maps_and_curves(
+    models: &[PathBuf],
+    ds: &Dataset,
+) -> anyhow::Result<(Vec<(String, maud::Markup)>, Vec<(String, PathBuf)>)> {
+    let mut curves = Vec::new();
+    let mut seen: Vec<String> = Vec::new();
+    let mut mapped: Option<(Model, String)> = None;
+    for path in models {
+        let model = Model::load(path, tch::Device::Cpu)
+            .with_context(|| format!("loading {}", path.display()))?;
+        let name = row_name(model.manifest());
+        if !seen.contains(&name) {
+            curves.extend(
+                page::curves_beside(path)
+                    .into_iter()
+                    .map(|f| (name.clone(), f)),
+            );
+            seen.push(name.clone());
+        }
+        let better = match &mapped {
+            None => matches!(model, Model::Stateless(_)),
+            Some((m, _)) => m.manifest().algorithm != "cac" && model.manifest().algorithm == "cac",
+        };
+        if better && matches!(model, Model::Stateless(_)) {
+            mapped = Some((model, name));
+        }
+    }
+    let maps = match &mapped {
+        Some((model, name)) => page::MAP_HOURS
+            .iter()
+            .filter_map(|&h| {
+                page::policy_map(model, ds.profile(), h).map(|svg| {
+                    (
+                        format!("{name} ({}), Monday {h:02}:00", model.version()),
+                        svg,
+                    )
+                })
+            })
+            .collect(),
+        None => Vec::new(),
+    };
+    Ok((maps, curves))
 }
 
 /// The Table I JSON row of the checkpoint at `model` (matched by its `name/version`), with the table's

@@ -6,6 +6,7 @@ pub mod eval_set;
 pub mod fleet;
 pub mod metrics;
 pub mod mixed_world;
+pub mod page;
 pub mod policies;
 pub mod reference;
 pub mod report;

@@ -1,11 +1,12 @@
 //! Table I as markdown and JSON, the Fig. 4 distributions (KDE of log seeking time and of fare, and the
-//! joint scatter) and a map of example trajectories (Fig. 5).
+//! joint scatter), a map of example trajectories (Fig. 5), the mixed world's and the fleet's tables and
+//! charts. Each chart is listed as a [`Figure`] for the one-page report (`sim::page`).
 use std::path::Path;
 
 use anyhow::Context;
 
 use crate::dataset::{Dataset, Split};
-use crate::plot::{self, Series};
+use crate::plot::{self, Axes, Series};
 use crate::sim::eval_set::EvalSet;
 use crate::sim::metrics::{MetricSpread, Metrics};
 pub use crate::sim::table::MAP_PATHS;
@@ -140,12 +141,45 @@ pub fn kde(values: &[f64]) -> Vec<(f64, f64)> {
         .collect()
 }
 
+/// A chart written beside the tables: its file, what it shows, and its series in colour order (the legend
+/// the page draws beside it, in the chart's own colours).
+#[derive(Debug, Clone)]
+pub struct Figure {
+    pub file: String,
+    pub caption: String,
+    pub legend: Vec<String>,
+}
+
+impl Figure {
+    fn of(file: &str, caption: &str, series: &[Series]) -> Figure {
+        Figure {
+            file: file.into(),
+            caption: caption.into(),
+            legend: series.iter().map(|s| s.name.clone()).collect(),
+        }
+    }
+}
+
+/// The rows a distribution chart draws, at most [`plot::MAX_SERIES`] (one hue each): the reference rows
+/// that say least there (the step-clock humans, the random policy, the oracle) go first when there are more.
+fn charted(rows: &[Row]) -> Vec<&Row> {
+    let mut kept: Vec<&Row> = rows.iter().collect();
+    for name in ["Humans (step clock)", "Random", "Oracle"] {
+        if kept.len() > plot::MAX_SERIES {
+            kept.retain(|r| r.name != name);
+        }
+    }
+    kept.truncate(plot::MAX_SERIES);
+    kept
+}
+
 pub fn write_all(
     out: &Path,
     ds: &Dataset,
     set: &EvalSet,
     seeds: u64,
     rows: &[Row],
+    figures: &mut Vec<Figure>,
 ) -> anyhow::Result<String> {
     let protocol = protocol(ds, set, seeds);
     let table = protocol_line(&protocol) + &markdown(rows);
@@ -156,25 +190,32 @@ pub fn write_all(
         serde_json::to_string_pretty(&json)?,
     )
     .context("writing table1.json")?;
-    let per_seed: Vec<Series> = rows
+    let seeded: Vec<(usize, &Row)> = rows
         .iter()
         .enumerate()
         .filter(|(_, r)| !r.per_seed_seek_minutes.is_empty())
-        .map(|(i, r)| Series {
-            name: r.name.clone(),
-            points: r
-                .per_seed_seek_minutes
-                .iter()
-                .map(|&v| (i as f64, v))
-                .collect(),
-        })
+        .take(plot::MAX_SERIES)
         .collect();
-    if !per_seed.is_empty() {
-        plot::scatter(
-            &out.join("per-seed-seek-time.png"),
-            "Average seeking minutes of each training seed (as served), by policy",
-            &per_seed,
-        )?;
+    if !seeded.is_empty() {
+        let per_seed: Vec<Series> = seeded
+            .iter()
+            .map(|(i, r)| {
+                let points = r
+                    .per_seed_seek_minutes
+                    .iter()
+                    .map(|&v| (*i as f64, v))
+                    .collect();
+                Series::new(r.name.clone(), points)
+            })
+            .collect();
+        let caption = "Average seeking time of each training seed, as served";
+        let axes = Axes {
+            title: caption,
+            x: "row of Table I",
+            y: "average seeking time (min)",
+        };
+        plot::scatter(&out.join("per-seed-seek-time.png"), &axes, &per_seed)?;
+        figures.push(Figure::of("per-seed-seek-time.png", caption, &per_seed));
     }
     let success = |r: &Row| {
         r.outcomes
@@ -183,67 +224,88 @@ pub fn write_all(
             .map(|o| (o.seek_minutes.max(1.0).ln(), o.fare))
             .collect::<Vec<_>>()
     };
-    let seek: Vec<Series> = rows
+    let shown = charted(rows);
+    let seek: Vec<Series> = shown
         .iter()
-        .map(|r| Series {
-            name: r.name.clone(),
-            points: kde(&r
+        .map(|r| {
+            let logs: Vec<f64> = r
                 .outcomes
                 .iter()
                 .map(|o| o.seek_minutes.max(1.0).ln())
-                .collect::<Vec<_>>()),
+                .collect();
+            Series::new(r.name.clone(), kde(&logs))
         })
         .collect();
-    plot::line_chart(
-        &out.join("fig4-log-seek-time.png"),
-        "KDE of log seeking time (minutes)",
-        &seek,
-    )?;
-    let fare: Vec<Series> = rows
+    let caption = "Fig. 4: distribution of log seeking time";
+    let axes = Axes {
+        title: caption,
+        x: "ln(seeking time / 1 min)",
+        y: "density (kernel estimate)",
+    };
+    plot::line_chart(&out.join("fig4-log-seek-time.png"), &axes, &seek)?;
+    figures.push(Figure::of("fig4-log-seek-time.png", caption, &seek));
+    let fare: Vec<Series> = shown
         .iter()
-        .map(|r| Series {
-            name: r.name.clone(),
-            points: kde(&success(r).iter().map(|p| p.1).collect::<Vec<_>>()),
+        .map(|r| {
+            let fares: Vec<f64> = success(r).iter().map(|p| p.1).collect();
+            Series::new(r.name.clone(), kde(&fares))
         })
         .collect();
-    plot::line_chart(
-        &out.join("fig4-fare.png"),
-        "KDE of trip fare (Yuan), successful episodes",
-        &fare,
-    )?;
+    let caption = "Fig. 4: distribution of trip fare, successful seeks";
+    let axes = Axes {
+        title: caption,
+        x: "fare (Yuan)",
+        y: "density (kernel estimate)",
+    };
+    plot::line_chart(&out.join("fig4-fare.png"), &axes, &fare)?;
+    figures.push(Figure::of("fig4-fare.png", caption, &fare));
     let human = success(&rows[0]);
     for r in rows.iter().skip(2) {
         let series = [
-            Series {
-                name: "Humans".into(),
-                points: human.clone(),
-            },
-            Series {
-                name: r.name.clone(),
-                points: success(r),
-            },
+            Series::new("Humans", human.clone()),
+            Series::new(r.name.clone(), success(r)),
         ];
-        plot::scatter(
-            &out.join(format!("fig4-joint-{}.png", slug(&r.name))),
-            &format!("log seeking time vs fare: humans and {}", r.name),
-            &series,
-        )?;
+        let file = format!("fig4-joint-{}.png", slug(&r.name));
+        let caption = format!("Fig. 4: seeking time and fare, humans and {}", r.name);
+        let axes = Axes {
+            title: &caption,
+            x: "ln(seeking time / 1 min)",
+            y: "fare (Yuan)",
+        };
+        plot::scatter(&out.join(&file), &axes, &series)?;
+        figures.push(Figure::of(&file, &caption, &series));
     }
-    let paths: Vec<(String, Vec<cac_core::city::Cell>)> = rows
+    let paths: Vec<(String, Vec<cac_core::city::Cell>)> = shown
         .iter()
         .flat_map(|r| r.paths.iter().take(3).map(|p| (r.name.clone(), p.clone())))
         .collect();
+    let caption = "Fig. 5: example trajectories from the same start states";
     plot::city_paths(
         &out.join("fig5-trajectories.png"),
         &ds.city,
-        "Example trajectories from the same start states",
+        caption,
         &paths,
     )?;
+    let mut legend: Vec<String> = Vec::new();
+    for (name, _) in &paths {
+        if !legend.contains(name) {
+            legend.push(name.clone());
+        }
+    }
+    figures.push(Figure {
+        file: "fig5-trajectories.png".into(),
+        caption: caption.into(),
+        legend,
+    });
     Ok(table)
 }
 
 /// The WorldEnv fleet table (`fleet.md`, `fleet.json`) and seeking time against fleet size (`fleet.png`).
-pub fn write_fleet(out: &Path, rows: &[FleetRow]) -> anyhow::Result<String> {
+pub fn write_fleet(
+    out: &Path,
+    rows: &[FleetRow],
+    figures: &mut Vec<Figure>,
+) -> anyhow::Result<String> {
     let mut s = String::from("| Policy | Fleet | Ave. seek time (min) | EE (Yuan/hour) | Success rate | Failed: inaccessible |\n|---|---|---|---|---|---|\n");
     for r in rows {
         let (m, d) = (&r.metrics.mean, &r.metrics.std);
@@ -263,29 +325,49 @@ pub fn write_fleet(out: &Path, rows: &[FleetRow]) -> anyhow::Result<String> {
     std::fs::write(out.join("fleet.md"), &s).context("writing fleet.md")?;
     std::fs::write(out.join("fleet.json"), serde_json::to_string_pretty(rows)?)
         .context("writing fleet.json")?;
-    let mut names: Vec<&str> = rows.iter().map(|r| r.name.as_str()).collect();
-    names.dedup();
-    let series: Vec<Series> = names
-        .iter()
-        .map(|n| Series {
-            name: n.to_string(),
-            points: rows
-                .iter()
-                .filter(|r| r.name == *n)
-                .map(|r| ((r.fleet as f64).log10(), r.metrics.mean.avg_seek_minutes))
-                .collect(),
-        })
-        .collect();
-    plot::line_chart(
-        &out.join("fleet.png"),
-        "WorldEnv: seeking minutes per robotaxi vs log10(fleet size)",
-        &series,
-    )?;
+    let series = by_policy(rows.iter().map(|r| {
+        let (m, d) = (&r.metrics.mean, &r.metrics.std);
+        (
+            &r.name,
+            (r.fleet as f64).log10(),
+            m.avg_seek_minutes,
+            d.avg_seek_minutes,
+        )
+    }));
+    let caption = "WorldEnv: seeking time per robotaxi against fleet size";
+    let axes = Axes {
+        title: caption,
+        x: "log10(fleet size, robotaxis)",
+        y: "average seeking time (min)",
+    };
+    plot::line_chart(&out.join("fleet.png"), &axes, &series)?;
+    figures.push(Figure::of("fleet.png", caption, &series));
     Ok(s)
 }
 
+/// One series per policy (in first-seen order, at most [`plot::MAX_SERIES`]) of (x, y) points with error
+/// bars, from `(policy, x, y, error)` items.
+fn by_policy<'a>(items: impl Iterator<Item = (&'a String, f64, f64, f64)>) -> Vec<Series> {
+    let mut series: Vec<Series> = Vec::new();
+    for (name, x, y, e) in items {
+        match series.iter_mut().find(|s| &s.name == name) {
+            Some(s) => {
+                s.points.push((x, y));
+                s.errors.push(e);
+            }
+            None => series.push(Series::new(name.clone(), vec![(x, y)]).with_errors(vec![e])),
+        }
+    }
+    series.truncate(plot::MAX_SERIES);
+    series
+}
+
 /// The mixed-world table (`mixed.md`, `mixed.json`): robotaxis and the humans of the same runs.
-pub fn write_mixed(out: &Path, rows: &[MixedRow]) -> anyhow::Result<String> {
+pub fn write_mixed(
+    out: &Path,
+    rows: &[MixedRow],
+    figures: &mut Vec<Figure>,
+) -> anyhow::Result<String> {
     let mut s = String::from("| Policy | Robotaxi share | Robotaxi seek (min) | Robotaxi EE (Yuan/hour) | Robotaxi success | Human seek, same runs (min) | Human EE | Robotaxi / human seek | Seeks scored (robotaxi / human) |\n|---|---|---|---|---|---|---|---|---|\n");
     for r in rows {
         let (rm, hm) = (&r.robotaxis.mean, &r.humans.mean);
@@ -306,6 +388,37 @@ pub fn write_mixed(out: &Path, rows: &[MixedRow]) -> anyhow::Result<String> {
     std::fs::write(out.join("mixed.md"), &s).context("writing mixed.md")?;
     std::fs::write(out.join("mixed.json"), serde_json::to_string_pretty(rows)?)
         .context("writing mixed.json")?;
+    // The headline: robotaxi seek over the seek of the humans of the same runs (1 = as good as the humans),
+    // the bars the robotaxis' spread over training seeds on the same scale; a share where no robotaxi seek
+    // ended has no point.
+    let mut series = by_policy(rows.iter().filter(|r| r.robotaxi_seeks > 0).map(|r| {
+        let human = r.humans.mean.avg_seek_minutes.max(1e-9);
+        (
+            &r.name,
+            100.0 * r.robotaxi_share,
+            r.robotaxis.mean.avg_seek_minutes / human,
+            r.robotaxis.std.avg_seek_minutes / human,
+        )
+    }));
+    if let Some(shares) = series
+        .first()
+        .map(|s| s.points.iter().map(|p| p.0).collect::<Vec<_>>())
+    {
+        if series.len() < plot::MAX_SERIES {
+            series.push(Series::new(
+                "Humans (= 1)",
+                shares.iter().map(|&x| (x, 1.0)).collect(),
+            ));
+        }
+    }
+    let caption = "Mixed world: robotaxi seeking time relative to the humans of the same runs";
+    let axes = Axes {
+        title: caption,
+        x: "robotaxi share of the fleet (%)",
+        y: "robotaxi seek / human seek",
+    };
+    plot::line_chart(&out.join("mixed.png"), &axes, &series)?;
+    figures.push(Figure::of("mixed.png", caption, &series));
     Ok(s)
 }
 
