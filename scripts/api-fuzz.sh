@@ -37,7 +37,8 @@ CAC_ADMIN_TOKEN="$ADMIN_TOKEN" CAC_INGEST_TOKEN="$INGEST_TOKEN" timeout 900 "$SE
 PID=$!
 cleanup() { kill "$PID" 2>/dev/null || true; wait "$PID" 2>/dev/null || true; rm -rf "$WORK"; }
 trap cleanup EXIT
-for _ in $(seq 150); do curl -sf "http://127.0.0.1:$HTTP_PORT/readyz" >/dev/null 2>&1 && break; sleep 0.2; done
+# A debug build seeds the empty store with the model's 1.19 M-row profile before it listens (~40 s here).
+for _ in $(seq 1500); do curl -sf "http://127.0.0.1:$HTTP_PORT/readyz" >/dev/null 2>&1 && break; sleep 0.2; done
 curl -sf "http://127.0.0.1:$HTTP_PORT/readyz" >/dev/null || { cat "$WORK/server.log" >&2; exit 1; }
 curl -sf "http://127.0.0.1:$HTTP_PORT/openapi.json" > "$WORK/openapi.json"
 

@@ -6,8 +6,8 @@
 #   -> eval on the test week, once -> Table I with the spread over training seeds, and the WorldEnv table.
 #   scripts/reproduce.sh            default synthetic Shenzhen, a month of 3,000 taxis
 #   scripts/reproduce.sh --quick    a tiny city and a few hundred steps (what the tests run)
-#   scripts/reproduce.sh --publish  also export the seed-1 CAC checkpoint, with its evaluation and its training
-#                                   profile (seeds an empty store at start), to models/default
+#   scripts/reproduce.sh --publish  also export the seed-1 CAC checkpoint, with its evaluation, its training
+#                                   profile (seeds an empty store at start) and its report page, to models/default
 # Environment: CAC_REPRO_SEEDS (offline training seeds, default 5), CAC_REPRO_IL_SEEDS (default 3),
 # CAC_REPRO_SWEEP_STEPS (default 20000), CAC_REPRO_IL_STEPS (default 30), CAC_REPRO_DIR, CAC_REPRO_SEED (synth).
 # Stages run one after another: libtorch's threads spin, so two torch jobs side by side slow both down.
@@ -103,6 +103,7 @@ if [ $PUBLISH = 1 ]; then
   version="cac-$(date -u +%Y%m%d-%H%M%S)"
   stage "export $OUT/models/cac/seed-1 -> models/default/$version"
   "$BIN" export --from "$OUT/models/cac/seed-1" --to models/default --version "$version" \
-    --evaluation "$OUT/report/table1.json" --profile "$OUT/data"
+    --evaluation "$OUT/report/table1.json" --profile "$OUT/data" --report "$OUT/report/index.html"
 fi
 stage "done in ${SECONDS} s; Table I is $OUT/report/table1.md, the sweep $OUT/sweep/sweep.md"
+echo "The report: $OUT/report/index.html"

@@ -185,6 +185,7 @@ async fn data_routes_need_the_token_and_the_page_does_not() {
         "/admin/v1/console/map",
         "/admin/v1/console/stats",
         "/admin/v1/console/models",
+        "/admin/v1/console/report",
     ] {
         let resp = client.get(format!("{admin}{path}")).send().await.unwrap();
         assert_eq!(resp.status(), 401, "{path}");
@@ -218,7 +219,58 @@ async fn data_routes_need_the_token_and_the_page_does_not() {
         "/admin/v1/console/map",
         "/admin/v1/console/stats",
         "/admin/v1/console/models",
+        "/admin/v1/console/report",
     ] {
         assert!(doc["paths"][path]["get"].is_object(), "{path}");
     }
+}
+
+/// The console opens the active model's bundled report: served as the bundled bytes when they match the
+/// manifest, 404 for a model without one, refused when the file was changed after the export.
+#[tokio::test]
+async fn the_active_models_report_is_served_as_bundled() {
+    use cac_serve::checkpoint::{export_serving, Bundle, REPORT_FILE};
+    let page = "<!DOCTYPE html><html><body><h1>report</h1></body></html>";
+    let s = common::start_server(|dir, c| {
+        let file = dir.join("index.html");
+        std::fs::write(&file, page).unwrap();
+        let bundle = Bundle {
+            profile_table: None,
+            report: Some(&file),
+        };
+        let with_report = dir.join("models/reported");
+        export_serving(&c.model, &with_report, "v1", None, bundle).unwrap();
+        c.model = with_report;
+    })
+    .await;
+    let (_, models) = common::admin_get(&s, "/admin/v1/console/models").await;
+    assert_eq!(models["report"], true, "{models}");
+    let admin = s.admin.clone().unwrap();
+    let get = || {
+        reqwest::Client::new()
+            .get(format!("{admin}/admin/v1/console/report"))
+            .bearer_auth(common::ADMIN_TOKEN)
+            .send()
+    };
+    let resp = get().await.unwrap();
+    assert_eq!(resp.status(), 200);
+    assert!(resp.headers()["content-type"]
+        .to_str()
+        .unwrap()
+        .starts_with("text/html"));
+    assert!(resp.headers()["content-security-policy"]
+        .to_str()
+        .unwrap()
+        .contains("default-src 'none'"));
+    assert_eq!(resp.text().await.unwrap(), page);
+    // Changed after the export: refused, not served.
+    let version = s.dir.path().join("models/reported/v1");
+    std::fs::write(version.join(REPORT_FILE), "<h1>something else</h1>").unwrap();
+    assert_eq!(get().await.unwrap().status(), 500);
+    // A model without a report: 404, and the console's button says so.
+    let plain = common::start_server(|_, _| {}).await;
+    let (status, body) = common::admin_get(&plain, "/admin/v1/console/report").await;
+    assert_eq!(status, 404, "{body}");
+    let (_, models) = common::admin_get(&plain, "/admin/v1/console/models").await;
+    assert_eq!(models["report"], false);
 }

@@ -147,20 +147,33 @@ fn synth_prepare_fit_eval_export() {
     let evaluation = row_for(&report.join("table1.json"), &models[3]).unwrap();
     let data = root.join("data");
     let table = cac_serve::dataset::profile_table_for(&data, &models[3]).unwrap();
+    let page = report.join(cac_serve::sim::page::PAGE_FILE);
+    let bundle = checkpoint::Bundle {
+        profile_table: Some(&table),
+        report: Some(&page),
+    };
     let exported = checkpoint::export_serving(
         &models[3],
         &root.join("default"),
         "v1",
         Some(evaluation),
-        Some(&table),
+        bundle,
     )
     .unwrap();
     let policy = Policy::load(&exported, tch::Device::Cpu).unwrap();
     assert_eq!(policy.manifest.algorithm, "cac");
     assert_eq!(
         policy.manifest.files.keys().collect::<Vec<_>>(),
-        [checkpoint::ACTOR_FILE, checkpoint::PROFILE_FILE],
-        "a serving export carries the actor and its training profile, no critics"
+        [
+            checkpoint::ACTOR_FILE,
+            checkpoint::PROFILE_FILE,
+            checkpoint::REPORT_FILE
+        ],
+        "a serving export carries the actor, its training profile and its report, no critics"
+    );
+    assert_eq!(
+        checkpoint::read_bundled(&exported, checkpoint::REPORT_FILE).unwrap(),
+        Some(std::fs::read(&page).unwrap())
     );
     let (_, bundled) = checkpoint::read_profile(&exported).unwrap().unwrap();
     let trained_on = cac_serve::dataset::Dataset::load(&data).unwrap();
@@ -169,10 +182,19 @@ fn synth_prepare_fit_eval_export() {
         trained_on.tables(cac_serve::dataset::Split::Train).traffic,
         "the bundled profile is the train days' traffic table"
     );
-    // Exporting again from the serving version keeps the profile.
-    let again =
-        checkpoint::export_serving(&exported, &root.join("default"), "v2", None, None).unwrap();
+    // Exporting again from the serving version keeps the profile and the report.
+    let again = checkpoint::export_serving(
+        &exported,
+        &root.join("default"),
+        "v2",
+        None,
+        checkpoint::Bundle::default(),
+    )
+    .unwrap();
     assert!(checkpoint::read_profile(&again).unwrap().is_some());
+    assert!(checkpoint::read_bundled(&again, checkpoint::REPORT_FILE)
+        .unwrap()
+        .is_some());
     let ev = policy.manifest.evaluation.as_ref().unwrap();
     assert!(
         ev["policy"]["metrics"]["mean"]["success_rate"].is_number(),

@@ -437,7 +437,11 @@ async fn an_empty_store_is_seeded_with_the_models_bundled_profile() {
         let data = common::write_dataset(&dir.join("data"));
         let table = data.join(cac_serve::dataset::traffic_file(Split::Train));
         let bundled = dir.join("models/bundled");
-        checkpoint::export_serving(&c.model, &bundled, "v1", None, Some(&table)).unwrap();
+        let bundle = checkpoint::Bundle {
+            profile_table: Some(&table),
+            report: None,
+        };
+        checkpoint::export_serving(&c.model, &bundled, "v1", None, bundle).unwrap();
         c.model = bundled;
     })
     .await;

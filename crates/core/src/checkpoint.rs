@@ -26,6 +26,20 @@ pub const ACTOR_FILE: &str = "actor.safetensors";
 /// beside the weights and hashed in the manifest like them, so a server with an empty store can answer with
 /// the features the model knows ([`read_profile`]).
 pub const PROFILE_FILE: &str = "profile.safetensors.gz";
+/// The model's evaluation report (`cac-train eval`'s one page), bundled beside the weights and hashed in the
+/// manifest, which the operator console opens for the active model.
+pub const REPORT_FILE: &str = "report.html";
+
+/// What a serving export bundles beside the actor; a file not given is kept from the source when it
+/// bundles one.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Bundle<'a> {
+    /// A data set's train-days traffic table file, matched to the checkpoint's data set by the caller:
+    /// gzipped into [`PROFILE_FILE`].
+    pub profile_table: Option<&'a Path>,
+    /// An evaluation page to ship as [`REPORT_FILE`].
+    pub report: Option<&'a Path>,
+}
 
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
@@ -350,15 +364,14 @@ pub fn list_versions(model_dir: &Path) -> Result<Vec<String>, CheckpointError> {
 }
 
 /// Copies the served network of a checkpoint into a new serving-only version (no critics or optimiser state)
-/// under `to_model_dir`, keeping the manifest's training record and adding `evaluation` when given. The
-/// traffic profile comes along: `profile_table` (a data set's train-days traffic table file, which the caller
-/// has matched to the checkpoint's data set) or else the source's own bundled one.
+/// under `to_model_dir`, keeping the manifest's training record and adding `evaluation` when given, with the
+/// files of `bundle` (or the source's own bundled profile and report).
 pub fn export_serving(
     from: &Path,
     to_model_dir: &Path,
     version: &str,
     evaluation: Option<serde_json::Value>,
-    profile_table: Option<&Path>,
+    bundle: Bundle,
 ) -> Result<PathBuf, CheckpointError> {
     let src = resolve(from)?;
     let mut manifest = read_verified(&src)?;
@@ -378,19 +391,58 @@ pub fn export_serving(
             serde_json::Value::String(src.display().to_string()),
         );
     }
-    let bundled = manifest.files.contains_key(PROFILE_FILE);
+    let bundled = |name: &str| manifest.files.contains_key(name);
+    let (keep_profile, keep_report) = (bundled(PROFILE_FILE), bundled(REPORT_FILE));
     write_version(to_model_dir, &mut manifest, |dir| {
-        fs::copy(src.join(ACTOR_FILE), dir.join(ACTOR_FILE)).map_err(|e| e.to_string())?;
+        let copy = |from: &Path, name: &str| {
+            fs::copy(from, dir.join(name))
+                .map(|_| ())
+                .map_err(|e| format!("{}: {e}", from.display()))
+        };
+        copy(&src.join(ACTOR_FILE), ACTOR_FILE)?;
         let mut names = vec![ACTOR_FILE.to_string()];
-        if let Some(table) = profile_table {
+        if let Some(table) = bundle.profile_table {
             write_profile(table, &dir.join(PROFILE_FILE)).map_err(|e| e.to_string())?;
             names.push(PROFILE_FILE.to_string());
-        } else if bundled {
-            fs::copy(src.join(PROFILE_FILE), dir.join(PROFILE_FILE)).map_err(|e| e.to_string())?;
+        } else if keep_profile {
+            copy(&src.join(PROFILE_FILE), PROFILE_FILE)?;
             names.push(PROFILE_FILE.to_string());
         }
+        match bundle.report {
+            Some(page) => copy(page, REPORT_FILE)?,
+            None if keep_report => copy(&src.join(REPORT_FILE), REPORT_FILE)?,
+            None => return Ok(names),
+        }
+        names.push(REPORT_FILE.to_string());
         Ok(names)
     })
+}
+
+/// One file a version bundles (its profile, its report), checked against the manifest's sha256; None when
+/// the version bundles no such file. Reads only that file, not the weights.
+pub fn read_bundled(version_dir: &Path, name: &str) -> Result<Option<Vec<u8>>, CheckpointError> {
+    let path = version_dir.join(MANIFEST);
+    let text = fs::read_to_string(&path).map_err(io_err(&path))?;
+    let manifest: Manifest =
+        serde_json::from_str(&text).map_err(|e| CheckpointError::Manifest {
+            path: path.display().to_string(),
+            reason: e.to_string(),
+        })?;
+    let Some(expected) = manifest.files.get(name) else {
+        return Ok(None);
+    };
+    let file = version_dir.join(name);
+    let bytes = fs::read(&file).map_err(io_err(&file))?;
+    let actual = crate::files::sha256_bytes(&bytes);
+    if &actual != expected {
+        return Err(CheckpointError::Tampered {
+            path: version_dir.display().to_string(),
+            file: name.to_string(),
+            expected: expected.clone(),
+            actual,
+        });
+    }
+    Ok(Some(bytes))
 }
 
 /// Gzips a traffic table file into a checkpoint's [`PROFILE_FILE`] (best compression: it is written once

@@ -156,6 +156,9 @@ function drawModels(m) {
   const b = $("rollback");
   b.disabled = !m.previous;
   b.textContent = m.previous ? `Roll back to ${m.previous.version}` : "Roll back (no earlier model)";
+  const r = $("report");
+  r.disabled = !m.report;
+  r.textContent = m.report ? "Evaluation report" : "Evaluation report (none bundled)";
   const ev = $("evaluation");
   ev.replaceChildren();
   const rows = Object.entries(m.evaluation || {}).filter(([, v]) => v && v.metrics && v.metrics.mean);
@@ -235,6 +238,17 @@ async function rollback() {
   });
 }
 
+// The active model's report page, fetched with the token (a plain link could not send it) and opened from
+// memory in a new tab.
+async function openReport() {
+  await guarded(async () => {
+    const resp = await fetch("/admin/v1/console/report", { headers: { Authorization: `Bearer ${token}` } });
+    if (!resp.ok) throw new Error(`report: ${resp.status}`);
+    const page = new Blob([await resp.arrayBuffer()], { type: "text/html" });
+    window.open(URL.createObjectURL(page), "_blank", "noopener");
+  });
+}
+
 function start() {
   takeTokenFromFragment();
   $("token").value = token;
@@ -251,6 +265,7 @@ function start() {
     $(id).addEventListener("change", () => { $("now").checked = false; guarded(refreshMap); });
   }
   $("rollback").addEventListener("click", rollback);
+  $("report").addEventListener("click", openReport);
   if (token) guarded(async () => { await refreshSide(); await refreshMap(); });
   setInterval(() => token && guarded(refreshSide), 2000);
   setInterval(() => token && $("now").checked && guarded(refreshMap), 30000);

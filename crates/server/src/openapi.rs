@@ -66,6 +66,7 @@ impl Modify for BearerAuth {
         console::policy_map,
         console::stats,
         console::models,
+        console::report,
     ),
     modifiers(&BearerAuth),
     tags(

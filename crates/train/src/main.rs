@@ -52,6 +52,10 @@ enum Command {
         /// when its hash is not the checkpoint's `dataset_hash`. Without it a bundled profile is kept.
         #[arg(long)]
         profile: Option<PathBuf>,
+        /// An evaluation page (`eval`'s index.html) to bundle as the model's report, which the operator
+        /// console opens for the active model. Without it a bundled report is kept.
+        #[arg(long)]
+        report: Option<PathBuf>,
     },
     /// Write an untrained, randomly initialised actor for a city (wiring and smoke tests; not a policy).
     Init {
@@ -88,6 +92,7 @@ fn main() -> anyhow::Result<()> {
             version,
             evaluation,
             profile,
+            report,
         } => {
             let evaluation = match evaluation {
                 Some(path) => Some(cac_train::sim::eval::row_for(&path, &from)?),
@@ -97,13 +102,12 @@ fn main() -> anyhow::Result<()> {
                 Some(data) => Some(cac_train::dataset::profile_table_for(data, &from)?),
                 None => None,
             };
-            let path = cac_core::checkpoint::export_serving(
-                &from,
-                &to,
-                &version,
-                evaluation,
-                table.as_deref(),
-            )?;
+            let bundle = cac_core::checkpoint::Bundle {
+                profile_table: table.as_deref(),
+                report: report.as_deref(),
+            };
+            let path =
+                cac_core::checkpoint::export_serving(&from, &to, &version, evaluation, bundle)?;
             println!("exported {} to {}", from.display(), path.display());
         }
         Command::Init {

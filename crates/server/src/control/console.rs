@@ -8,7 +8,7 @@ use std::sync::Arc;
 use axum::extract::rejection::QueryRejection;
 use axum::extract::{Query, State};
 use axum::http::{header, StatusCode};
-use axum::response::{IntoResponse, Redirect};
+use axum::response::{IntoResponse, Redirect, Response};
 use axum::routing::get;
 use axum::{Json, Router};
 use serde::Serialize;
@@ -20,6 +20,7 @@ use crate::ops::stats::{ServingStats, StatsWindow};
 use crate::serving::core::PolicyCore;
 use crate::serving::models::{info_of, CandidateInfo, ModelInfo};
 use crate::transport::api::{self, ApiError};
+use cac_core::checkpoint::{read_bundled, REPORT_FILE};
 
 /// The page and its two files, as `(path, content type, bytes)`.
 const ASSETS: [(&str, &str, &str); 3] = [
@@ -108,6 +109,8 @@ pub struct ConsoleModels {
     pub previous: Option<ModelInfo>,
     /// A shadow or canary beside the active model.
     pub candidate: Option<CandidateInfo>,
+    /// Whether the active model bundles its evaluation report (`GET /admin/v1/console/report`).
+    pub report: bool,
 }
 
 /// The active model with its evaluation summary, the one a rollback would restore, and any candidate.
@@ -121,7 +124,46 @@ pub async fn models(State(core): State<Arc<PolicyCore>>) -> Json<ConsoleModels> 
         evaluation: active.evaluation.clone(),
         previous: registry.previous(),
         candidate: registry.candidate().map(|c| CandidateInfo::of(&c)),
+        report: active.path.join(REPORT_FILE).is_file(),
     })
+}
+
+/// The active model's evaluation report: the page `cac-train eval` wrote, bundled beside the weights by
+/// `cac-train export --report` and checked against the manifest's sha256 here. The page is self-contained
+/// (inline charts, no script), and its policy keeps it so.
+#[utoipa::path(get, path = "/admin/v1/console/report", tag = "admin", security(("bearer" = [])), responses(
+    (status = 200, content_type = "text/html", body = String, description = "the report page"),
+    (status = 401, body = api::ErrorBody),
+    (status = 404, body = api::ErrorBody, description = "the active model bundles no report"),
+    (status = 500, body = api::ErrorBody, description = "the bundled report does not match its manifest")))]
+pub async fn report(State(core): State<Arc<PolicyCore>>) -> Result<Response, ApiError> {
+    let dir = core.models().active().path.clone();
+    let read = tokio::task::spawn_blocking(move || read_bundled(&dir, REPORT_FILE))
+        .await
+        .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string(), None))?;
+    match read {
+        Ok(Some(page)) => {
+            let headers = [
+                (header::CONTENT_TYPE, "text/html; charset=utf-8"),
+                (header::X_CONTENT_TYPE_OPTIONS, "nosniff"),
+                (
+                    header::CONTENT_SECURITY_POLICY,
+                    "default-src 'none'; img-src data:; style-src 'unsafe-inline'; frame-ancestors 'none'",
+                ),
+            ];
+            Ok((headers, page).into_response())
+        }
+        Ok(None) => Err(ApiError::new(
+            StatusCode::NOT_FOUND,
+            "the active model bundles no report (cac-train export --report)",
+            None,
+        )),
+        Err(e) => Err(ApiError::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            e.to_string(),
+            None,
+        )),
+    }
 }
 
 /// The console's JSON routes, for a router whose state holds the core and the statistics window (the
@@ -136,6 +178,7 @@ where
         .add("get", "/admin/v1/console/map", get(policy_map))
         .add("get", "/admin/v1/console/stats", get(stats))
         .add("get", "/admin/v1/console/models", get(models))
+        .add("get", "/admin/v1/console/report", get(report))
 }
 
 #[cfg(test)]
