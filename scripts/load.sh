@@ -173,6 +173,12 @@ if ! skip grpc; then
   echo | tee -a "$SUMMARY"
   "$LOADGEN" grpc-stream --grpc "$GRPC" --model models/default --streams 256 --states-per-stream 2000 \
     --connections 4 --window 8 --max-seconds 120 | tee -a "$SUMMARY"
+  step "gRPC fairness: 100 streams at 10 states/s alone, then beside one stream sending as fast as it can"
+  "$LOADGEN" grpc-fair --grpc "$GRPC" --model models/default --streams 100 --rate 10 --seconds 10 \
+    | tee -a "$SUMMARY"
+  step "gRPC one stream: 20,000 states at once (paced by --stream-message-rate, none refused)"
+  "$LOADGEN" grpc-stream --grpc "$GRPC" --model models/default --streams 1 --states-per-stream 20000 \
+    --connections 1 --window 20000 --max-seconds 60 | tee -a "$SUMMARY"
 fi
 if ! skip swap; then
   step "50 hot swaps between load-a and load-b under 32 HTTP connections"

@@ -1,5 +1,4 @@
 //! Many vehicles' `StreamActions` streams at once, each keeping a window of states in flight.
-use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -13,12 +12,8 @@ use crate::stats::Latencies;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// gRPC endpoint, e.g. http://127.0.0.1:50051 (loopback).
-    #[arg(long, default_value = "http://127.0.0.1:50051")]
-    grpc: String,
-    /// The served model (its city gives valid coordinates).
-    #[arg(long, default_value = "models/default")]
-    model: PathBuf,
+    #[command(flatten)]
+    target: crate::GrpcTarget,
     #[arg(long, default_value_t = 64)]
     streams: usize,
     /// HTTP/2 connections the streams are spread over.
@@ -41,11 +36,11 @@ struct StreamResult {
 }
 
 pub async fn run(args: Args) -> anyhow::Result<()> {
-    let centres = Arc::new(crate::cell_centres(&args.model)?);
+    let centres = Arc::new(crate::cell_centres(&args.target.model)?);
     let mut channels = Vec::new();
     for _ in 0..args.connections.max(1) {
         channels.push(
-            tonic::transport::Endpoint::from_shared(args.grpc.clone())?
+            tonic::transport::Endpoint::from_shared(args.target.grpc.clone())?
                 .connect()
                 .await?,
         );

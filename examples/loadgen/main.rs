@@ -1,5 +1,6 @@
 //! Load clients for `scripts/load.sh` (loopback only, bounded in requests and time):
 //!   grpc-stream  many `StreamActions` streams, each with a window of states in flight: states/s, latency
+//!   grpc-fair    100 paced streams alone, then beside one flooding stream: how much the flooder moves their p99
 //!   http-rate    open-loop HTTP POSTs at a fixed, evenly paced rate: latency from each scheduled send time
 //!   sweep        http-rate at a list of rates, GET /healthz then POST /v1/action at each: latency against load
 //!   stalls       one thread per core spinning on the clock: how much CPU time the machine itself withholds
@@ -7,6 +8,7 @@
 //!   swap         HTTP `POST /v1/action` load while the admin API swaps models N times: every response must
 //!                succeed and name a model that was active while it was in flight
 //! `cargo run --release --example loadgen -- grpc-stream --help`
+mod grpc_fair;
 mod grpc_stream;
 mod http_rate;
 mod stalls;
@@ -30,6 +32,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     GrpcStream(grpc_stream::Args),
+    GrpcFair(grpc_fair::Args),
     HttpRate(http_rate::Args),
     Swap(swap::Args),
     Stalls(stalls::Args),
@@ -40,6 +43,17 @@ enum Command {
         #[arg(long, default_value_t = 512)]
         count: usize,
     },
+}
+
+/// Where the gRPC load goes and which model it serves (whose city gives valid coordinates).
+#[derive(clap::Args)]
+pub struct GrpcTarget {
+    /// gRPC endpoint, e.g. http://127.0.0.1:50051 (loopback).
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    pub grpc: String,
+    /// The served model (its city gives valid coordinates).
+    #[arg(long, default_value = "models/default")]
+    pub model: PathBuf,
 }
 
 /// (lat, lng) of the centres of a model's accessible cells, so every generated state is valid.
@@ -56,6 +70,7 @@ fn main() -> anyhow::Result<()> {
     let runtime = || tokio::runtime::Runtime::new();
     match Cli::parse().command {
         Command::GrpcStream(args) => runtime()?.block_on(grpc_stream::run(args)),
+        Command::GrpcFair(args) => runtime()?.block_on(grpc_fair::run(args)),
         Command::Swap(args) => runtime()?.block_on(swap::run(args)),
         // Its own single-threaded runtime: the generator should take as little CPU as it can.
         Command::HttpRate(args) => http_rate::run(args),

@@ -300,12 +300,7 @@ pub fn read_verified_files(
     version_dir: &Path,
 ) -> Result<(Manifest, VerifiedFiles), CheckpointError> {
     let path = version_dir.join(MANIFEST);
-    let text = fs::read_to_string(&path).map_err(io_err(&path))?;
-    let manifest: Manifest =
-        serde_json::from_str(&text).map_err(|e| CheckpointError::Manifest {
-            path: path.display().to_string(),
-            reason: e.to_string(),
-        })?;
+    let manifest = read_manifest(version_dir)?;
     let city = manifest
         .city
         .clone()
@@ -318,25 +313,9 @@ pub fn read_verified_files(
     manifest.check(version_dir)?;
     let mut files = VerifiedFiles::default();
     for (file, expected) in &manifest.files {
-        let path = version_dir.join(file);
-        let meta = fs::symlink_metadata(&path).map_err(io_err(&path))?;
-        if !meta.file_type().is_file() {
-            return Err(CheckpointError::Invalid(format!(
-                "{}: weight file {file} is not a plain file (a link or a folder)",
-                version_dir.display()
-            )));
-        }
-        let bytes = fs::read(&path).map_err(io_err(&path))?;
-        let actual = crate::files::sha256_bytes(&bytes);
-        if &actual != expected {
-            return Err(CheckpointError::Tampered {
-                path: version_dir.display().to_string(),
-                file: file.clone(),
-                expected: expected.clone(),
-                actual,
-            });
-        }
-        files.0.insert(file.clone(), bytes);
+        files
+            .0
+            .insert(file.clone(), read_hashed(version_dir, file, expected)?);
     }
     let expected = crate::features::schema_hash();
     if manifest.feature_schema.hash != expected {
@@ -421,28 +400,45 @@ pub fn export_serving(
 /// One file a version bundles (its profile, its report), checked against the manifest's sha256; None when
 /// the version bundles no such file. Reads only that file, not the weights.
 pub fn read_bundled(version_dir: &Path, name: &str) -> Result<Option<Vec<u8>>, CheckpointError> {
+    let manifest = read_manifest(version_dir)?;
+    match manifest.files.get(name) {
+        Some(expected) => read_hashed(version_dir, name, expected).map(Some),
+        None => Ok(None),
+    }
+}
+
+/// A version's `manifest.json`, parsed (not yet checked against this build or its files).
+fn read_manifest(version_dir: &Path) -> Result<Manifest, CheckpointError> {
     let path = version_dir.join(MANIFEST);
     let text = fs::read_to_string(&path).map_err(io_err(&path))?;
-    let manifest: Manifest =
-        serde_json::from_str(&text).map_err(|e| CheckpointError::Manifest {
-            path: path.display().to_string(),
-            reason: e.to_string(),
-        })?;
-    let Some(expected) = manifest.files.get(name) else {
-        return Ok(None);
-    };
-    let file = version_dir.join(name);
-    let bytes = fs::read(&file).map_err(io_err(&file))?;
+    serde_json::from_str(&text).map_err(|e| CheckpointError::Manifest {
+        path: path.display().to_string(),
+        reason: e.to_string(),
+    })
+}
+
+/// The bytes of one of a version's files, refused when it is not a plain file (a link could point anywhere)
+/// or its sha256 is not `expected`.
+fn read_hashed(version_dir: &Path, file: &str, expected: &str) -> Result<Vec<u8>, CheckpointError> {
+    let path = version_dir.join(file);
+    let meta = fs::symlink_metadata(&path).map_err(io_err(&path))?;
+    if !meta.file_type().is_file() {
+        return Err(CheckpointError::Invalid(format!(
+            "{}: weight file {file} is not a plain file (a link or a folder)",
+            version_dir.display()
+        )));
+    }
+    let bytes = fs::read(&path).map_err(io_err(&path))?;
     let actual = crate::files::sha256_bytes(&bytes);
-    if &actual != expected {
+    if actual != expected {
         return Err(CheckpointError::Tampered {
             path: version_dir.display().to_string(),
-            file: name.to_string(),
-            expected: expected.clone(),
+            file: file.to_string(),
+            expected: expected.to_string(),
             actual,
         });
     }
-    Ok(Some(bytes))
+    Ok(bytes)
 }
 
 /// Gzips a traffic table file into a checkpoint's [`PROFILE_FILE`] (best compression: it is written once
