@@ -220,6 +220,67 @@ async fn a_stream_over_its_message_budget_is_paced_and_every_message_answered() 
     assert_eq!(n, 10);
 }
 
+/// A paced stream can hold only its own HTTP/2 window of the connection's: the server offers every stream a
+/// small window and the connection one window per stream it may carry. With hyper's default (1 MiB for the
+/// stream and for the connection alike) one stream the server stopped reading took the connection's whole
+/// window and slowed every other stream on it (loadgen grpc-fair, BENCHMARKS.md "gRPC streaming").
+#[tokio::test]
+async fn a_stream_window_is_a_small_share_of_the_connection_window() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let s = common::start_server(|_, _| {}).await;
+    let addr = s.grpc.trim_start_matches("http://");
+    let mut tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
+    // The client preface and an empty SETTINGS frame (RFC 9113 3.4, 6.5).
+    tcp.write_all(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n\0\0\0\x04\0\0\0\0\0")
+        .await
+        .unwrap();
+    let (mut stream_window, mut connection_window, mut max_streams) = (65_535u64, 65_535u64, None);
+    let mut saw_update = false;
+    let read = async {
+        while !saw_update {
+            let mut head = [0u8; 9];
+            tcp.read_exact(&mut head).await.unwrap();
+            let len = u32::from_be_bytes([0, head[0], head[1], head[2]]) as usize;
+            let (kind, flags) = (head[3], head[4]);
+            let stream = u32::from_be_bytes([head[5], head[6], head[7], head[8]]) & 0x7fff_ffff;
+            let mut body = vec![0u8; len];
+            tcp.read_exact(&mut body).await.unwrap();
+            match kind {
+                // SETTINGS (not an ACK): 6-byte (id, value) pairs.
+                0x4 if flags & 1 == 0 => {
+                    for p in body.chunks(6) {
+                        let value = u32::from_be_bytes([p[2], p[3], p[4], p[5]]) as u64;
+                        match u16::from_be_bytes([p[0], p[1]]) {
+                            0x3 => max_streams = Some(value),
+                            0x4 => stream_window = value,
+                            _ => {}
+                        }
+                    }
+                }
+                // WINDOW_UPDATE of the connection.
+                0x8 if stream == 0 => {
+                    connection_window +=
+                        u32::from_be_bytes([body[0], body[1], body[2], body[3]]) as u64;
+                    saw_update = true;
+                }
+                _ => {}
+            }
+        }
+    };
+    tokio::time::timeout(Duration::from_secs(10), read)
+        .await
+        .unwrap();
+    let max_streams = max_streams.expect("the server limits streams per connection");
+    assert!(
+        stream_window <= 65_535,
+        "a stream may send {stream_window} bytes unread"
+    );
+    assert!(
+        connection_window >= stream_window * max_streams,
+        "the connection's window ({connection_window}) is less than {max_streams} streams' ({stream_window} each)"
+    );
+}
+
 #[tokio::test]
 async fn stream_errors_do_not_end_the_stream() {
     let s = common::start_server(|_, _| {}).await;

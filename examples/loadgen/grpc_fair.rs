@@ -66,9 +66,9 @@ pub async fn run(args: Args) -> anyhow::Result<()> {
     let flood = beside.1.expect("the second phase floods");
     println!(
         "grpc-fair: {} streams at {}/s for {} s; alone {} ok / {} failed, {}; beside a flooder {} ok / {} failed, {}; \
-         p99 ratio {ratio:.2}; the flooder: {} answered, {} failed ({:.0}/s)",
+         p99 ratio {ratio:.2}; the flooder: {} answered, {} failed",
         args.streams, args.rate, args.seconds, alone.0.ok, alone.0.errors, a.summary(), beside.0.ok,
-        beside.0.errors, b.summary(), flood.ok, flood.errors, flood.ok as f64 / args.seconds as f64
+        beside.0.errors, b.summary(), flood.ok, flood.errors
     );
     anyhow::ensure!(
         alone.0.errors + beside.0.errors + flood.errors == 0,

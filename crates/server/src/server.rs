@@ -240,6 +240,8 @@ impl Server {
                 tonic::transport::Server::builder()
                     .max_concurrent_streams(GRPC_MAX_STREAMS)
                     .concurrency_limit_per_connection(GRPC_MAX_STREAMS as usize)
+                    .initial_stream_window_size(GRPC_STREAM_WINDOW)
+                    .initial_connection_window_size(GRPC_STREAM_WINDOW * GRPC_MAX_STREAMS)
                     .http2_keepalive_interval(Some(limits.header_timeout))
                     .http2_keepalive_timeout(Some(limits.header_timeout))
                     .tcp_keepalive(Some(Duration::from_secs(60)))
@@ -336,6 +338,13 @@ async fn open_feed(
 
 /// HTTP/2 streams in flight on one connection (gRPC and h2c alike).
 const GRPC_MAX_STREAMS: u32 = 256;
+
+/// Bytes one gRPC stream may send before the server reads them (HTTP/2's default, ~600 states). The
+/// connection's window is this for every stream it may carry, so a stream the server stops reading (paced
+/// over its budget) holds only its own window: with hyper's default of one 1 MiB window for both, one
+/// paced stream filled the connection's and slowed every other stream on it to the paced one's pace
+/// (loadgen grpc-fair: the p99 of 100 well-behaved streams went from ~1 ms to 67 ms beside a flooder).
+const GRPC_STREAM_WINDOW: u32 = 65_535;
 
 /// Keeps gRPC health equal to `/readyz`: both come from [`PolicyCore::readiness`], checked every second
 /// (a degraded server stays SERVING, as it stays in rotation), until shutdown.
