@@ -6,13 +6,13 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use cac_serve::proto::policy_service_client::PolicyServiceClient;
-use cac_serve::proto::{stream_action_reply::Reply, ActionRequest};
+use cac_serve::proto::ActionRequest;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::StreamExt;
 use tonic::transport::Channel;
 
-use crate::stats::Latencies;
+use crate::stats::{Latencies, Tally};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -33,22 +33,6 @@ pub struct Args {
     /// Fail when the well-behaved streams' p99 with the flooder exceeds this multiple of the p99 without.
     #[arg(long)]
     max_p99_ratio: Option<f64>,
-}
-
-/// Replies of one stream: answered, failed and the latency of each answered message.
-#[derive(Default)]
-struct Tally {
-    ok: usize,
-    errors: usize,
-    latencies_us: Vec<u32>,
-}
-
-impl Tally {
-    fn add(&mut self, other: Tally) {
-        self.ok += other.ok;
-        self.errors += other.errors;
-        self.latencies_us.extend(other.latencies_us);
-    }
 }
 
 pub async fn run(args: Args) -> anyhow::Result<()> {
@@ -166,15 +150,7 @@ async fn stream(
         let mut replies = replies.into_inner();
         let cut = until + Duration::from_secs(10);
         while let Ok(Some(Ok(m))) = tokio::time::timeout_at(cut.into(), replies.next()).await {
-            match m.reply {
-                Some(Reply::Action(a)) => {
-                    let sent: u128 = a.request_id.parse().unwrap_or(0);
-                    out.latencies_us
-                        .push((started.elapsed().as_micros() - sent) as u32);
-                    out.ok += 1;
-                }
-                _ => out.errors += 1,
-            }
+            out.record(m.reply, started);
         }
     }
     let sent = sender.await.unwrap_or(0);

@@ -3,12 +3,12 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use cac_serve::proto::policy_service_client::PolicyServiceClient;
-use cac_serve::proto::{stream_action_reply::Reply, ActionRequest};
+use cac_serve::proto::ActionRequest;
 use tokio::sync::{mpsc, Semaphore};
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::StreamExt;
 
-use crate::stats::Latencies;
+use crate::stats::{Latencies, Tally};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -27,12 +27,6 @@ pub struct Args {
     /// Hard stop: streams still open then are cut.
     #[arg(long, default_value_t = 60)]
     max_seconds: u64,
-}
-
-struct StreamResult {
-    ok: usize,
-    errors: usize,
-    latencies_us: Vec<u32>,
 }
 
 pub async fn run(args: Args) -> anyhow::Result<()> {
@@ -56,13 +50,15 @@ pub async fn run(args: Args) -> anyhow::Result<()> {
             one_stream(client, centres, s, n, window, started, deadline).await
         }));
     }
-    let (mut ok, mut errors, mut lat) = (0, 0, Vec::new());
+    let mut all = Tally::default();
     for t in tasks {
-        let r = t.await?;
-        ok += r.ok;
-        errors += r.errors;
-        lat.extend(r.latencies_us);
+        all.add(t.await?);
     }
+    let Tally {
+        ok,
+        errors,
+        latencies_us: lat,
+    } = all;
     let secs = started.elapsed().as_secs_f64();
     println!(
         "grpc-stream: {} streams x {} states over {} connections (window {}): {ok} ok, {errors} failed in {secs:.2} s = {:.0} states/s; {}",
@@ -85,7 +81,7 @@ async fn one_stream(
     window: usize,
     started: Instant,
     deadline: Instant,
-) -> StreamResult {
+) -> Tally {
     let (tx, rx) = mpsc::channel(window);
     let permits = Arc::new(Semaphore::new(window));
     let sender_permits = permits.clone();
@@ -111,10 +107,9 @@ async fn one_stream(
             }
         }
     });
-    let mut out = StreamResult {
-        ok: 0,
-        errors: 0,
+    let mut out = Tally {
         latencies_us: Vec::with_capacity(n),
+        ..Tally::default()
     };
     let mut replies = match client.stream_actions(ReceiverStream::new(rx)).await {
         Ok(r) => r.into_inner(),
@@ -129,15 +124,7 @@ async fn one_stream(
             _ => break,
         };
         permits.add_permits(1);
-        match next.reply {
-            Some(Reply::Action(a)) => {
-                let sent: u128 = a.request_id.parse().unwrap_or(0);
-                out.latencies_us
-                    .push((started.elapsed().as_micros() - sent) as u32);
-                out.ok += 1;
-            }
-            _ => out.errors += 1,
-        }
+        out.record(next.reply, started);
     }
     out.errors = n - out.ok;
     out

@@ -1,5 +1,36 @@
-//! Latency percentiles of one run.
-use std::time::Duration;
+//! Latency percentiles of one run, and the tally of one gRPC stream's replies.
+use std::time::{Duration, Instant};
+
+use cac_serve::proto::stream_action_reply::Reply;
+
+/// One stream's replies: answered, failed, and each answered message's latency. The send time rides in the
+/// request id (microseconds since `started`), which every reply echoes.
+#[derive(Default)]
+pub struct Tally {
+    pub ok: usize,
+    pub errors: usize,
+    pub latencies_us: Vec<u32>,
+}
+
+impl Tally {
+    pub fn record(&mut self, reply: Option<Reply>, started: Instant) {
+        match reply {
+            Some(Reply::Action(a)) => {
+                let sent: u128 = a.request_id.parse().unwrap_or(0);
+                self.latencies_us
+                    .push((started.elapsed().as_micros() - sent) as u32);
+                self.ok += 1;
+            }
+            _ => self.errors += 1,
+        }
+    }
+
+    pub fn add(&mut self, other: Tally) {
+        self.ok += other.ok;
+        self.errors += other.errors;
+        self.latencies_us.extend(other.latencies_us);
+    }
+}
 
 pub struct Latencies(Vec<u32>);
 

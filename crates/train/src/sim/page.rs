@@ -10,12 +10,12 @@ use base64::Engine;
 use maud::{html, Markup, PreEscaped, DOCTYPE};
 
 use crate::plot::css_color;
-use crate::sim::policies::Model;
+use crate::sim::policies::{inputs, Model};
 use crate::sim::report::Figure;
 use crate::sim::table::{FleetRow, MixedRow, Row};
 use cac_core::action::{Action, NUM_ACTIONS};
 use cac_core::city::{City, TimeSlot, SLOTS_PER_DAY};
-use cac_core::features::{build_raw, TrafficLookup, FEATURE_LEN};
+use cac_core::features::TrafficLookup;
 
 /// The page's file name in the evaluation's folder.
 pub const PAGE_FILE: &str = "index.html";
@@ -264,20 +264,9 @@ pub fn policy_map(model: &Model, traffic: &dyn TrafficLookup, hour: u32) -> Opti
         day: 0,
     };
     let cells: Vec<_> = city.accessible_cells().collect();
-    let mut feats = vec![0f32; cells.len() * FEATURE_LEN];
-    let mut mask = vec![true; cells.len() * NUM_ACTIONS];
-    for (i, cell) in cells.iter().enumerate() {
-        build_raw(
-            city,
-            traffic,
-            *cell,
-            t,
-            &mut feats[i * FEATURE_LEN..(i + 1) * FEATURE_LEN],
-        );
-        mask[i * NUM_ACTIONS..(i + 1) * NUM_ACTIONS]
-            .copy_from_slice(&cac_core::mdp::allowed_actions(city, *cell));
-    }
-    let probs = policy.distribution_raw(&feats, Some(&mask));
+    let states: Vec<_> = cells.iter().map(|&c| (c, t)).collect();
+    let (feats, mask) = inputs(city, traffic, &states, true);
+    let probs = policy.distribution_raw(&feats, mask.as_deref());
     const PX: f64 = 10.0;
     let (w, h) = (city.cols as f64 * PX, city.rows as f64 * PX);
     let x = |col: u32| col as f64 * PX;

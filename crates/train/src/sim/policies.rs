@@ -46,6 +46,32 @@ impl Model {
     }
 }
 
+/// The raw features of `states` (from `traffic`, by the builder the server uses) and, when `mask`, their
+/// allowed moves as the server masks them: a policy's inputs, row by row.
+pub fn inputs(
+    city: &cac_core::city::City,
+    traffic: &dyn TrafficLookup,
+    states: &[(Cell, TimeSlot)],
+    mask: bool,
+) -> (Vec<f32>, Option<Vec<bool>>) {
+    let mut feats = vec![0f32; states.len() * FEATURE_LEN];
+    let mut allowed = vec![true; states.len() * NUM_ACTIONS];
+    for (i, (cell, t)) in states.iter().enumerate() {
+        build_raw(
+            city,
+            traffic,
+            *cell,
+            *t,
+            &mut feats[i * FEATURE_LEN..(i + 1) * FEATURE_LEN],
+        );
+        if mask {
+            allowed[i * NUM_ACTIONS..(i + 1) * NUM_ACTIONS]
+                .copy_from_slice(&cac_core::mdp::allowed_actions(city, *cell));
+        }
+    }
+    (feats, mask.then_some(allowed))
+}
+
 pub struct CheckpointPolicy<'a> {
     pub label: String,
     pub model: Model,
@@ -72,22 +98,8 @@ impl EvalPolicy for CheckpointPolicy<'_> {
         rng: &mut ChaCha8Rng,
     ) -> Vec<Action> {
         let city = &self.model.manifest().city;
-        let mut feats = vec![0f32; states.len() * FEATURE_LEN];
-        let mut mask = vec![true; states.len() * NUM_ACTIONS];
-        for (i, (cell, t)) in states.iter().enumerate() {
-            build_raw(
-                city,
-                self.traffic,
-                *cell,
-                *t,
-                &mut feats[i * FEATURE_LEN..(i + 1) * FEATURE_LEN],
-            );
-            if self.mask {
-                mask[i * NUM_ACTIONS..(i + 1) * NUM_ACTIONS]
-                    .copy_from_slice(&cac_core::mdp::allowed_actions(city, *cell));
-            }
-        }
-        let mask = self.mask.then_some(mask.as_slice());
+        let (feats, mask) = inputs(city, self.traffic, states, self.mask);
+        let mask = mask.as_deref();
         let probs = match &mut self.model {
             Model::Stateless(p) => p.distribution_raw(&feats, mask),
             Model::History(p) => p.distribution_raw(episodes, &feats, mask),
