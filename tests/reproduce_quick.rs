@@ -96,7 +96,8 @@ fn synth_prepare_fit_eval_export() {
         world: Some(root.join("synth/world.json")),
         fleet: vec![1, 10, 50],
         human_share: None,
-        hail: false,
+        no_hail: false,
+        planner_demand_scale: cac_serve::sim::chance::DEFAULT_DEMAND_SCALE,
     })
     .unwrap();
     let table = std::fs::read_to_string(report.join("table1.md")).unwrap();
@@ -105,6 +106,7 @@ fn synth_prepare_fit_eval_export() {
         "Humans (step clock)",
         "Random",
         "Heuristic",
+        "Planner",
         "Oracle",
         "BC",
         "CQL",
@@ -122,14 +124,14 @@ fn synth_prepare_fit_eval_export() {
     let fleet = std::fs::read_to_string(report.join("fleet.md")).unwrap();
     assert_eq!(
         fleet.lines().count(),
-        2 + 8 * 3,
-        "the heuristic and 7 learners x 3 fleet sizes\n{fleet}"
+        2 + 9 * 3,
+        "the heuristic, the planner and 7 learners x 3 fleet sizes\n{fleet}"
     );
     let mixed = std::fs::read_to_string(report.join("mixed.md")).unwrap();
     assert_eq!(
         mixed.lines().count(),
-        2 + 8 * 3,
-        "the heuristic and 7 learners x 3 robotaxi shares\n{mixed}"
+        2 + 9 * 3,
+        "the heuristic, the planner and 7 learners x 3 robotaxi shares\n{mixed}"
     );
     for png in [
         "fleet.png",
@@ -221,7 +223,7 @@ fn the_report_page_reads_in_a_browser(page: &std::path::Path) {
             v.as_u64().is_some_and(|n| n > 1)
         })
         .await;
-        assert_eq!(rows.as_u64(), Some(1 + 8 * 3), "a header and 8 policies x 3 shares");
+        assert_eq!(rows.as_u64(), Some(1 + 9 * 3), "a header and 9 policies x 3 shares");
         let images = c
             .execute(
                 "return [...document.images].map(i => [i.closest('figure').dataset.file, \

@@ -30,6 +30,15 @@ impl TransitionRows {
         self.next_state.push(s2);
         self.done.push(if done { 1.0 } else { 0.0 });
     }
+    /// A transition as its expected backup: the mean reward and the chance `end` that the episode ends
+    /// (`r + gamma (1 - end) v(s')` is then the expected Bellman target).
+    pub fn push_expected(&mut self, s: i64, a: i64, r: f32, s2: i64, end: f32) {
+        self.state.push(s);
+        self.action.push(a);
+        self.reward.push(r);
+        self.next_state.push(s2);
+        self.done.push(end.clamp(0.0, 1.0));
+    }
 }
 
 /// One minibatch: states `[B, 5, 5, 5]` (channels-last), actions `[B]`, rewards, next states, done flags.

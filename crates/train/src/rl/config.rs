@@ -156,6 +156,15 @@ hyper_params! {
         /// Add each logged seeking state's PICKUP outcome (fare in a goal state, a STAY elsewhere) to the buffer
         /// (value-based algorithms; BC always imitates the logged actions only).
         pickup_outcomes: bool = true;
+        /// PICKUP outcomes from the train profile's pickup model (`sim::chance`: a chance per state, smoothed,
+        /// unseen weekdays borrowed from their kind) as expected backups, at every logged seeking state,
+        /// instead of the goal table's sure fare in any state that once had a pickup.
+        pickup_chance: bool = false;
+        /// With `pickup_chance`: every logged step, not only PICKUP, ends with a passenger met in its cell with
+        /// the model's chance (the product's hail rule, as the mixed world scores).
+        hail: bool = false;
+        /// The pickup model's demand scale (`sim::chance`).
+        demand_scale: f64 = 1.0;
     }
     /// The imitation learners (GAIL, cGAIL, TrajGAIL): experts, rollouts, PPO and the discriminator.
     imitation: ImitationParams {

@@ -52,10 +52,11 @@ pub fn run(args: FitArgs) -> anyhow::Result<()> {
         None => HyperParams::default(),
     };
     let mut hp = args.hyper.over(base);
-    if args.algo == Algo::Bc && hp.offline.pickup_outcomes {
+    if args.algo == Algo::Bc && (hp.offline.pickup_outcomes || hp.offline.pickup_chance) {
         // Imitation learns the logged actions only; counterfactual pickups are for value learning.
         eprintln!("fit bc: pickup outcomes are not added to a behaviour-cloning buffer");
         hp.offline.pickup_outcomes = false;
+        hp.offline.pickup_chance = false;
     }
     hp.validate()
         .map_err(|e| anyhow::anyhow!("invalid hyper-parameters: {e}"))?;
@@ -99,8 +100,7 @@ pub fn run(args: FitArgs) -> anyhow::Result<()> {
         spec.normalization = demos.normalization.clone();
         imitation::train(&ds, demos, &spec, device)?
     } else {
-        let prepared = train_buffer(&ds, spec.hp.offline.pickup_outcomes, device)
-            .map_err(anyhow::Error::msg)?;
+        let prepared = train_buffer(&ds, &spec.hp.offline, device).map_err(anyhow::Error::msg)?;
         eprintln!(
             "fit {}: {} transitions over {} distinct states on {:?}, {} steps at batch {}",
             args.algo.name(),

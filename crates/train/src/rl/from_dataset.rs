@@ -8,6 +8,8 @@ use tch::Device;
 
 use crate::dataset::{decode_state, Dataset, Split};
 use crate::rl::buffer::{OfflineBuffer, TransitionRows};
+use crate::rl::config::OfflineParams;
+use crate::sim::chance::PickupChance;
 use cac_core::action::Action;
 use cac_core::features::{build_raw, Normalization, FEATURE_LEN};
 use cac_core::mdp;
@@ -30,19 +32,47 @@ pub fn feature_rows(ds: &Dataset, states: &[u32]) -> Vec<f32> {
     feats
 }
 
-/// `pickup_outcomes` adds, for every logged seeking state, the transition its PICKUP would have had on the
-/// train days: in a train goal state the fare and the end of the episode, elsewhere a STAY with the step
-/// penalty (docs/design.md). The logs only ever show successful pickups, so without these a learner cannot
-/// tell where PICKUP fails.
+/// What the buffer adds to the logged transitions (`OfflineParams`):
+/// - `pickup_outcomes`: for every logged seeking state, the transition its PICKUP would have had on the train
+///   days: in a train goal state the fare and the end of the episode, elsewhere a STAY with the step penalty
+///   (docs/design.md). The logs only ever show successful pickups, so without these a learner cannot tell
+///   where PICKUP fails.
+/// - `pickup_chance`: the same PICKUP rows from the profile's pickup model instead, as expected backups (the
+///   fare with the state's chance, else a STAY), and the logged PICKUPs replaced by them; with `hail` every
+///   logged move, too, ends with the chance of the cell it leaves (the mixed world's hail rule).
 pub fn train_buffer(
     ds: &Dataset,
-    pickup_outcomes: bool,
+    params: &OfflineParams,
     device: Device,
 ) -> Result<Prepared, String> {
+    let (states, rows) = transition_rows(ds, params);
+    if rows.is_empty() {
+        return Err("the data set has no transitions in the train split".into());
+    }
+    let feats = feature_rows(ds, &states);
+    let normalization = Normalization::fit(feats.chunks(FEATURE_LEN));
+    let buffer = OfflineBuffer::new(&feats, &normalization, &rows, device)?;
+    Ok(Prepared {
+        buffer,
+        normalization,
+        states: states.len(),
+    })
+}
+
+/// The buffer's transitions (see [`train_buffer`]) over the distinct states they name, in first-seen order.
+fn transition_rows(ds: &Dataset, params: &OfflineParams) -> (Vec<u32>, TransitionRows) {
     let split = Split::Train;
     let tr = &ds.transitions;
     let alpha = ds.meta.alpha;
     let goals = &ds.tables(split).goals;
+    let chance = params
+        .pickup_chance
+        .then(|| PickupChance::from_profile(&ds.city, ds.profile(), params.demand_scale as f32));
+    let mean_fare = if goals.mean_fare.is_empty() {
+        0.0
+    } else {
+        goals.mean_fare.iter().map(|&f| f as f64).sum::<f64>() / goals.mean_fare.len() as f64
+    };
     let mut row_of: HashMap<u32, i64> = HashMap::new();
     let mut states: Vec<u32> = Vec::new();
     let mut row = |s: i64| -> i64 {
@@ -57,33 +87,125 @@ pub fn train_buffer(
         if ds.trajectories.split.get(traj) != Some(&split.id()) {
             continue;
         }
-        let (s, s2) = (row(tr.state[i]), row(tr.next_state[i]));
+        let state = tr.state[i];
+        let (s, s2) = (row(state), row(tr.next_state[i]));
+        let (cell, t) = decode_state(&ds.city, state as u32);
+        // An interpolated step may cross a blocked cell; PICKUP there has no outcome to label.
+        let stay = mdp::transition(&ds.city, cell, t, Action::Pickup)
+            .map(|(c, t)| crate::dataset::state_index(&ds.city, &c, t) as i64);
+        if let Some(model) = &chance {
+            let p = model.at_index(state as usize);
+            let fare = goals.fare_at(state).map_or(mean_fare, f64::from);
+            // The expected reward of a step that finds a passenger with chance p.
+            let expected =
+                |p: f32| p * mdp::reward(Some(fare), alpha) + (1.0 - p) * mdp::reward(None, alpha);
+            if tr.action[i] != PICKUP {
+                let met = if params.hail { p } else { 0.0 };
+                rows.push_expected(s, tr.action[i], expected(met), s2, met);
+            }
+            if let Some(stay) = stay {
+                rows.push_expected(s, PICKUP, expected(p), row(stay), p);
+            }
+            continue;
+        }
         rows.push(s, tr.action[i], tr.reward[i], s2, tr.done[i] > 0.5);
-        if pickup_outcomes && tr.action[i] != PICKUP {
-            let state = tr.state[i];
+        if params.pickup_outcomes && tr.action[i] != PICKUP {
             let fare = goals.fare_at(state).map(f64::from);
             let reward = mdp::reward(fare, alpha);
             if fare.is_some() {
                 rows.push(s, PICKUP, reward, s, true);
-            } else {
-                let (cell, t) = decode_state(&ds.city, state as u32);
-                // An interpolated step may cross a blocked cell; PICKUP there has no outcome to label.
-                if let Some((cell, t)) = mdp::transition(&ds.city, cell, t, Action::Pickup) {
-                    let stay = crate::dataset::state_index(&ds.city, &cell, t) as i64;
-                    rows.push(s, PICKUP, reward, row(stay), false);
-                }
+            } else if let Some(stay) = stay {
+                rows.push(s, PICKUP, reward, row(stay), false);
             }
         }
     }
-    if rows.is_empty() {
-        return Err("the data set has no transitions in the train split".into());
+    (states, rows)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A tiny city's synthetic days, prepared (train days only matter here).
+    fn tiny_dataset() -> (tempfile::TempDir, Dataset) {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path();
+        crate::synth::generate(&crate::synth::SynthArgs {
+            preset: "tiny".into(),
+            seed: 2,
+            out: root.join("synth"),
+            drivers: Some(20),
+            days: Some(2),
+            sample_secs: 30,
+            defect_rate: 0.0,
+            passengers_per_driver_day: 24.0,
+        })
+        .unwrap();
+        crate::prepare::prepare(&crate::prepare::PrepareArgs {
+            gps: root.join("synth/gps.csv.gz"),
+            city: root.join("synth/city.json"),
+            out: root.join("data"),
+            alpha: 0.8,
+            validation_days: Some(0),
+            test_days: Some(1),
+            max_speed_kmh: 150.0,
+            max_gap_min: 10.0,
+        })
+        .unwrap();
+        let ds = Dataset::load(&root.join("data")).unwrap();
+        (dir, ds)
     }
-    let feats = feature_rows(ds, &states);
-    let normalization = Normalization::fit(feats.chunks(FEATURE_LEN));
-    let buffer = OfflineBuffer::new(&feats, &normalization, &rows, device)?;
-    Ok(Prepared {
-        buffer,
-        normalization,
-        states: states.len(),
-    })
+
+    #[test]
+    fn chance_outcomes_are_expected_backups_and_hails_end_moves_too() {
+        let (_dir, ds) = tiny_dataset();
+        let goals = OfflineParams::default();
+        let (_, logged) = transition_rows(&ds, &goals);
+        let chance_params = OfflineParams {
+            pickup_chance: true,
+            ..OfflineParams::default()
+        };
+        let model = PickupChance::from_profile(&ds.city, ds.profile(), 1.0);
+        let alpha = ds.meta.alpha as f32;
+        for hail in [false, true] {
+            let params = OfflineParams {
+                hail,
+                ..chance_params.clone()
+            };
+            let (states, rows) = transition_rows(&ds, &params);
+            // One row per logged step, and a PICKUP row per logged seeking step (as the goal table's mode).
+            assert!(
+                rows.len().abs_diff(logged.len()) <= logged.len() / 50,
+                "{} vs {}",
+                rows.len(),
+                logged.len()
+            );
+            let (mut pickups, mut moves, mut ending_moves) = (0, 0, 0);
+            for i in 0..rows.len() {
+                let state = states[rows.state[i] as usize] as usize;
+                let p = model.at_index(state);
+                let done = rows.done[i];
+                if rows.action[i] == PICKUP {
+                    pickups += 1;
+                    assert!(
+                        (done - p).abs() < 1e-6,
+                        "PICKUP ends with the state's chance"
+                    );
+                    // The expected reward lies between the step penalty and the fare's reward.
+                    assert!(rows.reward[i] >= -alpha - 1e-5);
+                    assert!(p > 0.0 || (rows.reward[i] + alpha).abs() < 1e-5);
+                } else {
+                    moves += 1;
+                    let met = if hail { p } else { 0.0 };
+                    assert!(
+                        (done - met).abs() < 1e-6,
+                        "hail {hail}: a move ends with {met}"
+                    );
+                    ending_moves += usize::from(done > 0.0);
+                }
+            }
+            assert!(pickups > 0 && moves > 0);
+            assert_eq!(ending_moves > 0, hail, "moves end only with hails");
+        }
+    }
 }

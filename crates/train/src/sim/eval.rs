@@ -12,11 +12,13 @@ use anyhow::Context;
 use std::path::PathBuf;
 
 use crate::dataset::{Dataset, Split};
+use crate::sim::chance::PickupChance;
 use crate::sim::data_env::{DataEnv, Episode, EvalPolicy, UniformPolicy};
 pub use crate::sim::eval_args::{EvalArgs, EvalSplit};
 use crate::sim::eval_set::{EvalSet, SplitGoals};
 use crate::sim::metrics::{MetricSpread, Metrics, Outcome};
 use crate::sim::page;
+use crate::sim::planner::Planner;
 use crate::sim::policies::{CheckpointPolicy, Model};
 use crate::sim::reference::{Heuristic, Oracle};
 use crate::sim::report;
@@ -105,6 +107,7 @@ pub fn evaluate(
     split: Split,
     seeds: u64,
     episodes: usize,
+    planner_demand_scale: f32,
 ) -> anyhow::Result<(EvalSet, Vec<Row>)> {
     let set = EvalSet::new(ds, split, episodes, MAP_PATHS);
     anyhow::ensure!(
@@ -140,6 +143,10 @@ pub fn evaluate(
     };
     let (m, first) = score(&env, &mut heuristic, &set.starts, 1);
     rows.push(reference_row("Heuristic", "heuristic", m, first));
+    let chance = PickupChance::from_profile(&ds.city, ds.profile(), planner_demand_scale);
+    let mut planner = Planner::solve(&ds.city, &chance, false);
+    let (m, first) = score(&env, &mut planner, &set.starts, 1);
+    rows.push(reference_row("Planner", "planner", m, first));
     let mut oracle = Oracle::new(&ds.city, &goals);
     let (m, first) = score(&env, &mut oracle, &set.starts, 1);
     rows.push(reference_row("Oracle", "oracle", m, first));
@@ -224,7 +231,14 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let ds = Dataset::load(&args.data)
         .with_context(|| format!("loading data set {}", args.data.display()))?;
     let split = args.split.split();
-    let (set, rows) = evaluate(&ds, &args.model, split, args.seeds, args.episodes)?;
+    let (set, rows) = evaluate(
+        &ds,
+        &args.model,
+        split,
+        args.seeds,
+        args.episodes,
+        args.planner_demand_scale,
+    )?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let mut figures = Vec::new();
@@ -245,7 +259,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         table1: &rows,
         mixed: &mixed,
         fleet: &fleet,
-        hail: args.hail,
+        hail: args.hail(),
         figures: &figures,
         maps,
         curves,

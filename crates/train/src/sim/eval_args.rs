@@ -32,9 +32,22 @@ pub struct EvalArgs {
     /// summary.json beside world.json.
     #[arg(long)]
     pub human_share: Option<f64>,
-    /// In the mixed world, robotaxis also take a passenger they notice in their cell, as humans do.
+    /// The mixed world without hails (an ablation): robotaxis then take only the passengers their policy
+    /// chose PICKUP for. By default a robotaxi takes a passenger it meets in its cell, as a ride service's
+    /// vehicle would (docs/evaluation.md).
     #[arg(long)]
-    pub hail: bool,
+    pub no_hail: bool,
+    /// The planner's demand scale: PICKUP finds a passenger with chance 1 - exp(-scale x the profile's
+    /// smoothed pickups per day) (`sim::chance`).
+    #[arg(long, default_value_t = crate::sim::chance::DEFAULT_DEMAND_SCALE)]
+    pub planner_demand_scale: f32,
+}
+
+impl EvalArgs {
+    /// Whether the mixed world's robotaxis take hails (the product rule; `--no-hail` turns it off).
+    pub fn hail(&self) -> bool {
+        !self.no_hail
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]

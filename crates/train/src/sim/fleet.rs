@@ -8,10 +8,12 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::dataset::Dataset;
+use crate::sim::chance::PickupChance;
 use crate::sim::data_env::EvalPolicy;
 use crate::sim::eval_args::EvalArgs;
 use crate::sim::eval_set::EvalSet;
 use crate::sim::metrics::{MetricSpread, Metrics};
+use crate::sim::planner::Planner;
 use crate::sim::policies::{CheckpointPolicy, Model};
 use crate::sim::reference::Heuristic;
 use crate::sim::table::row_name;
@@ -44,18 +46,26 @@ fn load_world(path: &std::path::Path) -> anyhow::Result<crate::synth::world::Wor
     serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
 }
 
-/// The heuristic and one checkpoint per model name (its first: the worlds are the slow part), as served.
+/// The heuristic, the planner (solved with hails or without) and one checkpoint per model name (its first: the worlds are the slow part), as served.
 fn policies<'a>(
     ds: &'a Dataset,
     args: &EvalArgs,
+    hail: bool,
 ) -> anyhow::Result<Vec<(String, Box<dyn EvalPolicy + 'a>)>> {
-    let mut policies: Vec<(String, Box<dyn EvalPolicy + 'a>)> = vec![(
-        "Heuristic".into(),
-        Box::new(Heuristic {
-            city: &ds.city,
-            profile: ds.profile(),
-        }),
-    )];
+    let chance = PickupChance::from_profile(&ds.city, ds.profile(), args.planner_demand_scale);
+    let mut policies: Vec<(String, Box<dyn EvalPolicy + 'a>)> = vec![
+        (
+            "Heuristic".into(),
+            Box::new(Heuristic {
+                city: &ds.city,
+                profile: ds.profile(),
+            }),
+        ),
+        (
+            "Planner".into(),
+            Box::new(Planner::solve(&ds.city, &chance, hail)),
+        ),
+    ];
     for path in &args.model {
         let model = Model::load(path, tch::Device::Cpu)
             .with_context(|| format!("loading {}", path.display()))?;
@@ -96,7 +106,7 @@ pub fn evaluate_fleet(
         "the data set has no {} trajectories",
         split.name()
     );
-    let mut policies = policies(ds, args)?;
+    let mut policies = policies(ds, args, false)?;
     let mut rows = Vec::new();
     for (name, policy) in policies.iter_mut() {
         for &n in &args.fleet {
@@ -145,11 +155,11 @@ pub fn evaluate_mixed(
     world_path: &std::path::Path,
 ) -> anyhow::Result<Vec<MixedRow>> {
     let world = load_world(world_path)?;
-    let env = crate::sim::mixed_world::MixedWorld::new(&ds.city, &world).with_hail(args.hail);
+    let env = crate::sim::mixed_world::MixedWorld::new(&ds.city, &world).with_hail(args.hail());
     let starts = EvalSet::new(ds, args.split.split(), usize::MAX, 0).starts;
     anyhow::ensure!(!starts.is_empty(), "the data set has no start states");
     let mut rows = Vec::new();
-    for (name, policy) in policies(ds, args)?.iter_mut() {
+    for (name, policy) in policies(ds, args, args.hail())?.iter_mut() {
         for &share in &MIXED_SHARES {
             let (mut robot, mut human) = (Vec::new(), Vec::new());
             let (mut n_robot, mut n_human) = (0, 0);

@@ -1,4 +1,5 @@
 //! Simulation and evaluation: the paper's DataEnv, the metrics of Table I, and policies to score.
+pub mod chance;
 pub mod data_env;
 pub mod eval;
 pub mod eval_args;
@@ -7,6 +8,7 @@ pub mod fleet;
 pub mod metrics;
 pub mod mixed_world;
 pub mod page;
+pub mod planner;
 pub mod policies;
 pub mod reference;
 pub mod report;

@@ -209,7 +209,15 @@ fn each_learner_beats_the_uniform_random_policy() {
     }
     let ds = Dataset::load(data).unwrap();
     // Scored on the days they learned from: this tests the learners, not how far they generalise.
-    let (_, rows) = evaluate(&ds, &models, Split::Train, 2, 300).unwrap();
+    let (_, rows) = evaluate(
+        &ds,
+        &models,
+        Split::Train,
+        2,
+        300,
+        crate::sim::chance::DEFAULT_DEMAND_SCALE,
+    )
+    .unwrap();
     let seek = |name: &str| {
         rows.iter()
             .find(|r| r.name == name)
