@@ -165,6 +165,9 @@ hyper_params! {
         hail: bool = false;
         /// The pickup model's demand scale (`sim::chance`).
         demand_scale: f64 = 1.0;
+        /// With `pickup_chance`: every distinct logged seeking state also gets each move (and STAY) that no
+        /// human took there, with the MDP's known next state and the model's outcome.
+        model_moves: bool = false;
     }
     /// The imitation learners (GAIL, cGAIL, TrajGAIL): experts, rollouts, PPO and the discriminator.
     imitation: ImitationParams {

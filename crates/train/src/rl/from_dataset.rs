@@ -2,7 +2,7 @@
 //! split (built by [`cac_core::features::build_raw`] from the train days' traffic profile, as the server builds
 //! them from its imported profile), normalisation fitted on those rows, and the train transitions as indices
 //! into them. Nothing here reads a validation or test day's table.
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 
 use tch::Device;
 
@@ -39,7 +39,9 @@ pub fn feature_rows(ds: &Dataset, states: &[u32]) -> Vec<f32> {
 ///   where PICKUP fails.
 /// - `pickup_chance`: the same PICKUP rows from the profile's pickup model instead, as expected backups (the
 ///   fare with the state's chance, else a STAY), and the logged PICKUPs replaced by them; with `hail` every
-///   logged move, too, ends with the chance of the cell it leaves (the mixed world's hail rule).
+///   logged move, too, ends with the chance of the cell it leaves (the mixed world's hail rule); with
+///   `model_moves` every distinct seeking state also gets each other move (and STAY) its cell allows, with the
+///   MDP's known next state and the model's outcome (a one-step, model-based augmentation).
 pub fn train_buffer(
     ds: &Dataset,
     params: &OfflineParams,
@@ -82,6 +84,7 @@ fn transition_rows(ds: &Dataset, params: &OfflineParams) -> (Vec<u32>, Transitio
         })
     };
     let mut rows = TransitionRows::default();
+    let mut modelled: HashSet<i64> = HashSet::new();
     for i in 0..tr.len() {
         let traj = tr.traj[i] as usize;
         if ds.trajectories.split.get(traj) != Some(&split.id()) {
@@ -105,6 +108,20 @@ fn transition_rows(ds: &Dataset, params: &OfflineParams) -> (Vec<u32>, Transitio
             }
             if let Some(stay) = stay {
                 rows.push_expected(s, PICKUP, expected(p), row(stay), p);
+            }
+            if params.model_moves && modelled.insert(state) {
+                // Every other move the cell allows, once per distinct state: the moves are known, so
+                // the critic need not guess the value of a move no human made here.
+                let met = if params.hail { p } else { 0.0 };
+                for a in Action::ALL[..=Action::Stay.index()].iter().copied() {
+                    if a.index() as i64 == tr.action[i] {
+                        continue;
+                    }
+                    if let Some((c, t)) = mdp::transition(&ds.city, cell, t, a) {
+                        let next = crate::dataset::state_index(&ds.city, &c, t) as i64;
+                        rows.push_expected(s, a.index() as i64, expected(met), row(next), met);
+                    }
+                }
             }
             continue;
         }
@@ -157,7 +174,7 @@ mod tests {
     }
 
     #[test]
-    fn chance_outcomes_are_expected_backups_and_hails_end_moves_too() {
+    fn chance_outcomes_are_expected_backups_hails_end_moves_and_model_moves_cover_every_action() {
         let (_dir, ds) = tiny_dataset();
         let goals = OfflineParams::default();
         let (_, logged) = transition_rows(&ds, &goals);
@@ -206,6 +223,39 @@ mod tests {
             }
             assert!(pickups > 0 && moves > 0);
             assert_eq!(ending_moves > 0, hail, "moves end only with hails");
+        }
+        // With model moves every seeking state holds every action its cell allows, with the MDP's next state.
+        let params = OfflineParams {
+            model_moves: true,
+            hail: true,
+            ..chance_params
+        };
+        let (states, rows) = transition_rows(&ds, &params);
+        let mut seen: HashMap<u32, Vec<bool>> = HashMap::new();
+        for i in 0..rows.len() {
+            let state = states[rows.state[i] as usize];
+            let a = rows.action[i] as usize;
+            seen.entry(state).or_insert_with(|| vec![false; 10])[a] = true;
+            let (cell, t) = decode_state(&ds.city, state);
+            let action = Action::from_index(a).unwrap();
+            // (A logged step may have crossed a blocked cell, which the MDP would not allow.)
+            if let (false, Some((c, t))) = (
+                action == Action::Pickup,
+                mdp::transition(&ds.city, cell, t, action),
+            ) {
+                let next = crate::dataset::state_index(&ds.city, &c, t);
+                assert_eq!(states[rows.next_state[i] as usize], next, "{action:?}");
+            }
+        }
+        for (state, actions) in seen {
+            let (cell, _) = decode_state(&ds.city, state);
+            let allowed = mdp::allowed_actions(&ds.city, cell);
+            for a in Action::ALL {
+                // A move no human made and that the cell allows is in the buffer all the same.
+                if a != Action::Pickup && allowed[a.index()] {
+                    assert!(actions[a.index()], "{a:?} in {cell:?}");
+                }
+            }
         }
     }
 }

@@ -251,7 +251,10 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         fleet = crate::sim::fleet::evaluate_fleet(&ds, &args, world)?;
         println!("{}", report::write_fleet(&args.out, &fleet, &mut figures)?);
     }
-    let (maps, curves) = maps_and_curves(&args.model, &ds)?;
+    // The maps show the served product's planner: with hails unless they are off.
+    let chance = PickupChance::from_profile(&ds.city, ds.profile(), args.planner_demand_scale);
+    let planner = Planner::solve(&ds.city, &chance, args.hail());
+    let (maps, curves) = maps_and_curves(&args.model, &ds, &planner)?;
     let protocol = report::protocol(&ds, &set, args.seeds);
     let page = page::write(&page::Page {
         dir: &args.out,
@@ -273,11 +276,12 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
 }
 
 /// For the page: the policy maps of the first CAC checkpoint (else the first servable one) at
-/// [`page::MAP_HOURS`], and the training curves found beside the first checkpoint of each row.
+/// [`page::MAP_HOURS`] beside the planner's, and the training curves found beside the first checkpoint of each row.
 #[allow(clippy::type_complexity)]
 fn maps_and_curves(
     models: &[PathBuf],
     ds: &Dataset,
+    planner: &Planner,
 ) -> anyhow::Result<(Vec<(String, maud::Markup)>, Vec<(String, PathBuf)>)> {
     let mut curves = Vec::new();
     let mut seen: Vec<String> = Vec::new();
@@ -306,13 +310,24 @@ fn maps_and_curves(
         Some((model, name)) => page::MAP_HOURS
             .iter()
             .filter_map(|&h| {
-                page::policy_map(model, ds.profile(), h).map(|svg| {
+                let moves = page::policy_moves(model, ds.profile(), h)?;
+                let plan = page::planner_moves(planner, &ds.city, h);
+                let agree = 100.0 * page::agreement(&moves, &plan);
+                Some([
                     (
-                        format!("{name} ({}), Monday {h:02}:00", model.version()),
-                        svg,
-                    )
-                })
+                        format!(
+                            "{name} ({}), Monday {h:02}:00: the planner's move in {agree:.0} % of cells",
+                            model.version()
+                        ),
+                        page::moves_map(&ds.city, h, &moves),
+                    ),
+                    (
+                        format!("Planner, Monday {h:02}:00"),
+                        page::moves_map(&ds.city, h, &plan),
+                    ),
+                ])
             })
+            .flatten()
             .collect(),
         None => Vec::new(),
     };

@@ -10,11 +10,12 @@ use base64::Engine;
 use maud::{html, Markup, PreEscaped, DOCTYPE};
 
 use crate::plot::css_color;
+use crate::sim::planner::Planner;
 use crate::sim::policies::{inputs, Model};
 use crate::sim::report::Figure;
 use crate::sim::table::{FleetRow, MixedRow, Row};
 use cac_core::action::{Action, NUM_ACTIONS};
-use cac_core::city::{City, TimeSlot, SLOTS_PER_DAY};
+use cac_core::city::{Cell, City, TimeSlot, SLOTS_PER_DAY};
 use cac_core::features::TrafficLookup;
 
 /// The page's file name in the evaluation's folder.
@@ -133,9 +134,12 @@ fn render(page: &Page) -> anyhow::Result<Markup> {
                 h2 id="figures" { "Figures" }
                 @for f in &others { (f) }
                 @if !page.maps.is_empty() {
-                    h2 id="maps" { "The policy's most likely move per cell" }
+                    h2 id="maps" { "The policy's most likely move per cell, beside the planner's" }
                     p { "Arrow: the most likely move (length = its probability) · pink dot: PICKUP · green "
-                        "square: STAY · grey: inaccessible. Features from the train days' profile, Monday." }
+                        "square: STAY · grey: inaccessible. Features from the train days' profile, Monday. "
+                        "The planner's move (exact dynamic programming on the train profile's pickup chances) "
+                        "follows each of the policy's maps; the policy's caption gives the share of cells where "
+                        "the two agree (PICKUP and STAY both count as waiting)." }
                     div.maps {
                         @for (heading, svg) in &page.maps {
                             figure.map {
@@ -251,48 +255,88 @@ fn fleet_table(rows: &[FleetRow]) -> Markup {
     }
 }
 
-/// The most likely move of `model` in every accessible cell at `slot` of Monday, features from `traffic`
-/// and moves masked as served, drawn as an SVG map (north up). None for a history-conditioned model, whose
-/// move depends on the episode so far.
-pub fn policy_map(model: &Model, traffic: &dyn TrafficLookup, hour: u32) -> Option<Markup> {
-    let Model::Stateless(policy) = model else {
-        return None;
-    };
-    let city: &City = &policy.manifest.city;
+/// The Monday slot at `hour` the maps show, and the accessible cells they draw.
+fn map_states(city: &City, hour: u32) -> Vec<(Cell, TimeSlot)> {
     let t = TimeSlot {
         slot: hour * (SLOTS_PER_DAY / 24),
         day: 0,
     };
-    let cells: Vec<_> = city.accessible_cells().collect();
-    let states: Vec<_> = cells.iter().map(|&c| (c, t)).collect();
+    city.accessible_cells().map(|c| (c, t)).collect()
+}
+
+/// A checkpoint's most likely move per accessible cell on a Monday at `hour` (features from `traffic`, moves
+/// masked as served) with its probability, in [`map_states`] order; None for a history-conditioned policy.
+pub fn policy_moves(
+    model: &Model,
+    traffic: &dyn TrafficLookup,
+    hour: u32,
+) -> Option<Vec<(Action, f32)>> {
+    let Model::Stateless(policy) = model else {
+        return None;
+    };
+    let city: &City = &policy.manifest.city;
+    let states = map_states(city, hour);
     let (feats, mask) = inputs(city, traffic, &states, true);
     let probs = policy.distribution_raw(&feats, mask.as_deref());
+    Some(
+        probs
+            .chunks(NUM_ACTIONS)
+            .map(|p| {
+                let best = (0..NUM_ACTIONS)
+                    .max_by(|&a, &b| p[a].total_cmp(&p[b]))
+                    .unwrap_or(0);
+                (Action::ALL[best], p[best])
+            })
+            .collect(),
+    )
+}
+
+/// The planner's move per accessible cell on a Monday at `hour` (probability 1), in [`map_states`] order.
+pub fn planner_moves(planner: &Planner, city: &City, hour: u32) -> Vec<(Action, f32)> {
+    map_states(city, hour)
+        .into_iter()
+        .map(|(c, t)| (planner.action(c, t), 1.0))
+        .collect()
+}
+
+/// The map of one set of moves (from [`policy_moves`] or [`planner_moves`]) on the city's grid.
+pub fn moves_map(city: &City, hour: u32, moves: &[(Action, f32)]) -> Markup {
     const PX: f64 = 10.0;
+    let cells: Vec<Cell> = map_states(city, hour).into_iter().map(|(c, _)| c).collect();
     let (w, h) = (city.cols as f64 * PX, city.rows as f64 * PX);
     let x = |col: u32| col as f64 * PX;
     let y = |row: u32| (city.rows - 1 - row) as f64 * PX;
-    Some(html! {
+    html! {
         svg xmlns="http://www.w3.org/2000/svg" width=(w) height=(h) viewBox={ "0 0 " (w) " " (h) } {
             @for id in &city.inaccessible {
                 @let c = city.cell_of_id(*id);
                 rect.blocked x=(x(c.col)) y=(y(c.row)) width=(PX) height=(PX) {}
             }
-            @for (i, c) in cells.iter().enumerate() {
-                @let p = &probs[i * NUM_ACTIONS..(i + 1) * NUM_ACTIONS];
-                @let best = (0..NUM_ACTIONS).max_by(|&a, &b| p[a].total_cmp(&p[b])).unwrap_or(0);
+            @for (c, &(best, p)) in cells.iter().zip(moves) {
                 @let (cx, cy) = (x(c.col) + PX / 2.0, y(c.row) + PX / 2.0);
-                @match Action::ALL[best] {
-                    Action::Pickup => { circle.pickup cx=(cx) cy=(cy) r=(1.0 + 3.0 * p[best] as f64) {} }
+                @match best {
+                    Action::Pickup => { circle.pickup cx=(cx) cy=(cy) r=(1.0 + 3.0 * p as f64) {} }
                     Action::Stay => { rect.stay x=(cx - 1.5) y=(cy - 1.5) width="3" height="3" {} }
                     a => {
                         @let (dr, dc) = a.delta();
-                        @let len = PX * p[best] as f64 / ((dr * dr + dc * dc) as f64).sqrt();
+                        @let len = PX * p as f64 / ((dr * dr + dc * dc) as f64).sqrt();
                         line.arrow x1=(cx) y1=(cy) x2=(cx + dc as f64 * len) y2=(cy - dr as f64 * len) {}
                     }
                 }
             }
         }
-    })
+    }
+}
+
+/// The share of cells where two sets of moves agree (PICKUP and STAY count as one: both wait in the cell).
+pub fn agreement(a: &[(Action, f32)], b: &[(Action, f32)]) -> f64 {
+    let wait = |m: Action| if m == Action::Stay { Action::Pickup } else { m };
+    let same = a
+        .iter()
+        .zip(b)
+        .filter(|(x, y)| wait(x.0) == wait(y.0))
+        .count();
+    same as f64 / a.len().max(1) as f64
 }
 
 /// The training-curve charts `cac-train fit` wrote beside a checkpoint (in its folder or a parent's).
