@@ -203,6 +203,26 @@ async fn the_console_draws_the_default_city_with_live_traffic() {
         .await
         .unwrap();
     assert!(caption.contains("one forward pass"), "{caption}");
+    // The model panel leads with the mixed world (hails), the model's rows beside the references'.
+    let mixed = wait_for(
+        &c,
+        "Array.from(document.querySelectorAll('#mixed-table tr')).map(r => r.textContent).join('|')",
+        |v| v.as_str().is_some_and(|t| t.contains("Planner")),
+    )
+    .await;
+    let mixed = mixed.as_str().unwrap();
+    assert!(
+        mixed.contains("CAC") && mixed.contains("Heuristic") && mixed.contains("10 %"),
+        "{mixed}"
+    );
+    let order = c
+        .execute(
+            "return Array.from(document.querySelectorAll('#evaluation table')).map(t => t.id)",
+            vec![],
+        )
+        .await
+        .unwrap();
+    assert_eq!(order, json!(["mixed-table", "evaluation-table"]));
     screenshot(&c, "console-default.png").await;
     c.close().await.unwrap();
 }

@@ -21,9 +21,10 @@ fn bundled_default_model_is_a_trained_cac_actor() {
         m.files.keys().collect::<Vec<_>>(),
         [
             cac_serve::checkpoint::ACTOR_FILE,
-            cac_serve::checkpoint::PROFILE_FILE
+            cac_serve::checkpoint::PROFILE_FILE,
+            cac_serve::checkpoint::REPORT_FILE
         ],
-        "the bundled model is serving-only: the actor and its training profile"
+        "the bundled model is serving-only: the actor, its training profile and its report"
     );
     let eval = m
         .evaluation
@@ -34,6 +35,24 @@ fn bundled_default_model_is_a_trained_cac_actor() {
     assert!(
         cac["avg_seek_minutes"].as_f64().unwrap() < humans["avg_seek_minutes"].as_f64().unwrap()
     );
+    // The measure that counts, with the product's hail rule: the mixed world's rows of the model and of
+    // the reference policies at each robotaxi share.
+    let mixed = &eval["mixed"];
+    assert_eq!(mixed["hail"], true, "{mixed}");
+    let rows = mixed["rows"].as_array().unwrap();
+    for name in [
+        eval["policy"]["name"].as_str().unwrap(),
+        "Heuristic",
+        "Planner",
+    ] {
+        let shares: Vec<f64> = rows
+            .iter()
+            .filter(|r| r["name"] == name)
+            .map(|r| r["robotaxi_share"].as_f64().unwrap())
+            .collect();
+        assert_eq!(shares, [0.01, 0.1, 0.5], "{name}");
+    }
+    assert!(rows.iter().all(|r| r["ratio"].as_f64().unwrap() > 0.0));
     assert!(m.training["step"].as_u64().unwrap() > 0 && m.dataset_hash.is_some());
     let (lat, lng) = (22.60, 114.05);
     let cell = m.city.cell_at(lat, lng).unwrap();

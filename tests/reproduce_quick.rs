@@ -202,6 +202,16 @@ fn synth_prepare_fit_eval_export() {
         ev["policy"]["metrics"]["mean"]["success_rate"].is_number(),
         "{ev}"
     );
+    // The mixed world's rows (hails, the default) travel with the evaluation: the model's and the references'.
+    assert_eq!(ev["mixed"]["hail"], true, "{ev}");
+    let names: Vec<&str> = ev["mixed"]["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(names.len(), 9, "{names:?}");
+    assert!(names.contains(&"Planner") && names.contains(&ev["policy"]["name"].as_str().unwrap()));
 }
 
 /// The one-page report in headless Chromium: the headline table has its rows, every chart is loaded, every

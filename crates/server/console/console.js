@@ -161,10 +161,28 @@ function drawModels(m) {
   r.textContent = m.report ? "Evaluation report" : "Evaluation report (none bundled)";
   const ev = $("evaluation");
   ev.replaceChildren();
+  const mixed = m.evaluation && m.evaluation.mixed;
+  if (mixed && mixed.rows && mixed.rows.length) {
+    // The measure that counts first: robotaxis beside the humans of the same runs.
+    const t = el("table", { id: "mixed-table" });
+    t.append(el("caption", {}, `mixed world${mixed.hail ? " with hails" : " without hails"}: robotaxi seek / seek of the humans beside them (below 1: faster)`));
+    const head = el("tr");
+    for (const h of ["", "robotaxi share", "robotaxi seek min", "human seek min", "ratio"]) head.append(el("th", {}, h));
+    t.append(head);
+    for (const v of mixed.rows) {
+      const r = el("tr");
+      const num = (x, d) => (typeof x === "number" ? x.toFixed(d) : "-");
+      for (const cell of [v.name, `${Math.round(100 * v.robotaxi_share)} %`, num(v.robotaxi_seek_minutes, 2), num(v.human_seek_minutes, 2), num(v.ratio, 2)]) {
+        r.append(el("td", {}, cell));
+      }
+      t.append(r);
+    }
+    ev.append(t);
+  }
   const rows = Object.entries(m.evaluation || {}).filter(([, v]) => v && v.metrics && v.metrics.mean);
   if (rows.length) {
     const t = el("table", { id: "evaluation-table" });
-    t.append(el("caption", {}, "evaluation in the manifest (mean over its episodes)"));
+    t.append(el("caption", {}, "DataEnv, the paper's world (mean over its episodes)"));
     const head = el("tr");
     for (const h of ["", "seek min", "Yuan/h", "success"]) head.append(el("th", {}, h));
     t.append(head);

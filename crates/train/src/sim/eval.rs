@@ -247,7 +247,10 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let (mut mixed, mut fleet) = (Vec::new(), Vec::new());
     if let Some(world) = &args.world {
         mixed = crate::sim::fleet::evaluate_mixed(&ds, &args, world)?;
-        println!("{}", report::write_mixed(&args.out, &mixed, &mut figures)?);
+        println!(
+            "{}",
+            report::write_mixed(&args.out, &mixed, args.hail(), &mut figures)?
+        );
         fleet = crate::sim::fleet::evaluate_fleet(&ds, &args, world)?;
         println!("{}", report::write_fleet(&args.out, &fleet, &mut figures)?);
     }
@@ -358,9 +361,56 @@ pub fn row_for(
                 .is_some_and(|l| l.iter().any(|v| v == label.as_str()))
         })
         .with_context(|| format!("{} has no row for {label}", table_json.display()))?;
+    let mixed = mixed_for(table_json, row["name"].as_str().unwrap_or_default())?;
     Ok(serde_json::json!({
         "protocol": table["protocol"],
         "policy": row,
         "humans": human,
+        "mixed": mixed,
     }))
+}
+
+/// The mixed world's rows of the policy named `name` and of the reference rows, from the `mixed.json`
+/// beside `table_json` (None when the evaluation ran no world): what the console shows first.
+fn mixed_for(
+    table_json: &std::path::Path,
+    name: &str,
+) -> anyhow::Result<Option<serde_json::Value>> {
+    let path = table_json.with_file_name(report::MIXED_JSON);
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let mixed: serde_json::Value = serde_json::from_str(&text)?;
+    let rows: Vec<serde_json::Value> = mixed["rows"]
+        .as_array()
+        .cloned()
+        .unwrap_or_default()
+        .into_iter()
+        .filter(|r| {
+            [name, "Heuristic", "Planner"].contains(&r["name"].as_str().unwrap_or_default())
+        })
+        .map(|r| {
+            let (robot, human) = (
+                r["robotaxis"]["mean"]["avg_seek_minutes"]
+                    .as_f64()
+                    .unwrap_or(f64::NAN),
+                r["humans"]["mean"]["avg_seek_minutes"]
+                    .as_f64()
+                    .unwrap_or(f64::NAN),
+            );
+            serde_json::json!({
+                "name": r["name"],
+                "robotaxi_share": r["robotaxi_share"],
+                "robotaxi_seek_minutes": robot,
+                "human_seek_minutes": human,
+                "ratio": robot / human,
+                "robotaxi_seeks": r["robotaxi_seeks"],
+            })
+        })
+        .collect();
+    Ok(Some(
+        serde_json::json!({ "hail": mixed["hail"], "rows": rows }),
+    ))
 }

@@ -362,10 +362,14 @@ fn by_policy<'a>(items: impl Iterator<Item = (&'a String, f64, f64, f64)>) -> Ve
     series
 }
 
+/// The mixed world's rows as JSON, beside `table1.json`: `{"hail": bool, "rows": [MixedRow]}`.
+pub const MIXED_JSON: &str = "mixed.json";
+
 /// The mixed-world table (`mixed.md`, `mixed.json`): robotaxis and the humans of the same runs.
 pub fn write_mixed(
     out: &Path,
     rows: &[MixedRow],
+    hail: bool,
     figures: &mut Vec<Figure>,
 ) -> anyhow::Result<String> {
     let mut s = String::from("| Policy | Robotaxi share | Robotaxi seek (min) | Robotaxi EE (Yuan/hour) | Robotaxi success | Human seek, same runs (min) | Human EE | Robotaxi / human seek | Seeks scored (robotaxi / human) |\n|---|---|---|---|---|---|---|---|---|\n");
@@ -386,7 +390,8 @@ pub fn write_mixed(
         );
     }
     std::fs::write(out.join("mixed.md"), &s).context("writing mixed.md")?;
-    std::fs::write(out.join("mixed.json"), serde_json::to_string_pretty(rows)?)
+    let json = serde_json::json!({ "hail": hail, "rows": rows });
+    std::fs::write(out.join(MIXED_JSON), serde_json::to_string_pretty(&json)?)
         .context("writing mixed.json")?;
     // The headline: robotaxi seek over the seek of the humans of the same runs (1 = as good as the humans),
     // the bars the robotaxis' spread over training seeds on the same scale; a share where no robotaxi seek
