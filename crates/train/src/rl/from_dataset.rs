@@ -146,30 +146,8 @@ mod tests {
     /// A tiny city's synthetic days, prepared (train days only matter here).
     fn tiny_dataset() -> (tempfile::TempDir, Dataset) {
         let dir = tempfile::tempdir().unwrap();
-        let root = dir.path();
-        crate::synth::generate(&crate::synth::SynthArgs {
-            preset: "tiny".into(),
-            seed: 2,
-            out: root.join("synth"),
-            drivers: Some(20),
-            days: Some(2),
-            sample_secs: 30,
-            defect_rate: 0.0,
-            passengers_per_driver_day: 24.0,
-        })
-        .unwrap();
-        crate::prepare::prepare(&crate::prepare::PrepareArgs {
-            gps: root.join("synth/gps.csv.gz"),
-            city: root.join("synth/city.json"),
-            out: root.join("data"),
-            alpha: 0.8,
-            validation_days: Some(0),
-            test_days: Some(1),
-            max_speed_kmh: 150.0,
-            max_gap_min: 10.0,
-        })
-        .unwrap();
-        let ds = Dataset::load(&root.join("data")).unwrap();
+        let data = crate::sim::testing::tiny_data_set(dir.path(), 2, 20, 2, 1);
+        let ds = Dataset::load(&data).unwrap();
         (dir, ds)
     }
 
