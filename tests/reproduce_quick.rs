@@ -85,6 +85,21 @@ fn synth_prepare_fit_eval_export() {
         assert!(out.join(format!("training-{curve}.png")).is_file());
         models.push(out);
     }
+    // Selection in the world that counts: the CAC and SAC checkpoints' mixed-world ratios on validation.
+    let ds = cac_serve::dataset::Dataset::load(&root.join("data")).unwrap();
+    let ratios = cac_serve::sim::fleet::mixed_ratios(
+        &ds,
+        &root.join("synth/world.json"),
+        cac_serve::dataset::Split::Validation,
+        &models[2..4],
+        0.5,
+        1,
+    )
+    .unwrap();
+    assert!(
+        ratios.iter().all(|r| r.is_finite() && *r > 0.0),
+        "{ratios:?}"
+    );
     let report = root.join("report");
     eval(EvalArgs {
         data: root.join("data"),

@@ -1,7 +1,8 @@
 //! `cac-train sweep`: model selection on the validation days only. Each candidate (an algorithm with its
 //! flags) is trained with one seed, every checkpoint it saves is scored on the validation split as served,
-//! and the best candidate and checkpoint per algorithm (lowest validation seeking time) are written as the
-//! flags the reproduction trains every seed with. The test split is never read here.
+//! and the best candidate and checkpoint per algorithm (lowest validation seeking time, or with `--world` the
+//! lowest robotaxi / human seek in the mixed world with hails) are written as the flags the reproduction
+//! trains every seed with. The test split is never read here.
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
@@ -39,6 +40,13 @@ pub struct SweepArgs {
     pub eval_seeds: u64,
     #[arg(long, default_value_t = 5_000)]
     pub episodes: usize,
+    /// The synthetic world's ground truth (`synth`'s world.json): choose on the mixed world with hails
+    /// (robotaxi seek over the seek of the humans beside them, at `--share`) instead of the DataEnv's seek.
+    #[arg(long)]
+    pub world: Option<PathBuf>,
+    /// With `--world`: the robotaxi share the choice is made at.
+    #[arg(long, default_value_t = 0.1)]
+    pub share: f64,
 }
 
 /// `cac-train fit`'s flags as a command line, for parsing a candidate.
@@ -56,6 +64,16 @@ pub struct Scored {
     pub flags: String,
     pub step: u64,
     pub validation: MetricSpread,
+    /// With `--world`: robotaxi seek / human seek in the mixed world with hails on the validation days.
+    pub mixed_ratio: Option<f64>,
+}
+
+impl Scored {
+    /// What the choice minimises: the mixed world's ratio when scored there, else the DataEnv's seek.
+    fn score(&self) -> f64 {
+        self.mixed_ratio
+            .unwrap_or(self.validation.mean.avg_seek_minutes)
+    }
 }
 
 impl Scored {
@@ -119,11 +137,28 @@ pub fn run(args: SweepArgs) -> anyhow::Result<()> {
             args.eval_seeds,
             args.episodes,
         )?;
-        for (v, validation) in versions.iter().zip(scores) {
+        let ratios = match &args.world {
+            Some(world) => crate::sim::fleet::mixed_ratios(
+                &ds,
+                world,
+                Split::Validation,
+                &paths,
+                args.share,
+                args.eval_seeds,
+            )?
+            .into_iter()
+            .map(Some)
+            .collect(),
+            None => vec![None; paths.len()],
+        };
+        for ((v, validation), mixed_ratio) in versions.iter().zip(scores).zip(ratios) {
             let step = step_of(v).with_context(|| format!("{label}: version {v}"))?;
             eprintln!(
-                "sweep: {label} step {step}: validation seek {:.2} min",
-                validation.mean.avg_seek_minutes
+                "sweep: {label} step {step}: validation seek {:.2} min{}",
+                validation.mean.avg_seek_minutes,
+                mixed_ratio.map_or(String::new(), |r| format!(
+                    ", mixed world {r:.3} x the humans"
+                ))
             );
             all.push(Scored {
                 label: label.clone(),
@@ -131,6 +166,7 @@ pub fn run(args: SweepArgs) -> anyhow::Result<()> {
                 flags: flags.clone(),
                 step,
                 validation,
+                mixed_ratio,
             });
         }
     }
@@ -159,13 +195,12 @@ pub fn run(args: SweepArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Per algorithm, the candidate and checkpoint with the lowest validation seeking time (as served).
+/// Per algorithm, the candidate and checkpoint with the lowest validation score (as served): the mixed
+/// world's ratio when the sweep scored there, else the DataEnv's seeking time.
 pub fn choose(all: &[Scored]) -> BTreeMap<String, Scored> {
     let mut best: BTreeMap<String, Scored> = BTreeMap::new();
     for s in all {
-        let better = best.get(&s.algo).is_none_or(|b| {
-            s.validation.mean.avg_seek_minutes < b.validation.mean.avg_seek_minutes
-        });
+        let better = best.get(&s.algo).is_none_or(|b| s.score() < b.score());
         if better {
             best.insert(s.algo.clone(), s.clone());
         }
@@ -175,7 +210,7 @@ pub fn choose(all: &[Scored]) -> BTreeMap<String, Scored> {
 
 fn markdown(all: &[Scored], chosen: &BTreeMap<String, Scored>) -> String {
     let mut s = String::from(
-        "| Candidate | Flags | Step | Validation seek (min) | EE (Yuan/hour) | Success rate | Chosen |\n|---|---|---|---|---|---|---|\n",
+        "| Candidate | Flags | Step | Validation seek (min) | EE (Yuan/hour) | Success rate | Mixed world, robotaxi / human seek | Chosen |\n|---|---|---|---|---|---|---|---|\n",
     );
     for r in all {
         let m = &r.validation.mean;
@@ -183,13 +218,14 @@ fn markdown(all: &[Scored], chosen: &BTreeMap<String, Scored>) -> String {
             .get(&r.algo)
             .is_some_and(|c| c.label == r.label && c.step == r.step);
         s += &format!(
-            "| {} | `{}` | {} | {:.2} | {:.2} | {:.3} | {} |\n",
+            "| {} | `{}` | {} | {:.2} | {:.2} | {:.3} | {} | {} |\n",
             r.label,
             r.flags,
             r.step,
             m.avg_seek_minutes,
             m.earning_efficiency,
             m.success_rate,
+            r.mixed_ratio.map_or("-".to_string(), |x| format!("{x:.3}")),
             if is_chosen { "yes" } else { "" }
         );
     }
@@ -217,6 +253,7 @@ mod tests {
             flags: format!("--algo {algo}"),
             step,
             validation: MetricSpread::of(&[m]),
+            mixed_ratio: None,
         }
     }
 
@@ -239,6 +276,13 @@ mod tests {
             c["cac"].fit_flags("--critic-lr 1e-3"),
             "--critic-lr 1e-3 --algo cac --steps 10000"
         );
+        // Scored in the mixed world, the ratio decides, whatever the DataEnv says.
+        let mut world = all.to_vec();
+        world[0].mixed_ratio = Some(0.6);
+        world[1].mixed_ratio = Some(0.9);
+        world[2].mixed_ratio = Some(0.7);
+        let c = choose(&world);
+        assert_eq!((c["cac"].label.as_str(), c["cac"].step), ("a", 5000));
         assert!(parse_candidate("no-flags").is_err());
         assert!(parse_candidate("../x=--algo cac").is_err());
     }

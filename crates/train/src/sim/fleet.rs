@@ -147,6 +147,34 @@ pub const MIXED_SHARES: [f64; 3] = [0.01, 0.1, 0.5];
 /// Runs (two-hour windows at start times drawn from the split's starts) per seed.
 const MIXED_WINDOWS: usize = 2;
 
+/// One policy at one robotaxi share: `seeds` x `MIXED_WINDOWS` runs at start times drawn from `starts`;
+/// per seed the robotaxis' and the humans' metrics (each seed pooling its windows) and the seeks scored.
+fn run_share(
+    env: &crate::sim::mixed_world::MixedWorld,
+    starts: &[(Cell, TimeSlot)],
+    policy: &mut dyn EvalPolicy,
+    share: f64,
+    seeds: u64,
+) -> (Vec<Metrics>, Vec<Metrics>, usize, usize) {
+    let (mut robot, mut human) = (Vec::new(), Vec::new());
+    let (mut n_robot, mut n_human) = (0, 0);
+    for seed in 0..seeds.max(1) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x313D);
+        let (mut r, mut h) = (Vec::new(), Vec::new());
+        for w in 0..MIXED_WINDOWS {
+            let start = starts[rng.random_range(0..starts.len())].1;
+            let run = env.run(policy, share, start, seed * 7_919 + w as u64);
+            r.extend(run.robotaxis);
+            h.extend(run.humans);
+        }
+        n_robot += r.len();
+        n_human += h.len();
+        robot.push(Metrics::of(&r));
+        human.push(Metrics::of(&h));
+    }
+    (robot, human, n_robot, n_human)
+}
+
 /// Runs every policy in the mixed world at each robotaxi share: `seeds` x `MIXED_WINDOWS` runs each; the
 /// spread is over seeds (each seed pooling its windows).
 pub fn evaluate_mixed(
@@ -161,22 +189,8 @@ pub fn evaluate_mixed(
     let mut rows = Vec::new();
     for (name, policy) in policies(ds, args, args.hail())?.iter_mut() {
         for &share in &MIXED_SHARES {
-            let (mut robot, mut human) = (Vec::new(), Vec::new());
-            let (mut n_robot, mut n_human) = (0, 0);
-            for seed in 0..args.seeds.max(1) {
-                let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x313D);
-                let (mut r, mut h) = (Vec::new(), Vec::new());
-                for w in 0..MIXED_WINDOWS {
-                    let start = starts[rng.random_range(0..starts.len())].1;
-                    let run = env.run(policy.as_mut(), share, start, seed * 7_919 + w as u64);
-                    r.extend(run.robotaxis);
-                    h.extend(run.humans);
-                }
-                n_robot += r.len();
-                n_human += h.len();
-                robot.push(Metrics::of(&r));
-                human.push(Metrics::of(&h));
-            }
+            let (robot, human, n_robot, n_human) =
+                run_share(&env, &starts, policy.as_mut(), share, args.seeds);
             rows.push(MixedRow {
                 name: name.clone(),
                 robotaxi_share: share,
@@ -188,4 +202,37 @@ pub fn evaluate_mixed(
         }
     }
     Ok(rows)
+}
+
+/// Model selection in the world that counts: each checkpoint's robotaxi seek over the seek of the humans
+/// of the same runs (pooled over `seeds` seeds), in the mixed world with hails at one robotaxi share, on
+/// `split`'s start times, as served.
+pub fn mixed_ratios(
+    ds: &Dataset,
+    world_path: &std::path::Path,
+    split: crate::dataset::Split,
+    models: &[std::path::PathBuf],
+    share: f64,
+    seeds: u64,
+) -> anyhow::Result<Vec<f64>> {
+    let world = load_world(world_path)?;
+    let env = crate::sim::mixed_world::MixedWorld::new(&ds.city, &world).with_hail(true);
+    let starts = EvalSet::new(ds, split, usize::MAX, 0).starts;
+    anyhow::ensure!(!starts.is_empty(), "the data set has no start states");
+    models
+        .iter()
+        .map(|path| {
+            let model = Model::load(path, tch::Device::Cpu)
+                .with_context(|| format!("loading {}", path.display()))?;
+            let mut policy = CheckpointPolicy {
+                label: model.version(),
+                model,
+                traffic: ds.profile(),
+                mask: true,
+            };
+            let (robot, human, _, _) = run_share(&env, &starts, &mut policy, share, seeds);
+            let mean = |m: &[Metrics]| MetricSpread::of(m).mean.avg_seek_minutes;
+            Ok(mean(&robot) / mean(&human).max(1e-9))
+        })
+        .collect()
 }
