@@ -3,7 +3,7 @@
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use crate::city::{Cell, City, TimeSlot};
+use crate::city::{Cell, City, TimeSlot, DAYS_PER_WEEK};
 
 pub const SCHEMA_VERSION: u32 = 1;
 pub const CHANNELS: usize = 5;
@@ -19,6 +19,30 @@ pub type Traffic = [f32; TRAFFIC_CHANNELS];
 /// Anything that knows the traffic of a (cell, slot, day): the data set's table, or the server's snapshot.
 pub trait TrafficLookup {
     fn traffic(&self, cell: Cell, t: TimeSlot) -> Option<Traffic>;
+}
+
+/// Which weekday's profile answers for each weekday (`day[d]`): `d` itself when the profile holds any row of
+/// it; else the nearest seen weekday of the same kind (Monday to Friday, or the weekend), the earlier one on
+/// a tie; else the nearest seen weekday. A data set of five weekdays thus still has a profile on a Sunday
+/// (Friday's), which an all-missing neighbourhood would not give. With no day seen every day stands for
+/// itself. The trainer's and the evaluator's profile (`tables::TrafficTable`) and the server's snapshot both
+/// read through this rule.
+pub fn weekday_stand_ins(seen: [bool; DAYS_PER_WEEK as usize]) -> [u32; DAYS_PER_WEEK as usize] {
+    let n = DAYS_PER_WEEK as usize;
+    let weekend = |d: usize| d >= 5;
+    std::array::from_fn(|d| {
+        if seen[d] || !seen.iter().any(|&s| s) {
+            return d as u32;
+        }
+        // Cyclic distance, the earlier day first on a tie.
+        let by_distance = (1..n).flat_map(|k| [(d + n - k) % n, (d + k) % n]);
+        let same_kind = by_distance
+            .clone()
+            .find(|&e| seen[e] && weekend(e) == weekend(d));
+        same_kind
+            .or_else(|| by_distance.clone().find(|&e| seen[e]))
+            .expect("some day is seen") as u32
+    })
 }
 
 /// The canonical description that the schema hash covers; change it and every checkpoint is refused.
@@ -172,6 +196,21 @@ pub fn build_raw(
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn an_unseen_weekday_stands_in_for_the_nearest_of_its_kind() {
+        use super::weekday_stand_ins;
+        let all = [true; 7];
+        assert_eq!(weekday_stand_ins(all), [0, 1, 2, 3, 4, 5, 6]);
+        assert_eq!(weekday_stand_ins([false; 7]), [0, 1, 2, 3, 4, 5, 6]);
+        // Monday to Friday only: no weekend day to borrow from, so the nearest day: Saturday reads Friday,
+        // Sunday Monday.
+        let weekdays = [true, true, true, true, true, false, false];
+        assert_eq!(weekday_stand_ins(weekdays), [0, 1, 2, 3, 4, 4, 0]);
+        // A missing Wednesday reads Tuesday (the earlier on a tie); a missing Sunday reads Saturday.
+        let gaps = [true, true, false, true, true, true, false];
+        assert_eq!(weekday_stand_ins(gaps), [0, 1, 1, 3, 4, 5, 5]);
+    }
+
     use super::*;
     use crate::city::fixtures::tiny_city;
 

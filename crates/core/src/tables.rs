@@ -11,7 +11,7 @@ use safetensors::{Dtype, SafeTensors};
 use serde::{Deserialize, Serialize};
 
 use crate::city::{Cell, City, TimeSlot, DAYS_PER_WEEK, SLOTS_PER_DAY};
-use crate::features::{Traffic, TrafficLookup, TRAFFIC_CHANNELS};
+use crate::features::{weekday_stand_ins, Traffic, TrafficLookup, TRAFFIC_CHANNELS};
 
 /// (slot, day) combinations per cell: 288 x 7.
 pub const TIMES_PER_WEEK: u32 = SLOTS_PER_DAY * DAYS_PER_WEEK;
@@ -87,17 +87,36 @@ pub struct TrafficTable {
     pub traffic: Vec<f32>,
     /// 1 where the state had any GPS observation.
     pub observed: Vec<u8>,
+    /// The weekday whose rows answer for each weekday ([`weekday_stand_ins`] of the observed days), fixed
+    /// when the table is made.
+    stand_in: [u32; DAYS_PER_WEEK as usize],
 }
 
 impl TrafficTable {
+    /// A table of `traffic` (4 values per state) and `observed` flags over `num_cells` cells in rows of
+    /// `cols`; a weekday without any observation reads its stand-in's rows.
+    pub fn new(num_cells: u32, cols: u32, traffic: Vec<f32>, observed: Vec<u8>) -> TrafficTable {
+        let mut table = TrafficTable {
+            num_cells,
+            cols,
+            traffic,
+            observed,
+            stand_in: std::array::from_fn(|d| d as u32),
+        };
+        table.stand_in = weekday_stand_ins(table.seen_weekdays());
+        table
+    }
+
+    /// An empty table: nothing observed, every weekday standing for itself. (A test that marks states
+    /// observed afterwards gets no stand-ins.)
     pub fn zeros(city: &City) -> TrafficTable {
         let n = num_states(city);
-        TrafficTable {
-            num_cells: city.num_cells(),
-            cols: city.cols,
-            traffic: vec![0.0; n * TRAFFIC_CHANNELS],
-            observed: vec![0; n],
-        }
+        TrafficTable::new(
+            city.num_cells(),
+            city.cols,
+            vec![0.0; n * TRAFFIC_CHANNELS],
+            vec![0; n],
+        )
     }
 
     /// Reads one split's traffic table from `dir` for `city`, checking dtypes and shapes (not the data set's
@@ -124,11 +143,21 @@ impl TrafficTable {
             "{file}: observed has {} states",
             observed.len()
         );
-        Ok(TrafficTable {
-            num_cells: city.num_cells(),
-            cols: city.cols,
+        Ok(TrafficTable::new(
+            city.num_cells(),
+            city.cols,
             traffic,
             observed,
+        ))
+    }
+
+    /// The weekdays with any observed state.
+    pub fn seen_weekdays(&self) -> [bool; DAYS_PER_WEEK as usize] {
+        let per_day = self.num_cells as usize * SLOTS_PER_DAY as usize;
+        std::array::from_fn(|d| {
+            self.observed
+                .get(d * per_day..(d + 1) * per_day)
+                .is_some_and(|day| day.iter().any(|&o| o > 0))
         })
     }
 
@@ -156,6 +185,10 @@ impl TrafficLookup for TrafficTable {
         if id >= self.num_cells {
             return None;
         }
+        let t = TimeSlot {
+            slot: t.slot,
+            day: self.stand_in[t.day as usize % DAYS_PER_WEEK as usize],
+        };
         self.get(t.index() as u32 * self.num_cells + id)
     }
 }

@@ -20,8 +20,8 @@ use crate::features::persist::Kept;
 use crate::ops::metrics;
 pub use crate::ops::types::FeatureSource;
 use crate::store::{LiveRow, ProfileRow, Store, StoreError};
-use cac_core::city::{Cell, TimeSlot};
-use cac_core::features::{Traffic, TrafficLookup};
+use cac_core::city::{Cell, TimeSlot, DAYS_PER_WEEK};
+use cac_core::features::{weekday_stand_ins, Traffic, TrafficLookup};
 
 fn key(row: u32, col: u32, slot: u32, day: u32) -> u64 {
     ((row as u64) << 32) | ((col as u64) << 16) | ((slot as u64) << 3) | day as u64
@@ -42,23 +42,47 @@ fn key_of(cell: Cell, t: TimeSlot) -> u64 {
 }
 
 /// The historical profile of one `profile_version`, and the ingestion bounds it implies.
-#[derive(Debug, Default, Clone)]
+#[derive(Debug, Clone)]
 pub struct Profile {
     values: HashMap<u64, Traffic>,
     bounds: TrafficBounds,
+    /// The weekday whose rows answer for each weekday (`cac_core::features::weekday_stand_ins`): a profile
+    /// of five weekdays still answers on a Sunday, as the trainer's and the evaluator's tables do.
+    stand_in: [u32; DAYS_PER_WEEK as usize],
     pub version: i64,
+}
+
+impl Default for Profile {
+    fn default() -> Profile {
+        Profile::from_rows(&[], 0)
+    }
 }
 
 impl Profile {
     pub fn from_rows(rows: &[ProfileRow], version: i64) -> Profile {
+        let mut seen = [false; DAYS_PER_WEEK as usize];
+        for r in rows {
+            if let Some(s) = seen.get_mut(r.day as usize) {
+                *s = true;
+            }
+        }
         Profile {
             values: rows
                 .iter()
                 .map(|r| (key(r.row, r.col, r.slot, r.day), r.traffic))
                 .collect(),
             bounds: TrafficBounds::from_profile(rows),
+            stand_in: weekday_stand_ins(seen),
             version,
         }
+    }
+
+    /// The profile's row for (cell, slot, day), read through the weekday stand-ins.
+    fn get(&self, cell: Cell, t: TimeSlot) -> Option<Traffic> {
+        let day = self.stand_in[t.day as usize % DAYS_PER_WEEK as usize];
+        self.values
+            .get(&key_of(cell, TimeSlot { slot: t.slot, day }))
+            .copied()
     }
 
     /// The profile as rows again (for the copy on local disk).
@@ -249,7 +273,7 @@ impl TrafficSnapshot {
     /// The traffic of (cell, slot, day) as of `now_ms`, and where it came from.
     pub fn lookup(&self, cell: Cell, t: TimeSlot, now_ms: i64) -> (Option<Traffic>, Origin) {
         let k = key_of(cell, t);
-        let profile = self.profile.values.get(&k).copied();
+        let profile = self.profile.get(cell, t);
         match self.live.0.get(&k) {
             Some(l) if now_ms - l.event_time_ms <= self.max_live_age_ms => {
                 let base = profile.unwrap_or([0.0; 4]);
@@ -626,5 +650,58 @@ mod tests {
         let _ = view.traffic(c0, t);
         let _ = view.traffic(c1, t);
         assert_eq!((view.stale(), view.source().as_str()), (2, "profile"));
+    }
+
+    #[test]
+    fn a_weekday_the_profile_never_saw_reads_its_stand_in_as_the_trainer_does() {
+        let row = |day| ProfileRow {
+            row: 0,
+            col: 0,
+            slot: 1,
+            day,
+            traffic: [day as f32, 2.0, 3.0, 4.0],
+        };
+        // Monday to Friday only, as a five-day data set's train days.
+        let rows: Vec<ProfileRow> = (0..5).map(row).collect();
+        let snap = TrafficSnapshot::new(
+            Arc::new(Profile::from_rows(&rows, 1)),
+            Arc::new(LiveMap::from_rows(&[])),
+            Duration::from_secs(60),
+            "test",
+        );
+        let c = Cell { row: 0, col: 0 };
+        let at = |day| snap.lookup(c, TimeSlot { slot: 1, day }, 0);
+        assert_eq!(at(2), (Some([2.0, 2.0, 3.0, 4.0]), Origin::Profile));
+        // Saturday reads Friday, Sunday Monday: the rule of `cac_core::features::weekday_stand_ins`.
+        assert_eq!(at(5), (Some([4.0, 2.0, 3.0, 4.0]), Origin::Profile));
+        assert_eq!(at(6), (Some([0.0, 2.0, 3.0, 4.0]), Origin::Profile));
+        // The same table in the trainer's form answers the same.
+        let city = cac_core::city::fixtures::tiny_city_blocking(vec![]);
+        let mut table = cac_core::tables::TrafficTable::zeros(&city);
+        for r in &rows {
+            let s = cac_core::tables::state_index(
+                &city,
+                &c,
+                TimeSlot {
+                    slot: 1,
+                    day: r.day,
+                },
+            ) as usize;
+            table.observed[s] = 1;
+            table.traffic[s * 4..s * 4 + 4].copy_from_slice(&r.traffic);
+        }
+        let table = cac_core::tables::TrafficTable::new(
+            table.num_cells,
+            table.cols,
+            table.traffic,
+            table.observed,
+        );
+        for day in 0..7 {
+            assert_eq!(
+                table.traffic(c, TimeSlot { slot: 1, day }),
+                at(day).0,
+                "day {day}"
+            );
+        }
     }
 }

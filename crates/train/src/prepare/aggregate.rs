@@ -83,12 +83,7 @@ impl Accum {
             goals.mean_fare.push((fare_sum / count) as f32);
         }
         let tables = SplitTables {
-            traffic: TrafficTable {
-                num_cells: city.num_cells(),
-                cols: city.cols,
-                traffic,
-                observed: self.observed,
-            },
+            traffic: TrafficTable::new(city.num_cells(), city.cols, traffic, self.observed),
             goals,
         };
         (tables, self.dates)

@@ -2,7 +2,7 @@
 //! per (cell, slot, weekday), that PICKUP finds a passenger, estimated from the train days' traffic profile
 //! alone (what a server imports), so it never sees a validation or test day.
 use cac_core::city::{Cell, City, TimeSlot, DAYS_PER_WEEK, SLOTS_PER_DAY};
-use cac_core::features::TRAFFIC_CHANNELS;
+use cac_core::features::{weekday_stand_ins, TRAFFIC_CHANNELS};
 use cac_core::tables::{num_states, TrafficTable};
 
 /// Slots either side pooled into a state's smoothed demand.
@@ -22,8 +22,8 @@ pub const DEFAULT_DEMAND_SCALE: f32 = 1.0;
 /// train profile's mean pickups per day in that (cell, slot, weekday), smoothed toward nearby slots and
 /// weekdays of the same kind (a Poisson count's chance of at least one arrival when `scale` is 1; the logged
 /// pickups are what human drivers took, so the scale is the one free parameter, set on validation). A weekday
-/// without train days takes the mean of the seen weekdays of its kind (of all seen weekdays when none of its
-/// kind was seen), so an unseen weekday still has a model.
+/// without train days reads its stand-in's (`cac_core::features::weekday_stand_ins`, the rule the features
+/// follow), so an unseen weekday still has a model.
 #[derive(Debug, Clone)]
 pub struct PickupChance {
     num_cells: u32,
@@ -44,15 +44,14 @@ impl PickupChance {
                 0.0
             }
         };
-        let seen: Vec<bool> = (0..days)
-            .map(|d| (d * per_day..(d + 1) * per_day).any(|s| profile.observed[s] > 0))
-            .collect();
+        let seen = profile.seen_weekdays();
+        let stand_in = weekday_stand_ins(seen);
+        // The seen weekdays of `d`'s kind (weekday or weekend).
         let of_kind = |d: usize| -> Vec<usize> {
             (0..days)
                 .filter(|&e| seen[e] && is_weekend(e as u32) == is_weekend(d as u32))
                 .collect()
         };
-        let all_seen: Vec<usize> = (0..days).filter(|&e| seen[e]).collect();
         // The mean demand per (slot, cell) over a set of weekdays.
         let mean_of = |ds: &[usize]| -> Vec<f32> {
             let mut out = vec![0f32; per_day];
@@ -67,18 +66,10 @@ impl PickupChance {
         };
         let mut chance = vec![0f32; num_states(city)];
         for d in 0..days {
-            let kind = of_kind(d);
-            let fallback = if kind.is_empty() {
-                all_seen.clone()
-            } else {
-                kind
-            };
-            let own = if seen[d] {
-                mean_of(&[d])
-            } else {
-                mean_of(&fallback)
-            };
-            let pool = mean_of(&fallback);
+            // The day's own means are its stand-in's (itself when seen); the pool, the seen days of that kind.
+            let own_day = stand_in[d] as usize;
+            let own = mean_of(&[own_day]);
+            let pool = mean_of(&of_kind(own_day));
             for slot in 0..slots {
                 for cell in 0..cells {
                     let pooled = (0..=2 * SMOOTH_SLOTS as usize)
