@@ -3,7 +3,8 @@
 #   synth -> prepare (temporal split: the last week is test, the week before it validation, the rest train)
 #   -> sweep (each algorithm's settings and checkpoint chosen on the validation week, one seed)
 #   -> fit BC, CQL, SAC, CAC (5 training seeds each) and GAIL, cGAIL, TrajGAIL (3 seeds) with those settings
-#   -> eval on the test week, once -> Table I with the spread over training seeds, and the WorldEnv table.
+#   -> eval on the test week, once -> Table I with the spread over training seeds (beside the humans, a heuristic,
+#      the planner and an oracle), the mixed world with hails (the product rule) and the WorldEnv table.
 #   scripts/reproduce.sh            default synthetic Shenzhen, a month of 3,000 taxis
 #   scripts/reproduce.sh --quick    a tiny city and a few hundred steps (what the tests run)
 #   scripts/reproduce.sh --publish  also export the seed-1 CAC checkpoint, with its evaluation, its training
