@@ -46,44 +46,48 @@ fn load_world(path: &std::path::Path) -> anyhow::Result<crate::synth::world::Wor
     serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
 }
 
-/// The heuristic, the planner (solved with hails or without) and one checkpoint per model name (its first: the worlds are the slow part), as served.
+/// A row's policies: the heuristic, the planner (solved with hails or without) and, per model name, its
+/// checkpoints (training seeds of one configuration) as served; `all_seeds` false keeps each name's first (the
+/// WorldEnv, a secondary table, scores one).
+type Rows<'a> = Vec<(String, Vec<Box<dyn EvalPolicy + 'a>>)>;
+
 fn policies<'a>(
     ds: &'a Dataset,
     args: &EvalArgs,
     hail: bool,
-) -> anyhow::Result<Vec<(String, Box<dyn EvalPolicy + 'a>)>> {
+    all_seeds: bool,
+) -> anyhow::Result<Rows<'a>> {
     let chance = PickupChance::from_profile(&ds.city, ds.profile(), args.planner_demand_scale);
-    let mut policies: Vec<(String, Box<dyn EvalPolicy + 'a>)> = vec![
+    let mut rows: Rows<'a> = vec![
         (
             "Heuristic".into(),
-            Box::new(Heuristic {
+            vec![Box::new(Heuristic {
                 city: &ds.city,
                 profile: ds.profile(),
-            }),
+            })],
         ),
         (
             "Planner".into(),
-            Box::new(Planner::solve(&ds.city, &chance, hail)),
+            vec![Box::new(Planner::solve(&ds.city, &chance, hail))],
         ),
     ];
     for path in &args.model {
         let model = Model::load(path, tch::Device::Cpu)
             .with_context(|| format!("loading {}", path.display()))?;
         let name = row_name(model.manifest());
-        if policies.iter().any(|(n, _)| *n == name) {
-            continue;
+        let policy: Box<dyn EvalPolicy + 'a> = Box::new(CheckpointPolicy {
+            label: model.version(),
+            model,
+            traffic: ds.profile(),
+            mask: true,
+        });
+        match rows.iter_mut().find(|(n, _)| *n == name) {
+            Some((_, members)) if all_seeds => members.push(policy),
+            Some(_) => {}
+            None => rows.push((name, vec![policy])),
         }
-        policies.push((
-            name,
-            Box::new(CheckpointPolicy {
-                label: model.version(),
-                model,
-                traffic: ds.profile(),
-                mask: true,
-            }),
-        ));
     }
-    Ok(policies)
+    Ok(rows)
 }
 
 /// Runs every policy on the WorldEnv at each fleet size, `seeds` times each.
@@ -106,9 +110,10 @@ pub fn evaluate_fleet(
         "the data set has no {} trajectories",
         split.name()
     );
-    let mut policies = policies(ds, args, false)?;
+    let mut policies = policies(ds, args, false, false)?;
     let mut rows = Vec::new();
-    for (name, policy) in policies.iter_mut() {
+    for (name, members) in policies.iter_mut() {
+        let policy = &mut members[0];
         for &n in &args.fleet {
             // Each world starts at the time of a randomly drawn start state, its vehicles in the cells of
             // others drawn at that time of week, so small and large fleets differ only in crowding.
@@ -175,8 +180,22 @@ fn run_share(
     (robot, human, n_robot, n_human)
 }
 
-/// Runs every policy in the mixed world at each robotaxi share: `seeds` x `MIXED_WINDOWS` runs each; the
-/// spread is over seeds (each seed pooling its windows).
+/// The spread of a row's runs (per checkpoint, its metrics per evaluation seed): over training seeds, each
+/// seed's value its mean over the evaluation seeds, when the row has several checkpoints; else over the
+/// evaluation seeds.
+fn seed_spread(runs: &[Vec<Metrics>]) -> MetricSpread {
+    match runs {
+        [one] => MetricSpread::of(one),
+        _ => {
+            let means: Vec<Metrics> = runs.iter().map(|r| MetricSpread::of(r).mean).collect();
+            MetricSpread::of(&means)
+        }
+    }
+}
+
+/// Runs every policy in the mixed world at each robotaxi share: `seeds` x `MIXED_WINDOWS` runs per checkpoint,
+/// every training seed of a row; the spread is over training seeds where a row has several (each seed's value
+/// its mean over the evaluation seeds), else over the evaluation seeds (each pooling its windows).
 pub fn evaluate_mixed(
     ds: &Dataset,
     args: &EvalArgs,
@@ -187,15 +206,24 @@ pub fn evaluate_mixed(
     let starts = EvalSet::new(ds, args.split.split(), usize::MAX, 0).starts;
     anyhow::ensure!(!starts.is_empty(), "the data set has no start states");
     let mut rows = Vec::new();
-    for (name, policy) in policies(ds, args, args.hail())?.iter_mut() {
+    for (name, members) in policies(ds, args, args.hail(), true)?.iter_mut() {
         for &share in &MIXED_SHARES {
-            let (robot, human, n_robot, n_human) =
-                run_share(&env, &starts, policy.as_mut(), share, args.seeds);
+            let (mut robots, mut humans) = (Vec::new(), Vec::new());
+            let (mut n_robot, mut n_human) = (0, 0);
+            for policy in members.iter_mut() {
+                let (robot, human, r, h) =
+                    run_share(&env, &starts, policy.as_mut(), share, args.seeds);
+                robots.push(robot);
+                humans.push(human);
+                n_robot += r;
+                n_human += h;
+            }
             rows.push(MixedRow {
                 name: name.clone(),
                 robotaxi_share: share,
-                robotaxis: MetricSpread::of(&robot),
-                humans: MetricSpread::of(&human),
+                robotaxis: seed_spread(&robots),
+                humans: seed_spread(&humans),
+                training_seeds: members.len(),
                 robotaxi_seeks: n_robot,
                 human_seeks: n_human,
             });

@@ -188,9 +188,11 @@ fn mixed_table(rows: &[MixedRow]) -> Markup {
     let pm = |m: f64, s: f64| format!("{m:.2} ± {s:.2}");
     html! {
         table id="headline-table" {
-            caption { "A dash: no robotaxi seek ended in the runs (a share too small for the world's size)." }
+            caption { "± over training seeds where a row has several, else over evaluation seeds. A dash: no robotaxi "
+                      "seek ended in the runs (a share too small for the world's size)." }
             tr { th { "Policy" } th { "Robotaxi share" } th { "Robotaxi seek (min)" } th { "Human seek, same runs (min)" }
-                 th { "Robotaxi / human seek" } th { "Robotaxi EE (Yuan/h)" } th { "Seeks scored (robotaxi / human)" } }
+                 th { "Robotaxi / human seek" } th { "Robotaxi EE (Yuan/h)" } th { "Seeks scored (robotaxi / human)" }
+                 th { "Training seeds" } }
             @for r in rows {
                 @let (rm, rs, hm, hs) = (&r.robotaxis.mean, &r.robotaxis.std, &r.humans.mean, &r.humans.std);
                 @let scored = r.robotaxi_seeks > 0;
@@ -202,6 +204,7 @@ fn mixed_table(rows: &[MixedRow]) -> Markup {
                     td { @if scored { (format!("{:.2}", rm.avg_seek_minutes / hm.avg_seek_minutes.max(1e-9))) } @else { "-" } }
                     td { @if scored { (pm(rm.earning_efficiency, rs.earning_efficiency)) } @else { "-" } }
                     td { (r.robotaxi_seeks) " / " (r.human_seeks) }
+                    td { @if r.training_seeds > 1 { (r.training_seeds) } @else { "-" } }
                 }
             }
         }

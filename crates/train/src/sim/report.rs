@@ -372,11 +372,11 @@ pub fn write_mixed(
     hail: bool,
     figures: &mut Vec<Figure>,
 ) -> anyhow::Result<String> {
-    let mut s = String::from("| Policy | Robotaxi share | Robotaxi seek (min) | Robotaxi EE (Yuan/hour) | Robotaxi success | Human seek, same runs (min) | Human EE | Robotaxi / human seek | Seeks scored (robotaxi / human) |\n|---|---|---|---|---|---|---|---|---|\n");
+    let mut s = String::from("| Policy | Robotaxi share | Robotaxi seek (min) | Robotaxi EE (Yuan/hour) | Robotaxi success | Human seek, same runs (min) | Human EE | Robotaxi / human seek | Seeks scored (robotaxi / human) | Training seeds |\n|---|---|---|---|---|---|---|---|---|---|\n");
     for r in rows {
         let (rm, hm) = (&r.robotaxis.mean, &r.humans.mean);
         s += &format!(
-            "| {} | {:.0} % | {} | {} | {} | {} | {} | {:.2} | {} / {} |\n",
+            "| {} | {:.0} % | {} | {} | {} | {} | {} | {:.2} | {} / {} | {} |\n",
             r.name,
             100.0 * r.robotaxi_share,
             pm(&r.robotaxis, |m| m.avg_seek_minutes, 2),
@@ -387,6 +387,11 @@ pub fn write_mixed(
             rm.avg_seek_minutes / hm.avg_seek_minutes.max(1e-9),
             r.robotaxi_seeks,
             r.human_seeks,
+            if r.training_seeds > 1 {
+                r.training_seeds.to_string()
+            } else {
+                "-".into()
+            },
         );
     }
     std::fs::write(out.join("mixed.md"), &s).context("writing mixed.md")?;

@@ -43,6 +43,8 @@ pub struct MixedRow {
     pub robotaxi_share: f64,
     pub robotaxis: MetricSpread,
     pub humans: MetricSpread,
+    /// Checkpoints (training seeds) in the row; with more than one the spreads are over them.
+    pub training_seeds: usize,
     /// Seeks scored over all runs.
     pub robotaxi_seeks: usize,
     pub human_seeks: usize,
