@@ -351,12 +351,22 @@ mod tests {
         for i in 0..5_000 {
             log.record(row(i));
         }
+        // The writer names itself and lowers its priority as it starts, which a loaded machine may not
+        // have scheduled yet: wait for it (bounded) rather than race it.
         #[cfg(target_os = "linux")]
-        assert!(
-            writer_nice_values().contains(&WRITER_NICE),
-            "{:?}",
-            writer_nice_values()
-        );
+        {
+            let deadline = std::time::Instant::now() + Duration::from_secs(10);
+            while !writer_nice_values().contains(&WRITER_NICE)
+                && std::time::Instant::now() < deadline
+            {
+                tokio::time::sleep(Duration::from_millis(10)).await;
+            }
+            assert!(
+                writer_nice_values().contains(&WRITER_NICE),
+                "{:?}",
+                writer_nice_values()
+            );
+        }
         stop.send(true).unwrap();
         tokio::time::timeout(Duration::from_secs(10), task)
             .await
