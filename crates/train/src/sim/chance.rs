@@ -2,7 +2,7 @@
 //! per (cell, slot, weekday), that PICKUP finds a passenger, estimated from the train days' traffic profile
 //! alone (what a server imports), so it never sees a validation or test day.
 use cac_core::city::{Cell, City, TimeSlot, DAYS_PER_WEEK, SLOTS_PER_DAY};
-use cac_core::features::{weekday_stand_ins, TRAFFIC_CHANNELS};
+use cac_core::features::weekday_stand_ins;
 use cac_core::tables::{num_states, TrafficTable};
 
 /// Slots either side pooled into a state's smoothed demand.
@@ -37,13 +37,9 @@ impl PickupChance {
         let slots = SLOTS_PER_DAY as usize;
         let days = DAYS_PER_WEEK as usize;
         let per_day = slots * cells;
-        let demand = |s: usize| {
-            if profile.observed[s] > 0 {
-                profile.traffic[s * TRAFFIC_CHANNELS].max(0.0)
-            } else {
-                0.0
-            }
-        };
+        // A state's demand by index (`TrafficTable::get`: unobserved is None), not through the weekday
+        // stand-ins: the smoothing below applies them itself.
+        let demand = |s: usize| profile.get(s as u32).map_or(0.0, |v| v[0].max(0.0));
         let seen = profile.seen_weekdays();
         let stand_in = weekday_stand_ins(seen);
         // The seen weekdays of `d`'s kind (weekday or weekend).
