@@ -1,5 +1,6 @@
 //! The serving request path, piece by piece, on the bundled model (`models/default`) with a live traffic
-//! value in every cell: building one state's features (locate, snapshot lookup, 5x5x5 tensor, mask); the
+//! value in every cell: building one state's features (locate, snapshot lookup, the feature tensor, mask), and
+//! the builder alone in each feature schema; the
 //! actor's batched forward pass at batch 1, 8, 64 and 256; and the whole core path (features + queue +
 //! batching thread + inference + decision) for one state and for 64 states in one call; the operator console's
 //! map of the whole city (one forward pass over every accessible cell); and the public HTTP
@@ -15,7 +16,7 @@ use tch::Device;
 use tower::ServiceExt;
 
 use cac_serve::city::{Cell, City};
-use cac_serve::features::FEATURE_LEN;
+use cac_serve::features::Schema;
 use cac_serve::policy::Policy;
 use cac_serve::serve::control::map::{policy_map, MapTime};
 use cac_serve::serve::serving::core::{ObservationInput, PolicyCore, StateQuery};
@@ -87,6 +88,21 @@ fn bench(c: &mut Criterion) {
             core.prepare(&qs[i]).unwrap()
         })
     });
+    // The builder alone over the live snapshot, per schema: v2 reads 625 cells where v1 reads 25.
+    let cells: Vec<Cell> = city.accessible_cells().collect();
+    let t = city.time_slot(Utc::now());
+    for schema in Schema::ALL {
+        let mut out = vec![0f32; schema.len()];
+        let mut k = 0;
+        g.bench_function(format!("build_{schema:?}_one_state").to_lowercase(), |b| {
+            b.iter(|| {
+                k = (k + 1) % cells.len();
+                let snapshot = core.traffic().snapshot();
+                let view = snapshot.view(Utc::now().timestamp_millis());
+                schema.build_raw(&city, &view, cells[k], t, &mut out)
+            })
+        });
+    }
     g.finish();
 
     tch::set_num_threads(1);
@@ -101,7 +117,7 @@ fn bench(c: &mut Criterion) {
     for batch in [1usize, 8, 32, 64, 256] {
         g.throughput(Throughput::Elements(batch as u64));
         g.bench_with_input(BenchmarkId::from_parameter(batch), &batch, |b, &n| {
-            b.iter(|| policy.distribution_raw(&raw[..n * FEATURE_LEN], Some(&mask[..n * 10])))
+            b.iter(|| policy.distribution_raw(&raw[..n * Schema::V1.len()], Some(&mask[..n * 10])))
         });
     }
     // Serving sees a different batch size almost every pass.
@@ -110,7 +126,7 @@ fn bench(c: &mut Criterion) {
     g.bench_function("cycling_batch_1_to_8_per_state", |b| {
         b.iter(|| {
             n = n % 8 + 1;
-            policy.distribution_raw(&raw[..n * FEATURE_LEN], Some(&mask[..n * 10]))
+            policy.distribution_raw(&raw[..n * Schema::V1.len()], Some(&mask[..n * 10]))
         })
     });
     g.finish();

@@ -3,7 +3,7 @@
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use tch::Device;
 
-use cac_serve::features::{Normalization, FEATURE_LEN};
+use cac_serve::features::{Normalization, Schema};
 use cac_serve::nn::EncoderKind;
 use cac_serve::rl::algos;
 use cac_serve::rl::buffer::{OfflineBuffer, TransitionRows};
@@ -13,7 +13,7 @@ fn buffer() -> OfflineBuffer {
     use rand::{Rng, SeedableRng};
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     let states = 20_000usize;
-    let feats: Vec<f32> = (0..states * FEATURE_LEN)
+    let feats: Vec<f32> = (0..states * Schema::V1.len())
         .map(|_| rng.random::<f32>())
         .collect();
     let mut rows = TransitionRows::default();
@@ -28,8 +28,9 @@ fn buffer() -> OfflineBuffer {
         );
     }
     OfflineBuffer::new(
+        Schema::V1,
         &feats,
-        &Normalization::identity(),
+        &Normalization::identity(Schema::V1),
         &rows,
         Device::cuda_if_available(),
     )

@@ -3,7 +3,7 @@ mod common;
 
 use cac_core::testing::{assert_close, assert_not_close};
 use cac_serve::checkpoint::{self, CheckpointError};
-use cac_serve::features::FEATURE_LEN;
+use cac_serve::features::Schema;
 use cac_serve::policy::Policy;
 use tch::{Device, Kind, Tensor};
 
@@ -27,7 +27,7 @@ fn check_round_trip(
     net: &cac_serve::nn::PolicyNet,
     rows: i64,
 ) {
-    let x = Tensor::randn([rows, FEATURE_LEN as i64], (Kind::Float, Device::Cpu));
+    let x = Tensor::randn([rows, Schema::V1.len() as i64], (Kind::Float, Device::Cpu));
     let raw: Vec<f32> = Vec::try_from(&x.reshape([-1])).unwrap();
     let served = Policy::load(path, Device::Cpu)
         .unwrap()
@@ -81,13 +81,35 @@ fn schema_mismatch_and_missing_pointer_are_refused() {
     let mpath = path.join(checkpoint::MANIFEST);
     let text = std::fs::read_to_string(&mpath)
         .unwrap()
-        .replace(&cac_serve::features::schema_hash(), &"0".repeat(64));
+        .replace(&cac_serve::features::Schema::V1.hash(), &"0".repeat(64));
     std::fs::write(&mpath, text).unwrap();
     let err = Policy::load(&path, Device::Cpu).err().unwrap();
     assert!(
         matches!(err, CheckpointError::SchemaMismatch { .. }),
         "{err}"
     );
+    assert!(
+        err.to_string().contains("--features v2"),
+        "says how to retrain: {err}"
+    );
+    // A v2 checkpoint loads as v2; one whose network claims another schema than its manifest is refused.
+    let v2 = cac_serve::policy::write_initialised_for(
+        &dir.path().join("m2"),
+        "v2",
+        common::tiny_city(),
+        3,
+        cac_serve::features::Schema::V2,
+    )
+    .unwrap();
+    let policy = Policy::load(&v2, Device::Cpu).unwrap();
+    assert_eq!(policy.schema(), cac_serve::features::Schema::V2);
+    let mpath = v2.join(checkpoint::MANIFEST);
+    let text = std::fs::read_to_string(&mpath)
+        .unwrap()
+        .replace("\"features\": \"v2\"", "\"features\": \"v1\"");
+    std::fs::write(&mpath, text).unwrap();
+    let err = Policy::load(&v2, Device::Cpu).err().unwrap();
+    assert!(err.to_string().contains("reads V1 features"), "{err}");
     let err = Policy::load(dir.path(), Device::Cpu).err().unwrap();
     assert!(
         err.to_string()
@@ -154,7 +176,7 @@ async fn history_conditioned_checkpoints_are_refused_for_serving() {
     );
     let mut policy = HistoryPolicy::load(&path, Device::Cpu).unwrap();
     policy.start(2);
-    let raw = vec![0.5f32; 2 * FEATURE_LEN];
+    let raw = vec![0.5f32; 2 * Schema::V1.len()];
     // Two rows of one libtorch batch: equal up to the rounding of the row they sit in.
     let first = policy.distribution_raw(&[0, 1], &raw, None);
     assert_close(&first[..10], &first[10..], "empty histories act alike");

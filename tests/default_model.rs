@@ -1,7 +1,7 @@
 //! The bundled model (`models/default`) is a trained CAC checkpoint that loads, carries its evaluation and
 //! its training profile, and gives a valid distribution for a state of its city.
 use cac_serve::city::{Cell, TimeSlot};
-use cac_serve::features::{build_raw, Traffic, TrafficLookup, FEATURE_LEN};
+use cac_serve::features::{Schema, Traffic, TrafficLookup};
 use cac_serve::policy::Policy;
 
 struct NoTraffic;
@@ -56,8 +56,8 @@ fn bundled_default_model_is_a_trained_cac_actor() {
     assert!(m.training["step"].as_u64().unwrap() > 0 && m.dataset_hash.is_some());
     let (lat, lng) = (22.60, 114.05);
     let cell = m.city.cell_at(lat, lng).unwrap();
-    let mut f = vec![0f32; FEATURE_LEN];
-    build_raw(
+    let mut f = vec![0f32; Schema::V1.len()];
+    Schema::V1.build_raw(
         &m.city,
         &NoTraffic,
         cell,
@@ -71,7 +71,7 @@ fn bundled_default_model_is_a_trained_cac_actor() {
     let (_, profile) = cac_serve::checkpoint::read_profile(&version)
         .unwrap()
         .unwrap();
-    let gaps = build_raw(
+    let gaps = Schema::V1.build_raw(
         &m.city,
         &profile,
         cell,

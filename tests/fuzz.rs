@@ -237,7 +237,7 @@ fn load_with_manifest(manifest: &[u8]) {
             read.is_ok(),
             "Policy::load accepted what read_verified refused"
         );
-        let probs = p.distribution_raw(&[0.0; cac_serve::features::FEATURE_LEN], None);
+        let probs = p.distribution_raw(&[0.0; cac_serve::features::Schema::V1.len()], None);
         let total: f32 = probs.iter().sum();
         assert!(
             probs.iter().all(|v| v.is_finite()) && (total - 1.0).abs() < 1e-4,

@@ -8,7 +8,7 @@ use std::time::Duration;
 use cac_core::testing::assert_close;
 use cac_serve::city::{Cell, TimeSlot};
 use cac_serve::dataset::{Split, TrafficTable};
-use cac_serve::features::{build_raw, FEATURE_LEN};
+use cac_serve::features::Schema;
 use cac_serve::policy::Policy;
 use cac_serve::serve::serving::core::{action_mask, StateQuery};
 use cac_serve::serve::store::{LiveRow, ProfileRow, Store};
@@ -38,11 +38,13 @@ async fn slot_start() -> DateTime<Utc> {
 }
 
 /// The no-skew check: after importing a data set's profile, the server's features for a state equal
-/// `build_raw` over the data set's table, and the served distribution equals `Policy::distribution_raw`.
+/// `build_raw` (in the served model's schema) over the data set's table, and the served distribution equals
+/// `Policy::distribution_raw`.
 async fn no_skew(s: &common::TestServer, data: &std::path::Path) {
     let city = common::tiny_city();
     let table = TrafficTable::load(data, &city, Split::Train).unwrap();
-    let policy = Policy::load(&s.models().join("m"), tch::Device::Cpu).unwrap();
+    let policy = Policy::load(&s.core().active_model().path, tch::Device::Cpu).unwrap();
+    let schema = policy.schema();
     let client = reqwest::Client::new();
     // Monday 2016-07-04 08:00 +08:00 = slot 96, day 0; 08:20 = slot 100. Corner, edge and inner cells.
     for (row, col, time) in [
@@ -57,8 +59,8 @@ async fn no_skew(s: &common::TestServer, data: &std::path::Path) {
         let q = query_at(row, col, t);
         let slot = city.time_slot(t);
         let cell = Cell { row, col };
-        let mut expected = vec![0f32; FEATURE_LEN];
-        let gaps = build_raw(&city, &table, cell, slot, &mut expected);
+        let mut expected = vec![0f32; schema.len()];
+        let gaps = schema.build_raw(&city, &table, cell, slot, &mut expected);
         let (served, report) = eventually_profile(s, &q).await;
         // Bit-exact by promise: no train/serve skew, one `build_raw` (pure Rust) over the same values.
         assert_eq!(served, expected, "features of ({row}, {col}) at {time}");
@@ -143,9 +145,32 @@ async fn imported_profile_is_served_without_skew() {
     out.unwrap();
     let store = Store::connect(&s.db_url).await.unwrap();
     assert_eq!(store.profile_version().await.unwrap(), 2);
+    assert_eq!(s.core().active_model().schema, Schema::V1);
     let rows = store.load_profile().await.unwrap();
     let expected = 48 * 11 - (0..48 * 11).filter(|i| (90 * 48 + i) % 5 == 0).count();
     assert_eq!(rows.len(), expected);
+}
+
+/// A v2 checkpoint (known cells and coarse demand, `cac_core::features`) is served by the same builder the
+/// trainer uses: its 200 features per state and its distribution match the evaluator's, bit for bit.
+#[tokio::test]
+async fn a_v2_checkpoint_is_served_without_skew() {
+    let s = common::start_server(|dir, c| {
+        let m2 = dir.join("models").join("m2");
+        cac_serve::policy::write_initialised_for(&m2, "v2", common::tiny_city(), 12, Schema::V2)
+            .unwrap();
+        c.model = m2;
+    })
+    .await;
+    assert_eq!(s.core().active_model().schema, Schema::V2);
+    let data = common::write_dataset(&s.dir.path().join("data"));
+    let store = Store::connect(&s.db_url).await.unwrap();
+    cac_serve::serve::store::import::import_profile(&store, &data)
+        .await
+        .unwrap();
+    no_skew(&s, &data).await;
+    let (f, _) = s.core().raw_features(&query_at(2, 3, Utc::now())).unwrap();
+    assert_eq!(f.len(), Schema::V2.len());
 }
 
 #[tokio::test]

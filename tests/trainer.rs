@@ -4,7 +4,7 @@ mod common;
 
 use cac_serve::action::Action;
 use cac_serve::city::{Cell, City, TimeSlot};
-use cac_serve::features::{build_raw, Normalization, Traffic, TrafficLookup, FEATURE_LEN};
+use cac_serve::features::{Normalization, Schema, Traffic, TrafficLookup};
 use cac_serve::nn::EncoderKind;
 use cac_serve::policy::Policy;
 use cac_serve::rl::buffer::{OfflineBuffer, TransitionRows};
@@ -29,9 +29,9 @@ const FARE: f32 = 20.0;
 fn corridor() -> (City, Vec<f32>, TransitionRows) {
     let city = common::tiny_city();
     let cols = city.cols as i64;
-    let mut feats = vec![0f32; cols as usize * FEATURE_LEN];
+    let mut feats = vec![0f32; cols as usize * Schema::V1.len()];
     for c in 0..cols {
-        build_raw(
+        Schema::V1.build_raw(
             &city,
             &NoTraffic,
             Cell {
@@ -39,7 +39,7 @@ fn corridor() -> (City, Vec<f32>, TransitionRows) {
                 col: c as u32,
             },
             T,
-            &mut feats[c as usize * FEATURE_LEN..(c as usize + 1) * FEATURE_LEN],
+            &mut feats[c as usize * Schema::V1.len()..(c as usize + 1) * Schema::V1.len()],
         );
     }
     let mut rows = TransitionRows::default();
@@ -81,8 +81,8 @@ static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
 fn run(algo: Algo, hp: HyperParams, out: &std::path::Path, resume: bool) -> std::path::PathBuf {
     let _turn = TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner());
     let (city, feats, rows) = corridor();
-    let norm = Normalization::fit(feats.chunks(FEATURE_LEN));
-    let buffer = OfflineBuffer::new(&feats, &norm, &rows, Device::Cpu).unwrap();
+    let norm = Normalization::fit(Schema::V1, feats.chunks(Schema::V1.len()));
+    let buffer = OfflineBuffer::new(Schema::V1, &feats, &norm, &rows, Device::Cpu).unwrap();
     let spec = RunSpec {
         algo,
         hp,

@@ -10,7 +10,7 @@ use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
 
 use crate::city::City;
-use crate::features::{FeatureSchema, Normalization};
+use crate::features::{FeatureSchema, Normalization, Schema};
 use crate::nn::NetConfig;
 
 pub const FORMAT_VERSION: u32 = 1;
@@ -57,7 +57,10 @@ pub enum CheckpointError {
         expected: String,
         actual: String,
     },
-    #[error("{path}: feature schema hash {found} differs from this build's {expected}")]
+    #[error(
+        "{path}: feature schema hash {found} is none this build knows ({expected}); \
+         retrain the model with this build (`cac-train fit --features v2`)"
+    )]
     SchemaMismatch {
         path: String,
         found: String,
@@ -143,7 +146,22 @@ impl Manifest {
                 self.actions
             )));
         }
-        self.normalization.validate().map_err(bad)?;
+        let schema = Schema::of_manifest(&self.feature_schema).ok_or_else(|| {
+            CheckpointError::SchemaMismatch {
+                path: path.display().to_string(),
+                found: self.feature_schema.hash.clone(),
+                expected: Schema::ALL
+                    .map(|s| format!("v{}: {}", s.version(), s.hash()))
+                    .join(", "),
+            }
+        })?;
+        if schema != self.network.features {
+            return Err(bad(format!(
+                "the network reads {:?} features but the feature schema is {schema:?}",
+                self.network.features
+            )));
+        }
+        self.normalization.validate(schema).map_err(bad)?;
         self.network
             .validate()
             .map_err(|e| bad(format!("network: {e}")))?;
@@ -316,14 +334,6 @@ pub fn read_verified_files(
         files
             .0
             .insert(file.clone(), read_hashed(version_dir, file, expected)?);
-    }
-    let expected = crate::features::schema_hash();
-    if manifest.feature_schema.hash != expected {
-        return Err(CheckpointError::SchemaMismatch {
-            path: version_dir.display().to_string(),
-            found: manifest.feature_schema.hash.clone(),
-            expected,
-        });
     }
     Ok((manifest, files))
 }

@@ -1,17 +1,30 @@
-//! Feature schema v1 (docs/design.md §3): the `[5, 5, 5]` tensor of a state, built identically by the trainer, the
-//! evaluator and the server from one traffic lookup.
+//! The feature schemas (docs/design.md §3): the `[C, 5, 5]` tensor of a state, built identically by the
+//! trainer, the evaluator and the server from one traffic lookup. A checkpoint records the schema it was
+//! trained on (its hash); every builder dispatches on it, so a v1 checkpoint keeps serving beside v2 ones.
+//! - **v1** (5 planes): context, then demand, volume, speed and waiting time over the 5 x 5 neighbourhood.
+//! - **v2** (8 planes): v1's planes, then whether each neighbourhood cell has a profile row ("known": a
+//!   missing cell and a quiet one were the same zeros in v1), then demand summed over coarse blocks around
+//!   the vehicle: 3 x 3 cells per block (radius 7) and 5 x 5 cells per block (radius 12). The heuristic looks
+//!   4 steps ahead and the planner over the whole city; v1 showed a learner 2 cells only.
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::city::{Cell, City, TimeSlot, DAYS_PER_WEEK};
 
-pub const SCHEMA_VERSION: u32 = 1;
-pub const CHANNELS: usize = 5;
 pub const SIDE: usize = 5;
-pub const FEATURE_LEN: usize = CHANNELS * SIDE * SIDE;
+/// Values per plane of the tensor.
+pub const PLANE: usize = SIDE * SIDE;
+/// The most planes any schema has, and so the longest feature row.
+pub const MAX_CHANNELS: usize = 8;
+pub const MAX_FEATURE_LEN: usize = MAX_CHANNELS * PLANE;
 pub const TRAFFIC_CHANNELS: usize = 4;
 pub const TRAFFIC_NAMES: [&str; TRAFFIC_CHANNELS] =
     ["demand", "volume", "speed_kmh", "wait_minutes"];
+/// Cells per side of v2's coarse blocks, nearest ring first; a block's centre is `block * (i - 2)` cells away.
+const COARSE_BLOCKS: [i32; 2] = [3, 5];
+/// Offsets the builder reads around the vehicle (the outer ring's reach: 5 * 2 + 2 = 12 cells).
+const REACH: i32 = 12;
+const REACH_SIDE: usize = 2 * REACH as usize + 1;
 
 /// Traffic values of one (cell, slot, day): demand, volume, speed (km/h), waiting time (minutes).
 pub type Traffic = [f32; TRAFFIC_CHANNELS];
@@ -19,6 +32,196 @@ pub type Traffic = [f32; TRAFFIC_CHANNELS];
 /// Anything that knows the traffic of a (cell, slot, day): the data set's table, or the server's snapshot.
 pub trait TrafficLookup {
     fn traffic(&self, cell: Cell, t: TimeSlot) -> Option<Traffic>;
+}
+
+/// A feature schema: what each plane of a state's tensor holds. The order is the versions'.
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Schema {
+    #[default]
+    V1,
+    V2,
+}
+
+impl Schema {
+    pub const ALL: [Schema; 2] = [Schema::V1, Schema::V2];
+
+    pub const fn version(self) -> u32 {
+        match self {
+            Schema::V1 => 1,
+            Schema::V2 => 2,
+        }
+    }
+
+    /// Planes of the tensor.
+    pub const fn channels(self) -> usize {
+        match self {
+            Schema::V1 => 5,
+            Schema::V2 => 8,
+        }
+    }
+
+    /// Floats per feature row. (A schema is never empty: no `is_empty`.)
+    #[allow(clippy::len_without_is_empty)]
+    pub const fn len(self) -> usize {
+        self.channels() * PLANE
+    }
+
+    /// The canonical description that the schema hash covers; change it and every checkpoint of the
+    /// schema is refused.
+    fn description(self) -> String {
+        let v1 = format!(
+            "shape {}x{SIDE}x{SIDE} row-major; \
+             ch0 = [row, col, slot, day, manhattan_cells(poi_1..poi_21)] padded with 0; \
+             ch1..4 = {} over the 5x5 neighbourhood, i -> dr = 2 - i (north on top), j -> dc = j - 2; \
+             missing or outside cells = 0; normalised per element with manifest mean/std",
+            self.channels(),
+            TRAFFIC_NAMES.join(",")
+        );
+        match self {
+            Schema::V1 => format!("cac-features v1; {v1}"),
+            Schema::V2 => format!(
+                "cac-features v2; {v1}; ch5 = 1 where the neighbourhood cell has a finite traffic row else 0; \
+                 ch6, ch7 = demand summed (f32, row-major, missing = 0) over the blocks of {:?} cells a side \
+                 centred block * (2 - i), block * (j - 2) cells away",
+                COARSE_BLOCKS
+            ),
+        }
+    }
+
+    pub fn hash(self) -> String {
+        hex::encode(Sha256::digest(self.description().as_bytes()))
+    }
+
+    /// What a checkpoint's manifest records.
+    pub fn manifest(self) -> FeatureSchema {
+        FeatureSchema {
+            version: self.version(),
+            hash: self.hash(),
+            shape: [self.channels(), SIDE, SIDE],
+        }
+    }
+
+    /// The schema a manifest names (by its hash), if this build knows it.
+    pub fn of_manifest(m: &FeatureSchema) -> Option<Schema> {
+        Schema::ALL.into_iter().find(|s| s.hash() == m.hash)
+    }
+
+    /// Writes the raw (un-normalised) feature row of a state into `out` ([`Schema::len`] floats).
+    pub fn build_raw(
+        self,
+        city: &City,
+        traffic: &(impl TrafficLookup + ?Sized),
+        cell: Cell,
+        t: TimeSlot,
+        out: &mut [f32],
+    ) -> FeatureGaps {
+        assert_eq!(out.len(), self.len(), "a {self:?} row");
+        out.fill(0.0);
+        write_context(city, cell, t, &mut out[..PLANE]);
+        if self == Schema::V1 {
+            return write_neighbourhood(city, traffic, cell, t, out);
+        }
+        // One lookup per cell within reach; the neighbourhood's planes and the coarse sums read it.
+        let mut reach: Vec<Option<Traffic>> = Vec::with_capacity(REACH_SIDE * REACH_SIDE);
+        for dr in (-REACH..=REACH).rev() {
+            for dc in -REACH..=REACH {
+                reach.push(finite_traffic(city, traffic, cell, t, dr, dc));
+            }
+        }
+        // North on top: row 0 of `reach` is dr = +REACH.
+        let at =
+            |dr: i32, dc: i32| reach[(REACH - dr) as usize * REACH_SIDE + (dc + REACH) as usize];
+        let mut gaps = FeatureGaps::default();
+        for (k, (dr, dc)) in window().enumerate() {
+            match at(dr, dc) {
+                Some(tr) => {
+                    for (ch, v) in tr.iter().enumerate() {
+                        out[(ch + 1) * PLANE + k] = *v;
+                    }
+                    out[5 * PLANE + k] = 1.0;
+                }
+                None => gaps.missing += 1,
+            }
+        }
+        for (ring, block) in COARSE_BLOCKS.into_iter().enumerate() {
+            let half = block / 2;
+            for (k, (dr, dc)) in window().enumerate() {
+                let (cr, cc) = (dr * block, dc * block);
+                let mut sum = 0f32;
+                for r in (cr - half..=cr + half).rev() {
+                    for c in cc - half..=cc + half {
+                        if let Some(tr) = at(r, c) {
+                            sum += tr[0];
+                        }
+                    }
+                }
+                out[(6 + ring) * PLANE + k] = sum;
+            }
+        }
+        gaps
+    }
+}
+
+/// The neighbourhood's offsets in tensor order: `k = i * 5 + j` holds `dr = 2 - i`, `dc = j - 2`.
+fn window() -> impl Iterator<Item = (i32, i32)> {
+    (0..SIDE as i32).flat_map(|i| (0..SIDE as i32).map(move |j| (2 - i, j - 2)))
+}
+
+/// Plane 0: where and when, and the distances to the points of interest.
+fn write_context(city: &City, cell: Cell, t: TimeSlot, ctx: &mut [f32]) {
+    ctx[0] = cell.row as f32;
+    ctx[1] = cell.col as f32;
+    ctx[2] = t.slot as f32;
+    ctx[3] = t.day as f32;
+    for (i, d) in city
+        .poi_distances(cell)
+        .into_iter()
+        .take(PLANE - 4)
+        .enumerate()
+    {
+        ctx[4 + i] = d as f32;
+    }
+}
+
+/// The traffic of the cell `dr, dc` away, if it is on the grid and its row is finite. A non-finite value
+/// (a broken or hostile store row) is never fed to the network: the cell counts as missing, as one without
+/// data does.
+fn finite_traffic(
+    city: &City,
+    traffic: &(impl TrafficLookup + ?Sized),
+    cell: Cell,
+    t: TimeSlot,
+    dr: i32,
+    dc: i32,
+) -> Option<Traffic> {
+    city.offset(cell, dr, dc)
+        .and_then(|n| traffic.traffic(n, t))
+        .filter(|tr| tr.iter().all(|v| v.is_finite()))
+}
+
+/// Planes 1-4 of v1: 25 lookups, nothing else read.
+fn write_neighbourhood(
+    city: &City,
+    traffic: &(impl TrafficLookup + ?Sized),
+    cell: Cell,
+    t: TimeSlot,
+    out: &mut [f32],
+) -> FeatureGaps {
+    let mut gaps = FeatureGaps::default();
+    for (k, (dr, dc)) in window().enumerate() {
+        match finite_traffic(city, traffic, cell, t, dr, dc) {
+            Some(tr) => {
+                for (ch, v) in tr.iter().enumerate() {
+                    out[(ch + 1) * PLANE + k] = *v;
+                }
+            }
+            None => gaps.missing += 1,
+        }
+    }
+    gaps
 }
 
 /// Which weekday's profile answers for each weekday (`day[d]`): `d` itself when the profile holds any row of
@@ -45,21 +248,6 @@ pub fn weekday_stand_ins(seen: [bool; DAYS_PER_WEEK as usize]) -> [u32; DAYS_PER
     })
 }
 
-/// The canonical description that the schema hash covers; change it and every checkpoint is refused.
-fn schema_description() -> String {
-    format!(
-        "cac-features v{SCHEMA_VERSION}; shape {CHANNELS}x{SIDE}x{SIDE} row-major; \
-         ch0 = [row, col, slot, day, manhattan_cells(poi_1..poi_21)] padded with 0; \
-         ch1..4 = {} over the 5x5 neighbourhood, i -> dr = 2 - i (north on top), j -> dc = j - 2; \
-         missing or outside cells = 0; normalised per element with manifest mean/std",
-        TRAFFIC_NAMES.join(",")
-    )
-}
-
-pub fn schema_hash() -> String {
-    hex::encode(Sha256::digest(schema_description().as_bytes()))
-}
-
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FeatureSchema {
     pub version: u32,
@@ -67,17 +255,7 @@ pub struct FeatureSchema {
     pub shape: [usize; 3],
 }
 
-impl FeatureSchema {
-    pub fn current() -> FeatureSchema {
-        FeatureSchema {
-            version: SCHEMA_VERSION,
-            hash: schema_hash(),
-            shape: [CHANNELS, SIDE, SIDE],
-        }
-    }
-}
-
-/// Per-element mean and standard deviation (125 each), computed on the training set.
+/// Per-element mean and standard deviation (one per feature of the schema), computed on the training set.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Normalization {
     pub mean: Vec<f32>,
@@ -85,18 +263,18 @@ pub struct Normalization {
 }
 
 impl Normalization {
-    pub fn identity() -> Normalization {
+    pub fn identity(schema: Schema) -> Normalization {
         Normalization {
-            mean: vec![0.0; FEATURE_LEN],
-            std: vec![1.0; FEATURE_LEN],
+            mean: vec![0.0; schema.len()],
+            std: vec![1.0; schema.len()],
         }
     }
 
     /// Mean and std of raw feature rows; a constant element gets std 1 so it normalises to 0.
-    pub fn fit<'a>(rows: impl Iterator<Item = &'a [f32]>) -> Normalization {
+    pub fn fit<'a>(schema: Schema, rows: impl Iterator<Item = &'a [f32]>) -> Normalization {
         let mut n = 0f64;
-        let mut sum = vec![0f64; FEATURE_LEN];
-        let mut sq = vec![0f64; FEATURE_LEN];
+        let mut sum = vec![0f64; schema.len()];
+        let mut sq = vec![0f64; schema.len()];
         for r in rows {
             n += 1.0;
             for (i, &v) in r.iter().enumerate() {
@@ -121,9 +299,12 @@ impl Normalization {
         Normalization { mean, std }
     }
 
-    pub fn validate(&self) -> Result<(), String> {
-        if self.mean.len() != FEATURE_LEN || self.std.len() != FEATURE_LEN {
-            return Err(format!("normalisation needs {FEATURE_LEN} means and stds"));
+    pub fn validate(&self, schema: Schema) -> Result<(), String> {
+        let len = schema.len();
+        if self.mean.len() != len || self.std.len() != len {
+            return Err(format!(
+                "normalisation needs {len} means and stds ({schema:?})"
+            ));
         }
         if self.mean.iter().chain(&self.std).any(|v| !v.is_finite())
             || self.std.iter().any(|&s| s <= 0.0)
@@ -144,54 +325,6 @@ impl Normalization {
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct FeatureGaps {
     pub missing: u32,
-}
-
-/// Writes the raw (un-normalised) feature vector of a state into `out` (125 floats).
-pub fn build_raw(
-    city: &City,
-    traffic: &(impl TrafficLookup + ?Sized),
-    cell: Cell,
-    t: TimeSlot,
-    out: &mut [f32],
-) -> FeatureGaps {
-    assert_eq!(out.len(), FEATURE_LEN);
-    out.fill(0.0);
-    let plane = SIDE * SIDE;
-    let ctx = &mut out[..plane];
-    ctx[0] = cell.row as f32;
-    ctx[1] = cell.col as f32;
-    ctx[2] = t.slot as f32;
-    ctx[3] = t.day as f32;
-    for (i, d) in city
-        .poi_distances(cell)
-        .into_iter()
-        .take(plane - 4)
-        .enumerate()
-    {
-        ctx[4 + i] = d as f32;
-    }
-    let mut gaps = FeatureGaps::default();
-    for i in 0..SIDE {
-        for j in 0..SIDE {
-            let dr = 2 - i as i32;
-            let dc = j as i32 - 2;
-            // A non-finite value (a broken or hostile store row) is never fed to the network: the cell
-            // counts as missing, as one without data does.
-            let value = city
-                .offset(cell, dr, dc)
-                .and_then(|n| traffic.traffic(n, t))
-                .filter(|tr| tr.iter().all(|v| v.is_finite()));
-            match value {
-                Some(tr) => {
-                    for (ch, v) in tr.iter().enumerate() {
-                        out[(ch + 1) * plane + i * SIDE + j] = *v;
-                    }
-                }
-                None => gaps.missing += 1,
-            }
-        }
-    }
-    gaps
 }
 
 #[cfg(test)]
@@ -224,8 +357,8 @@ mod tests {
     #[test]
     fn layout_is_north_up_and_counts_outside_cells() {
         let city = tiny_city();
-        let mut f = vec![0.0; FEATURE_LEN];
-        let gaps = build_raw(
+        let mut f = vec![0.0; Schema::V1.len()];
+        let gaps = Schema::V1.build_raw(
             &city,
             &Flat,
             Cell { row: 0, col: 0 },
@@ -255,28 +388,76 @@ mod tests {
             }
         }
         let city = tiny_city();
-        let mut f = vec![0.0; FEATURE_LEN];
-        let gaps = build_raw(
-            &city,
-            &Poisoned,
-            Cell { row: 0, col: 0 },
-            TimeSlot { slot: 10, day: 3 },
-            &mut f,
+        for schema in Schema::ALL {
+            let mut f = vec![0.0; schema.len()];
+            let gaps = schema.build_raw(
+                &city,
+                &Poisoned,
+                Cell { row: 0, col: 0 },
+                TimeSlot { slot: 10, day: 3 },
+                &mut f,
+            );
+            assert_eq!(gaps.missing, 25);
+            assert!(f.iter().all(|v| v.is_finite()));
+            assert!(f[25..].iter().all(|&v| v == 0.0), "{schema:?}");
+        }
+    }
+
+    #[test]
+    fn v1_keeps_the_hash_its_checkpoints_record() {
+        // models/default and every v1 checkpoint record this hash; a changed description would refuse them.
+        assert_eq!(
+            Schema::V1.hash(),
+            "28e698d013175e2f3aa73a7762b8d56defa6d49eb2f094d8f2deacc752c267bc"
         );
-        assert_eq!(gaps.missing, 25);
-        assert!(f.iter().all(|v| v.is_finite()));
-        assert!(f[25..].iter().all(|&v| v == 0.0));
+        assert_ne!(Schema::V1.hash(), Schema::V2.hash());
+        for s in Schema::ALL {
+            assert_eq!(Schema::of_manifest(&s.manifest()), Some(s));
+            assert!(s.len() <= MAX_FEATURE_LEN);
+        }
+    }
+
+    #[test]
+    fn v2_starts_with_v1_and_adds_known_cells_and_coarse_demand() {
+        let city = tiny_city();
+        let (cell, t) = (Cell { row: 1, col: 2 }, TimeSlot { slot: 10, day: 3 });
+        let mut v1 = vec![0.0; Schema::V1.len()];
+        let mut v2 = vec![0.0; Schema::V2.len()];
+        let g1 = Schema::V1.build_raw(&city, &Flat, cell, t, &mut v1);
+        let g2 = Schema::V2.build_raw(&city, &Flat, cell, t, &mut v2);
+        assert_eq!(g1, g2);
+        assert_eq!(&v2[..v1.len()], &v1[..]);
+        // Known: 1 exactly where the neighbourhood cell is on the grid.
+        for (k, (dr, dc)) in window().enumerate() {
+            let on_grid = city.offset(cell, dr, dc).is_some();
+            assert_eq!(
+                v2[5 * PLANE + k],
+                if on_grid { 1.0 } else { 0.0 },
+                "{dr},{dc}"
+            );
+        }
+        // Demand is the row here: the centre 3 x 3 block sums the rows around the vehicle's on the grid.
+        let want: f32 = (-1..=1)
+            .flat_map(|dr| (-1..=1).map(move |dc| (dr, dc)))
+            .filter_map(|(dr, dc)| city.offset(cell, dr, dc))
+            .map(|c| c.row as f32)
+            .sum();
+        assert_eq!(v2[6 * PLANE + 12], want);
+        // The outer ring's centre block (5 x 5) covers the inner one's.
+        assert!(v2[7 * PLANE + 12] >= want);
     }
 
     #[test]
     fn normalisation_fits_and_applies() {
-        let rows = [vec![1.0f32; FEATURE_LEN], vec![3.0f32; FEATURE_LEN]];
-        let n = Normalization::fit(rows.iter().map(|r| r.as_slice()));
+        let len = Schema::V1.len();
+        let rows = [vec![1.0f32; len], vec![3.0f32; len]];
+        let n = Normalization::fit(Schema::V1, rows.iter().map(|r| r.as_slice()));
         assert!((n.mean[0] - 2.0).abs() < 1e-6 && (n.std[0] - 1.0).abs() < 1e-6);
-        let mut x = vec![3.0f32; FEATURE_LEN];
+        let mut x = vec![3.0f32; len];
         n.apply(&mut x);
         assert!((x[5] - 1.0).abs() < 1e-6);
-        assert!(n.validate().is_ok());
-        assert_eq!(schema_hash().len(), 64);
+        assert!(n.validate(Schema::V1).is_ok());
+        assert!(n.validate(Schema::V2).is_err());
+        assert_eq!(Schema::V1.hash().len(), 64);
     }
 }

@@ -1,17 +1,18 @@
-//! The networks, defined once: an encoder of the `[5, 5, 5]` state tensor and a 10-way head. The actor, the
+//! The networks, defined once: an encoder of the `[C, 5, 5]` state tensor (C planes of the feature schema)
+//! and a 10-way head. The actor, the
 //! critics and every baseline are this `PolicyNet` under a different variable-store path.
 use serde::{Deserialize, Serialize};
 use tch::{nn, nn::Module, Tensor};
 
 use crate::action::NUM_ACTIONS;
-use crate::features::{CHANNELS, FEATURE_LEN, SIDE};
+use crate::features::{Schema, SIDE};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum EncoderKind {
     /// The authors' encoder: two 3x3 convolutions with stride-1 max pooling, then Linear(30, hidden).
     Conv,
-    /// A two-layer perceptron over the flattened 125 features.
+    /// A two-layer perceptron over the flattened features.
     Mlp,
 }
 
@@ -21,6 +22,9 @@ pub struct NetConfig {
     pub hidden: i64,
     /// Slope of the LeakyReLU activations (the authors used 0.2).
     pub leaky_slope: f64,
+    /// The feature schema of the network's input (a manifest without it predates v2: v1).
+    #[serde(default)]
+    pub features: Schema,
 }
 
 /// The widest hidden layer a checkpoint may ask for: a guard against manifests that would allocate absurdly.
@@ -51,6 +55,7 @@ impl Default for NetConfig {
             encoder: EncoderKind::Conv,
             hidden: 64,
             leaky_slope: 0.2,
+            features: Schema::V1,
         }
     }
 }
@@ -116,7 +121,7 @@ impl PolicyNet {
             EncoderKind::Conv => Encoder::Conv {
                 c1: nn::conv2d(
                     p / "c1",
-                    CHANNELS as i64,
+                    config.features.channels() as i64,
                     C1_OUT,
                     3,
                     nn::ConvConfig {
@@ -129,7 +134,12 @@ impl PolicyNet {
                 norm: nn::layer_norm(p / "norm", vec![h], norm_config),
             },
             EncoderKind::Mlp => Encoder::Mlp {
-                l1: nn::linear(p / "l1", FEATURE_LEN as i64, h, Default::default()),
+                l1: nn::linear(
+                    p / "l1",
+                    config.features.len() as i64,
+                    h,
+                    Default::default(),
+                ),
                 l2: nn::linear(p / "l2", h, h, Default::default()),
                 norm: nn::layer_norm(p / "norm", vec![h], norm_config),
             },
@@ -156,7 +166,7 @@ impl PolicyNet {
         }
     }
 
-    /// Outputs `[B, 10]` for a batch of states `[B, 5, 5, 5]` (or `[B, 125]`). `grad` picks the pooling kernel
+    /// Outputs `[B, 10]` for a batch of states `[B, C, 5, 5]` (or `[B, C * 25]`). `grad` picks the pooling kernel
     /// that is fastest for a pass with or without back-propagation; both compute the same values.
     pub fn forward(&self, xs: &Tensor, grad: bool) -> Tensor {
         self.forward_shifted(xs, None, grad)
@@ -193,7 +203,8 @@ impl PolicyNet {
                         max_pool_shifted(x)
                     }
                 };
-                let x = xs.reshape([b, CHANNELS as i64, SIDE as i64, SIDE as i64]);
+                let channels = self.config.features.channels() as i64;
+                let x = xs.reshape([b, channels, SIDE as i64, SIDE as i64]);
                 // The activation is monotone, so it commutes with max pooling: applying it after the pool
                 // gives the authors' conv -> act -> pool exactly, on a smaller map.
                 let x = self.act(&pool(&x.apply(c1)), grad);
@@ -201,7 +212,7 @@ impl PolicyNet {
                 self.act(&norm.forward(&shifted(x.flatten(1, -1).apply(fc))), grad)
             }
             Encoder::Mlp { l1, l2, norm } => {
-                let x = xs.reshape([b, FEATURE_LEN as i64]);
+                let x = xs.reshape([b, self.config.features.len() as i64]);
                 let x = self.act(&x.apply(l1), grad);
                 self.act(&norm.forward(&shifted(x.apply(l2))), grad)
             }
@@ -264,26 +275,30 @@ impl HistoryEncoder {
 }
 
 /// Checks an inference form against `PolicyNet::forward` on random networks of every encoder (all of
-/// `EncoderKind`'s variants, so a new encoder must pass too) and two widths: `forward` gives the form's `[b, 10]`
-/// outputs of `net` for `[b, 5, 5, 5]` inputs; they must agree within 1e-5.
+/// `EncoderKind`'s variants, so a new encoder must pass too), two widths and every feature schema: `forward`
+/// gives the form's `[b, 10]` outputs of `net` for `[b, C, 5, 5]` inputs; they must agree within 1e-5.
 #[cfg(test)]
 fn assert_matches_network(batches: &[i64], forward: impl Fn(&PolicyNet, &Tensor) -> Tensor) {
     use clap::ValueEnum;
     use tch::{Device, Kind};
     // Widths that are and are not whole SIMD vectors (the host form pads them).
-    let shapes = EncoderKind::value_variants()
-        .iter()
-        .flat_map(|&encoder| [(encoder, 64), (encoder, 13)]);
-    for (encoder, hidden) in shapes {
+    let shapes = EncoderKind::value_variants().iter().flat_map(|&encoder| {
+        Schema::ALL
+            .into_iter()
+            .flat_map(move |features| [(encoder, 64, features), (encoder, 13, features)])
+    });
+    for (encoder, hidden, features) in shapes {
         let vs = nn::VarStore::new(Device::Cpu);
         let config = NetConfig {
             encoder,
             hidden,
+            features,
             ..Default::default()
         };
         let net = PolicyNet::new(&vs.root(), &config);
+        let channels = features.channels() as i64;
         for &b in batches {
-            let x = Tensor::randn([b, 5, 5, 5], (Kind::Float, Device::Cpu)) * 2.0;
+            let x = Tensor::randn([b, channels, 5, 5], (Kind::Float, Device::Cpu)) * 2.0;
             let want = tch::no_grad(|| net.forward(&x, false));
             let got = forward(&net, &x);
             assert_eq!(got.size(), vec![b, NUM_ACTIONS as i64]);
@@ -291,7 +306,7 @@ fn assert_matches_network(batches: &[i64], forward: impl Fn(&PolicyNet, &Tensor)
             let scale = want.abs().max().double_value(&[]);
             assert!(
                 diff <= 1e-5 * (1.0 + scale),
-                "{encoder:?} hidden {hidden} batch {b}: {diff}"
+                "{encoder:?} hidden {hidden} {features:?} batch {b}: {diff}"
             );
         }
     }
@@ -313,6 +328,7 @@ mod tests {
                     encoder: enc,
                     hidden: 64,
                     leaky_slope: 0.2,
+                    features: Schema::V1,
                 },
             );
             let x = Tensor::randn([7, 5, 5, 5], (Kind::Float, Device::Cpu));

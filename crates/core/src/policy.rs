@@ -7,7 +7,7 @@ use std::sync::Arc;
 use tch::{nn, Device, Tensor};
 
 use crate::checkpoint::{self, CheckpointError, Manifest, PolicyHead, VerifiedFiles, ACTOR_FILE};
-use crate::features::{Normalization, FEATURE_LEN};
+use crate::features::{Normalization, Schema};
 use crate::nn::{FoldedNet, HistoryEncoder, HostNet, PolicyNet};
 
 mod heads;
@@ -92,7 +92,7 @@ impl Policy {
             host: None,
             device,
         };
-        let probe = probe_rows(4);
+        let probe = probe_rows(policy.schema(), 4);
         let want = policy.distribution_raw(&probe, None);
         sane(&dir, &want)?;
         if device == Device::Cpu {
@@ -152,15 +152,17 @@ impl Policy {
         self.host.clone()
     }
 
-    /// Distributions for `n` raw (un-normalised) feature rows (`n * 125` floats), with an optional
-    /// `n * 10` mask of allowed actions; returns `n * 10` probabilities.
+    /// The feature schema of the rows this policy reads.
+    pub fn schema(&self) -> Schema {
+        self.manifest.network.features
+    }
+
+    /// Distributions for `n` raw (un-normalised) feature rows (`n *` [`Schema::len`] floats of
+    /// [`Policy::schema`]), with an optional `n * 10` mask of allowed actions; returns `n * 10` probabilities.
     pub fn distribution_raw(&self, raw: &[f32], mask: Option<&[bool]>) -> Vec<f32> {
-        assert_eq!(
-            raw.len() % FEATURE_LEN,
-            0,
-            "feature rows must be {FEATURE_LEN} floats each"
-        );
-        match (self.form_for(raw.len() / FEATURE_LEN), &self.host) {
+        let len = self.schema().len();
+        assert_eq!(raw.len() % len, 0, "feature rows must be {len} floats each");
+        match (self.form_for(raw.len() / len), &self.host) {
             (ActorForm::Host, Some(host)) => host.distribution_raw(raw, mask),
             _ => {
                 // `FoldedNet::forward` runs without gradients itself.
@@ -178,15 +180,16 @@ impl Policy {
 /// training buffer's tensor ops, without two libtorch calls.
 fn normalised(raw: &[f32], norm: &Normalization) -> Vec<f32> {
     let mut x = raw.to_vec();
-    x.chunks_exact_mut(FEATURE_LEN)
+    x.chunks_exact_mut(norm.mean.len())
         .for_each(|row| norm.apply(row));
     x
 }
 
-/// Normalised inputs `[n, 125]` of raw feature rows, on `device`.
+/// Normalised inputs `[n, len]` of raw feature rows (`len` values each, as the normalisation has), on `device`.
 fn inputs(raw: &[f32], norm: &Normalization, device: Device) -> Tensor {
-    let n = (raw.len() / FEATURE_LEN) as i64;
-    let x = Tensor::from_slice(&normalised(raw, norm)).view([n, FEATURE_LEN as i64]);
+    let len = norm.mean.len() as i64;
+    let n = raw.len() as i64 / len;
+    let x = Tensor::from_slice(&normalised(raw, norm)).view([n, len]);
     match device {
         Device::Cpu => x,
         device => x.to_device(device),
@@ -195,8 +198,8 @@ fn inputs(raw: &[f32], norm: &Normalization, device: Device) -> Tensor {
 
 /// `n` deterministic rows of varied raw features for the load-time checks (zeros would leave the
 /// convolutions' weights untested).
-fn probe_rows(n: usize) -> Vec<f32> {
-    (0..n * FEATURE_LEN)
+fn probe_rows(schema: Schema, n: usize) -> Vec<f32> {
+    (0..n * schema.len())
         .map(|i| ((i * 7919) % 23) as f32 / 11.0 - 1.0)
         .collect()
 }
@@ -335,7 +338,8 @@ impl HistoryPolicy {
             pending: None,
         };
         policy.start(4);
-        let probe = policy.distribution_raw(&[0, 1, 2, 3], &vec![0.0; 4 * FEATURE_LEN], None);
+        let rows = vec![0.0; 4 * policy.manifest.network.features.len()];
+        let probe = policy.distribution_raw(&[0, 1, 2, 3], &rows, None);
         sane(&dir, &probe)?;
         Ok(policy)
     }
@@ -414,7 +418,7 @@ pub fn write_checkpoint(
         version: meta.version.to_string(),
         algorithm: meta.algorithm.to_string(),
         created_at: chrono::Utc::now(),
-        feature_schema: crate::features::FeatureSchema::current(),
+        feature_schema: meta.network.features.manifest(),
         normalization: meta.normalization,
         network: meta.network,
         policy_head: meta.policy_head,
@@ -468,9 +472,23 @@ pub fn write_initialised(
     city: crate::city::City,
     seed: i64,
 ) -> Result<std::path::PathBuf, CheckpointError> {
+    write_initialised_for(model_dir, version, city, seed, Schema::V1)
+}
+
+/// [`write_initialised`] for a network that reads `features`.
+pub fn write_initialised_for(
+    model_dir: &Path,
+    version: &str,
+    city: crate::city::City,
+    seed: i64,
+    features: Schema,
+) -> Result<std::path::PathBuf, CheckpointError> {
     tch::manual_seed(seed);
     let vs = nn::VarStore::new(Device::Cpu);
-    let network = crate::nn::NetConfig::default();
+    let network = crate::nn::NetConfig {
+        features,
+        ..Default::default()
+    };
     let _net = PolicyNet::new(&(vs.root() / ACTOR_PATH), &network);
     let name = model_dir
         .file_name()
@@ -485,7 +503,7 @@ pub fn write_initialised(
             algorithm: "init",
             policy_head: PolicyHead::Softmax,
             network,
-            normalization: crate::features::Normalization::identity(),
+            normalization: crate::features::Normalization::identity(features),
             city,
             training: serde_json::json!({ "note": "random initialisation, not trained", "seed": seed }),
             dataset_hash: None,
@@ -535,7 +553,7 @@ mod tests {
         let city = crate::city::fixtures::tiny_city();
         let path = write_initialised(&dir.path().join("m"), "v1", city.clone(), 3).unwrap();
         let other = write_initialised(&dir.path().join("o"), "v1", city, 4).unwrap();
-        let probe = probe_rows(3);
+        let probe = probe_rows(Schema::V1, 3);
         let want = Policy::load(&path, Device::Cpu)
             .unwrap()
             .distribution_raw(&probe, None);
@@ -572,7 +590,7 @@ mod tests {
             "a CPU policy serves small batches on the host"
         );
         policy.host = None;
-        let probe = probe_rows(4);
+        let probe = probe_rows(Schema::V1, 4);
         let want = policy.distribution_raw(&probe, None);
         // The host form of another network: what a bug in the host forward would look like.
         tch::manual_seed(4);

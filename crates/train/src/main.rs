@@ -68,8 +68,11 @@ enum Command {
         version: String,
         #[arg(long, default_value_t = 0)]
         seed: i64,
+        /// Feature schema the actor reads.
+        #[arg(long, value_enum, default_value_t = cac_core::features::Schema::V1)]
+        features: cac_core::features::Schema,
     },
-    /// Print the feature schema (version, hash, shape) this build produces.
+    /// Print the feature schemas (version, hash, shape) this build produces and serves.
     Schema,
 }
 
@@ -115,15 +118,19 @@ fn main() -> anyhow::Result<()> {
             out,
             version,
             seed,
+            features,
         } => {
             let city = cac_core::city::City::load(&city)?;
-            let path = cac_core::policy::write_initialised(&out, &version, city, seed)?;
+            let path =
+                cac_core::policy::write_initialised_for(&out, &version, city, seed, features)?;
             println!("wrote untrained actor to {}", path.display());
         }
         Command::Schema => {
             println!(
                 "{}",
-                serde_json::to_string_pretty(&cac_core::features::FeatureSchema::current())?
+                serde_json::to_string_pretty(
+                    &cac_core::features::Schema::ALL.map(|s| s.manifest())
+                )?
             );
         }
     }

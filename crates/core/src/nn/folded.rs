@@ -7,7 +7,7 @@
 use tch::{nn, Kind, Tensor};
 
 use super::{Encoder, PolicyNet, C1_OUT as C1, C2_OUT as C2, NORM_EPS};
-use crate::features::{CHANNELS, FEATURE_LEN, SIDE};
+use crate::features::SIDE;
 
 enum Stem {
     /// `[125, 25 * C1]` columns in (h, w, c) order, then `[16 * C1, 4 * C2]` rows in (h, w, c) order and
@@ -31,6 +31,8 @@ pub struct FoldedNet {
     norm_b: Tensor,
     /// The normalised width (the encoder's hidden size), kept so a pass need not ask libtorch for it.
     hidden: i64,
+    /// Floats per input row (the feature schema's length).
+    inputs: i64,
     head_w: Tensor,
     head_b: Tensor,
     slope: Tensor,
@@ -79,10 +81,11 @@ impl FoldedNet {
                         b.detach().repeat([positions])
                     };
                     // Output columns of conv 1: (c, h, w) -> (h, w, c).
-                    let w1 = dense_map(c1, 1, CHANNELS as i64, side)
+                    let channels = net.config.features.channels() as i64;
+                    let w1 = dense_map(c1, 1, channels, side)
                         .reshape([-1, C1, side, side])
                         .permute([0, 2, 3, 1])
-                        .reshape([FEATURE_LEN as i64, -1]);
+                        .reshape([channels * side * side, -1]);
                     // Conv 2 on the pooled 4 x 4 map: rows (c, h, w) -> (h, w, c), columns
                     // (c, position) -> (position, c).
                     let inner = side - 1;
@@ -113,6 +116,7 @@ impl FoldedNet {
                 norm_w: affine(&norm.ws),
                 norm_b: affine(&norm.bs),
                 hidden,
+                inputs: net.config.features.len() as i64,
                 head_w,
                 head_b,
                 slope: net.slope.detach(),
@@ -120,11 +124,11 @@ impl FoldedNet {
         })
     }
 
-    /// Outputs `[B, 10]` for states `[B, 125]` (or `[B, 5, 5, 5]`), as `PolicyNet::forward` computes them.
+    /// Outputs `[B, 10]` for states `[B, C * 25]` (or `[B, C, 5, 5]`), as `PolicyNet::forward` computes them.
     pub fn forward(&self, xs: &Tensor) -> Tensor {
         tch::no_grad(|| {
             let b = xs.size()[0];
-            let x = xs.reshape([b, FEATURE_LEN as i64]);
+            let x = xs.reshape([b, self.inputs]);
             let x = match &self.stem {
                 Stem::Conv { w1, b1, w2, b2 } => {
                     let side = SIDE as i64;

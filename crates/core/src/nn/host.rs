@@ -8,7 +8,7 @@ use tch::{nn, Tensor};
 
 use super::{Encoder, PolicyNet, C1_OUT, C2_OUT, NORM_EPS};
 use crate::action::NUM_ACTIONS;
-use crate::features::{CHANNELS, FEATURE_LEN, SIDE};
+use crate::features::{MAX_CHANNELS, PLANE, SIDE};
 
 /// Channel counts as the host lays them out: padded with zero channels to whole SIMD vectors (8 floats), so
 /// that `gemm` multiplies every layer's buffers as they are instead of repacking them on each call (the
@@ -130,6 +130,8 @@ pub struct HostNet {
     slope: f32,
     /// The most values one state takes in any intermediate buffer, so a pass allocates each buffer once.
     widest: usize,
+    /// Planes of an input row (the feature schema's).
+    channels: usize,
 }
 
 fn leaky(v: &mut [f32], slope: f32) {
@@ -175,19 +177,20 @@ fn gather_windows(map: &[f32], side: usize, channels: usize, out: &mut Vec<f32>)
     }
 }
 
-/// im2col of conv 1 (3 x 3, padding 1) on `[n, 5, 5, 5]` inputs in (c, h, w) order: a row of 45 values per
+/// im2col of conv 1 (3 x 3, padding 1) on `[n, C, 5, 5]` inputs in (c, h, w) order: a row of 9 C values per
 /// output position. Each state is first laid out channels-last with its zero border.
-fn windows_first(x: &[f32], n: usize, out: &mut Vec<f32>) {
+fn windows_first(x: &[f32], n: usize, channels: usize, out: &mut Vec<f32>) {
     const PADDED: usize = SIDE + 2;
     out.clear();
-    let mut map = [0f32; PADDED * PADDED * CHANNELS];
-    for s in x.chunks_exact(FEATURE_LEN).take(n) {
-        for (c, plane) in s.chunks_exact(SIDE * SIDE).enumerate() {
+    let mut border = [0f32; PADDED * PADDED * MAX_CHANNELS];
+    let map = &mut border[..PADDED * PADDED * channels];
+    for s in x.chunks_exact(channels * PLANE).take(n) {
+        for (c, plane) in s.chunks_exact(PLANE).enumerate() {
             for (i, &v) in plane.iter().enumerate() {
-                map[((i / SIDE + 1) * PADDED + i % SIDE + 1) * CHANNELS + c] = v;
+                map[((i / SIDE + 1) * PADDED + i % SIDE + 1) * channels + c] = v;
             }
         }
-        gather_windows(&map, PADDED, CHANNELS, out);
+        gather_windows(map, PADDED, channels, out);
     }
 }
 
@@ -225,14 +228,14 @@ impl HostNet {
         let (stem, last, norm) = tch::no_grad(|| match &net.encoder {
             Encoder::Conv { c1, c2, fc, norm } => (
                 HostStem::Conv {
-                    l1: Dense::conv(c1, CHANNELS),
+                    l1: Dense::conv(c1, net.config.features.channels()),
                     l2: Dense::conv(c2, C1P),
                 },
                 Dense::linear(fc, C2P),
                 norm,
             ),
             Encoder::Mlp { l1, l2, norm } => {
-                let l1 = Dense::linear(l1, FEATURE_LEN);
+                let l1 = Dense::linear(l1, net.config.features.len());
                 let l2 = Dense::linear(l2, l1.stride);
                 (HostStem::Mlp { l1 }, l2, norm)
             }
@@ -268,20 +271,23 @@ impl HostNet {
             head,
             slope: net.config.leaky_slope as f32,
             widest,
+            channels: net.config.features.channels(),
         }
     }
 
-    /// Outputs (`n * 10`) for `n` normalised feature rows (`n * 125`), as `PolicyNet::forward` computes them.
+    /// Outputs (`n * 10`) for `n` normalised feature rows (`n * C * 25`), as `PolicyNet::forward` computes
+    /// them.
     pub fn forward(&self, x: &[f32]) -> Vec<f32> {
-        assert_eq!(x.len() % FEATURE_LEN, 0, "rows of {FEATURE_LEN} features");
-        let n = x.len() / FEATURE_LEN;
+        let len = self.channels * PLANE;
+        assert_eq!(x.len() % len, 0, "rows of {len} features");
+        let n = x.len() / len;
         let (mut a, mut b) = (
             Vec::with_capacity(n * self.widest),
             Vec::with_capacity(n * self.widest),
         );
         match &self.stem {
             HostStem::Conv { l1, l2 } => {
-                windows_first(x, n, &mut a);
+                windows_first(x, n, self.channels, &mut a);
                 l1.apply(&a, n * SIDE * SIDE, &mut b);
                 pool_first(&b, n, &mut a);
                 leaky(&mut a, self.slope);

@@ -11,7 +11,6 @@ use crate::features::snapshot::Origin;
 use crate::serving::core::{action_mask, PolicyCore, ServeError};
 use cac_core::action::{Action, NUM_ACTIONS};
 use cac_core::city::{Cell, TimeSlot, SLOTS_PER_DAY};
-use cac_core::features::{build_raw, FEATURE_LEN};
 
 /// The traffic channels of a cell, in the order of [`CellView::traffic`].
 pub const CHANNELS: [&str; 4] = ["demand", "volume", "speed_kmh", "wait_minutes"];
@@ -143,13 +142,11 @@ pub async fn policy_map(core: &PolicyCore, at: MapTime) -> Result<PolicyMap, Ser
         .map(|id| city.cell_of_id(id))
         .collect();
     let accessible: Vec<Cell> = city.accessible_cells().collect();
-    let mut features = vec![0f32; accessible.len() * FEATURE_LEN];
+    let len = model.schema.len();
+    let mut features = vec![0f32; accessible.len() * len];
     let mut masks = Vec::with_capacity(accessible.len() * NUM_ACTIONS);
-    for (c, out) in accessible
-        .iter()
-        .zip(features.chunks_exact_mut(FEATURE_LEN))
-    {
-        build_raw(city, &view, *c, time, out);
+    for (c, out) in accessible.iter().zip(features.chunks_exact_mut(len)) {
+        model.schema.build_raw(city, &view, *c, time, out);
         masks.extend_from_slice(&action_mask(city, *c).0);
     }
     let started = Instant::now();

@@ -25,7 +25,6 @@ use crate::store::decisions::{DecisionRow, ShadowRow};
 use crate::store::IngestOutcome;
 use cac_core::action::{Action, NUM_ACTIONS};
 use cac_core::city::{Cell, City, TimeSlot};
-use cac_core::features::{build_raw, FEATURE_LEN};
 
 /// A vehicle's state as the adapters hand it over (already decoded from JSON or protobuf).
 #[derive(Debug, Clone)]
@@ -299,8 +298,10 @@ impl PolicyCore {
         let (cell, time) = locate(&model.city, q)?;
         let snapshot = self.traffic.snapshot();
         let view = snapshot.view(Utc::now().timestamp_millis());
-        let mut features = vec![0f32; FEATURE_LEN];
-        let gaps = build_raw(&model.city, &view, cell, time, &mut features);
+        let mut features = vec![0f32; model.schema.len()];
+        let gaps = model
+            .schema
+            .build_raw(&model.city, &view, cell, time, &mut features);
         let (mask, targets) = action_mask(&model.city, cell);
         if self.options.mask_actions {
             some_action_allowed(q, cell, &mask)?;

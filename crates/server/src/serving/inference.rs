@@ -19,7 +19,7 @@ use tokio::sync::{oneshot, Semaphore};
 use crate::ops::metrics;
 use cac_core::action::NUM_ACTIONS;
 use cac_core::city::City;
-use cac_core::features::FEATURE_LEN;
+use cac_core::features::Schema;
 use cac_core::policy::{HostPolicy, Policy};
 
 #[derive(Debug, Clone)]
@@ -81,6 +81,8 @@ pub struct ActiveModel {
     pub created_at: String,
     pub path: std::path::PathBuf,
     pub city: City,
+    /// The feature schema its rows are built in.
+    pub schema: Schema,
     /// The evaluation summary its manifest carries (`cac-train export --evaluation`), if any.
     pub evaluation: Option<serde_json::Value>,
     /// The policy's host form (CPU), which small requests run on their own worker.
@@ -99,6 +101,7 @@ impl ActiveModel {
             created_at: m.created_at.to_rfc3339(),
             path: dir,
             city: m.city.clone(),
+            schema: policy.schema(),
             evaluation: m.evaluation.clone(),
             host: policy.host_form(),
         }
@@ -309,7 +312,7 @@ impl InferenceHandle {
             return None;
         }
         let masked = states.iter().all(|s| s.2.is_some());
-        let mut feats = Vec::with_capacity(states.len() * FEATURE_LEN);
+        let mut feats = Vec::with_capacity(states.len() * model.schema.len());
         let mut masks = Vec::with_capacity(states.len() * NUM_ACTIONS);
         for (_, features, mask) in states {
             feats.extend_from_slice(features);
@@ -342,7 +345,7 @@ impl InferenceHandle {
         rx.await.map_err(|_| InferenceError::Stopped)
     }
 
-    /// The distributions of `features.len() / FEATURE_LEN` states of `model` in one forward pass on the
+    /// The distributions of the states of `model` whose rows `features` holds in one forward pass on the
     /// inference thread (not split by `max_batch`, not counted by admission: the admin console's map of
     /// every cell, which the caller bounds). Returns `n * NUM_ACTIONS` probabilities.
     pub async fn forward_pass(
@@ -351,7 +354,7 @@ impl InferenceHandle {
         features: Vec<f32>,
         masks: Option<Vec<bool>>,
     ) -> Result<Vec<f32>, InferenceError> {
-        assert_eq!(features.len() % FEATURE_LEN, 0, "whole feature rows");
+        assert_eq!(features.len() % model.schema.len(), 0, "whole feature rows");
         let (reply, rx) = oneshot::channel();
         let msg = Msg::Pass {
             model,
@@ -371,7 +374,7 @@ impl InferenceHandle {
         let (jobs, pending): (Vec<Job>, Vec<Pending>) = states
             .into_iter()
             .map(|(model, features, mask)| {
-                debug_assert_eq!(features.len(), FEATURE_LEN);
+                debug_assert_eq!(features.len(), model.schema.len());
                 let (reply, rx) = oneshot::channel();
                 let job = Job {
                     model,
@@ -582,7 +585,13 @@ mod tests {
 
     fn states(model: &Arc<ActiveModel>, n: usize) -> Vec<StateInput> {
         (0..n)
-            .map(|i| (model.clone(), vec![i as f32 * 0.01; FEATURE_LEN], None))
+            .map(|i| {
+                (
+                    model.clone(),
+                    vec![i as f32 * 0.01; model.schema.len()],
+                    None,
+                )
+            })
             .collect()
     }
 

@@ -4,7 +4,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tch::{Device, Kind, Tensor};
 
-use cac_core::features::{Normalization, CHANNELS, FEATURE_LEN, SIDE};
+use cac_core::features::{Normalization, Schema, SIDE};
 
 /// Transitions as host vectors, with states already mapped to rows of a feature table.
 #[derive(Debug, Clone, Default)]
@@ -84,22 +84,25 @@ pub struct OfflineBuffer {
 }
 
 impl OfflineBuffer {
-    /// `raw_features` holds one un-normalised 125-float row per table row; `norm` is applied once here.
+    /// `raw_features` holds one un-normalised row of `schema` per table row; `norm` is applied once here.
     pub fn new(
+        schema: Schema,
         raw_features: &[f32],
         norm: &Normalization,
         rows: &TransitionRows,
         device: Device,
     ) -> Result<OfflineBuffer, String> {
-        if raw_features.is_empty() || raw_features.len() % FEATURE_LEN != 0 {
+        let len = schema.len();
+        if raw_features.is_empty() || raw_features.len() % len != 0 {
             return Err(format!(
-                "feature table must be a non-empty multiple of {FEATURE_LEN} floats"
+                "feature table must be a non-empty multiple of {len} floats"
             ));
         }
+        norm.validate(schema)?;
         if rows.is_empty() {
             return Err("no transitions to train on".into());
         }
-        let n_rows = (raw_features.len() / FEATURE_LEN) as i64;
+        let n_rows = (raw_features.len() / len) as i64;
         if let Some(bad) = rows
             .state
             .iter()
@@ -113,12 +116,12 @@ impl OfflineBuffer {
         if let Some(bad) = rows.action.iter().find(|&&a| !(0..10).contains(&a)) {
             return Err(format!("action {bad} outside 0..10"));
         }
-        let mean = Tensor::from_slice(&norm.mean).reshape([1, FEATURE_LEN as i64]);
-        let std = Tensor::from_slice(&norm.std).reshape([1, FEATURE_LEN as i64]);
-        let features =
-            ((Tensor::from_slice(raw_features).reshape([n_rows, FEATURE_LEN as i64]) - mean) / std)
-                .reshape([n_rows, CHANNELS as i64, SIDE as i64, SIDE as i64])
-                .to_device(device);
+        let len = len as i64;
+        let mean = Tensor::from_slice(&norm.mean).reshape([1, len]);
+        let std = Tensor::from_slice(&norm.std).reshape([1, len]);
+        let features = ((Tensor::from_slice(raw_features).reshape([n_rows, len]) - mean) / std)
+            .reshape([n_rows, schema.channels() as i64, SIDE as i64, SIDE as i64])
+            .to_device(device);
         Ok(OfflineBuffer {
             features,
             state: Tensor::from_slice(&rows.state).to_device(device),

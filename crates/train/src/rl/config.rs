@@ -124,6 +124,9 @@ hyper_params! {
         encoder: EncoderKind = EncoderKind::Conv;
         /// Width of the encoder's last layer.
         hidden: i64 = 64;
+        /// Feature schema of the networks' input (`cac_core::features::Schema`: v2 adds known cells and
+        /// coarse demand around the vehicle).
+        features: cac_core::features::Schema = cac_core::features::Schema::V1;
         /// Discount factor.
         gamma: f64 = 0.99;
         /// Adam epsilon.
@@ -302,6 +305,7 @@ impl HyperParams {
             encoder: self.common.encoder,
             hidden: self.common.hidden,
             leaky_slope: 0.2,
+            features: self.common.features,
         }
     }
 }

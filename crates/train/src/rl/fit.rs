@@ -70,6 +70,7 @@ pub fn run(args: FitArgs) -> anyhow::Result<()> {
     let device = cac_core::device::parse(&args.device).map_err(anyhow::Error::msg)?;
     let ds = Dataset::load(&args.data)
         .with_context(|| format!("loading data set {}", args.data.display()))?;
+    let identity = cac_core::features::Normalization::identity(hp.common.features);
     let mut spec = RunSpec {
         algo: args.algo,
         hp,
@@ -78,13 +79,14 @@ pub fn run(args: FitArgs) -> anyhow::Result<()> {
         name: args.name.clone(),
         resume: args.resume,
         city: ds.city.clone(),
-        normalization: cac_core::features::Normalization::identity(),
+        normalization: identity,
         dataset_hash: Some(ds.meta.dataset_hash.clone()),
         progress: !args.no_progress,
     };
     let outcome = if args.algo.is_imitation() {
-        let demos = imitation::select_experts(&ds, spec.hp.imitation.experts)
-            .map_err(anyhow::Error::msg)?;
+        let demos =
+            imitation::select_experts(&ds, spec.hp.imitation.experts, spec.hp.common.features)
+                .map_err(anyhow::Error::msg)?;
         eprintln!(
             "fit {}: {} demonstrations ({} steps) of the top {} earners ({:.1} to {:.1} Yuan/h) on {:?}, {} iterations of {} rollouts",
             args.algo.name(),
@@ -100,7 +102,8 @@ pub fn run(args: FitArgs) -> anyhow::Result<()> {
         spec.normalization = demos.normalization.clone();
         imitation::train(&ds, demos, &spec, device)?
     } else {
-        let prepared = train_buffer(&ds, &spec.hp.offline, device).map_err(anyhow::Error::msg)?;
+        let prepared = train_buffer(&ds, spec.hp.common.features, &spec.hp.offline, device)
+            .map_err(anyhow::Error::msg)?;
         eprintln!(
             "fit {}: {} transitions over {} distinct states on {:?}, {} steps at batch {}",
             args.algo.name(),

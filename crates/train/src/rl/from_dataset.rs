@@ -11,7 +11,7 @@ use crate::rl::buffer::{OfflineBuffer, TransitionRows};
 use crate::rl::config::OfflineParams;
 use crate::sim::chance::PickupChance;
 use cac_core::action::Action;
-use cac_core::features::{build_raw, Normalization, FEATURE_LEN};
+use cac_core::features::{Normalization, Schema};
 use cac_core::mdp;
 
 const PICKUP: i64 = Action::Pickup as i64;
@@ -22,12 +22,12 @@ pub struct Prepared {
     pub states: usize,
 }
 
-/// Raw feature rows of the given data-set state indices, in order, from the train days' profile.
-pub fn feature_rows(ds: &Dataset, states: &[u32]) -> Vec<f32> {
-    let mut feats = vec![0f32; states.len() * FEATURE_LEN];
-    for (row, &s) in feats.chunks_mut(FEATURE_LEN).zip(states) {
+/// Raw feature rows of `schema` for the given data-set state indices, in order, from the train days' profile.
+pub fn feature_rows(ds: &Dataset, schema: Schema, states: &[u32]) -> Vec<f32> {
+    let mut feats = vec![0f32; states.len() * schema.len()];
+    for (row, &s) in feats.chunks_mut(schema.len()).zip(states) {
         let (cell, t) = decode_state(&ds.city, s);
-        build_raw(&ds.city, ds.profile(), cell, t, row);
+        schema.build_raw(&ds.city, ds.profile(), cell, t, row);
     }
     feats
 }
@@ -44,6 +44,7 @@ pub fn feature_rows(ds: &Dataset, states: &[u32]) -> Vec<f32> {
 ///   MDP's known next state and the model's outcome (a one-step, model-based augmentation).
 pub fn train_buffer(
     ds: &Dataset,
+    schema: Schema,
     params: &OfflineParams,
     device: Device,
 ) -> Result<Prepared, String> {
@@ -51,9 +52,9 @@ pub fn train_buffer(
     if rows.is_empty() {
         return Err("the data set has no transitions in the train split".into());
     }
-    let feats = feature_rows(ds, &states);
-    let normalization = Normalization::fit(feats.chunks(FEATURE_LEN));
-    let buffer = OfflineBuffer::new(&feats, &normalization, &rows, device)?;
+    let feats = feature_rows(ds, schema, &states);
+    let normalization = Normalization::fit(schema, feats.chunks(schema.len()));
+    let buffer = OfflineBuffer::new(schema, &feats, &normalization, &rows, device)?;
     Ok(Prepared {
         buffer,
         normalization,

@@ -279,7 +279,7 @@ pub fn policy_moves(
     };
     let city: &City = &policy.manifest.city;
     let states = map_states(city, hour);
-    let (feats, mask) = inputs(city, traffic, &states, true);
+    let (feats, mask) = inputs(city, policy.schema(), traffic, &states, true);
     let probs = policy.distribution_raw(&feats, mask.as_deref());
     Some(
         probs

@@ -11,7 +11,7 @@ use crate::sim::data_env::EvalPolicy;
 use cac_core::action::{Action, NUM_ACTIONS};
 use cac_core::checkpoint::{CheckpointError, Manifest, PolicyHead};
 use cac_core::city::{Cell, TimeSlot};
-use cac_core::features::{build_raw, TrafficLookup, FEATURE_LEN};
+use cac_core::features::{Schema, TrafficLookup};
 use cac_core::policy::{sample_index, HistoryPolicy, Policy};
 
 /// A loaded checkpoint: stateless (what the server serves) or history-conditioned.
@@ -46,24 +46,20 @@ impl Model {
     }
 }
 
-/// The raw features of `states` (from `traffic`, by the builder the server uses) and, when `mask`, their
-/// allowed moves as the server masks them: a policy's inputs, row by row.
+/// The raw features of `states` in `schema` (from `traffic`, by the builder the server uses) and, when
+/// `mask`, their allowed moves as the server masks them: a policy's inputs, row by row.
 pub fn inputs(
     city: &cac_core::city::City,
+    schema: Schema,
     traffic: &dyn TrafficLookup,
     states: &[(Cell, TimeSlot)],
     mask: bool,
 ) -> (Vec<f32>, Option<Vec<bool>>) {
-    let mut feats = vec![0f32; states.len() * FEATURE_LEN];
+    let len = schema.len();
+    let mut feats = vec![0f32; states.len() * len];
     let mut allowed = vec![true; states.len() * NUM_ACTIONS];
     for (i, (cell, t)) in states.iter().enumerate() {
-        build_raw(
-            city,
-            traffic,
-            *cell,
-            *t,
-            &mut feats[i * FEATURE_LEN..(i + 1) * FEATURE_LEN],
-        );
+        schema.build_raw(city, traffic, *cell, *t, &mut feats[i * len..(i + 1) * len]);
         if mask {
             allowed[i * NUM_ACTIONS..(i + 1) * NUM_ACTIONS]
                 .copy_from_slice(&cac_core::mdp::allowed_actions(city, *cell));
@@ -97,8 +93,9 @@ impl EvalPolicy for CheckpointPolicy<'_> {
         states: &[(Cell, TimeSlot)],
         rng: &mut ChaCha8Rng,
     ) -> Vec<Action> {
-        let city = &self.model.manifest().city;
-        let (feats, mask) = inputs(city, self.traffic, states, self.mask);
+        let manifest = self.model.manifest();
+        let schema = manifest.network.features;
+        let (feats, mask) = inputs(&manifest.city, schema, self.traffic, states, self.mask);
         let mask = mask.as_deref();
         let probs = match &mut self.model {
             Model::Stateless(p) => p.distribution_raw(&feats, mask),

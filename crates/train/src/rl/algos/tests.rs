@@ -5,16 +5,17 @@ use super::{ActorCritic, DiscreteCql};
 use crate::rl::buffer::{Batch, Minibatches, OfflineBuffer, TransitionRows};
 use crate::rl::config::{Algo, HyperParams};
 use crate::rl::learner::Learner;
-use cac_core::features::{Normalization, FEATURE_LEN};
+use cac_core::features::{Normalization, Schema};
 use cac_core::nn::EncoderKind;
 
 /// A one-transition buffer: these tests feed their own batches to `update`, a learner needs some data.
 fn data() -> Minibatches {
-    let features = vec![0.5f32; 2 * FEATURE_LEN];
-    let norm = Normalization::fit(features.chunks(FEATURE_LEN));
+    let schema = Schema::V1;
+    let features = vec![0.5f32; 2 * schema.len()];
+    let norm = Normalization::fit(schema, features.chunks(schema.len()));
     let mut rows = TransitionRows::default();
     rows.push(0, 2, 1.0, 1, true);
-    OfflineBuffer::new(&features, &norm, &rows, Device::Cpu)
+    OfflineBuffer::new(schema, &features, &norm, &rows, Device::Cpu)
         .unwrap()
         .minibatches(32, 1)
 }

@@ -159,7 +159,7 @@ mod tests {
             let config = NetConfig {
                 encoder,
                 hidden: 16,
-                leaky_slope: 0.2,
+                ..Default::default()
             };
             let vs = nn::VarStore::new(Device::Cpu);
             let net = CondNet::new(

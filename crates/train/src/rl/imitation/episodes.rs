@@ -3,7 +3,7 @@
 //! encoder).
 use tch::{Device, Kind, Tensor};
 
-use cac_core::features::FEATURE_LEN;
+use cac_core::features::Schema;
 
 pub struct Episodes {
     /// Normalised features `[steps, 125]`.
@@ -31,8 +31,9 @@ pub struct Seq {
 }
 
 impl Episodes {
-    /// `feats` holds one normalised row per step, episode after episode, with `lens` steps each.
+    /// `feats` holds one normalised row of `schema` per step, episode after episode, with `lens` steps each.
     pub fn new(
+        schema: Schema,
         feats: &[f32],
         actions: &[i64],
         lens: &[usize],
@@ -40,7 +41,7 @@ impl Episodes {
         device: Device,
     ) -> Episodes {
         let steps = actions.len();
-        assert_eq!(feats.len(), steps * FEATURE_LEN);
+        assert_eq!(feats.len(), steps * schema.len());
         assert_eq!(lens.iter().sum::<usize>(), steps);
         assert_eq!(condition.len(), lens.len());
         let start = lens
@@ -53,7 +54,7 @@ impl Episodes {
             .collect();
         Episodes {
             x: Tensor::from_slice(feats)
-                .reshape([steps as i64, FEATURE_LEN as i64])
+                .reshape([steps as i64, schema.len() as i64])
                 .to_device(device),
             a: Tensor::from_slice(actions).to_device(device),
             condition,

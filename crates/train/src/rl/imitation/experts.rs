@@ -6,7 +6,7 @@ use crate::dataset::Dataset;
 use crate::dataset::Split;
 use crate::rl::from_dataset::feature_rows;
 use crate::sim::data_env::MAX_STEPS;
-use cac_core::features::{Normalization, FEATURE_LEN};
+use cac_core::features::{Normalization, Schema};
 
 /// One expert trajectory, cut to the evaluation horizon.
 pub struct Demo {
@@ -21,6 +21,8 @@ pub struct Demonstrations {
     pub plates: Vec<String>,
     pub earnings_per_hour: Vec<f64>,
     pub demos: Vec<Demo>,
+    /// The feature schema of the networks' inputs.
+    pub schema: Schema,
     /// Fitted on the demonstrations' states: the networks' inputs, here and when served.
     pub normalization: Normalization,
 }
@@ -33,7 +35,7 @@ impl Demonstrations {
 
 /// The `experts` best earners among the drivers with a successful train-split trajectory, and those
 /// trajectories.
-pub fn select(ds: &Dataset, experts: usize) -> Result<Demonstrations, String> {
+pub fn select(ds: &Dataset, experts: usize, schema: Schema) -> Result<Demonstrations, String> {
     let tj = &ds.trajectories;
     let usable = |j: usize| tj.split[j] == Split::Train.id() && tj.success[j] == 1 && tj.len[j] > 0;
     let drivers: BTreeSet<usize> = (0..tj.len())
@@ -79,7 +81,7 @@ pub fn select(ds: &Dataset, experts: usize) -> Result<Demonstrations, String> {
         .collect::<BTreeSet<u32>>()
         .into_iter()
         .collect();
-    let feats = feature_rows(ds, &states);
+    let feats = feature_rows(ds, schema, &states);
     Ok(Demonstrations {
         plates: ranked
             .iter()
@@ -87,6 +89,7 @@ pub fn select(ds: &Dataset, experts: usize) -> Result<Demonstrations, String> {
             .collect(),
         earnings_per_hour: ranked.iter().map(|&d| earnings(d)).collect(),
         demos,
-        normalization: Normalization::fit(feats.chunks(FEATURE_LEN)),
+        schema,
+        normalization: Normalization::fit(schema, feats.chunks(schema.len())),
     })
 }

@@ -24,7 +24,6 @@ use crate::sim::metrics::Failure;
 use cac_core::action::NUM_ACTIONS;
 use cac_core::checkpoint::PolicyHead;
 use cac_core::city::{Cell, TimeSlot};
-use cac_core::features::FEATURE_LEN;
 
 pub struct Imitation<'a> {
     ds: &'a Dataset,
@@ -162,8 +161,8 @@ pub(super) fn demo_episodes(ds: &Dataset, demos: &Demonstrations, device: Device
         .iter()
         .flat_map(|d| d.states.iter().copied())
         .collect();
-    let mut feats = crate::rl::from_dataset::feature_rows(ds, &states);
-    for row in feats.chunks_mut(FEATURE_LEN) {
+    let mut feats = crate::rl::from_dataset::feature_rows(ds, demos.schema, &states);
+    for row in feats.chunks_mut(demos.schema.len()) {
         demos.normalization.apply(row);
     }
     let actions: Vec<i64> = demos
@@ -173,7 +172,7 @@ pub(super) fn demo_episodes(ds: &Dataset, demos: &Demonstrations, device: Device
         .collect();
     let lens: Vec<usize> = demos.demos.iter().map(|d| d.actions.len()).collect();
     let conditions = demos.demos.iter().map(|d| d.condition).collect();
-    Episodes::new(&feats, &actions, &lens, conditions, device)
+    Episodes::new(demos.schema, &feats, &actions, &lens, conditions, device)
 }
 
 impl Learner for Imitation<'_> {

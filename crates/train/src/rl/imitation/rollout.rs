@@ -10,7 +10,7 @@ use crate::sim::data_env::{DataEnv, EvalPolicy};
 use crate::sim::metrics::Outcome;
 use cac_core::action::{Action, NUM_ACTIONS};
 use cac_core::city::{Cell, City, TimeSlot};
-use cac_core::features::{build_raw, Normalization, TrafficLookup, FEATURE_LEN};
+use cac_core::features::{Normalization, TrafficLookup};
 use cac_core::policy::sample_index;
 
 pub struct Rollouts {
@@ -40,14 +40,15 @@ impl EvalPolicy for Recorder<'_> {
         states: &[(Cell, TimeSlot)],
         rng: &mut ChaCha8Rng,
     ) -> Vec<Action> {
-        let mut rows = vec![0f32; states.len() * FEATURE_LEN];
-        for (row, (cell, t)) in rows.chunks_mut(FEATURE_LEN).zip(states) {
-            build_raw(self.city, self.traffic, *cell, *t, row);
+        let schema = self.policy.net.config.features;
+        let mut rows = vec![0f32; states.len() * schema.len()];
+        for (row, (cell, t)) in rows.chunks_mut(schema.len()).zip(states) {
+            schema.build_raw(self.city, self.traffic, *cell, *t, row);
             self.norm.apply(row);
         }
         let n = states.len() as i64;
         let x = Tensor::from_slice(&rows)
-            .reshape([n, FEATURE_LEN as i64])
+            .reshape([n, schema.len() as i64])
             .to_device(self.device);
         let ids: Vec<i64> = episodes.iter().map(|&e| e as i64).collect();
         let ids = Tensor::from_slice(&ids).to_device(self.device);
@@ -64,7 +65,7 @@ impl EvalPolicy for Recorder<'_> {
             .collect();
         let a = Tensor::from_slice(&chosen).to_device(self.device);
         tch::no_grad(|| self.policy.advance(&x, &ids, &a, &mut self.state));
-        for ((&e, row), &c) in episodes.iter().zip(rows.chunks(FEATURE_LEN)).zip(&chosen) {
+        for ((&e, row), &c) in episodes.iter().zip(rows.chunks(schema.len())).zip(&chosen) {
             self.feats[e].extend_from_slice(row);
             self.actions[e].push(c);
         }
@@ -101,6 +102,7 @@ pub fn collect(
         .collect();
     let lens: Vec<usize> = rec.actions.iter().map(Vec::len).collect();
     let episodes = Episodes::new(
+        policy.net.config.features,
         &rec.feats.concat(),
         &rec.actions.concat(),
         &lens,

@@ -46,7 +46,7 @@ fn discriminator_separates_experts_from_a_random_policy() {
     let _turn = TORCH.lock().unwrap_or_else(|e| e.into_inner());
     tch::manual_seed(1);
     let ds = Dataset::load(&world().1).unwrap();
-    let demos = select_experts(&ds, 10).unwrap();
+    let demos = select_experts(&ds, 10, cac_core::features::Schema::V1).unwrap();
     let hp = small_net(HyperParams::default());
     let expert = super::learner::demo_episodes(&ds, &demos, Device::Cpu);
     // A policy with all-zero weights has uniform logits: the uniform random policy.
