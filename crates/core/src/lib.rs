@@ -4,10 +4,11 @@
 //! and what it earns, [`features`] builds a state's tensor, [`nn`] holds the networks, [`checkpoint`] the
 //! on-disk format of a trained model, [`policy`] loads and runs a served actor, [`tables`] the state-indexed
 //! tables the trainer writes and the server imports, [`files`] hashing and atomic folder writes, [`device`]
-//! the `--device` flag.
+//! the `--device` flag, [`crowding`] the rule that keeps a fleet's vehicles from piling into one cell.
 pub mod action;
 pub mod checkpoint;
 pub mod city;
+pub mod crowding;
 pub mod device;
 pub mod features;
 pub mod files;

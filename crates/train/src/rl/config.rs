@@ -166,8 +166,11 @@ hyper_params! {
         /// With `pickup_chance`: every logged step, not only PICKUP, ends with a passenger met in its cell with
         /// the model's chance (the product's hail rule, as the mixed world scores).
         hail: bool = false;
-        /// The pickup model's demand scale (`sim::chance`).
+        /// The pickup model's demand scale (`sim::chance`, the profile model only).
         demand_scale: f64 = 1.0;
+        /// With `pickup_chance`: which pickup model (`sim::chance`): the profile's pickups per day, or the
+        /// hazard vacant drivers met on the train days' seeks.
+        pickup_model: crate::sim::chance::PickupModel = crate::sim::chance::PickupModel::Profile;
         /// With `pickup_chance`: every distinct logged seeking state also gets each move (and STAY) that no
         /// human took there, with the MDP's known next state and the model's outcome.
         model_moves: bool = false;

@@ -70,7 +70,7 @@ fn transition_rows(ds: &Dataset, params: &OfflineParams) -> (Vec<u32>, Transitio
     let goals = &ds.tables(split).goals;
     let chance = params
         .pickup_chance
-        .then(|| PickupChance::from_profile(&ds.city, ds.profile(), params.demand_scale as f32));
+        .then(|| PickupChance::of(ds, params.pickup_model, params.demand_scale as f32));
     let mean_fare = if goals.mean_fare.is_empty() {
         0.0
     } else {

@@ -12,7 +12,7 @@ use anyhow::Context;
 use std::path::PathBuf;
 
 use crate::dataset::{Dataset, Split};
-use crate::sim::chance::PickupChance;
+use crate::sim::chance::{PickupChance, PickupModel};
 use crate::sim::data_env::{DataEnv, Episode, EvalPolicy, UniformPolicy};
 pub use crate::sim::eval_args::{EvalArgs, EvalSplit};
 use crate::sim::eval_set::{EvalSet, SplitGoals};
@@ -89,6 +89,7 @@ fn score_checkpoint(
         model,
         traffic: ds.profile(),
         mask: true,
+        crowding: false,
     };
     let (masked, first) = score(env, &mut p, &set.starts, seeds);
     p.mask = false;
@@ -107,7 +108,7 @@ pub fn evaluate(
     split: Split,
     seeds: u64,
     episodes: usize,
-    planner_demand_scale: f32,
+    planner: (PickupModel, f32),
 ) -> anyhow::Result<(EvalSet, Vec<Row>)> {
     let set = EvalSet::new(ds, split, episodes, MAP_PATHS);
     anyhow::ensure!(
@@ -143,7 +144,7 @@ pub fn evaluate(
     };
     let (m, first) = score(&env, &mut heuristic, &set.starts, 1);
     rows.push(reference_row("Heuristic", "heuristic", m, first));
-    let chance = PickupChance::from_profile(&ds.city, ds.profile(), planner_demand_scale);
+    let chance = PickupChance::of(ds, planner.0, planner.1);
     let mut planner = Planner::solve(&ds.city, &chance, false);
     let (m, first) = score(&env, &mut planner, &set.starts, 1);
     rows.push(reference_row("Planner", "planner", m, first));
@@ -237,7 +238,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         split,
         args.seeds,
         args.episodes,
-        args.planner_demand_scale,
+        (args.planner_pickup_model, args.planner_demand_scale),
     )?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
@@ -255,7 +256,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         println!("{}", report::write_fleet(&args.out, &fleet, &mut figures)?);
     }
     // The maps show the served product's planner: with hails unless they are off.
-    let chance = PickupChance::from_profile(&ds.city, ds.profile(), args.planner_demand_scale);
+    let chance = PickupChance::of(&ds, args.planner_pickup_model, args.planner_demand_scale);
     let planner = Planner::solve(&ds.city, &chance, args.hail());
     let (maps, curves) = maps_and_curves(&args.model, &ds, &planner)?;
     let protocol = report::protocol(&ds, &set, args.seeds);

@@ -41,6 +41,14 @@ pub struct EvalArgs {
     /// smoothed pickups per day) (`sim::chance`).
     #[arg(long, default_value_t = crate::sim::chance::DEFAULT_DEMAND_SCALE)]
     pub planner_demand_scale: f32,
+    /// The planner's pickup model (`sim::chance`): the profile's pickups per day, or the hazard vacant
+    /// drivers met on the train days' seeks.
+    #[arg(long, value_enum, default_value_t = crate::sim::chance::PickupModel::Profile)]
+    pub planner_pickup_model: crate::sim::chance::PickupModel,
+    /// In the mixed world and the WorldEnv, also score each checkpoint fleet-aware: the robotaxis asking
+    /// together draw one after another under `cac_core::crowding` (not yet what the server does).
+    #[arg(long)]
+    pub fleet_aware: bool,
 }
 
 impl EvalArgs {

@@ -15,7 +15,7 @@ use crate::sim::eval_set::EvalSet;
 use crate::sim::metrics::{MetricSpread, Metrics};
 use crate::sim::planner::Planner;
 use crate::sim::policies::{CheckpointPolicy, Model};
-use crate::sim::reference::Heuristic;
+use crate::sim::reference::{FleetHeuristic, Heuristic};
 use crate::sim::table::row_name;
 pub use crate::sim::table::{FleetRow, MixedRow};
 use crate::sim::world_env::WorldEnv;
@@ -57,7 +57,7 @@ fn policies<'a>(
     hail: bool,
     all_seeds: bool,
 ) -> anyhow::Result<Rows<'a>> {
-    let chance = PickupChance::from_profile(&ds.city, ds.profile(), args.planner_demand_scale);
+    let chance = PickupChance::of(ds, args.planner_pickup_model, args.planner_demand_scale);
     let mut rows: Rows<'a> = vec![
         (
             "Heuristic".into(),
@@ -67,24 +67,42 @@ fn policies<'a>(
             })],
         ),
         (
+            "Fleet heuristic".into(),
+            vec![Box::new(FleetHeuristic(Heuristic {
+                city: &ds.city,
+                profile: ds.profile(),
+            }))],
+        ),
+        (
             "Planner".into(),
             vec![Box::new(Planner::solve(&ds.city, &chance, hail))],
         ),
     ];
+    let forms: &[bool] = if args.fleet_aware {
+        &[false, true]
+    } else {
+        &[false]
+    };
     for path in &args.model {
-        let model = Model::load(path, tch::Device::Cpu)
-            .with_context(|| format!("loading {}", path.display()))?;
-        let name = row_name(model.manifest());
-        let policy: Box<dyn EvalPolicy + 'a> = Box::new(CheckpointPolicy {
-            label: model.version(),
-            model,
-            traffic: ds.profile(),
-            mask: true,
-        });
-        match rows.iter_mut().find(|(n, _)| *n == name) {
-            Some((_, members)) if all_seeds => members.push(policy),
-            Some(_) => {}
-            None => rows.push((name, vec![policy])),
+        for &crowding in forms {
+            let model = Model::load(path, tch::Device::Cpu)
+                .with_context(|| format!("loading {}", path.display()))?;
+            let mut name = row_name(model.manifest());
+            if crowding {
+                name.push_str(", fleet-aware");
+            }
+            let policy: Box<dyn EvalPolicy + 'a> = Box::new(CheckpointPolicy {
+                label: model.version(),
+                model,
+                traffic: ds.profile(),
+                mask: true,
+                crowding,
+            });
+            match rows.iter_mut().find(|(n, _)| *n == name) {
+                Some((_, members)) if all_seeds => members.push(policy),
+                Some(_) => {}
+                None => rows.push((name, vec![policy])),
+            }
         }
     }
     Ok(rows)
@@ -257,6 +275,7 @@ pub fn mixed_ratios(
                 model,
                 traffic: ds.profile(),
                 mask: true,
+                crowding: false,
             };
             let (robot, human, _, _) = run_share(&env, &starts, &mut policy, share, seeds);
             let mean = |m: &[Metrics]| MetricSpread::of(m).mean.avg_seek_minutes;

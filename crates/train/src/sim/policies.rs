@@ -11,6 +11,7 @@ use crate::sim::data_env::EvalPolicy;
 use cac_core::action::{Action, NUM_ACTIONS};
 use cac_core::checkpoint::{CheckpointError, Manifest, PolicyHead};
 use cac_core::city::{Cell, TimeSlot};
+use cac_core::crowding::{self, Claims};
 use cac_core::features::{Schema, TrafficLookup};
 use cac_core::policy::{sample_index, HistoryPolicy, Policy};
 
@@ -74,6 +75,9 @@ pub struct CheckpointPolicy<'a> {
     pub traffic: &'a dyn TrafficLookup,
     /// Mask moves into inaccessible cells as the server does (off for the paper's protocol).
     pub mask: bool,
+    /// The vehicles asking together are one fleet sharing the streets: each draw follows
+    /// `cac_core::crowding` (only for the multi-vehicle worlds, never the DataEnv's independent episodes).
+    pub crowding: bool,
 }
 
 impl EvalPolicy for CheckpointPolicy<'_> {
@@ -97,14 +101,31 @@ impl EvalPolicy for CheckpointPolicy<'_> {
         let schema = manifest.network.features;
         let (feats, mask) = inputs(&manifest.city, schema, self.traffic, states, self.mask);
         let mask = mask.as_deref();
-        let probs = match &mut self.model {
+        let mut probs = match &mut self.model {
             Model::Stateless(p) => p.distribution_raw(&feats, mask),
             Model::History(p) => p.distribution_raw(episodes, &feats, mask),
         };
-        let chosen: Vec<usize> = probs
-            .chunks(NUM_ACTIONS)
-            .map(|p| sample_index(p, rng.random::<f32>()))
-            .collect();
+        let chosen: Vec<usize> = if self.crowding {
+            let city = &self.model.manifest().city;
+            let mut claims = Claims::of(states.iter().map(|s| s.0));
+            probs
+                .chunks_mut(NUM_ACTIONS)
+                .zip(states)
+                .map(|(p, &(cell, _))| {
+                    claims.release(cell);
+                    let targets = crowding::targets(city, cell);
+                    crowding::discount(p, &targets, &claims);
+                    let a = sample_index(p, rng.random::<f32>());
+                    claims.claim(targets[a].unwrap_or(cell));
+                    a
+                })
+                .collect()
+        } else {
+            probs
+                .chunks(NUM_ACTIONS)
+                .map(|p| sample_index(p, rng.random::<f32>()))
+                .collect()
+        };
         if let Model::History(p) = &mut self.model {
             p.took(&chosen);
         }

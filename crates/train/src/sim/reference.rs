@@ -54,7 +54,18 @@ pub struct Heuristic<'a> {
 
 impl Heuristic<'_> {
     fn choose(&self, cell: Cell, t: TimeSlot) -> Action {
-        let mut best = (f64::MIN, Action::Pickup);
+        self.choose_shared(cell, t, |_| 0).0
+    }
+
+    /// The first action toward the best cell and that cell, a cell's discounted pickups shared among
+    /// `claims(cell)` other vehicles (`pickups / (1 + claims)`).
+    fn choose_shared(
+        &self,
+        cell: Cell,
+        t: TimeSlot,
+        claims: impl Fn(Cell) -> u32,
+    ) -> (Action, Cell) {
+        let mut best = (f64::MIN, Action::Pickup, cell);
         let mut arrival = t;
         for (k, layer) in layers(self.city, cell, t, HEURISTIC_RADIUS as usize)
             .iter()
@@ -66,14 +77,43 @@ impl Heuristic<'_> {
                     .profile
                     .traffic(c, arrival)
                     .map_or(0.0, |v| v[0] as f64);
-                let score = weight * pickups;
+                let score = weight * pickups / (1 + claims(c)) as f64;
                 if score > best.0 {
-                    best = (score, if k == 0 { Action::Pickup } else { first });
+                    best = (score, if k == 0 { Action::Pickup } else { first }, c);
                 }
             }
             arrival = arrival.next();
         }
-        best.1
+        (best.1, best.2)
+    }
+}
+
+/// The heuristic with the fleet's own vacant vehicles in view, as a dispatcher sees them: the vehicles asking
+/// together choose one after another, and a cell's discounted pickups are shared among the fleet's vehicles
+/// already in it or already sent to it. Only for worlds where the asking vehicles share the streets (the mixed
+/// world, the WorldEnv), not the DataEnv's independent episodes.
+pub struct FleetHeuristic<'a>(pub Heuristic<'a>);
+
+impl EvalPolicy for FleetHeuristic<'_> {
+    fn name(&self) -> String {
+        "fleet-heuristic".into()
+    }
+    fn act(&mut self, _: &[usize], states: &[(Cell, TimeSlot)], _: &mut ChaCha8Rng) -> Vec<Action> {
+        let mut claims: HashMap<Cell, u32> = HashMap::new();
+        for &(c, _) in states {
+            *claims.entry(c).or_default() += 1;
+        }
+        states
+            .iter()
+            .map(|&(c, t)| {
+                // A vehicle does not compete with itself for the cell it is in.
+                *claims.get_mut(&c).expect("counted above") -= 1;
+                let others = |cell: Cell| claims.get(&cell).copied().unwrap_or(0);
+                let (action, target) = self.0.choose_shared(c, t, others);
+                *claims.entry(target).or_default() += 1;
+                action
+            })
+            .collect()
     }
 }
 
@@ -234,6 +274,49 @@ mod tests {
         let mut oracle = Oracle::new(&city, &late);
         let o = env.run(&mut oracle, &[(Cell { row: 0, col: 0 }, T0)], 0, false)[0].outcome;
         assert!(o.failure.is_some());
+    }
+
+    #[test]
+    fn the_fleet_heuristic_sends_a_second_vehicle_elsewhere_when_sharing_pays_less() {
+        let city = tiny_city();
+        let hot = Cell { row: 2, col: 2 };
+        let warm = Cell { row: 2, col: 4 };
+        struct Two(Cell, Cell);
+        impl TrafficLookup for Two {
+            fn traffic(&self, c: Cell, _: TimeSlot) -> Option<Traffic> {
+                let d = if c == self.0 {
+                    4.0
+                } else if c == self.1 {
+                    3.0
+                } else {
+                    0.0
+                };
+                Some([d, 0.0, 0.0, 0.0])
+            }
+        }
+        let profile = Two(hot, warm);
+        let t = TimeSlot { slot: 100, day: 0 };
+        let at = Cell { row: 2, col: 3 };
+        let mut rng = <ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
+        let alone = || Heuristic {
+            city: &city,
+            profile: &profile,
+        };
+        // Alone, both vehicles head west for the hot cell; as a fleet the second takes the warm one east,
+        // since 4 / 2 shared is less than 3.
+        let mut plain = alone();
+        let both = [(at, t), (at, t)];
+        assert_eq!(
+            plain.act(&[0, 1], &both, &mut rng),
+            vec![Action::W, Action::W]
+        );
+        let mut fleet = FleetHeuristic(alone());
+        assert_eq!(
+            fleet.act(&[0, 1], &both, &mut rng),
+            vec![Action::W, Action::E]
+        );
+        // One vehicle alone chooses as the heuristic does.
+        assert_eq!(fleet.act(&[0], &both[..1], &mut rng), vec![Action::W]);
     }
 
     #[test]

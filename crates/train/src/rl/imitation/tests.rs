@@ -192,7 +192,10 @@ fn each_learner_beats_the_uniform_random_policy() {
         Split::Train,
         2,
         300,
-        crate::sim::chance::DEFAULT_DEMAND_SCALE,
+        (
+            crate::sim::chance::PickupModel::Profile,
+            crate::sim::chance::DEFAULT_DEMAND_SCALE,
+        ),
     )
     .unwrap();
     let seek = |name: &str| {
