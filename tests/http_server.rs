@@ -434,3 +434,52 @@ async fn inline_and_batched_requests_get_the_same_distribution() {
         assert_eq!(answers[0]["model_version"], answers[1]["model_version"]);
     }
 }
+
+/// `--fleet-aware`: a vehicle's distribution is discounted by the cells the fleet's other vehicles were just
+/// sent to (`cac_core::crowding`); alone, or without a vehicle id, it is the model's own.
+#[tokio::test]
+async fn fleet_aware_serving_steers_a_second_vehicle_off_the_first_one_s_move() {
+    let s = common::start_server(|_, c| c.fleet_aware = true).await;
+    let client = reqwest::Client::new();
+    let ask = |vehicle: Option<&str>| {
+        let mut body = json!({ "lat": 22.5 + 2.5 * 0.009, "lng": 114.0 + 3.5 * 0.0097,
+            "timestamp": "2016-07-04T08:00:00+08:00" });
+        if let Some(v) = vehicle {
+            body["vehicle_id"] = json!(v);
+        }
+        let (client, url) = (client.clone(), format!("{}/v1/action", s.http));
+        async move {
+            let v: Value = client
+                .post(url)
+                .json(&body)
+                .send()
+                .await
+                .unwrap()
+                .json()
+                .await
+                .unwrap();
+            v["actions"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|a| a["prob"].as_f64().unwrap() as f32)
+                .collect::<Vec<f32>>()
+        }
+    };
+    let anonymous = ask(None).await;
+    let first = ask(Some("taxi-1")).await;
+    // Bit-exact by promise: with nobody else around the row is returned as the model gave it.
+    assert_eq!(first, anonymous);
+    // taxi-1 was told its most likely move (no draw asked for): taxi-2, in the same cell, finds that
+    // move's weight halved against every other move that enters a cell nobody claimed.
+    let told = (0..10)
+        .max_by(|&a, &b| first[a].total_cmp(&first[b]))
+        .unwrap();
+    let second = ask(Some("taxi-2")).await;
+    let stay = 8;
+    assert_ne!(told, stay, "the untrained tiny model's favourite is a move");
+    let ratio = |p: &[f32]| p[told] / p[stay];
+    assert_close(&[ratio(&second)], &[ratio(&first) / 2.0], "halved");
+    // Anonymous requests are neither discounted by the fleet's claims nor counted in them.
+    assert_eq!(ask(None).await, anonymous);
+}

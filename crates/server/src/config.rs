@@ -105,6 +105,11 @@ pub struct ServeConfig {
     /// Serve the raw distribution, without masking moves that leave the grid or enter inaccessible cells.
     #[arg(long, env = "CAC_NO_ACTION_MASK")]
     pub no_action_mask: bool,
+    /// Treat the vehicles this replica answers as one fleet: a vehicle's distribution is discounted by the
+    /// cells the fleet's other vehicles were just sent to (`cac_core::crowding`; requests need a
+    /// `vehicle_id`). Off by default: what the mixed world scores as "fleet-aware".
+    #[arg(long, env = "CAC_FLEET_AWARE")]
+    pub fleet_aware: bool,
     /// On shutdown, how long the server keeps serving while reporting not ready (so a load balancer takes
     /// it out of rotation) before it stops accepting.
     #[arg(long, env = "CAC_SHUTDOWN_DRAIN_SECS", default_value_t = 5)]
@@ -180,6 +185,7 @@ impl Default for ServeConfig {
             max_live_age_secs: 900,
             allow_other_city: false,
             no_action_mask: false,
+            fleet_aware: false,
             shutdown_drain_secs: 5,
             max_connections: 10_000,
             stream_message_rate: 2000,

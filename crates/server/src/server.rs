@@ -130,6 +130,7 @@ impl Server {
                 mask_actions: !config.no_action_mask,
                 request_timeout: config.request_timeout(),
                 max_states_per_request: config.max_states_per_request,
+                fleet_aware: config.fleet_aware,
             },
             IngestGate::new(
                 ingest_secret.as_ref(),

@@ -17,6 +17,7 @@ use crate::ops::metrics;
 use crate::serving::candidate::{self, Candidate, Role};
 use crate::serving::decisions::DecisionLog;
 pub use crate::serving::error::ServeError;
+use crate::serving::fleet_claims::FleetClaims;
 use crate::serving::inference::{ActiveModel, Inferred, StateInput};
 pub use crate::serving::ingest::ObservationInput;
 use crate::serving::ingest::{self, IngestGate, IngestPermit};
@@ -127,6 +128,8 @@ pub struct CoreOptions {
     pub mask_actions: bool,
     pub request_timeout: Duration,
     pub max_states_per_request: usize,
+    /// The vehicles answered are one fleet: distributions follow `cac_core::crowding` ([`FleetClaims`]).
+    pub fleet_aware: bool,
 }
 
 /// What `/readyz` and gRPC health both report (one function decides: [`PolicyCore::readiness`]).
@@ -177,6 +180,8 @@ pub struct PolicyCore {
     decisions: Option<DecisionLog>,
     /// Set when shutdown begins: readiness turns false while requests are still served.
     draining: AtomicBool,
+    /// The fleet's claims on cells, with `fleet_aware`.
+    fleet: Option<FleetClaims>,
 }
 
 /// Maps a query to its cell and slot in `city`, or says which field is wrong.
@@ -245,7 +250,9 @@ impl PolicyCore {
         ingest: IngestGate,
         decisions: Option<DecisionLog>,
     ) -> PolicyCore {
+        let fleet = options.fleet_aware.then(FleetClaims::default);
         PolicyCore {
+            fleet,
             models,
             traffic,
             options,
@@ -345,15 +352,27 @@ impl PolicyCore {
             .await?)
     }
 
-    fn decision(&self, q: &StateQuery, p: PreparedState, inferred: Inferred) -> Decision {
+    fn decision(&self, q: &StateQuery, p: PreparedState, mut inferred: Inferred) -> Decision {
         let city = &p.model.city;
-        let sampled_action = q.sample.then(|| {
+        // The move the vehicle is told: a draw when it asks for one, else the most likely.
+        let tell = |probs: &[f32; NUM_ACTIONS]| {
+            if !q.sample {
+                return cac_core::policy::argmax(probs);
+            }
             let mut rng = match q.seed {
                 Some(s) => ChaCha8Rng::seed_from_u64(s),
                 None => ChaCha8Rng::from_os_rng(),
             };
-            Action::ALL[cac_core::policy::sample_index(&inferred.probs, rng.random::<f32>())]
-        });
+            cac_core::policy::sample_index(probs, rng.random::<f32>())
+        };
+        let told = match (&self.fleet, q.vehicle_id.as_deref()) {
+            (Some(fleet), Some(vehicle)) => {
+                let targets = cac_core::crowding::targets(city, p.cell);
+                fleet.serve(vehicle, p.cell, &targets, &mut inferred.probs, tell)
+            }
+            _ => tell(&inferred.probs),
+        };
+        let sampled_action = q.sample.then(|| Action::ALL[told]);
         let masking = self.options.mask_actions;
         Decision {
             model_version: inferred.model_version,

@@ -1,0 +1,135 @@
+//! Fleet-aware serving (`--fleet-aware`): the vehicles this replica answers are one fleet, and
+//! `cac_core::crowding` (the rule the mixed world's fleet-aware rows are scored with) keeps them from piling
+//! into one cell. A vehicle that names itself (`vehicle_id`) claims the cell its given move enters until it
+//! asks again or the claim is [`CLAIM_TTL`] old; its distribution is discounted by the other vehicles'
+//! claims before the move is drawn. A request without a vehicle id is neither discounted nor counted.
+//!
+//! A replica knows only the vehicles it answers: route a fleet's vehicles to one replica (or accept the
+//! partial view). The claims live in memory and start empty after a restart.
+use std::collections::HashMap;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use cac_core::action::NUM_ACTIONS;
+use cac_core::city::Cell;
+use cac_core::crowding::{self, Claims};
+
+/// How long a claim counts without its vehicle asking again: one 5-minute step of the MDP.
+pub const CLAIM_TTL: Duration = Duration::from_secs(300);
+/// Expired claims are dropped after this many new ones, or this long after the last sweep.
+const SWEEP_EVERY: u32 = 1024;
+const SWEEP_AFTER: Duration = Duration::from_secs(10);
+
+#[derive(Default)]
+struct Inner {
+    by_vehicle: HashMap<String, (Cell, Instant)>,
+    claims: Claims,
+    since_sweep: u32,
+    last_sweep: Option<Instant>,
+}
+
+impl Inner {
+    fn sweep(&mut self, now: Instant) {
+        let claims = &mut self.claims;
+        self.by_vehicle.retain(|_, (cell, at)| {
+            let fresh = now.duration_since(*at) < CLAIM_TTL;
+            if !fresh {
+                claims.release(*cell);
+            }
+            fresh
+        });
+        self.since_sweep = 0;
+        self.last_sweep = Some(now);
+    }
+}
+
+#[derive(Default)]
+pub struct FleetClaims {
+    inner: Mutex<Inner>,
+}
+
+impl FleetClaims {
+    /// Discounts `probs` (the distribution served to `vehicle`, whose moves enter `targets`) by the other
+    /// vehicles' claims, lets `choose` pick the move the vehicle is told, and records the vehicle's claim on
+    /// the cell that move enters (`here` for a move that enters none). Returns the chosen move's index.
+    pub fn serve(
+        &self,
+        vehicle: &str,
+        here: Cell,
+        targets: &[Option<Cell>; NUM_ACTIONS],
+        probs: &mut [f32; NUM_ACTIONS],
+        choose: impl FnOnce(&[f32; NUM_ACTIONS]) -> usize,
+    ) -> usize {
+        let now = Instant::now();
+        let mut inner = self.inner.lock().unwrap_or_else(|e| e.into_inner());
+        inner.since_sweep += 1;
+        let due = inner
+            .last_sweep
+            .is_none_or(|at| now.duration_since(at) >= SWEEP_AFTER);
+        if inner.since_sweep >= SWEEP_EVERY || due {
+            inner.sweep(now);
+        }
+        // The vehicle's own earlier claim is not competition.
+        if let Some((cell, _)) = inner.by_vehicle.remove(vehicle) {
+            inner.claims.release(cell);
+        }
+        crowding::discount(probs, targets, &inner.claims);
+        let action = choose(probs);
+        let cell = targets[action].unwrap_or(here);
+        inner.claims.claim(cell);
+        inner.by_vehicle.insert(vehicle.to_string(), (cell, now));
+        action
+    }
+
+    /// Vehicles with a live claim.
+    pub fn vehicles(&self) -> usize {
+        self.inner
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .by_vehicle
+            .len()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cac_core::action::Action;
+
+    #[test]
+    fn a_second_vehicle_is_steered_off_the_first_one_s_cell_and_asking_again_replaces_a_claim() {
+        let here = Cell { row: 5, col: 5 };
+        let east = Cell { row: 5, col: 6 };
+        let mut targets = [Some(here); NUM_ACTIONS];
+        targets[Action::E.index()] = Some(east);
+        let fleet = FleetClaims::default();
+        let argmax = |p: &[f32; NUM_ACTIONS]| cac_core::policy::argmax(p);
+        let base = {
+            let mut p = [0.05f32; NUM_ACTIONS];
+            p[Action::E.index()] = 0.55;
+            p
+        };
+        // Alone: unchanged, and it claims east.
+        let mut a = base;
+        assert_eq!(
+            fleet.serve("a", here, &targets, &mut a, argmax),
+            Action::E.index()
+        );
+        assert_eq!(a, base);
+        // A second vehicle: east shared with one claim, the rest with none... but every other move enters
+        // `here`, claimed by nobody now that "a" left it.
+        let mut b = base;
+        fleet.serve("b", here, &targets, &mut b, argmax);
+        let ratio = b[Action::E.index()] / b[Action::N.index()];
+        assert!((ratio - 0.55 / 2.0 / 0.05).abs() < 1e-4, "{ratio}");
+        // "a" asking again does not compete with its own claim.
+        let mut a2 = base;
+        fleet.serve("a", here, &targets, &mut a2, |_| Action::N.index());
+        assert_eq!(fleet.vehicles(), 2);
+        let mut c = base;
+        fleet.serve("c", here, &targets, &mut c, argmax);
+        // "b" is bound east (it was told E), "a" now stays here: both cells carry one claim.
+        let ratio = c[Action::E.index()] / c[Action::N.index()];
+        assert!((ratio - 0.55 / 0.05).abs() < 1e-3, "{ratio}");
+    }
+}
