@@ -440,24 +440,16 @@ async fn inline_and_batched_requests_get_the_same_distribution() {
 #[tokio::test]
 async fn fleet_aware_serving_steers_a_second_vehicle_off_the_first_one_s_move() {
     let s = common::start_server(|_, c| c.fleet_aware = true).await;
-    let client = reqwest::Client::new();
+    let url = format!("{}/v1/action", s.http);
     let ask = |vehicle: Option<&str>| {
         let mut body = json!({ "lat": 22.5 + 2.5 * 0.009, "lng": 114.0 + 3.5 * 0.0097,
             "timestamp": "2016-07-04T08:00:00+08:00" });
         if let Some(v) = vehicle {
             body["vehicle_id"] = json!(v);
         }
-        let (client, url) = (client.clone(), format!("{}/v1/action", s.http));
+        let url = url.clone();
         async move {
-            let v: Value = client
-                .post(url)
-                .json(&body)
-                .send()
-                .await
-                .unwrap()
-                .json()
-                .await
-                .unwrap();
+            let v = common::post_json(&url, &body).await;
             v["actions"]
                 .as_array()
                 .unwrap()

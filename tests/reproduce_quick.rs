@@ -141,14 +141,14 @@ fn synth_prepare_fit_eval_export() {
     let fleet = std::fs::read_to_string(report.join("fleet.md")).unwrap();
     assert_eq!(
         fleet.lines().count(),
-        2 + 9 * 3,
-        "the heuristic, the planner and 7 learners x 3 fleet sizes\n{fleet}"
+        2 + 10 * 3,
+        "the heuristic, the fleet heuristic, the planner and 7 learners x 3 fleet sizes\n{fleet}"
     );
     let mixed = std::fs::read_to_string(report.join("mixed.md")).unwrap();
     assert_eq!(
         mixed.lines().count(),
-        2 + 9 * 3,
-        "the heuristic, the planner and 7 learners x 3 robotaxi shares\n{mixed}"
+        2 + 10 * 3,
+        "the heuristic, the fleet heuristic, the planner and 7 learners x 3 robotaxi shares\n{mixed}"
     );
     for png in [
         "fleet.png",

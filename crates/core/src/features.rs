@@ -138,9 +138,7 @@ impl Schema {
         for (k, (dr, dc)) in window().enumerate() {
             match at(dr, dc) {
                 Some(tr) => {
-                    for (ch, v) in tr.iter().enumerate() {
-                        out[(ch + 1) * PLANE + k] = *v;
-                    }
+                    write_traffic(out, k, &tr);
                     out[5 * PLANE + k] = 1.0;
                 }
                 None => gaps.missing += 1,
@@ -213,15 +211,18 @@ fn write_neighbourhood(
     let mut gaps = FeatureGaps::default();
     for (k, (dr, dc)) in window().enumerate() {
         match finite_traffic(city, traffic, cell, t, dr, dc) {
-            Some(tr) => {
-                for (ch, v) in tr.iter().enumerate() {
-                    out[(ch + 1) * PLANE + k] = *v;
-                }
-            }
+            Some(tr) => write_traffic(out, k, &tr),
             None => gaps.missing += 1,
         }
     }
     gaps
+}
+
+/// Planes 1-4 at neighbourhood position `k`: the cell's traffic values.
+fn write_traffic(out: &mut [f32], k: usize, tr: &Traffic) {
+    for (ch, v) in tr.iter().enumerate() {
+        out[(ch + 1) * PLANE + k] = *v;
+    }
 }
 
 /// Which weekday's profile answers for each weekday (`day[d]`): `d` itself when the profile holds any row of
