@@ -250,7 +250,7 @@ fn the_report_page_reads_in_a_browser(page: &std::path::Path) {
             v.as_u64().is_some_and(|n| n > 1)
         })
         .await;
-        assert_eq!(rows.as_u64(), Some(1 + 9 * 3), "a header and 9 policies x 3 shares");
+        assert_eq!(rows.as_u64(), Some(1 + 10 * 3), "a header and 10 policies x 3 shares");
         let images = c
             .execute(
                 "return [...document.images].map(i => [i.closest('figure').dataset.file, \
