@@ -1,5 +1,5 @@
 //! Turns a prepared data set into the trainer's buffer: one raw feature row per distinct state of the train
-//! split (built by [`cac_core::features::build_raw`] from the train days' traffic profile, as the server builds
+//! split (built by [`cac_core::features::Schema::build_raw`] from the train days' traffic profile, as the server builds
 //! them from its imported profile), normalisation fitted on those rows, and the train transitions as indices
 //! into them. Nothing here reads a validation or test day's table.
 use std::collections::{HashMap, HashSet};
