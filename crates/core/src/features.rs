@@ -14,9 +14,8 @@ use crate::city::{Cell, City, TimeSlot, DAYS_PER_WEEK};
 pub const SIDE: usize = 5;
 /// Values per plane of the tensor.
 pub const PLANE: usize = SIDE * SIDE;
-/// The most planes any schema has, and so the longest feature row.
+/// The most planes any schema has.
 pub const MAX_CHANNELS: usize = 8;
-pub const MAX_FEATURE_LEN: usize = MAX_CHANNELS * PLANE;
 pub const TRAFFIC_CHANNELS: usize = 4;
 pub const TRAFFIC_NAMES: [&str; TRAFFIC_CHANNELS] =
     ["demand", "volume", "speed_kmh", "wait_minutes"];
@@ -121,29 +120,20 @@ impl Schema {
         assert_eq!(out.len(), self.len(), "a {self:?} row");
         out.fill(0.0);
         write_context(city, cell, t, &mut out[..PLANE]);
+        let lookup = |dr, dc| finite_traffic(city, traffic, cell, t, dr, dc);
         if self == Schema::V1 {
-            return write_neighbourhood(city, traffic, cell, t, out);
+            return write_neighbourhood(lookup, false, out);
         }
-        // One lookup per cell within reach; the neighbourhood's planes and the coarse sums read it.
-        let mut reach: Vec<Option<Traffic>> = Vec::with_capacity(REACH_SIDE * REACH_SIDE);
-        for dr in (-REACH..=REACH).rev() {
-            for dc in -REACH..=REACH {
-                reach.push(finite_traffic(city, traffic, cell, t, dr, dc));
-            }
+        // One lookup per cell within reach (on the stack: this runs per request); the neighbourhood's planes
+        // and the coarse sums read it. North on top: row 0 is dr = +REACH.
+        let mut reach = [None; REACH_SIDE * REACH_SIDE];
+        for (i, v) in reach.iter_mut().enumerate() {
+            let (row, col) = ((i / REACH_SIDE) as i32, (i % REACH_SIDE) as i32);
+            *v = lookup(REACH - row, col - REACH);
         }
-        // North on top: row 0 of `reach` is dr = +REACH.
         let at =
             |dr: i32, dc: i32| reach[(REACH - dr) as usize * REACH_SIDE + (dc + REACH) as usize];
-        let mut gaps = FeatureGaps::default();
-        for (k, (dr, dc)) in window().enumerate() {
-            match at(dr, dc) {
-                Some(tr) => {
-                    write_traffic(out, k, &tr);
-                    out[5 * PLANE + k] = 1.0;
-                }
-                None => gaps.missing += 1,
-            }
-        }
+        let gaps = write_neighbourhood(at, true, out);
         for (ring, block) in COARSE_BLOCKS.into_iter().enumerate() {
             let half = block / 2;
             for (k, (dr, dc)) in window().enumerate() {
@@ -200,29 +190,27 @@ fn finite_traffic(
         .filter(|tr| tr.iter().all(|v| v.is_finite()))
 }
 
-/// Planes 1-4 of v1: 25 lookups, nothing else read.
+/// Planes 1-4 (the traffic of each neighbourhood cell `lookup(dr, dc)` finds) and, with `known`, plane 5
+/// (1 where it found one); counts the cells it did not.
 fn write_neighbourhood(
-    city: &City,
-    traffic: &(impl TrafficLookup + ?Sized),
-    cell: Cell,
-    t: TimeSlot,
+    lookup: impl Fn(i32, i32) -> Option<Traffic>,
+    known: bool,
     out: &mut [f32],
 ) -> FeatureGaps {
     let mut gaps = FeatureGaps::default();
     for (k, (dr, dc)) in window().enumerate() {
-        match finite_traffic(city, traffic, cell, t, dr, dc) {
-            Some(tr) => write_traffic(out, k, &tr),
-            None => gaps.missing += 1,
+        let Some(tr) = lookup(dr, dc) else {
+            gaps.missing += 1;
+            continue;
+        };
+        for (ch, v) in tr.iter().enumerate() {
+            out[(ch + 1) * PLANE + k] = *v;
+        }
+        if known {
+            out[5 * PLANE + k] = 1.0;
         }
     }
     gaps
-}
-
-/// Planes 1-4 at neighbourhood position `k`: the cell's traffic values.
-fn write_traffic(out: &mut [f32], k: usize, tr: &Traffic) {
-    for (ch, v) in tr.iter().enumerate() {
-        out[(ch + 1) * PLANE + k] = *v;
-    }
 }
 
 /// Which weekday's profile answers for each weekday (`day[d]`): `d` itself when the profile holds any row of
@@ -414,7 +402,7 @@ mod tests {
         assert_ne!(Schema::V1.hash(), Schema::V2.hash());
         for s in Schema::ALL {
             assert_eq!(Schema::of_manifest(&s.manifest()), Some(s));
-            assert!(s.len() <= MAX_FEATURE_LEN);
+            assert!(s.channels() <= MAX_CHANNELS);
         }
     }
 

@@ -1,6 +1,6 @@
 //! The networks, defined once: an encoder of the `[C, 5, 5]` state tensor (C planes of the feature schema)
-//! and a 10-way head. The actor, the
-//! critics and every baseline are this `PolicyNet` under a different variable-store path.
+//! and a 10-way head. The actor, the critics and every baseline are this `PolicyNet` under a different
+//! variable-store path.
 use serde::{Deserialize, Serialize};
 use tch::{nn, nn::Module, Tensor};
 

@@ -86,11 +86,7 @@ fn transition_rows(ds: &Dataset, params: &OfflineParams) -> (Vec<u32>, Transitio
     };
     let mut rows = TransitionRows::default();
     let mut modelled: HashSet<i64> = HashSet::new();
-    for i in 0..tr.len() {
-        let traj = tr.traj[i] as usize;
-        if ds.trajectories.split.get(traj) != Some(&split.id()) {
-            continue;
-        }
+    for i in ds.transitions_of(split) {
         let state = tr.state[i];
         let (s, s2) = (row(state), row(tr.next_state[i]));
         let (cell, t) = decode_state(&ds.city, state as u32);

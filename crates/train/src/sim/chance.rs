@@ -138,11 +138,7 @@ impl PickupChance {
         let n = num_states(&ds.city);
         let (mut pickups, mut steps) = (vec![0f32; n], vec![0f32; n]);
         let tr = &ds.transitions;
-        for i in 0..tr.len() {
-            let traj = tr.traj[i] as usize;
-            if ds.trajectories.split.get(traj) != Some(&Split::Train.id()) {
-                continue;
-            }
+        for i in ds.transitions_of(Split::Train) {
             let s = tr.state[i] as usize;
             steps[s] += 1.0;
             if tr.action[i] == Action::Pickup as i64 {
@@ -199,9 +195,8 @@ mod tests {
         // Where no train seek ever stepped (in any slot nearby, any weekday), the hazard is 0; where
         // pickups happened, it is positive.
         let tr = &ds.transitions;
-        let train = |i: usize| ds.trajectories.split[tr.traj[i] as usize] == Split::Train.id();
         let mut visited = vec![false; ds.city.num_cells() as usize];
-        for i in (0..tr.len()).filter(|&i| train(i)) {
+        for i in ds.transitions_of(Split::Train) {
             visited[tr.state[i] as usize % ds.city.num_cells() as usize] = true;
             if tr.action[i] == Action::Pickup as i64 {
                 assert!(h.at_index(tr.state[i] as usize) > 0.0);

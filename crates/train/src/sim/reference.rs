@@ -12,6 +12,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::sim::data_env::{EvalPolicy, GoalLookup, MAX_STEPS};
 use cac_core::action::Action;
 use cac_core::city::{Cell, City, TimeSlot};
+use cac_core::crowding::Claims;
 use cac_core::features::TrafficLookup;
 use cac_core::mdp;
 
@@ -91,7 +92,7 @@ impl Heuristic<'_> {
 /// The heuristic with the fleet's own vacant vehicles in view, as a dispatcher sees them: the vehicles asking
 /// together choose one after another, and a cell's discounted pickups are shared among the fleet's vehicles
 /// already in it or already sent to it. Only for worlds where the asking vehicles share the streets (the mixed
-/// world, the WorldEnv), not the DataEnv's independent episodes.
+/// world, the WorldEnv), not the DataEnv's independent episodes. The claims are `cac_core::crowding`'s.
 pub struct FleetHeuristic<'a>(pub Heuristic<'a>);
 
 impl EvalPolicy for FleetHeuristic<'_> {
@@ -99,18 +100,14 @@ impl EvalPolicy for FleetHeuristic<'_> {
         "fleet-heuristic".into()
     }
     fn act(&mut self, _: &[usize], states: &[(Cell, TimeSlot)], _: &mut ChaCha8Rng) -> Vec<Action> {
-        let mut claims: HashMap<Cell, u32> = HashMap::new();
-        for &(c, _) in states {
-            *claims.entry(c).or_default() += 1;
-        }
+        let mut claims = Claims::of(states.iter().map(|s| s.0));
         states
             .iter()
             .map(|&(c, t)| {
                 // A vehicle does not compete with itself for the cell it is in.
-                *claims.get_mut(&c).expect("counted above") -= 1;
-                let others = |cell: Cell| claims.get(&cell).copied().unwrap_or(0);
-                let (action, target) = self.0.choose_shared(c, t, others);
-                *claims.entry(target).or_default() += 1;
+                claims.release(c);
+                let (action, target) = self.0.choose_shared(c, t, |cell| claims.get(cell));
+                claims.claim(target);
                 action
             })
             .collect()
