@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # The paper's experiment end to end, on an honest protocol:
 #   synth -> prepare (temporal split: the last week is test, the week before it validation, the rest train)
-#   -> sweep (each algorithm's settings and checkpoint chosen on the validation week, one seed)
+#   -> sweep (each algorithm's settings and checkpoint chosen on the validation week's mixed world, one seed)
 #   -> fit BC, CQL, SAC, CAC (5 training seeds each) and GAIL, cGAIL, TrajGAIL (3 seeds) with those settings
 #   -> eval on the test week, once -> Table I with the spread over training seeds (beside the humans, a heuristic,
-#      the planner and an oracle), the mixed world with hails (the product rule) and the WorldEnv table.
+#      the planner and an oracle), the mixed world with hails (the product rule; learners also served
+#      fleet-aware, as `cac-server --fleet-aware` serves them) and the WorldEnv table.
 #   scripts/reproduce.sh            default synthetic Shenzhen, a month of 3,000 taxis
 #   scripts/reproduce.sh --quick    a tiny city and a few hundred steps (what the tests run)
 #   scripts/reproduce.sh --publish  also export the seed-1 CAC checkpoint, with its evaluation, its training
@@ -33,6 +34,7 @@ if [ $QUICK = 1 ]; then
   SPLIT=(--validation-days 1 --test-days 1)
   SWEEP=(--steps 300 --save-every 150)
   SWEEP_COMMON="--target-update-every 100"
+  SWEEP_SHARE=0.5 # the tiny city has too few drivers for a 10 % share to draw robotaxis in every run
   IL=(--steps 5 --save-every 0 --log-every 1 --rollout-episodes 32 --experts 10)
   EVAL=(--seeds 2 --episodes 500 --fleet 1,10,50)
   SEEDS="${CAC_REPRO_SEEDS:-2}"
@@ -47,9 +49,10 @@ else
   # no learner gets far in a budget that fits this machine.
   SWEEP=(--steps "${CAC_REPRO_SWEEP_STEPS:-20000}" --save-every 5000)
   SWEEP_COMMON="--target-update-every 2000 --critic-lr 2.5e-4 --actor-lr 2.5e-4"
+  SWEEP_SHARE=0.1
   # Imitation learners: a step is one iteration (256 DataEnv rollouts, a discriminator step, 4 PPO epochs).
   IL=(--steps "${CAC_REPRO_IL_STEPS:-20}" --save-every 0 --log-every 5)
-  EVAL=(--seeds 3 --episodes 10000)
+  EVAL=(--seeds 3 --episodes 10000 --fleet-aware)
 fi
 stage() { printf '\n[reproduce %s] %s\n' "$(date +%T)" "$*" >&2; }
 timed() { local t=$SECONDS; "$@"; echo "[reproduce] $(( SECONDS - t )) s: ${*:1:3}" >&2; }
@@ -63,16 +66,22 @@ timed "$BIN" synth "${SYNTH[@]}" --seed "$SEED" --out "$OUT/synth"
 stage "prepare ${SPLIT[*]} -> $OUT/data"
 timed "$BIN" prepare --gps "$OUT/synth/gps.csv.gz" --city "$OUT/synth/city.json" --out "$OUT/data" "${SPLIT[@]}"
 
-# Model selection on the validation week only: the conservative weight and the learned temperature's target,
-# each algorithm's best candidate and checkpoint.
-stage "sweep on the validation week (${SWEEP[*]} ${SWEEP_COMMON})"
+# Model selection on the validation week only, in the world that counts: each candidate's checkpoints are scored
+# in the mixed world with hails at a 10 % robotaxi share (quick: 50 %), robotaxi seek over the humans' beside
+# them, and each algorithm keeps its best candidate and checkpoint. The "-hazard" candidates learn from the pickup model that
+# prices competition (pickups per vacant step of the train seeks) with the hail rule in the buffer
+# (docs/results/policy-ablation.md, second round); the others from the paper's profile model.
+HAZARD="--pickup-chance true --hail true --pickup-model hazard"
+stage "sweep on the validation week (${SWEEP[*]} ${SWEEP_COMMON}), chosen in the mixed world at a $SWEEP_SHARE share"
 timed "$BIN" sweep --data "$OUT/data" --out "$OUT/sweep" --seed 1 "${SWEEP[@]}" --common "$SWEEP_COMMON" \
-  --candidate "cac-b1-h02=--algo cac --beta 1.0 --auto-entropy true --target-entropy-ratio 0.2" \
+  --world "$OUT/synth/world.json" --share "$SWEEP_SHARE" \
   --candidate "cac-b01-h02=--algo cac --beta 0.1 --auto-entropy true --target-entropy-ratio 0.2" \
-  --candidate "cac-b1-h05=--algo cac --beta 1.0 --auto-entropy true --target-entropy-ratio 0.5" \
-  --candidate "cql-b1=--algo cql --beta 1.0" \
+  --candidate "cac-b01-h02-hazard=--algo cac --beta 0.1 --auto-entropy true --target-entropy-ratio 0.2 $HAZARD" \
+  --candidate "cac-b1-h02-hazard=--algo cac --beta 1.0 --auto-entropy true --target-entropy-ratio 0.2 $HAZARD" \
   --candidate "cql-b01=--algo cql --beta 0.1" \
+  --candidate "cql-b01-hazard=--algo cql --beta 0.1 $HAZARD" \
   --candidate "sac-h02=--algo sac --auto-entropy true --target-entropy-ratio 0.2" \
+  --candidate "sac-h02-hazard=--algo sac --auto-entropy true --target-entropy-ratio 0.2 $HAZARD" \
   --candidate "bc=--algo bc"
 
 MODELS=()

@@ -277,9 +277,43 @@ pub fn mixed_ratios(
                 mask: true,
                 crowding: false,
             };
-            let (robot, human, _, _) = run_share(&env, &starts, &mut policy, share, seeds);
-            let mean = |m: &[Metrics]| MetricSpread::of(m).mean.avg_seek_minutes;
-            Ok(mean(&robot) / mean(&human).max(1e-9))
+            let (robot, human, n_robot, _) = run_share(&env, &starts, &mut policy, share, seeds);
+            Ok(seek_ratio(&robot, &human, n_robot))
         })
         .collect()
+}
+
+/// Robotaxi seek over the humans' in the same runs; infinite where no robotaxi seek was scored (a small city
+/// at a small share may draw no robotaxi), so that a run without evidence is never the best.
+fn seek_ratio(robot: &[Metrics], human: &[Metrics], robot_seeks: usize) -> f64 {
+    if robot_seeks == 0 {
+        return f64::INFINITY;
+    }
+    let mean = |m: &[Metrics]| MetricSpread::of(m).mean.avg_seek_minutes;
+    mean(robot) / mean(human).max(1e-9)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn seeking(minutes: f64) -> Metrics {
+        Metrics {
+            episodes: 1,
+            avg_seek_minutes: minutes,
+            earning_efficiency: 0.0,
+            success_rate: 1.0,
+            mean_fare: 0.0,
+            failed_inaccessible: 0.0,
+            failed_timeout: 0.0,
+        }
+    }
+
+    #[test]
+    fn a_run_without_robotaxi_seeks_is_never_the_best_ratio() {
+        let human = [seeking(20.0)];
+        // No robotaxi drawn: its empty metrics read 0 minutes, which must not look like a perfect policy.
+        assert_eq!(seek_ratio(&[seeking(0.0)], &human, 0), f64::INFINITY);
+        assert!((seek_ratio(&[seeking(10.0)], &human, 3) - 0.5).abs() < 1e-12);
+    }
 }
