@@ -7,14 +7,14 @@
 #
 #   scripts/score-config.sh            # the configuration below, 5 seeds
 #
-# Environment: CAC_SCORE_FLAGS (fit flags beyond the reproduction's regime), CAC_SCORE_STEPS (15000),
+# Environment: CAC_SCORE_FLAGS (fit flags beyond the reproduction's regime, the conservative weight included), CAC_SCORE_STEPS (15000),
 # CAC_SCORE_SEEDS (5), CAC_SCORE_DIR (runs/score), CAC_SCORE_DATA / CAC_SCORE_WORLD (a prepared data set and its
 # world.json; default: synthesised with the reproduction's settings and synth seed 1), CAC_SCORE_UNSEEN_SEED
 # (20261227). Stages run one after another (libtorch's threads spin).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
-FLAGS="${CAC_SCORE_FLAGS:---pickup-chance true --hail true --pickup-model hazard}"
+FLAGS="${CAC_SCORE_FLAGS:---beta 0.1 --pickup-chance true --hail true --pickup-model hazard}"
 STEPS="${CAC_SCORE_STEPS:-15000}"
 SEEDS="${CAC_SCORE_SEEDS:-5}"
 OUT="${CAC_SCORE_DIR:-runs/score}"
@@ -22,7 +22,7 @@ UNSEEN="${CAC_SCORE_UNSEEN_SEED:-20261227}"
 # The reproduction's data settings and training regime (scripts/reproduce.sh).
 SYNTH=(--preset shenzhen --drivers 3000 --days 28 --passengers-per-driver-day 16)
 SPLIT=(--validation-days 7 --test-days 7)
-REGIME=(--target-update-every 2000 --critic-lr 2.5e-4 --actor-lr 2.5e-4 --beta 0.1 --auto-entropy true
+REGIME=(--target-update-every 2000 --critic-lr 2.5e-4 --actor-lr 2.5e-4 --auto-entropy true
   --target-entropy-ratio 0.2)
 EVAL=(--seeds 3 --fleet 10 --fleet-aware)
 stage() { printf '\n[score %s] %s\n' "$(date +%T)" "$*" >&2; }
