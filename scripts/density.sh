@@ -2,22 +2,26 @@
 # The reproduction's companion at a lower data density: two weeks of the synth defaults' 600-taxi fleet, the
 # first week train and the second test (no validation week: every learner is trained with the flags the
 # month's validation sweep chose, runs/repro/sweep/chosen), three training seeds each, scored on the test week
-# as reproduce.sh scores the month. Run scripts/reproduce.sh first.
-#   CAC_DENSITY_SEEDS (default 3), CAC_DENSITY_ALGOS (default "cac sac cql bc"), CAC_DENSITY_DIR.
+# as reproduce.sh scores the month. Run scripts/reproduce.sh first. With CAC_DENSITY_DAYS=28, a month of the
+# same fleet split as the reproduction splits its month (two train weeks, validation, test): a fifth of its data.
+#   CAC_DENSITY_SEEDS (default 3), CAC_DENSITY_ALGOS (default "cac sac cql bc"), CAC_DENSITY_DIR,
+#   CAC_DENSITY_DAYS (14 or 28).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
 OUT="${CAC_DENSITY_DIR:-runs/density-week}"
 CHOSEN="${CAC_REPRO_DIR:-runs/repro}/sweep/chosen"
 SEEDS="${CAC_DENSITY_SEEDS:-3}"
+DAYS="${CAC_DENSITY_DAYS:-14}"
+case "$DAYS" in 14) VALIDATION=0 ;; 28) VALIDATION=7 ;; *) echo "CAC_DENSITY_DAYS is 14 or 28" >&2; exit 2 ;; esac
 [ -d "$CHOSEN" ] || { echo "no $CHOSEN: run scripts/reproduce.sh first" >&2; exit 2; }
 stage() { printf '\n[density %s] %s\n' "$(date +%T)" "$*" >&2; }
 cargo build --release --bin cac-train
 BIN=target/release/cac-train
-stage "synth: the defaults' 600 taxis, 14 days"
-"$BIN" synth --preset shenzhen --days 14 --seed 2 --out "$OUT/synth"
+stage "synth: the defaults' 600 taxis, $DAYS days"
+"$BIN" synth --preset shenzhen --days "$DAYS" --seed 2 --out "$OUT/synth"
 "$BIN" prepare --gps "$OUT/synth/gps.csv.gz" --city "$OUT/synth/city.json" --out "$OUT/data" \
-  --validation-days 0 --test-days 7
+  --validation-days "$VALIDATION" --test-days 7
 MODELS=()
 for algo in ${CAC_DENSITY_ALGOS:-cac sac cql bc}; do
   read -r -a FLAGS < "$CHOSEN/$algo.args"

@@ -1,8 +1,8 @@
 //! `cac-train sweep`: model selection on the validation days only. Each candidate (an algorithm with its
 //! flags) is trained with one seed, every checkpoint it saves is scored on the validation split as served,
 //! and the best candidate and checkpoint per algorithm (lowest validation seeking time, or with `--world` the
-//! lowest robotaxi / human seek in the mixed world with hails) are written as the flags the reproduction
-//! trains every seed with. The test split is never read here.
+//! lowest robotaxi / human seek in the mixed world with hails, averaged over the `--share`s) are written as the
+//! flags the reproduction trains every seed with. The test split is never read here.
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
@@ -44,9 +44,10 @@ pub struct SweepArgs {
     /// (robotaxi seek over the seek of the humans beside them, at `--share`) instead of the DataEnv's seek.
     #[arg(long)]
     pub world: Option<PathBuf>,
-    /// With `--world`: the robotaxi share the choice is made at.
-    #[arg(long, default_value_t = 0.1)]
-    pub share: f64,
+    /// With `--world`: the robotaxi shares the choice is made at (comma-separated); a checkpoint's score is
+    /// the mean of its ratios at them, so a policy that wins at one share by crowding at another does not.
+    #[arg(long, value_delimiter = ',', default_value = "0.1")]
+    pub share: Vec<f64>,
 }
 
 /// `cac-train fit`'s flags as a command line, for parsing a candidate.
@@ -64,8 +65,11 @@ pub struct Scored {
     pub flags: String,
     pub step: u64,
     pub validation: MetricSpread,
-    /// With `--world`: robotaxi seek / human seek in the mixed world with hails on the validation days.
+    /// With `--world`: robotaxi seek / human seek in the mixed world with hails on the validation days, the
+    /// mean over the shares (what the choice minimises)...
     pub mixed_ratio: Option<f64>,
+    /// ...and at each share, in `--share` order.
+    pub mixed_ratios: Vec<f64>,
 }
 
 impl Scored {
@@ -137,22 +141,26 @@ pub fn run(args: SweepArgs) -> anyhow::Result<()> {
             args.eval_seeds,
             args.episodes,
         )?;
-        let ratios = match &args.world {
-            Some(world) => crate::sim::fleet::mixed_ratios(
-                &ds,
-                world,
-                Split::Validation,
-                &paths,
-                args.share,
-                args.eval_seeds,
-            )?
-            .into_iter()
-            .map(Some)
-            .collect(),
-            None => vec![None; paths.len()],
-        };
-        for ((v, validation), mixed_ratio) in versions.iter().zip(scores).zip(ratios) {
+        // Per checkpoint, its ratio at each share (none without a world).
+        let mut ratios: Vec<Vec<f64>> = vec![Vec::new(); paths.len()];
+        if let Some(world) = &args.world {
+            for &share in &args.share {
+                let at = crate::sim::fleet::mixed_ratios(
+                    &ds,
+                    world,
+                    Split::Validation,
+                    &paths,
+                    share,
+                    args.eval_seeds,
+                )?;
+                for (r, x) in ratios.iter_mut().zip(at) {
+                    r.push(x);
+                }
+            }
+        }
+        for ((v, validation), mixed_ratios) in versions.iter().zip(scores).zip(ratios) {
             let step = step_of(v).with_context(|| format!("{label}: version {v}"))?;
+            let mixed_ratio = mean_ratio(&mixed_ratios);
             eprintln!(
                 "sweep: {label} step {step}: validation seek {:.2} min{}",
                 validation.mean.avg_seek_minutes,
@@ -167,6 +175,7 @@ pub fn run(args: SweepArgs) -> anyhow::Result<()> {
                 step,
                 validation,
                 mixed_ratio,
+                mixed_ratios,
             });
         }
     }
@@ -187,12 +196,19 @@ pub fn run(args: SweepArgs) -> anyhow::Result<()> {
             "common": args.common,
             "steps": args.steps,
             "save_every": args.save_every,
+            "shares": args.world.as_ref().map(|_| &args.share),
             "scored": all,
             "chosen": chosen,
         }))?,
     )?;
     println!("{table}");
     Ok(())
+}
+
+/// The mean of a checkpoint's ratios over the shares (`None` when it was not scored in the mixed world; an
+/// infinite ratio, a run without robotaxi seeks, stays infinite).
+fn mean_ratio(ratios: &[f64]) -> Option<f64> {
+    (!ratios.is_empty()).then(|| ratios.iter().sum::<f64>() / ratios.len() as f64)
 }
 
 /// Per algorithm, the candidate and checkpoint with the lowest validation score (as served): the mixed
@@ -206,6 +222,18 @@ pub fn choose(all: &[Scored]) -> BTreeMap<String, Scored> {
         }
     }
     best
+}
+
+/// The table's mixed-world cell: the ratio, or with several shares each one and their mean.
+fn mixed_cell(r: &Scored) -> String {
+    match (r.mixed_ratio, r.mixed_ratios.as_slice()) {
+        (None, _) => "-".to_string(),
+        (Some(x), [_]) => format!("{x:.3}"),
+        (Some(x), each) => {
+            let each: Vec<String> = each.iter().map(|v| format!("{v:.3}")).collect();
+            format!("{} (mean {x:.3})", each.join(" / "))
+        }
+    }
 }
 
 fn markdown(all: &[Scored], chosen: &BTreeMap<String, Scored>) -> String {
@@ -225,7 +253,7 @@ fn markdown(all: &[Scored], chosen: &BTreeMap<String, Scored>) -> String {
             m.avg_seek_minutes,
             m.earning_efficiency,
             m.success_rate,
-            r.mixed_ratio.map_or("-".to_string(), |x| format!("{x:.3}")),
+            mixed_cell(r),
             if is_chosen { "yes" } else { "" }
         );
     }
@@ -254,6 +282,7 @@ mod tests {
             step,
             validation: MetricSpread::of(&[m]),
             mixed_ratio: None,
+            mixed_ratios: Vec::new(),
         }
     }
 
@@ -285,6 +314,22 @@ mod tests {
         assert_eq!((c["cac"].label.as_str(), c["cac"].step), ("a", 5000));
         assert!(parse_candidate("no-flags").is_err());
         assert!(parse_candidate("../x=--algo cac").is_err());
+    }
+
+    #[test]
+    fn over_several_shares_the_mean_ratio_decides() {
+        // A wins at the small share by crowding at the large one; B is steadier and has the lower mean.
+        let mut a = scored("a", "cac", 5000, 12.0);
+        a.mixed_ratios = vec![0.5, 1.4];
+        a.mixed_ratio = mean_ratio(&a.mixed_ratios);
+        let mut b = scored("b", "cac", 5000, 12.0);
+        b.mixed_ratios = vec![0.7, 1.0];
+        b.mixed_ratio = mean_ratio(&b.mixed_ratios);
+        let c = choose(&[a.clone(), b]);
+        assert_eq!(c["cac"].label, "b");
+        assert_eq!(mixed_cell(&a), "0.500 / 1.400 (mean 0.950)");
+        assert_eq!(mean_ratio(&[]), None);
+        assert_eq!(mean_ratio(&[0.6, f64::INFINITY]), Some(f64::INFINITY));
     }
 
     #[test]
