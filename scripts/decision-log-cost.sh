@@ -24,12 +24,7 @@ BIN=target/release
 SERVER_BIN="${CAC_COST_SERVER:-$BIN/cac-server}"
 LOADGEN=target/release/examples/loadgen
 mkdir -p "$OUT"
-if [ ! -f "$OUT/data/traffic-train.safetensors" ]; then
-  step "a week of synthetic traffic for the default model's city -> $OUT/data"
-  "$BIN/cac-train" synth --preset shenzhen --drivers 300 --days 7 --seed 7 --out "$OUT/synth"
-  "$BIN/cac-train" prepare --gps "$OUT/synth/gps.csv.gz" --city "$OUT/synth/city.json" --out "$OUT/data" \
-    --validation-days 0 --test-days 0
-fi
+scripts/load/week-of-traffic.sh "$BIN" "$OUT"
 "$LOADGEN" bodies --model models/default --count 512 > "$OUT/bodies.jsonl"
 TICK=$(getconf CLK_TCK)
 cpu_of() { awk -v t="$TICK" '{ print ($14 + $15) / t }' "$1"; }  # utime + stime of a /proc stat file, seconds

@@ -49,12 +49,7 @@ LOADGEN=target/release/examples/loadgen
 SERVER_BIN="${CAC_LOAD_SERVER:-$BIN/cac-server}"
 
 mkdir -p "$OUT"
-if [ ! -f "$OUT/data/traffic-train.safetensors" ]; then  # data set format 2
-  step "a week of synthetic traffic for the default model's city -> $OUT/data"
-  "$BIN/cac-train" synth --preset shenzhen --drivers 300 --days 7 --seed 7 --out "$OUT/synth"
-  "$BIN/cac-train" prepare --gps "$OUT/synth/gps.csv.gz" --city "$OUT/synth/city.json" --out "$OUT/data" \
-    --validation-days 0 --test-days 0
-fi
+scripts/load/week-of-traffic.sh "$BIN" "$OUT"
 step "two serving versions of models/default (the hot swap alternates them) and a fresh store"
 rm -rf "$OUT/models" "$OUT/traffic.sqlite"*
 for v in load-a load-b; do "$BIN/cac-train" export --from models/default --to "$OUT/models/default" --version "$v"; done
