@@ -71,10 +71,9 @@ import sys
 store, log, c0, c1, w0, w1, r0, r1, ok = sys.argv[1:]
 per_req = (float(c1) - float(c0)) / max(int(ok), 1) * 1e6
 rows = int(float(r1) - float(r0))
-per_row = (float(w1) - float(w0)) / rows * 1e6 if rows else float("nan")
-share = f"{per_row / per_req * 100:.1f} %" if rows else "-"
-print(f"| {store} | {log} | {per_req:.1f} | {per_row:.2f} | {rows} | {share} |" if rows else
-      f"| {store} | {log} | {per_req:.1f} | - | 0 | - |")
+per_row = (float(w1) - float(w0)) / rows * 1e6 if rows else None
+row_cells = f"{per_row:.2f} | {rows} | {per_row / per_req * 100:.1f} %" if rows else "- | 0 | -"
+print(f"| {store} | {log} | {per_req:.1f} | {row_cells} |")
 PY
   tail -n 1 "$SUMMARY" >&2
 }

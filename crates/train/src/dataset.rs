@@ -184,8 +184,6 @@ impl Dataset {
         &self.splits[split.id() as usize]
     }
 
-    /// The historical traffic profile a policy sees, in training and evaluation alike: the train days'
-    /// (what a server would have imported before the validation and test days happened).
     /// The indices of the transitions whose trajectory lies in `split`, in data-set order (a trajectory that
     /// crosses a split boundary is in none).
     pub fn transitions_of(&self, split: Split) -> impl Iterator<Item = usize> + '_ {
@@ -194,6 +192,8 @@ impl Dataset {
             .filter(move |&i| self.trajectories.split.get(tr.traj[i] as usize) == Some(&split.id()))
     }
 
+    /// The historical traffic profile a policy sees, in training and evaluation alike: the train days'
+    /// (what a server would have imported before the validation and test days happened).
     pub fn profile(&self) -> &TrafficTable {
         &self.tables(Split::Train).traffic
     }

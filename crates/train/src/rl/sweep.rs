@@ -65,18 +65,21 @@ pub struct Scored {
     pub flags: String,
     pub step: u64,
     pub validation: MetricSpread,
-    /// With `--world`: robotaxi seek / human seek in the mixed world with hails on the validation days, the
-    /// mean over the shares (what the choice minimises)...
-    pub mixed_ratio: Option<f64>,
-    /// ...and at each share, in `--share` order.
+    /// With `--world`: robotaxi seek / human seek in the mixed world with hails on the validation days, at
+    /// each share in `--share` order (empty without a world).
     pub mixed_ratios: Vec<f64>,
 }
 
 impl Scored {
     /// What the choice minimises: the mixed world's ratio when scored there, else the DataEnv's seek.
     fn score(&self) -> f64 {
-        self.mixed_ratio
+        self.mixed_ratio()
             .unwrap_or(self.validation.mean.avg_seek_minutes)
+    }
+
+    /// The mixed world's ratio, averaged over the shares it was scored at.
+    fn mixed_ratio(&self) -> Option<f64> {
+        mean_ratio(&self.mixed_ratios)
     }
 }
 
@@ -160,11 +163,10 @@ pub fn run(args: SweepArgs) -> anyhow::Result<()> {
         }
         for ((v, validation), mixed_ratios) in versions.iter().zip(scores).zip(ratios) {
             let step = step_of(v).with_context(|| format!("{label}: version {v}"))?;
-            let mixed_ratio = mean_ratio(&mixed_ratios);
             eprintln!(
                 "sweep: {label} step {step}: validation seek {:.2} min{}",
                 validation.mean.avg_seek_minutes,
-                mixed_ratio.map_or(String::new(), |r| format!(
+                mean_ratio(&mixed_ratios).map_or(String::new(), |r| format!(
                     ", mixed world {r:.3} x the humans"
                 ))
             );
@@ -174,7 +176,6 @@ pub fn run(args: SweepArgs) -> anyhow::Result<()> {
                 flags: flags.clone(),
                 step,
                 validation,
-                mixed_ratio,
                 mixed_ratios,
             });
         }
@@ -226,7 +227,7 @@ pub fn choose(all: &[Scored]) -> BTreeMap<String, Scored> {
 
 /// The table's mixed-world cell: the ratio, or with several shares each one and their mean.
 fn mixed_cell(r: &Scored) -> String {
-    match (r.mixed_ratio, r.mixed_ratios.as_slice()) {
+    match (r.mixed_ratio(), r.mixed_ratios.as_slice()) {
         (None, _) => "-".to_string(),
         (Some(x), [_]) => format!("{x:.3}"),
         (Some(x), each) => {
@@ -281,7 +282,6 @@ mod tests {
             flags: format!("--algo {algo}"),
             step,
             validation: MetricSpread::of(&[m]),
-            mixed_ratio: None,
             mixed_ratios: Vec::new(),
         }
     }
@@ -307,9 +307,9 @@ mod tests {
         );
         // Scored in the mixed world, the ratio decides, whatever the DataEnv says.
         let mut world = all.to_vec();
-        world[0].mixed_ratio = Some(0.6);
-        world[1].mixed_ratio = Some(0.9);
-        world[2].mixed_ratio = Some(0.7);
+        world[0].mixed_ratios = vec![0.6];
+        world[1].mixed_ratios = vec![0.9];
+        world[2].mixed_ratios = vec![0.7];
         let c = choose(&world);
         assert_eq!((c["cac"].label.as_str(), c["cac"].step), ("a", 5000));
         assert!(parse_candidate("no-flags").is_err());
@@ -321,10 +321,8 @@ mod tests {
         // A wins at the small share by crowding at the large one; B is steadier and has the lower mean.
         let mut a = scored("a", "cac", 5000, 12.0);
         a.mixed_ratios = vec![0.5, 1.4];
-        a.mixed_ratio = mean_ratio(&a.mixed_ratios);
         let mut b = scored("b", "cac", 5000, 12.0);
         b.mixed_ratios = vec![0.7, 1.0];
-        b.mixed_ratio = mean_ratio(&b.mixed_ratios);
         let c = choose(&[a.clone(), b]);
         assert_eq!(c["cac"].label, "b");
         assert_eq!(mixed_cell(&a), "0.500 / 1.400 (mean 0.950)");
