@@ -463,7 +463,8 @@ async fn fleet_aware_serving_steers_a_second_vehicle_off_the_first_one_s_move() 
     // Bit-exact by promise: with nobody else around the row is returned as the model gave it.
     assert_eq!(first, anonymous);
     // taxi-1 was told its most likely move (no draw asked for): taxi-2, in the same cell, finds that
-    // move's weight halved against every other move that enters a cell nobody claimed.
+    // move's weight shared (`crowding::share` of one claim) against every other move that enters a cell
+    // nobody claimed.
     let told = (0..10)
         .max_by(|&a, &b| first[a].total_cmp(&first[b]))
         .unwrap();
@@ -471,7 +472,8 @@ async fn fleet_aware_serving_steers_a_second_vehicle_off_the_first_one_s_move() 
     let stay = 8;
     assert_ne!(told, stay, "the untrained tiny model's favourite is a move");
     let ratio = |p: &[f32]| p[told] / p[stay];
-    assert_close(&[ratio(&second)], &[ratio(&first) / 2.0], "halved");
+    let shared = cac_serve::crowding::share(1);
+    assert_close(&[ratio(&second)], &[ratio(&first) * shared], "shared");
     // Anonymous requests are neither discounted by the fleet's claims nor counted in them.
     assert_eq!(ask(None).await, anonymous);
 }

@@ -1,8 +1,12 @@
 //! The fleet's crowding rule, written once: vehicles of one fleet that ask together should not all drive into
-//! the same cell. A move's probability is divided by one plus the number of the fleet's vacant vehicles
+//! the same cell. A move's probability is multiplied by [`share`] of the number of the fleet's vacant vehicles
 //! already in, or already sent to, the cell it enters (STAY and PICKUP enter the vehicle's own cell, where the
 //! vehicle itself does not count), and the row renormalised; the vehicles choose one after another, each
 //! claiming the cell of the move it was given. With no other vehicle around the distribution is unchanged.
+//!
+//! [`POWER`] was chosen on the validation week in the mixed world (docs/results/policy-ablation.md): a
+//! one-over-claims share (power 1) barely spread the robotaxis at a 50 % share, and spreading the claims over
+//! nearby cells (a distance kernel) made it worse.
 //!
 //! The mixed world's fleet-aware rows use it (`cac_train::sim::policies`); the fleet heuristic
 //! (`cac_train::sim::reference::FleetHeuristic`) shares a cell's pickups the same way.
@@ -46,7 +50,17 @@ pub fn targets(city: &City, cell: Cell) -> [Option<Cell>; NUM_ACTIONS] {
     Action::ALL.map(|a| city.enter(cell, a))
 }
 
-/// Divides each action's probability in `row` by one plus the claims on the cell it enters, and renormalises.
+/// How strongly a claim repels: a move into a cell with `n` claims keeps `(1 + n)^-POWER` of its probability,
+/// a penalty of `POWER * ln(1 + n)` on its logit.
+pub const POWER: i32 = 8;
+
+/// The part of its probability a move into a cell with `claims` claims keeps (before renormalising).
+pub fn share(claims: u32) -> f32 {
+    (1.0 + claims as f32).powi(-POWER)
+}
+
+/// Multiplies each action's probability in `row` by the [`share`] of the claims on the cell it enters, and
+/// renormalises.
 /// A row whose mass would vanish (every reachable cell crowded into underflow) is left as it was.
 pub fn discount(row: &mut [f32], targets: &[Option<Cell>; NUM_ACTIONS], claims: &Claims) {
     if targets.iter().flatten().all(|&c| claims.get(c) == 0) {
@@ -56,7 +70,7 @@ pub fn discount(row: &mut [f32], targets: &[Option<Cell>; NUM_ACTIONS], claims: 
     let mut shared = [0f32; NUM_ACTIONS];
     for (a, (&p, t)) in row.iter().zip(targets).enumerate() {
         shared[a] = match t {
-            Some(c) => p / (1 + claims.get(*c)) as f32,
+            Some(c) => p * share(claims.get(*c)),
             None => p,
         };
     }
@@ -83,13 +97,13 @@ mod tests {
         let before = row;
         discount(&mut row, &t, &Claims::default());
         assert_eq!(row, before);
-        // Three vehicles already bound east: E keeps a quarter of its weight, the rest gain.
+        // Three vehicles already bound east: E keeps share(3) of its weight against the others, the rest gain.
         let claims = Claims::of([east, east, east]);
         discount(&mut row, &t, &claims);
         let sum: f32 = row.iter().sum();
         assert!((sum - 1.0).abs() < 1e-6);
         let other = row[Action::W.index()];
-        assert!((row[Action::E.index()] * 4.0 - other).abs() < 1e-6);
+        assert!((row[Action::E.index()] / share(3) - other).abs() < 1e-6);
         // Releasing and claiming move the count.
         let mut claims = claims;
         claims.release(east);

@@ -5,7 +5,9 @@
 //! claims before the move is drawn. A request without a vehicle id is neither discounted nor counted.
 //!
 //! A replica knows only the vehicles it answers: route a fleet's vehicles to one replica (or accept the
-//! partial view). The claims live in memory and start empty after a restart.
+//! partial view). The claims live in memory and start empty after a restart. At most [`MAX_VEHICLES`] vehicles
+//! hold a claim (the vehicle id comes from the request, so a client inventing ids must not grow the map without
+//! bound): past that a new vehicle is still discounted by the others' claims but records none of its own.
 use std::collections::HashMap;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
@@ -19,6 +21,8 @@ pub const CLAIM_TTL: Duration = Duration::from_secs(300);
 /// Expired claims are dropped after this many new ones, or this long after the last sweep.
 const SWEEP_EVERY: u32 = 1024;
 const SWEEP_AFTER: Duration = Duration::from_secs(10);
+/// The most vehicles with a claim at once: a fleet of this size asking every step fits.
+pub const MAX_VEHICLES: usize = 200_000;
 
 #[derive(Default)]
 struct Inner {
@@ -43,12 +47,25 @@ impl Inner {
     }
 }
 
-#[derive(Default)]
 pub struct FleetClaims {
     inner: Mutex<Inner>,
+    max_vehicles: usize,
+}
+
+impl Default for FleetClaims {
+    fn default() -> Self {
+        FleetClaims::with_max_vehicles(MAX_VEHICLES)
+    }
 }
 
 impl FleetClaims {
+    pub fn with_max_vehicles(max_vehicles: usize) -> FleetClaims {
+        FleetClaims {
+            inner: Mutex::default(),
+            max_vehicles,
+        }
+    }
+
     /// Discounts `probs` (the distribution served to `vehicle`, whose moves enter `targets`) by the other
     /// vehicles' claims, lets `choose` pick the move the vehicle is told, and records the vehicle's claim on
     /// the cell that move enters (`here` for a move that enters none). Returns the chosen move's index.
@@ -75,9 +92,11 @@ impl FleetClaims {
         }
         crowding::discount(probs, targets, &inner.claims);
         let action = choose(probs);
-        let cell = targets[action].unwrap_or(here);
-        inner.claims.claim(cell);
-        inner.by_vehicle.insert(vehicle.to_string(), (cell, now));
+        if inner.by_vehicle.len() < self.max_vehicles {
+            let cell = targets[action].unwrap_or(here);
+            inner.claims.claim(cell);
+            inner.by_vehicle.insert(vehicle.to_string(), (cell, now));
+        }
         action
     }
 
@@ -119,9 +138,12 @@ mod tests {
         // A second vehicle: east shared with one claim, the rest with none... but every other move enters
         // `here`, claimed by nobody now that "a" left it.
         let mut b = base;
-        fleet.serve("b", here, &targets, &mut b, argmax);
+        fleet.serve("b", here, &targets, &mut b, |_| Action::E.index());
         let ratio = b[Action::E.index()] / b[Action::N.index()];
-        assert!((ratio - 0.55 / 2.0 / 0.05).abs() < 1e-4, "{ratio}");
+        assert!(
+            (ratio - 0.55 * crowding::share(1) / 0.05).abs() < 1e-4,
+            "{ratio}"
+        );
         // "a" asking again does not compete with its own claim.
         let mut a2 = base;
         fleet.serve("a", here, &targets, &mut a2, |_| Action::N.index());
@@ -131,5 +153,29 @@ mod tests {
         // "b" is bound east (it was told E), "a" now stays here: both cells carry one claim.
         let ratio = c[Action::E.index()] / c[Action::N.index()];
         assert!((ratio - 0.55 / 0.05).abs() < 1e-3, "{ratio}");
+    }
+
+    #[test]
+    fn past_the_vehicle_limit_a_new_vehicle_is_discounted_but_claims_nothing() {
+        let here = Cell { row: 5, col: 5 };
+        let east = Cell { row: 5, col: 6 };
+        let mut targets = [Some(here); NUM_ACTIONS];
+        targets[Action::E.index()] = Some(east);
+        let fleet = FleetClaims::with_max_vehicles(2);
+        let east_move = |_: &[f32; NUM_ACTIONS]| Action::E.index();
+        for v in ["a", "b", "c", "d"] {
+            fleet.serve(v, here, &targets, &mut [0.1; NUM_ACTIONS], east_move);
+        }
+        assert_eq!(fleet.vehicles(), 2);
+        // East carries the two recorded claims: a fifth vehicle is discounted by exactly those.
+        let mut p = [0.1f32; NUM_ACTIONS];
+        fleet.serve("e", here, &targets, &mut p, east_move);
+        let ratio = p[Action::E.index()] / p[Action::N.index()];
+        assert!((ratio - crowding::share(2)).abs() < 1e-6, "{ratio}");
+        // A recorded vehicle asking again still moves its claim.
+        fleet.serve("a", here, &targets, &mut [0.1; NUM_ACTIONS], |_| {
+            Action::N.index()
+        });
+        assert_eq!(fleet.vehicles(), 2);
     }
 }

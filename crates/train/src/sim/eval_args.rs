@@ -46,7 +46,7 @@ pub struct EvalArgs {
     #[arg(long, value_enum, default_value_t = crate::sim::chance::PickupModel::Profile)]
     pub planner_pickup_model: crate::sim::chance::PickupModel,
     /// In the mixed world and the WorldEnv, also score each checkpoint fleet-aware: the robotaxis asking
-    /// together draw one after another under `cac_core::crowding` (not yet what the server does).
+    /// together draw one after another under `cac_core::crowding` (what `cac-server --fleet-aware` serves).
     #[arg(long)]
     pub fleet_aware: bool,
 }
