@@ -66,6 +66,10 @@ pub struct ExportArgs {
     /// Default: csv for a `.csv` file, JSON lines otherwise.
     #[arg(long, value_enum)]
     format: Option<crate::serving::decisions::ExportFormat>,
+    /// Also write the outcomes that occurred in the same window here (same format), each joined to the
+    /// decision it follows (`serving::outcomes::join`).
+    #[arg(long)]
+    outcomes: Option<PathBuf>,
 }
 
 #[derive(clap::Args, Debug)]
@@ -189,9 +193,16 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
                 || chrono::Utc::now().timestamp_millis(),
                 |t| t.timestamp_millis(),
             );
-            let rows = store
-                .decisions_between(args.since.timestamp_millis(), until)
-                .await?;
+            let since = args.since.timestamp_millis();
+            // The join looks back up to its window before the first outcome.
+            let look_back = crate::serving::outcomes::JOIN_WINDOW.as_millis() as i64;
+            let from = if args.outcomes.is_some() {
+                since - look_back
+            } else {
+                since
+            };
+            let all = store.decisions_between(from, until).await?;
+            let first = all.partition_point(|d| d.decided_at_ms < since);
             let format =
                 args.format
                     .unwrap_or(if args.out.extension().is_some_and(|e| e == "csv") {
@@ -199,19 +210,34 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
                     } else {
                         ExportFormat::Jsonl
                     });
-            // Written beside the target and renamed over it: a reader never sees half a file.
-            let dir = args.out.parent().filter(|p| !p.as_os_str().is_empty());
-            let mut tmp =
-                tempfile::NamedTempFile::new_in(dir.unwrap_or(std::path::Path::new(".")))?;
-            let n = export(&rows, format, tmp.as_file_mut())?;
-            tmp.persist(&args.out)?;
+            let n = write_atomically(&args.out, |f| export(&all[first..], format, f))?;
             tracing::info!(rows = n, out = %args.out.display(), ?format, "decisions exported");
+            if let Some(path) = &args.outcomes {
+                use crate::serving::outcomes;
+                let reported = store.outcomes_between(since, until).await?;
+                let joined = outcomes::join(&all, &reported);
+                let n = write_atomically(path, |f| outcomes::export(&joined, format, f))?;
+                let unjoined = joined.iter().filter(|j| j.joined_by == "none").count();
+                tracing::info!(rows = n, unjoined, out = %path.display(), "outcomes exported");
+            }
             store.close().await;
             Ok(())
         }
         Some(Command::Serve(config)) => serve(*config).await,
         None => serve(cli.serve).await,
     }
+}
+
+/// Writes a file beside `path` and renames it over `path`: a reader never sees half a file.
+fn write_atomically<T>(
+    path: &std::path::Path,
+    write: impl FnOnce(&mut std::fs::File) -> anyhow::Result<T>,
+) -> anyhow::Result<T> {
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty());
+    let mut tmp = tempfile::NamedTempFile::new_in(dir.unwrap_or(std::path::Path::new(".")))?;
+    let out = write(tmp.as_file_mut())?;
+    tmp.persist(path)?;
+    Ok(out)
 }
 
 async fn serve(config: ServeConfig) -> anyhow::Result<()> {

@@ -15,6 +15,7 @@ use utoipa::{Modify, OpenApi};
 use crate::control::{admin, console};
 use crate::features::bounds::{MAX_SPEED_KMH, MAX_WAIT_MINUTES};
 use crate::serving::core::PolicyCore;
+use crate::serving::outcomes::{MAX_FARE, MAX_ID_BYTES};
 use crate::transport::api::RouteTable;
 use crate::transport::http;
 use cac_core::city::City;
@@ -52,6 +53,7 @@ impl Modify for BearerAuth {
         http::action,
         http::actions,
         http::traffic,
+        http::outcomes,
         admin::list,
         admin::load,
         admin::rollback,
@@ -71,7 +73,7 @@ impl Modify for BearerAuth {
     modifiers(&BearerAuth),
     tags(
         (name = "policy", description = "Action distributions for vehicle states"),
-        (name = "traffic", description = "Live traffic ingest"),
+        (name = "traffic", description = "Live traffic ingest and the outcomes of served decisions"),
         (name = "operations", description = "Health, readiness, metrics"),
         (name = "admin", description = "Model management and the operator console's data (admin listener, bearer token)")
     )
@@ -119,9 +121,21 @@ pub fn spec_for(city: &City, max_states: usize, max_observations: usize) -> Valu
             "per slot; at most 50 x the cell's historical p99 (422 above it)",
         );
     }
+    let outcome = &mut schemas["OutcomeReport"]["properties"];
+    for (name, max) in [("row", city.rows), ("col", city.cols)] {
+        outcome[name] = json!({ "type": ["integer", "null"], "format": "int64", "minimum": 0, "maximum": max - 1 });
+    }
+    outcome["fare"] = json!({ "type": ["number", "null"], "format": "double", "minimum": 0.0,
+        "maximum": MAX_FARE, "description": "a pickup's fare (422 on another kind)" });
+    for name in ["vehicle_id", "request_id"] {
+        outcome[name]["minLength"] = json!(1);
+        // The server counts bytes: a shorter id of wide characters may still be refused (422).
+        outcome[name]["maxLength"] = json!(MAX_ID_BYTES);
+    }
     for (schema, field, max) in [
         ("ActionsRequest", "states", max_states),
         ("TrafficBatch", "observations", max_observations),
+        ("OutcomeBatch", "outcomes", max_observations),
     ] {
         let p = &mut schemas[schema]["properties"][field];
         p["minItems"] = json!(1);

@@ -203,6 +203,11 @@ pub fn traffic_ingested(accepted: u32, ignored: u32) {
         .increment(ignored as u64);
 }
 
+pub fn outcomes_reported(accepted: usize, expired: u32) {
+    counter!("cac_outcomes_total", "result" => "accepted").increment(accepted as u64);
+    counter!("cac_outcomes_total", "result" => "ignored_expired").increment(expired as u64);
+}
+
 pub fn snapshot_refreshed(profile_entries: usize, live_entries: usize) {
     gauge!("cac_traffic_snapshot_profile_entries").set(profile_entries as f64);
     gauge!("cac_traffic_snapshot_live_entries").set(live_entries as f64);

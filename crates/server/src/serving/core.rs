@@ -22,6 +22,8 @@ use crate::serving::inference::{ActiveModel, Inferred, StateInput};
 pub use crate::serving::ingest::ObservationInput;
 use crate::serving::ingest::{self, IngestGate, IngestPermit};
 use crate::serving::models::ModelRegistry;
+use crate::serving::outcomes;
+pub use crate::serving::outcomes::{OutcomeInput, OutcomeReceipt};
 use crate::store::decisions::{DecisionRow, ShadowRow};
 use crate::store::IngestOutcome;
 use cac_core::action::{Action, NUM_ACTIONS};
@@ -601,6 +603,37 @@ impl PolicyCore {
         metrics::traffic_ingested(outcome.accepted, outcome.ignored_older + expired);
         self.traffic.poke();
         Ok(outcome)
+    }
+
+    /// Stores outcomes of an authenticated request, after the gate ([`IngestGate::admit_outcomes`]) and
+    /// validation against the active model's city ([`outcomes::validate`]). Refused while the decision log
+    /// is off: an outcome is kept only to be joined to the decision it follows.
+    pub async fn report_outcomes(
+        &self,
+        permit: IngestPermit,
+        reported: &[OutcomeInput],
+    ) -> Result<OutcomeReceipt, ServeError> {
+        let log = self.decisions.as_ref().ok_or_else(|| {
+            ServeError::Forbidden(
+                "outcomes are joined to the decision log, which is off on this server (--no-decision-log)"
+                    .into(),
+            )
+        })?;
+        self.ingest.admit_outcomes(&permit, reported.len())?;
+        let city = &self.active_model().city;
+        let (rows, expired) = outcomes::validate(city, reported, Utc::now(), log.retention())?;
+        if !rows.is_empty() {
+            self.traffic
+                .store()
+                .insert_outcomes(&rows)
+                .await
+                .map_err(|e| ServeError::Unavailable(e.to_string()))?;
+        }
+        metrics::outcomes_reported(rows.len(), expired);
+        Ok(OutcomeReceipt {
+            accepted: rows.len() as u32,
+            ignored_expired: expired,
+        })
     }
 
     /// Ready when a model serves, the inference thread runs and the server is not draining; degraded

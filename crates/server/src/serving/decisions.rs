@@ -32,6 +32,7 @@ pub const WRITER_THREAD: &str = "cac-decisions";
 #[derive(Clone)]
 pub struct DecisionLog {
     tx: mpsc::Sender<DecisionRow>,
+    retention: Duration,
 }
 
 impl DecisionLog {
@@ -58,7 +59,12 @@ impl DecisionLog {
         let task = tokio::spawn(async move {
             let _ = finished.await;
         });
-        (DecisionLog { tx }, task)
+        (DecisionLog { tx, retention }, task)
+    }
+
+    /// How long decisions (and the outcomes that follow them) are kept.
+    pub fn retention(&self) -> Duration {
+        self.retention
     }
 
     /// Queues one record, or drops and counts it when the queue is full.
@@ -113,6 +119,10 @@ fn write_batches(
                 }
                 Ok(_) => {}
                 Err(e) => tracing::warn!(error = %e, "cannot delete old decisions"),
+            }
+            // Outcomes are kept exactly as long as the decisions they follow.
+            if let Err(e) = rt.block_on(store.expire_outcomes(before)) {
+                tracing::warn!(error = %e, "cannot delete old outcomes");
             }
         }
         if !drain(&mut appender, &mut rx, &mut batch) {

@@ -34,21 +34,26 @@ pub struct ObservationInput {
 #[derive(Debug)]
 pub struct IngestPermit(());
 
-/// Who may ingest and how fast.
+/// Who may ingest and how fast. Traffic observations and outcomes (`serving::outcomes`) share the
+/// credential and the batch limit, each with a token bucket of its own, so one cannot starve the other.
 pub struct IngestGate {
     credential: Option<Credential>,
-    limiter: DefaultDirectRateLimiter,
+    observations: DefaultDirectRateLimiter,
+    outcomes: DefaultDirectRateLimiter,
     max_batch: usize,
 }
 
 impl IngestGate {
-    /// `rate` observations per second, in bursts of up to one full batch of `max_batch`.
+    /// `rate` observations (and as many outcomes) per second, in bursts of up to one full batch of
+    /// `max_batch`.
     pub fn new(secret: Option<&Secret>, rate: u32, max_batch: usize) -> IngestGate {
         let per_second = NonZeroU32::new(rate.max(1)).unwrap();
         let burst = NonZeroU32::new(max_batch.clamp(1, u32::MAX as usize) as u32).unwrap();
+        let bucket = || RateLimiter::direct(Quota::per_second(per_second).allow_burst(burst));
         IngestGate {
             credential: secret.map(Credential::new),
-            limiter: RateLimiter::direct(Quota::per_second(per_second).allow_burst(burst)),
+            observations: bucket(),
+            outcomes: bucket(),
             max_batch,
         }
     }
@@ -76,23 +81,37 @@ impl IngestGate {
     /// Admits a batch of `n` observations of an authenticated request, or says why not: empty, too large,
     /// or over the rate.
     pub fn admit(&self, _: &IngestPermit, n: usize) -> Result<(), ServeError> {
+        self.admit_on(&self.observations, "observations", n)
+    }
+
+    /// [`IngestGate::admit`] for a batch of `n` outcomes, on the outcomes' own bucket.
+    pub fn admit_outcomes(&self, _: &IngestPermit, n: usize) -> Result<(), ServeError> {
+        self.admit_on(&self.outcomes, "outcomes", n)
+    }
+
+    fn admit_on(
+        &self,
+        bucket: &DefaultDirectRateLimiter,
+        field: &str,
+        n: usize,
+    ) -> Result<(), ServeError> {
         if n == 0 {
             return Err(ServeError::bad(
-                "observations",
-                "at least one observation is required",
+                field,
+                format!("at least one entry of {field} is required"),
             ));
         }
         if n > self.max_batch {
             return Err(ServeError::TooLarge {
-                field: "observations".into(),
+                field: field.into(),
                 message: format!(
-                    "{n} observations in one request; the limit is {}",
+                    "{n} {field} in one request; the limit is {}",
                     self.max_batch
                 ),
             });
         }
         let cells = NonZeroU32::new(n as u32).expect("n > 0");
-        match self.limiter.check_n(cells) {
+        match bucket.check_n(cells) {
             Ok(Ok(())) => Ok(()),
             _ => Err(ServeError::RateLimited("ingest")),
         }
@@ -224,6 +243,12 @@ mod tests {
         assert!(gate.admit(&permit, 5).is_ok());
         assert!(matches!(
             gate.admit(&permit, 5),
+            Err(ServeError::RateLimited(_))
+        ));
+        // Outcomes have a bucket of their own: full observations leave them their burst.
+        assert!(gate.admit_outcomes(&permit, 5).is_ok());
+        assert!(matches!(
+            gate.admit_outcomes(&permit, 1),
             Err(ServeError::RateLimited(_))
         ));
     }

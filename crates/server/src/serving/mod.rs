@@ -8,3 +8,4 @@ pub mod fleet_claims;
 pub mod inference;
 pub mod ingest;
 pub mod models;
+pub mod outcomes;

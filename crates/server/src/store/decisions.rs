@@ -377,7 +377,7 @@ impl Store {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     pub fn row(at: i64, request: &str, vehicle: Option<&str>) -> DecisionRow {

@@ -5,6 +5,7 @@
 pub mod decisions;
 pub mod fleet;
 pub mod import;
+pub mod outcomes;
 mod queries;
 
 use std::str::FromStr;

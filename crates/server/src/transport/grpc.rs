@@ -14,7 +14,10 @@ use tonic::{Code, Request, Response, Status, Streaming};
 use crate::ops::metrics;
 use crate::ops::shutdown;
 use crate::proto as pb;
-use crate::serving::core::{Decision, ObservationInput, PolicyCore, ServeError, StateQuery};
+use crate::serving::core::{
+    Decision, ObservationInput, OutcomeInput, PolicyCore, ServeError, StateQuery,
+};
+use crate::serving::outcomes::OutcomeKind;
 
 /// Messages of one stream in progress at once (their replies still leave in order).
 pub const STREAM_PIPELINE: usize = 16;
@@ -137,6 +140,36 @@ pub fn observations_of(
         .collect()
 }
 
+pub fn outcomes_of(req: &pb::ReportOutcomesRequest) -> Result<Vec<OutcomeInput>, ServeError> {
+    req.outcomes
+        .iter()
+        .enumerate()
+        .map(|(i, o)| {
+            let at = |f: &str| format!("outcomes[{i}].{f}");
+            let kind = OutcomeKind::of_proto(o.kind)
+                .ok_or_else(|| ServeError::bad(at("kind"), "kind must be set"))?;
+            let occurred_at = crate::serving::core::time_of_unix(
+                &at("occurred_unix_seconds"),
+                o.occurred_unix_seconds,
+            )?;
+            let cell = match (o.row, o.col) {
+                (Some(r), Some(c)) => Some((r as i64, c as i64)),
+                (None, None) => None,
+                (None, Some(_)) => return Err(ServeError::bad(at("row"), "col without row")),
+                (Some(_), None) => return Err(ServeError::bad(at("col"), "row without col")),
+            };
+            Ok(OutcomeInput {
+                vehicle_id: o.vehicle_id.clone(),
+                kind,
+                occurred_at,
+                cell,
+                fare: o.fare,
+                request_id: o.request_id.clone(),
+            })
+        })
+        .collect()
+}
+
 async fn one(core: &PolicyCore, m: &pb::ActionRequest) -> Result<Decision, ServeError> {
     core.decide(&query_of(m)?, &m.request_id).await
 }
@@ -243,6 +276,31 @@ impl pb::policy_service_server::PolicyService for PolicyGrpc {
             })
         })
         .map_err(|e| status_of(&e))
+    }
+
+    async fn report_outcomes(
+        &self,
+        request: Request<pb::ReportOutcomesRequest>,
+    ) -> Result<Response<pb::ReportOutcomesResponse>, Status> {
+        let authorization = request
+            .metadata()
+            .get("authorization")
+            .and_then(|v| v.to_str().ok())
+            .map(str::to_string);
+        let permit = self
+            .core
+            .authenticate_ingest(authorization.as_deref())
+            .map_err(|e| status_of(&e))?;
+        let inputs = outcomes_of(request.get_ref()).map_err(|e| status_of(&e))?;
+        let receipt = self
+            .core
+            .report_outcomes(permit, &inputs)
+            .await
+            .map_err(|e| status_of(&e))?;
+        Ok(Response::new(pb::ReportOutcomesResponse {
+            accepted: receipt.accepted,
+            ignored_expired: receipt.ignored_expired,
+        }))
     }
 }
 

@@ -12,8 +12,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::ops::metrics;
 use crate::serving::core::{
-    Decision, ObservationInput, PolicyCore, Readiness, ServeError, StateQuery,
+    Decision, ObservationInput, OutcomeInput, OutcomeReceipt, PolicyCore, Readiness, ServeError,
+    StateQuery,
 };
+use crate::serving::outcomes::OutcomeKind;
 use crate::store::IngestOutcome;
 use crate::transport::api::{ApiError, ErrorBody, RouteTable};
 
@@ -131,6 +133,56 @@ impl TrafficBatch {
                         .event_time
                         .to_utc(&format!("observations[{i}].event_time"))?,
                     values: [o.demand, o.volume, o.speed_kmh, o.wait_minutes],
+                })
+            })
+            .collect()
+    }
+}
+
+/// What followed a served decision.
+#[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct OutcomeReport {
+    pub vehicle_id: String,
+    pub kind: OutcomeKind,
+    /// When it happened (RFC 3339 or unix seconds).
+    pub occurred_at: Timestamp,
+    /// The grid cell where it happened (both or neither; a pickup needs it).
+    pub row: Option<i64>,
+    pub col: Option<i64>,
+    /// A pickup's fare.
+    pub fare: Option<f64>,
+    /// The `x-request-id` of the decision it follows (`/v1/action` answers it), when kept; else the
+    /// vehicle's newest decision before `occurred_at` is meant.
+    pub request_id: Option<String>,
+}
+
+#[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct OutcomeBatch {
+    pub outcomes: Vec<OutcomeReport>,
+}
+
+impl OutcomeBatch {
+    pub fn to_inputs(&self) -> Result<Vec<OutcomeInput>, ServeError> {
+        self.outcomes
+            .iter()
+            .enumerate()
+            .map(|(i, o)| {
+                let at = |f: &str| format!("outcomes[{i}].{f}");
+                let cell = match (o.row, o.col) {
+                    (Some(r), Some(c)) => Some((r, c)),
+                    (None, None) => None,
+                    (None, Some(_)) => return Err(ServeError::bad(at("row"), "col without row")),
+                    (Some(_), None) => return Err(ServeError::bad(at("col"), "row without col")),
+                };
+                Ok(OutcomeInput {
+                    vehicle_id: o.vehicle_id.clone(),
+                    kind: o.kind,
+                    occurred_at: o.occurred_at.to_utc(&at("occurred_at"))?,
+                    cell,
+                    fare: o.fare,
+                    request_id: o.request_id.clone(),
                 })
             })
             .collect()
@@ -265,6 +317,30 @@ pub async fn traffic(
     Ok(Json(core.ingest(permit, &inputs).await?))
 }
 
+/// Outcomes of served decisions: a pickup (cell, fare), a seek abandoned, a shift ended; kept with the
+/// decision log's retention and joined to decisions by `cac-server decisions export --outcomes`. Needs
+/// `Authorization: Bearer $CAC_INGEST_TOKEN`; refused (403) without an ingest token or a decision log.
+#[utoipa::path(post, path = "/v1/outcomes", tag = "traffic", request_body = OutcomeBatch,
+    security(("ingest" = [])), responses(
+    (status = 200, body = OutcomeReceipt),
+    (status = 400, body = ErrorBody), (status = 401, body = ErrorBody, description = "missing or invalid token"),
+    (status = 403, body = ErrorBody, description = "ingestion or the decision log disabled"), (status = 413, body = ErrorBody),
+    (status = 415, body = ErrorBody), (status = 422, body = ErrorBody, description = "invalid field or value out of its bounds"),
+    (status = 429, body = ErrorBody, description = "outcome rate limit; Retry-After"), (status = 503, body = ErrorBody)))]
+pub async fn outcomes(
+    State(core): State<Arc<PolicyCore>>,
+    headers: HeaderMap,
+    body: Result<Json<OutcomeBatch>, JsonRejection>,
+) -> Result<Json<OutcomeReceipt>, ApiError> {
+    let authorization = headers
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok());
+    let permit = core.authenticate_ingest(authorization)?;
+    let Json(req) = body?;
+    let inputs = req.to_inputs()?;
+    Ok(Json(core.report_outcomes(permit, &inputs).await?))
+}
+
 /// A router that remembers which (method, path) it serves, so the OpenAPI test can compare.
 /// Every public route but `/openapi.json` (the server assembly adds that one: `openapi`).
 pub fn routes() -> RouteTable<Arc<PolicyCore>> {
@@ -275,6 +351,7 @@ pub fn routes() -> RouteTable<Arc<PolicyCore>> {
         .add("post", "/v1/action", post(action))
         .add("post", "/v1/actions", post(actions))
         .add("post", "/v1/traffic", post(traffic))
+        .add("post", "/v1/outcomes", post(outcomes))
 }
 
 #[cfg(test)]

@@ -1,0 +1,392 @@
+//! Outcomes: what followed a served decision, as a vehicle or its dispatcher reports it (a pickup, with where
+//! and the fare; a seek abandoned; a shift ended). They come in under the ingest credential, its batch limit
+//! and a rate bucket of their own ([`crate::serving::ingest::IngestGate`]), are kept beside the decision log
+//! for its retention, and are joined to decisions when exported ([`join`]): to the decision whose request the
+//! report names, else to the vehicle's newest decision at most [`JOIN_WINDOW`] before the outcome.
+use std::time::Duration;
+
+use chrono::{DateTime, Utc};
+
+use crate::serving::error::ServeError;
+use crate::serving::ingest::MAX_FUTURE_SKEW;
+use crate::store::decisions::DecisionRow;
+use crate::store::outcomes::OutcomeRow;
+use cac_core::city::City;
+
+/// The longest vehicle or request id accepted.
+pub const MAX_ID_BYTES: usize = 128;
+/// The highest fare accepted (a currency unit; far above any city's longest ride).
+pub const MAX_FARE: f64 = 10_000.0;
+/// How far back an outcome without a request id looks for its vehicle's decision: a vehicle that seeks asks
+/// every step (5 minutes), so an older decision is not the one that led to it.
+pub const JOIN_WINDOW: Duration = Duration::from_secs(30 * 60);
+
+/// What happened.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, utoipa::ToSchema,
+)]
+#[serde(rename_all = "snake_case")]
+pub enum OutcomeKind {
+    /// A passenger boarded (at `row`, `col`; `fare` when known).
+    Pickup,
+    /// The vehicle stopped seeking without a passenger.
+    Abandoned,
+    /// The driver's shift ended while seeking.
+    ShiftEnded,
+}
+
+impl OutcomeKind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            OutcomeKind::Pickup => "pickup",
+            OutcomeKind::Abandoned => "abandoned",
+            OutcomeKind::ShiftEnded => "shift_ended",
+        }
+    }
+
+    /// The kind a protobuf enum value names (`0` is unspecified and refused).
+    pub fn of_proto(v: i32) -> Option<OutcomeKind> {
+        match v {
+            1 => Some(OutcomeKind::Pickup),
+            2 => Some(OutcomeKind::Abandoned),
+            3 => Some(OutcomeKind::ShiftEnded),
+            _ => None,
+        }
+    }
+}
+
+/// One outcome as the adapters decode it (the time already parsed).
+#[derive(Debug, Clone)]
+pub struct OutcomeInput {
+    pub vehicle_id: String,
+    pub kind: OutcomeKind,
+    pub occurred_at: DateTime<Utc>,
+    /// The grid cell where it happened: required for a pickup.
+    pub cell: Option<(i64, i64)>,
+    pub fare: Option<f64>,
+    /// The `request_id` of the decision it follows, when kept.
+    pub request_id: Option<String>,
+}
+
+/// What a report of outcomes did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, utoipa::ToSchema)]
+pub struct OutcomeReceipt {
+    pub accepted: u32,
+    /// Outcomes older than the decision log's retention: their decisions are gone.
+    pub ignored_expired: u32,
+}
+
+/// The rows of a batch, or the first field that is wrong. Outcomes older than `retention` are dropped
+/// (their decisions are gone) and counted in the second value.
+pub fn validate(
+    city: &City,
+    outcomes: &[OutcomeInput],
+    now: DateTime<Utc>,
+    retention: Duration,
+) -> Result<(Vec<OutcomeRow>, u32), ServeError> {
+    let latest_ok = now + MAX_FUTURE_SKEW;
+    let oldest_kept = now - retention;
+    let mut rows = Vec::with_capacity(outcomes.len());
+    let mut expired = 0;
+    for (i, o) in outcomes.iter().enumerate() {
+        let at = |f: &str| format!("outcomes[{i}].{f}");
+        let id_ok = |v: &str| !v.is_empty() && v.len() <= MAX_ID_BYTES;
+        if !id_ok(&o.vehicle_id) {
+            return Err(ServeError::bad(
+                at("vehicle_id"),
+                format!("a vehicle id has 1 to {MAX_ID_BYTES} bytes"),
+            ));
+        }
+        if o.request_id.as_deref().is_some_and(|r| !id_ok(r)) {
+            return Err(ServeError::bad(
+                at("request_id"),
+                format!("a request id has 1 to {MAX_ID_BYTES} bytes"),
+            ));
+        }
+        if o.occurred_at > latest_ok {
+            return Err(ServeError::bad(
+                at("occurred_at"),
+                format!(
+                    "{} lies more than {} s ahead of the server clock",
+                    o.occurred_at.to_rfc3339(),
+                    MAX_FUTURE_SKEW.as_secs()
+                ),
+            ));
+        }
+        let cell = match o.cell {
+            Some((row, col)) => {
+                if row < 0 || row >= city.rows as i64 || col < 0 || col >= city.cols as i64 {
+                    return Err(ServeError::bad(
+                        at("row"),
+                        format!(
+                            "cell ({row}, {col}) outside the {} x {} grid",
+                            city.rows, city.cols
+                        ),
+                    ));
+                }
+                Some(row as u32 * city.cols + col as u32)
+            }
+            None if o.kind == OutcomeKind::Pickup => {
+                return Err(ServeError::bad(
+                    at("row"),
+                    "a pickup names the cell where it happened (row and col)",
+                ));
+            }
+            None => None,
+        };
+        if let Some(fare) = o.fare {
+            if o.kind != OutcomeKind::Pickup {
+                return Err(ServeError::bad(at("fare"), "only a pickup has a fare"));
+            }
+            if !(0.0..=MAX_FARE).contains(&fare) {
+                return Err(ServeError::bad(
+                    at("fare"),
+                    format!("a fare lies in 0 ..= {MAX_FARE}"),
+                ));
+            }
+        }
+        if o.occurred_at < oldest_kept {
+            expired += 1;
+            continue;
+        }
+        rows.push(OutcomeRow {
+            reported_at_ms: now.timestamp_millis(),
+            occurred_at_ms: o.occurred_at.timestamp_millis(),
+            vehicle_id: o.vehicle_id.clone(),
+            kind: o.kind.as_str().into(),
+            request_id: o.request_id.clone(),
+            cell,
+            fare: o.fare,
+        });
+    }
+    Ok((rows, expired))
+}
+
+/// An outcome with the decision it follows, as `cac-server decisions export --outcomes` writes it.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct JoinedOutcome {
+    pub occurred_at_ms: i64,
+    pub reported_at_ms: i64,
+    pub vehicle_id: String,
+    pub kind: String,
+    pub cell: Option<u32>,
+    pub fare: Option<f64>,
+    pub request_id: Option<String>,
+    /// How the decision was found: `request_id`, `vehicle_time`, or `none` (no decision of the vehicle in
+    /// the window, or the named request is not in the log).
+    pub joined_by: &'static str,
+    pub decision_request_id: Option<String>,
+    pub decision_state_index: Option<u32>,
+    pub decision_at_ms: Option<i64>,
+    /// Minutes from the decision to the outcome.
+    pub minutes_after_decision: Option<f64>,
+}
+
+/// Joins each outcome to the decision it follows. `decisions` must be in time order (as
+/// [`crate::store::Store::decisions_between`] returns them) and reach [`JOIN_WINDOW`] before the first
+/// outcome. A named request joins its state of the same vehicle (a batch of one state: that state); without a
+/// name, the vehicle's newest decision at or before the outcome and at most [`JOIN_WINDOW`] older.
+pub fn join(decisions: &[DecisionRow], outcomes: &[OutcomeRow]) -> Vec<JoinedOutcome> {
+    use std::collections::HashMap;
+    let mut by_vehicle: HashMap<&str, Vec<&DecisionRow>> = HashMap::new();
+    let mut by_request: HashMap<&str, Vec<&DecisionRow>> = HashMap::new();
+    for d in decisions {
+        if let Some(v) = d.vehicle_id.as_deref() {
+            by_vehicle.entry(v).or_default().push(d);
+        }
+        by_request.entry(d.request_id.as_str()).or_default().push(d);
+    }
+    let window = JOIN_WINDOW.as_millis() as i64;
+    outcomes
+        .iter()
+        .map(|o| {
+            let named = o.request_id.as_deref().and_then(|r| {
+                let states = by_request.get(r)?;
+                let own = states
+                    .iter()
+                    .find(|d| d.vehicle_id.as_deref() == Some(o.vehicle_id.as_str()));
+                own.or((states.len() == 1).then(|| &states[0])).copied()
+            });
+            let by_time = || {
+                let mine = by_vehicle.get(o.vehicle_id.as_str())?;
+                let upto = mine.partition_point(|d| d.decided_at_ms <= o.occurred_at_ms);
+                let d = *mine.get(upto.checked_sub(1)?)?;
+                (o.occurred_at_ms - d.decided_at_ms <= window).then_some(d)
+            };
+            let (joined_by, d) = match named {
+                Some(d) => ("request_id", Some(d)),
+                None if o.request_id.is_some() => ("none", None),
+                None => match by_time() {
+                    Some(d) => ("vehicle_time", Some(d)),
+                    None => ("none", None),
+                },
+            };
+            JoinedOutcome {
+                occurred_at_ms: o.occurred_at_ms,
+                reported_at_ms: o.reported_at_ms,
+                vehicle_id: o.vehicle_id.clone(),
+                kind: o.kind.clone(),
+                cell: o.cell,
+                fare: o.fare,
+                request_id: o.request_id.clone(),
+                joined_by,
+                decision_request_id: d.map(|d| d.request_id.clone()),
+                decision_state_index: d.map(|d| d.state_index),
+                decision_at_ms: d.map(|d| d.decided_at_ms),
+                minutes_after_decision: d
+                    .map(|d| (o.occurred_at_ms - d.decided_at_ms) as f64 / 60_000.0),
+            }
+        })
+        .collect()
+}
+
+/// Writes joined outcomes in `format` (CSV: one column per field, empty for none); returns how many.
+pub fn export(
+    rows: &[JoinedOutcome],
+    format: crate::serving::decisions::ExportFormat,
+    out: impl std::io::Write,
+) -> anyhow::Result<usize> {
+    use crate::serving::decisions::ExportFormat;
+    match format {
+        ExportFormat::Jsonl => {
+            let mut out = std::io::BufWriter::new(out);
+            for r in rows {
+                serde_json::to_writer(&mut out, r)?;
+                std::io::Write::write_all(&mut out, b"\n")?;
+            }
+            std::io::Write::flush(&mut out)?;
+        }
+        ExportFormat::Csv => {
+            let mut w = csv::Writer::from_writer(out);
+            for r in rows {
+                w.serialize(r)?;
+            }
+            w.flush()?;
+        }
+    }
+    Ok(rows.len())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cac_core::city::fixtures::tiny_city;
+
+    fn input(kind: OutcomeKind, dt_secs: i64) -> OutcomeInput {
+        OutcomeInput {
+            vehicle_id: "v1".into(),
+            kind,
+            occurred_at: Utc::now() + chrono::Duration::seconds(dt_secs),
+            cell: Some((1, 2)),
+            fare: None,
+            request_id: None,
+        }
+    }
+
+    #[test]
+    fn a_pickup_needs_its_cell_only_a_pickup_has_a_fare_and_old_outcomes_are_dropped() {
+        let city = tiny_city();
+        let week = Duration::from_secs(7 * 86_400);
+        let check = |o: OutcomeInput| validate(&city, &[o], Utc::now(), week);
+        let (rows, expired) = check(OutcomeInput {
+            fare: Some(23.5),
+            ..input(OutcomeKind::Pickup, -60)
+        })
+        .unwrap();
+        assert_eq!((rows.len(), expired), (1, 0));
+        assert_eq!(rows[0].cell, Some(city.cols + 2));
+        assert_eq!(rows[0].kind, "pickup");
+        let no_cell = OutcomeInput {
+            cell: None,
+            ..input(OutcomeKind::Pickup, 0)
+        };
+        assert_eq!(check(no_cell).unwrap_err().field(), Some("outcomes[0].row"));
+        let fare = OutcomeInput {
+            fare: Some(3.0),
+            ..input(OutcomeKind::Abandoned, 0)
+        };
+        assert_eq!(check(fare).unwrap_err().field(), Some("outcomes[0].fare"));
+        let outside = OutcomeInput {
+            cell: Some((0, city.cols as i64)),
+            ..input(OutcomeKind::ShiftEnded, 0)
+        };
+        assert_eq!(check(outside).unwrap_err().field(), Some("outcomes[0].row"));
+        let future = input(OutcomeKind::Abandoned, 120);
+        assert_eq!(
+            check(future).unwrap_err().field(),
+            Some("outcomes[0].occurred_at")
+        );
+        let long_id = OutcomeInput {
+            vehicle_id: "x".repeat(MAX_ID_BYTES + 1),
+            ..input(OutcomeKind::Abandoned, 0)
+        };
+        assert_eq!(
+            check(long_id).unwrap_err().field(),
+            Some("outcomes[0].vehicle_id")
+        );
+        let (rows, expired) = check(input(OutcomeKind::Abandoned, -8 * 86_400)).unwrap();
+        assert_eq!((rows.len(), expired), (0, 1));
+    }
+
+    fn decision(at: i64, request: &str, index: u32, vehicle: &str) -> DecisionRow {
+        let mut d = crate::store::decisions::tests::row(at, request, Some(vehicle));
+        d.state_index = index;
+        d
+    }
+
+    fn outcome(at: i64, vehicle: &str, request: Option<&str>) -> OutcomeRow {
+        OutcomeRow {
+            reported_at_ms: at + 1000,
+            occurred_at_ms: at,
+            vehicle_id: vehicle.into(),
+            kind: "pickup".into(),
+            request_id: request.map(str::to_string),
+            cell: Some(7),
+            fare: Some(20.0),
+        }
+    }
+
+    #[test]
+    fn an_outcome_joins_its_named_request_else_the_vehicle_s_newest_decision_in_the_window() {
+        let min = 60_000;
+        let log = [
+            decision(0, "r1", 0, "a"),
+            decision(0, "r1", 1, "b"),
+            decision(5 * min, "r2", 0, "a"),
+            decision(10 * min, "r3", 0, "a"),
+        ];
+        let joined = join(
+            &log,
+            &[
+                // Named: the state of the same vehicle in a batch of two.
+                outcome(12 * min, "b", Some("r1")),
+                // Unnamed: the newest of a's decisions at or before 7 minutes is r2.
+                outcome(7 * min, "a", None),
+                // Too long after b's only decision.
+                outcome(45 * min, "b", None),
+                // A named request the log does not hold is not guessed at.
+                outcome(11 * min, "a", Some("gone")),
+            ],
+        );
+        let got: Vec<_> = joined
+            .iter()
+            .map(|j| {
+                (
+                    j.joined_by,
+                    j.decision_request_id.as_deref(),
+                    j.decision_state_index,
+                )
+            })
+            .collect();
+        assert_eq!(
+            got,
+            [
+                ("request_id", Some("r1"), Some(1)),
+                ("vehicle_time", Some("r2"), Some(0)),
+                ("none", None, None),
+                ("none", None, None),
+            ]
+        );
+        assert_eq!(joined[1].minutes_after_decision, Some(2.0));
+    }
+}
