@@ -250,6 +250,20 @@ pub fn csv_header() -> Vec<String> {
     h
 }
 
+/// One JSON object per row and line (what `ExportFormat::Jsonl` writes).
+pub fn write_jsonl<T: serde::Serialize>(
+    rows: &[T],
+    out: impl std::io::Write,
+) -> anyhow::Result<()> {
+    let mut out = std::io::BufWriter::new(out);
+    for r in rows {
+        serde_json::to_writer(&mut out, r)?;
+        std::io::Write::write_all(&mut out, b"\n")?;
+    }
+    std::io::Write::flush(&mut out)?;
+    Ok(())
+}
+
 /// Writes `rows` in `format`; returns how many.
 pub fn export(
     rows: &[DecisionRow],
@@ -257,14 +271,7 @@ pub fn export(
     out: impl std::io::Write,
 ) -> anyhow::Result<usize> {
     match format {
-        ExportFormat::Jsonl => {
-            let mut out = std::io::BufWriter::new(out);
-            for r in rows {
-                serde_json::to_writer(&mut out, r)?;
-                std::io::Write::write_all(&mut out, b"\n")?;
-            }
-            std::io::Write::flush(&mut out)?;
-        }
+        ExportFormat::Jsonl => write_jsonl(rows, out)?,
         ExportFormat::Csv => {
             let mut w = csv::Writer::from_writer(out);
             w.write_record(csv_header())?;

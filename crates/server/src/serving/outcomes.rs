@@ -61,8 +61,9 @@ pub struct OutcomeInput {
     pub vehicle_id: String,
     pub kind: OutcomeKind,
     pub occurred_at: DateTime<Utc>,
-    /// The grid cell where it happened: required for a pickup.
-    pub cell: Option<(i64, i64)>,
+    /// The grid cell where it happened (both or neither): required for a pickup.
+    pub row: Option<i64>,
+    pub col: Option<i64>,
     pub fare: Option<f64>,
     /// The `request_id` of the decision it follows, when kept.
     pub request_id: Option<String>,
@@ -113,8 +114,10 @@ pub fn validate(
                 ),
             ));
         }
-        let cell = match o.cell {
-            Some((row, col)) => {
+        let cell = match (o.row, o.col) {
+            (None, Some(_)) => return Err(ServeError::bad(at("row"), "col without row")),
+            (Some(_), None) => return Err(ServeError::bad(at("col"), "row without col")),
+            (Some(row), Some(col)) => {
                 if row < 0 || row >= city.rows as i64 || col < 0 || col >= city.cols as i64 {
                     return Err(ServeError::bad(
                         at("row"),
@@ -126,13 +129,13 @@ pub fn validate(
                 }
                 Some(row as u32 * city.cols + col as u32)
             }
-            None if o.kind == OutcomeKind::Pickup => {
+            (None, None) if o.kind == OutcomeKind::Pickup => {
                 return Err(ServeError::bad(
                     at("row"),
                     "a pickup names the cell where it happened (row and col)",
                 ));
             }
-            None => None,
+            (None, None) => None,
         };
         if let Some(fare) = o.fare {
             if o.kind != OutcomeKind::Pickup {
@@ -246,16 +249,9 @@ pub fn export(
     format: crate::serving::decisions::ExportFormat,
     out: impl std::io::Write,
 ) -> anyhow::Result<usize> {
-    use crate::serving::decisions::ExportFormat;
+    use crate::serving::decisions::{write_jsonl, ExportFormat};
     match format {
-        ExportFormat::Jsonl => {
-            let mut out = std::io::BufWriter::new(out);
-            for r in rows {
-                serde_json::to_writer(&mut out, r)?;
-                std::io::Write::write_all(&mut out, b"\n")?;
-            }
-            std::io::Write::flush(&mut out)?;
-        }
+        ExportFormat::Jsonl => write_jsonl(rows, out)?,
         ExportFormat::Csv => {
             let mut w = csv::Writer::from_writer(out);
             for r in rows {
@@ -277,7 +273,8 @@ mod tests {
             vehicle_id: "v1".into(),
             kind,
             occurred_at: Utc::now() + chrono::Duration::seconds(dt_secs),
-            cell: Some((1, 2)),
+            row: Some(1),
+            col: Some(2),
             fare: None,
             request_id: None,
         }
@@ -297,7 +294,8 @@ mod tests {
         assert_eq!(rows[0].cell, Some(city.cols + 2));
         assert_eq!(rows[0].kind, "pickup");
         let no_cell = OutcomeInput {
-            cell: None,
+            row: None,
+            col: None,
             ..input(OutcomeKind::Pickup, 0)
         };
         assert_eq!(check(no_cell).unwrap_err().field(), Some("outcomes[0].row"));
@@ -307,10 +305,16 @@ mod tests {
         };
         assert_eq!(check(fare).unwrap_err().field(), Some("outcomes[0].fare"));
         let outside = OutcomeInput {
-            cell: Some((0, city.cols as i64)),
+            row: Some(0),
+            col: Some(city.cols as i64),
             ..input(OutcomeKind::ShiftEnded, 0)
         };
         assert_eq!(check(outside).unwrap_err().field(), Some("outcomes[0].row"));
+        let half = OutcomeInput {
+            row: None,
+            ..input(OutcomeKind::Abandoned, 0)
+        };
+        assert_eq!(check(half).unwrap_err().field(), Some("outcomes[0].row"));
         let future = input(OutcomeKind::Abandoned, 120);
         assert_eq!(
             check(future).unwrap_err().field(),

@@ -360,19 +360,8 @@ impl Store {
 
     /// Deletes decisions made before `before_ms`; returns how many.
     pub async fn expire_decisions(&self, before_ms: i64) -> Result<u64, StoreError> {
-        let done = match self {
-            Store::Postgres(p) => sqlx::query("DELETE FROM decisions WHERE decided_at_ms < $1")
-                .bind(before_ms)
-                .execute(p)
-                .await?
-                .rows_affected(),
-            Store::Sqlite(p) => sqlx::query("DELETE FROM decisions WHERE decided_at_ms < ?")
-                .bind(before_ms)
-                .execute(p)
-                .await?
-                .rows_affected(),
-        };
-        Ok(done)
+        self.delete_before("decisions", "decided_at_ms", before_ms)
+            .await
     }
 }
 

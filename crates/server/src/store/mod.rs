@@ -297,6 +297,29 @@ impl Store {
         }
     }
 
+    /// Deletes the rows of `table` whose `column` (milliseconds) lies before `before_ms`; returns how many.
+    /// `table` and `column` are the store's own names, never a caller's input.
+    pub(crate) async fn delete_before(
+        &self,
+        table: &'static str,
+        column: &'static str,
+        before_ms: i64,
+    ) -> Result<u64, StoreError> {
+        let done = match self {
+            Store::Postgres(p) => sqlx::query(&format!("DELETE FROM {table} WHERE {column} < $1"))
+                .bind(before_ms)
+                .execute(p)
+                .await?
+                .rows_affected(),
+            Store::Sqlite(p) => sqlx::query(&format!("DELETE FROM {table} WHERE {column} < ?"))
+                .bind(before_ms)
+                .execute(p)
+                .await?
+                .rows_affected(),
+        };
+        Ok(done)
+    }
+
     pub async fn close(&self) {
         match self {
             Store::Sqlite(p) => p.close().await,

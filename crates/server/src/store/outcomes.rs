@@ -140,19 +140,8 @@ impl Store {
 
     /// Deletes outcomes that occurred before `before_ms`; returns how many.
     pub async fn expire_outcomes(&self, before_ms: i64) -> Result<u64, StoreError> {
-        let done = match self {
-            Store::Postgres(p) => sqlx::query("DELETE FROM outcomes WHERE occurred_at_ms < $1")
-                .bind(before_ms)
-                .execute(p)
-                .await?
-                .rows_affected(),
-            Store::Sqlite(p) => sqlx::query("DELETE FROM outcomes WHERE occurred_at_ms < ?")
-                .bind(before_ms)
-                .execute(p)
-                .await?
-                .rows_affected(),
-        };
-        Ok(done)
+        self.delete_before("outcomes", "occurred_at_ms", before_ms)
+            .await
     }
 }
 

@@ -17,6 +17,7 @@ use crate::proto as pb;
 use crate::serving::core::{
     Decision, ObservationInput, OutcomeInput, PolicyCore, ServeError, StateQuery,
 };
+use crate::serving::ingest::IngestPermit;
 use crate::serving::outcomes::OutcomeKind;
 
 /// Messages of one stream in progress at once (their replies still leave in order).
@@ -41,6 +42,17 @@ impl PolicyGrpc {
             shutdown,
             stream_quota: NonZeroU32::new(stream_message_rate).map(Quota::per_second),
         }
+    }
+
+    /// The ingest credential of a write request (`authorization` metadata), checked.
+    fn ingest_permit<T>(&self, request: &Request<T>) -> Result<IngestPermit, Status> {
+        let authorization = request
+            .metadata()
+            .get("authorization")
+            .and_then(|v| v.to_str().ok());
+        self.core
+            .authenticate_ingest(authorization)
+            .map_err(|e| status_of(&e))
     }
 }
 
@@ -152,17 +164,12 @@ pub fn outcomes_of(req: &pb::ReportOutcomesRequest) -> Result<Vec<OutcomeInput>,
                 &at("occurred_unix_seconds"),
                 o.occurred_unix_seconds,
             )?;
-            let cell = match (o.row, o.col) {
-                (Some(r), Some(c)) => Some((r as i64, c as i64)),
-                (None, None) => None,
-                (None, Some(_)) => return Err(ServeError::bad(at("row"), "col without row")),
-                (Some(_), None) => return Err(ServeError::bad(at("col"), "row without col")),
-            };
             Ok(OutcomeInput {
                 vehicle_id: o.vehicle_id.clone(),
                 kind,
                 occurred_at,
-                cell,
+                row: o.row.map(i64::from),
+                col: o.col.map(i64::from),
                 fare: o.fare,
                 request_id: o.request_id.clone(),
             })
@@ -254,15 +261,7 @@ impl pb::policy_service_server::PolicyService for PolicyGrpc {
         &self,
         request: Request<pb::IngestTrafficRequest>,
     ) -> Result<Response<pb::IngestTrafficResponse>, Status> {
-        let authorization = request
-            .metadata()
-            .get("authorization")
-            .and_then(|v| v.to_str().ok())
-            .map(str::to_string);
-        let permit = self
-            .core
-            .authenticate_ingest(authorization.as_deref())
-            .map_err(|e| status_of(&e))?;
+        let permit = self.ingest_permit(&request)?;
         let req = request.into_inner();
         let res = match observations_of(&req) {
             Ok(inputs) => self.core.ingest(permit, &inputs).await,
@@ -282,15 +281,7 @@ impl pb::policy_service_server::PolicyService for PolicyGrpc {
         &self,
         request: Request<pb::ReportOutcomesRequest>,
     ) -> Result<Response<pb::ReportOutcomesResponse>, Status> {
-        let authorization = request
-            .metadata()
-            .get("authorization")
-            .and_then(|v| v.to_str().ok())
-            .map(str::to_string);
-        let permit = self
-            .core
-            .authenticate_ingest(authorization.as_deref())
-            .map_err(|e| status_of(&e))?;
+        let permit = self.ingest_permit(&request)?;
         let inputs = outcomes_of(request.get_ref()).map_err(|e| status_of(&e))?;
         let receipt = self
             .core

@@ -169,18 +169,14 @@ impl OutcomeBatch {
             .iter()
             .enumerate()
             .map(|(i, o)| {
-                let at = |f: &str| format!("outcomes[{i}].{f}");
-                let cell = match (o.row, o.col) {
-                    (Some(r), Some(c)) => Some((r, c)),
-                    (None, None) => None,
-                    (None, Some(_)) => return Err(ServeError::bad(at("row"), "col without row")),
-                    (Some(_), None) => return Err(ServeError::bad(at("col"), "row without col")),
-                };
                 Ok(OutcomeInput {
                     vehicle_id: o.vehicle_id.clone(),
                     kind: o.kind,
-                    occurred_at: o.occurred_at.to_utc(&at("occurred_at"))?,
-                    cell,
+                    occurred_at: o
+                        .occurred_at
+                        .to_utc(&format!("outcomes[{i}].occurred_at"))?,
+                    row: o.row,
+                    col: o.col,
                     fare: o.fare,
                     request_id: o.request_id.clone(),
                 })
@@ -308,10 +304,7 @@ pub async fn traffic(
     headers: HeaderMap,
     body: Result<Json<TrafficBatch>, JsonRejection>,
 ) -> Result<Json<IngestOutcome>, ApiError> {
-    let authorization = headers
-        .get(header::AUTHORIZATION)
-        .and_then(|v| v.to_str().ok());
-    let permit = core.authenticate_ingest(authorization)?;
+    let permit = core.authenticate_ingest(bearer(&headers))?;
     let Json(req) = body?;
     let inputs = req.to_inputs()?;
     Ok(Json(core.ingest(permit, &inputs).await?))
@@ -332,13 +325,17 @@ pub async fn outcomes(
     headers: HeaderMap,
     body: Result<Json<OutcomeBatch>, JsonRejection>,
 ) -> Result<Json<OutcomeReceipt>, ApiError> {
-    let authorization = headers
-        .get(header::AUTHORIZATION)
-        .and_then(|v| v.to_str().ok());
-    let permit = core.authenticate_ingest(authorization)?;
+    let permit = core.authenticate_ingest(bearer(&headers))?;
     let Json(req) = body?;
     let inputs = req.to_inputs()?;
     Ok(Json(core.report_outcomes(permit, &inputs).await?))
+}
+
+/// The `Authorization` header's value, when it is text.
+fn bearer(headers: &HeaderMap) -> Option<&str> {
+    headers
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
 }
 
 /// A router that remembers which (method, path) it serves, so the OpenAPI test can compare.
