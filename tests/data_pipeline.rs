@@ -71,14 +71,15 @@ impl Case {
     /// Every day trains: these logs span one or two days.
     fn args(&self, gps: &Path, city: &Path, out: &str) -> PrepareArgs {
         PrepareArgs {
-            gps: gps.to_path_buf(),
-            city: city.to_path_buf(),
+            gps: Some(gps.to_path_buf()),
+            city: Some(city.to_path_buf()),
             out: self.root.join(out),
             alpha: 0.8,
             validation_days: Some(0),
             test_days: Some(0),
             max_speed_kmh: 150.0,
             max_gap_min: 10.0,
+            log: Default::default(),
         }
     }
 }

@@ -27,14 +27,15 @@ fn synth_prepare_fit_eval_export() {
     })
     .unwrap();
     prepare(&PrepareArgs {
-        gps: root.join("synth/gps.csv.gz"),
-        city: root.join("synth/city.json"),
+        gps: Some(root.join("synth/gps.csv.gz")),
+        city: Some(root.join("synth/city.json")),
         out: root.join("data"),
         alpha: 0.8,
         validation_days: Some(1),
         test_days: Some(1),
         max_speed_kmh: 150.0,
         max_gap_min: 10.0,
+        log: Default::default(),
     })
     .unwrap();
     // Offline learners take gradient steps; the imitation learners take iterations of rollouts and PPO.

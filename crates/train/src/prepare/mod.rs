@@ -8,6 +8,7 @@
 pub mod aggregate;
 pub mod clean;
 pub mod clock;
+pub mod from_log;
 pub mod reader;
 pub mod split;
 pub mod trajectories;
@@ -33,11 +34,11 @@ use cac_core::city::City;
 pub struct PrepareArgs {
     /// GPS CSV, plain or gzip: plate_id,timestamp,lng,lat,occupied (timestamp: unix seconds or local
     /// "YYYY-MM-DD HH:MM:SS").
-    #[arg(long)]
-    pub gps: PathBuf,
+    #[arg(long, required_unless_present = "decisions")]
+    pub gps: Option<PathBuf>,
     /// The city.json the grid comes from.
-    #[arg(long)]
-    pub city: PathBuf,
+    #[arg(long, required_unless_present = "decisions")]
+    pub city: Option<PathBuf>,
     /// Output data set folder (written to a temporary sibling and renamed into place).
     #[arg(long)]
     pub out: PathBuf,
@@ -58,6 +59,9 @@ pub struct PrepareArgs {
     /// A longer silence between fixes ends a trajectory or trip.
     #[arg(long, default_value_t = 10.0)]
     pub max_gap_min: f64,
+    /// Instead of GPS: the fleet's decision log (`from_log`).
+    #[command(flatten)]
+    pub log: from_log::LogArgs,
 }
 
 #[derive(Debug, Clone)]
@@ -69,10 +73,29 @@ pub struct PrepareSummary {
 }
 
 pub fn run(args: PrepareArgs) -> Result<()> {
+    if let Some(decisions) = &args.log.decisions {
+        let base = args
+            .log
+            .base
+            .as_ref()
+            .expect("clap requires --base with --decisions");
+        from_log::run(
+            decisions,
+            args.log.outcomes.as_ref(),
+            base,
+            &args.out,
+            args.log.with_history,
+        )?;
+        return Ok(());
+    }
     let s = prepare(&args)?;
     let c = &s.meta.counts;
     let h = &s.meta.human;
-    println!("prepare: {} -> {}", args.gps.display(), args.out.display());
+    println!(
+        "prepare: {} -> {}",
+        gps_of(&args)?.display(),
+        args.out.display()
+    );
     println!(
         "  rows read {}  ({:.2} M rows/s parsing, {:.1} s in all)",
         c.rows_read,
@@ -119,6 +142,10 @@ pub fn run(args: PrepareArgs) -> Result<()> {
     Ok(())
 }
 
+fn gps_of(args: &PrepareArgs) -> Result<&PathBuf> {
+    args.gps.as_ref().context("--gps is required")
+}
+
 /// The valid rows grouped by plate (in file order), with what was read and dropped on the way.
 struct Grouped {
     names: Vec<String>,
@@ -129,7 +156,7 @@ struct Grouped {
 
 /// Streams and parses the file, grouping the records by plate in first-appearance order.
 fn read_plates(args: &PrepareArgs, city: &City) -> Result<Grouped> {
-    let mut stream = ChunkStream::open(&args.gps)?;
+    let mut stream = ChunkStream::open(gps_of(args)?)?;
     let ctx = ParseCtx {
         cols: stream.cols,
         city,
@@ -201,7 +228,7 @@ pub fn prepare(args: &PrepareArgs) -> Result<PrepareSummary> {
         (0.0..=2.0).contains(&args.alpha),
         "--alpha must be in [0, 2]"
     );
-    let city = City::load(&args.city)?;
+    let city = City::load(args.city.as_ref().context("--city is required")?)?;
     let Grouped {
         names: plates,
         per_plate,
@@ -256,7 +283,7 @@ pub fn prepare(args: &PrepareArgs) -> Result<PrepareSummary> {
     let meta = DatasetMeta {
         format_version: FORMAT_VERSION,
         created_at: chrono::Utc::now().to_rfc3339(),
-        source: args.gps.display().to_string(),
+        source: gps_of(args)?.display().to_string(),
         alpha: args.alpha,
         splits,
         boundary_trajectories: tables.boundary_trajectories,

@@ -57,14 +57,15 @@ pub fn tiny_data_set(
     })
     .unwrap();
     crate::prepare::prepare(&crate::prepare::PrepareArgs {
-        gps: root.join("synth/gps.csv.gz"),
-        city: root.join("synth/city.json"),
+        gps: Some(root.join("synth/gps.csv.gz")),
+        city: Some(root.join("synth/city.json")),
         out: root.join("data"),
         alpha: 0.8,
         validation_days: Some(0),
         test_days: Some(test_days),
         max_speed_kmh: 150.0,
         max_gap_min: 10.0,
+        log: Default::default(),
     })
     .unwrap();
     root.join("data")
