@@ -31,6 +31,10 @@ enum Command {
     /// Score checkpoints on the test (or validation) days against the humans, a random policy, a heuristic and
     /// an oracle; writes Table I and the figures.
     Eval(cac_train::sim::eval::EvalArgs),
+    /// Off-policy evaluation: a logging checkpoint drives robotaxis in the mixed world, each candidate's
+    /// mean seek is estimated from that log (IS, WIS, PDIS, WPDIS, DM, DR, WDR with bootstrap intervals) and
+    /// measured by driving the same world.
+    Ope(cac_train::sim::ope::OpeArgs),
     /// Model selection on the validation days: train candidates, score every checkpoint, write the chosen
     /// flags per algorithm.
     Sweep(cac_train::rl::sweep::SweepArgs),
@@ -89,6 +93,7 @@ fn main() -> anyhow::Result<()> {
         Command::Fit(args) => cac_train::rl::fit::run(*args)?,
         Command::Eval(args) => cac_train::sim::eval::run(args)?,
         Command::Sweep(args) => cac_train::rl::sweep::run(args)?,
+        Command::Ope(args) => cac_train::sim::ope::run(args)?,
         Command::Export {
             from,
             to,

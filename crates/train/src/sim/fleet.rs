@@ -40,7 +40,7 @@ fn human_share(args: &EvalArgs, world_path: &std::path::Path) -> anyhow::Result<
         .with_context(|| format!("{} lacks pickups/passengers", summary.display()))
 }
 
-fn load_world(path: &std::path::Path) -> anyhow::Result<crate::synth::world::World> {
+pub fn load_world(path: &std::path::Path) -> anyhow::Result<crate::synth::world::World> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
@@ -179,14 +179,28 @@ fn run_share(
     share: f64,
     seeds: u64,
 ) -> (Vec<Metrics>, Vec<Metrics>, usize, usize) {
+    let seeds: Vec<u64> = (0..seeds.max(1)).collect();
+    let mut unrecorded = crate::sim::mixed_world::Unrecorded;
+    run_share_recorded(env, starts, policy, share, &seeds, &mut unrecorded)
+}
+
+/// [`run_share`] on the evaluation seeds `seeds`, each robotaxi decision and seek end shown to `sink`.
+pub fn run_share_recorded(
+    env: &crate::sim::mixed_world::MixedWorld,
+    starts: &[(Cell, TimeSlot)],
+    policy: &mut dyn EvalPolicy,
+    share: f64,
+    seeds: &[u64],
+    sink: &mut dyn crate::sim::mixed_world::SeekSink,
+) -> (Vec<Metrics>, Vec<Metrics>, usize, usize) {
     let (mut robot, mut human) = (Vec::new(), Vec::new());
     let (mut n_robot, mut n_human) = (0, 0);
-    for seed in 0..seeds.max(1) {
+    for &seed in seeds {
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x313D);
         let (mut r, mut h) = (Vec::new(), Vec::new());
         for w in 0..MIXED_WINDOWS {
             let start = starts[rng.random_range(0..starts.len())].1;
-            let run = env.run(policy, share, start, seed * 7_919 + w as u64);
+            let run = env.run_recorded(policy, share, start, seed * 7_919 + w as u64, sink);
             r.extend(run.robotaxis);
             h.extend(run.humans);
         }

@@ -57,6 +57,24 @@ impl Mode {
     }
 }
 
+/// Sees each robotaxi decision and the end of each robotaxi seek of a run: the world's own decision log
+/// (`sim::ope` records the seeks a logging policy drove).
+pub trait SeekSink {
+    /// Robotaxi `vehicle` was told `action` in `(cell, t)`.
+    fn decided(&mut self, vehicle: usize, cell: Cell, t: TimeSlot, action: Action);
+    /// The seek of `vehicle` ended: with its scored outcome when it began in the measured window, else
+    /// `None` (before the window, or cut by the end of a shift).
+    fn ended(&mut self, vehicle: usize, outcome: Option<&Outcome>);
+}
+
+/// A run whose decisions nobody records.
+pub struct Unrecorded;
+
+impl SeekSink for Unrecorded {
+    fn decided(&mut self, _: usize, _: Cell, _: TimeSlot, _: Action) {}
+    fn ended(&mut self, _: usize, _: Option<&Outcome>) {}
+}
+
 /// The outcomes of one run.
 #[derive(Debug, Clone, Default)]
 pub struct MixedRun {
@@ -121,6 +139,18 @@ impl<'a> MixedWorld<'a> {
         start: TimeSlot,
         seed: u64,
     ) -> MixedRun {
+        self.run_recorded(policy, robotaxi_share, start, seed, &mut Unrecorded)
+    }
+
+    /// [`MixedWorld::run`], with every robotaxi decision and seek end shown to `sink`.
+    pub fn run_recorded(
+        &self,
+        policy: &mut dyn EvalPolicy,
+        robotaxi_share: f64,
+        start: TimeSlot,
+        seed: u64,
+        sink: &mut dyn SeekSink,
+    ) -> MixedRun {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let n = self.world.drivers.len();
         let robot: Vec<bool> = (0..n)
@@ -163,7 +193,12 @@ impl<'a> MixedWorld<'a> {
                         };
                         mode[i] = Mode::seeking(step, cell[i]);
                     }
-                    Mode::Seeking { .. } if !working => mode[i] = Mode::Off,
+                    Mode::Seeking { .. } if !working => {
+                        if robot[i] {
+                            sink.ended(i, None);
+                        }
+                        mode[i] = Mode::Off
+                    }
                     Mode::Occupied { until, dest } if until <= step => {
                         cell[i] = dest;
                         mode[i] = if working {
@@ -179,12 +214,15 @@ impl<'a> MixedWorld<'a> {
             for i in 0..n {
                 if let Mode::Seeking { since, .. } = mode[i] {
                     if step - since >= MAX_STEPS as u32 {
+                        let o = Outcome {
+                            seek_minutes: MAX_STEPS as f64 * SLOT_MINUTES,
+                            fare: 0.0,
+                            failure: Some(Failure::Timeout),
+                        };
+                        if robot[i] {
+                            sink.ended(i, scored(since).then_some(&o));
+                        }
                         if scored(since) {
-                            let o = Outcome {
-                                seek_minutes: MAX_STEPS as f64 * SLOT_MINUTES,
-                                fare: 0.0,
-                                failure: Some(Failure::Timeout),
-                            };
                             if robot[i] {
                                 &mut out.robotaxis
                             } else {
@@ -206,8 +244,10 @@ impl<'a> MixedWorld<'a> {
                 .collect();
             let mut action = vec![Action::Stay; n];
             if robots > 0 && !asking.is_empty() {
-                for (&i, a) in asking.iter().zip(policy.act(&asking, &states, &mut rng)) {
+                let told = policy.act(&asking, &states, &mut rng);
+                for ((&i, a), &(c, _)) in asking.iter().zip(told).zip(&states) {
                     action[i] = a;
+                    sink.decided(i, c, t, a);
                 }
             }
             order.shuffle(&mut rng);
@@ -228,6 +268,9 @@ impl<'a> MixedWorld<'a> {
                 };
                 if takes && queues[here as usize].pop().is_some() {
                     let (trip, o) = self.trip(here, step, since, t, &mut rng);
+                    if robot[i] {
+                        sink.ended(i, scored(since).then_some(&o));
+                    }
                     if scored(since) {
                         if robot[i] {
                             &mut out.robotaxis
@@ -251,14 +294,16 @@ impl<'a> MixedWorld<'a> {
                         Some((c, _)) => cell[i] = self.city.cell_id(c),
                         None => {
                             // Into an inaccessible cell: the seek fails with the penalty, the vehicle stays.
+                            let o = Outcome {
+                                seek_minutes: (step - since) as f64 * SLOT_MINUTES
+                                    + SLOT_MINUTES
+                                    + FAILURE_PENALTY_MINUTES,
+                                fare: 0.0,
+                                failure: Some(Failure::Inaccessible),
+                            };
+                            sink.ended(i, scored(since).then_some(&o));
                             if scored(since) {
-                                out.robotaxis.push(Outcome {
-                                    seek_minutes: (step - since) as f64 * SLOT_MINUTES
-                                        + SLOT_MINUTES
-                                        + FAILURE_PENALTY_MINUTES,
-                                    fare: 0.0,
-                                    failure: Some(Failure::Inaccessible),
-                                });
+                                out.robotaxis.push(o);
                             }
                             mode[i] = Mode::seeking(step + 1, here);
                         }

@@ -7,6 +7,7 @@ pub mod eval_set;
 pub mod fleet;
 pub mod metrics;
 pub mod mixed_world;
+pub mod ope;
 pub mod page;
 pub mod planner;
 pub mod policies;
