@@ -431,9 +431,12 @@ pub struct OpeArgs {
     /// Robotaxi share of the drivers.
     #[arg(long, default_value_t = 0.01)]
     pub share: f64,
-    /// Logs, one per evaluation seed (each its own runs of the world), estimated separately.
+    /// Logs, each of its own evaluation seeds (runs of the world), estimated separately.
     #[arg(long, default_value_t = 4)]
     pub logs: u64,
+    /// Evaluation seeds (each two windows) pooled into one log.
+    #[arg(long, default_value_t = 1)]
+    pub seeds_per_log: u64,
     /// Evaluation seeds of the truth (each candidate driving the same windows).
     #[arg(long, default_value_t = 8)]
     pub truth_seeds: u64,
@@ -460,6 +463,16 @@ fn load<'a>(ds: &'a Dataset, path: &str) -> Result<CheckpointPolicy<'a>> {
         mask: true,
         crowding: false,
     })
+}
+
+/// The mean seek over every seek of `runs` (the estimand: a seek's expected minutes), not a mean of per-run
+/// means.
+fn pooled_seek(runs: &[crate::sim::metrics::Metrics]) -> f64 {
+    let n: usize = runs.iter().map(|m| m.episodes).sum();
+    runs.iter()
+        .map(|m| m.avg_seek_minutes * m.episodes as f64)
+        .sum::<f64>()
+        / n.max(1) as f64
 }
 
 /// `cac-train ope`: logs with the behaviour, estimates each candidate on each log, measures each candidate's
@@ -509,23 +522,25 @@ pub fn run(args: OpeArgs) -> Result<()> {
         );
         let spread = MetricSpread::of(&robot);
         truths.push(
-            serde_json::json!({ "policy": name, "seek_minutes": spread.mean.avg_seek_minutes,
+            serde_json::json!({ "policy": name, "seek_minutes": pooled_seek(&robot),
             "std_over_seeds": spread.std.avg_seek_minutes, "seeks": n }),
         );
     }
     for log_seed in 0..args.logs {
         let mut behaviour = load(&ds, &args.behaviour.display().to_string())?;
+        let k = args.seeds_per_log.max(1);
+        let log_seeds: Vec<u64> = (log_seed * k..(log_seed + 1) * k).collect();
         let mut log = EpisodeLog::default();
         let (robot, _, n, _) = crate::sim::fleet::run_share_recorded(
             &env,
             &starts,
             &mut behaviour,
             args.share,
-            &[log_seed],
+            &log_seeds,
             &mut log,
         );
         // The log holds exactly the seeks the world scored, with the same minutes.
-        let world_mean = MetricSpread::of(&robot).mean.avg_seek_minutes;
+        let world_mean = pooled_seek(&robot);
         let log_mean = log.episodes.iter().map(|e| e.seek_minutes).sum::<f64>()
             / log.episodes.len().max(1) as f64;
         anyhow::ensure!(
@@ -558,6 +573,7 @@ pub fn run(args: OpeArgs) -> Result<()> {
     }
     std::fs::create_dir_all(&args.out)?;
     let doc = serde_json::json!({ "share": args.share, "split": split.name(), "logs": args.logs,
+        "seeds_per_log": args.seeds_per_log,
         "truth_seeds": args.truth_seeds, "rollouts": args.rollouts, "bootstrap": args.bootstrap,
         "truth": truths, "rows": rows });
     std::fs::write(
