@@ -155,8 +155,11 @@ impl EndModel {
         let mut counts: HashMap<(u32, u32, bool), (f64, f64)> = HashMap::new();
         let mut kind = [(0f64, 0f64); 2];
         for e in episodes {
-            // Every decision but the last went on; the last ended the seek unless it timed out.
-            let ended_last = e.steps.len() < MAX_STEPS;
+            // Every decision but the last went on; the last ended the seek unless it timed out (a full
+            // horizon of decisions costing the whole horizon's minutes).
+            let timed_out = e.steps.len() == MAX_STEPS
+                && e.seek_minutes == MAX_STEPS as f64 * SLOT_MINUTES;
+            let ended_last = !timed_out;
             for (k, s) in e.steps.iter().enumerate() {
                 let end = (k + 1 == e.steps.len() && ended_last) as u8 as f64;
                 let pickup = s.action == Action::Pickup;
