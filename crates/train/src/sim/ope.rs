@@ -123,6 +123,55 @@ impl Probabilities for CheckpointProbs<'_> {
     }
 }
 
+/// A behaviour that explores: with chance `epsilon` a move drawn uniformly among the cell's allowed ones,
+/// else the checkpoint's draw, i.e. `(1 - epsilon) p + epsilon / allowed`: every allowed move keeps support
+/// in the log, which importance weights need of any candidate that may make it.
+pub struct Exploring<'a> {
+    pub inner: CheckpointProbs<'a>,
+    pub epsilon: f32,
+}
+
+impl Probabilities for Exploring<'_> {
+    fn name(&self) -> String {
+        if self.epsilon > 0.0 {
+            format!("{} (epsilon {})", self.inner.name(), self.epsilon)
+        } else {
+            self.inner.name()
+        }
+    }
+    fn probs(&mut self, states: &[(Cell, TimeSlot)]) -> Vec<f32> {
+        let mut p = self.inner.probs(states);
+        if self.epsilon > 0.0 {
+            let city = &self.inner.policy.model.manifest().city;
+            for (row, &(cell, _)) in p.chunks_mut(NUM_ACTIONS).zip(states) {
+                let allowed = mdp::allowed_actions(city, cell);
+                let n = allowed.iter().filter(|&&a| a).count().max(1) as f32;
+                for (x, ok) in row.iter_mut().zip(allowed) {
+                    *x = (1.0 - self.epsilon) * *x + if ok { self.epsilon / n } else { 0.0 };
+                }
+            }
+        }
+        p
+    }
+}
+
+impl EvalPolicy for Exploring<'_> {
+    fn name(&self) -> String {
+        Probabilities::name(self)
+    }
+    fn act(
+        &mut self,
+        _: &[usize],
+        states: &[(Cell, TimeSlot)],
+        rng: &mut ChaCha8Rng,
+    ) -> Vec<Action> {
+        self.probs(states)
+            .chunks(NUM_ACTIONS)
+            .map(|p| Action::ALL[sample_index(p, rng.random::<f32>())])
+            .collect()
+    }
+}
+
 /// A deterministic policy (the heuristic): probability 1 on the move it makes.
 pub struct Deterministic<P: EvalPolicy>(pub P);
 
@@ -142,23 +191,30 @@ impl<P: EvalPolicy> Probabilities for Deterministic<P> {
 }
 
 /// The log's model of the world: the chance that a decision ends its seek, by (cell, hour, PICKUP or not),
-/// smoothed toward the log's own rate of that kind (a prior worth [`PRIOR_VISITS`] visits).
+/// smoothed (a prior worth [`PRIOR_VISITS`] visits) toward the train days' pickup hazard of the state when one
+/// is given, else toward the log's own rate of that kind. The log only visits where the behaviour drives, so
+/// its own rate is that of the behaviour's favourite cells: an optimistic prior for anywhere else.
 pub struct EndModel {
     counts: HashMap<(u32, u32, bool), (f64, f64)>,
     prior: [f64; 2],
+    hazard: Option<crate::sim::chance::PickupChance>,
 }
 
 const PRIOR_VISITS: f64 = 2.0;
 
 impl EndModel {
-    pub fn fit(city: &City, episodes: &[Episode]) -> EndModel {
+    pub fn fit(
+        city: &City,
+        episodes: &[Episode],
+        hazard: Option<crate::sim::chance::PickupChance>,
+    ) -> EndModel {
         let mut counts: HashMap<(u32, u32, bool), (f64, f64)> = HashMap::new();
         let mut kind = [(0f64, 0f64); 2];
         for e in episodes {
             // Every decision but the last went on; the last ended the seek unless it timed out (a full
             // horizon of decisions costing the whole horizon's minutes).
-            let timed_out = e.steps.len() == MAX_STEPS
-                && e.seek_minutes == MAX_STEPS as f64 * SLOT_MINUTES;
+            let timed_out =
+                e.steps.len() == MAX_STEPS && e.seek_minutes == MAX_STEPS as f64 * SLOT_MINUTES;
             let ended_last = !timed_out;
             for (k, s) in e.steps.iter().enumerate() {
                 let end = (k + 1 == e.steps.len() && ended_last) as u8 as f64;
@@ -174,12 +230,19 @@ impl EndModel {
             }
         }
         let prior = kind.map(|(e, n)| if n > 0.0 { e / n } else { 0.0 });
-        EndModel { counts, prior }
+        EndModel {
+            counts,
+            prior,
+            hazard,
+        }
     }
 
     pub fn end_chance(&self, city: &City, cell: Cell, t: TimeSlot, a: Action) -> f64 {
         let pickup = a == Action::Pickup;
-        let p0 = self.prior[pickup as usize];
+        let p0 = match &self.hazard {
+            Some(h) => h.at(cell, t) as f64,
+            None => self.prior[pickup as usize],
+        };
         let (e, n) = self
             .counts
             .get(&(city.cell_id(cell), t.hour(), pickup))
@@ -260,6 +323,9 @@ pub struct Estimates {
     pub by: Vec<(String, Interval)>,
     /// `(sum w)^2 / sum w^2` of the seek weights.
     pub effective_seeks: f64,
+    /// The mean seek weight: 1 in expectation; far below 1, the log has not seen the weights' heavy tail (or
+    /// the candidate makes moves the behaviour does not).
+    pub mean_weight: f64,
     /// The candidate's mean probability on moves the behaviour gives under 1e-3.
     pub mass_outside_support: f64,
 }
@@ -313,17 +379,29 @@ fn estimate(terms: &[Terms], pick: &[usize]) -> [f64; 7] {
     ]
 }
 
+/// How much work an estimate gets: model rollouts per state, bootstrap resamples, and the seed of both.
+#[derive(Debug, Clone, Copy)]
+pub struct Budget {
+    pub rollouts: usize,
+    pub bootstrap: usize,
+    pub seed: u64,
+}
+
 /// Estimates `candidate`'s mean seek from `episodes` driven by `behaviour`.
 pub fn evaluate(
     city: &City,
     episodes: &[Episode],
     behaviour: &mut dyn Probabilities,
     candidate: &mut dyn Probabilities,
-    rollouts: usize,
-    bootstrap: usize,
-    seed: u64,
+    hazard: Option<crate::sim::chance::PickupChance>,
+    budget: Budget,
 ) -> Estimates {
-    let model = EndModel::fit(city, episodes);
+    let Budget {
+        rollouts,
+        bootstrap,
+        seed,
+    } = budget;
+    let model = EndModel::fit(city, episodes, hazard);
     let states: Vec<(Cell, TimeSlot)> = episodes
         .iter()
         .flat_map(|e| e.steps.iter().map(|s| (s.cell, s.t)))
@@ -411,6 +489,7 @@ pub fn evaluate(
         decisions: states.len(),
         by,
         effective_seeks: if s2 > 0.0 { s1 * s1 / s2 } else { 0.0 },
+        mean_weight: s1 / w.len().max(1) as f64,
         mass_outside_support: outside / states.len().max(1) as f64,
     }
 }
@@ -428,6 +507,9 @@ pub struct OpeArgs {
     /// The logging policy (a checkpoint, sampled as served).
     #[arg(long)]
     pub behaviour: PathBuf,
+    /// The behaviour's exploration: the chance of a uniformly drawn allowed move instead of its own draw.
+    #[arg(long, default_value_t = 0.0)]
+    pub explore: f32,
     /// Candidates: checkpoints, or `heuristic`.
     #[arg(long, num_args = 1.., required = true)]
     pub candidate: Vec<String>,
@@ -500,19 +582,29 @@ pub fn run(args: OpeArgs) -> Result<()> {
         })
     };
     let mut rows = Vec::new();
-    // The truth: each candidate (and the behaviour) driving the world on the truth seeds.
-    let truth_seeds: Vec<u64> = (1000..1000 + args.truth_seeds).collect();
-    let mut truths = Vec::new();
-    for name in
-        std::iter::once(args.behaviour.display().to_string()).chain(args.candidate.iter().cloned())
-    {
-        let mut policy: Box<dyn EvalPolicy + '_> = if name == "heuristic" {
+    // Drives the world with `name` on `seeds`: its per-seek mean, the spread over seeds, and the seeks.
+    let behaviour_name = args.behaviour.display().to_string();
+    // The direct method's prior: pickups per vacant step of the train days' seeks (`sim::chance`).
+    let hazard =
+        crate::sim::chance::PickupChance::of(&ds, crate::sim::chance::PickupModel::Hazard, 1.0);
+    let behaviour = || -> Result<Exploring<'_>> {
+        Ok(Exploring {
+            inner: CheckpointProbs {
+                policy: load(&ds, &behaviour_name)?,
+            },
+            epsilon: args.explore,
+        })
+    };
+    let drive = |name: &str, seeds: &[u64]| -> Result<(f64, f64, usize)> {
+        let mut policy: Box<dyn EvalPolicy + '_> = if name == behaviour_name {
+            Box::new(behaviour()?)
+        } else if name == "heuristic" {
             Box::new(Heuristic {
                 city: &ds.city,
                 profile: ds.profile(),
             })
         } else {
-            Box::new(load(&ds, &name)?)
+            Box::new(load(&ds, name)?)
         };
         let mut none = crate::sim::mixed_world::Unrecorded;
         let (robot, _, n, _) = crate::sim::fleet::run_share_recorded(
@@ -520,17 +612,24 @@ pub fn run(args: OpeArgs) -> Result<()> {
             &starts,
             policy.as_mut(),
             args.share,
-            &truth_seeds,
+            seeds,
             &mut none,
         );
         let spread = MetricSpread::of(&robot);
-        truths.push(
-            serde_json::json!({ "policy": name, "seek_minutes": pooled_seek(&robot),
-            "std_over_seeds": spread.std.avg_seek_minutes, "seeks": n }),
-        );
+        Ok((pooled_seek(&robot), spread.std.avg_seek_minutes, n))
+    };
+    // The truth: each candidate (and the behaviour) driving the world on seeds no log uses.
+    let truth_seeds: Vec<u64> = (1000..1000 + args.truth_seeds).collect();
+    let mut truths = Vec::new();
+    for name in
+        std::iter::once(args.behaviour.display().to_string()).chain(args.candidate.iter().cloned())
+    {
+        let (mean, std, n) = drive(&name, &truth_seeds)?;
+        truths.push(serde_json::json!({ "policy": name, "seek_minutes": mean,
+            "std_over_seeds": std, "seeks": n }));
     }
     for log_seed in 0..args.logs {
-        let mut behaviour = load(&ds, &args.behaviour.display().to_string())?;
+        let mut behaviour = behaviour()?;
         let k = args.seeds_per_log.max(1);
         let log_seeds: Vec<u64> = (log_seed * k..(log_seed + 1) * k).collect();
         let mut log = EpisodeLog::default();
@@ -551,23 +650,31 @@ pub fn run(args: OpeArgs) -> Result<()> {
             "log {log_seed}: {} seeks logged ({log_mean} min), {n} scored ({world_mean} min)",
             log.episodes.len()
         );
-        let mut b = CheckpointProbs { policy: behaviour };
         for name in &args.candidate {
             let mut c = candidate(name)?;
             let e = evaluate(
                 &ds.city,
                 &log.episodes,
-                &mut b,
+                &mut behaviour,
                 c.as_mut(),
-                args.rollouts,
-                args.bootstrap,
-                log_seed,
+                Some(hazard.clone()),
+                Budget {
+                    rollouts: args.rollouts,
+                    bootstrap: args.bootstrap,
+                    seed: log_seed,
+                },
             );
             eprintln!(
                 "ope: log {log_seed} {name}: {} seeks, ESS {:.1}",
                 e.seeks, e.effective_seeks
             );
-            rows.push(serde_json::json!({ "log_seed": log_seed, "name": name, "estimates": e }));
+            // The truth of this log: the candidate driving the log's own seeds (the same windows and
+            // passengers' draws as far as the candidate's moves leave them).
+            let (same, _, same_n) = drive(name, &log_seeds)?;
+            rows.push(
+                serde_json::json!({ "log_seed": log_seed, "name": name, "estimates": e,
+                "truth_same_seeds": same, "truth_same_seeds_seeks": same_n }),
+            );
         }
         rows.push(
             serde_json::json!({ "log_seed": log_seed, "name": "behaviour (the log's own mean)",
@@ -576,6 +683,7 @@ pub fn run(args: OpeArgs) -> Result<()> {
     }
     std::fs::create_dir_all(&args.out)?;
     let doc = serde_json::json!({ "share": args.share, "split": split.name(), "logs": args.logs,
+        "explore": args.explore,
         "seeds_per_log": args.seeds_per_log,
         "truth_seeds": args.truth_seeds, "rollouts": args.rollouts, "bootstrap": args.bootstrap,
         "truth": truths, "rows": rows });
@@ -647,9 +755,12 @@ mod tests {
             &episodes,
             &mut b,
             &mut Fixed(row(0.5, 0.5)),
-            4,
-            50,
-            1,
+            None,
+            Budget {
+                rollouts: 4,
+                bootstrap: 50,
+                seed: 1,
+            },
         );
         for (name, i) in &same.by {
             if name != "DM" && name != "DR" && name != "WDR" {
@@ -664,9 +775,12 @@ mod tests {
             &episodes,
             &mut b,
             &mut Fixed(row(0.2, 0.8)),
-            4,
-            50,
-            1,
+            None,
+            Budget {
+                rollouts: 4,
+                bootstrap: 50,
+                seed: 1,
+            },
         );
         for ((name, e), (_, s)) in eager.by.iter().zip(&same.by) {
             assert!(
