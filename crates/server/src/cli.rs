@@ -95,6 +95,13 @@ pub struct DeployArgs {
     database_url: String,
     #[arg(long, default_value = "cli")]
     by: String,
+    /// Deploy only if this off-policy report (`cac-train ope`'s ope.json) bounds the version's mean seek below
+    /// the live model's on every log (`control::ope_gate`).
+    #[arg(long)]
+    require_ope: Option<PathBuf>,
+    /// The estimator the gate reads.
+    #[arg(long, default_value = "DR", requires = "require_ope")]
+    ope_estimator: String,
 }
 
 #[derive(clap::Args, Debug)]
@@ -170,6 +177,18 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Some(Command::Deploy(args)) => {
+            if let Some(path) = &args.require_ope {
+                let text = std::fs::read_to_string(path)
+                    .with_context(|| format!("reading {}", path.display()))?;
+                let report: serde_json::Value = serde_json::from_str(&text)
+                    .with_context(|| format!("parsing {}", path.display()))?;
+                let label = cac_core::checkpoint::label(&args.name, &args.version);
+                let verdicts =
+                    crate::control::ope_gate::check(&report, &label, &args.ope_estimator)
+                        .map_err(anyhow::Error::msg)?;
+                tracing::info!(candidate = %label, logs = verdicts.len(), estimator = %args.ope_estimator,
+                    "the off-policy gate passed");
+            }
             let store = Store::connect(&args.database_url).await?;
             let d = store
                 .deploy(&crate::store::fleet::Deployment {

@@ -4,3 +4,4 @@ pub mod admin;
 pub mod console;
 pub mod fleet;
 pub mod map;
+pub mod ope_gate;
