@@ -6,7 +6,6 @@ mod common;
 
 use cac_serve::proto::policy_service_client::PolicyServiceClient;
 use cac_serve::proto::{ActionRequest, Outcome, OutcomeKind, ReportOutcomesRequest};
-use clap::Parser as _;
 use serde_json::{json, Value};
 
 async fn ask(s: &common::TestServer, vehicle: &str) -> String {
@@ -33,22 +32,7 @@ async fn report(s: &common::TestServer, client: &reqwest::Client, body: Value) -
 
 async fn export(url: &str, dir: &std::path::Path) -> Vec<Value> {
     let (decisions, outcomes) = (dir.join("decisions.jsonl"), dir.join("outcomes.jsonl"));
-    let argv = [
-        "cac-server",
-        "decisions",
-        "export",
-        "--database-url",
-        url,
-        "--since",
-        "1970-01-01T00:00:00Z",
-        "--out",
-        decisions.to_str().unwrap(),
-        "--outcomes",
-        outcomes.to_str().unwrap(),
-    ];
-    cac_serve::serve::cli::run(cac_serve::serve::cli::Cli::try_parse_from(argv).unwrap())
-        .await
-        .unwrap();
+    common::export_log(url, &decisions, &outcomes).await;
     std::fs::read_to_string(&outcomes)
         .unwrap()
         .lines()

@@ -93,22 +93,7 @@ async fn a_model_is_retrained_from_a_closed_loop_log_of_the_tiny_city() {
     // Export (the log writer flushes every 100 ms: wait for all seven decisions).
     let (decisions, outcomes) = (root.path().join("d.jsonl"), root.path().join("o.jsonl"));
     common::eventually(|| async {
-        let argv = [
-            "cac-server",
-            "decisions",
-            "export",
-            "--database-url",
-            &s.db_url,
-            "--since",
-            "1970-01-01T00:00:00Z",
-            "--out",
-            decisions.to_str().unwrap(),
-            "--outcomes",
-            outcomes.to_str().unwrap(),
-        ];
-        cac_serve::serve::cli::run(cac_serve::serve::cli::Cli::try_parse_from(argv).unwrap())
-            .await
-            .unwrap();
+        common::export_log(&s.db_url, &decisions, &outcomes).await;
         (std::fs::read_to_string(&decisions).unwrap().lines().count() == 7).then_some(())
     })
     .await;

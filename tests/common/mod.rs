@@ -359,3 +359,24 @@ pub async fn metric_sum(http: &str, prefix: &str) -> f64 {
         .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
         .sum()
 }
+
+/// `cac-server decisions export` of everything in `url` to `decisions`, with the joined outcomes to `outcomes`.
+pub async fn export_log(url: &str, decisions: &Path, outcomes: &Path) {
+    use clap::Parser as _;
+    let argv = [
+        "cac-server",
+        "decisions",
+        "export",
+        "--database-url",
+        url,
+        "--since",
+        "1970-01-01T00:00:00Z",
+        "--out",
+        decisions.to_str().unwrap(),
+        "--outcomes",
+        outcomes.to_str().unwrap(),
+    ];
+    cac_serve::serve::cli::run(cac_serve::serve::cli::Cli::try_parse_from(argv).unwrap())
+        .await
+        .unwrap();
+}
