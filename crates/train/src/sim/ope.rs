@@ -691,8 +691,108 @@ pub fn run(args: OpeArgs) -> Result<()> {
         args.out.join("ope.json"),
         serde_json::to_string_pretty(&doc)?,
     )?;
-    println!("{}", serde_json::to_string_pretty(&doc)?);
+    let table = summary(&doc);
+    std::fs::write(args.out.join("ope.md"), &table)?;
+    println!("{table}");
     Ok(())
+}
+
+/// The report a person reads (`ope.md`): per candidate, its truths, the effective seeks and mean weight, and
+/// per estimator the mean estimate over the logs with its mean error against the truth of the logs' own seeds
+/// and the number of logs whose interval covers that truth.
+pub fn summary(doc: &serde_json::Value) -> String {
+    use std::fmt::Write;
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let truth_of = |name: &str| {
+        doc["truth"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .find(|t| t["policy"] == name)
+            .and_then(|t| t["seek_minutes"].as_f64())
+            .unwrap_or(f64::NAN)
+    };
+    let rows: Vec<&serde_json::Value> = doc["rows"].as_array().into_iter().flatten().collect();
+    let mut names: Vec<&str> = Vec::new();
+    for r in rows.iter().filter(|r| r["estimates"].is_object()) {
+        let n = r["name"].as_str().unwrap_or_default();
+        if !names.contains(&n) {
+            names.push(n);
+        }
+    }
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "Robotaxi share {} %, behaviour exploring {}, {} logs of {} evaluation seed(s); truth on {} other seeds.\n",
+        doc["share"].as_f64().unwrap_or(0.0) * 100.0,
+        // Stored from an f32: rounded back to the value given.
+        (doc["explore"].as_f64().unwrap_or(0.0) * 1e4).round() / 1e4,
+        doc["logs"],
+        doc["seeds_per_log"],
+        doc["truth_seeds"]
+    );
+    let _ = writeln!(
+        out,
+        "| Candidate | truth, other seeds (min) | truth, the logs' seeds | effective seeks | mean weight | {} |",
+        ESTIMATORS.join(" | ")
+    );
+    let _ = writeln!(
+        out,
+        "|---|---|---|---|---|{}",
+        "---|".repeat(ESTIMATORS.len())
+    );
+    for name in names {
+        let mine: Vec<&&serde_json::Value> = rows
+            .iter()
+            .filter(|r| r["name"] == name && r["estimates"].is_object())
+            .collect();
+        let same: Vec<f64> = mine
+            .iter()
+            .map(|r| r["truth_same_seeds"].as_f64().unwrap_or(f64::NAN))
+            .collect();
+        let field = |f: &str| {
+            mean(
+                &mine
+                    .iter()
+                    .map(|r| r["estimates"][f].as_f64().unwrap_or(f64::NAN))
+                    .collect::<Vec<_>>(),
+            )
+        };
+        let cells: Vec<String> = (0..ESTIMATORS.len())
+            .map(|j| {
+                let at = |r: &serde_json::Value, k: &str| {
+                    r["estimates"]["by"][j][1][k].as_f64().unwrap_or(f64::NAN)
+                };
+                let est: Vec<f64> = mine.iter().map(|r| at(r, "estimate")).collect();
+                let err: Vec<f64> = est
+                    .iter()
+                    .zip(&same)
+                    .map(|(e, t)| (e - t).abs() / t)
+                    .collect();
+                let covered = mine
+                    .iter()
+                    .zip(&same)
+                    .filter(|(r, &t)| at(r, "low") <= t && t <= at(r, "high"))
+                    .count();
+                format!(
+                    "{:.1} ({:.0} %, {covered}/{})",
+                    mean(&est),
+                    100.0 * mean(&err),
+                    mine.len()
+                )
+            })
+            .collect();
+        let _ = writeln!(
+            out,
+            "| {name} | {:.2} | {:.2} | {:.1} | {:.2} | {} |",
+            truth_of(name),
+            mean(&same),
+            field("effective_seeks"),
+            field("mean_weight"),
+            cells.join(" | ")
+        );
+    }
+    out
 }
 
 #[cfg(test)]
