@@ -98,6 +98,47 @@ async fn a_model_is_retrained_from_a_closed_loop_log_of_the_tiny_city() {
     })
     .await;
 
+    // The same export estimates candidates off-policy: the served distributions are the behaviour.
+    #[derive(clap::Parser)]
+    struct Ope {
+        #[command(flatten)]
+        args: cac_serve::sim::ope::OpeArgs,
+    }
+    let (served, report) = (s.dir.path().join("models/tiny"), root.path().join("ope"));
+    let ope = Ope::try_parse_from([
+        "ope",
+        "--data",
+        base.to_str().unwrap(),
+        "--log",
+        decisions.to_str().unwrap(),
+        "--outcomes",
+        outcomes.to_str().unwrap(),
+        "--candidate",
+        served.to_str().unwrap(),
+        "heuristic",
+        "--rollouts",
+        "2",
+        "--bootstrap",
+        "20",
+        "--out",
+        report.to_str().unwrap(),
+    ])
+    .unwrap();
+    cac_serve::sim::ope::run(ope.args).unwrap();
+    let doc: Value =
+        serde_json::from_str(&std::fs::read_to_string(report.join("ope.json")).unwrap()).unwrap();
+    let estimated: Vec<&Value> = doc["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|r| r["estimates"].is_object())
+        .collect();
+    assert_eq!(estimated.len(), 2);
+    for r in estimated {
+        assert_eq!(r["estimates"]["seeks"], 2, "{r}");
+        assert_eq!(r["estimates"]["decisions"], 7, "{r}");
+    }
+
     let out = root.path().join("from-log");
     let counts = from_log::run(&decisions, Some(&outcomes), &base, &out, false).unwrap();
     assert_eq!(

@@ -57,6 +57,9 @@ pub struct LoggedDecision {
     pub slot: u32,
     pub day: u32,
     pub action: u32,
+    /// The served distribution (absent in an export that lacks it).
+    #[serde(default)]
+    pub probs: Option<[f32; NUM_ACTIONS]>,
 }
 
 /// The fields of an exported, joined outcome this reads.
@@ -107,6 +110,8 @@ fn read_jsonl<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Vec<T>> {
 /// One logged seek, built step by step.
 struct Seek {
     steps: Vec<(u32, u8, f32, u32, f32)>,
+    /// The logged decisions the steps come from (a pickup's PICKUP step after a move comes from none).
+    decisions: Vec<LoggedDecision>,
     start_ms: i64,
     end_ms: i64,
     success: bool,
@@ -181,6 +186,7 @@ fn seeks(
             let led = mdp::transition(city, cell, t, action);
             let current = seek.get_or_insert_with(|| Seek {
                 steps: Vec::new(),
+                decisions: Vec::new(),
                 start_ms: d.decided_at_ms,
                 end_ms: d.decided_at_ms,
                 success: false,
@@ -189,6 +195,7 @@ fn seeks(
             });
             if let Some(o) = ending.get(&(d.request_id.as_str(), d.state_index)) {
                 current.end_ms = o.occurred_at_ms.max(d.decided_at_ms);
+                let before = current.steps.len();
                 if o.kind == "pickup" {
                     let fare = o.fare.unwrap_or(0.0);
                     let pickup = |at: u32| {
@@ -222,6 +229,9 @@ fn seeks(
                         0.0,
                     ));
                 }
+                if current.steps.len() > before {
+                    current.decisions.push((*d).clone());
+                }
                 out.extend(seek.take());
                 continue;
             }
@@ -239,6 +249,7 @@ fn seeks(
                 current
                     .steps
                     .push((s, d.action as u8, penalty, state_index(city, &nc, nt), 0.0));
+                current.decisions.push((*d).clone());
                 current.end_ms = n.decided_at_ms;
             } else {
                 if next.is_some() {
@@ -251,6 +262,51 @@ fn seeks(
     }
     out.retain(|s| !s.steps.is_empty());
     Ok((out, vehicles, counts))
+}
+
+/// One seek of the log as off-policy evaluation reads it: the decisions it is made of (each with the
+/// distribution that was served) and its minutes on the step clock (5 per decision after which it went on, and
+/// 5 for a last move that led where its pickup or abandonment was reported).
+#[derive(Debug, Clone)]
+pub struct LoggedSeek {
+    pub decisions: Vec<LoggedDecision>,
+    pub step_minutes: f64,
+    pub success: bool,
+}
+
+/// The log's seeks (by the same rules as the training data) for off-policy evaluation.
+pub fn logged_seeks(
+    city: &City,
+    decisions: &[LoggedDecision],
+    outcomes: &[LoggedOutcome],
+) -> Result<(Vec<LoggedSeek>, LogCounts)> {
+    // The reward's alpha does not matter here: only the steps and their ends are read.
+    let (seeks, _, counts) = seeks(city, 0.8, decisions, outcomes)?;
+    Ok((
+        seeks
+            .into_iter()
+            .map(|s| LoggedSeek {
+                step_minutes: cac_core::city::SLOT_MINUTES
+                    * (s.steps.len() - s.success as usize) as f64,
+                success: s.success,
+                decisions: s.decisions,
+            })
+            .collect(),
+        counts,
+    ))
+}
+
+/// Reads an export's decisions and outcomes (JSON lines).
+pub fn read_log(
+    decisions: &Path,
+    outcomes: Option<&PathBuf>,
+) -> Result<(Vec<LoggedDecision>, Vec<LoggedOutcome>)> {
+    let logged = read_jsonl(decisions)?;
+    let reported = match outcomes {
+        Some(p) => read_jsonl(p)?,
+        None => Vec::new(),
+    };
+    Ok((logged, reported))
 }
 
 /// `base` with its train trajectories replaced by the log's seeks (or, `with_history`, joined by them).
@@ -360,11 +416,7 @@ pub fn run(
 ) -> Result<LogCounts> {
     let base = Dataset::load(base)
         .with_context(|| format!("loading the base data set {}", base.display()))?;
-    let logged: Vec<LoggedDecision> = read_jsonl(decisions)?;
-    let reported: Vec<LoggedOutcome> = match outcomes {
-        Some(p) => read_jsonl(p)?,
-        None => Vec::new(),
-    };
+    let (logged, reported) = read_log(decisions, outcomes)?;
     let (ds, counts) = dataset_from_log(&base, &logged, &reported, with_history)?;
     ds.write_atomic(out)
         .with_context(|| format!("writing data set {}", out.display()))?;
@@ -399,6 +451,7 @@ mod tests {
             slot,
             day: 0,
             action: a.index() as u32,
+            probs: None,
         }
     }
 

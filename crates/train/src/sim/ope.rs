@@ -172,6 +172,24 @@ impl EvalPolicy for Exploring<'_> {
     }
 }
 
+/// The behaviour of a served log: the distributions that were served, in the log's order (what
+/// [`evaluate`] asks of a behaviour: one call with every logged state, in episode order).
+pub struct Replayed(pub Vec<f32>);
+
+impl Probabilities for Replayed {
+    fn name(&self) -> String {
+        "the served distributions".into()
+    }
+    fn probs(&mut self, states: &[(Cell, TimeSlot)]) -> Vec<f32> {
+        assert_eq!(
+            self.0.len(),
+            states.len() * NUM_ACTIONS,
+            "one served row per logged state"
+        );
+        self.0.clone()
+    }
+}
+
 /// A deterministic policy (the heuristic): probability 1 on the move it makes.
 pub struct Deterministic<P: EvalPolicy>(pub P);
 
@@ -500,13 +518,20 @@ pub struct OpeArgs {
     #[arg(long)]
     pub data: PathBuf,
     /// The ground-truth world (`synth`'s world.json) the log is driven in, and the truth measured in.
-    #[arg(long)]
-    pub world: PathBuf,
+    #[arg(long, required_unless_present = "log")]
+    pub world: Option<PathBuf>,
+    /// Instead of a world: a served fleet's decision log (`cac-server decisions export`, JSON lines), its served
+    /// distributions the behaviour; no truth.
+    #[arg(long, conflicts_with_all = ["world", "behaviour"])]
+    pub log: Option<PathBuf>,
+    /// The export's outcomes (`decisions export --outcomes`), which end its seeks.
+    #[arg(long, requires = "log")]
+    pub outcomes: Option<PathBuf>,
     #[arg(long, value_enum, default_value_t = crate::sim::eval_args::EvalSplit::Validation)]
     pub split: crate::sim::eval_args::EvalSplit,
     /// The logging policy (a checkpoint, sampled as served).
-    #[arg(long)]
-    pub behaviour: PathBuf,
+    #[arg(long, required_unless_present = "log")]
+    pub behaviour: Option<PathBuf>,
     /// The behaviour's exploration: the chance of a uniformly drawn allowed move instead of its own draw.
     #[arg(long, default_value_t = 0.0)]
     pub explore: f32,
@@ -562,28 +587,116 @@ fn pooled_seek(runs: &[crate::sim::metrics::Metrics]) -> f64 {
 
 /// `cac-train ope`: logs with the behaviour, estimates each candidate on each log, measures each candidate's
 /// truth in the same world, and writes the table.
+/// A candidate by name: `heuristic`, or a checkpoint's path.
+fn candidate<'a>(ds: &'a Dataset, name: &str) -> Result<Box<dyn Probabilities + 'a>> {
+    Ok(if name == "heuristic" {
+        Box::new(Deterministic(Heuristic {
+            city: &ds.city,
+            profile: ds.profile(),
+        }))
+    } else {
+        Box::new(CheckpointProbs {
+            policy: load(ds, name)?,
+        })
+    })
+}
+
+/// `ope --log`: the candidates estimated from a served fleet's export, whose served distributions are the
+/// behaviour. There is no truth to check against; the candidates' features are rebuilt from the data set's
+/// profile, which is what the server served from only where no live traffic was ingested.
+fn run_on_export(args: &OpeArgs, ds: &Dataset, log: &std::path::Path) -> Result<()> {
+    let (decisions, outcomes) = crate::prepare::from_log::read_log(log, args.outcomes.as_ref())?;
+    let (seeks, counts) = crate::prepare::from_log::logged_seeks(&ds.city, &decisions, &outcomes)?;
+    let mut episodes = Vec::new();
+    let mut served = Vec::new();
+    for seek in &seeks {
+        let mut steps = Vec::new();
+        for d in &seek.decisions {
+            let probs = d.probs.with_context(|| {
+                format!(
+                    "decision {}/{} carries no served distribution",
+                    d.request_id, d.state_index
+                )
+            })?;
+            served.extend(probs);
+            steps.push(Step {
+                cell: ds.city.cell_of_id(d.cell),
+                t: TimeSlot {
+                    slot: d.slot,
+                    day: d.day,
+                },
+                action: Action::ALL[d.action as usize],
+            });
+        }
+        episodes.push(Episode {
+            steps,
+            seek_minutes: seek.step_minutes,
+        });
+    }
+    anyhow::ensure!(!episodes.is_empty(), "the log has no seeks ({counts:?})");
+    let log_mean = episodes.iter().map(|e| e.seek_minutes).sum::<f64>() / episodes.len() as f64;
+    let hazard =
+        crate::sim::chance::PickupChance::of(ds, crate::sim::chance::PickupModel::Hazard, 1.0);
+    let mut rows = Vec::new();
+    for name in &args.candidate {
+        let mut c = candidate(ds, name)?;
+        let e = evaluate(
+            &ds.city,
+            &episodes,
+            &mut Replayed(served.clone()),
+            c.as_mut(),
+            Some(hazard.clone()),
+            Budget {
+                rollouts: args.rollouts,
+                bootstrap: args.bootstrap,
+                seed: 0,
+            },
+        );
+        rows.push(serde_json::json!({ "log_seed": 0, "name": name, "estimates": e }));
+    }
+    rows.push(
+        serde_json::json!({ "log_seed": 0, "name": "behaviour (the log's own mean)",
+        "seek_minutes": log_mean, "seeks": episodes.len() }),
+    );
+    write_report(
+        &args.out,
+        serde_json::json!({ "log": log.display().to_string(), "counts": counts, "share": 0.0,
+            "explore": 0.0, "logs": 1, "seeds_per_log": 0, "truth_seeds": 0, "truth": [], "rows": rows }),
+    )
+}
+
+fn write_report(out: &std::path::Path, doc: serde_json::Value) -> Result<()> {
+    std::fs::create_dir_all(out)?;
+    std::fs::write(out.join("ope.json"), serde_json::to_string_pretty(&doc)?)?;
+    let table = summary(&doc);
+    std::fs::write(out.join("ope.md"), &table)?;
+    println!("{table}");
+    Ok(())
+}
+
 pub fn run(args: OpeArgs) -> Result<()> {
     let ds = Dataset::load(&args.data)?;
-    let world = crate::sim::fleet::load_world(&args.world)?;
+    if let Some(log) = &args.log {
+        return run_on_export(&args, &ds, log);
+    }
+    let world_path = args
+        .world
+        .as_ref()
+        .context("--world is required without --log")?;
+    let world = crate::sim::fleet::load_world(world_path)?;
     let env = MixedWorld::new(&ds.city, &world).with_hail(true);
     let split: Split = args.split.split();
     let starts = EvalSet::new(&ds, split, usize::MAX, 0).starts;
     anyhow::ensure!(!starts.is_empty(), "the data set has no start states");
-    let candidate = |name: &str| -> Result<Box<dyn Probabilities + '_>> {
-        Ok(if name == "heuristic" {
-            Box::new(Deterministic(Heuristic {
-                city: &ds.city,
-                profile: ds.profile(),
-            }))
-        } else {
-            Box::new(CheckpointProbs {
-                policy: load(&ds, name)?,
-            })
-        })
-    };
+    let candidate = |name: &str| candidate(&ds, name);
     let mut rows = Vec::new();
     // Drives the world with `name` on `seeds`: its per-seek mean, the spread over seeds, and the seeks.
-    let behaviour_name = args.behaviour.display().to_string();
+    let behaviour_name = args
+        .behaviour
+        .as_ref()
+        .context("--behaviour is required without --log")?
+        .display()
+        .to_string();
     // The direct method's prior: pickups per vacant step of the train days' seeks (`sim::chance`).
     let hazard =
         crate::sim::chance::PickupChance::of(&ds, crate::sim::chance::PickupModel::Hazard, 1.0);
@@ -621,9 +734,7 @@ pub fn run(args: OpeArgs) -> Result<()> {
     // The truth: each candidate (and the behaviour) driving the world on seeds no log uses.
     let truth_seeds: Vec<u64> = (1000..1000 + args.truth_seeds).collect();
     let mut truths = Vec::new();
-    for name in
-        std::iter::once(args.behaviour.display().to_string()).chain(args.candidate.iter().cloned())
-    {
+    for name in std::iter::once(behaviour_name.clone()).chain(args.candidate.iter().cloned()) {
         let (mean, std, n) = drive(&name, &truth_seeds)?;
         truths.push(serde_json::json!({ "policy": name, "seek_minutes": mean,
             "std_over_seeds": std, "seeks": n }));
@@ -681,20 +792,12 @@ pub fn run(args: OpeArgs) -> Result<()> {
             "seek_minutes": log_mean, "seeks": n }),
         );
     }
-    std::fs::create_dir_all(&args.out)?;
     let doc = serde_json::json!({ "share": args.share, "split": split.name(), "logs": args.logs,
         "explore": args.explore,
         "seeds_per_log": args.seeds_per_log,
         "truth_seeds": args.truth_seeds, "rollouts": args.rollouts, "bootstrap": args.bootstrap,
         "truth": truths, "rows": rows });
-    std::fs::write(
-        args.out.join("ope.json"),
-        serde_json::to_string_pretty(&doc)?,
-    )?;
-    let table = summary(&doc);
-    std::fs::write(args.out.join("ope.md"), &table)?;
-    println!("{table}");
-    Ok(())
+    write_report(&args.out, doc)
 }
 
 /// The report a person reads (`ope.md`): per candidate, its truths, the effective seeks and mean weight, and
