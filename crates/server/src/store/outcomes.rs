@@ -24,36 +24,37 @@ pub struct OutcomeRow {
     pub fare: Option<f64>,
 }
 
-const COLUMNS: &str = "reported_at_ms, occurred_at_ms, vehicle_id, kind, request_id, cell, fare";
-const NUM_COLUMNS: usize = 7;
-
-/// `INSERT ... VALUES (...), (...)` for `n` rows, placeholders written by `mark(i)` for parameter `i`.
-fn insert_sql(n: usize, mark: impl Fn(usize) -> String) -> String {
-    let rows: Vec<String> = (0..n)
-        .map(|r| {
-            let p: Vec<String> = (0..NUM_COLUMNS)
-                .map(|c| mark(r * NUM_COLUMNS + c))
-                .collect();
-            format!("({})", p.join(", "))
-        })
-        .collect();
-    format!(
-        "INSERT INTO outcomes ({COLUMNS}) VALUES {}",
-        rows.join(", ")
-    )
+/// The columns of `outcomes`, in the order the insert binds them.
+macro_rules! outcome_columns {
+    () => {
+        "reported_at_ms, occurred_at_ms, vehicle_id, kind, request_id, cell, fare"
+    };
 }
 
-/// Binds a row's values in [`COLUMNS`] order: the one place that order is written.
-macro_rules! bind_outcome {
-    ($q:expr, $r:expr) => {
-        $q.bind($r.reported_at_ms)
-            .bind($r.occurred_at_ms)
-            .bind(&$r.vehicle_id)
-            .bind(&$r.kind)
-            .bind(&$r.request_id)
-            .bind($r.cell.map(i64::from))
-            .bind($r.fare)
-    };
+/// One multi-row INSERT per chunk through sqlx's `QueryBuilder` (its placeholders are the dialect's),
+/// binding each row's values in `outcome_columns!` order: the one place that order is written.
+macro_rules! insert_chunks {
+    ($db:ty, $pool:expr, $rows:expr) => {{
+        let mut tx = $pool.begin().await?;
+        for chunk in $rows.chunks(CHUNK) {
+            let mut q: sqlx::QueryBuilder<$db> = sqlx::QueryBuilder::new(concat!(
+                "INSERT INTO outcomes (",
+                outcome_columns!(),
+                ") "
+            ));
+            q.push_values(chunk, |mut b, r| {
+                b.push_bind(r.reported_at_ms)
+                    .push_bind(r.occurred_at_ms)
+                    .push_bind(r.vehicle_id.clone())
+                    .push_bind(r.kind.clone())
+                    .push_bind(r.request_id.clone())
+                    .push_bind(r.cell.map(i64::from))
+                    .push_bind(r.fare);
+            });
+            q.build().execute(&mut *tx).await?;
+        }
+        tx.commit().await?;
+    }};
 }
 
 macro_rules! outcome_of {
@@ -80,30 +81,8 @@ impl Store {
     /// Writes reported outcomes in one transaction.
     pub async fn insert_outcomes(&self, rows: &[OutcomeRow]) -> Result<(), StoreError> {
         match self {
-            Store::Postgres(pool) => {
-                let mut tx = pool.begin().await?;
-                for chunk in rows.chunks(CHUNK) {
-                    let sql = insert_sql(chunk.len(), |i| format!("${}", i + 1));
-                    let mut q = sqlx::query(&sql);
-                    for r in chunk {
-                        q = bind_outcome!(q, r);
-                    }
-                    q.execute(&mut *tx).await?;
-                }
-                tx.commit().await?;
-            }
-            Store::Sqlite(pool) => {
-                let mut tx = pool.begin().await?;
-                for chunk in rows.chunks(CHUNK) {
-                    let sql = insert_sql(chunk.len(), |_| "?".into());
-                    let mut q = sqlx::query(&sql);
-                    for r in chunk {
-                        q = bind_outcome!(q, r);
-                    }
-                    q.execute(&mut *tx).await?;
-                }
-                tx.commit().await?;
-            }
+            Store::Postgres(pool) => insert_chunks!(sqlx::Postgres, pool, rows),
+            Store::Sqlite(pool) => insert_chunks!(sqlx::Sqlite, pool, rows),
         }
         Ok(())
     }
@@ -142,18 +121,5 @@ impl Store {
     pub async fn expire_outcomes(&self, before_ms: i64) -> Result<u64, StoreError> {
         self.delete_before("outcomes", "occurred_at_ms", before_ms)
             .await
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn the_insert_has_one_placeholder_per_column_and_row() {
-        let sql = insert_sql(2, |i| format!("${}", i + 1));
-        assert!(sql.starts_with(&format!("INSERT INTO outcomes ({COLUMNS}) VALUES ($1, ")));
-        assert!(sql.ends_with("$13, $14)"), "{sql}");
-        assert_eq!(COLUMNS.split(',').count(), NUM_COLUMNS);
     }
 }
