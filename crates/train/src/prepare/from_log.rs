@@ -271,7 +271,6 @@ fn seeks(
 pub struct LoggedSeek {
     pub decisions: Vec<LoggedDecision>,
     pub step_minutes: f64,
-    pub success: bool,
 }
 
 /// The log's seeks (by the same rules as the training data) for off-policy evaluation.
@@ -288,7 +287,6 @@ pub fn logged_seeks(
             .map(|s| LoggedSeek {
                 step_minutes: cac_core::city::SLOT_MINUTES
                     * (s.steps.len() - s.success as usize) as f64,
-                success: s.success,
                 decisions: s.decisions,
             })
             .collect(),

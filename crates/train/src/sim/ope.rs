@@ -322,7 +322,6 @@ struct Terms {
     /// `Q(s_t, a_t)` and `V(s_t)` of the fitted model under the candidate.
     q: Vec<f64>,
     v: Vec<f64>,
-    g: f64,
 }
 
 /// An estimate with its bootstrap interval.
@@ -367,7 +366,8 @@ fn estimate(terms: &[Terms], pick: &[usize]) -> [f64; 7] {
     for &i in pick {
         let x = &terms[i];
         let last = *x.rho.last().unwrap_or(&1.0);
-        is += last * x.g;
+        // The seek's minutes: its costs add up to them.
+        is += last * x.cost.iter().sum::<f64>();
         w += last;
         dm += x.v.first().copied().unwrap_or(0.0);
         let (mut prev, mut prev_n) = (1.0, 1.0);
@@ -464,7 +464,6 @@ pub fn evaluate(
             rho,
             q,
             v,
-            g: e.seek_minutes,
         });
     }
     let all: Vec<usize> = (0..terms.len()).collect();
