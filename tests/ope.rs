@@ -1,6 +1,6 @@
 //! `cac-train ope` end to end on the tiny city: a logging checkpoint drives robotaxis in the mixed world, two
 //! candidates are estimated from its log by every estimator, and each candidate's truth is measured by
-//! driving the same world. The estimators' arithmetic is tested beside the code (`sim/ope.rs`).
+//! driving the same world. The estimators' arithmetic is tested beside the code (`sim/ope/`).
 mod common;
 
 use clap::Parser as _;
