@@ -11,6 +11,8 @@ use crate::action::Action;
 pub const SLOTS_PER_DAY: u32 = 288;
 pub const DAYS_PER_WEEK: u32 = 7;
 pub const SLOT_MINUTES: f64 = 5.0;
+/// 1970-01-01 in chrono's days from the common era.
+const UNIX_EPOCH_DAYS_FROM_CE: i64 = 719_163;
 
 #[derive(Debug, thiserror::Error)]
 pub enum CityError {
@@ -362,6 +364,15 @@ impl City {
             slot: (local.hour() * 60 + local.minute()) / 5,
             day: local.weekday().num_days_from_monday(),
         }
+    }
+
+    /// The absolute slot of a UTC instant (`crate::live`): local date (days since 1970-01-01) times
+    /// [`SLOTS_PER_DAY`] plus the local slot of the day, so its slot of the day is [`City::time_slot`]'s.
+    pub fn absolute_slot(&self, t: DateTime<Utc>) -> i64 {
+        let tz = self.tz.expect("city validated");
+        let local = tz.from_utc_datetime(&t.naive_utc());
+        let days = local.date_naive().num_days_from_ce() as i64 - UNIX_EPOCH_DAYS_FROM_CE;
+        days * SLOTS_PER_DAY as i64 + ((local.hour() * 60 + local.minute()) / 5) as i64
     }
 
     pub fn time_slot_unix(&self, secs: i64) -> Option<TimeSlot> {

@@ -6,16 +6,22 @@
 //!   missing cell and a quiet one were the same zeros in v1), then demand summed over coarse blocks around
 //!   the vehicle: 3 x 3 cells per block (radius 7) and 5 x 5 cells per block (radius 12). The heuristic looks
 //!   4 steps ahead and the planner over the whole city; v1 showed a learner 2 cells only.
+//! - **v3** (14 planes): v2's planes, then the live windows of `crate::live` over the neighbourhood:
+//!   pickups in the last 15 and 60 minutes, drop-offs in the last 15 and 60 minutes, vacant vehicles in the
+//!   last full slot, and a plane whose first two values are the 15- and 60-minute windows' covered share (0
+//!   where no feed: "unknown", not "quiet"). The profile planes stay the profile's (the train days' means),
+//!   never a live value: the live signals have planes of their own.
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::city::{Cell, City, TimeSlot, DAYS_PER_WEEK};
+use crate::live::{self, LiveLookup, NoFeed};
 
 pub const SIDE: usize = 5;
 /// Values per plane of the tensor.
 pub const PLANE: usize = SIDE * SIDE;
 /// The most planes any schema has.
-pub const MAX_CHANNELS: usize = 8;
+pub const MAX_CHANNELS: usize = 14;
 pub const TRAFFIC_CHANNELS: usize = 4;
 pub const TRAFFIC_NAMES: [&str; TRAFFIC_CHANNELS] =
     ["demand", "volume", "speed_kmh", "wait_minutes"];
@@ -42,15 +48,17 @@ pub enum Schema {
     #[default]
     V1,
     V2,
+    V3,
 }
 
 impl Schema {
-    pub const ALL: [Schema; 2] = [Schema::V1, Schema::V2];
+    pub const ALL: [Schema; 3] = [Schema::V1, Schema::V2, Schema::V3];
 
     pub const fn version(self) -> u32 {
         match self {
             Schema::V1 => 1,
             Schema::V2 => 2,
+            Schema::V3 => 3,
         }
     }
 
@@ -59,7 +67,13 @@ impl Schema {
         match self {
             Schema::V1 => 5,
             Schema::V2 => 8,
+            Schema::V3 => 14,
         }
+    }
+
+    /// Whether the schema reads live events (`crate::live`), so its builders need the event feed.
+    pub const fn is_live(self) -> bool {
+        matches!(self, Schema::V3)
     }
 
     /// Floats per feature row. (A schema is never empty: no `is_empty`.)
@@ -79,13 +93,21 @@ impl Schema {
             self.channels(),
             TRAFFIC_NAMES.join(",")
         );
+        let v2 = format!(
+            "{v1}; ch5 = 1 where the neighbourhood cell has a finite traffic row else 0; \
+             ch6, ch7 = demand summed (f32, row-major, missing = 0) over the blocks of {:?} cells a side \
+             centred block * (2 - i), block * (j - 2) cells away",
+            COARSE_BLOCKS
+        );
         match self {
             Schema::V1 => format!("cac-features v1; {v1}"),
-            Schema::V2 => format!(
-                "cac-features v2; {v1}; ch5 = 1 where the neighbourhood cell has a finite traffic row else 0; \
-                 ch6, ch7 = demand summed (f32, row-major, missing = 0) over the blocks of {:?} cells a side \
-                 centred block * (2 - i), block * (j - 2) cells away",
-                COARSE_BLOCKS
+            Schema::V2 => format!("cac-features v2; {v2}"),
+            Schema::V3 => format!(
+                "cac-features v3; {v2}; ch8, ch9 = pickups, ch10, ch11 = drop-offs over the {:?} slots \
+                 before the state's absolute slot (only covered slots), ch12 = distinct vacant vehicles in \
+                 the slot before, per neighbourhood cell (outside = 0); ch13[0], ch13[1] = covered share of \
+                 each window, rest 0",
+                live::WINDOW_SLOTS
             ),
         }
     }
@@ -108,11 +130,28 @@ impl Schema {
         Schema::ALL.into_iter().find(|s| s.hash() == m.hash)
     }
 
-    /// Writes the raw (un-normalised) feature row of a state into `out` ([`Schema::len`] floats).
+    /// Writes the raw (un-normalised) feature row of a state into `out` ([`Schema::len`] floats), with no
+    /// live feed (a v3 row's live windows then read as unknown).
     pub fn build_raw(
         self,
         city: &City,
         traffic: &(impl TrafficLookup + ?Sized),
+        cell: Cell,
+        t: TimeSlot,
+        out: &mut [f32],
+    ) -> FeatureGaps {
+        self.build_raw_live(city, traffic, &NoFeed, 0, cell, t, out)
+    }
+
+    /// [`Schema::build_raw`] with the live events of `live` as of absolute slot `now` (`crate::live`); a
+    /// schema without live planes ignores them.
+    #[allow(clippy::too_many_arguments)]
+    pub fn build_raw_live(
+        self,
+        city: &City,
+        traffic: &(impl TrafficLookup + ?Sized),
+        live: &(impl LiveLookup + ?Sized),
+        now: i64,
         cell: Cell,
         t: TimeSlot,
         out: &mut [f32],
@@ -149,8 +188,34 @@ impl Schema {
                 out[(6 + ring) * PLANE + k] = sum;
             }
         }
+        if self.is_live() {
+            write_live(city, live, cell, now, out);
+        }
         gaps
     }
+}
+
+/// Planes 8-13 of v3: the live windows of each neighbourhood cell and the windows' coverage.
+fn write_live(
+    city: &City,
+    live: &(impl LiveLookup + ?Sized),
+    cell: Cell,
+    now: i64,
+    out: &mut [f32],
+) {
+    for (k, (dr, dc)) in window().enumerate() {
+        let Some(n) = city.offset(cell, dr, dc) else {
+            continue;
+        };
+        let w = live::windows(live, n, now);
+        out[8 * PLANE + k] = w.pickups[0];
+        out[9 * PLANE + k] = w.pickups[1];
+        out[10 * PLANE + k] = w.dropoffs[0];
+        out[11 * PLANE + k] = w.dropoffs[1];
+        out[12 * PLANE + k] = w.supply;
+    }
+    let covered = live::coverage(live, now);
+    out[13 * PLANE..13 * PLANE + 2].copy_from_slice(&covered);
 }
 
 /// The neighbourhood's offsets in tensor order: `k = i * 5 + j` holds `dr = 2 - i`, `dc = j - 2`.
@@ -434,6 +499,46 @@ mod tests {
         assert_eq!(v2[6 * PLANE + 12], want);
         // The outer ring's centre block (5 x 5) covers the inner one's.
         assert!(v2[7 * PLANE + 12] >= want);
+    }
+
+    #[test]
+    fn v3_starts_with_v2_and_adds_causal_live_windows_that_tell_quiet_from_unknown() {
+        use crate::live::LiveTally;
+        let city = tiny_city();
+        let (cell, t) = (Cell { row: 1, col: 2 }, TimeSlot { slot: 10, day: 3 });
+        let now = 1000;
+        let mut v2 = vec![0.0; Schema::V2.len()];
+        let mut unknown = vec![0.0; Schema::V3.len()];
+        Schema::V2.build_raw(&city, &Flat, cell, t, &mut v2);
+        Schema::V3.build_raw(&city, &Flat, cell, t, &mut unknown);
+        assert_eq!(&unknown[..v2.len()], &v2[..]);
+        assert!(unknown[v2.len()..].iter().all(|&v| v == 0.0));
+        // A covered, quiet hour differs from no feed only in the coverage values.
+        let quiet = LiveTally::new(Some(now - 100));
+        let mut q = vec![0.0; Schema::V3.len()];
+        Schema::V3.build_raw_live(&city, &Flat, &quiet.view(&city), now, cell, t, &mut q);
+        assert_eq!(&q[13 * PLANE..13 * PLANE + 3], &[1.0, 1.0, 0.0]);
+        assert_ne!(q, unknown);
+        // Events of the vehicle's own cell land in the centre (k = 12); the state's own slot is not read.
+        let mut busy = LiveTally::new(Some(now - 100));
+        let id = city.cell_id(cell);
+        busy.pickup(id, now - 1);
+        busy.pickup(id, now - 10);
+        busy.pickup(id, now);
+        busy.dropoff(id, now - 2);
+        busy.vacant(3, id, now - 1, 0);
+        let mut b = vec![0.0; Schema::V3.len()];
+        Schema::V3.build_raw_live(&city, &Flat, &busy.view(&city), now, cell, t, &mut b);
+        let plane = |p: usize| b[p * PLANE + 12];
+        assert_eq!(
+            [plane(8), plane(9), plane(10), plane(11), plane(12)],
+            [1.0, 2.0, 1.0, 1.0, 1.0]
+        );
+        assert_eq!(
+            &b[..v2.len()],
+            &v2[..],
+            "live events never touch the profile planes"
+        );
     }
 
     #[test]

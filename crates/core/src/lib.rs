@@ -4,7 +4,8 @@
 //! and what it earns, [`features`] builds a state's tensor, [`nn`] holds the networks, [`checkpoint`] the
 //! on-disk format of a trained model, [`policy`] loads and runs a served actor, [`tables`] the state-indexed
 //! tables the trainer writes and the server imports, [`files`] hashing and atomic folder writes, [`device`]
-//! the `--device` flag, [`crowding`] the rule that keeps a fleet's vehicles from piling into one cell.
+//! the `--device` flag, [`crowding`] the rule that keeps a fleet's vehicles from piling into one cell, [`live`] the live events and
+//! their causal windows.
 pub mod action;
 pub mod checkpoint;
 pub mod city;
@@ -12,6 +13,7 @@ pub mod crowding;
 pub mod device;
 pub mod features;
 pub mod files;
+pub mod live;
 pub mod mdp;
 pub mod nn;
 pub mod policy;

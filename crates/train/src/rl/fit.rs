@@ -84,6 +84,13 @@ pub fn run(args: FitArgs) -> anyhow::Result<()> {
         progress: !args.no_progress,
     };
     let outcome = if args.algo.is_imitation() {
+        // The imitation learners roll out in the DataEnv from profile features; their live windows would
+        // be unknown in every rollout, so a live schema is refused rather than trained blind.
+        anyhow::ensure!(
+            !spec.hp.common.features.is_live(),
+            "--features {:?} reads live events, which the imitation learners' rollouts do not produce: use v1 or v2",
+            spec.hp.common.features
+        );
         let demos =
             imitation::select_experts(&ds, spec.hp.imitation.experts, spec.hp.common.features)
                 .map_err(anyhow::Error::msg)?;

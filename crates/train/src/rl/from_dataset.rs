@@ -1,12 +1,15 @@
 //! Turns a prepared data set into the trainer's buffer: one raw feature row per distinct state of the train
 //! split (built by [`cac_core::features::Schema::build_raw`] from the train days' traffic profile, as the server builds
 //! them from its imported profile), normalisation fitted on those rows, and the train transitions as indices
-//! into them. Nothing here reads a validation or test day's table.
+//! into them. A live schema (v3) has one row per distinct (state, absolute slot) instead, its live planes from
+//! that train day's own events before the state's slot (`crate::live_events`). Nothing here reads a
+//! validation or test day's table or events.
 use std::collections::{HashMap, HashSet};
 
 use tch::Device;
 
 use crate::dataset::{decode_state, Dataset, Split};
+use crate::live_events::{clock, DayEvents};
 use crate::rl::buffer::{OfflineBuffer, TransitionRows};
 use crate::rl::config::OfflineParams;
 use crate::sim::chance::PickupChance;
@@ -22,12 +25,29 @@ pub struct Prepared {
     pub states: usize,
 }
 
-/// Raw feature rows of `schema` for the given data-set state indices, in order, from the train days' profile.
+/// Raw feature rows of `schema` for the given data-set state indices, in order, from the train days' profile
+/// (no live feed).
 pub fn feature_rows(ds: &Dataset, schema: Schema, states: &[u32]) -> Vec<f32> {
     let mut feats = vec![0f32; states.len() * schema.len()];
     for (row, &s) in feats.chunks_mut(schema.len()).zip(states) {
         let (cell, t) = decode_state(&ds.city, s);
         schema.build_raw(&ds.city, ds.profile(), cell, t, row);
+    }
+    feats
+}
+
+/// Raw feature rows of `schema` for (state, absolute slot) keys: the profile as [`feature_rows`], and for a
+/// live schema the train days' events before each key's slot.
+fn keyed_feature_rows(ds: &Dataset, schema: Schema, keys: &[(u32, i64)]) -> Vec<f32> {
+    if !schema.is_live() {
+        let states: Vec<u32> = keys.iter().map(|k| k.0).collect();
+        return feature_rows(ds, schema, &states);
+    }
+    let events = DayEvents::of(ds, Split::Train);
+    let mut feats = vec![0f32; keys.len() * schema.len()];
+    for (row, &(s, now)) in feats.chunks_mut(schema.len()).zip(keys) {
+        let (cell, t) = decode_state(&ds.city, s);
+        schema.build_raw_live(&ds.city, ds.profile(), &events, now, cell, t, row);
     }
     feats
 }
@@ -48,22 +68,27 @@ pub fn train_buffer(
     params: &OfflineParams,
     device: Device,
 ) -> Result<Prepared, String> {
-    let (states, rows) = transition_rows(ds, params);
+    let (keys, rows) = transition_rows(ds, params, schema.is_live());
     if rows.is_empty() {
         return Err("the data set has no transitions in the train split".into());
     }
-    let feats = feature_rows(ds, schema, &states);
+    let feats = keyed_feature_rows(ds, schema, &keys);
     let normalization = Normalization::fit(schema, feats.chunks(schema.len()));
     let buffer = OfflineBuffer::new(schema, &feats, &normalization, &rows, device)?;
     Ok(Prepared {
         buffer,
         normalization,
-        states: states.len(),
+        states: keys.len(),
     })
 }
 
-/// The buffer's transitions (see [`train_buffer`]) over the distinct states they name, in first-seen order.
-fn transition_rows(ds: &Dataset, params: &OfflineParams) -> (Vec<u32>, TransitionRows) {
+/// The buffer's transitions (see [`train_buffer`]) over the distinct rows they name, in first-seen order: a
+/// row is a state and, when `live`, its absolute slot (else 0).
+fn transition_rows(
+    ds: &Dataset,
+    params: &OfflineParams,
+    live: bool,
+) -> (Vec<(u32, i64)>, TransitionRows) {
     let split = Split::Train;
     let tr = &ds.transitions;
     let alpha = ds.meta.alpha;
@@ -76,19 +101,22 @@ fn transition_rows(ds: &Dataset, params: &OfflineParams) -> (Vec<u32>, Transitio
     } else {
         goals.mean_fare.iter().map(|&f| f as f64).sum::<f64>() / goals.mean_fare.len() as f64
     };
-    let mut row_of: HashMap<u32, i64> = HashMap::new();
-    let mut states: Vec<u32> = Vec::new();
-    let mut row = |s: i64| -> i64 {
-        *row_of.entry(s as u32).or_insert_with(|| {
-            states.push(s as u32);
-            states.len() as i64 - 1
+    let mut row_of: HashMap<(u32, i64), i64> = HashMap::new();
+    let mut keys: Vec<(u32, i64)> = Vec::new();
+    let mut row = |s: i64, now: i64| -> i64 {
+        *row_of.entry((s as u32, now)).or_insert_with(|| {
+            keys.push((s as u32, now));
+            keys.len() as i64 - 1
         })
     };
     let mut rows = TransitionRows::default();
-    let mut modelled: HashSet<i64> = HashSet::new();
+    let mut modelled: HashSet<(i64, i64)> = HashSet::new();
     for i in ds.transitions_of(split) {
         let state = tr.state[i];
-        let (s, s2) = (row(state), row(tr.next_state[i]));
+        let now = if live { clock(ds, i) } else { 0 };
+        // Every next state (logged, PICKUP's stay or a modelled move) is one step later.
+        let next = if live { now + 1 } else { 0 };
+        let (s, s2) = (row(state, now), row(tr.next_state[i], next));
         let (cell, t) = decode_state(&ds.city, state as u32);
         // An interpolated step may cross a blocked cell; PICKUP there has no outcome to label.
         let stay = mdp::transition(&ds.city, cell, t, Action::Pickup)
@@ -104,9 +132,9 @@ fn transition_rows(ds: &Dataset, params: &OfflineParams) -> (Vec<u32>, Transitio
                 rows.push_expected(s, tr.action[i], expected(met), s2, met);
             }
             if let Some(stay) = stay {
-                rows.push_expected(s, PICKUP, expected(p), row(stay), p);
+                rows.push_expected(s, PICKUP, expected(p), row(stay, next), p);
             }
-            if params.model_moves && modelled.insert(state) {
+            if params.model_moves && modelled.insert((state, now)) {
                 // Every other move the cell allows, once per distinct state: the moves are known, so
                 // the critic need not guess the value of a move no human made here.
                 let met = if params.hail { p } else { 0.0 };
@@ -115,8 +143,8 @@ fn transition_rows(ds: &Dataset, params: &OfflineParams) -> (Vec<u32>, Transitio
                         continue;
                     }
                     if let Some((c, t)) = mdp::transition(&ds.city, cell, t, a) {
-                        let next = crate::dataset::state_index(&ds.city, &c, t) as i64;
-                        rows.push_expected(s, a.index() as i64, expected(met), row(next), met);
+                        let to = crate::dataset::state_index(&ds.city, &c, t) as i64;
+                        rows.push_expected(s, a.index() as i64, expected(met), row(to, next), met);
                     }
                 }
             }
@@ -129,11 +157,11 @@ fn transition_rows(ds: &Dataset, params: &OfflineParams) -> (Vec<u32>, Transitio
             if fare.is_some() {
                 rows.push(s, PICKUP, reward, s, true);
             } else if let Some(stay) = stay {
-                rows.push(s, PICKUP, reward, row(stay), false);
+                rows.push(s, PICKUP, reward, row(stay, next), false);
             }
         }
     }
-    (states, rows)
+    (keys, rows)
 }
 
 #[cfg(test)]
@@ -152,7 +180,7 @@ mod tests {
     fn chance_outcomes_are_expected_backups_hails_end_moves_and_model_moves_cover_every_action() {
         let (_dir, ds) = tiny_dataset();
         let goals = OfflineParams::default();
-        let (_, logged) = transition_rows(&ds, &goals);
+        let (_, logged) = transition_rows(&ds, &goals, false);
         let chance_params = OfflineParams {
             pickup_chance: true,
             ..OfflineParams::default()
@@ -164,7 +192,7 @@ mod tests {
                 hail,
                 ..chance_params.clone()
             };
-            let (states, rows) = transition_rows(&ds, &params);
+            let (states, rows) = transition_rows(&ds, &params, false);
             // One row per logged step, and a PICKUP row per logged seeking step (as the goal table's mode).
             assert!(
                 rows.len().abs_diff(logged.len()) <= logged.len() / 50,
@@ -174,7 +202,7 @@ mod tests {
             );
             let (mut pickups, mut moves, mut ending_moves) = (0, 0, 0);
             for i in 0..rows.len() {
-                let state = states[rows.state[i] as usize] as usize;
+                let state = states[rows.state[i] as usize].0 as usize;
                 let p = model.at_index(state);
                 let done = rows.done[i];
                 if rows.action[i] == PICKUP {
@@ -205,10 +233,10 @@ mod tests {
             hail: true,
             ..chance_params
         };
-        let (states, rows) = transition_rows(&ds, &params);
+        let (states, rows) = transition_rows(&ds, &params, false);
         let mut seen: HashMap<u32, Vec<bool>> = HashMap::new();
         for i in 0..rows.len() {
-            let state = states[rows.state[i] as usize];
+            let state = states[rows.state[i] as usize].0;
             let a = rows.action[i] as usize;
             seen.entry(state).or_insert_with(|| vec![false; 10])[a] = true;
             let (cell, t) = decode_state(&ds.city, state);
@@ -219,7 +247,7 @@ mod tests {
                 mdp::transition(&ds.city, cell, t, action),
             ) {
                 let next = crate::dataset::state_index(&ds.city, &c, t);
-                assert_eq!(states[rows.next_state[i] as usize], next, "{action:?}");
+                assert_eq!(states[rows.next_state[i] as usize].0, next, "{action:?}");
             }
         }
         for (state, actions) in seen {
@@ -232,5 +260,45 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn a_live_schema_keys_rows_by_state_and_slot_with_next_states_one_slot_later() {
+        let (_dir, ds) = tiny_dataset();
+        let params = OfflineParams {
+            pickup_chance: true,
+            hail: true,
+            model_moves: true,
+            ..OfflineParams::default()
+        };
+        let (plain, plain_rows) = transition_rows(&ds, &params, false);
+        let (keys, rows) = transition_rows(&ds, &params, true);
+        assert_eq!(rows.len(), plain_rows.len(), "the same transitions");
+        assert!(
+            keys.len() > plain.len(),
+            "{} vs {}",
+            keys.len(),
+            plain.len()
+        );
+        let slots = cac_core::city::SLOTS_PER_DAY as i64;
+        for i in 0..rows.len() {
+            let (s, now) = keys[rows.state[i] as usize];
+            let (s2, next) = keys[rows.next_state[i] as usize];
+            let (_, t) = decode_state(&ds.city, s);
+            let (_, t2) = decode_state(&ds.city, s2);
+            assert_eq!(now.rem_euclid(slots), t.slot as i64);
+            assert_eq!(next, now + 1);
+            assert_eq!(next.rem_euclid(slots), t2.slot as i64);
+        }
+        // Built end to end: the live planes hold the train days' events.
+        let prepared = train_buffer(&ds, Schema::V3, &params, Device::Cpu).unwrap();
+        assert_eq!(prepared.states, keys.len());
+        let feats = keyed_feature_rows(&ds, Schema::V3, &keys);
+        let plane = cac_core::features::PLANE;
+        let live_sum: f32 = feats
+            .chunks(Schema::V3.len())
+            .map(|r| r[8 * plane..13 * plane].iter().sum::<f32>())
+            .sum();
+        assert!(live_sum > 0.0);
     }
 }

@@ -8,6 +8,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::sim::metrics::{Failure, Outcome};
 use cac_core::action::Action;
 use cac_core::city::{Cell, City, TimeSlot, SLOT_MINUTES};
+use cac_core::live::{LiveLookup, NoFeed};
 
 pub const MAX_STEPS: usize = 60;
 pub const FAILURE_PENALTY_MINUTES: f64 = 300.0;
@@ -30,6 +31,19 @@ pub trait EvalPolicy {
         states: &[(Cell, TimeSlot)],
         rng: &mut ChaCha8Rng,
     ) -> Vec<Action>;
+
+    /// [`EvalPolicy::act`] with the live events the world has seen (`cac_core::live`), `now[i]` the absolute
+    /// slot of `states[i]`: what a policy whose features read live events needs; others ignore them.
+    fn act_live(
+        &mut self,
+        episodes: &[usize],
+        states: &[(Cell, TimeSlot)],
+        _live: &dyn LiveLookup,
+        _now: &[i64],
+        rng: &mut ChaCha8Rng,
+    ) -> Vec<Action> {
+        self.act(episodes, states, rng)
+    }
 }
 
 pub struct DataEnv<'a> {
@@ -45,7 +59,8 @@ pub struct Episode {
 }
 
 impl DataEnv<'_> {
-    /// Runs one episode from each start in lockstep (one policy call per step for all live episodes).
+    /// Runs one episode from each start in lockstep (one policy call per step for all live episodes), with no
+    /// live feed.
     pub fn run(
         &self,
         policy: &mut dyn EvalPolicy,
@@ -53,6 +68,22 @@ impl DataEnv<'_> {
         seed: u64,
         keep_paths: bool,
     ) -> Vec<Episode> {
+        let clock = vec![0; starts.len()];
+        self.run_live(policy, starts, &clock, &NoFeed, seed, keep_paths)
+    }
+
+    /// [`DataEnv::run`] where the policy also sees `live`'s events, start `i` at absolute slot `clock[i]`
+    /// (one slot per step after it).
+    pub fn run_live(
+        &self,
+        policy: &mut dyn EvalPolicy,
+        starts: &[(Cell, TimeSlot)],
+        clock: &[i64],
+        live: &dyn LiveLookup,
+        seed: u64,
+        keep_paths: bool,
+    ) -> Vec<Episode> {
+        assert_eq!(clock.len(), starts.len(), "a clock per start");
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         policy.start(starts.len());
         let mut state: Vec<(Cell, TimeSlot)> = starts.to_vec();
@@ -62,13 +93,14 @@ impl DataEnv<'_> {
             .map(|s| if keep_paths { vec![s.0] } else { Vec::new() })
             .collect();
         for step in 0..MAX_STEPS {
-            let live: Vec<usize> = (0..starts.len()).filter(|&i| done[i].is_none()).collect();
-            if live.is_empty() {
+            let running: Vec<usize> = (0..starts.len()).filter(|&i| done[i].is_none()).collect();
+            if running.is_empty() {
                 break;
             }
-            let live_states: Vec<(Cell, TimeSlot)> = live.iter().map(|&i| state[i]).collect();
-            let actions = policy.act(&live, &live_states, &mut rng);
-            for (&i, a) in live.iter().zip(actions) {
+            let running_states: Vec<(Cell, TimeSlot)> = running.iter().map(|&i| state[i]).collect();
+            let now: Vec<i64> = running.iter().map(|&i| clock[i] + step as i64).collect();
+            let actions = policy.act_live(&running, &running_states, live, &now, &mut rng);
+            for (&i, a) in running.iter().zip(actions) {
                 let (cell, t) = state[i];
                 let elapsed = step as f64 * SLOT_MINUTES;
                 if a == Action::Pickup {

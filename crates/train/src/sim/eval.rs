@@ -12,6 +12,7 @@ use anyhow::Context;
 use std::path::PathBuf;
 
 use crate::dataset::{Dataset, Split};
+use crate::live_events::DayEvents;
 use crate::sim::chance::{PickupChance, PickupModel};
 use crate::sim::data_env::{DataEnv, Episode, EvalPolicy, UniformPolicy};
 pub use crate::sim::eval_args::{EvalArgs, EvalSplit};
@@ -25,6 +26,7 @@ use crate::sim::report;
 use crate::sim::table::MAP_PATHS;
 pub use crate::sim::table::{row_name, Row};
 use cac_core::city::Cell;
+use cac_core::live::{LiveLookup, NoFeed};
 
 fn reference_row(name: &str, kind: &str, metrics: MetricSpread, first: Vec<Episode>) -> Row {
     let outcomes = first.iter().map(|e| e.outcome).collect();
@@ -40,17 +42,19 @@ fn reference_row(name: &str, kind: &str, metrics: MetricSpread, first: Vec<Episo
     }
 }
 
-/// Scores one policy over `seeds` seeds; returns the spread over seeds and the first seed's episodes.
+/// Scores one policy from the set's starts over `seeds` seeds, with the evaluated days' live events `feed`
+/// before each state's slot; returns the spread over seeds and the first seed's episodes.
 pub fn score(
     env: &DataEnv,
     policy: &mut dyn EvalPolicy,
-    starts: &[(Cell, cac_core::city::TimeSlot)],
+    set: &EvalSet,
+    feed: &dyn LiveLookup,
     seeds: u64,
 ) -> (MetricSpread, Vec<Episode>) {
     let mut per_seed = Vec::new();
     let mut first = Vec::new();
     for seed in 0..seeds.max(1) {
-        let episodes = env.run(policy, starts, seed, seed == 0);
+        let episodes = env.run_live(policy, &set.starts, &set.clock, feed, seed, seed == 0);
         per_seed.push(Metrics::of(
             &episodes.iter().map(|e| e.outcome).collect::<Vec<_>>(),
         ));
@@ -79,7 +83,7 @@ struct Scored {
 fn score_checkpoint(
     ds: &Dataset,
     env: &DataEnv,
-    set: &EvalSet,
+    (set, feed): (&EvalSet, &dyn LiveLookup),
     model: Model,
     seeds: u64,
 ) -> Scored {
@@ -90,10 +94,11 @@ fn score_checkpoint(
         traffic: ds.profile(),
         mask: true,
         crowding: false,
+        live: true,
     };
-    let (masked, first) = score(env, &mut p, &set.starts, seeds);
+    let (masked, first) = score(env, &mut p, set, feed, seeds);
     p.mask = false;
-    let (unmasked, _) = score(env, &mut p, &set.starts, seeds);
+    let (unmasked, _) = score(env, &mut p, set, feed, seeds);
     Scored {
         label,
         masked,
@@ -109,6 +114,7 @@ pub fn evaluate(
     seeds: u64,
     episodes: usize,
     planner: (PickupModel, f32),
+    live: bool,
 ) -> anyhow::Result<(EvalSet, Vec<Row>)> {
     let set = EvalSet::new(ds, split, episodes, MAP_PATHS);
     anyhow::ensure!(
@@ -120,6 +126,11 @@ pub fn evaluate(
     let env = DataEnv {
         city: &ds.city,
         goals: &goals,
+    };
+    let events = live.then(|| DayEvents::of(ds, split));
+    let feed: &dyn LiveLookup = match &events {
+        Some(e) => e,
+        None => &NoFeed,
     };
     let one = |outcomes: &[Outcome]| MetricSpread::of(&[Metrics::of(outcomes)]);
     let human = |name: &str, outcomes: &[Outcome], paths: &[Vec<Cell>]| Row {
@@ -136,20 +147,20 @@ pub fn evaluate(
         human("Humans (GPS clock)", &set.human, &set.human_paths),
         human("Humans (step clock)", &set.human_steps, &set.human_paths),
     ];
-    let (m, first) = score(&env, &mut UniformPolicy, &set.starts, seeds);
+    let (m, first) = score(&env, &mut UniformPolicy, &set, feed, seeds);
     rows.push(reference_row("Random", "random", m, first));
     let mut heuristic = Heuristic {
         city: &ds.city,
         profile: ds.profile(),
     };
-    let (m, first) = score(&env, &mut heuristic, &set.starts, 1);
+    let (m, first) = score(&env, &mut heuristic, &set, feed, 1);
     rows.push(reference_row("Heuristic", "heuristic", m, first));
     let chance = PickupChance::of(ds, planner.0, planner.1);
     let mut planner = Planner::solve(&ds.city, &chance, false);
-    let (m, first) = score(&env, &mut planner, &set.starts, 1);
+    let (m, first) = score(&env, &mut planner, &set, feed, 1);
     rows.push(reference_row("Planner", "planner", m, first));
     let mut oracle = Oracle::new(&ds.city, &goals);
-    let (m, first) = score(&env, &mut oracle, &set.starts, 1);
+    let (m, first) = score(&env, &mut oracle, &set, feed, 1);
     rows.push(reference_row("Oracle", "oracle", m, first));
 
     // Checkpoints grouped by row name (algorithm and model name), in the order first given.
@@ -166,7 +177,7 @@ pub fn evaluate(
         );
         let name = row_name(model.manifest());
         let algorithm = model.manifest().algorithm.clone();
-        let scored = score_checkpoint(ds, &env, &set, model, seeds);
+        let scored = score_checkpoint(ds, &env, (&set, feed), model, seeds);
         match groups.iter_mut().find(|g| g.name == name) {
             Some(g) => g.members.push(scored),
             None => groups.push(Group {
@@ -218,14 +229,26 @@ pub fn score_each(
         city: &ds.city,
         goals: &goals,
     };
-    models
+    let loaded = models
         .iter()
         .map(|path| {
-            let model = Model::load(path, tch::Device::Cpu)
-                .with_context(|| format!("loading {}", path.display()))?;
-            Ok(score_checkpoint(ds, &env, &set, model, seeds).masked)
+            Model::load(path, tch::Device::Cpu)
+                .with_context(|| format!("loading {}", path.display()))
         })
-        .collect()
+        .collect::<anyhow::Result<Vec<Model>>>()?;
+    // The split's events only when a model reads them (the tally of a full week takes a few seconds).
+    let live = loaded
+        .iter()
+        .any(|m| m.manifest().network.features.is_live());
+    let events = live.then(|| DayEvents::of(ds, split));
+    let feed: &dyn LiveLookup = match &events {
+        Some(e) => e,
+        None => &NoFeed,
+    };
+    Ok(loaded
+        .into_iter()
+        .map(|model| score_checkpoint(ds, &env, (&set, feed), model, seeds).masked)
+        .collect())
 }
 
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
@@ -239,6 +262,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         args.seeds,
         args.episodes,
         (args.planner_pickup_model, args.planner_demand_scale),
+        !args.no_live,
     )?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;

@@ -49,6 +49,11 @@ pub struct EvalArgs {
     /// together draw one after another under `cac_core::crowding` (what `cac-server --fleet-aware` serves).
     #[arg(long)]
     pub fleet_aware: bool,
+    /// Serve live schemas (v3) without their live feed, an ablation: their live windows read as unknown, as a
+    /// server without ingestion serves them. By default the DataEnv's policies see the evaluated day's events
+    /// before each state's slot and the worlds' robotaxis the events the world has produced so far.
+    #[arg(long)]
+    pub no_live: bool,
 }
 
 impl EvalArgs {

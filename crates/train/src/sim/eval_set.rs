@@ -38,6 +38,8 @@ impl GoalLookup for SplitGoals<'_> {
 pub struct EvalSet {
     pub split: Split,
     pub starts: Vec<(Cell, TimeSlot)>,
+    /// The absolute slot of each start (`cac_core::live`): where its day's live events stand.
+    pub clock: Vec<i64>,
     /// The humans' outcomes from those starts on the GPS clock (minutes between fixes).
     pub human: Vec<Outcome>,
     /// The same trajectories on the policies' clock: one step per 5-minute slot, PICKUP within 60 steps or a
@@ -96,6 +98,7 @@ impl EvalSet {
         let mut set = EvalSet {
             split,
             starts: Vec::with_capacity(picked.len()),
+            clock: Vec::with_capacity(picked.len()),
             human: Vec::with_capacity(picked.len()),
             human_steps: Vec::with_capacity(picked.len()),
             human_paths: Vec::new(),
@@ -122,6 +125,7 @@ impl EvalSet {
                 with_demand += (demand > 0.0) as usize;
             }
             set.starts.push(start);
+            set.clock.push(crate::live_events::clock(ds, a));
             let success = tj.success[j] == 1;
             let fare = tj.fare[j] as f64;
             set.human.push(Outcome {

@@ -97,6 +97,7 @@ fn policies<'a>(
                 traffic: ds.profile(),
                 mask: true,
                 crowding,
+                live: !args.no_live,
             });
             match rows.iter_mut().find(|(n, _)| *n == name) {
                 Some((_, members)) if all_seeds => members.push(policy),
@@ -290,6 +291,7 @@ pub fn mixed_ratios(
                 traffic: ds.profile(),
                 mask: true,
                 crowding: false,
+                live: true,
             };
             let (robot, human, n_robot, _) = run_share(&env, &starts, &mut policy, share, seeds);
             Ok(seek_ratio(&robot, &human, n_robot))

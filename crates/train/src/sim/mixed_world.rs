@@ -11,6 +11,11 @@
 //! its length at the hour's occupied speed, pays the city's fare and ends with a drop-off at the destination,
 //! where the next seek begins. Seeks that begin in the measured window are scored; one without a pickup in
 //! 60 steps is a timeout (300 minutes) and seeking goes on.
+//!
+//! The world is also the city's live feed (`cac_core::live`), as the data set's taxis were the trainer's:
+//! every pickup, every drop-off and each seeking vehicle's cell at the start of a step (humans and robotaxis
+//! alike) is an event of that step's slot, and a live policy reads them from the next step on (the feed
+//! begins with the run, so the first hour's windows are partly unknown, as a fresh server's are).
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -25,6 +30,7 @@ use crate::synth::sim::{poisson, TripSampler};
 use crate::synth::world::World;
 use cac_core::action::Action;
 use cac_core::city::{Cell, City, TimeSlot, SLOT_MINUTES};
+use cac_core::live::{LiveTally, MAX_WINDOW_SLOTS};
 use cac_core::mdp;
 
 /// Steps simulated before the measured window, so positions and queues are those of a running city.
@@ -169,7 +175,10 @@ impl<'a> MixedWorld<'a> {
         let scored = |since: u32| (WARMUP_STEPS..WARMUP_STEPS + WINDOW_STEPS).contains(&since);
         let total = WARMUP_STEPS + WINDOW_STEPS + MAX_STEPS as u32;
         let mut order: Vec<usize> = (0..n).collect();
+        let mut feed = LiveTally::new(Some(0));
         for step in 0..total {
+            let now = step as i64;
+            feed.forget_before(now - MAX_WINDOW_SLOTS);
             let rates = self.world.demand.rates_per_slot(t.slot, t.day);
             let counting = step >= WARMUP_STEPS;
             for (c, q) in queues.iter_mut().enumerate() {
@@ -201,6 +210,7 @@ impl<'a> MixedWorld<'a> {
                     }
                     Mode::Occupied { until, dest } if until <= step => {
                         cell[i] = dest;
+                        feed.dropoff(dest, now);
                         mode[i] = if working {
                             Mode::seeking(step, dest)
                         } else {
@@ -234,6 +244,11 @@ impl<'a> MixedWorld<'a> {
                     }
                 }
             }
+            for i in 0..n {
+                if matches!(mode[i], Mode::Seeking { .. }) {
+                    feed.vacant(i as u64, cell[i], now, 0);
+                }
+            }
             // The robotaxis' moves, in one batch.
             let asking: Vec<usize> = (0..n)
                 .filter(|&i| robot[i] && matches!(mode[i], Mode::Seeking { .. }))
@@ -244,7 +259,9 @@ impl<'a> MixedWorld<'a> {
                 .collect();
             let mut action = vec![Action::Stay; n];
             if robots > 0 && !asking.is_empty() {
-                let told = policy.act(&asking, &states, &mut rng);
+                let clock = vec![now; asking.len()];
+                let told =
+                    policy.act_live(&asking, &states, &feed.view(self.city), &clock, &mut rng);
                 for ((&i, a), &(c, _)) in asking.iter().zip(told).zip(&states) {
                     action[i] = a;
                     sink.decided(i, c, t, a);
@@ -267,6 +284,7 @@ impl<'a> MixedWorld<'a> {
                     rng.random::<f64>() < self.notice
                 };
                 if takes && queues[here as usize].pop().is_some() {
+                    feed.pickup(here, now);
                     let (trip, o) = self.trip(here, step, since, t, &mut rng);
                     if robot[i] {
                         sink.ended(i, scored(since).then_some(&o));
@@ -429,5 +447,76 @@ mod tests {
             "{:?}",
             seen.passengers
         );
+    }
+
+    /// Sums what the live feed shows at the asking robotaxis' cells.
+    struct Spy {
+        city: City,
+        seen: cac_core::live::SlotCounts,
+        calls: usize,
+        uncovered_at_start: bool,
+    }
+
+    impl EvalPolicy for Spy {
+        fn name(&self) -> String {
+            "spy".into()
+        }
+        fn act(
+            &mut self,
+            _: &[usize],
+            states: &[(Cell, TimeSlot)],
+            _: &mut ChaCha8Rng,
+        ) -> Vec<Action> {
+            vec![Action::Stay; states.len()]
+        }
+        fn act_live(
+            &mut self,
+            episodes: &[usize],
+            states: &[(Cell, TimeSlot)],
+            live: &dyn cac_core::live::LiveLookup,
+            now: &[i64],
+            rng: &mut ChaCha8Rng,
+        ) -> Vec<Action> {
+            if self.calls == 0 {
+                self.uncovered_at_start = cac_core::live::coverage(live, now[0]) == [0.0, 0.0];
+            }
+            self.calls += 1;
+            for (&(cell, _), &t) in states.iter().zip(now) {
+                // Every cell around the vehicle, so that pickups and drop-offs nearby show too.
+                for dr in -2..=2 {
+                    for dc in -2..=2 {
+                        let Some(c) = self.city.offset(cell, dr, dc) else {
+                            continue;
+                        };
+                        let w = cac_core::live::windows(live, c, t);
+                        self.seen.pickups += w.pickups[1] as u32;
+                        self.seen.dropoffs += w.dropoffs[1] as u32;
+                        self.seen.vacant += w.supply as u32;
+                    }
+                }
+                assert_eq!(
+                    live.counts(cell, t + 1),
+                    Default::default(),
+                    "nothing of the future"
+                );
+            }
+            self.act(episodes, states, rng)
+        }
+    }
+
+    #[test]
+    fn the_world_is_the_live_feed_of_its_own_pickups_drop_offs_and_vacant_vehicles() {
+        let (preset, world) = tiny_world(40);
+        let env = MixedWorld::new(&preset.city, &world).with_hail(true);
+        let mut spy = Spy {
+            city: preset.city.clone(),
+            seen: Default::default(),
+            calls: 0,
+            uncovered_at_start: false,
+        };
+        env.run(&mut spy, 0.5, TimeSlot { slot: 120, day: 2 }, 1);
+        assert!(spy.calls > 0 && spy.uncovered_at_start);
+        let s = spy.seen;
+        assert!(s.pickups > 0 && s.dropoffs > 0 && s.vacant > 0, "{s:?}");
     }
 }

@@ -279,7 +279,11 @@ pub fn policy_moves(
     };
     let city: &City = &policy.manifest.city;
     let states = map_states(city, hour);
-    let (feats, mask) = inputs(city, policy.schema(), traffic, &states, true);
+    let no_feed = (
+        &cac_core::live::NoFeed as &dyn cac_core::live::LiveLookup,
+        &vec![0; states.len()][..],
+    );
+    let (feats, mask) = inputs(city, policy.schema(), traffic, no_feed, &states, true);
     let probs = policy.distribution_raw(&feats, mask.as_deref());
     Some(
         probs

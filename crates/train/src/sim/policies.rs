@@ -13,6 +13,7 @@ use cac_core::checkpoint::{CheckpointError, Manifest, PolicyHead};
 use cac_core::city::{Cell, TimeSlot};
 use cac_core::crowding::{self, Claims};
 use cac_core::features::{Schema, TrafficLookup};
+use cac_core::live::{LiveLookup, NoFeed};
 use cac_core::policy::{sample_index, HistoryPolicy, Policy};
 
 /// A loaded checkpoint: stateless (what the server serves) or history-conditioned.
@@ -47,12 +48,13 @@ impl Model {
     }
 }
 
-/// The raw features of `states` in `schema` (from `traffic`, by the builder the server uses) and, when
-/// `mask`, their allowed moves as the server masks them: a policy's inputs, row by row.
+/// The raw features of `states` in `schema` (from `traffic`, and `live` as of `now[i]`, by the builder the
+/// server uses) and, when `mask`, their allowed moves as the server masks them: a policy's inputs, row by row.
 pub fn inputs(
     city: &cac_core::city::City,
     schema: Schema,
     traffic: &dyn TrafficLookup,
+    (live, now): (&dyn LiveLookup, &[i64]),
     states: &[(Cell, TimeSlot)],
     mask: bool,
 ) -> (Vec<f32>, Option<Vec<bool>>) {
@@ -60,7 +62,8 @@ pub fn inputs(
     let mut feats = vec![0f32; states.len() * len];
     let mut allowed = vec![true; states.len() * NUM_ACTIONS];
     for (i, (cell, t)) in states.iter().enumerate() {
-        schema.build_raw(city, traffic, *cell, *t, &mut feats[i * len..(i + 1) * len]);
+        let row = &mut feats[i * len..(i + 1) * len];
+        schema.build_raw_live(city, traffic, live, now[i], *cell, *t, row);
         if mask {
             allowed[i * NUM_ACTIONS..(i + 1) * NUM_ACTIONS]
                 .copy_from_slice(&cac_core::mdp::allowed_actions(city, *cell));
@@ -78,6 +81,9 @@ pub struct CheckpointPolicy<'a> {
     /// The vehicles asking together are one fleet sharing the streets: each draw follows
     /// `cac_core::crowding` (only for the multi-vehicle worlds, never the DataEnv's independent episodes).
     pub crowding: bool,
+    /// Feed the world's live events to a live schema (off: its live windows read as unknown, as a server
+    /// without ingestion serves it).
+    pub live: bool,
 }
 
 impl EvalPolicy for CheckpointPolicy<'_> {
@@ -97,9 +103,29 @@ impl EvalPolicy for CheckpointPolicy<'_> {
         states: &[(Cell, TimeSlot)],
         rng: &mut ChaCha8Rng,
     ) -> Vec<Action> {
+        let now = vec![0; states.len()];
+        self.act_live(episodes, states, &NoFeed, &now, rng)
+    }
+
+    fn act_live(
+        &mut self,
+        episodes: &[usize],
+        states: &[(Cell, TimeSlot)],
+        live: &dyn LiveLookup,
+        now: &[i64],
+        rng: &mut ChaCha8Rng,
+    ) -> Vec<Action> {
         let manifest = self.model.manifest();
         let schema = manifest.network.features;
-        let (feats, mask) = inputs(&manifest.city, schema, self.traffic, states, self.mask);
+        let live = if self.live { live } else { &NoFeed };
+        let (feats, mask) = inputs(
+            &manifest.city,
+            schema,
+            self.traffic,
+            (live, now),
+            states,
+            self.mask,
+        );
         let mask = mask.as_deref();
         let mut probs = match &mut self.model {
             Model::Stateless(p) => p.distribution_raw(&feats, mask),

@@ -196,6 +196,7 @@ fn each_learner_beats_the_uniform_random_policy() {
             crate::sim::chance::PickupModel::Profile,
             crate::sim::chance::DEFAULT_DEMAND_SCALE,
         ),
+        true,
     )
     .unwrap();
     let seek = |name: &str| {

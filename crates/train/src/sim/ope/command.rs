@@ -80,6 +80,8 @@ fn load<'a>(ds: &'a Dataset, path: &str) -> Result<CheckpointPolicy<'a>> {
         traffic: ds.profile() as &dyn TrafficLookup,
         mask: true,
         crowding: false,
+        // The log records no live windows yet, so a live schema is estimated and scored without its feed.
+        live: false,
     })
 }
 

@@ -113,6 +113,7 @@ impl Probabilities for CheckpointProbs<'_> {
             &manifest.city,
             manifest.network.features,
             self.policy.traffic,
+            (&cac_core::live::NoFeed, &vec![0; states.len()]),
             states,
             true,
         );
