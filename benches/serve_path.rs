@@ -53,7 +53,7 @@ async fn fill_live_traffic(core: &PolicyCore, city: &City) {
         let permit = core
             .authenticate_ingest(Some(&authorization))
             .expect("the bench's token");
-        core.ingest(permit, chunk).await.expect("ingest");
+        core.ingest(permit, chunk, &[]).await.expect("ingest");
     }
     let want = obs.len();
     for _ in 0..200 {

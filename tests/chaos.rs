@@ -468,6 +468,7 @@ async fn ingestion_needs_its_own_token_and_is_off_without_one() {
             demand: Some(2.0),
             ..Default::default()
         }],
+        events: vec![],
     };
     let err = grpc.ingest_traffic(req.clone()).await.unwrap_err();
     assert_eq!(err.code(), tonic::Code::Unauthenticated);

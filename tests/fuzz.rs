@@ -11,7 +11,7 @@ use std::sync::OnceLock;
 use cac_serve::city::{Cell, City};
 use cac_serve::prepare::reader::{parse_chunk, Columns, ParseCtx};
 use cac_serve::serve::serving::core::locate;
-use cac_serve::serve::transport::grpc::{observations_of, query_of};
+use cac_serve::serve::transport::grpc::{events_of, observations_of, query_of};
 use cac_serve::serve::transport::http::{ActionRequest, ActionsRequest, TrafficBatch};
 use cac_serve::{checkpoint, policy::Policy, proto as pb};
 use proptest::prelude::*;
@@ -127,7 +127,10 @@ proptest! {
         let m = pb::ActionRequest { lat, lng, unix_seconds: unix, timestamp_rfc3339: text, sample, seed, ..Default::default() };
         if let Ok(q) = query_of(&m) { check_located(&city, &q); }
         let obs = pb::TrafficObservation { row, col, event_unix_seconds: unix, demand, ..Default::default() };
-        let _ = observations_of(&pb::IngestTrafficRequest { observations: vec![obs] });
+        let event = pb::LiveEvent { kind: row as i32 % 5 - 1, row, col, event_unix_millis: unix, vehicle_id: String::new() };
+        let req = pb::IngestTrafficRequest { observations: vec![obs], events: vec![event] };
+        let _ = observations_of(&req);
+        let _ = events_of(&req);
     }
 }
 

@@ -116,6 +116,7 @@ fn synth_prepare_fit_eval_export() {
         planner_demand_scale: cac_serve::sim::chance::DEFAULT_DEMAND_SCALE,
         planner_pickup_model: Default::default(),
         fleet_aware: false,
+        no_live: false,
     })
     .unwrap();
     let table = std::fs::read_to_string(report.join("table1.md")).unwrap();

@@ -330,7 +330,8 @@ async fn features_follow_ingested_traffic_and_fall_back_when_stale() {
 #[tokio::test]
 async fn grpc_ingest_writes_the_same_store() {
     use cac_serve::proto::{
-        policy_service_client::PolicyServiceClient, IngestTrafficRequest, TrafficObservation,
+        policy_service_client::PolicyServiceClient, IngestTrafficRequest, LiveEvent, LiveEventKind,
+        TrafficObservation,
     };
     let s = common::start_server(|_, c| c.max_live_age_secs = 600).await;
     let mut client = PolicyServiceClient::connect(s.grpc.clone()).await.unwrap();
@@ -347,6 +348,7 @@ async fn grpc_ingest_writes_the_same_store() {
     let r = client
         .ingest_traffic(common::with_ingest_token(IngestTrafficRequest {
             observations: vec![obs(3.0, 2), obs(1.0, 1)],
+            events: vec![],
         }))
         .await
         .unwrap()
@@ -365,12 +367,51 @@ async fn grpc_ingest_writes_the_same_store() {
                 row: 99,
                 ..obs(1.0, 0)
             }],
+            events: vec![],
         }))
         .await
         .unwrap_err();
     assert_eq!(bad.code(), tonic::Code::InvalidArgument);
     assert!(
         bad.message().contains("observations[0].row"),
+        "{}",
+        bad.message()
+    );
+    // Live events over gRPC: a retried report counts once, a vacancy without its vehicle is refused.
+    let event = |kind: LiveEventKind, vehicle: &str| LiveEvent {
+        kind: kind as i32,
+        row: 4,
+        col: 4,
+        event_unix_millis: t0.timestamp_millis() - 60_000,
+        vehicle_id: vehicle.into(),
+    };
+    let events = vec![
+        event(LiveEventKind::Pickup, ""),
+        event(LiveEventKind::Vacant, "taxi-1"),
+    ];
+    for (accepted, duplicate) in [(2, 0), (0, 2)] {
+        let r = client
+            .ingest_traffic(common::with_ingest_token(IngestTrafficRequest {
+                observations: vec![],
+                events: events.clone(),
+            }))
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(
+            (r.events_accepted, r.events_ignored_duplicate),
+            (accepted, duplicate)
+        );
+    }
+    let bad = client
+        .ingest_traffic(common::with_ingest_token(IngestTrafficRequest {
+            observations: vec![],
+            events: vec![event(LiveEventKind::Vacant, "")],
+        }))
+        .await
+        .unwrap_err();
+    assert!(
+        bad.message().contains("events[0].vehicle_id"),
         "{}",
         bad.message()
     );

@@ -375,6 +375,27 @@ impl City {
         days * SLOTS_PER_DAY as i64 + ((local.hour() * 60 + local.minute()) / 5) as i64
     }
 
+    /// The UTC instant where absolute slot `slot` begins (the inverse of [`City::absolute_slot`]; in a
+    /// daylight-saving gap, the slot's first instant that exists).
+    pub fn slot_start(&self, slot: i64) -> DateTime<Utc> {
+        let tz = self.tz.expect("city validated");
+        let per_day = SLOTS_PER_DAY as i64;
+        let date = chrono::NaiveDate::from_num_days_from_ce_opt(
+            (slot.div_euclid(per_day) + UNIX_EPOCH_DAYS_FROM_CE) as i32,
+        )
+        .expect("a date chrono represents");
+        let minutes = slot.rem_euclid(per_day) * 5;
+        let mut local = date
+            .and_hms_opt((minutes / 60) as u32, (minutes % 60) as u32, 0)
+            .unwrap();
+        loop {
+            if let Some(t) = tz.from_local_datetime(&local).earliest() {
+                return t.with_timezone(&Utc);
+            }
+            local += chrono::Duration::minutes(1);
+        }
+    }
+
     pub fn time_slot_unix(&self, secs: i64) -> Option<TimeSlot> {
         DateTime::<Utc>::from_timestamp(secs, 0).map(|t| self.time_slot(t))
     }
@@ -478,6 +499,25 @@ mod tests {
             Some(Cell { row: 1, col: 1 })
         );
         assert_eq!(c.poi_distances(Cell { row: 0, col: 0 }), vec![0, 7]);
+    }
+
+    #[test]
+    fn absolute_slots_agree_with_time_slots_and_invert() {
+        let city = fixtures::tiny_city();
+        for secs in [1_467_590_400i64, 1_467_633_599, 1_798_761_600] {
+            let t = DateTime::<Utc>::from_timestamp(secs, 0).unwrap();
+            let abs = city.absolute_slot(t);
+            let slot = city.time_slot(t);
+            assert_eq!(abs.rem_euclid(SLOTS_PER_DAY as i64), slot.slot as i64);
+            // 1970-01-01 was a Thursday (day 3 from Monday).
+            assert_eq!(
+                (abs.div_euclid(SLOTS_PER_DAY as i64) + 3).rem_euclid(7),
+                slot.day as i64
+            );
+            let start = city.slot_start(abs);
+            assert!(start <= t && t - start < chrono::Duration::minutes(5));
+            assert_eq!(city.absolute_slot(start), abs);
+        }
     }
 
     #[test]

@@ -31,6 +31,34 @@ pub enum EventKind {
     Vacant,
 }
 
+impl EventKind {
+    pub const ALL: [EventKind; 3] = [EventKind::Pickup, EventKind::Dropoff, EventKind::Vacant];
+
+    /// The name the APIs and the store use.
+    pub const fn name(self) -> &'static str {
+        match self {
+            EventKind::Pickup => "pickup",
+            EventKind::Dropoff => "dropoff",
+            EventKind::Vacant => "vacant",
+        }
+    }
+
+    pub fn parse(name: &str) -> Option<EventKind> {
+        EventKind::ALL.into_iter().find(|k| k.name() == name)
+    }
+}
+
+/// One event as a builder records it: what, where (a cell id), when (an absolute slot, and a time that
+/// orders a vehicle's reports within the slot) and which vehicle (for a vacancy).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Event {
+    pub kind: EventKind,
+    pub cell: u32,
+    pub slot: i64,
+    pub vehicle: u64,
+    pub time: i64,
+}
+
 /// The events of one (cell, slot).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct SlotCounts {
@@ -140,6 +168,15 @@ impl LiveTally {
         self.at(cell, slot).dropoffs += 1;
     }
 
+    /// Counts one event.
+    pub fn record(&mut self, e: &Event) {
+        match e.kind {
+            EventKind::Pickup => self.pickup(e.cell, e.slot),
+            EventKind::Dropoff => self.dropoff(e.cell, e.slot),
+            EventKind::Vacant => self.vacant(e.vehicle, e.cell, e.slot, e.time),
+        }
+    }
+
     /// Vehicle `vehicle` reported itself vacant in `cell` during `slot` at `time` (any clock the caller keeps,
     /// e.g. milliseconds; only the order within a slot matters).
     pub fn vacant(&mut self, vehicle: u64, cell: u32, slot: i64, time: i64) {
@@ -160,6 +197,16 @@ impl LiveTally {
     pub fn forget_before(&mut self, slot: i64) {
         self.counts.retain(|&(_, s), _| s >= slot);
         self.vacant.retain(|&(_, s), _| s >= slot);
+    }
+
+    /// The counts of (cell id, slot).
+    pub fn get(&self, cell: u32, slot: i64) -> SlotCounts {
+        self.counts.get(&(cell, slot)).copied().unwrap_or_default()
+    }
+
+    /// The feed's first covered slot.
+    pub fn feed_start(&self) -> Option<i64> {
+        self.feed_since
     }
 
     /// Every (cell id, slot) held, with its counts (in no particular order).
@@ -190,11 +237,7 @@ pub struct TallyView<'a> {
 
 impl LiveLookup for TallyView<'_> {
     fn counts(&self, cell: Cell, slot: i64) -> SlotCounts {
-        self.tally
-            .counts
-            .get(&(self.city.cell_id(cell), slot))
-            .copied()
-            .unwrap_or_default()
+        self.tally.get(self.city.cell_id(cell), slot)
     }
     fn feed_since(&self, _: i64) -> Option<i64> {
         self.tally.feed_since

@@ -121,6 +121,16 @@ pub fn spec_for(city: &City, max_states: usize, max_observations: usize) -> Valu
             "per slot; at most 50 x the cell's historical p99 (422 above it)",
         );
     }
+    let event = &mut schemas["LiveEventReport"]["properties"];
+    for (name, max) in [("row", city.rows), ("col", city.cols)] {
+        event[name]["minimum"] = json!(0);
+        event[name]["maximum"] = json!(max - 1);
+    }
+    event["vehicle_id"]["maxLength"] = json!(crate::serving::ingest::MAX_VEHICLE_ID_BYTES);
+    // Observations and events share the batch limit; either list may be empty, but not both (400).
+    for field in ["observations", "events"] {
+        schemas["TrafficBatch"]["properties"][field]["maxItems"] = json!(max_observations);
+    }
     let outcome = &mut schemas["OutcomeReport"]["properties"];
     for (name, max) in [("row", city.rows), ("col", city.cols)] {
         outcome[name] = json!({ "type": ["integer", "null"], "format": "int64", "minimum": 0, "maximum": max - 1 });
@@ -134,7 +144,6 @@ pub fn spec_for(city: &City, max_states: usize, max_observations: usize) -> Valu
     }
     for (schema, field, max) in [
         ("ActionsRequest", "states", max_states),
-        ("TrafficBatch", "observations", max_observations),
         ("OutcomeBatch", "outcomes", max_observations),
     ] {
         let p = &mut schemas[schema]["properties"][field];

@@ -10,17 +10,28 @@
 //! are partly unknown, as `cac_core::live` defines. Nothing here reads another split's days.
 use crate::dataset::{decode_state, Dataset, Split};
 use cac_core::city::{Cell, SLOTS_PER_DAY};
-use cac_core::live::{LiveLookup, LiveTally, SlotCounts};
+use cac_core::live::EventKind::{Dropoff, Pickup, Vacant};
+use cac_core::live::{Event, LiveLookup, LiveTally, SlotCounts};
 
-/// One split's events, counted by (cell, absolute slot).
+/// One split's events, as a stream and counted by (cell, absolute slot).
 pub struct DayEvents<'a> {
     ds: &'a Dataset,
+    events: Vec<Event>,
     tally: LiveTally,
 }
 
 impl<'a> DayEvents<'a> {
     pub fn of(ds: &'a Dataset, split: Split) -> DayEvents<'a> {
-        let mut tally = LiveTally::new(None);
+        let mut events = Vec::new();
+        let mut record = |kind, cell, slot, vehicle, time| {
+            events.push(Event {
+                kind,
+                cell,
+                slot,
+                vehicle,
+                time,
+            })
+        };
         let tj = &ds.trajectories;
         let tr = &ds.transitions;
         let mut previous_success: Option<(i64, bool)> = None; // (driver, success) of the last trajectory seen
@@ -36,17 +47,34 @@ impl<'a> DayEvents<'a> {
                 ds.city
                     .cell_id(decode_state(&ds.city, tr.state[i] as u32).0)
             };
+            let driver = tj.driver[j] as u64;
             if follows_trip {
-                tally.dropoff(cell_of(first), clock(ds, first));
+                record(
+                    Dropoff,
+                    cell_of(first),
+                    clock(ds, first),
+                    driver,
+                    first as i64,
+                );
             }
             for i in first..=last {
-                tally.vacant(tj.driver[j] as u64, cell_of(i), clock(ds, i), i as i64);
+                record(Vacant, cell_of(i), clock(ds, i), driver, i as i64);
             }
             if tj.success[j] == 1 {
-                tally.pickup(cell_of(last), clock(ds, last));
+                record(Pickup, cell_of(last), clock(ds, last), driver, last as i64);
             }
         }
-        DayEvents { ds, tally }
+        let mut tally = LiveTally::new(None);
+        for e in &events {
+            tally.record(e);
+        }
+        DayEvents { ds, events, tally }
+    }
+
+    /// The events in data-set order (a vacancy's `time` is its transition's index, which orders a
+    /// driver's reports; the vehicle is the driver's index).
+    pub fn events(&self) -> &[Event] {
+        &self.events
     }
 }
 

@@ -1,5 +1,6 @@
-//! The traffic features the request path reads: the in-memory snapshot of the store's profile and live
-//! observations, its copy on local disk, and the plausible bounds of each traffic channel.
+//! The traffic features the request path reads: the in-memory snapshot of the store's profile, live
+//! observations and live events, its copy on local disk, and the plausible bounds of each traffic channel.
 pub mod bounds;
+pub mod events;
 pub mod persist;
 pub mod snapshot;

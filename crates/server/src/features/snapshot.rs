@@ -4,7 +4,8 @@
 //! A snapshot is the store's historical profile (reloaded only when an import bumps `profile_version`) plus
 //! the newest live observation per (cell, slot, day) (read incrementally by write time). A lookup prefers a
 //! live value younger than `max_live_age`, falls back to the profile when the live one is older (counted as
-//! stale), and reports what it used.
+//! stale), and reports what it used. Beside them the snapshot holds the recent live events
+//! ([`crate::features::events`]), which only a live schema (v3) reads, through planes of their own.
 use std::cell::Cell as StdCell;
 // Keys are packed integers of our own, so a fast non-keyed hash is safe; a request does 50 lookups.
 use rustc_hash::FxHashMap as HashMap;
@@ -16,6 +17,7 @@ use chrono::Utc;
 use tokio::sync::{watch, Notify};
 
 use crate::features::bounds::TrafficBounds;
+use crate::features::events::{EventsView, LiveEvents, EVENT_RETENTION};
 use crate::features::persist::Kept;
 use crate::ops::metrics;
 pub use crate::ops::types::FeatureSource;
@@ -205,6 +207,7 @@ pub enum Origin {
 pub struct TrafficSnapshot {
     profile: Arc<Profile>,
     live: Arc<LiveMap>,
+    events: Arc<LiveEvents>,
     max_live_age_ms: i64,
     pub source: &'static str,
 }
@@ -220,6 +223,7 @@ impl TrafficSnapshot {
         TrafficSnapshot {
             profile: Arc::new(Profile::default()),
             live: Arc::new(LiveMap::default()),
+            events: Arc::new(LiveEvents::default()),
             max_live_age_ms: 900_000,
             source: "none",
         }
@@ -234,9 +238,26 @@ impl TrafficSnapshot {
         TrafficSnapshot {
             profile,
             live,
+            events: Arc::new(LiveEvents::default()),
             max_live_age_ms: max_live_age.as_millis() as i64,
             source,
         }
+    }
+
+    /// The same snapshot with `events` as its live events.
+    pub fn with_events(mut self, events: Arc<LiveEvents>) -> TrafficSnapshot {
+        self.events = events;
+        self
+    }
+
+    /// The live events as a request at server time `now_ms` reads them (a feed silent for longer than the
+    /// live age limit reads as unknown).
+    pub fn events(&self, now_ms: i64) -> EventsView<'_> {
+        self.events.view(now_ms, self.max_live_age_ms)
+    }
+
+    pub fn events_len(&self) -> usize {
+        self.events.len()
     }
 
     pub fn profile(&self) -> &Arc<Profile> {
@@ -367,6 +388,8 @@ const PERSIST_EVERY: u64 = 30;
 struct FeedCursor {
     /// Newest `received_ms` seen; None before the first (full) load.
     received_ms: Option<i64>,
+    /// The same for the live events.
+    events_received_ms: Option<i64>,
     refreshes: u64,
 }
 
@@ -552,15 +575,52 @@ impl TrafficFeed {
             m.expire(oldest_kept);
             Arc::new(m)
         };
-        cursor.received_ms = match (cursor.received_ms, newest) {
-            (Some(a), Some(b)) => Some(a.max(b)),
-            (a, b) => a.or(b).or(Some(0)),
-        };
+        cursor.received_ms = advance(cursor.received_ms, newest);
+        let events = self.reload_events(&mut cursor, &old, expire).await?;
         cursor.refreshes += 1;
-        let snap = TrafficSnapshot::new(profile, live, self.max_live_age, self.store.backend());
+        let snap = TrafficSnapshot::new(profile, live, self.max_live_age, self.store.backend())
+            .with_events(events);
         metrics::snapshot_refreshed(snap.len(), snap.live_len());
         self.current.store(Arc::new(snap));
         Ok(())
+    }
+
+    /// The live events after this refresh: those written since the last look (with the same overlap and
+    /// periodic full reload as the observations), merged into the previous ones; with `expire`, the store's
+    /// events past [`EVENT_RETENTION`] are deleted.
+    async fn reload_events(
+        &self,
+        cursor: &mut FeedCursor,
+        old: &TrafficSnapshot,
+        expire: bool,
+    ) -> Result<Arc<LiveEvents>, StoreError> {
+        if expire {
+            let oldest = Utc::now().timestamp_millis() - EVENT_RETENTION.as_millis() as i64;
+            self.store.expire_events(oldest).await?;
+        }
+        let since = match cursor.events_received_ms {
+            Some(r) if cursor.refreshes % FULL_RELOAD_EVERY != 0 => r - OVERLAP_MS,
+            _ => i64::MIN,
+        };
+        let mut rows = self.store.load_events_received_since(since).await?;
+        // In write order: a gap longer than the live age limit between two writes restarts the feed.
+        rows.sort_by_key(|(_, received)| *received);
+        cursor.events_received_ms = advance(
+            cursor.events_received_ms,
+            rows.iter().map(|(_, r)| *r).max(),
+        );
+        let silence = self.max_live_age.as_millis() as i64;
+        Ok(if since == i64::MIN {
+            let mut e = LiveEvents::default();
+            e.merge(&rows, silence);
+            Arc::new(e)
+        } else if rows.is_empty() {
+            old.events.clone()
+        } else {
+            let mut e = LiveEvents::clone(&old.events);
+            e.merge(&rows, silence);
+            Arc::new(e)
+        })
     }
 
     /// Refreshes every `interval` (or when poked) until `shutdown` turns true. A failed refresh keeps the old
@@ -589,6 +649,14 @@ impl TrafficFeed {
                 }
             }
         }
+    }
+}
+
+/// A write-time cursor moved to the newest row read (0 once a first load found nothing).
+fn advance(cursor: Option<i64>, newest: Option<i64>) -> Option<i64> {
+    match (cursor, newest) {
+        (Some(a), Some(b)) => Some(a.max(b)),
+        (a, b) => a.or(b).or(Some(0)),
     }
 }
 

@@ -203,6 +203,11 @@ pub fn traffic_ingested(accepted: u32, ignored: u32) {
         .increment(ignored as u64);
 }
 
+pub fn events_ingested(accepted: u32, ignored: u32) {
+    counter!("cac_live_events_total", "result" => "accepted").increment(accepted as u64);
+    counter!("cac_live_events_total", "result" => "ignored").increment(ignored as u64);
+}
+
 pub fn outcomes_reported(accepted: usize, expired: u32) {
     counter!("cac_outcomes_total", "result" => "accepted").increment(accepted as u64);
     counter!("cac_outcomes_total", "result" => "ignored_expired").increment(expired as u64);

@@ -12,6 +12,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::features::events::EVENT_RETENTION;
 use crate::features::snapshot::{FeatureSource, TrafficFeed};
 use crate::ops::metrics;
 use crate::serving::candidate::{self, Candidate, Role};
@@ -20,7 +21,7 @@ pub use crate::serving::error::ServeError;
 use crate::serving::fleet_claims::FleetClaims;
 use crate::serving::inference::{ActiveModel, Inferred, StateInput};
 pub use crate::serving::ingest::ObservationInput;
-use crate::serving::ingest::{self, IngestGate, IngestPermit};
+use crate::serving::ingest::{self, EventInput, IngestGate, IngestPermit};
 use crate::serving::models::ModelRegistry;
 use crate::serving::outcomes;
 pub use crate::serving::outcomes::{OutcomeInput, OutcomeReceipt};
@@ -306,11 +307,19 @@ impl PolicyCore {
         };
         let (cell, time) = locate(&model.city, q)?;
         let snapshot = self.traffic.snapshot();
-        let view = snapshot.view(Utc::now().timestamp_millis());
+        let now_ms = Utc::now().timestamp_millis();
+        let view = snapshot.view(now_ms);
         let mut features = vec![0f32; model.schema.len()];
-        let gaps = model
-            .schema
-            .build_raw(&model.city, &view, cell, time, &mut features);
+        // A live schema also reads the events before the state's own slot (`cac_core::live`).
+        let gaps = model.schema.build_raw_live(
+            &model.city,
+            &view,
+            &snapshot.events(now_ms),
+            model.city.absolute_slot(q.time),
+            cell,
+            time,
+            &mut features,
+        );
         let (mask, targets) = action_mask(&model.city, cell);
         if self.options.mask_actions {
             some_action_allowed(q, cell, &mask)?;
@@ -579,17 +588,22 @@ impl PolicyCore {
         &self,
         permit: IngestPermit,
         obs: &[ObservationInput],
+        events: &[EventInput],
     ) -> Result<IngestOutcome, ServeError> {
-        self.ingest.admit(&permit, obs.len())?;
+        self.ingest.admit(&permit, obs.len() + events.len())?;
         let model = self.active_model();
         let snapshot = self.traffic.snapshot();
+        let now = Utc::now();
         let (rows, expired) = ingest::validate(
             &model.city,
             snapshot.profile().bounds(),
             obs,
-            Utc::now(),
+            now,
             self.traffic.retention(),
         )?;
+        let (event_rows, events_expired) =
+            ingest::validate_events(&model.city, events, now, EVENT_RETENTION)?;
+        let unavailable = |e: crate::store::StoreError| ServeError::Unavailable(e.to_string());
         let mut outcome = if rows.is_empty() {
             IngestOutcome::default()
         } else {
@@ -597,10 +611,25 @@ impl PolicyCore {
                 .store()
                 .upsert_live(&rows)
                 .await
-                .map_err(|e| ServeError::Unavailable(e.to_string()))?
+                .map_err(unavailable)?
         };
         outcome.ignored_expired = expired;
+        if !event_rows.is_empty() {
+            let written = self
+                .traffic
+                .store()
+                .insert_events(&event_rows, now.timestamp_millis())
+                .await
+                .map_err(unavailable)? as u32;
+            outcome.events_accepted = written;
+            outcome.events_ignored_duplicate = event_rows.len() as u32 - written;
+        }
+        outcome.events_ignored_expired = events_expired;
         metrics::traffic_ingested(outcome.accepted, outcome.ignored_older + expired);
+        metrics::events_ingested(
+            outcome.events_accepted,
+            outcome.events_ignored_duplicate + events_expired,
+        );
         self.traffic.poke();
         Ok(outcome)
     }

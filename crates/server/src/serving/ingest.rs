@@ -1,7 +1,7 @@
 //! Live traffic ingestion, the server's one write path: who may write (the ingest credential; without one
-//! configured ingestion is off), how much (a batch limit and a token bucket in observations per second), and
-//! what (a cell of the grid, an event time at most [`MAX_FUTURE_SKEW`] ahead and within the live retention,
-//! every channel within its [`TrafficBounds`]).
+//! configured ingestion is off), how much (a batch limit and a token bucket in observations and events per
+//! second), and what (a cell of the grid, an event time at most [`MAX_FUTURE_SKEW`] ahead and within the
+//! retention, every observation channel within its [`TrafficBounds`], a vehicle id on every vacancy).
 use std::num::NonZeroU32;
 use std::time::Duration;
 
@@ -11,9 +11,11 @@ use governor::{DefaultDirectRateLimiter, Quota, RateLimiter};
 use crate::features::bounds::TrafficBounds;
 use crate::ops::auth::{Credential, Secret};
 use crate::serving::error::ServeError;
+use crate::store::events::EventRow;
 use crate::store::LiveRow;
 use cac_core::city::City;
 use cac_core::features::TRAFFIC_CHANNELS;
+use cac_core::live::EventKind;
 
 /// Event times further ahead of the server clock than this are refused: a forged future event would
 /// otherwise shadow real data for its whole slot.
@@ -27,6 +29,20 @@ pub struct ObservationInput {
     pub event_time: DateTime<Utc>,
     /// demand, volume, speed_kmh, wait_minutes; `None` = not observed.
     pub values: [Option<f64>; TRAFFIC_CHANNELS],
+}
+
+/// The longest vehicle id an event may name (as the decision log's and the outcomes' ids).
+pub const MAX_VEHICLE_ID_BYTES: usize = 128;
+
+/// One live event as the adapters decode it (`cac_core::live`).
+#[derive(Debug, Clone)]
+pub struct EventInput {
+    pub kind: EventKind,
+    pub row: i64,
+    pub col: i64,
+    pub event_time: DateTime<Utc>,
+    /// Required for a vacancy (supply counts each vehicle once per slot); optional otherwise.
+    pub vehicle_id: Option<String>,
 }
 
 /// Proof that a request's ingest credential was checked: made only by [`IngestGate::authenticate`], and
@@ -133,18 +149,7 @@ pub fn validate(
     let mut expired = 0;
     for (i, o) in obs.iter().enumerate() {
         let at = |f: &str| format!("observations[{i}].{f}");
-        if o.row < 0 || o.row >= city.rows as i64 {
-            return Err(ServeError::bad(
-                at("row"),
-                format!("row {} outside the {}-row grid", o.row, city.rows),
-            ));
-        }
-        if o.col < 0 || o.col >= city.cols as i64 {
-            return Err(ServeError::bad(
-                at("col"),
-                format!("col {} outside the {}-column grid", o.col, city.cols),
-            ));
-        }
+        let (row, col) = grid_cell(city, o.row, o.col, &at)?;
         if o.event_time > latest_ok {
             return Err(ServeError::bad(
                 at("event_time"),
@@ -155,7 +160,6 @@ pub fn validate(
                 ),
             ));
         }
-        let (row, col) = (o.row as u32, o.col as u32);
         let mut values = [None; TRAFFIC_CHANNELS];
         for (ch, v) in o.values.iter().enumerate() {
             if let Some(v) = *v {
@@ -190,10 +194,126 @@ pub fn validate(
     Ok((rows, expired))
 }
 
+/// The grid cell of a report, or the field that is wrong (`at` names a field of the report).
+fn grid_cell(
+    city: &City,
+    row: i64,
+    col: i64,
+    at: &dyn Fn(&str) -> String,
+) -> Result<(u32, u32), ServeError> {
+    if row < 0 || row >= city.rows as i64 {
+        return Err(ServeError::bad(
+            at("row"),
+            format!("row {row} outside the {}-row grid", city.rows),
+        ));
+    }
+    if col < 0 || col >= city.cols as i64 {
+        return Err(ServeError::bad(
+            at("col"),
+            format!("col {col} outside the {}-column grid", city.cols),
+        ));
+    }
+    Ok((row as u32, col as u32))
+}
+
+/// The store rows of a batch's events, or the first field that is wrong. Events older than `retention` (no
+/// window reaches them) are dropped and counted in the second value.
+pub fn validate_events(
+    city: &City,
+    events: &[EventInput],
+    now: DateTime<Utc>,
+    retention: Duration,
+) -> Result<(Vec<EventRow>, u32), ServeError> {
+    let latest_ok = now + MAX_FUTURE_SKEW;
+    let oldest_kept = now - retention;
+    let mut rows = Vec::with_capacity(events.len());
+    let mut expired = 0;
+    for (i, e) in events.iter().enumerate() {
+        let at = |f: &str| format!("events[{i}].{f}");
+        let (row, col) = grid_cell(city, e.row, e.col, &at)?;
+        if e.event_time > latest_ok {
+            return Err(ServeError::bad(
+                at("event_time"),
+                format!(
+                    "event time {} lies more than {} s ahead of the server clock",
+                    e.event_time.to_rfc3339(),
+                    MAX_FUTURE_SKEW.as_secs()
+                ),
+            ));
+        }
+        let vehicle = e.vehicle_id.clone().unwrap_or_default();
+        if vehicle.len() > MAX_VEHICLE_ID_BYTES {
+            return Err(ServeError::bad(
+                at("vehicle_id"),
+                format!("a vehicle id is at most {MAX_VEHICLE_ID_BYTES} bytes"),
+            ));
+        }
+        if e.kind == EventKind::Vacant && vehicle.is_empty() {
+            return Err(ServeError::bad(
+                at("vehicle_id"),
+                "a vacant event names its vehicle: supply counts each vehicle once per slot",
+            ));
+        }
+        if e.event_time < oldest_kept {
+            expired += 1;
+            continue;
+        }
+        rows.push(EventRow {
+            kind: e.kind,
+            row,
+            col,
+            event_time_ms: e.event_time.timestamp_millis(),
+            vehicle_id: vehicle,
+            slot: city.absolute_slot(e.event_time),
+        });
+    }
+    Ok((rows, expired))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use cac_core::city::fixtures::tiny_city;
+
+    #[test]
+    fn events_need_a_grid_cell_a_past_time_and_a_vehicle_when_vacant() {
+        let city = tiny_city();
+        let hour = Duration::from_secs(3600);
+        let ev = |kind, row, dt: i64, vehicle: Option<&str>| EventInput {
+            kind,
+            row,
+            col: 1,
+            event_time: Utc::now() + chrono::Duration::seconds(dt),
+            vehicle_id: vehicle.map(String::from),
+        };
+        let check = |e: EventInput| validate_events(&city, &[e], Utc::now(), hour);
+        let field = |e: EventInput| check(e).unwrap_err().field().map(String::from);
+        assert_eq!(
+            field(ev(EventKind::Pickup, -1, 0, None)).as_deref(),
+            Some("events[0].row")
+        );
+        assert_eq!(
+            field(ev(EventKind::Pickup, 1, 120, None)).as_deref(),
+            Some("events[0].event_time")
+        );
+        assert_eq!(
+            field(ev(EventKind::Vacant, 1, 0, None)).as_deref(),
+            Some("events[0].vehicle_id")
+        );
+        let long = "v".repeat(MAX_VEHICLE_ID_BYTES + 1);
+        assert_eq!(
+            field(ev(EventKind::Dropoff, 1, 0, Some(&long))).as_deref(),
+            Some("events[0].vehicle_id")
+        );
+        let (rows, expired) = check(ev(EventKind::Vacant, 1, -30, Some("taxi-7"))).unwrap();
+        assert_eq!((rows.len(), expired), (1, 0));
+        assert_eq!(
+            rows[0].slot,
+            city.absolute_slot(Utc::now() - chrono::Duration::seconds(30))
+        );
+        let (rows, expired) = check(ev(EventKind::Pickup, 1, -7200, None)).unwrap();
+        assert_eq!((rows.len(), expired), (0, 1));
+    }
 
     fn obs(dt_secs: i64, demand: f64) -> ObservationInput {
         ObservationInput {

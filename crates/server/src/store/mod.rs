@@ -1,8 +1,10 @@
 //! The store (docs/design.md §6), in SQLite (embedded default, WAL) or PostgreSQL: traffic features (a historical
-//! profile per (cell, slot, day) and live observations with event times) and the fleet's shared state ([`fleet`]:
+//! profile per (cell, slot, day), live observations with event times and live events ([`events`])) and the
+//! fleet's shared state ([`fleet`]:
 //! published checkpoints, deployments, heartbeats). Migrations run at connect. The request
 //! path never queries it: [`crate::features::snapshot`] keeps an in-memory copy.
 pub mod decisions;
+pub mod events;
 pub mod fleet;
 pub mod import;
 pub mod outcomes;
@@ -42,13 +44,17 @@ pub struct LiveRow {
     pub values: [Option<f32>; TRAFFIC_CHANNELS],
 }
 
-/// What an ingest batch did: rows written, rows ignored because the store holds the same or a newer event,
-/// and rows ignored because their event is older than the live retention.
+/// What an ingest batch did: observations written, ignored because the store holds the same or a newer one,
+/// or because they are older than the live retention; and the same for its live events (a duplicate is an
+/// event the store already holds: a retried report).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, utoipa::ToSchema)]
 pub struct IngestOutcome {
     pub accepted: u32,
     pub ignored_older: u32,
     pub ignored_expired: u32,
+    pub events_accepted: u32,
+    pub events_ignored_duplicate: u32,
+    pub events_ignored_expired: u32,
 }
 
 #[derive(Debug, thiserror::Error)]

@@ -17,7 +17,7 @@ use crate::proto as pb;
 use crate::serving::core::{
     Decision, ObservationInput, OutcomeInput, PolicyCore, ServeError, StateQuery,
 };
-use crate::serving::ingest::IngestPermit;
+use crate::serving::ingest::{EventInput, IngestPermit};
 use crate::serving::outcomes::OutcomeKind;
 
 /// Messages of one stream in progress at once (their replies still leave in order).
@@ -152,6 +152,32 @@ pub fn observations_of(
         .collect()
 }
 
+pub fn events_of(req: &pb::IngestTrafficRequest) -> Result<Vec<EventInput>, ServeError> {
+    use cac_core::live::EventKind;
+    req.events
+        .iter()
+        .enumerate()
+        .map(|(i, e)| {
+            let at = |f: &str| format!("events[{i}].{f}");
+            let kind = match pb::LiveEventKind::try_from(e.kind) {
+                Ok(pb::LiveEventKind::Pickup) => EventKind::Pickup,
+                Ok(pb::LiveEventKind::Dropoff) => EventKind::Dropoff,
+                Ok(pb::LiveEventKind::Vacant) => EventKind::Vacant,
+                _ => return Err(ServeError::bad(at("kind"), "kind must be set")),
+            };
+            let event_time = chrono::DateTime::from_timestamp_millis(e.event_unix_millis)
+                .ok_or_else(|| ServeError::bad(at("event_unix_millis"), "not a valid time"))?;
+            Ok(EventInput {
+                kind,
+                row: e.row as i64,
+                col: e.col as i64,
+                event_time,
+                vehicle_id: (!e.vehicle_id.is_empty()).then(|| e.vehicle_id.clone()),
+            })
+        })
+        .collect()
+}
+
 pub fn outcomes_of(req: &pb::ReportOutcomesRequest) -> Result<Vec<OutcomeInput>, ServeError> {
     req.outcomes
         .iter()
@@ -263,15 +289,18 @@ impl pb::policy_service_server::PolicyService for PolicyGrpc {
     ) -> Result<Response<pb::IngestTrafficResponse>, Status> {
         let permit = self.ingest_permit(&request)?;
         let req = request.into_inner();
-        let res = match observations_of(&req) {
-            Ok(inputs) => self.core.ingest(permit, &inputs).await,
-            Err(e) => Err(e),
+        let res = match (observations_of(&req), events_of(&req)) {
+            (Ok(inputs), Ok(events)) => self.core.ingest(permit, &inputs, &events).await,
+            (Err(e), _) | (_, Err(e)) => Err(e),
         };
         res.map(|o| {
             Response::new(pb::IngestTrafficResponse {
                 accepted: o.accepted,
                 ignored_older: o.ignored_older,
                 ignored_expired: o.ignored_expired,
+                events_accepted: o.events_accepted,
+                events_ignored_duplicate: o.events_ignored_duplicate,
+                events_ignored_expired: o.events_ignored_expired,
             })
         })
         .map_err(|e| status_of(&e))

@@ -15,6 +15,7 @@ use crate::serving::core::{
     Decision, ObservationInput, OutcomeInput, OutcomeReceipt, PolicyCore, Readiness, ServeError,
     StateQuery,
 };
+use crate::serving::ingest::EventInput;
 use crate::serving::outcomes::OutcomeKind;
 use crate::store::IngestOutcome;
 use crate::transport::api::{ApiError, ErrorBody, RouteTable};
@@ -114,13 +115,69 @@ pub struct TrafficObservation {
     pub wait_minutes: Option<f64>,
 }
 
+/// A live event (`cac_core::live`): what schema v3's windows count. Event times fix the slot; only slots
+/// before a state's own are read.
+#[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct LiveEventReport {
+    pub kind: LiveEventKind,
+    pub row: i64,
+    pub col: i64,
+    /// Event time (RFC 3339 or unix seconds), at most 60 s ahead of the server clock, at most 65 minutes old.
+    pub event_time: Timestamp,
+    /// The vehicle (at most 128 bytes): required for `vacant`, optional otherwise. A report repeated with the
+    /// same kind, cell, time and vehicle counts once.
+    pub vehicle_id: Option<String>,
+}
+
+/// `pickup` and `dropoff` are counted per cell over the last 15 and 60 minutes; `vacant` is a seeking
+/// vehicle in the cell (supply: each vehicle once per slot, at its latest report).
+#[derive(Debug, Clone, Copy, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum LiveEventKind {
+    Pickup,
+    Dropoff,
+    Vacant,
+}
+
+impl From<LiveEventKind> for cac_core::live::EventKind {
+    fn from(k: LiveEventKind) -> Self {
+        match k {
+            LiveEventKind::Pickup => cac_core::live::EventKind::Pickup,
+            LiveEventKind::Dropoff => cac_core::live::EventKind::Dropoff,
+            LiveEventKind::Vacant => cac_core::live::EventKind::Vacant,
+        }
+    }
+}
+
+/// Observations (the traffic channels, which a v1 / v2 model reads in place of the profile) and live events
+/// (which only a v3 model reads); at least one entry in all.
 #[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct TrafficBatch {
+    #[serde(default)]
     pub observations: Vec<TrafficObservation>,
+    #[serde(default)]
+    pub events: Vec<LiveEventReport>,
 }
 
 impl TrafficBatch {
+    pub fn to_events(&self) -> Result<Vec<EventInput>, ServeError> {
+        self.events
+            .iter()
+            .enumerate()
+            .map(|(i, e)| {
+                Ok(EventInput {
+                    kind: e.kind.into(),
+                    row: e.row,
+                    col: e.col,
+                    event_time: e.event_time.to_utc(&format!("events[{i}].event_time"))?,
+                    vehicle_id: e.vehicle_id.clone(),
+                })
+            })
+            .collect()
+    }
+
     pub fn to_inputs(&self) -> Result<Vec<ObservationInput>, ServeError> {
         self.observations
             .iter()
@@ -290,7 +347,8 @@ pub async fn actions(
     json_sized(&ActionsResponse { decisions }, capacity)
 }
 
-/// Live traffic observations (idempotent upserts; an older event never overwrites a newer one). Needs
+/// Live traffic observations (idempotent upserts; an older event never overwrites a newer one) and live
+/// events (pickups, drop-offs, vacant vehicles: schema v3's windows; a repeated event counts once). Needs
 /// `Authorization: Bearer $CAC_INGEST_TOKEN`; refused (403) when the server has no ingest token.
 #[utoipa::path(post, path = "/v1/traffic", tag = "traffic", request_body = TrafficBatch,
     security(("ingest" = [])), responses(
@@ -306,8 +364,8 @@ pub async fn traffic(
 ) -> Result<Json<IngestOutcome>, ApiError> {
     let permit = core.authenticate_ingest(bearer(&headers))?;
     let Json(req) = body?;
-    let inputs = req.to_inputs()?;
-    Ok(Json(core.ingest(permit, &inputs).await?))
+    let (inputs, events) = (req.to_inputs()?, req.to_events()?);
+    Ok(Json(core.ingest(permit, &inputs, &events).await?))
 }
 
 /// Outcomes of served decisions: a pickup (cell, fare), a seek abandoned, a shift ended; kept with the
