@@ -174,6 +174,14 @@ hyper_params! {
         /// With `pickup_chance`: every distinct logged seeking state also gets each move (and STAY) that no
         /// human took there, with the MDP's known next state and the model's outcome.
         model_moves: bool = false;
+        /// With `pickup_chance`: a logged step's chance is its own day's hazard in its (cell, slot): the
+        /// pickups there that day over the vacant vehicles there then (the supply a live schema sees), not
+        /// the train days' mean, so that a critic can learn what competition costs.
+        daily_hazard: bool = false;
+        /// With a live feature schema (v3): this share of the train transitions, state and next state, is
+        /// built as if the feed were down (every live window unknown), so that the policy also learns what to
+        /// do when a server's feed stops.
+        live_dropout: f64 = 0.0;
     }
     /// The imitation learners (GAIL, cGAIL, TrajGAIL): experts, rollouts, PPO and the discriminator.
     imitation: ImitationParams {

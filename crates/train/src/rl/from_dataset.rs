@@ -15,9 +15,19 @@ use crate::rl::config::OfflineParams;
 use crate::sim::chance::PickupChance;
 use cac_core::action::Action;
 use cac_core::features::{Normalization, Schema};
+use cac_core::live::LiveLookup;
 use cac_core::mdp;
 
 const PICKUP: i64 = Action::Pickup as i64;
+/// The slot of a row built as if the feed were down (`OfflineParams::live_dropout`).
+const NO_FEED: i64 = i64::MIN;
+
+/// Whether transition `i` is one of the `share` built without a feed: a fixed hash of its index, so the
+/// same transitions drop out whatever the training seed.
+fn drops_out(i: usize, share: f64) -> bool {
+    let h = (i as u64 ^ 0x5EED_F00D).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 11;
+    (h as f64) < share * (1u64 << 53) as f64
+}
 
 pub struct Prepared {
     pub buffer: OfflineBuffer,
@@ -47,7 +57,11 @@ fn keyed_feature_rows(ds: &Dataset, schema: Schema, keys: &[(u32, i64)]) -> Vec<
     let mut feats = vec![0f32; keys.len() * schema.len()];
     for (row, &(s, now)) in feats.chunks_mut(schema.len()).zip(keys) {
         let (cell, t) = decode_state(&ds.city, s);
-        schema.build_raw_live(&ds.city, ds.profile(), &events, now, cell, t, row);
+        if now == NO_FEED {
+            schema.build_raw(&ds.city, ds.profile(), cell, t, row);
+        } else {
+            schema.build_raw_live(&ds.city, ds.profile(), &events, now, cell, t, row);
+        }
     }
     feats
 }
@@ -101,6 +115,7 @@ fn transition_rows(
     } else {
         goals.mean_fare.iter().map(|&f| f as f64).sum::<f64>() / goals.mean_fare.len() as f64
     };
+    let daily = (params.pickup_chance && params.daily_hazard).then(|| DayEvents::of(ds, split));
     let mut row_of: HashMap<(u32, i64), i64> = HashMap::new();
     let mut keys: Vec<(u32, i64)> = Vec::new();
     let mut row = |s: i64, now: i64| -> i64 {
@@ -113,16 +128,28 @@ fn transition_rows(
     let mut modelled: HashSet<(i64, i64)> = HashSet::new();
     for i in ds.transitions_of(split) {
         let state = tr.state[i];
-        let now = if live { clock(ds, i) } else { 0 };
-        // Every next state (logged, PICKUP's stay or a modelled move) is one step later.
-        let next = if live { now + 1 } else { 0 };
+        let (now, next) = if !live {
+            (0, 0)
+        } else if drops_out(i, params.live_dropout) {
+            (NO_FEED, NO_FEED)
+        } else {
+            // Every next state (logged, PICKUP's stay or a modelled move) is one step later.
+            (clock(ds, i), clock(ds, i) + 1)
+        };
         let (s, s2) = (row(state, now), row(tr.next_state[i], next));
         let (cell, t) = decode_state(&ds.city, state as u32);
         // An interpolated step may cross a blocked cell; PICKUP there has no outcome to label.
         let stay = mdp::transition(&ds.city, cell, t, Action::Pickup)
             .map(|(c, t)| crate::dataset::state_index(&ds.city, &c, t) as i64);
         if let Some(model) = &chance {
-            let p = model.at_index(state as usize);
+            let p = match &daily {
+                // Pickups over vacant vehicles in this (cell, slot) that day (this vehicle among them).
+                Some(events) => {
+                    let c = events.counts(cell, clock(ds, i));
+                    (c.pickups as f32 / c.vacant.max(1) as f32).min(1.0)
+                }
+                None => model.at_index(state as usize),
+            };
             let fare = goals.fare_at(state).map_or(mean_fare, f64::from);
             // The expected reward of a step that finds a passenger with chance p.
             let expected =
@@ -284,12 +311,39 @@ mod tests {
         for i in 0..rows.len() {
             let (s, now) = keys[rows.state[i] as usize];
             let (s2, next) = keys[rows.next_state[i] as usize];
+            assert_ne!(now, NO_FEED, "no dropout by default");
             let (_, t) = decode_state(&ds.city, s);
             let (_, t2) = decode_state(&ds.city, s2);
             assert_eq!(now.rem_euclid(slots), t.slot as i64);
             assert_eq!(next, now + 1);
             assert_eq!(next.rem_euclid(slots), t2.slot as i64);
         }
+        // With dropout, about that share of the transitions reads no feed, state and next state alike.
+        let dropped = OfflineParams {
+            live_dropout: 0.25,
+            ..params.clone()
+        };
+        let (dkeys, drows) = transition_rows(&ds, &dropped, true);
+        let unknown = (0..drows.len())
+            .filter(|&i| dkeys[drows.state[i] as usize].1 == NO_FEED)
+            .inspect(|&i| assert_eq!(dkeys[drows.next_state[i] as usize].1, NO_FEED))
+            .count();
+        let share = unknown as f64 / drows.len() as f64;
+        assert!((0.15..0.35).contains(&share), "{share}");
+        // With the daily hazard a PICKUP ends with that day's pickups over vacant vehicles in its cell and slot.
+        let daily = OfflineParams {
+            daily_hazard: true,
+            ..params.clone()
+        };
+        let (hkeys, hrows) = transition_rows(&ds, &daily, true);
+        let events = DayEvents::of(&ds, Split::Train);
+        for i in (0..hrows.len()).filter(|&i| hrows.action[i] == PICKUP) {
+            let (s, now) = hkeys[hrows.state[i] as usize];
+            let c = events.counts(decode_state(&ds.city, s).0, now);
+            let want = (c.pickups as f32 / c.vacant.max(1) as f32).min(1.0);
+            assert!((hrows.done[i] - want).abs() < 1e-6);
+        }
+        assert!(hrows.done.iter().any(|&d| d > 0.0));
         // Built end to end: the live planes hold the train days' events.
         let prepared = train_buffer(&ds, Schema::V3, &params, Device::Cpu).unwrap();
         assert_eq!(prepared.states, keys.len());
