@@ -95,6 +95,19 @@ async fn one_event_stream_gives_the_same_live_features_to_trainer_mixed_world_an
         "event_time": city.slot_start(first).to_rfc3339(), "vehicle_id": "sentinel",
     }));
     let client = common::ingest_client();
+    // A live observation in every cell: a v1 / v2 model reads it in place of the profile, a v3 model never
+    // does (its profile planes are the profile's, as trained).
+    let observations: Vec<_> = city
+        .accessible_cells()
+        .map(|c| json!({ "row": c.row, "col": c.col, "event_time": t.to_rfc3339(), "demand": 0.5 }))
+        .collect();
+    let r = client
+        .post(format!("{}/v1/traffic", s.http))
+        .json(&json!({ "observations": observations }))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200, "{}", r.text().await.unwrap());
     let mut accepted = 0;
     for chunk in reports.chunks(500) {
         let r = client
@@ -122,7 +135,8 @@ async fn one_event_stream_gives_the_same_live_features_to_trainer_mixed_world_an
             .map(|&c| s.core().raw_features(&query(c)).unwrap().0)
             .collect();
         let covered = rows[0][13 * PLANE..13 * PLANE + 2] == [1.0, 1.0];
-        let profiled = !s.core().traffic().snapshot().profile().is_empty();
+        let snapshot = s.core().traffic().snapshot();
+        let profiled = !snapshot.profile().is_empty() && snapshot.live_len() > 0;
         (covered && profiled).then_some(rows)
     })
     .await;

@@ -317,9 +317,19 @@ impl TrafficSnapshot {
         SnapshotView {
             snapshot: self,
             now_ms,
+            profile_only: false,
             live: StdCell::new(0),
             profile: StdCell::new(0),
             stale: StdCell::new(0),
+        }
+    }
+
+    /// [`TrafficSnapshot::view`] that reads the profile alone, never a live observation: what a live schema's
+    /// profile planes hold (they were trained on the train days' means; live signals have planes of their own).
+    pub fn profile_view(&self, now_ms: i64) -> SnapshotView<'_> {
+        SnapshotView {
+            profile_only: true,
+            ..self.view(now_ms)
         }
     }
 }
@@ -334,6 +344,7 @@ impl TrafficLookup for TrafficSnapshot {
 pub struct SnapshotView<'a> {
     snapshot: &'a TrafficSnapshot,
     now_ms: i64,
+    profile_only: bool,
     live: StdCell<u32>,
     profile: StdCell<u32>,
     stale: StdCell<u32>,
@@ -357,7 +368,19 @@ impl SnapshotView<'_> {
 
 impl TrafficLookup for SnapshotView<'_> {
     fn traffic(&self, cell: Cell, t: TimeSlot) -> Option<Traffic> {
-        let (v, origin) = self.snapshot.lookup(cell, t, self.now_ms);
+        let (v, origin) = if self.profile_only {
+            let p = self.snapshot.profile.get(cell, t);
+            (
+                p,
+                if p.is_some() {
+                    Origin::Profile
+                } else {
+                    Origin::Missing
+                },
+            )
+        } else {
+            self.snapshot.lookup(cell, t, self.now_ms)
+        };
         let bump = |c: &StdCell<u32>| c.set(c.get() + 1);
         match origin {
             Origin::Live => bump(&self.live),

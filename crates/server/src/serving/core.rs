@@ -308,9 +308,14 @@ impl PolicyCore {
         let (cell, time) = locate(&model.city, q)?;
         let snapshot = self.traffic.snapshot();
         let now_ms = Utc::now().timestamp_millis();
-        let view = snapshot.view(now_ms);
+        // A live schema's profile planes are the profile's alone (as trained); it reads the events before the
+        // state's own slot (`cac_core::live`) through planes of their own.
+        let view = if model.schema.is_live() {
+            snapshot.profile_view(now_ms)
+        } else {
+            snapshot.view(now_ms)
+        };
         let mut features = vec![0f32; model.schema.len()];
-        // A live schema also reads the events before the state's own slot (`cac_core::live`).
         let gaps = model.schema.build_raw_live(
             &model.city,
             &view,
