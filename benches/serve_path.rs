@@ -1,6 +1,6 @@
 //! The serving request path, piece by piece, on the bundled model (`models/default`) with a live traffic
 //! value in every cell: building one state's features (locate, snapshot lookup, the feature tensor, mask), and
-//! the builder alone in each feature schema; the
+//! the builder alone in each feature schema (and v3 over an hour of live events); the
 //! actor's batched forward pass at batch 1, 8, 64 and 256; and the whole core path (features + queue +
 //! batching thread + inference + decision) for one state and for 64 states in one call; the operator console's
 //! map of the whole city (one forward pass over every accessible cell); and the public HTTP
@@ -66,6 +66,44 @@ async fn fill_live_traffic(core: &PolicyCore, city: &City) {
     panic!("the snapshot never picked up the live traffic");
 }
 
+/// An hour of live events in every cell (a pickup, a drop-off and a vacant vehicle per cell and slot), written
+/// to the store directly (the ingest API's rate limit would only slow the set-up), until the snapshot holds it.
+async fn fill_live_events(core: &PolicyCore, city: &City) {
+    use cac_serve::live::{EventKind, MAX_WINDOW_SLOTS};
+    use cac_serve::serve::store::events::EventRow;
+    let now = Utc::now();
+    let slot = city.absolute_slot(now);
+    let mut rows = Vec::new();
+    for (i, c) in city.accessible_cells().enumerate() {
+        for back in 1..=MAX_WINDOW_SLOTS {
+            let at = city.slot_start(slot - back).timestamp_millis() + i as i64;
+            for kind in [EventKind::Pickup, EventKind::Dropoff, EventKind::Vacant] {
+                rows.push(EventRow {
+                    kind,
+                    row: c.row,
+                    col: c.col,
+                    event_time_ms: at,
+                    vehicle_id: format!("v{i}"),
+                    slot: slot - back,
+                });
+            }
+        }
+    }
+    let store = core.traffic().store();
+    store
+        .insert_events(&rows, now.timestamp_millis())
+        .await
+        .expect("events");
+    for _ in 0..200 {
+        if core.traffic().snapshot().events_len() > 0 {
+            return;
+        }
+        core.traffic().poke();
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    panic!("the snapshot never picked up the live events");
+}
+
 fn bench(c: &mut Criterion) {
     let rt = tokio::runtime::Runtime::new().unwrap();
     let dir = tempfile::tempdir().unwrap();
@@ -77,6 +115,7 @@ fn bench(c: &mut Criterion) {
     let core = handle.core.clone();
     let city = core.active_model().city.clone();
     rt.block_on(fill_live_traffic(&core, &city));
+    rt.block_on(fill_live_events(&core, &city));
     let qs = queries(&city, 4096);
 
     let mut g = c.benchmark_group("serve/features");
@@ -103,6 +142,19 @@ fn bench(c: &mut Criterion) {
             })
         });
     }
+    // v3 as served: the profile planes from the profile alone, the live planes over an hour of events.
+    let mut out = vec![0f32; Schema::V3.len()];
+    let mut k = 0;
+    g.bench_function("build_v3_one_state_with_live_events", |b| {
+        b.iter(|| {
+            k = (k + 1) % cells.len();
+            let snapshot = core.traffic().snapshot();
+            let now_ms = Utc::now().timestamp_millis();
+            let (view, events) = (snapshot.profile_view(now_ms), snapshot.events(now_ms));
+            let slot = city.absolute_slot(Utc::now());
+            Schema::V3.build_raw_live(&city, &view, &events, slot, cells[k], t, &mut out)
+        })
+    });
     g.finish();
 
     tch::set_num_threads(1);
