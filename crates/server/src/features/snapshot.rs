@@ -22,7 +22,7 @@ use crate::features::persist::Kept;
 use crate::ops::metrics;
 pub use crate::ops::types::FeatureSource;
 use crate::store::{LiveRow, ProfileRow, Store, StoreError};
-use cac_core::city::{Cell, TimeSlot, DAYS_PER_WEEK};
+use cac_core::city::{Cell, TimeSlot, DAYS_PER_WEEK, SLOTS_PER_DAY};
 use cac_core::features::{weekday_stand_ins, Traffic, TrafficLookup};
 
 fn key(row: u32, col: u32, slot: u32, day: u32) -> u64 {
@@ -43,10 +43,21 @@ fn key_of(cell: Cell, t: TimeSlot) -> u64 {
     key(cell.row, cell.col, t.slot, t.day)
 }
 
-/// The historical profile of one `profile_version`, and the ingestion bounds it implies.
+/// The most grid cells a profile is laid out for (a dense table of 16,384 cells is 0.5 GB); rows beyond
+/// the grid they imply are dropped. The synthetic Shenzhen has 2,100.
+const MAX_PROFILE_CELLS: usize = 16_384;
+const TIMES_PER_WEEK: usize = (SLOTS_PER_DAY * DAYS_PER_WEEK) as usize;
+
+/// The historical profile of one `profile_version`, and the ingestion bounds it implies. Dense, indexed by
+/// (time of week, row, col) like the trainer's table: a v2 / v3 row reads 625 cells of it per request.
 #[derive(Debug, Clone)]
 pub struct Profile {
-    values: HashMap<u64, Traffic>,
+    /// Rows and columns of the grid the rows cover (the largest row and column seen, plus one).
+    rows: usize,
+    cols: usize,
+    values: Vec<Traffic>,
+    present: Vec<bool>,
+    len: usize,
     bounds: TrafficBounds,
     /// The weekday whose rows answer for each weekday (`cac_core::features::weekday_stand_ins`): a profile
     /// of five weekdays still answers on a Sunday, as the trainer's and the evaluator's tables do.
@@ -63,42 +74,66 @@ impl Default for Profile {
 impl Profile {
     pub fn from_rows(rows: &[ProfileRow], version: i64) -> Profile {
         let mut seen = [false; DAYS_PER_WEEK as usize];
+        let (mut n_rows, mut n_cols) = (0usize, 0usize);
         for r in rows {
             if let Some(s) = seen.get_mut(r.day as usize) {
                 *s = true;
             }
+            n_rows = n_rows.max(r.row as usize + 1);
+            n_cols = n_cols.max(r.col as usize + 1);
         }
-        Profile {
-            values: rows
-                .iter()
-                .map(|r| (key(r.row, r.col, r.slot, r.day), r.traffic))
-                .collect(),
+        if n_rows * n_cols > MAX_PROFILE_CELLS {
+            tracing::warn!(rows = n_rows, cols = n_cols, "profile grid too large; keeping its first cells");
+            n_cols = n_cols.min(MAX_PROFILE_CELLS);
+            n_rows = (MAX_PROFILE_CELLS / n_cols).min(n_rows);
+        }
+        let mut p = Profile {
+            rows: n_rows,
+            cols: n_cols,
+            values: vec![[0.0; 4]; TIMES_PER_WEEK * n_rows * n_cols],
+            present: vec![false; TIMES_PER_WEEK * n_rows * n_cols],
+            len: 0,
             bounds: TrafficBounds::from_profile(rows),
             stand_in: weekday_stand_ins(seen),
             version,
+        };
+        for r in rows {
+            if let Some(i) = p.index(r.row, r.col, r.slot, r.day) {
+                p.len += usize::from(!p.present[i]);
+                p.values[i] = r.traffic;
+                p.present[i] = true;
+            }
         }
+        p
+    }
+
+    fn index(&self, row: u32, col: u32, slot: u32, day: u32) -> Option<usize> {
+        let (row, col) = (row as usize, col as usize);
+        (row < self.rows && col < self.cols && slot < SLOTS_PER_DAY && day < DAYS_PER_WEEK).then(|| {
+            ((day * SLOTS_PER_DAY + slot) as usize * self.rows + row) * self.cols + col
+        })
     }
 
     /// The profile's row for (cell, slot, day), read through the weekday stand-ins.
     fn get(&self, cell: Cell, t: TimeSlot) -> Option<Traffic> {
         let day = self.stand_in[t.day as usize % DAYS_PER_WEEK as usize];
-        self.values
-            .get(&key_of(cell, TimeSlot { slot: t.slot, day }))
-            .copied()
+        let i = self.index(cell.row, cell.col, t.slot, day)?;
+        self.present[i].then_some(self.values[i])
     }
 
     /// The profile as rows again (for the copy on local disk).
     pub fn rows(&self) -> Vec<ProfileRow> {
-        self.values
-            .iter()
-            .map(|(&k, &traffic)| {
-                let (row, col, slot, day) = unkey(k);
+        let cells = self.rows * self.cols;
+        (0..self.values.len())
+            .filter(|&i| self.present[i])
+            .map(|i| {
+                let (time, cell) = (i / cells.max(1), i % cells.max(1));
                 ProfileRow {
-                    row,
-                    col,
-                    slot,
-                    day,
-                    traffic,
+                    row: (cell / self.cols) as u32,
+                    col: (cell % self.cols) as u32,
+                    slot: time as u32 % SLOTS_PER_DAY,
+                    day: time as u32 / SLOTS_PER_DAY,
+                    traffic: self.values[i],
                 }
             })
             .collect()
@@ -110,11 +145,11 @@ impl Profile {
     }
 
     pub fn len(&self) -> usize {
-        self.values.len()
+        self.len
     }
 
     pub fn is_empty(&self) -> bool {
-        self.values.is_empty()
+        self.len == 0
     }
 }
 
@@ -741,6 +776,32 @@ mod tests {
         let _ = view.traffic(c0, t);
         let _ = view.traffic(c1, t);
         assert_eq!((view.stale(), view.source().as_str()), (2, "profile"));
+    }
+
+    #[test]
+    fn the_dense_profile_answers_its_rows_and_nothing_else_and_round_trips() {
+        let row = |row, col, slot, day, v| ProfileRow {
+            row,
+            col,
+            slot,
+            day,
+            traffic: [v, 1.0, 2.0, 3.0],
+        };
+        let rows = vec![row(0, 0, 0, 0, 1.0), row(2, 5, 287, 6, 2.0), row(1, 3, 100, 3, 3.0)];
+        let p = Profile::from_rows(&rows, 4);
+        assert_eq!(p.len(), 3);
+        let at = |row, col, slot, day| p.get(Cell { row, col }, TimeSlot { slot, day });
+        assert_eq!(at(2, 5, 287, 6).map(|t| t[0]), Some(2.0));
+        assert_eq!(at(1, 3, 100, 3).map(|t| t[0]), Some(3.0));
+        // Inside the grid but without a row, or outside it.
+        assert_eq!(at(1, 3, 101, 3), None);
+        assert_eq!(at(3, 0, 0, 0), None);
+        assert_eq!(at(0, 6, 0, 0), None);
+        let mut back = p.rows();
+        back.sort_by_key(|r| (r.day, r.slot, r.row, r.col));
+        let mut want = rows.clone();
+        want.sort_by_key(|r| (r.day, r.slot, r.row, r.col));
+        assert_eq!(back, want);
     }
 
     #[test]
