@@ -142,7 +142,40 @@ fn bench(c: &mut Criterion) {
             })
         });
     }
-    // v3 as served: the profile planes from the profile alone, the live planes over an hour of events.
+    // A v3 model's whole request-path features (its profile planes kept per time, the live planes over an
+    // hour of events) beside the bundled v1 model's `prepare_one_state`.
+    let v3_dir = tempfile::tempdir().unwrap();
+    let v3_model = v3_dir.path().join("m3");
+    cac_serve::policy::write_initialised_for(&v3_model, "v3", city.clone(), 1, Schema::V3).unwrap();
+    // The same store (the bundled model's profile, the live traffic and events) behind a second server.
+    let db3 = format!("sqlite://{}", dir.path().join("traffic.sqlite").display());
+    let mut config3 = ServeConfig::ephemeral(v3_model, db3);
+    config3.device = "cpu".into();
+    config3.ingest_token = Some(INGEST_TOKEN.parse().unwrap());
+    let handle3 = rt
+        .block_on(Server::start(config3))
+        .expect("the v3 server starts");
+    let core3 = handle3.core.clone();
+    rt.block_on(async {
+        while core3.traffic().snapshot().events_len() == 0
+            || core3.traffic().snapshot().live_len() == 0
+        {
+            core3.traffic().poke();
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    });
+    assert_eq!(
+        core3.traffic().snapshot().len(),
+        core.traffic().snapshot().len()
+    );
+    let mut i = 0;
+    g.bench_function("prepare_one_state_v3_with_live_events", |b| {
+        b.iter(|| {
+            i = (i + 1) % qs.len();
+            core3.prepare(&qs[i]).unwrap()
+        })
+    });
+    // v3 built whole for every request (no kept profile planes): what the cache saves.
     let mut out = vec![0f32; Schema::V3.len()];
     let mut k = 0;
     g.bench_function("build_v3_one_state_with_live_events", |b| {

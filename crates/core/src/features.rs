@@ -188,10 +188,24 @@ impl Schema {
                 out[(6 + ring) * PLANE + k] = sum;
             }
         }
+        self.build_live_planes(city, live, cell, now, out);
+        gaps
+    }
+
+    /// Writes a live schema's live planes of `out` (a row whose live planes are zero, as
+    /// [`Schema::build_raw`] leaves them) from `live` as of absolute slot `now`; nothing for other schemas.
+    /// `build_raw` then this is `build_raw_live`, bit for bit: a server may keep the first part.
+    pub fn build_live_planes(
+        self,
+        city: &City,
+        live: &(impl LiveLookup + ?Sized),
+        cell: Cell,
+        now: i64,
+        out: &mut [f32],
+    ) {
         if self.is_live() {
             write_live(city, live, cell, now, out);
         }
-        gaps
     }
 }
 

@@ -12,7 +12,8 @@
 //!   latest report in that slot (a vehicle reporting twice counts once).
 //! - **Missing**: a slot before the feed began (`LiveLookup::feed_since`) is not covered. The builder writes
 //!   each window's covered share, so "quiet" (covered, no events) and "unknown" (not covered) differ.
-use std::collections::HashMap;
+// Keys are our own integers (a request reads 300 of them): a fast non-keyed hash is safe.
+use rustc_hash::FxHashMap as HashMap;
 
 use crate::city::{Cell, City};
 

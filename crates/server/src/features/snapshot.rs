@@ -19,6 +19,7 @@ use tokio::sync::{watch, Notify};
 use crate::features::bounds::TrafficBounds;
 use crate::features::events::{EventsView, LiveEvents, EVENT_RETENTION};
 use crate::features::persist::Kept;
+use crate::features::static_rows::StaticRows;
 use crate::ops::metrics;
 pub use crate::ops::types::FeatureSource;
 use crate::store::{LiveRow, ProfileRow, Store, StoreError};
@@ -63,6 +64,8 @@ pub struct Profile {
     /// of five weekdays still answers on a Sunday, as the trainer's and the evaluator's tables do.
     stand_in: [u32; DAYS_PER_WEEK as usize],
     pub version: i64,
+    /// A live schema's profile planes, per time (`features::static_rows`).
+    static_rows: StaticRows,
 }
 
 impl Default for Profile {
@@ -83,7 +86,11 @@ impl Profile {
             n_cols = n_cols.max(r.col as usize + 1);
         }
         if n_rows * n_cols > MAX_PROFILE_CELLS {
-            tracing::warn!(rows = n_rows, cols = n_cols, "profile grid too large; keeping its first cells");
+            tracing::warn!(
+                rows = n_rows,
+                cols = n_cols,
+                "profile grid too large; keeping its first cells"
+            );
             n_cols = n_cols.min(MAX_PROFILE_CELLS);
             n_rows = (MAX_PROFILE_CELLS / n_cols).min(n_rows);
         }
@@ -96,6 +103,7 @@ impl Profile {
             bounds: TrafficBounds::from_profile(rows),
             stand_in: weekday_stand_ins(seen),
             version,
+            static_rows: StaticRows::default(),
         };
         for r in rows {
             if let Some(i) = p.index(r.row, r.col, r.slot, r.day) {
@@ -109,9 +117,8 @@ impl Profile {
 
     fn index(&self, row: u32, col: u32, slot: u32, day: u32) -> Option<usize> {
         let (row, col) = (row as usize, col as usize);
-        (row < self.rows && col < self.cols && slot < SLOTS_PER_DAY && day < DAYS_PER_WEEK).then(|| {
-            ((day * SLOTS_PER_DAY + slot) as usize * self.rows + row) * self.cols + col
-        })
+        (row < self.rows && col < self.cols && slot < SLOTS_PER_DAY && day < DAYS_PER_WEEK)
+            .then(|| ((day * SLOTS_PER_DAY + slot) as usize * self.rows + row) * self.cols + col)
     }
 
     /// The profile's row for (cell, slot, day), read through the weekday stand-ins.
@@ -142,6 +149,11 @@ impl Profile {
     /// What a live observation's channels may hold.
     pub fn bounds(&self) -> &TrafficBounds {
         &self.bounds
+    }
+
+    /// A live schema's profile planes of this profile, kept per time.
+    pub fn static_rows(&self) -> &StaticRows {
+        &self.static_rows
     }
 
     pub fn len(&self) -> usize {
@@ -787,7 +799,11 @@ mod tests {
             day,
             traffic: [v, 1.0, 2.0, 3.0],
         };
-        let rows = vec![row(0, 0, 0, 0, 1.0), row(2, 5, 287, 6, 2.0), row(1, 3, 100, 3, 3.0)];
+        let rows = vec![
+            row(0, 0, 0, 0, 1.0),
+            row(2, 5, 287, 6, 2.0),
+            row(1, 3, 100, 3, 3.0),
+        ];
         let p = Profile::from_rows(&rows, 4);
         assert_eq!(p.len(), 3);
         let at = |row, col, slot, day| p.get(Cell { row, col }, TimeSlot { slot, day });

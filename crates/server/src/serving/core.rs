@@ -14,6 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::features::events::EVENT_RETENTION;
 use crate::features::snapshot::{FeatureSource, TrafficFeed};
+use crate::features::static_rows::Built;
 use crate::ops::metrics;
 use crate::serving::candidate::{self, Candidate, Role};
 use crate::serving::decisions::DecisionLog;
@@ -308,32 +309,43 @@ impl PolicyCore {
         let (cell, time) = locate(&model.city, q)?;
         let snapshot = self.traffic.snapshot();
         let now_ms = Utc::now().timestamp_millis();
-        // A live schema's profile planes are the profile's alone (as trained); it reads the events before the
-        // state's own slot (`cac_core::live`) through planes of their own.
-        let view = if model.schema.is_live() {
-            snapshot.profile_view(now_ms)
+        let (schema, city) = (model.schema, &model.city);
+        let mut features = vec![0f32; schema.len()];
+        let report = if schema.is_live() {
+            // A live schema's profile planes are the profile's alone (as trained), kept per time; its live
+            // planes read the events before the state's own slot (`cac_core::live`).
+            let rows = snapshot.profile().static_rows().at(city, schema, time);
+            let built = rows.get(city, cell, || {
+                let view = snapshot.profile_view(now_ms);
+                let mut row = vec![0f32; schema.len()];
+                let gaps = schema.build_raw(city, &view, cell, time, &mut row);
+                Built {
+                    row: row.into(),
+                    gaps,
+                    source: view.source(),
+                }
+            });
+            features.copy_from_slice(&built.row);
+            let now = city.absolute_slot(q.time);
+            schema.build_live_planes(city, &snapshot.events(now_ms), cell, now, &mut features);
+            FeatureReport {
+                missing: built.gaps.missing,
+                stale: 0,
+                source: built.source,
+            }
         } else {
-            snapshot.view(now_ms)
+            let view = snapshot.view(now_ms);
+            let gaps = schema.build_raw(city, &view, cell, time, &mut features);
+            FeatureReport {
+                missing: gaps.missing,
+                stale: view.stale(),
+                source: view.source(),
+            }
         };
-        let mut features = vec![0f32; model.schema.len()];
-        let gaps = model.schema.build_raw_live(
-            &model.city,
-            &view,
-            &snapshot.events(now_ms),
-            model.city.absolute_slot(q.time),
-            cell,
-            time,
-            &mut features,
-        );
-        let (mask, targets) = action_mask(&model.city, cell);
+        let (mask, targets) = action_mask(city, cell);
         if self.options.mask_actions {
             some_action_allowed(q, cell, &mask)?;
         }
-        let report = FeatureReport {
-            missing: gaps.missing,
-            stale: view.stale(),
-            source: view.source(),
-        };
         metrics::features(report.missing, report.stale, report.source);
         Ok(PreparedState {
             model,
