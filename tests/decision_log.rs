@@ -158,20 +158,7 @@ async fn check_log(s: &common::TestServer, url: &str) {
     let out = s.dir.path().join("decisions.jsonl");
     let csv = s.dir.path().join("decisions.csv");
     for file in [&out, &csv] {
-        let argv = [
-            "cac-server",
-            "decisions",
-            "export",
-            "--database-url",
-            url,
-            "--since",
-            "1970-01-01T00:00:00Z",
-            "--out",
-            file.to_str().unwrap(),
-        ];
-        cac_serve::serve::cli::run(cac_serve::serve::cli::Cli::try_parse_from(argv).unwrap())
-            .await
-            .unwrap();
+        common::export_log(url, file, None).await;
     }
     let back: Vec<DecisionRow> = std::fs::read_to_string(&out)
         .unwrap()
@@ -253,5 +240,4 @@ async fn a_log_that_cannot_keep_up_drops_and_counts_without_slowing_answers() {
     assert!(rows.1 > 0.0, "the full queue dropped some: {rows:?}");
 }
 
-use clap::Parser as _;
 use sqlx::Connection as _;

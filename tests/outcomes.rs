@@ -32,7 +32,7 @@ async fn report(s: &common::TestServer, client: &reqwest::Client, body: Value) -
 
 async fn export(url: &str, dir: &std::path::Path) -> Vec<Value> {
     let (decisions, outcomes) = (dir.join("decisions.jsonl"), dir.join("outcomes.jsonl"));
-    common::export_log(url, &decisions, &outcomes).await;
+    common::export_log(url, &decisions, Some(&outcomes)).await;
     std::fs::read_to_string(&outcomes)
         .unwrap()
         .lines()

@@ -93,7 +93,7 @@ async fn a_model_is_retrained_from_a_closed_loop_log_of_the_tiny_city() {
     // Export (the log writer flushes every 100 ms: wait for all seven decisions).
     let (decisions, outcomes) = (root.path().join("d.jsonl"), root.path().join("o.jsonl"));
     common::eventually(|| async {
-        common::export_log(&s.db_url, &decisions, &outcomes).await;
+        common::export_log(&s.db_url, &decisions, Some(&outcomes)).await;
         (std::fs::read_to_string(&decisions).unwrap().lines().count() == 7).then_some(())
     })
     .await;

@@ -360,10 +360,11 @@ pub async fn metric_sum(http: &str, prefix: &str) -> f64 {
         .sum()
 }
 
-/// `cac-server decisions export` of everything in `url` to `decisions`, with the joined outcomes to `outcomes`.
-pub async fn export_log(url: &str, decisions: &Path, outcomes: &Path) {
+/// `cac-server decisions export` of everything in `url` to `decisions` (JSON lines, or CSV by its
+/// extension), with the joined outcomes to `outcomes` when given.
+pub async fn export_log(url: &str, decisions: &Path, outcomes: Option<&Path>) {
     use clap::Parser as _;
-    let argv = [
+    let mut argv = vec![
         "cac-server",
         "decisions",
         "export",
@@ -373,9 +374,10 @@ pub async fn export_log(url: &str, decisions: &Path, outcomes: &Path) {
         "1970-01-01T00:00:00Z",
         "--out",
         decisions.to_str().unwrap(),
-        "--outcomes",
-        outcomes.to_str().unwrap(),
     ];
+    if let Some(o) = outcomes {
+        argv.extend(["--outcomes", o.to_str().unwrap()]);
+    }
     cac_serve::serve::cli::run(cac_serve::serve::cli::Cli::try_parse_from(argv).unwrap())
         .await
         .unwrap();
