@@ -1,5 +1,6 @@
-//! The serving request path, piece by piece, on the bundled model (`models/default`) with a live traffic
-//! value in every cell: building one state's features (locate, snapshot lookup, the feature tensor, mask), and
+//! The serving request path, piece by piece, on the bundled model (`models/default`, schema v3) with a live
+//! traffic value and an hour of live events in every cell: building one state's features (locate, snapshot
+//! lookup, the feature tensor, mask; beside a v1 model's), and
 //! the builder alone in each feature schema (and v3 over an hour of live events); the
 //! actor's batched forward pass at batch 1, 8, 64 and 256; and the whole core path (features + queue +
 //! batching thread + inference + decision) for one state and for 64 states in one call; the operator console's
@@ -142,14 +143,15 @@ fn bench(c: &mut Criterion) {
             })
         });
     }
-    // A v3 model's whole request-path features (its profile planes kept per time, the live planes over an
-    // hour of events) beside the bundled v1 model's `prepare_one_state`.
-    let v3_dir = tempfile::tempdir().unwrap();
-    let v3_model = v3_dir.path().join("m3");
-    cac_serve::policy::write_initialised_for(&v3_model, "v3", city.clone(), 1, Schema::V3).unwrap();
+    // The bundled model is v3 (its profile planes kept per time, the live planes over the hour of events
+    // above): `prepare_one_state` beside the same request path for a v1 model of the same city and store.
+    assert_eq!(core.active_model().schema, Schema::V3);
+    let v1_dir = tempfile::tempdir().unwrap();
+    let v1_model = v1_dir.path().join("m1");
+    cac_serve::policy::write_initialised_for(&v1_model, "v1", city.clone(), 1, Schema::V1).unwrap();
     // The same store (the bundled model's profile, the live traffic and events) behind a second server.
     let db3 = format!("sqlite://{}", dir.path().join("traffic.sqlite").display());
-    let mut config3 = ServeConfig::ephemeral(v3_model, db3);
+    let mut config3 = ServeConfig::ephemeral(v1_model, db3);
     config3.device = "cpu".into();
     config3.ingest_token = Some(INGEST_TOKEN.parse().unwrap());
     let handle3 = rt
@@ -169,7 +171,7 @@ fn bench(c: &mut Criterion) {
         core.traffic().snapshot().len()
     );
     let mut i = 0;
-    g.bench_function("prepare_one_state_v3_with_live_events", |b| {
+    g.bench_function("prepare_one_state_v1_model", |b| {
         b.iter(|| {
             i = (i + 1) % qs.len();
             core3.prepare(&qs[i]).unwrap()
@@ -202,7 +204,9 @@ fn bench(c: &mut Criterion) {
     for batch in [1usize, 8, 32, 64, 256] {
         g.throughput(Throughput::Elements(batch as u64));
         g.bench_with_input(BenchmarkId::from_parameter(batch), &batch, |b, &n| {
-            b.iter(|| policy.distribution_raw(&raw[..n * Schema::V1.len()], Some(&mask[..n * 10])))
+            b.iter(|| {
+                policy.distribution_raw(&raw[..n * policy.schema().len()], Some(&mask[..n * 10]))
+            })
         });
     }
     // Serving sees a different batch size almost every pass.
@@ -211,7 +215,7 @@ fn bench(c: &mut Criterion) {
     g.bench_function("cycling_batch_1_to_8_per_state", |b| {
         b.iter(|| {
             n = n % 8 + 1;
-            policy.distribution_raw(&raw[..n * Schema::V1.len()], Some(&mask[..n * 10]))
+            policy.distribution_raw(&raw[..n * policy.schema().len()], Some(&mask[..n * 10]))
         })
     });
     g.finish();

@@ -2,13 +2,14 @@
 # The paper's experiment end to end, on an honest protocol:
 #   synth -> prepare (temporal split: the last week is test, the week before it validation, the rest train)
 #   -> sweep (each algorithm's settings and checkpoint chosen on the validation week's mixed world, one seed)
-#   -> fit BC, CQL, SAC, CAC (5 training seeds each) and GAIL, cGAIL, TrajGAIL (3 seeds) with those settings
+#   -> fit BC, CQL, SAC, CAC (5 training seeds each) and GAIL, cGAIL, TrajGAIL (3 seeds) with those settings,
+#      and CAC with the live windows (schema v3, a tenth of its transitions feed-less: the published model)
 #   -> eval on the test week, once -> Table I with the spread over training seeds (beside the humans, a heuristic,
 #      the planner and an oracle), the mixed world with hails (the product rule; learners also served
 #      fleet-aware, as `cac-server --fleet-aware` serves them) and the WorldEnv table.
 #   scripts/reproduce.sh            default synthetic Shenzhen, a month of 3,000 taxis
 #   scripts/reproduce.sh --quick    a tiny city and a few hundred steps (what the tests run)
-#   scripts/reproduce.sh --publish  also export the seed-1 CAC checkpoint, with its evaluation, its training
+#   scripts/reproduce.sh --publish  also export the seed-1 live CAC checkpoint, with its evaluation, its training
 #                                   profile (seeds an empty store at start) and its report page, to models/default
 # Environment: CAC_REPRO_SEEDS (offline training seeds, default 5), CAC_REPRO_IL_SEEDS (default 3),
 # CAC_REPRO_SWEEP_STEPS (default 20000), CAC_REPRO_IL_STEPS (default 30), CAC_REPRO_DIR, CAC_REPRO_SEED (synth).
@@ -95,6 +96,18 @@ for algo in bc cql sac cac; do
     MODELS+=("$OUT/models/$algo/seed-$s")
   done
 done
+# The published configuration: CAC's chosen settings with the live windows (schema v3: the train days' own
+# pickups, drop-offs and vacant vehicles before each state's slot) and a tenth of the transitions built as if the
+# feed were down, so that the served model survives a feed that stops. Chosen on the validation week against
+# plain v3 and the daily hazard (docs/results/live-features.md).
+read -r -a CHOSEN < "$OUT/sweep/chosen/cac.args"
+for s in $(seq 1 "$SEEDS"); do
+  stage "fit cac-v3-drop seed $s: ${CHOSEN[*]} --features v3 --live-dropout 0.1"
+  rm -rf "$OUT/models/cac-v3-drop/seed-$s"
+  timed "$BIN" fit --data "$OUT/data" --name cac-v3-drop --seed "$s" --out "$OUT/models/cac-v3-drop/seed-$s" \
+    --no-progress --save-every 0 "${CHOSEN[@]}" --features v3 --live-dropout 0.1
+  MODELS+=("$OUT/models/cac-v3-drop/seed-$s")
+done
 # GAIL, cGAIL and TrajGAIL learn from the top earners' train-week demonstrations by acting on the DataEnv
 # (with the train week's goals).
 for algo in gail cgail trajgail; do
@@ -111,8 +124,8 @@ timed "$BIN" eval --data "$OUT/data" --split test --model "${MODELS[@]}" \
   --world "$OUT/synth/world.json" "${EVAL[@]}" --out "$OUT/report"
 if [ $PUBLISH = 1 ]; then
   version="cac-$(date -u +%Y%m%d-%H%M%S)"
-  stage "export $OUT/models/cac/seed-1 -> models/default/$version"
-  "$BIN" export --from "$OUT/models/cac/seed-1" --to models/default --version "$version" \
+  stage "export $OUT/models/cac-v3-drop/seed-1 -> models/default/$version"
+  "$BIN" export --from "$OUT/models/cac-v3-drop/seed-1" --to models/default --version "$version" \
     --evaluation "$OUT/report/table1.json" --profile "$OUT/data" --report "$OUT/report/index.html"
 fi
 stage "done in ${SECONDS} s; Table I is $OUT/report/table1.md, the sweep $OUT/sweep/sweep.md"

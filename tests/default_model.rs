@@ -74,8 +74,12 @@ fn bundled_default_model_is_a_trained_cac_actor() {
     assert!(m.training["step"].as_u64().unwrap() > 0 && m.dataset_hash.is_some());
     let (lat, lng) = (22.60, 114.05);
     let cell = m.city.cell_at(lat, lng).unwrap();
-    let mut f = vec![0f32; Schema::V1.len()];
-    Schema::V1.build_raw(
+    // The bundled model's own schema (v3 since 2026-12-22: its live windows unknown here, as on a server whose
+    // feed has not begun).
+    let schema = policy.schema();
+    assert_eq!(schema, Schema::V3);
+    let mut f = vec![0f32; schema.len()];
+    schema.build_raw(
         &m.city,
         &NoTraffic,
         cell,
@@ -89,7 +93,7 @@ fn bundled_default_model_is_a_trained_cac_actor() {
     let (_, profile) = cac_serve::checkpoint::read_profile(&version)
         .unwrap()
         .unwrap();
-    let gaps = Schema::V1.build_raw(
+    let gaps = schema.build_raw(
         &m.city,
         &profile,
         cell,

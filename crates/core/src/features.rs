@@ -479,6 +479,11 @@ mod tests {
             "28e698d013175e2f3aa73a7762b8d56defa6d49eb2f094d8f2deacc752c267bc"
         );
         assert_ne!(Schema::V1.hash(), Schema::V2.hash());
+        // models/default (since 2026-12-22) records v3's.
+        assert_eq!(
+            Schema::V3.hash(),
+            "6672b0de851f4de649cda5ebe696766dbfc3795f974e88376077a05af415e8c0"
+        );
         for s in Schema::ALL {
             assert_eq!(Schema::of_manifest(&s.manifest()), Some(s));
             assert!(s.channels() <= MAX_CHANNELS);
