@@ -536,3 +536,60 @@ async fn an_empty_store_is_seeded_with_the_models_bundled_profile() {
     assert!(again.is_none(), "a store with a profile is left alone");
     assert_eq!(store.profile_version().await.unwrap(), version);
 }
+
+/// The live events table (migration 0006) on one backend: a retried event is not written twice, the load by
+/// write time returns what was written, expiry deletes by event time.
+async fn events_round_trip(store: &Store) {
+    use cac_serve::live::EventKind;
+    use cac_serve::serve::store::events::EventRow;
+    let row = |kind, ms, vehicle: &str| EventRow {
+        kind,
+        row: 2,
+        col: 3,
+        event_time_ms: ms,
+        vehicle_id: vehicle.into(),
+        slot: ms / 300_000,
+    };
+    let rows = vec![
+        row(EventKind::Pickup, 1_000_000, ""),
+        row(EventKind::Dropoff, 1_000_000, ""),
+        row(EventKind::Vacant, 2_000_000, "taxi-9"),
+    ];
+    assert_eq!(store.insert_events(&rows, 5_000).await.unwrap(), 3);
+    assert_eq!(
+        store.insert_events(&rows, 6_000).await.unwrap(),
+        0,
+        "a retry is not written twice"
+    );
+    let mut back = store.load_events_received_since(5_000).await.unwrap();
+    back.sort_by_key(|(r, _)| (r.event_time_ms, r.kind.name()));
+    let mut want = rows.clone();
+    want.sort_by_key(|r| (r.event_time_ms, r.kind.name()));
+    assert_eq!(
+        back.iter().map(|(r, _)| r.clone()).collect::<Vec<_>>(),
+        want
+    );
+    assert!(back.iter().all(|(_, received)| *received == 5_000));
+    assert!(store
+        .load_events_received_since(5_001)
+        .await
+        .unwrap()
+        .is_empty());
+    assert_eq!(store.expire_events(1_500_000).await.unwrap(), 2);
+    assert_eq!(store.load_events_received_since(0).await.unwrap().len(), 1);
+}
+
+#[tokio::test]
+async fn live_events_round_trip_on_sqlite_and_postgres() {
+    let dir = tempfile::tempdir().unwrap();
+    let sqlite = format!("sqlite://{}", dir.path().join("events.sqlite").display());
+    let store = Store::connect(&sqlite).await.unwrap();
+    events_round_trip(&store).await;
+    let Ok(url) = std::env::var("CAC_TEST_POSTGRES_URL") else {
+        eprintln!("note: CAC_TEST_POSTGRES_URL is not set; skipping the PostgreSQL half");
+        return;
+    };
+    Store::connect(&url).await.unwrap();
+    common::truncate_postgres(&url, "live_events").await;
+    events_round_trip(&Store::connect(&url).await.unwrap()).await;
+}
