@@ -8,7 +8,7 @@ use chrono::Utc;
 use serde::{Deserialize, Serialize};
 
 use crate::features::snapshot::Origin;
-use crate::serving::core::{action_mask, PolicyCore, ServeError};
+use crate::serving::core::{action_mask, features_of, PolicyCore, ServeError};
 use cac_core::action::{Action, NUM_ACTIONS};
 use cac_core::city::{Cell, TimeSlot, SLOTS_PER_DAY};
 
@@ -136,7 +136,8 @@ pub async fn policy_map(core: &PolicyCore, at: MapTime) -> Result<PolicyMap, Ser
     let now = at.slot.is_none() && at.day.is_none();
     let now_ms = Utc::now().timestamp_millis();
     let snapshot = core.traffic().snapshot();
-    let view = snapshot.view(now_ms);
+    // A live schema reads the events as of now; at another time asked for, its live windows are unknown.
+    let live_now = now.then(|| city.absolute_slot(Utc::now()));
     let masking = core.options().mask_actions;
     let cells: Vec<Cell> = (0..city.num_cells())
         .map(|id| city.cell_of_id(id))
@@ -146,7 +147,7 @@ pub async fn policy_map(core: &PolicyCore, at: MapTime) -> Result<PolicyMap, Ser
     let mut features = vec![0f32; accessible.len() * len];
     let mut masks = Vec::with_capacity(accessible.len() * NUM_ACTIONS);
     for (c, out) in accessible.iter().zip(features.chunks_exact_mut(len)) {
-        model.schema.build_raw(city, &view, *c, time, out);
+        features_of(&model, &snapshot, now_ms, (*c, time, live_now), out);
         masks.extend_from_slice(&action_mask(city, *c).0);
     }
     let started = Instant::now();

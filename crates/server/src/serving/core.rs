@@ -13,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::features::events::EVENT_RETENTION;
-use crate::features::snapshot::{FeatureSource, TrafficFeed};
+use crate::features::snapshot::{FeatureSource, TrafficFeed, TrafficSnapshot};
 use crate::features::static_rows::Built;
 use crate::ops::metrics;
 use crate::serving::candidate::{self, Candidate, Role};
@@ -189,6 +189,49 @@ pub struct PolicyCore {
 }
 
 /// Maps a query to its cell and slot in `city`, or says which field is wrong.
+/// The raw features of `cell` at `time` for `model` from `snapshot` (at server time `now_ms`), and what they
+/// were built from: the one builder every request and the console's map go through. A live schema's profile
+/// planes are the profile's alone (as trained), kept per time with the profile; its live planes read the
+/// events before absolute slot `now` (`cac_core::live`), or read as unknown without one.
+pub fn features_of(
+    model: &ActiveModel,
+    snapshot: &TrafficSnapshot,
+    now_ms: i64,
+    (cell, time, now): (Cell, TimeSlot, Option<i64>),
+    features: &mut [f32],
+) -> FeatureReport {
+    let (schema, city) = (model.schema, &model.city);
+    if !schema.is_live() {
+        let view = snapshot.view(now_ms);
+        let gaps = schema.build_raw(city, &view, cell, time, features);
+        return FeatureReport {
+            missing: gaps.missing,
+            stale: view.stale(),
+            source: view.source(),
+        };
+    }
+    let rows = snapshot.profile().static_rows().at(city, schema, time);
+    let built = rows.get(city, cell, || {
+        let view = snapshot.profile_view(now_ms);
+        let mut row = vec![0f32; schema.len()];
+        let gaps = schema.build_raw(city, &view, cell, time, &mut row);
+        Built {
+            row: row.into(),
+            gaps,
+            source: view.source(),
+        }
+    });
+    features.copy_from_slice(&built.row);
+    if let Some(now) = now {
+        schema.build_live_planes(city, &snapshot.events(now_ms), cell, now, features);
+    }
+    FeatureReport {
+        missing: built.gaps.missing,
+        stale: 0,
+        source: built.source,
+    }
+}
+
 pub fn locate(city: &City, q: &StateQuery) -> Result<(Cell, TimeSlot), ServeError> {
     for (field, v) in [("lat", q.lat), ("lng", q.lng)] {
         if !v.is_finite() {
@@ -309,39 +352,10 @@ impl PolicyCore {
         let (cell, time) = locate(&model.city, q)?;
         let snapshot = self.traffic.snapshot();
         let now_ms = Utc::now().timestamp_millis();
-        let (schema, city) = (model.schema, &model.city);
-        let mut features = vec![0f32; schema.len()];
-        let report = if schema.is_live() {
-            // A live schema's profile planes are the profile's alone (as trained), kept per time; its live
-            // planes read the events before the state's own slot (`cac_core::live`).
-            let rows = snapshot.profile().static_rows().at(city, schema, time);
-            let built = rows.get(city, cell, || {
-                let view = snapshot.profile_view(now_ms);
-                let mut row = vec![0f32; schema.len()];
-                let gaps = schema.build_raw(city, &view, cell, time, &mut row);
-                Built {
-                    row: row.into(),
-                    gaps,
-                    source: view.source(),
-                }
-            });
-            features.copy_from_slice(&built.row);
-            let now = city.absolute_slot(q.time);
-            schema.build_live_planes(city, &snapshot.events(now_ms), cell, now, &mut features);
-            FeatureReport {
-                missing: built.gaps.missing,
-                stale: 0,
-                source: built.source,
-            }
-        } else {
-            let view = snapshot.view(now_ms);
-            let gaps = schema.build_raw(city, &view, cell, time, &mut features);
-            FeatureReport {
-                missing: gaps.missing,
-                stale: view.stale(),
-                source: view.source(),
-            }
-        };
+        let city = &model.city;
+        let mut features = vec![0f32; model.schema.len()];
+        let now = Some(city.absolute_slot(q.time));
+        let report = features_of(&model, &snapshot, now_ms, (cell, time, now), &mut features);
         let (mask, targets) = action_mask(city, cell);
         if self.options.mask_actions {
             some_action_allowed(q, cell, &mask)?;
