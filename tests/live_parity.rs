@@ -183,4 +183,17 @@ async fn one_event_stream_gives_the_same_live_features_to_trainer_mixed_world_an
         "{busy_cells} of {}",
         states.len()
     );
+
+    // The console's map of the present goes through the same builder: each cell's distribution is the one
+    // served for it (within the tolerance of a batch row against a single one).
+    let map = cac_serve::serve::control::map::policy_map(s.core(), Default::default())
+        .await
+        .unwrap();
+    assert!(map.now);
+    for &c in states.iter().step_by(7) {
+        let served = s.core().decide(&query(c), "parity").await.unwrap();
+        let served: Vec<f32> = served.actions.iter().map(|a| a.prob).collect();
+        let mapped = map.cells[city.cell_id(c) as usize].probs.clone().unwrap();
+        cac_core::testing::assert_close(&mapped, &served, "map vs served");
+    }
 }
