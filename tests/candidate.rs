@@ -7,6 +7,10 @@ use cac_core::testing::{assert_close, assert_not_close};
 use reqwest::Method;
 use serde_json::{json, Value};
 
+/// The shadow metrics are process-wide (one recorder for every server of this test binary), so the tests
+/// that read them run one at a time.
+static ONE_AT_A_TIME: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
 /// Two versions of `m` with different weights (v1 is the one served at start).
 async fn server() -> common::TestServer {
     common::start_server(|dir, c| {
@@ -44,6 +48,7 @@ async fn ask(s: &common::TestServer, i: u32, vehicle: Option<&str>) -> Value {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_shadow_is_compared_off_the_response_path_and_logged() {
+    let _one = ONE_AT_A_TIME.lock().await;
     let s = server().await;
     let compared = "cac_shadow_compared_total";
     let (before, kl_before) = (
@@ -109,6 +114,7 @@ async fn a_shadow_is_compared_off_the_response_path_and_logged() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_shadow_of_the_live_model_agrees_everywhere() {
+    let _one = ONE_AT_A_TIME.lock().await;
     let s = server().await;
     let before = common::metric_sum(&s.http, "cac_shadow_compared_total{agree=\"false\"}").await;
     let (st, _) = admin(
@@ -147,6 +153,7 @@ async fn a_shadow_of_the_live_model_agrees_everywhere() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_canary_answers_a_sticky_share_of_vehicles() {
+    let _one = ONE_AT_A_TIME.lock().await;
     let s = server().await;
     let (st, body) = admin(
         &s,
@@ -212,6 +219,7 @@ async fn a_canary_answers_a_sticky_share_of_vehicles() {
 /// is), until it is dropped.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_candidate_survives_a_restart_until_dropped() {
+    let _one = ONE_AT_A_TIME.lock().await;
     let shared = tempfile::tempdir().unwrap();
     let models = shared.path().join("models");
     common::write_random_actor(&models, "m", "v1", 11);
