@@ -143,23 +143,13 @@ pub fn validate(
     now: DateTime<Utc>,
     retention: Duration,
 ) -> Result<(Vec<LiveRow>, u32), ServeError> {
-    let latest_ok = now + MAX_FUTURE_SKEW;
     let oldest_kept = now - retention;
     let mut rows = Vec::with_capacity(obs.len());
     let mut expired = 0;
     for (i, o) in obs.iter().enumerate() {
         let at = |f: &str| format!("observations[{i}].{f}");
         let (row, col) = grid_cell(city, o.row, o.col, &at)?;
-        if o.event_time > latest_ok {
-            return Err(ServeError::bad(
-                at("event_time"),
-                format!(
-                    "event time {} lies more than {} s ahead of the server clock",
-                    o.event_time.to_rfc3339(),
-                    MAX_FUTURE_SKEW.as_secs()
-                ),
-            ));
-        }
+        not_ahead(o.event_time, now, at("event_time"))?;
         let mut values = [None; TRAFFIC_CHANNELS];
         for (ch, v) in o.values.iter().enumerate() {
             if let Some(v) = *v {
@@ -194,6 +184,22 @@ pub fn validate(
     Ok((rows, expired))
 }
 
+/// Refuses a reported time (the field `field`) more than [`MAX_FUTURE_SKEW`] ahead of the server clock `now`:
+/// the rule of observations, events and outcomes alike.
+pub fn not_ahead(time: DateTime<Utc>, now: DateTime<Utc>, field: String) -> Result<(), ServeError> {
+    if time <= now + MAX_FUTURE_SKEW {
+        return Ok(());
+    }
+    Err(ServeError::bad(
+        field,
+        format!(
+            "{} lies more than {} s ahead of the server clock",
+            time.to_rfc3339(),
+            MAX_FUTURE_SKEW.as_secs()
+        ),
+    ))
+}
+
 /// The grid cell of a report, or the field that is wrong (`at` names a field of the report).
 fn grid_cell(
     city: &City,
@@ -224,23 +230,13 @@ pub fn validate_events(
     now: DateTime<Utc>,
     retention: Duration,
 ) -> Result<(Vec<EventRow>, u32), ServeError> {
-    let latest_ok = now + MAX_FUTURE_SKEW;
     let oldest_kept = now - retention;
     let mut rows = Vec::with_capacity(events.len());
     let mut expired = 0;
     for (i, e) in events.iter().enumerate() {
         let at = |f: &str| format!("events[{i}].{f}");
         let (row, col) = grid_cell(city, e.row, e.col, &at)?;
-        if e.event_time > latest_ok {
-            return Err(ServeError::bad(
-                at("event_time"),
-                format!(
-                    "event time {} lies more than {} s ahead of the server clock",
-                    e.event_time.to_rfc3339(),
-                    MAX_FUTURE_SKEW.as_secs()
-                ),
-            ));
-        }
+        not_ahead(e.event_time, now, at("event_time"))?;
         let vehicle = e.vehicle_id.clone().unwrap_or_default();
         if vehicle.len() > MAX_VEHICLE_ID_BYTES {
             return Err(ServeError::bad(

@@ -8,7 +8,7 @@ use std::time::Duration;
 use chrono::{DateTime, Utc};
 
 use crate::serving::error::ServeError;
-use crate::serving::ingest::MAX_FUTURE_SKEW;
+use crate::serving::ingest::not_ahead;
 use crate::store::decisions::DecisionRow;
 use crate::store::outcomes::OutcomeRow;
 use cac_core::city::City;
@@ -85,7 +85,6 @@ pub fn validate(
     now: DateTime<Utc>,
     retention: Duration,
 ) -> Result<(Vec<OutcomeRow>, u32), ServeError> {
-    let latest_ok = now + MAX_FUTURE_SKEW;
     let oldest_kept = now - retention;
     let mut rows = Vec::with_capacity(outcomes.len());
     let mut expired = 0;
@@ -104,16 +103,7 @@ pub fn validate(
                 format!("a request id has 1 to {MAX_ID_BYTES} bytes"),
             ));
         }
-        if o.occurred_at > latest_ok {
-            return Err(ServeError::bad(
-                at("occurred_at"),
-                format!(
-                    "{} lies more than {} s ahead of the server clock",
-                    o.occurred_at.to_rfc3339(),
-                    MAX_FUTURE_SKEW.as_secs()
-                ),
-            ));
-        }
+        not_ahead(o.occurred_at, now, at("occurred_at"))?;
         let cell = match (o.row, o.col) {
             (None, Some(_)) => return Err(ServeError::bad(at("row"), "col without row")),
             (Some(_), None) => return Err(ServeError::bad(at("col"), "row without col")),
