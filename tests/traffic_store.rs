@@ -538,10 +538,12 @@ async fn an_empty_store_is_seeded_with_the_models_bundled_profile() {
 }
 
 /// The live events table (migration 0006) on one backend: a retried event is not written twice, the load by
-/// write time returns what was written, expiry deletes by event time.
+/// write time returns what was written, expiry deletes by event time. Times are recent: other tests' servers
+/// on the same PostgreSQL expire events older than the longest window.
 async fn events_round_trip(store: &Store) {
     use cac_serve::live::EventKind;
     use cac_serve::serve::store::events::EventRow;
+    let now = Utc::now().timestamp_millis();
     let row = |kind, ms, vehicle: &str| EventRow {
         kind,
         row: 2,
@@ -550,18 +552,20 @@ async fn events_round_trip(store: &Store) {
         vehicle_id: vehicle.into(),
         slot: ms / 300_000,
     };
+    let (old, recent) = (now - 20 * 60_000, now - 5 * 60_000);
     let rows = vec![
-        row(EventKind::Pickup, 1_000_000, ""),
-        row(EventKind::Dropoff, 1_000_000, ""),
-        row(EventKind::Vacant, 2_000_000, "taxi-9"),
+        row(EventKind::Pickup, old, ""),
+        row(EventKind::Dropoff, old, ""),
+        row(EventKind::Vacant, recent, "taxi-9"),
     ];
-    assert_eq!(store.insert_events(&rows, 5_000).await.unwrap(), 3);
+    let received = now + 7; // this call's own write time, later than anything written before it
+    assert_eq!(store.insert_events(&rows, received).await.unwrap(), 3);
     assert_eq!(
-        store.insert_events(&rows, 6_000).await.unwrap(),
+        store.insert_events(&rows, received + 1).await.unwrap(),
         0,
         "a retry is not written twice"
     );
-    let mut back = store.load_events_received_since(5_000).await.unwrap();
+    let mut back = store.load_events_received_since(received).await.unwrap();
     back.sort_by_key(|(r, _)| (r.event_time_ms, r.kind.name()));
     let mut want = rows.clone();
     want.sort_by_key(|r| (r.event_time_ms, r.kind.name()));
@@ -569,14 +573,21 @@ async fn events_round_trip(store: &Store) {
         back.iter().map(|(r, _)| r.clone()).collect::<Vec<_>>(),
         want
     );
-    assert!(back.iter().all(|(_, received)| *received == 5_000));
+    assert!(back.iter().all(|(_, r)| *r == received));
     assert!(store
-        .load_events_received_since(5_001)
+        .load_events_received_since(received + 1)
         .await
         .unwrap()
         .is_empty());
-    assert_eq!(store.expire_events(1_500_000).await.unwrap(), 2);
-    assert_eq!(store.load_events_received_since(0).await.unwrap().len(), 1);
+    assert_eq!(store.expire_events(now - 10 * 60_000).await.unwrap(), 2);
+    assert_eq!(
+        store
+            .load_events_received_since(received)
+            .await
+            .unwrap()
+            .len(),
+        1
+    );
 }
 
 #[tokio::test]
