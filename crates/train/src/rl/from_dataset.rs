@@ -128,13 +128,15 @@ fn transition_rows(
     let mut modelled: HashSet<(i64, i64)> = HashSet::new();
     for i in ds.transitions_of(split) {
         let state = tr.state[i];
+        // The step's absolute slot: its row's key (live) and its day's hazard (daily) read it.
+        let at = clock(ds, i);
         let (now, next) = if !live {
             (0, 0)
         } else if drops_out(i, params.live_dropout) {
             (NO_FEED, NO_FEED)
         } else {
             // Every next state (logged, PICKUP's stay or a modelled move) is one step later.
-            (clock(ds, i), clock(ds, i) + 1)
+            (at, at + 1)
         };
         let (s, s2) = (row(state, now), row(tr.next_state[i], next));
         let (cell, t) = decode_state(&ds.city, state as u32);
@@ -145,7 +147,7 @@ fn transition_rows(
             let p = match &daily {
                 // Pickups over vacant vehicles in this (cell, slot) that day (this vehicle among them).
                 Some(events) => {
-                    let c = events.counts(cell, clock(ds, i));
+                    let c = events.counts(cell, at);
                     (c.pickups as f32 / c.vacant.max(1) as f32).min(1.0)
                 }
                 None => model.at_index(state as usize),
