@@ -25,11 +25,11 @@ import sys
 import tempfile
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-CRATES = {"core": "cac-core", "train": "cac-train", "server": "cac-server"}
+CRATES = {"core": "cac-core", "train": "cac-train", "server": "cac-server", "loop": "cac-loop"}
 FORBIDDEN = {
-    "cac-server": {"cac-train", "plotters", "indicatif", "rayon", "rand_distr"},
-    "cac-train": {"cac-server", "axum", "tonic", "sqlx", "hyper", "tower-http"},
-    "cac-core": {"cac-train", "cac-server", "axum", "tonic", "sqlx", "plotters", "indicatif", "rayon"},
+    "cac-server": {"cac-train", "cac-loop", "plotters", "indicatif", "rayon", "rand_distr"},
+    "cac-train": {"cac-server", "cac-loop", "axum", "tonic", "sqlx", "hyper", "tower-http"},
+    "cac-core": {"cac-train", "cac-server", "cac-loop", "axum", "tonic", "sqlx", "plotters", "indicatif", "rayon"},
 }
 
 

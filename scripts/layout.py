@@ -19,6 +19,7 @@ CRATES = [
     ("crates/core", "cac-core: what training, evaluation and serving share"),
     ("crates/train", "cac-train: the trainer (binary `cac-train`)"),
     ("crates/server", "cac-server: the policy server (binary `cac-server`)"),
+    ("crates/loop", "cac-loop: the mixed world driven through a real server (binary `cac-loop`)"),
 ]
 OTHERS = [
     ("src/lib.rs", None),

@@ -8,6 +8,7 @@ static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
 pub use cac_core::{
     action, checkpoint, city, crowding, features, files, live, mdp, nn, policy, tables,
 };
+pub use cac_loop as closed_loop;
 pub use cac_server as serve;
 pub use cac_server::proto;
 pub use cac_train::{dataset, live_events, plot, prepare, rl, sim, synth};

@@ -526,6 +526,13 @@ pub fn argmax(probs: &[f32]) -> usize {
     best
 }
 
+/// The uniform in [0, 1) that a draw asked for with `seed` uses (the server's `seed` field): one rule, so
+/// that a simulation that hands a server its seeds can make the same draws in process.
+pub fn seeded_uniform(seed: u64) -> f32 {
+    use rand::{Rng, SeedableRng};
+    rand_chacha::ChaCha8Rng::seed_from_u64(seed).random::<f32>()
+}
+
 /// Inverse-CDF draw from a distribution with a uniform `u` in [0, 1); never picks a zero-probability action.
 pub fn sample_index(probs: &[f32], u: f32) -> usize {
     let total: f32 = probs.iter().sum();

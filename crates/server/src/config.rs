@@ -110,6 +110,11 @@ pub struct ServeConfig {
     /// `vehicle_id`). Off by default: what the mixed world scores as "fleet-aware".
     #[arg(long, env = "CAC_FLEET_AWARE")]
     pub fleet_aware: bool,
+    /// Run on a clock that `PUT /admin/v1/clock` sets instead of the wall clock (it starts at the wall
+    /// time): for simulations that drive a real server through simulated days (`cac-loop`), never for a
+    /// fleet. Every time rule (live age, expiry, ingest skew, decision times) reads this clock.
+    #[arg(long, env = "CAC_DRIVEN_CLOCK")]
+    pub driven_clock: bool,
     /// On shutdown, how long the server keeps serving while reporting not ready (so a load balancer takes
     /// it out of rotation) before it stops accepting.
     #[arg(long, env = "CAC_SHUTDOWN_DRAIN_SECS", default_value_t = 5)]
@@ -186,6 +191,7 @@ impl Default for ServeConfig {
             allow_other_city: false,
             no_action_mask: false,
             fleet_aware: false,
+            driven_clock: false,
             shutdown_drain_secs: 5,
             max_connections: 10_000,
             stream_message_rate: 2000,

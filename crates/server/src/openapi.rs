@@ -12,7 +12,7 @@ use serde_json::{json, Value};
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::{Modify, OpenApi};
 
-use crate::control::{admin, console};
+use crate::control::{admin, clock, console};
 use crate::features::bounds::{MAX_SPEED_KMH, MAX_WAIT_MINUTES};
 use crate::serving::core::PolicyCore;
 use crate::serving::outcomes::{MAX_FARE, MAX_ID_BYTES};
@@ -65,6 +65,8 @@ impl Modify for BearerAuth {
         admin::candidate,
         admin::promote,
         admin::drop_candidate,
+        clock::get_clock,
+        clock::set_clock,
         console::policy_map,
         console::stats,
         console::models,

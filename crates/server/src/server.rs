@@ -16,6 +16,7 @@ use crate::control::admin;
 use crate::control::fleet::Fleet;
 use crate::features::snapshot::TrafficFeed;
 use crate::openapi;
+use crate::ops::clock::Clock;
 use crate::ops::listen::{self, HttpLimits};
 use crate::ops::{metrics, shutdown};
 use crate::proto::{self, policy_service_server::PolicyServiceServer};
@@ -74,7 +75,15 @@ impl Server {
                 .with_context(|| format!("creating data dir {}", config.data_dir.display()))?;
         }
         let max_age = Duration::from_secs(config.max_live_age_secs);
-        let feed = open_feed(&url, max_age, config.snapshot_path(), &config.model).await?;
+        let clock = if config.driven_clock {
+            tracing::warn!(
+                "driven clock: this server's time is set by PUT /admin/v1/clock (simulation only)"
+            );
+            Clock::driven(chrono::Utc::now().timestamp_millis())
+        } else {
+            Clock::wall()
+        };
+        let feed = open_feed(&url, max_age, config.snapshot_path(), &config.model, clock).await?;
         let store = feed.store().clone();
 
         let inference = InferenceHandle::start(BatchConfig {
@@ -113,6 +122,7 @@ impl Server {
                 config.decision_buffer,
                 retention,
                 stop_rx.clone(),
+                feed.clock().clone(),
             );
             tasks.push((
                 "decision-log",
@@ -297,6 +307,7 @@ async fn open_feed(
     max_age: Duration,
     snapshot: Option<std::path::PathBuf>,
     model: &std::path::Path,
+    clock: Clock,
 ) -> anyhow::Result<Arc<TrafficFeed>> {
     let failed = match Store::connect(url).await {
         Ok(store) => {
@@ -311,7 +322,7 @@ async fn open_feed(
                     tracing::warn!(error = %e, "cannot seed the empty traffic store from the model")
                 }
             }
-            match TrafficFeed::start(store, max_age, snapshot.clone()).await {
+            match TrafficFeed::start(store, max_age, snapshot.clone(), clock.clone()).await {
                 Ok(feed) => return Ok(feed),
                 Err(e) => anyhow!(e).context("reading the traffic store"),
             }
@@ -334,6 +345,7 @@ async fn open_feed(
         snapshot,
         kept,
         format!("{failed:#}"),
+        clock,
     ))
 }
 

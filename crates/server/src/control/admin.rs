@@ -12,8 +12,8 @@ use axum::{Json, Router};
 use serde::{Deserialize, Serialize};
 use tonic::Status;
 
-use crate::control::console;
 use crate::control::fleet::{Fleet, REPLICA_TIMEOUT};
+use crate::control::{clock, console};
 use crate::ops::auth::{Credential, Secret};
 use crate::ops::stats::StatsWindow;
 use crate::proto as pb;
@@ -336,6 +336,8 @@ fn admin_routes() -> RouteTable<AdminState> {
             delete(drop_candidate),
         )
         .add("post", "/admin/v1/models/candidate/promote", post(promote))
+        .add("get", "/admin/v1/clock", get(clock::get_clock))
+        .add("put", "/admin/v1/clock", put(clock::set_clock))
         .merge(console::routes())
 }
 

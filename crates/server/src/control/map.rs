@@ -4,7 +4,6 @@
 //! request path builds them ([`crate::serving::core`]), so the map shows what a vehicle there would be told.
 use std::time::Instant;
 
-use chrono::Utc;
 use serde::{Deserialize, Serialize};
 
 use crate::features::snapshot::Origin;
@@ -121,7 +120,8 @@ pub async fn policy_map(core: &PolicyCore, at: MapTime) -> Result<PolicyMap, Ser
     let model = core.active_model();
     let city = &model.city;
     // What is not asked for comes from the city's clock.
-    let clock = city.time_slot(Utc::now());
+    let wall = core.clock().now();
+    let clock = city.time_slot(wall);
     let time = TimeSlot {
         slot: at.slot.unwrap_or(clock.slot),
         day: at.day.unwrap_or(clock.day),
@@ -134,10 +134,10 @@ pub async fn policy_map(core: &PolicyCore, at: MapTime) -> Result<PolicyMap, Ser
         return Err(ServeError::bad("day", "day must lie in 0 ..= 6"));
     }
     let now = at.slot.is_none() && at.day.is_none();
-    let now_ms = Utc::now().timestamp_millis();
+    let now_ms = wall.timestamp_millis();
     let snapshot = core.traffic().snapshot();
     // A live schema reads the events as of now; at another time asked for, its live windows are unknown.
-    let live_now = now.then(|| city.absolute_slot(Utc::now()));
+    let live_now = now.then(|| city.absolute_slot(wall));
     let masking = core.options().mask_actions;
     let cells: Vec<Cell> = (0..city.num_cells())
         .map(|id| city.cell_of_id(id))

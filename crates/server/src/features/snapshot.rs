@@ -20,6 +20,7 @@ use crate::features::bounds::TrafficBounds;
 use crate::features::events::{EventsView, LiveEvents, EVENT_RETENTION};
 use crate::features::persist::Kept;
 use crate::features::static_rows::StaticRows;
+use crate::ops::clock::Clock;
 use crate::ops::metrics;
 pub use crate::ops::types::FeatureSource;
 use crate::store::{LiveRow, ProfileRow, Store, StoreError};
@@ -476,6 +477,8 @@ pub struct TrafficFeed {
     persist_to: Option<std::path::PathBuf>,
     /// Set when the feed started from the disk copy: the store's migrations have not run yet.
     unmigrated: std::sync::atomic::AtomicBool,
+    /// "Now" for expiry (and for everyone who asks the feed: the request path reads the same clock).
+    clock: Clock,
 }
 
 /// How the last refreshes went: what readiness reports as *degraded* (serving a snapshot the store could
@@ -494,6 +497,7 @@ impl TrafficFeed {
         max_live_age: Duration,
         persist_to: Option<std::path::PathBuf>,
         first: TrafficSnapshot,
+        clock: Clock,
     ) -> TrafficFeed {
         TrafficFeed {
             store,
@@ -504,6 +508,7 @@ impl TrafficFeed {
             health: Default::default(),
             persist_to,
             unmigrated: Default::default(),
+            clock,
         }
     }
 
@@ -513,12 +518,14 @@ impl TrafficFeed {
         store: Store,
         max_live_age: Duration,
         persist_to: Option<std::path::PathBuf>,
+        clock: Clock,
     ) -> Result<Arc<TrafficFeed>, StoreError> {
         let feed = Arc::new(Self::new(
             store,
             max_live_age,
             persist_to,
             TrafficSnapshot::empty(),
+            clock,
         ));
         feed.refresh().await?;
         feed.persist().await;
@@ -533,8 +540,9 @@ impl TrafficFeed {
         persist_to: Option<std::path::PathBuf>,
         snapshot: TrafficSnapshot,
         why: String,
+        clock: Clock,
     ) -> Arc<TrafficFeed> {
-        let feed = Self::new(store, max_live_age, persist_to, snapshot);
+        let feed = Self::new(store, max_live_age, persist_to, snapshot, clock);
         feed.unmigrated
             .store(true, std::sync::atomic::Ordering::Release);
         feed.health.lock().unwrap().last_error = Some(why);
@@ -583,6 +591,11 @@ impl TrafficFeed {
         &self.store
     }
 
+    /// The server's clock ([`Clock`]).
+    pub fn clock(&self) -> &Clock {
+        &self.clock
+    }
+
     /// Asks the refresh task to reload now (after an ingest, so this server sees its own writes at once).
     pub fn poke(&self) {
         self.wake.notify_one();
@@ -619,7 +632,7 @@ impl TrafficFeed {
         } else {
             old.profile.clone()
         };
-        let oldest_kept = Utc::now().timestamp_millis() - self.retention().as_millis() as i64;
+        let oldest_kept = self.clock.now_ms() - self.retention().as_millis() as i64;
         let expire = cursor.refreshes % EXPIRE_EVERY == 0;
         if expire {
             let gone = self.store.expire_live(oldest_kept).await?;
@@ -665,7 +678,7 @@ impl TrafficFeed {
         expire: bool,
     ) -> Result<Arc<LiveEvents>, StoreError> {
         if expire {
-            let oldest = Utc::now().timestamp_millis() - EVENT_RETENTION.as_millis() as i64;
+            let oldest = self.clock.now_ms() - EVENT_RETENTION.as_millis() as i64;
             self.store.expire_events(oldest).await?;
         }
         let since = match cursor.events_received_ms {

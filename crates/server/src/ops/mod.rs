@@ -1,6 +1,7 @@
 //! Process plumbing every layer may use and that knows nothing of policies: metrics and the serving
 //! statistics read from them, bearer credentials, shutdown, the HTTP listener's limits, shared value types.
 pub mod auth;
+pub mod clock;
 pub mod listen;
 pub mod metrics;
 pub mod shutdown;

@@ -15,6 +15,7 @@ use serde::{Deserialize, Serialize};
 use crate::features::events::EVENT_RETENTION;
 use crate::features::snapshot::{FeatureSource, TrafficFeed, TrafficSnapshot};
 use crate::features::static_rows::Built;
+use crate::ops::clock::Clock;
 use crate::ops::metrics;
 use crate::serving::candidate::{self, Candidate, Role};
 use crate::serving::decisions::DecisionLog;
@@ -328,6 +329,11 @@ impl PolicyCore {
         &self.options
     }
 
+    /// The server's clock (`ops::clock`): the wall clock, or a simulation's.
+    pub fn clock(&self) -> &Clock {
+        self.traffic.clock()
+    }
+
     pub fn traffic(&self) -> &Arc<TrafficFeed> {
         &self.traffic
     }
@@ -351,7 +357,7 @@ impl PolicyCore {
         };
         let (cell, time) = locate(&model.city, q)?;
         let snapshot = self.traffic.snapshot();
-        let now_ms = Utc::now().timestamp_millis();
+        let now_ms = self.clock().now_ms();
         let city = &model.city;
         let mut features = vec![0f32; model.schema.len()];
         let now = Some(city.absolute_slot(q.time));
@@ -401,11 +407,11 @@ impl PolicyCore {
             if !q.sample {
                 return cac_core::policy::argmax(probs);
             }
-            let mut rng = match q.seed {
-                Some(s) => ChaCha8Rng::seed_from_u64(s),
-                None => ChaCha8Rng::from_os_rng(),
+            let u = match q.seed {
+                Some(s) => cac_core::policy::seeded_uniform(s),
+                None => ChaCha8Rng::from_os_rng().random::<f32>(),
             };
-            cac_core::policy::sample_index(probs, rng.random::<f32>())
+            cac_core::policy::sample_index(probs, u)
         };
         let told = match (&self.fleet, q.vehicle_id.as_deref()) {
             (Some(fleet), Some(vehicle)) => {
@@ -533,7 +539,7 @@ impl PolicyCore {
             .split_once('/')
             .unwrap_or(("", &d.model_version));
         DecisionRow {
-            decided_at_ms: Utc::now().timestamp_millis(),
+            decided_at_ms: self.clock().now_ms(),
             request_id: request_id.to_string(),
             state_index: index as u32,
             vehicle_id: q.vehicle_id.clone(),
@@ -624,7 +630,7 @@ impl PolicyCore {
         self.ingest.admit(&permit, obs.len() + events.len())?;
         let model = self.active_model();
         let snapshot = self.traffic.snapshot();
-        let now = Utc::now();
+        let now = self.clock().now();
         let (rows, expired) = ingest::validate(
             &model.city,
             snapshot.profile().bounds(),
@@ -640,7 +646,7 @@ impl PolicyCore {
         } else {
             self.traffic
                 .store()
-                .upsert_live(&rows)
+                .upsert_live_received(&rows, now.timestamp_millis())
                 .await
                 .map_err(unavailable)?
         };
@@ -681,7 +687,8 @@ impl PolicyCore {
         })?;
         self.ingest.admit_outcomes(&permit, reported.len())?;
         let city = &self.active_model().city;
-        let (rows, expired) = outcomes::validate(city, reported, Utc::now(), log.retention())?;
+        let (rows, expired) =
+            outcomes::validate(city, reported, self.clock().now(), log.retention())?;
         if !rows.is_empty() {
             self.traffic
                 .store()

@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::{mpsc, oneshot, watch};
 
+use crate::ops::clock::Clock;
 use crate::ops::metrics;
 use crate::store::decisions::{Appender, DecisionRow};
 use crate::store::Store;
@@ -44,6 +45,7 @@ impl DecisionLog {
         capacity: usize,
         retention: Duration,
         stop: watch::Receiver<bool>,
+        clock: Clock,
     ) -> (DecisionLog, tokio::task::JoinHandle<()>) {
         let (tx, rx) = mpsc::channel(capacity.max(1));
         let rt = tokio::runtime::Handle::current();
@@ -52,7 +54,7 @@ impl DecisionLog {
             .name(WRITER_THREAD.into())
             .spawn(move || {
                 lower_priority();
-                write_batches(store, rx, retention, stop, rt);
+                write_batches(store, rx, retention, stop, rt, clock);
                 let _ = done.send(());
             })
             .expect("cannot start the decision log's writer thread");
@@ -95,6 +97,7 @@ fn write_batches(
     retention: Duration,
     stop: watch::Receiver<bool>,
     rt: tokio::runtime::Handle,
+    clock: Clock,
 ) {
     let mut appender = Appender::open(&store, rt.clone()).unwrap_or_else(|e| {
         tracing::warn!(error = %e, "decision log: own SQLite connection refused; appending through the pool");
@@ -112,7 +115,7 @@ fn write_batches(
         }
         if Instant::now() >= next_expire {
             next_expire += EXPIRE_EVERY;
-            let before = chrono::Utc::now().timestamp_millis() - retention.as_millis() as i64;
+            let before = clock.now_ms() - retention.as_millis() as i64;
             match rt.block_on(store.expire_decisions(before)) {
                 Ok(n) if n > 0 => {
                     tracing::debug!(deleted = n, "decisions past the retention deleted")
@@ -363,8 +366,13 @@ mod tests {
         let url = format!("sqlite://{}", dir.path().join("d.sqlite").display());
         let store = Store::connect(&url).await.unwrap();
         let (stop, stop_rx) = watch::channel(false);
-        let (log, task) =
-            DecisionLog::start(store.clone(), 10_000, Duration::from_secs(3600), stop_rx);
+        let (log, task) = DecisionLog::start(
+            store.clone(),
+            10_000,
+            Duration::from_secs(3600),
+            stop_rx,
+            Clock::wall(),
+        );
         for i in 0..5_000 {
             log.record(row(i));
         }

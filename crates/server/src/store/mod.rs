@@ -248,7 +248,16 @@ impl Store {
 
     /// Upserts live rows; an observation never overwrites one with the same or a newer event time.
     pub async fn upsert_live(&self, rows: &[LiveRow]) -> Result<IngestOutcome, StoreError> {
-        let received_ms = chrono::Utc::now().timestamp_millis();
+        self.upsert_live_received(rows, chrono::Utc::now().timestamp_millis())
+            .await
+    }
+
+    /// [`Store::upsert_live`], written at `received_ms` on the server's clock.
+    pub async fn upsert_live_received(
+        &self,
+        rows: &[LiveRow],
+        received_ms: i64,
+    ) -> Result<IngestOutcome, StoreError> {
         match self {
             Store::Sqlite(p) => sqlite::upsert_live(p, rows, received_ms).await,
             Store::Postgres(p) => pg::upsert_live(p, rows, received_ms).await,

@@ -8,7 +8,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::sim::metrics::{Failure, Outcome};
 use cac_core::action::Action;
 use cac_core::city::{Cell, City, TimeSlot, SLOT_MINUTES};
-use cac_core::live::{LiveLookup, NoFeed};
+use cac_core::live::{Event, LiveLookup, NoFeed};
 
 pub const MAX_STEPS: usize = 60;
 pub const FAILURE_PENALTY_MINUTES: f64 = 300.0;
@@ -44,6 +44,11 @@ pub trait EvalPolicy {
     ) -> Vec<Action> {
         self.act(episodes, states, rng)
     }
+
+    /// The live events a world produced since its last [`EvalPolicy::act_live`] call (the mixed world's,
+    /// shown just before the call): a policy served elsewhere forwards them to its own feed; others ignore
+    /// them (they read the world's feed through `act_live`).
+    fn observe(&mut self, _events: &[Event]) {}
 }
 
 pub struct DataEnv<'a> {

@@ -95,6 +95,7 @@ fn score_checkpoint(
         mask: true,
         crowding: false,
         live: true,
+        draw: Default::default(),
     };
     let (masked, first) = score(env, &mut p, set, feed, seeds);
     p.mask = false;

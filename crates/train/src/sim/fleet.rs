@@ -98,6 +98,7 @@ fn policies<'a>(
                 mask: true,
                 crowding,
                 live: !args.no_live,
+                draw: Default::default(),
             });
             match rows.iter_mut().find(|(n, _)| *n == name) {
                 Some((_, members)) if all_seeds => members.push(policy),
@@ -292,6 +293,7 @@ pub fn mixed_ratios(
                 mask: true,
                 crowding: false,
                 live: true,
+                draw: Default::default(),
             };
             let (robot, human, n_robot, _) = run_share(&env, &starts, &mut policy, share, seeds);
             Ok(seek_ratio(&robot, &human, n_robot))

@@ -30,7 +30,7 @@ use crate::synth::sim::{poisson, TripSampler};
 use crate::synth::world::World;
 use cac_core::action::Action;
 use cac_core::city::{Cell, City, TimeSlot, SLOT_MINUTES};
-use cac_core::live::{LiveTally, MAX_WINDOW_SLOTS};
+use cac_core::live::{Event, EventKind, LiveTally, MAX_WINDOW_SLOTS};
 use cac_core::mdp;
 
 /// Steps simulated before the measured window, so positions and queues are those of a running city.
@@ -79,6 +79,28 @@ pub struct Unrecorded;
 impl SeekSink for Unrecorded {
     fn decided(&mut self, _: usize, _: Cell, _: TimeSlot, _: Action) {}
     fn ended(&mut self, _: usize, _: Option<&Outcome>) {}
+}
+
+/// The world's live feed: the tally its live policies read, and the events since the policy was last asked
+/// (for a policy that keeps its own feed, [`EvalPolicy::observe`]). Slots are the run's steps; each event
+/// names the vehicle it is about (the same vehicle is vacant at most once a step).
+struct Feed {
+    tally: LiveTally,
+    since_asked: Vec<Event>,
+}
+
+impl Feed {
+    fn record(&mut self, kind: EventKind, vehicle: usize, cell: u32, step: i64) {
+        let e = Event {
+            kind,
+            cell,
+            slot: step,
+            vehicle: vehicle as u64,
+            time: 0,
+        };
+        self.tally.record(&e);
+        self.since_asked.push(e);
+    }
 }
 
 /// The outcomes of one run.
@@ -175,10 +197,13 @@ impl<'a> MixedWorld<'a> {
         let scored = |since: u32| (WARMUP_STEPS..WARMUP_STEPS + WINDOW_STEPS).contains(&since);
         let total = WARMUP_STEPS + WINDOW_STEPS + MAX_STEPS as u32;
         let mut order: Vec<usize> = (0..n).collect();
-        let mut feed = LiveTally::new(Some(0));
+        let mut feed = Feed {
+            tally: LiveTally::new(Some(0)),
+            since_asked: Vec::new(),
+        };
         for step in 0..total {
             let now = step as i64;
-            feed.forget_before(now - MAX_WINDOW_SLOTS);
+            feed.tally.forget_before(now - MAX_WINDOW_SLOTS);
             let rates = self.world.demand.rates_per_slot(t.slot, t.day);
             let counting = step >= WARMUP_STEPS;
             for (c, q) in queues.iter_mut().enumerate() {
@@ -210,7 +235,7 @@ impl<'a> MixedWorld<'a> {
                     }
                     Mode::Occupied { until, dest } if until <= step => {
                         cell[i] = dest;
-                        feed.dropoff(dest, now);
+                        feed.record(EventKind::Dropoff, i, dest, now);
                         mode[i] = if working {
                             Mode::seeking(step, dest)
                         } else {
@@ -246,7 +271,7 @@ impl<'a> MixedWorld<'a> {
             }
             for i in 0..n {
                 if matches!(mode[i], Mode::Seeking { .. }) {
-                    feed.vacant(i as u64, cell[i], now, 0);
+                    feed.record(EventKind::Vacant, i, cell[i], now);
                 }
             }
             // The robotaxis' moves, in one batch.
@@ -260,8 +285,15 @@ impl<'a> MixedWorld<'a> {
             let mut action = vec![Action::Stay; n];
             if robots > 0 && !asking.is_empty() {
                 let clock = vec![now; asking.len()];
-                let told =
-                    policy.act_live(&asking, &states, &feed.view(self.city), &clock, &mut rng);
+                policy.observe(&feed.since_asked);
+                feed.since_asked.clear();
+                let told = policy.act_live(
+                    &asking,
+                    &states,
+                    &feed.tally.view(self.city),
+                    &clock,
+                    &mut rng,
+                );
                 for ((&i, a), &(c, _)) in asking.iter().zip(told).zip(&states) {
                     action[i] = a;
                     sink.decided(i, c, t, a);
@@ -284,7 +316,7 @@ impl<'a> MixedWorld<'a> {
                     rng.random::<f64>() < self.notice
                 };
                 if takes && queues[here as usize].pop().is_some() {
-                    feed.pickup(here, now);
+                    feed.record(EventKind::Pickup, i, here, now);
                     let (trip, o) = self.trip(here, step, since, t, &mut rng);
                     if robot[i] {
                         sink.ended(i, scored(since).then_some(&o));
@@ -331,6 +363,9 @@ impl<'a> MixedWorld<'a> {
                         i, here, since, target, wait_left, &rates, &mut cell, &mut rng,
                     );
                 }
+            }
+            if robots == 0 {
+                feed.since_asked.clear(); // nobody to show them to
             }
             t = t.next();
         }

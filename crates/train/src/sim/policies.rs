@@ -72,6 +72,26 @@ pub fn inputs(
     (feats, mask.then_some(allowed))
 }
 
+/// How a move is drawn from its distribution.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum Draw {
+    /// With a uniform from the world's generator (every evaluation table).
+    #[default]
+    World,
+    /// As a server asked with a seed draws (`cac_core::policy::seeded_uniform`), each seed taken from the
+    /// world's generator: the draws of a served twin handed the same seeds (`cac-loop`).
+    Seeded,
+}
+
+impl Draw {
+    fn uniform(self, rng: &mut ChaCha8Rng) -> f32 {
+        match self {
+            Draw::World => rng.random::<f32>(),
+            Draw::Seeded => cac_core::policy::seeded_uniform(rng.random::<u64>()),
+        }
+    }
+}
+
 pub struct CheckpointPolicy<'a> {
     pub label: String,
     pub model: Model,
@@ -84,6 +104,7 @@ pub struct CheckpointPolicy<'a> {
     /// Feed the world's live events to a live schema (off: its live windows read as unknown, as a server
     /// without ingestion serves it).
     pub live: bool,
+    pub draw: Draw,
 }
 
 impl EvalPolicy for CheckpointPolicy<'_> {
@@ -141,7 +162,7 @@ impl EvalPolicy for CheckpointPolicy<'_> {
                     claims.release(cell);
                     let targets = crowding::targets(city, cell);
                     crowding::discount(p, &targets, &claims);
-                    let a = sample_index(p, rng.random::<f32>());
+                    let a = sample_index(p, self.draw.uniform(rng));
                     claims.claim(targets[a].unwrap_or(cell));
                     a
                 })
@@ -149,7 +170,7 @@ impl EvalPolicy for CheckpointPolicy<'_> {
         } else {
             probs
                 .chunks(NUM_ACTIONS)
-                .map(|p| sample_index(p, rng.random::<f32>()))
+                .map(|p| sample_index(p, self.draw.uniform(rng)))
                 .collect()
         };
         if let Model::History(p) = &mut self.model {

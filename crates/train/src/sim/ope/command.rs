@@ -82,6 +82,7 @@ fn load<'a>(ds: &'a Dataset, path: &str) -> Result<CheckpointPolicy<'a>> {
         crowding: false,
         // The log records no live windows yet, so a live schema is estimated and scored without its feed.
         live: false,
+        draw: Default::default(),
     })
 }
 

@@ -1,0 +1,80 @@
+//! The closed loop on the tiny city (`cac_loop`): the mixed world's robotaxis ask a real server over gRPC
+//! `StreamActions`, the world's live events reach it over `IngestTraffic`, and the simulation drives the
+//! server's clock. The served runs are scored beside their in-process twin (the same seeded draws):
+//! they must agree, which they can only do if the served path built the same features from the ingested
+//! events as the in-process world did from its own feed.
+mod common;
+
+use cac_serve::closed_loop::compare::{compare, LoopArgs};
+use cac_serve::closed_loop::served::Endpoints;
+use cac_serve::dataset::{Dataset, Split};
+use cac_serve::features::Schema;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_mixed_world_driven_through_a_real_server_scores_as_its_in_process_twin() {
+    let root = tempfile::tempdir().unwrap();
+    let data = cac_serve::sim::testing::tiny_data_set(root.path(), 3, 40, 2, 1);
+    let city = Dataset::load(&data).unwrap().city;
+    let model = std::sync::Mutex::new(None);
+    let mut s = common::start_server(|dir, c| {
+        let m = dir.join("models").join("live");
+        let v = cac_serve::policy::write_initialised_for(&m, "v3", city.clone(), 5, Schema::V3)
+            .unwrap();
+        *model.lock().unwrap() = Some(v);
+        c.model = m;
+        c.driven_clock = true;
+        c.stream_message_rate = 0;
+    })
+    .await;
+    let store = cac_serve::serve::store::Store::connect(&s.db_url)
+        .await
+        .unwrap();
+    cac_serve::serve::store::import::import_profile(&store, &data)
+        .await
+        .unwrap();
+    let args = LoopArgs {
+        data,
+        world: root.path().join("synth/world.json"),
+        model: model.lock().unwrap().clone().unwrap(),
+        split: Split::Test,
+        shares: vec![0.5],
+        seeds: 2,
+        hail: true,
+        server: Endpoints {
+            grpc: s.grpc.clone(),
+            admin: s.admin.clone().unwrap(),
+            admin_token: common::ADMIN_TOKEN.into(),
+            ingest_token: common::INGEST_TOKEN.into(),
+        },
+    };
+    let rt = tokio::runtime::Handle::current();
+    let report = tokio::task::spawn_blocking(move || compare(&args, rt))
+        .await
+        .unwrap()
+        .unwrap();
+    let stats = &report.stats;
+    assert!(stats.errors.is_empty(), "{:?}", stats.errors);
+    assert!(stats.decisions > 100, "{stats:?}");
+    assert!(stats.events_accepted > 100, "{stats:?}");
+    assert_eq!(stats.events_duplicate, 0, "every event is reported once");
+    let row = &report.rows[0];
+    assert!(row.served.robotaxi_seeks > 10, "{row:?}");
+    // Run for run: the same seeks with the same outcomes. A last-bit difference between libtorch's and the
+    // host form's probabilities could move one draw across a boundary; on a tiny city that is a chance
+    // of about one in a million per decision, and the check allows one such seed.
+    assert!(
+        row.seeds_identical_to_twin + 1 >= row.served.robotaxis.len(),
+        "served {:?}\ntwin {:?}",
+        row.served.robotaxis,
+        row.twin.robotaxis
+    );
+    // The server's clock is where the simulation left it, ahead of the wall clock.
+    let (status, clock) = common::admin_get(&s, "/admin/v1/clock").await;
+    assert_eq!(status, 200);
+    assert_eq!(clock["driven"], true);
+    assert!(
+        clock["now_unix_millis"].as_i64().unwrap() > chrono::Utc::now().timestamp_millis(),
+        "the simulation moved the server's clock forward: {clock}"
+    );
+    s.shutdown().await;
+}
