@@ -40,6 +40,7 @@ async fn the_mixed_world_driven_through_a_real_server_scores_as_its_in_process_t
         shares: vec![0.5],
         seeds: 2,
         hail: true,
+        fleet_aware: false,
         server: Endpoints {
             grpc: s.grpc.clone(),
             admin: s.admin.clone().unwrap(),
@@ -77,4 +78,55 @@ async fn the_mixed_world_driven_through_a_real_server_scores_as_its_in_process_t
         "the simulation moved the server's clock forward: {clock}"
     );
     s.shutdown().await;
+}
+
+/// `PUT /admin/v1/clock` as the admin listener answers it on each kind of clock.
+async fn put_clock(s: &common::TestServer, ms: i64) -> (u16, serde_json::Value) {
+    let resp = reqwest::Client::new()
+        .put(format!("{}/admin/v1/clock", s.admin.as_ref().unwrap()))
+        .bearer_auth(common::ADMIN_TOKEN)
+        .json(&serde_json::json!({ "now_unix_millis": ms }))
+        .send()
+        .await
+        .unwrap();
+    (resp.status().as_u16(), resp.json().await.unwrap())
+}
+
+#[tokio::test]
+async fn only_a_driven_clock_can_be_set_and_only_forward() {
+    let ahead = chrono::Utc::now().timestamp_millis() + 86_400_000;
+    let mut wall = common::start_server(|_, _| {}).await;
+    let (status, body) = put_clock(&wall, ahead).await;
+    assert_eq!(status, 409, "{body}");
+    assert!(body["error"].as_str().unwrap().contains("--driven-clock"));
+    assert_eq!(
+        common::admin_get(&wall, "/admin/v1/clock").await.1["driven"],
+        false
+    );
+    wall.shutdown().await;
+
+    let mut driven = common::start_server(|_, c| c.driven_clock = true).await;
+    let (status, body) = put_clock(&driven, ahead).await;
+    assert_eq!(
+        (status, body["now_unix_millis"].as_i64()),
+        (200, Some(ahead))
+    );
+    let (status, body) = put_clock(&driven, ahead - 1).await;
+    assert_eq!(
+        (status, body["field"].as_str()),
+        (409, Some("now_unix_millis"))
+    );
+    // Ingestion judges event times by the driven clock: an event a day ahead of the wall clock is current.
+    let (row, col) = (1, 2);
+    let event = serde_json::json!({ "kind": "pickup", "row": row, "col": col,
+        "event_time": (ahead - 1_000) / 1_000 });
+    let resp = common::ingest_client()
+        .post(format!("{}/v1/traffic", driven.http))
+        .json(&serde_json::json!({ "events": [event] }))
+        .send()
+        .await
+        .unwrap();
+    let answer: serde_json::Value = resp.json().await.unwrap();
+    assert_eq!(answer["events_accepted"], 1, "{answer}");
+    driven.shutdown().await;
 }

@@ -24,6 +24,11 @@ pub struct LoopArgs {
     /// Evaluation seeds 0..seeds, each `MIXED_WINDOWS` runs (as `cac-train eval --world`).
     pub seeds: u64,
     pub hail: bool,
+    /// The in-process runs discount by the fleet's claims (`cac_core::crowding`), as the server does when it
+    /// was started with `--fleet-aware`. The two keep different claims (in process: the cells of the
+    /// vehicles asking in the same step; served: the moves told in the last five minutes of its clock), so
+    /// the twin is then a reference within the spread, not a copy.
+    pub fleet_aware: bool,
     pub server: Endpoints,
 }
 
@@ -61,6 +66,7 @@ pub struct LoopRow {
 pub struct LoopReport {
     pub model: String,
     pub hail: bool,
+    pub fleet_aware: bool,
     pub seeds: u64,
     pub rows: Vec<LoopRow>,
     pub stats: LoopStats,
@@ -100,7 +106,7 @@ pub fn compare(args: &LoopArgs, rt: tokio::runtime::Handle) -> anyhow::Result<Lo
             model,
             traffic: ds.profile(),
             mask: true,
-            crowding: false,
+            crowding: args.fleet_aware,
             live: true,
             draw,
         })
@@ -139,6 +145,7 @@ pub fn compare(args: &LoopArgs, rt: tokio::runtime::Handle) -> anyhow::Result<Lo
     Ok(LoopReport {
         model: in_process.label.clone(),
         hail: args.hail,
+        fleet_aware: args.fleet_aware,
         seeds: args.seeds,
         rows,
         stats: served.stats.clone(),

@@ -41,6 +41,9 @@ struct Cli {
     /// Robotaxis do not take hails (the ablation; the product rule is that they do).
     #[arg(long)]
     no_hail: bool,
+    /// The server was started with `--fleet-aware`: the in-process runs discount by the fleet's claims too.
+    #[arg(long)]
+    fleet_aware: bool,
     #[arg(long, default_value = "http://127.0.0.1:50051")]
     grpc: String,
     #[arg(long, default_value = "http://127.0.0.1:9091")]
@@ -71,6 +74,7 @@ fn main() -> anyhow::Result<()> {
         shares: cli.shares,
         seeds: cli.seeds,
         hail: !cli.no_hail,
+        fleet_aware: cli.fleet_aware,
         server: Endpoints {
             grpc: cli.grpc,
             admin: cli.admin,

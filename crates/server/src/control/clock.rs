@@ -46,7 +46,8 @@ pub async fn get_clock(State(core): State<Arc<PolicyCore>>) -> Json<ClockInfo> {
     (status = 200, body = ClockInfo), (status = 400, body = api::ErrorBody, description = "malformed JSON"),
     (status = 401, body = api::ErrorBody),
     (status = 409, body = api::ErrorBody, description = "the wall clock, or a time before the clock's"),
-    (status = 415, body = api::ErrorBody, description = "not application/json"),
+    (status = 413, body = api::ErrorBody), (status = 415, body = api::ErrorBody, description = "not application/json"),
+    (status = 422, body = api::ErrorBody, description = "not a time in unix milliseconds"),
     (status = 503, body = api::ErrorBody, description = "the traffic store did not answer the refresh")))]
 pub async fn set_clock(
     State(core): State<Arc<PolicyCore>>,

@@ -416,7 +416,14 @@ impl PolicyCore {
         let told = match (&self.fleet, q.vehicle_id.as_deref()) {
             (Some(fleet), Some(vehicle)) => {
                 let targets = cac_core::crowding::targets(city, p.cell);
-                fleet.serve(vehicle, p.cell, &targets, &mut inferred.probs, tell)
+                fleet.serve(
+                    self.clock().now_ms(),
+                    vehicle,
+                    p.cell,
+                    &targets,
+                    &mut inferred.probs,
+                    tell,
+                )
             }
             _ => tell(&inferred.probs),
         };
