@@ -229,6 +229,15 @@ fn bench(c: &mut Criterion) {
             rt.block_on(core.decide(&qs[i], "bench")).unwrap()
         })
     });
+    // The same request path serving a v1 model of the same city and store (features, host-form forward,
+    // masking, draw, decision): what a live (v3) request costs beyond it.
+    let mut i = 0;
+    g.bench_function("decide_one_state_v1_model", |b| {
+        b.iter(|| {
+            i = (i + 1) % qs.len();
+            rt.block_on(core3.decide(&qs[i], "bench")).unwrap()
+        })
+    });
     g.throughput(Throughput::Elements(64));
     let mut i = 0;
     g.bench_function("decide_64_states", |b| {

@@ -2,7 +2,8 @@
 # The closed loop at full size (docs/design.md §9.2, docs/results/closed-loop.md): the release cac-server serving
 # a checkpoint on a driven clock with the data set's train profile imported into a fresh SQLite store, and
 # cac-loop running the mixed world (hails, the test week) through it at robotaxi shares 1 / 10 / 50 %, beside
-# the same runs in process. Loopback only; the server stops with the script.
+# the same runs in process; then the server's decision log with the reported outcomes is exported (for
+# `cac-train ope --log`). Loopback only; the server stops with the script.
 # Knobs: CAC_LOOP_DATA (runs/repro/data), CAC_LOOP_WORLD (runs/repro/synth/world.json), CAC_LOOP_MODEL
 # (models/default: the model folder the server serves; its latest version is scored in process),
 # CAC_LOOP_SEEDS (3), CAC_LOOP_SHARES (0.01,0.1,0.5), CAC_LOOP_OUT (runs/closed-loop), CAC_LOOP_FLEET_AWARE=1
@@ -52,4 +53,9 @@ step "cac-loop: seeds ${CAC_LOOP_SEEDS:-3}, shares ${CAC_LOOP_SHARES:-0.01,0.1,0
   --grpc "http://127.0.0.1:$GRPC_PORT" --admin "http://127.0.0.1:$ADMIN_PORT" --out "$OUT/loop.json" \
   $FLEET ${CAC_LOOP_ARGS:-} 2> >(tee "$OUT/loop.log" >&2)
 curl -sf "http://127.0.0.1:$HTTP_PORT/metrics" > "$OUT/metrics.txt" || true
-step "report: $OUT/loop.json"
+# The served fleet's decision log with its outcomes, as `cac-train ope --log` reads it: the server first
+# stops (writing what it has queued); the driven clock ran ahead of the wall clock, hence --until.
+kill "$PID"; wait "$PID" 2>/dev/null || true
+target/release/cac-server decisions export --database-url "$DB" --since 1970-01-01T00:00:00Z \
+  --until 2200-01-01T00:00:00Z --out "$OUT/decisions.jsonl" --outcomes "$OUT/outcomes.jsonl" >&2
+step "report: $OUT/loop.json; the decision log: $OUT/decisions.jsonl, $OUT/outcomes.jsonl"

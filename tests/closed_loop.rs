@@ -41,6 +41,7 @@ async fn the_mixed_world_driven_through_a_real_server_scores_as_its_in_process_t
         seeds: 2,
         hail: true,
         fleet_aware: false,
+        report_outcomes: true,
         server: Endpoints {
             grpc: s.grpc.clone(),
             admin: s.admin.clone().unwrap(),
@@ -78,6 +79,58 @@ async fn the_mixed_world_driven_through_a_real_server_scores_as_its_in_process_t
         "the simulation moved the server's clock forward: {clock}"
     );
     s.shutdown().await;
+
+    // The served seeks' ends went in over ReportOutcomes: the server's decision log (all of it written once
+    // the server has stopped) exports with its
+    // outcomes joined, and reads back as the seeks off-policy evaluation takes (`cac-train ope --log`).
+    assert!(stats.outcomes_accepted > 10, "{stats:?}");
+    let (decisions, outcomes) = (root.path().join("d.jsonl"), root.path().join("o.jsonl"));
+    use clap::Parser as _;
+    let argv = [
+        "cac-server",
+        "decisions",
+        "export",
+        "--database-url",
+        &s.db_url,
+        "--since",
+        "1970-01-01T00:00:00Z",
+        "--until",
+        "2200-01-01T00:00:00Z",
+        "--out",
+        decisions.to_str().unwrap(),
+        "--outcomes",
+        outcomes.to_str().unwrap(),
+    ];
+    cac_serve::serve::cli::run(cac_serve::serve::cli::Cli::try_parse_from(argv).unwrap())
+        .await
+        .unwrap();
+    let (logged, reported) =
+        cac_serve::prepare::from_log::read_log(&decisions, Some(&outcomes)).unwrap();
+    assert_eq!(
+        logged.len() as u64,
+        stats.decisions,
+        "every served decision is in the log"
+    );
+    let (seeks, counts) =
+        cac_serve::prepare::from_log::logged_seeks(&city, &logged, &reported).unwrap();
+    assert!(counts.outcomes > 10, "{counts:?}");
+    // Each outcome joins the decision before it, each pickup is in that decision's cell, and each decision
+    // is followed by the vehicle's next one in the cell its move entered: the log is the world's.
+    assert_eq!(
+        (
+            counts.unjoined_outcomes,
+            counts.pickups_elsewhere,
+            counts.not_followed
+        ),
+        (0, 0, 0),
+        "{counts:?}"
+    );
+    let in_seeks: usize = seeks.iter().map(|k| k.decisions.len()).sum();
+    assert!(
+        seeks.len() > 10 && in_seeks * 2 > logged.len(),
+        "{} seeks of {in_seeks} decisions",
+        seeks.len()
+    );
 }
 
 /// `PUT /admin/v1/clock` as the admin listener answers it on each kind of clock.

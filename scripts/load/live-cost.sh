@@ -48,7 +48,7 @@ load_model() {
     -d "{\"name\": \"$1\", \"version\": \"$1\"}" "$ADMIN/admin/v1/models/load" > /dev/null
 }
 post_events() { # an hour of events up to now, in 300 cells of the city
-  python3 - "$OUT/data/city.json" <<'PY' | while read -r body; do
+  python3 - "$OUT/data/city.json" "$OUT" <<'PY'
 import json, random, sys, time
 city = json.load(open(sys.argv[1]))
 rows, cols = city["rows"], city["cols"]
@@ -63,10 +63,12 @@ for back in range(12):
         events.append({"kind": "dropoff", "row": r, "col": c, "event_time": t, "vehicle_id": f"d{i}"})
         events.append({"kind": "vacant", "row": r, "col": c, "event_time": t, "vehicle_id": f"v{i}"})
 for k in range(0, len(events), 5000):
-    print(json.dumps({"events": events[k:k + 5000]}))
+    with open(f"{sys.argv[2]}/events-{k // 5000}.json", "w") as f:
+        json.dump({"events": events[k:k + 5000]}, f)
 PY
+  for f in "$OUT"/events-*.json; do
     curl -sf -X POST -H "authorization: Bearer $CAC_INGEST_TOKEN" -H 'content-type: application/json' \
-      -d "$body" "$HTTP/v1/traffic" > /dev/null
+      --data-binary "@$f" "$HTTP/v1/traffic" > /dev/null
   done
   sleep 1.5  # the snapshot refresh
 }

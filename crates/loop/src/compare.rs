@@ -11,7 +11,7 @@ use cac_train::sim::data_env::EvalPolicy;
 use cac_train::sim::eval_set::EvalSet;
 use cac_train::sim::fleet::{load_world, run_share_recorded};
 use cac_train::sim::metrics::{MetricSpread, Metrics};
-use cac_train::sim::mixed_world::{MixedWorld, Unrecorded};
+use cac_train::sim::mixed_world::{MixedWorld, SeekSink, Unrecorded};
 use cac_train::sim::policies::{CheckpointPolicy, Draw, Model};
 
 pub struct LoopArgs {
@@ -29,6 +29,9 @@ pub struct LoopArgs {
     /// vehicles asking in the same step; served: the moves told in the last five minutes of its clock), so
     /// the twin is then a reference within the spread, not a copy.
     pub fleet_aware: bool,
+    /// Report each served seek's end over `ReportOutcomes`, so the server's decision log exports with its
+    /// outcomes (`cac-server decisions export --outcomes`; needs the server's decision log).
+    pub report_outcomes: bool,
     pub server: Endpoints,
 }
 
@@ -80,9 +83,10 @@ fn scored(
     policy: &mut dyn EvalPolicy,
     share: f64,
     seeds: &[u64],
+    sink: &mut dyn SeekSink,
 ) -> Scored {
     let (robotaxis, humans, robotaxi_seeks, _) =
-        run_share_recorded(env, starts, policy, share, seeds, &mut Unrecorded);
+        run_share_recorded(env, starts, policy, share, seeds, sink);
     Scored {
         robotaxis,
         humans,
@@ -114,15 +118,26 @@ pub fn compare(args: &LoopArgs, rt: tokio::runtime::Handle) -> anyhow::Result<Lo
     let mut in_process = load(Draw::World)?;
     let mut twin = load(Draw::Seeded)?;
     let mut served = ServedPolicy::connect(ds.city.clone(), args.server.clone(), rt)?;
+    let mut outcomes = args.report_outcomes.then(|| served.outcome_sink());
     let seeds: Vec<u64> = (0..args.seeds.max(1)).collect();
     let (mut rows, mut served_secs, mut in_process_secs) = (Vec::new(), 0.0, 0.0);
     for &share in &args.shares {
         let started = std::time::Instant::now();
-        let a = scored(&env, &starts, &mut in_process, share, &seeds);
-        let b = scored(&env, &starts, &mut twin, share, &seeds);
+        let a = scored(
+            &env,
+            &starts,
+            &mut in_process,
+            share,
+            &seeds,
+            &mut Unrecorded,
+        );
+        let b = scored(&env, &starts, &mut twin, share, &seeds, &mut Unrecorded);
         in_process_secs += started.elapsed().as_secs_f64();
         let started = std::time::Instant::now();
-        let c = scored(&env, &starts, &mut served, share, &seeds);
+        let c = match &mut outcomes {
+            Some(sink) => scored(&env, &starts, &mut served, share, &seeds, sink),
+            None => scored(&env, &starts, &mut served, share, &seeds, &mut Unrecorded),
+        };
         served_secs += started.elapsed().as_secs_f64();
         let identical = (0..seeds.len())
             .filter(|&i| b.robotaxis[i] == c.robotaxis[i] && b.humans[i] == c.humans[i])

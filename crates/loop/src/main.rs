@@ -44,6 +44,9 @@ struct Cli {
     /// The server was started with `--fleet-aware`: the in-process runs discount by the fleet's claims too.
     #[arg(long)]
     fleet_aware: bool,
+    /// Do not report the served seeks' ends (pickups, abandoned seeks, shift ends) over `ReportOutcomes`.
+    #[arg(long)]
+    no_outcomes: bool,
     #[arg(long, default_value = "http://127.0.0.1:50051")]
     grpc: String,
     #[arg(long, default_value = "http://127.0.0.1:9091")]
@@ -75,6 +78,7 @@ fn main() -> anyhow::Result<()> {
         seeds: cli.seeds,
         hail: !cli.no_hail,
         fleet_aware: cli.fleet_aware,
+        report_outcomes: !cli.no_outcomes,
         server: Endpoints {
             grpc: cli.grpc,
             admin: cli.admin,

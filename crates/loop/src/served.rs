@@ -5,6 +5,8 @@
 //! `StreamActions` stream and reads the replies in order. Each draw is the server's, made with a seed taken
 //! from the world's generator (`cac_core::policy::seeded_uniform`), so an in-process twin handed the same
 //! seeds (`Draw::Seeded`) makes the same draws from the same distribution.
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use anyhow::{bail, Context};
@@ -21,6 +23,7 @@ use cac_core::live::{Event, EventKind, LiveLookup};
 use cac_server::proto as pb;
 use cac_server::proto::policy_service_client::PolicyServiceClient;
 use cac_train::sim::data_env::EvalPolicy;
+use cac_train::sim::mixed_world::{SeekEnd, SeekSink};
 
 /// Events per ingest request (the server's default cap per request is 10,000).
 const INGEST_CHUNK: usize = 5_000;
@@ -47,6 +50,8 @@ pub struct LoopStats {
     pub events_accepted: u64,
     pub events_duplicate: u64,
     pub events_expired: u64,
+    /// Outcomes reported over `ReportOutcomes` (pickups, abandoned seeks, shift ends) and accepted.
+    pub outcomes_accepted: u64,
     /// States the server answered with features it could not find (`FeatureReport.missing`, summed).
     pub features_missing: u64,
     /// Seconds spent waiting on the server (clock, ingest, actions).
@@ -73,7 +78,43 @@ pub struct ServedPolicy {
     /// The server's clock after the last question (the next run is placed after it).
     last_ms: i64,
     pending: Vec<Event>,
+    /// Seeks that ended since the last question, as [`OutcomeSink`] saw them (reported when `Some`).
+    ended: Option<Arc<Mutex<Vec<Ended>>>>,
+    /// Each robotaxi's cell at its last question: where a pickup that ends its seek happens.
+    asked_from: HashMap<usize, Cell>,
     pub stats: LoopStats,
+}
+
+/// A seek's end as the server is told it.
+#[derive(Debug, Clone, Copy)]
+struct Ended {
+    vehicle: usize,
+    kind: pb::OutcomeKind,
+    fare: Option<f64>,
+}
+
+/// The world's [`SeekSink`] for a served run: the seeks' ends, which [`ServedPolicy`] reports over
+/// `ReportOutcomes` before its next question (so the server's decision log can be exported with outcomes and
+/// read by `cac-train ope --log`).
+pub struct OutcomeSink(Arc<Mutex<Vec<Ended>>>);
+
+impl SeekSink for OutcomeSink {
+    fn decided(&mut self, _: usize, _: Cell, _: TimeSlot, _: Action) {}
+
+    fn ended(&mut self, vehicle: usize, end: SeekEnd<'_>) {
+        let (kind, fare) = match end {
+            SeekEnd::Scored(o) | SeekEnd::Unscored(o) if o.failure.is_none() => {
+                (pb::OutcomeKind::Pickup, Some(o.fare))
+            }
+            SeekEnd::Scored(_) | SeekEnd::Unscored(_) => (pb::OutcomeKind::Abandoned, None),
+            SeekEnd::ShiftEnded => (pb::OutcomeKind::ShiftEnded, None),
+        };
+        self.0.lock().unwrap().push(Ended {
+            vehicle,
+            kind,
+            fare,
+        });
+    }
 }
 
 impl ServedPolicy {
@@ -102,8 +143,56 @@ impl ServedPolicy {
             timeline: None,
             last_ms: now,
             pending: Vec::new(),
+            ended: None,
+            asked_from: HashMap::new(),
             stats: LoopStats::default(),
         })
+    }
+
+    /// The sink whose seeks' ends this policy reports to the server (the server must keep a decision log).
+    pub fn outcome_sink(&mut self) -> OutcomeSink {
+        let ended = self.ended.get_or_insert_with(Default::default).clone();
+        OutcomeSink(ended)
+    }
+
+    /// Reports the seeks that ended since the last question, each at `at_secs` (just after the question that
+    /// came before its end, so the server joins it to that decision).
+    async fn report(&mut self, at_secs: i64) -> anyhow::Result<()> {
+        let Some(ended) = &self.ended else {
+            return Ok(());
+        };
+        let ended = std::mem::take(&mut *ended.lock().unwrap());
+        let outcomes: Vec<pb::Outcome> = ended
+            .iter()
+            .map(|e| {
+                let cell = (e.kind == pb::OutcomeKind::Pickup)
+                    .then(|| self.asked_from.get(&e.vehicle).copied())
+                    .flatten();
+                pb::Outcome {
+                    vehicle_id: vehicle_id(e.vehicle),
+                    kind: e.kind as i32,
+                    occurred_unix_seconds: at_secs,
+                    row: cell.map(|c| c.row),
+                    col: cell.map(|c| c.col),
+                    fare: e.fare.map(|f| f.clamp(0.0, 10_000.0)),
+                    request_id: None,
+                }
+            })
+            .filter(|o| o.kind != pb::OutcomeKind::Pickup as i32 || o.row.is_some())
+            .collect();
+        for chunk in outcomes.chunks(INGEST_CHUNK) {
+            let request = pb::ReportOutcomesRequest {
+                outcomes: chunk.to_vec(),
+            };
+            let answer = self
+                .client
+                .report_outcomes(self.authorized(request))
+                .await
+                .map_err(|s| anyhow::anyhow!("ReportOutcomes: {s}"))?
+                .into_inner();
+            self.stats.outcomes_accepted += answer.accepted as u64;
+        }
+        Ok(())
     }
 
     fn authorized<T>(&self, message: T) -> tonic::Request<T> {
@@ -206,6 +295,7 @@ impl ServedPolicy {
     ) -> anyhow::Result<Vec<Action>> {
         self.set_clock(ask_ms).await?;
         self.ingest(line, &events).await?;
+        self.report(self.last_ms.div_euclid(1000) + 1).await?;
         self.set_clock(ask_ms).await?;
         let n = requests.len();
         let stream = self.open_stream().await?;
@@ -272,6 +362,11 @@ impl EvalPolicy for ServedPolicy {
     fn start(&mut self, _episodes: usize) {
         self.timeline = None;
         self.pending.clear();
+        self.asked_from.clear();
+        if let Some(ended) = &self.ended {
+            // What ended after a run's last question belongs to a run that is over.
+            ended.lock().unwrap().clear();
+        }
     }
 
     fn observe(&mut self, events: &[Event]) {
@@ -328,6 +423,12 @@ impl EvalPolicy for ServedPolicy {
         let answer = rt.block_on(self.ask(ask_ms, line, events, requests));
         self.stats.server_secs += started.elapsed().as_secs_f64();
         self.last_ms = ask_ms;
+        // Read by the next question's reports: a pickup happens where its vehicle last asked.
+        self.asked_from = episodes
+            .iter()
+            .copied()
+            .zip(states.iter().map(|s| s.0))
+            .collect();
         match answer {
             Ok(moves) => {
                 self.stats.decisions += moves.len() as u64;

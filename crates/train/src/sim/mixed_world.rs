@@ -68,9 +68,37 @@ impl Mode {
 pub trait SeekSink {
     /// Robotaxi `vehicle` was told `action` in `(cell, t)`.
     fn decided(&mut self, vehicle: usize, cell: Cell, t: TimeSlot, action: Action);
-    /// The seek of `vehicle` ended: with its scored outcome when it began in the measured window, else
-    /// `None` (before the window, or cut by the end of a shift).
-    fn ended(&mut self, vehicle: usize, outcome: Option<&Outcome>);
+    /// The seek of `vehicle` ended (see [`SeekEnd`]).
+    fn ended(&mut self, vehicle: usize, end: SeekEnd<'_>);
+}
+
+/// How a robotaxi's seek ended.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SeekEnd<'a> {
+    /// With a pickup or a failure, in a seek that began in the measured window (it is scored).
+    Scored(&'a Outcome),
+    /// The same, in a seek that began before the window (not scored).
+    Unscored(&'a Outcome),
+    /// The vehicle's shift ended while it was seeking.
+    ShiftEnded,
+}
+
+impl<'a> SeekEnd<'a> {
+    fn of(scored: bool, o: &'a Outcome) -> SeekEnd<'a> {
+        if scored {
+            SeekEnd::Scored(o)
+        } else {
+            SeekEnd::Unscored(o)
+        }
+    }
+
+    /// The scored outcome, if the seek is scored.
+    pub fn scored(self) -> Option<&'a Outcome> {
+        match self {
+            SeekEnd::Scored(o) => Some(o),
+            _ => None,
+        }
+    }
 }
 
 /// A run whose decisions nobody records.
@@ -78,7 +106,7 @@ pub struct Unrecorded;
 
 impl SeekSink for Unrecorded {
     fn decided(&mut self, _: usize, _: Cell, _: TimeSlot, _: Action) {}
-    fn ended(&mut self, _: usize, _: Option<&Outcome>) {}
+    fn ended(&mut self, _: usize, _: SeekEnd<'_>) {}
 }
 
 /// The world's live feed: the tally its live policies read, and the events since the policy was last asked
@@ -229,7 +257,7 @@ impl<'a> MixedWorld<'a> {
                     }
                     Mode::Seeking { .. } if !working => {
                         if robot[i] {
-                            sink.ended(i, None);
+                            sink.ended(i, SeekEnd::ShiftEnded);
                         }
                         mode[i] = Mode::Off
                     }
@@ -255,7 +283,7 @@ impl<'a> MixedWorld<'a> {
                             failure: Some(Failure::Timeout),
                         };
                         if robot[i] {
-                            sink.ended(i, scored(since).then_some(&o));
+                            sink.ended(i, SeekEnd::of(scored(since), &o));
                         }
                         if scored(since) {
                             if robot[i] {
@@ -319,7 +347,7 @@ impl<'a> MixedWorld<'a> {
                     feed.record(EventKind::Pickup, i, here, now);
                     let (trip, o) = self.trip(here, step, since, t, &mut rng);
                     if robot[i] {
-                        sink.ended(i, scored(since).then_some(&o));
+                        sink.ended(i, SeekEnd::of(scored(since), &o));
                     }
                     if scored(since) {
                         if robot[i] {
@@ -351,7 +379,7 @@ impl<'a> MixedWorld<'a> {
                                 fare: 0.0,
                                 failure: Some(Failure::Inaccessible),
                             };
-                            sink.ended(i, scored(since).then_some(&o));
+                            sink.ended(i, SeekEnd::of(scored(since), &o));
                             if scored(since) {
                                 out.robotaxis.push(o);
                             }

@@ -27,8 +27,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::sim::data_env::EvalPolicy;
-use crate::sim::metrics::Outcome;
-use crate::sim::mixed_world::SeekSink;
+use crate::sim::mixed_world::{SeekEnd, SeekSink};
 use crate::sim::policies::{inputs, CheckpointPolicy, Model};
 use cac_core::action::{Action, NUM_ACTIONS};
 use cac_core::city::{Cell, TimeSlot, SLOT_MINUTES};
@@ -80,9 +79,9 @@ impl SeekSink for EpisodeLog {
             .push(Step { cell, t, action });
     }
 
-    fn ended(&mut self, vehicle: usize, outcome: Option<&Outcome>) {
+    fn ended(&mut self, vehicle: usize, end: SeekEnd<'_>) {
         let steps = self.open.remove(&vehicle).unwrap_or_default();
-        if let (Some(o), false) = (outcome, steps.is_empty()) {
+        if let (Some(o), false) = (end.scored(), steps.is_empty()) {
             self.episodes.push(Episode {
                 steps,
                 seek_minutes: o.seek_minutes,
