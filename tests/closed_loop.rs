@@ -125,7 +125,18 @@ async fn the_mixed_world_driven_through_a_real_server_scores_as_its_in_process_t
         (0, 0, 0),
         "{counts:?}"
     );
+    let ids: std::collections::HashSet<_> = logged.iter().map(|d| &d.request_id).collect();
+    assert_eq!(
+        ids.len(),
+        logged.len(),
+        "each question has its own request id"
+    );
     let in_seeks: usize = seeks.iter().map(|k| k.decisions.len()).sum();
+    assert!(
+        in_seeks as f64 > 1.5 * seeks.len() as f64,
+        "seeks of several decisions: {in_seeks} decisions in {} seeks",
+        seeks.len()
+    );
     assert!(
         seeks.len() > 10 && in_seeks * 2 > logged.len(),
         "{} seeks of {in_seeks} decisions",

@@ -220,6 +220,41 @@ async fn a_stream_over_its_message_budget_is_paced_and_every_message_answered() 
     assert_eq!(n, 10);
 }
 
+#[tokio::test]
+async fn a_message_without_a_request_id_gets_one_of_its_own() {
+    let s = common::start_server(|_, _| {}).await;
+    let mut client = PolicyServiceClient::connect(s.grpc.clone()).await.unwrap();
+    let unnamed: Vec<_> = (0..20).map(|_| request("", 1, 1)).collect();
+    let mut replies = client
+        .stream_actions(tokio_stream::iter(unnamed))
+        .await
+        .unwrap()
+        .into_inner();
+    let mut ids = std::collections::HashSet::new();
+    while let Some(r) = replies.next().await {
+        match r.unwrap().reply.unwrap() {
+            Reply::Action(a) => {
+                assert!(ids.insert(a.request_id.clone()) && a.request_id.len() == 36)
+            }
+            Reply::Error(e) => panic!("{e:?}"),
+        }
+    }
+    assert_eq!(ids.len(), 20, "each decision its own id");
+    let one = client
+        .get_action(request("", 1, 1))
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(!one.request_id.is_empty() && !ids.contains(&one.request_id));
+    // A named message keeps its name.
+    let named = client
+        .get_action(request("mine", 1, 1))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(named.request_id, "mine");
+}
+
 /// A paced stream can hold only its own HTTP/2 window of the connection's: the server offers every stream a
 /// small window and the connection one window per stream it may carry. With hyper's default (1 MiB for the
 /// stream and for the connection alike) one stream the server stopped reading took the connection's whole

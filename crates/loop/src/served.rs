@@ -82,6 +82,8 @@ pub struct ServedPolicy {
     ended: Option<Arc<Mutex<Vec<Ended>>>>,
     /// Each robotaxi's cell at its last question: where a pickup that ends its seek happens.
     asked_from: HashMap<usize, Cell>,
+    /// Questions asked so far: each request's id (the decision log's key, which outcomes are joined to).
+    asked: u64,
     pub stats: LoopStats,
 }
 
@@ -145,6 +147,7 @@ impl ServedPolicy {
             pending: Vec::new(),
             ended: None,
             asked_from: HashMap::new(),
+            asked: 0,
             stats: LoopStats::default(),
         })
     }
@@ -400,13 +403,16 @@ impl EvalPolicy for ServedPolicy {
         // A second into the slot: the step's own events (stamped at its start) are not ahead of the clock.
         let ask_ms = line.start_ms(city, step) + 1_000;
         let unix_seconds = ask_ms.div_euclid(1000);
+        let first = self.asked;
+        self.asked += states.len() as u64;
         let requests: Vec<pb::ActionRequest> = episodes
             .iter()
             .zip(states)
-            .map(|(&vehicle, &(cell, _))| {
+            .zip(first..)
+            .map(|((&vehicle, &(cell, _)), id)| {
                 let (lat, lng) = city.cell_center(cell);
                 pb::ActionRequest {
-                    request_id: String::new(),
+                    request_id: format!("loop-{id}"),
                     vehicle_id: vehicle_id(vehicle),
                     lat,
                     lng,

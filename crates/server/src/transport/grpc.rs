@@ -207,6 +207,16 @@ async fn one(core: &PolicyCore, m: &pb::ActionRequest) -> Result<Decision, Serve
     core.decide(&query_of(m)?, &m.request_id).await
 }
 
+/// The message with a request id: its own, or a fresh v4 UUID when it has none (as HTTP answers a request
+/// without `x-request-id`). The decision log is keyed by it, and outcomes are joined to it: a fleet's
+/// messages without ids must not all be one decision.
+fn identified(mut m: pb::ActionRequest) -> pb::ActionRequest {
+    if m.request_id.is_empty() {
+        m.request_id = uuid::Uuid::new_v4().to_string();
+    }
+    m
+}
+
 fn stream_reply(res: Result<Decision, ServeError>, request_id: String) -> pb::StreamActionReply {
     let reply = match res {
         Ok(d) => pb::stream_action_reply::Reply::Action(response_of(request_id, d)),
@@ -232,7 +242,7 @@ impl pb::policy_service_server::PolicyService for PolicyGrpc {
         &self,
         request: Request<pb::ActionRequest>,
     ) -> Result<Response<pb::ActionResponse>, Status> {
-        let m = request.into_inner();
+        let m = identified(request.into_inner());
         one(&self.core, &m)
             .await
             .map(|d| Response::new(response_of(m.request_id.clone(), d)))
@@ -265,7 +275,7 @@ impl pb::policy_service_server::PolicyService for PolicyGrpc {
                 let core = core.clone();
                 let budget = budget.clone();
                 async move {
-                    let m = next?;
+                    let m = identified(next?);
                     if let Some(b) = budget.filter(|b| b.check().is_err()) {
                         metrics::stream_paced();
                         b.until_ready().await;
