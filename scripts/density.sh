@@ -4,7 +4,8 @@
 # month's validation sweep chose, runs/repro/sweep/chosen), three training seeds each, scored on the test week
 # as reproduce.sh scores the month. Run scripts/reproduce.sh first. With CAC_DENSITY_DAYS=28, a month of the
 # same fleet split as the reproduction splits its month (two train weeks, validation, test): a fifth of its data.
-#   CAC_DENSITY_SEEDS (default 3), CAC_DENSITY_ALGOS (default "cac sac cql bc"), CAC_DENSITY_DIR,
+#   CAC_DENSITY_SEEDS (default 3), CAC_DENSITY_ALGOS (default "cac sac cql bc"; "cac-v3-drop" is the published
+#   configuration: CAC's chosen flags with --features v3 --live-dropout 0.1), CAC_DENSITY_DIR,
 #   CAC_DENSITY_DAYS (14 or 28).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -24,7 +25,11 @@ stage "synth: the defaults' 600 taxis, $DAYS days"
   --validation-days "$VALIDATION" --test-days 7
 MODELS=()
 for algo in ${CAC_DENSITY_ALGOS:-cac sac cql bc}; do
-  read -r -a FLAGS < "$CHOSEN/$algo.args"
+  case "$algo" in
+    # The published configuration (scripts/reproduce.sh): CAC's chosen flags on the live windows.
+    cac-v3-drop) read -r -a FLAGS < "$CHOSEN/cac.args"; FLAGS+=(--features v3 --live-dropout 0.1) ;;
+    *) read -r -a FLAGS < "$CHOSEN/$algo.args" ;;
+  esac
   for s in $(seq 1 "$SEEDS"); do
     stage "fit $algo seed $s: ${FLAGS[*]}"
     "$BIN" fit --data "$OUT/data" --name "$algo" --seed "$s" --out "$OUT/models/$algo/seed-$s" \
