@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# What a live (schema v3) request costs beside a v1 request at the same paced rate (BENCHMARKS.md, "Live
-# features"): one release server over a SQLite store with a week of traffic imported, serving in turn (admin
+# What a live (schema v3) request costs beside a v1 request at the same paced rate (BENCHMARKS.md, Serving, "A
+# live request against a v1 request"): one release server over a SQLite store with a week of traffic imported, serving in turn (admin
 # hot swap, alternating rounds) the reproduction's v1-features CAC (seed 1) and models/default (v3). Before each
 # v3 round an hour of events is posted (a pickup, a drop-off and a vacant vehicle per slot in 300 cells), so its
 # windows are read, not unknown. Each round: POST /v1/action evenly paced by `loadgen http-rate` at each rate,
