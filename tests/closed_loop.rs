@@ -26,12 +26,7 @@ async fn the_mixed_world_driven_through_a_real_server_scores_as_its_in_process_t
         c.stream_message_rate = 0;
     })
     .await;
-    let store = cac_serve::serve::store::Store::connect(&s.db_url)
-        .await
-        .unwrap();
-    cac_serve::serve::store::import::import_profile(&store, &data)
-        .await
-        .unwrap();
+    common::import_profile(&s, &data).await;
     let args = LoopArgs {
         data,
         world: root.path().join("synth/world.json"),

@@ -51,12 +51,7 @@ async fn one_event_stream_gives_the_same_live_features_to_trainer_mixed_world_an
         c.model = m;
     })
     .await;
-    let store = cac_serve::serve::store::Store::connect(&s.db_url)
-        .await
-        .unwrap();
-    cac_serve::serve::store::import::import_profile(&store, &data)
-        .await
-        .unwrap();
+    common::import_profile(&s, &data).await;
 
     // The state at the start of the server's current slot (so its whole hour of events lies within the
     // 65 minutes the server keeps, with a minute to spare); the stream shifted so that the data set's slot

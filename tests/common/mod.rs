@@ -190,6 +190,16 @@ pub async fn start_server(
     }
 }
 
+/// Imports the prepared data set `data`'s train profile into `s`'s store (what `cac-server import` does).
+pub async fn import_profile(s: &TestServer, data: &Path) {
+    let store = cac_serve::serve::store::Store::connect(&s.db_url)
+        .await
+        .unwrap();
+    cac_serve::serve::store::import::import_profile(&store, data)
+        .await
+        .unwrap();
+}
+
 /// (lat, lng) of the centre of cell (row, col) of [`tiny_city`].
 pub fn center(row: u32, col: u32) -> (f64, f64) {
     tiny_city().cell_center(cac_serve::city::Cell { row, col })

@@ -134,10 +134,11 @@ pub fn compare(args: &LoopArgs, rt: tokio::runtime::Handle) -> anyhow::Result<Lo
         let b = scored(&env, &starts, &mut twin, share, &seeds, &mut Unrecorded);
         in_process_secs += started.elapsed().as_secs_f64();
         let started = std::time::Instant::now();
-        let c = match &mut outcomes {
-            Some(sink) => scored(&env, &starts, &mut served, share, &seeds, sink),
-            None => scored(&env, &starts, &mut served, share, &seeds, &mut Unrecorded),
+        let sink: &mut dyn SeekSink = match &mut outcomes {
+            Some(reports) => reports,
+            None => &mut Unrecorded,
         };
+        let c = scored(&env, &starts, &mut served, share, &seeds, sink);
         served_secs += started.elapsed().as_secs_f64();
         let identical = (0..seeds.len())
             .filter(|&i| b.robotaxis[i] == c.robotaxis[i] && b.humans[i] == c.humans[i])

@@ -13,7 +13,6 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use arc_swap::ArcSwap;
-use chrono::Utc;
 use tokio::sync::{watch, Notify};
 
 use crate::features::bounds::TrafficBounds;
@@ -379,12 +378,6 @@ impl TrafficSnapshot {
             profile_only: true,
             ..self.view(now_ms)
         }
-    }
-}
-
-impl TrafficLookup for TrafficSnapshot {
-    fn traffic(&self, cell: Cell, t: TimeSlot) -> Option<Traffic> {
-        self.lookup(cell, t, Utc::now().timestamp_millis()).0
     }
 }
 
