@@ -55,6 +55,33 @@ async fn ingest(s: &common::TestServer, cells: &[(u32, u32)], at: chrono::DateTi
     .await;
 }
 
+/// Publishes `m/v2` and asks the admin API to deploy it with an off-policy report that does not bound it
+/// below the live model: refused (422), and the verdict is kept for the console.
+async fn refuse_by_the_gate(s: &common::TestServer) {
+    let publish = json!({ "name": "m", "version": "v2" });
+    assert_eq!(
+        common::admin_post(s, "/admin/v1/models/publish", &publish).await,
+        200
+    );
+    let estimate = json!({ "candidate": "m/v2", "by": [["DR", { "estimate": 10.5, "low": 8.5, "high": 12.5 }]] });
+    let report = json!({ "rows": [
+        { "log_seed": 0, "name": "m/v2", "estimates": estimate },
+        { "log_seed": 0, "name": "behaviour (the log's own mean)", "seek_minutes": 12.0, "seeks": 300 },
+    ] });
+    let status = reqwest::Client::new()
+        .put(format!(
+            "{}/admin/v1/deployments/m",
+            s.admin.as_ref().unwrap()
+        ))
+        .bearer_auth(common::ADMIN_TOKEN)
+        .json(&json!({ "version": "v2", "ope_report": report }))
+        .send()
+        .await
+        .unwrap()
+        .status();
+    assert_eq!(status.as_u16(), 422);
+}
+
 async fn active_version(s: &common::TestServer) -> String {
     let (_, list) = common::admin_get(s, "/admin/v1/models").await;
     let active = list["models"]
@@ -77,6 +104,7 @@ async fn the_console_draws_the_grid_switches_layers_rolls_back_and_needs_the_tok
         200
     );
     ingest(&s, &[(2, 2), (2, 3), (3, 4), (4, 5)], Utc::now()).await;
+    refuse_by_the_gate(&s).await;
 
     let c = browser(&d).await;
     c.goto(&format!("{admin}/admin/#token={}", common::ADMIN_TOKEN))
@@ -120,6 +148,21 @@ async fn the_console_draws_the_grid_switches_layers_rolls_back_and_needs_the_tok
     assert_eq!(origin[18], "rgb(26, 152, 80)", "live");
     assert_eq!(origin[40], "rgb(215, 48, 39)", "missing");
     screenshot(&c, "console-tiny.png").await;
+
+    // The off-policy gate's verdict on m/v2: the candidate's estimate beside the live model's, refused.
+    let gate = wait_for(
+        &c,
+        "[...document.querySelectorAll('#ope tbody tr[data-candidate=\"m/v2\"] td')].map(t => t.textContent)",
+        |v| v.as_array().is_some_and(|a| a.len() == 5),
+    )
+    .await;
+    assert_eq!(gate[1], "10.50", "the candidate's estimate");
+    assert_eq!(gate[2], "12.50", "its interval's upper end");
+    assert_eq!(gate[3], "12.00", "the live model's mean seek");
+    assert!(
+        gate[4].as_str().unwrap().starts_with("refused: "),
+        "{gate:?}"
+    );
 
     // The rollback button serves the previous model again, as the admin API reports.
     assert_eq!(active_version(&s).await, "v2");

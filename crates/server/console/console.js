@@ -225,6 +225,20 @@ function drawFleet(f) {
   }
 }
 
+// The off-policy gate's newest verdict on each candidate version (the fleet view's ope_verdicts).
+function drawOpe(f) {
+  const body = $("ope").querySelector("tbody");
+  body.replaceChildren();
+  const min = (v) => (v == null ? "-" : v.toFixed(2));
+  for (const v of f.ope_verdicts || []) {
+    const tr = el("tr", { "data-candidate": `${v.name}/${v.version}`, "data-passed": String(v.passed) });
+    for (const cell of [`${v.name}/${v.version} (${v.estimator}, ${v.logs} logs)`, min(v.candidate_estimate),
+      min(v.candidate_high), min(v.live_mean)]) tr.append(el("td", {}, cell));
+    tr.append(el("td", { title: v.reason }, v.passed ? "passed" : `refused: ${v.reason}`));
+    body.append(tr);
+  }
+}
+
 async function refreshMap() {
   lastMap = await api("GET", "/admin/v1/console/map" + mapQuery());
   drawMap(lastMap);
@@ -234,7 +248,11 @@ async function refreshSide() {
   const [models, stats] = await Promise.all([api("GET", "/admin/v1/console/models"), api("GET", "/admin/v1/console/stats")]);
   drawModels(models);
   drawStats(stats);
-  try { drawFleet(await api("GET", "/admin/v1/fleet")); } catch (e) { if (e instanceof Refused) throw e; }
+  try {
+    const fleet = await api("GET", "/admin/v1/fleet");
+    drawFleet(fleet);
+    drawOpe(fleet);
+  } catch (e) { if (e instanceof Refused) throw e; }
 }
 
 async function guarded(what) {

@@ -177,19 +177,24 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Some(Command::Deploy(args)) => {
+            let store = Store::connect(&args.database_url).await?;
             if let Some(path) = &args.require_ope {
                 let text = std::fs::read_to_string(path)
                     .with_context(|| format!("reading {}", path.display()))?;
                 let report: serde_json::Value = serde_json::from_str(&text)
                     .with_context(|| format!("parsing {}", path.display()))?;
-                let label = cac_core::checkpoint::label(&args.name, &args.version);
-                let verdicts =
-                    crate::control::ope_gate::check(&report, &label, &args.ope_estimator)
-                        .map_err(anyhow::Error::msg)?;
-                tracing::info!(candidate = %label, logs = verdicts.len(), estimator = %args.ope_estimator,
-                    "the off-policy gate passed");
+                let candidate = (args.name.as_str(), args.version.as_str());
+                let v = crate::control::ope_gate::gate(
+                    &store,
+                    &report,
+                    candidate,
+                    &args.ope_estimator,
+                    &args.by,
+                )
+                .await?;
+                tracing::info!(candidate = %format!("{}/{}", v.name, v.version), logs = v.logs,
+                    estimator = %v.estimator, "the off-policy gate passed");
             }
-            let store = Store::connect(&args.database_url).await?;
             let d = store
                 .deploy(&crate::store::fleet::Deployment {
                     name: args.name,

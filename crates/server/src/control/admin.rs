@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use tonic::Status;
 
 use crate::control::fleet::{Fleet, REPLICA_TIMEOUT};
-use crate::control::{clock, console};
+use crate::control::{clock, console, ope_gate};
 use crate::ops::auth::{Credential, Secret};
 use crate::ops::stats::StatsWindow;
 use crate::proto as pb;
@@ -21,6 +21,7 @@ use crate::serving::candidate::Role;
 use crate::serving::core::PolicyCore;
 use crate::serving::models::{AdminError, CandidateInfo, ModelInfo, ModelRegistry};
 use crate::store::fleet::{Deployment, PublishedInfo, ReplicaBeat};
+use crate::store::ope::OpeVerdict;
 use crate::transport::api::{self, ApiError, RouteTable};
 use crate::transport::grpc_metrics::GrpcMetricsLayer;
 
@@ -174,6 +175,15 @@ pub struct DeployBody {
     /// Who asks (recorded in the deployment row).
     #[serde(default)]
     pub by: Option<String>,
+    /// An off-policy report (`cac-train ope`'s `ope.json`): the deployment is made only when it bounds the
+    /// candidate (`canary_version` when given, else `version`) below the live model's mean seek on every
+    /// log, as `cac-server deploy --require-ope` does; the verdict is kept for the fleet view either way.
+    #[serde(default)]
+    #[schema(value_type = Option<Object>)]
+    pub ope_report: Option<serde_json::Value>,
+    /// The estimator the gate reads from `ope_report` (default `DR`).
+    #[serde(default)]
+    pub ope_estimator: Option<String>,
 }
 
 /// Sets what every replica serving model `name` serves; each follows within its poll interval (at once
@@ -183,7 +193,7 @@ pub struct DeployBody {
     (status = 200, body = Deployment), (status = 400, body = api::ErrorBody, description = "malformed JSON"),
     (status = 401, body = api::ErrorBody), (status = 404, body = api::ErrorBody, description = "the version is not published"),
     (status = 413, body = api::ErrorBody), (status = 415, body = api::ErrorBody, description = "not application/json"),
-    (status = 422, body = api::ErrorBody, description = "bad name")))]
+    (status = 422, body = api::ErrorBody, description = "bad name, or refused by the off-policy gate")))]
 pub async fn deploy(
     State(fleet): State<Arc<Fleet>>,
     Path(name): Path<String>,
@@ -198,13 +208,19 @@ pub async fn deploy(
         }
         .into());
     }
+    let by = b.by.unwrap_or_else(|| "admin".into());
+    if let Some(report) = &b.ope_report {
+        let candidate = b.canary_version.as_deref().unwrap_or(&b.version);
+        let estimator = b.ope_estimator.as_deref().unwrap_or("DR");
+        ope_gate::gate(fleet.store(), report, (&name, candidate), estimator, &by).await?;
+    }
     let d = Deployment {
         name,
         version: b.version,
         canary_version: b.canary_version,
         canary_share: share,
         revision: 0,
-        updated_by: b.by.unwrap_or_else(|| "admin".into()),
+        updated_by: by,
         updated_at_ms: chrono::Utc::now().timestamp_millis(),
     };
     Ok(Json(fleet.deploy(&d).await?))
@@ -218,6 +234,8 @@ pub struct FleetView {
     /// Every replica heard from within the last 30 s, by id.
     pub replicas: Vec<ReplicaBeat>,
     pub published: Vec<PublishedInfo>,
+    /// The off-policy gate's newest verdict on each version it checked, newest first.
+    pub ope_verdicts: Vec<OpeVerdict>,
 }
 
 /// Every live replica with its active version, deployment revision, readiness, snapshot age and last
@@ -234,6 +252,7 @@ pub async fn fleet_view(State(fleet): State<Arc<Fleet>>) -> Result<Json<FleetVie
         deployments: store.deployments().await.map_err(internal)?,
         replicas: store.replicas(since).await.map_err(internal)?,
         published: store.list_published().await.map_err(internal)?,
+        ope_verdicts: store.ope_verdicts().await.map_err(internal)?,
     }))
 }
 

@@ -7,6 +7,7 @@ pub mod decisions;
 pub mod events;
 pub mod fleet;
 pub mod import;
+pub mod ope;
 pub mod outcomes;
 mod queries;
 
