@@ -1,11 +1,17 @@
 //! The snapshot's hot refresh path against a real store: the profile-version check and the read of the live
-//! rows written since a moment (here, all 2,000 of them: the periodic full reload, the largest read); and the
+//! rows written since a moment (here, all 2,000 of them: the periodic full reload, the largest read); the read
+//! of an hour of live events (10,800: a pickup, a drop-off and a vacancy per slot in 300 cells, what
+//! `scripts/load/live-cost.sh` posts) and their merge into the snapshot's events, which a refresh does for the
+//! events of its overlap; and the
 //! decision log's append of one flush (1,400 rows: 100 ms at 14k decisions/s) through the log writer's
 //! [`Appender`] and through the pool's multi-row INSERT side by side. SQLite in a temporary file always;
 //! PostgreSQL too when `CAC_TEST_POSTGRES_URL` names one.
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion, Throughput};
 
+use cac_serve::live::EventKind;
+use cac_serve::serve::features::events::LiveEvents;
 use cac_serve::serve::store::decisions::{Appender, DecisionRow};
+use cac_serve::serve::store::events::EventRow;
 use cac_serve::serve::store::{LiveRow, Store};
 
 const FLUSH_ROWS: usize = 1_400;
@@ -71,10 +77,34 @@ fn rows() -> Vec<LiveRow> {
         .collect()
 }
 
+/// An hour of events in 300 cells (12 slots x 3 kinds), as `scripts/load/live-cost.sh` posts them.
+fn events() -> Vec<EventRow> {
+    let mut out = Vec::new();
+    for back in 0..12i64 {
+        for i in 0..300u32 {
+            for (k, kind) in EventKind::ALL.into_iter().enumerate() {
+                out.push(EventRow {
+                    kind,
+                    row: i / 50,
+                    col: i % 50,
+                    event_time_ms: 1_700_000_000_000 - back * 300_000,
+                    vehicle_id: format!("{}{i}", ["p", "d", "v"][k]),
+                    slot: 5_000_000 - back,
+                });
+            }
+        }
+    }
+    out
+}
+
 fn bench_store(c: &mut Criterion, name: &str, url: &str, rt: &tokio::runtime::Runtime) {
     let store = rt.block_on(async {
         let store = Store::connect(url).await.unwrap();
         store.upsert_live(&rows()).await.unwrap();
+        store
+            .insert_events(&events(), 1_700_000_000_000)
+            .await
+            .unwrap();
         store
     });
     let mut g = c.benchmark_group(format!("store_refresh/{name}"));
@@ -88,6 +118,28 @@ fn bench_store(c: &mut Criterion, name: &str, url: &str, rt: &tokio::runtime::Ru
                 .unwrap();
             assert!(live.len() >= ROWS as usize);
             live
+        })
+    });
+    g.throughput(Throughput::Elements(10_800));
+    g.bench_function("events_10800_read", |b| {
+        b.iter(|| {
+            let rows = rt
+                .block_on(store.load_events_received_since(i64::MIN))
+                .unwrap();
+            assert!(rows.len() >= 10_800);
+            rows
+        })
+    });
+    let rows = rt
+        .block_on(store.load_events_received_since(i64::MIN))
+        .unwrap();
+    let mut merged = LiveEvents::default();
+    merged.merge(&rows, 60_000);
+    g.bench_function("events_10800_merge_again", |b| {
+        b.iter(|| {
+            let mut e = merged.clone();
+            e.merge(&rows, 60_000);
+            e
         })
     });
     g.finish();

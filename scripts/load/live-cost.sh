@@ -6,7 +6,10 @@
 # windows are read, not unknown. Each round: POST /v1/action evenly paced by `loadgen http-rate` at each rate,
 # latency from the scheduled time, and the server's CPU per request from /proc (utime + stime).
 # Knobs: CAC_LIVE_COST_RATES ("2000 8000"), CAC_LIVE_COST_ROUNDS (3), CAC_LIVE_COST_SECONDS (8),
-# CAC_LIVE_COST_V1 (runs/repro/models/cac/seed-1), CAC_LIVE_COST_DIR (runs/live-cost). Loopback only.
+# CAC_LIVE_COST_V1 (runs/repro/models/cac/seed-1), CAC_LIVE_COST_DIR (runs/live-cost), CAC_LIVE_COST_SERVER
+# (another cac-server binary to measure, e.g. an older commit's release build), CAC_LIVE_COST_PERF (1: the
+# round after the others is sampled by `perf record -g` into DIR/perf-MODEL-RATE.data, for `perf report`; the
+# sampling itself costs the server CPU, so that round is left out of the table). Loopback only.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 source scripts/env.sh
@@ -34,7 +37,7 @@ export CAC_INGEST_TOKEN="cost-ingest-$(head -c 12 /dev/urandom | od -An -tx1 | t
 pick_port() { python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])'; }
 HTTP_PORT=$(pick_port) GRPC_PORT=$(pick_port) ADMIN_PORT=$(pick_port)
 HTTP="http://127.0.0.1:$HTTP_PORT" ADMIN="http://127.0.0.1:$ADMIN_PORT"
-timeout 1800 "$BIN/cac-server" --model "$OUT/models/v1/v1" --model-dir "$OUT/models" --database-url "$DB" \
+timeout 1800 "${CAC_LIVE_COST_SERVER:-$BIN/cac-server}" --model "$OUT/models/v1/v1" --model-dir "$OUT/models" --database-url "$DB" \
   --http-addr "127.0.0.1:$HTTP_PORT" --grpc-addr "127.0.0.1:$GRPC_PORT" --admin-addr "127.0.0.1:$ADMIN_PORT" \
   --no-snapshot-file > "$OUT/server.log" 2>&1 &
 SERVER=$!
@@ -75,17 +78,25 @@ PY
 RESULTS="$OUT/rounds.tsv"
 : > "$RESULTS"
 step "alternating rounds: ${RATES[*]} req/s, $ROUNDS rounds of ${SECS} s per model and rate"
-for round in $(seq "$ROUNDS"); do
+TOTAL=$ROUNDS
+[ "${CAC_LIVE_COST_PERF:-0}" = 1 ] && TOTAL=$((ROUNDS + 1))
+for round in $(seq "$TOTAL"); do
   # States at the current time, so that a v3 state's windows reach the events just posted.
   "$LOADGEN" bodies --model models/default --count 512 > "$OUT/bodies.jsonl"
   for model in v1 v3; do
     load_model "$model"
     [ "$model" = v3 ] && post_events
     for rate in "${RATES[@]}"; do
+      perf=""
+      if [ "${CAC_LIVE_COST_PERF:-0}" = 1 ] && [ "$round" -gt "$ROUNDS" ]; then
+        perf record -F 1999 -g -p "$PID" -o "$OUT/perf-$model-$rate.data" -- sleep "$SECS" 2> /dev/null &
+        perf=$!
+      fi
       before=$(cpu_ticks)
       line=$("$LOADGEN" http-rate --addr "127.0.0.1:$HTTP_PORT" --bodies "$OUT/bodies.jsonl" --rate "$rate" \
         --connections 64 --seconds "$SECS")
       after=$(cpu_ticks)
+      if [ -n "$perf" ]; then wait "$perf" || true; continue; fi
       printf '%s\t%s\t%s\t%s\t%s\n' "$model" "$rate" "$round" "$((after - before))" "$line" | tee -a "$RESULTS" >&2
     done
   done

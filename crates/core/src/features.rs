@@ -221,7 +221,7 @@ fn write_live(
         let Some(n) = city.offset(cell, dr, dc) else {
             continue;
         };
-        let w = live::windows(live, n, now);
+        let w = live.cell_windows(n, now);
         out[8 * PLANE + k] = w.pickups[0];
         out[9 * PLANE + k] = w.pickups[1];
         out[10 * PLANE + k] = w.dropoffs[0];

@@ -75,6 +75,12 @@ pub trait LiveLookup {
     /// The first absolute slot the feed covers for a state at `now` (a data set's feed of a day begins at its
     /// midnight); `None`: no feed at all (every window is unknown).
     fn feed_since(&self, now: i64) -> Option<i64>;
+    /// The windows of `cell` at `now`: [`windows`] over this lookup's counts. A lookup that keeps them
+    /// precomputed (the server's snapshot, per slot) may answer from its table, built with [`windows`], so
+    /// the values are the same bit for bit.
+    fn cell_windows(&self, cell: Cell, now: i64) -> CellWindows {
+        windows(self, cell, now)
+    }
 }
 
 /// No live feed: what a v1 / v2 builder and a server without ingestion see.

@@ -4,13 +4,21 @@
 //! has held since it last began, and only while events keep arriving: after a silence longer than the live age
 //! limit its windows read as unknown, and it begins again with the next event. "No events in a covered
 //! window" is then a quiet street, never a feed that is down.
+//!
+//! A request reads 25 cells' windows, 300 slot counts; they change only when events do, so the snapshot
+//! keeps them per slot ([`WindowTable`], built on the first request of a slot with `cac_core::live::windows`
+//! itself: the values are the ones computed, bit for bit).
 use std::hash::{Hash, Hasher};
+use std::sync::Arc;
 
-use rustc_hash::{FxHashMap as HashMap, FxHasher};
+use arc_swap::ArcSwapOption;
+use rustc_hash::{FxHashMap as HashMap, FxHashSet as HashSet, FxHasher};
 
 use crate::store::events::EventRow;
 use cac_core::city::Cell;
-use cac_core::live::{EventKind, LiveLookup, LiveTally, SlotCounts, MAX_WINDOW_SLOTS};
+use cac_core::live::{
+    self, CellWindows, EventKind, LiveLookup, LiveTally, SlotCounts, MAX_WINDOW_SLOTS,
+};
 
 /// How long the store keeps an event: the longest window and the slot in progress.
 pub const EVENT_RETENTION: std::time::Duration =
@@ -19,6 +27,38 @@ pub const EVENT_RETENTION: std::time::Duration =
 /// A cell as the tally keys it here: by row and column (the snapshot serves whichever model's city).
 fn cell_key(row: u32, col: u32) -> u32 {
     (row << 16) | (col & 0xffff)
+}
+
+fn cell_of_key(key: u32) -> Cell {
+    Cell {
+        row: key >> 16,
+        col: key & 0xffff,
+    }
+}
+
+/// The windows at absolute slot `now`, with the feed covering from `since`, of every cell that has events
+/// they reach; any other cell's windows are all zero (covered, quiet).
+#[derive(Debug)]
+pub struct WindowTable {
+    now: i64,
+    since: i64,
+    cells: HashMap<u32, CellWindows>,
+}
+
+/// The snapshot's newest [`WindowTable`]. Events are immutable once a snapshot holds them (a refresh that
+/// merges new ones makes a new [`LiveEvents`]), so a clone starts empty.
+#[derive(Debug, Default)]
+struct WindowCache(ArcSwapOption<WindowTable>);
+
+impl Clone for WindowCache {
+    fn clone(&self) -> Self {
+        WindowCache::default()
+    }
+}
+
+/// A hash of an event's store key (kind, cell, event time, vehicle): the store holds one row per key.
+pub fn store_key(r: &EventRow) -> u64 {
+    hash_of((r.kind.name(), r.row, r.col, r.event_time_ms, &r.vehicle_id))
 }
 
 fn hash_of(v: impl Hash) -> u64 {
@@ -35,6 +75,7 @@ pub struct LiveEvents {
     newest_slot: Option<i64>,
     /// Write time of the newest event merged (the server clock).
     last_received_ms: Option<i64>,
+    windows: WindowCache,
 }
 
 impl LiveEvents {
@@ -66,8 +107,7 @@ impl LiveEvents {
                         .vacant(hash_of(&r.vehicle_id), cell, r.slot, r.event_time_ms)
                 }
                 kind => {
-                    let key = hash_of((kind.name(), r.row, r.col, r.event_time_ms, &r.vehicle_id));
-                    if self.seen.insert(key, r.slot).is_some() {
+                    if self.seen.insert(store_key(r), r.slot).is_some() {
                         continue;
                     }
                     if kind == EventKind::Pickup {
@@ -79,6 +119,35 @@ impl LiveEvents {
             }
         }
         self.expire();
+        self.windows = WindowCache::default();
+    }
+
+    /// The windows at `now` of a feed covering from `since`: the kept table when it is for them, else a new
+    /// one (kept for the next request).
+    fn table(&self, now: i64, since: i64) -> Arc<WindowTable> {
+        if let Some(t) = self.windows.0.load_full() {
+            if t.now == now && t.since == since {
+                return t;
+            }
+        }
+        let counts = Counts {
+            events: self,
+            feed_since: Some(since),
+        };
+        let reached = |slot: i64| slot >= since.max(now - MAX_WINDOW_SLOTS) && slot < now;
+        let keys: HashSet<u32> = self
+            .tally
+            .entries()
+            .filter(|&((_, slot), _)| reached(slot))
+            .map(|((key, _), _)| key)
+            .collect();
+        let cells = keys
+            .into_iter()
+            .map(|key| (key, live::windows(&counts, cell_of_key(key), now)))
+            .collect();
+        let t = Arc::new(WindowTable { now, since, cells });
+        self.windows.0.store(Some(t.clone()));
+        t
     }
 
     /// Drops the slots no window of a state at the newest event's slot reaches.
@@ -101,6 +170,7 @@ impl LiveEvents {
         EventsView {
             events: self,
             feed_since: if live { self.tally.feed_start() } else { None },
+            table: Default::default(),
         }
     }
 
@@ -114,13 +184,44 @@ impl LiveEvents {
     }
 }
 
-/// One request's reading of [`LiveEvents`].
+/// One request's reading of [`LiveEvents`]: its windows come from the kept table (fetched once).
 pub struct EventsView<'a> {
+    events: &'a LiveEvents,
+    feed_since: Option<i64>,
+    table: std::cell::OnceCell<Arc<WindowTable>>,
+}
+
+impl LiveLookup for EventsView<'_> {
+    fn counts(&self, cell: Cell, slot: i64) -> SlotCounts {
+        self.events.tally.get(cell_key(cell.row, cell.col), slot)
+    }
+    fn feed_since(&self, _: i64) -> Option<i64> {
+        self.feed_since
+    }
+    fn cell_windows(&self, cell: Cell, now: i64) -> CellWindows {
+        let Some(since) = self.feed_since else {
+            return CellWindows::default();
+        };
+        let kept = self.table.get_or_init(|| self.events.table(now, since));
+        let other;
+        let table = if kept.now == now && kept.since == since {
+            kept
+        } else {
+            other = self.events.table(now, since);
+            &other
+        };
+        let key = cell_key(cell.row, cell.col);
+        table.cells.get(&key).copied().unwrap_or_default()
+    }
+}
+
+/// The same reading, its windows computed from the slot counts (what a table is built with).
+struct Counts<'a> {
     events: &'a LiveEvents,
     feed_since: Option<i64>,
 }
 
-impl LiveLookup for EventsView<'_> {
+impl LiveLookup for Counts<'_> {
     fn counts(&self, cell: Cell, slot: i64) -> SlotCounts {
         self.events.tally.get(cell_key(cell.row, cell.col), slot)
     }
@@ -132,6 +233,67 @@ impl LiveLookup for EventsView<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Events in three cells over 14 slots, a few per slot, with vacancies.
+    fn busy_feed() -> LiveEvents {
+        let mut rows = Vec::new();
+        for slot in 100..114i64 {
+            for (i, (row, col)) in [(1u32, 2u32), (1, 3), (4, 0)].into_iter().enumerate() {
+                for k in 0..(slot % 3 + i as i64) {
+                    let kind =
+                        [EventKind::Pickup, EventKind::Dropoff, EventKind::Vacant][k as usize % 3];
+                    let ms = slot * 300_000 + k;
+                    let r = EventRow {
+                        kind,
+                        row,
+                        col,
+                        event_time_ms: ms,
+                        vehicle_id: format!("v{k}"),
+                        slot,
+                    };
+                    rows.push((r, 1_000 + slot));
+                }
+            }
+        }
+        let mut e = LiveEvents::default();
+        e.merge(&rows, 60_000);
+        e
+    }
+
+    #[test]
+    fn the_kept_windows_equal_the_computed_ones_at_any_slot() {
+        let e = busy_feed();
+        let cells = [(1, 2), (1, 3), (4, 0), (0, 0), (7, 9)].map(|(row, col)| Cell { row, col });
+        for now in [100, 101, 105, 112, 113, 114, 120, 130] {
+            let view = e.view(2_000, 60_000);
+            let counts = Counts {
+                events: &e,
+                feed_since: view.feed_since(now),
+            };
+            for &cell in &cells {
+                assert_eq!(
+                    view.cell_windows(cell, now),
+                    live::windows(&counts, cell, now),
+                    "{cell:?} at {now}"
+                );
+            }
+        }
+        // A feed gone silent has no windows, kept or not.
+        let down = e.view(1_000_000, 60_000);
+        assert_eq!(down.cell_windows(cells[0], 110), CellWindows::default());
+        // A view reading two slots (a request never does) still gets each slot's own windows.
+        let view = e.view(2_000, 60_000);
+        let counts = Counts {
+            events: &e,
+            feed_since: view.feed_since(0),
+        };
+        for now in [110, 111, 110] {
+            assert_eq!(
+                view.cell_windows(cells[1], now),
+                live::windows(&counts, cells[1], now)
+            );
+        }
+    }
 
     fn event(kind: EventKind, slot: i64, ms: i64, vehicle: &str) -> EventRow {
         EventRow {

@@ -16,7 +16,7 @@ use arc_swap::ArcSwap;
 use tokio::sync::{watch, Notify};
 
 use crate::features::bounds::TrafficBounds;
-use crate::features::events::{EventsView, LiveEvents, EVENT_RETENTION};
+use crate::features::events::{store_key, EventsView, LiveEvents, EVENT_RETENTION};
 use crate::features::persist::Kept;
 use crate::features::static_rows::StaticRows;
 use crate::ops::clock::Clock;
@@ -438,7 +438,8 @@ impl TrafficLookup for SnapshotView<'_> {
 }
 
 /// Re-read this much of the live table's write history on every refresh, so rows committed slightly out of
-/// order (or by a server whose clock lags) are not missed.
+/// order (or by a server whose clock lags) are not missed. The events table is re-read only when the store
+/// holds a row of that stretch the snapshot has not merged (a count says so: [`FeedCursor::recent_events`]).
 const OVERLAP_MS: i64 = 30_000;
 /// Every this many refreshes the live table is read in full (heals anything the overlap missed).
 const FULL_RELOAD_EVERY: u64 = 300;
@@ -454,6 +455,13 @@ struct FeedCursor {
     received_ms: Option<i64>,
     /// The same for the live events.
     events_received_ms: Option<i64>,
+    /// The store key ([`crate::features::events::store_key`]) and write time of every event merged that was
+    /// written within [`OVERLAP_MS`] of the newest: when the store counts as many rows in that stretch, none
+    /// arrived late and the refresh reads only newer ones (an hour of events takes ~40 ms to read again on
+    /// SQLite, the count well under one; BENCHMARKS.md).
+    recent_events: HashMap<u64, i64>,
+    /// Event rows read from the store, all refreshes together.
+    event_rows_read: u64,
     refreshes: u64,
 }
 
@@ -675,10 +683,30 @@ impl TrafficFeed {
             self.store.expire_events(oldest).await?;
         }
         let since = match cursor.events_received_ms {
-            Some(r) if cursor.refreshes % FULL_RELOAD_EVERY != 0 => r - OVERLAP_MS,
-            _ => i64::MIN,
+            Some(r) if cursor.refreshes % FULL_RELOAD_EVERY != 0 => {
+                let from = r - OVERLAP_MS;
+                cursor.recent_events.retain(|_, received| *received >= from);
+                let held = cursor.recent_events.len() as u64;
+                let stored = self.store.count_events_received_between(from, r).await?;
+                // Every held row lies in `from ..= r`; a different count means one came late (or was
+                // deleted): read the whole stretch again, as a refresh without the count would.
+                if stored == held {
+                    r + 1
+                } else {
+                    from
+                }
+            }
+            _ => {
+                cursor.recent_events.clear();
+                i64::MIN
+            }
         };
         let mut rows = self.store.load_events_received_since(since).await?;
+        cursor.event_rows_read += rows.len() as u64;
+        metrics::event_rows_read(rows.len());
+        cursor
+            .recent_events
+            .extend(rows.iter().map(|(r, received)| (store_key(r), *received)));
         // In write order: a gap longer than the live age limit between two writes restarts the feed.
         rows.sort_by_key(|(_, received)| *received);
         cursor.events_received_ms = advance(
@@ -739,6 +767,58 @@ fn advance(cursor: Option<i64>, newest: Option<i64>) -> Option<i64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[tokio::test]
+    async fn a_refresh_reads_the_events_overlap_again_only_when_a_row_came_late() {
+        use crate::store::events::EventRow;
+        use cac_core::live::EventKind;
+        let dir = tempfile::tempdir().unwrap();
+        let url = format!("sqlite://{}", dir.path().join("feed.sqlite").display());
+        let store = Store::connect(&url).await.unwrap();
+        let clock = Clock::wall();
+        let now = clock.now_ms();
+        let event = |col: u32, ms: i64| EventRow {
+            kind: EventKind::Pickup,
+            row: 1,
+            col,
+            event_time_ms: ms,
+            vehicle_id: String::new(),
+            slot: ms / 300_000,
+        };
+        let first: Vec<EventRow> = (0..20).map(|c| event(c, now - 60_000)).collect();
+        store.insert_events(&first, now).await.unwrap();
+        let feed = TrafficFeed::start(store.clone(), Duration::from_secs(900), None, clock)
+            .await
+            .unwrap();
+        let read = || async { feed.cursor.lock().await.event_rows_read };
+        assert_eq!(read().await, 20);
+        assert_eq!(feed.snapshot().events_len(), 20);
+        feed.refresh().await.unwrap();
+        feed.refresh().await.unwrap();
+        assert_eq!(
+            read().await,
+            20,
+            "nothing new, nothing late: nothing read again"
+        );
+        store
+            .insert_events(&[event(30, now - 30_000)], now + 5)
+            .await
+            .unwrap();
+        feed.refresh().await.unwrap();
+        assert_eq!(read().await, 21, "a newer row alone");
+        // A row written earlier than the newest merged one (a replica whose clock lags): the count finds it
+        // and the overlap is read again.
+        store
+            .insert_events(&[event(31, now - 30_000)], now - 10_000)
+            .await
+            .unwrap();
+        feed.refresh().await.unwrap();
+        assert_eq!(read().await, 21 + 22, "the whole overlap, once");
+        assert_eq!(feed.snapshot().events_len(), 22);
+        feed.refresh().await.unwrap();
+        assert_eq!(read().await, 43);
+        store.close().await;
+    }
 
     fn live(row: u32, t_ms: i64, demand: f32) -> LiveRow {
         LiveRow {

@@ -220,6 +220,12 @@ pub fn snapshot_refreshed(profile_entries: usize, live_entries: usize) {
         .set(chrono::Utc::now().timestamp() as f64);
 }
 
+/// Live event rows a snapshot refresh read from the store (new ones, and an overlap read again when a row
+/// came late).
+pub fn event_rows_read(n: usize) {
+    counter!("cac_traffic_snapshot_event_rows_read_total").increment(n as u64);
+}
+
 /// Live rows older than the retention, deleted from the store.
 pub fn live_rows_expired(n: u64) {
     counter!("cac_traffic_live_expired_total").increment(n);

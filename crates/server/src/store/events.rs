@@ -128,6 +128,33 @@ impl Store {
         Ok(out)
     }
 
+    /// How many events were written at `from_ms ..= to_ms`: what a refresh compares with what it holds of
+    /// that stretch before it reads it again (an index range count, far cheaper than the rows).
+    pub async fn count_events_received_between(
+        &self,
+        from_ms: i64,
+        to_ms: i64,
+    ) -> Result<u64, StoreError> {
+        const COUNT: &str = "SELECT COUNT(*) FROM live_events WHERE received_ms >= ";
+        let n: i64 = match self {
+            Store::Postgres(p) => {
+                sqlx::query_scalar(&format!("{COUNT}$1 AND received_ms <= $2"))
+                    .bind(from_ms)
+                    .bind(to_ms)
+                    .fetch_one(p)
+                    .await?
+            }
+            Store::Sqlite(p) => {
+                sqlx::query_scalar(&format!("{COUNT}? AND received_ms <= ?"))
+                    .bind(from_ms)
+                    .bind(to_ms)
+                    .fetch_one(p)
+                    .await?
+            }
+        };
+        Ok(n as u64)
+    }
+
     /// Deletes events older than `before_ms`; returns how many.
     pub async fn expire_events(&self, before_ms: i64) -> Result<u64, StoreError> {
         self.delete_before("live_events", "event_time_ms", before_ms)
