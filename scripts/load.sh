@@ -19,7 +19,8 @@
 # CAC_LOAD_SERVER (another cac-server binary to measure, e.g. an older commit's release build for an A/B run:
 # the clients, data and flags stay this tree's), CAC_LOAD_SERVER_ARGS (extra server flags, e.g.
 # "--no-decision-log"), CAC_LOAD_DATABASE_URL (a PostgreSQL URL to serve from instead of the fresh SQLite file:
-# the traffic is imported into it; its decision log grows from run to run).
+# the traffic is imported into it; its decision log grows from run to run), CAC_LOAD_PERF (1: one more wrk run of
+# each endpoint under `perf record` into DIR/perf-{healthz,action}.data).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
@@ -80,6 +81,10 @@ SUMMARY="$OUT/summary.md"
 median() { printf '%s\n' "$@" | sort -n | awk '{ v[NR] = $1 } END { print v[int((NR + 1) / 2)] }'; }
 field() { sed -n "s/.* $1=\([0-9.]*\).*/\1/p" <<< "$2"; }
 ms() { awk -v u="$1" 'BEGIN { printf "%.3f", u / 1000 }'; }
+decisions_log() { # the decision log's counters so far: what it wrote and what it dropped
+  curl -sf "$HTTP/metrics" | awk '/^cac_decisions_logged_total/ { l = $2 } /^cac_decisions_dropped_total/ { d = $2 }
+    END { printf "decision log so far: %d rows written, %d dropped\n", l, d }'
+}
 PEAK=0
 wrk_run() { # endpoint connections [bodies]
   local url=$HTTP$1 args=()
@@ -111,6 +116,25 @@ for c in "${CONCURRENCY[@]}"; do
 done
 echo -e "\n/v1/action as a ratio of /healthz, median over $ROUNDS alternating rounds:" | tee -a "$SUMMARY"
 printf -- '- %s\n' "${RATIOS[@]}" | tee -a "$SUMMARY"
+decisions_log | tee -a "$SUMMARY"
+if [ "${CAC_LOAD_PERF:-0}" = 1 ]; then
+  # One more wrk run of each endpoint at the first concurrency, the server sampled by perf (call graphs from
+  # DWARF, so Rust frames without frame pointers unwind) and its CPU per request read from /proc: where the
+  # microseconds of a request go (BENCHMARKS.md, "Where the time goes"). Not part of the table above.
+  for ep in healthz action; do
+    path=/healthz bodies=""
+    [ "$ep" = action ] && path=/v1/action bodies="$OUT/bodies.jsonl"
+    perf record -F 999 --call-graph dwarf,16384 -p "$PID" -o "$OUT/perf-$ep.data" -- sleep "$SECS" 2> /dev/null &
+    recorder=$!
+    before=$(awk '{ print $14 + $15 }' "/proc/$PID/stat")
+    line=$(wrk_run "$path" "${CONCURRENCY[0]}" "$bodies")
+    after=$(awk '{ print $14 + $15 }' "/proc/$PID/stat")
+    wait "$recorder" || true
+    awk -v t=$((after - before)) -v hz="$(getconf CLK_TCK)" -v rps="$(field rps "$line")" -v s="$SECS" -v ep="$ep" \
+      'BEGIN { printf "perf round %s: %.0f req/s, server %.1f us of CPU per request (sampled)\n", ep, rps, t / hz * 1e6 / (rps * s) }' \
+      | tee -a "$SUMMARY"
+  done
+fi
 
 HALF=$(awk -v p="$PEAK" 'BEGIN { printf "%d", p / 2 }')
 step "oha: /v1/action at a fixed $HALF req/s (half of the peak $PEAK), 64 connections, ${SECS} s"
@@ -151,6 +175,7 @@ done
   echo "Paced p99 at half of peak, median over $ROUNDS rounds: /v1/action $(median "${P99S[@]}") ms (rounds: ${P99S[*]});" \
     "GET /healthz at the same rate $(median "${HELLO_P99S[@]}") ms (rounds: ${HELLO_P99S[*]})"
   echo "Core time the machine withheld just before each round (% in stalls > 1 ms): ${LOST[*]}"
+  decisions_log
 } | tee -a "$SUMMARY"
 fi
 

@@ -477,3 +477,69 @@ async fn fleet_aware_serving_steers_a_second_vehicle_off_the_first_one_s_move() 
     // Anonymous requests are neither discounted by the fleet's claims nor counted in them.
     assert_eq!(ask(None).await, anonymous);
 }
+
+/// The forward memo answers a repeated state (the vehicles of one cell in one slot) without the pass, with
+/// the distribution the pass gives: a server without it answers every cell the same, bit for bit, and a
+/// swap's new model is not answered from the old one's entries.
+#[tokio::test]
+async fn a_repeated_state_is_answered_from_the_memo_as_the_pass_answers_it() {
+    let with = start().await;
+    let without = common::start_server(|_, c| c.forward_memo_entries = 0).await;
+    let client = reqwest::Client::new();
+    let probs = |base: String, row: u32, col: u32| {
+        let client = client.clone();
+        async move {
+            let body = json!({ "lat": 22.5 + (row as f64 + 0.5) * 0.009, "lng": 114.0 + (col as f64 + 0.5) * 0.0097,
+                "timestamp": "2016-07-04T08:00:00+08:00" });
+            let d: Value = client
+                .post(format!("{base}/v1/action"))
+                .json(&body)
+                .send()
+                .await
+                .unwrap()
+                .json()
+                .await
+                .unwrap();
+            d["actions"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|a| a["prob"].as_f64().unwrap())
+                .collect::<Vec<_>>()
+        }
+    };
+    let hits = || {
+        common::metric_sum(
+            &with.http,
+            "cac_inference_forward_memo_total{result=\"hit\"}",
+        )
+    };
+    let before = hits().await;
+    for (row, col) in [(2, 1), (4, 5), (0, 7)] {
+        let first = probs(with.http.clone(), row, col).await;
+        assert_eq!(probs(with.http.clone(), row, col).await, first);
+        assert_eq!(
+            probs(without.http.clone(), row, col).await,
+            first,
+            "cell ({row}, {col})"
+        );
+    }
+    assert!(hits().await >= before + 3.0, "every repeat is a hit");
+    for s in [&with, &without] {
+        common::write_random_actor(&s.models(), "m", "v2", 99);
+    }
+    let load = json!({ "name": "m", "version": "v2" });
+    assert_eq!(
+        common::admin_post(&with, "/admin/v1/models/load", &load).await,
+        200
+    );
+    assert_eq!(
+        common::admin_post(&without, "/admin/v1/models/load", &load).await,
+        200
+    );
+    let (a, b) = (
+        probs(with.http.clone(), 2, 1).await,
+        probs(without.http.clone(), 2, 1).await,
+    );
+    assert_eq!(a, b, "the new model's own answer, not the old one's entry");
+}

@@ -66,6 +66,11 @@ pub struct ServeConfig {
     /// which serves more states per second at saturation.
     #[arg(long, env = "CAC_INLINE_STATES", default_value_t = 8)]
     pub inline_states: usize,
+    /// One-state forward passes remembered by their exact input (model, feature bits, mask): the vehicles of
+    /// one cell asking in one slot send the same row, and a hit answers it without the pass, bit for bit as
+    /// the pass would (`serving/memo.rs`). 0 turns it off. About 1.4 KB an entry for a v3 model.
+    #[arg(long, env = "CAC_FORWARD_MEMO_ENTRIES", default_value_t = 8192)]
+    pub forward_memo_entries: usize,
     /// States admitted and not yet answered (inline or queued) beyond which requests are refused at once
     /// with 429 / RESOURCE_EXHAUSTED: the admission limit in front of every inference path.
     #[arg(long, env = "CAC_MAX_IN_FLIGHT_STATES", default_value_t = 1024)]
@@ -129,6 +134,10 @@ pub struct ServeConfig {
     /// `cac_decisions_dropped_total`), never waited for.
     #[arg(long, env = "CAC_DECISION_BUFFER", default_value_t = 65_536)]
     pub decision_buffer: usize,
+    /// How often the decision log's writer appends what has queued, in milliseconds: shorter appends take
+    /// a core for less time at once (the paced tail), longer ones cost less per row.
+    #[arg(long, env = "CAC_DECISION_LOG_FLUSH_MS", default_value_t = 10)]
+    pub decision_log_flush_ms: u64,
     /// Decisions older than this are deleted from the log.
     #[arg(long, env = "CAC_DECISION_RETENTION_HOURS", default_value_t = 168)]
     pub decision_retention_hours: u64,
@@ -179,6 +188,7 @@ impl Default for ServeConfig {
             max_wait_us: 0,
             queue_capacity: 4096,
             inline_states: 8,
+            forward_memo_entries: 8192,
             max_in_flight_states: 1024,
             request_timeout_ms: 2000,
             torch_threads: 1,
@@ -198,6 +208,7 @@ impl Default for ServeConfig {
             replica_id: None,
             fleet_poll_ms: 2000,
             no_decision_log: false,
+            decision_log_flush_ms: 10,
             decision_buffer: 65_536,
             decision_retention_hours: 168,
             header_timeout_secs: 10,

@@ -93,6 +93,7 @@ impl Server {
             torch_threads: config.torch_threads,
             inline_states: config.inline_states,
             max_in_flight_states: config.max_in_flight_states,
+            forward_memo_entries: config.forward_memo_entries,
         });
         let models = ModelRegistry::start(
             config.model.clone(),
@@ -117,10 +118,10 @@ impl Server {
             None
         } else {
             let retention = Duration::from_secs(config.decision_retention_hours * 3600);
+            let flush = Duration::from_millis(config.decision_log_flush_ms.max(1));
             let (log, task) = DecisionLog::start(
                 store.clone(),
-                config.decision_buffer,
-                retention,
+                (config.decision_buffer, retention, flush),
                 stop_rx.clone(),
                 feed.clock().clone(),
             );

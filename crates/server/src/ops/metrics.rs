@@ -226,6 +226,12 @@ pub fn event_rows_read(n: usize) {
     counter!("cac_traffic_snapshot_event_rows_read_total").increment(n as u64);
 }
 
+/// A one-state forward pass answered from the memo (`hit`) or run.
+pub fn forward_memo(hit: bool) {
+    counter!("cac_inference_forward_memo_total", "result" => if hit { "hit" } else { "miss" })
+        .increment(1);
+}
+
 /// Live rows older than the retention, deleted from the store.
 pub fn live_rows_expired(n: u64) {
     counter!("cac_traffic_live_expired_total").increment(n);

@@ -17,10 +17,12 @@ use crate::store::Store;
 
 /// Most rows one append writes.
 const BATCH: usize = 4096;
-/// How often the writer takes what has queued. The request path never wakes it (a woken writer per
-/// decision cost a cross-thread wake-up per request, and small appends cost more per row than large ones):
-/// it sleeps, then drains the queue into appends of up to [`BATCH`] rows.
-const FLUSH_EVERY: Duration = Duration::from_millis(100);
+/// How often the writer takes what has queued, by default (`--decision-log-flush-ms`). The request path never
+/// wakes it (a woken writer per decision cost a cross-thread wake-up per request, and small appends cost
+/// more per row than large ones): it sleeps, then drains the queue into appends of up to [`BATCH`] rows.
+/// Short, so that each append is short: a 100 ms flush (1,500 rows at 15k decisions/s) took a core for
+/// milliseconds at a time, and the requests behind it made the paced tail (BENCHMARKS.md, "Decision log").
+pub const FLUSH_EVERY: Duration = Duration::from_millis(10);
 /// How often rows past the retention are deleted.
 const EXPIRE_EVERY: Duration = Duration::from_secs(60);
 /// The writer thread's nice value (Linux: per thread). 10 weighs it at ~1/9 of a request worker when all
@@ -42,8 +44,7 @@ impl DecisionLog {
     /// returned ends when the thread has.
     pub fn start(
         store: Store,
-        capacity: usize,
-        retention: Duration,
+        (capacity, retention, flush_every): (usize, Duration, Duration),
         stop: watch::Receiver<bool>,
         clock: Clock,
     ) -> (DecisionLog, tokio::task::JoinHandle<()>) {
@@ -54,7 +55,7 @@ impl DecisionLog {
             .name(WRITER_THREAD.into())
             .spawn(move || {
                 lower_priority();
-                write_batches(store, rx, retention, stop, rt, clock);
+                write_batches(store, rx, (retention, flush_every), stop, rt, clock);
                 let _ = done.send(());
             })
             .expect("cannot start the decision log's writer thread");
@@ -94,7 +95,7 @@ fn lower_priority() {
 fn write_batches(
     store: Store,
     mut rx: mpsc::Receiver<DecisionRow>,
-    retention: Duration,
+    (retention, flush_every): (Duration, Duration),
     stop: watch::Receiver<bool>,
     rt: tokio::runtime::Handle,
     clock: Clock,
@@ -131,7 +132,7 @@ fn write_batches(
         if !drain(&mut appender, &mut rx, &mut batch) {
             return; // every sender is gone and the queue is empty
         }
-        std::thread::sleep(FLUSH_EVERY);
+        std::thread::sleep(flush_every);
     }
 }
 
@@ -368,8 +369,7 @@ mod tests {
         let (stop, stop_rx) = watch::channel(false);
         let (log, task) = DecisionLog::start(
             store.clone(),
-            10_000,
-            Duration::from_secs(3600),
+            (10_000, Duration::from_secs(3600), FLUSH_EVERY),
             stop_rx,
             Clock::wall(),
         );

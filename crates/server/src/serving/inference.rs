@@ -17,6 +17,7 @@ use std::time::{Duration, Instant};
 use tokio::sync::{oneshot, Semaphore};
 
 use crate::ops::metrics;
+use crate::serving::memo::ForwardMemo;
 use cac_core::action::NUM_ACTIONS;
 use cac_core::city::City;
 use cac_core::features::Schema;
@@ -38,6 +39,8 @@ pub struct BatchConfig {
     /// States admitted and not yet answered, inline or queued, beyond which a request is refused at once
     /// (429): the one admission limit in front of both paths.
     pub max_in_flight_states: usize,
+    /// One-state inline passes remembered by their exact input ([`ForwardMemo`]; 0: none).
+    pub forward_memo_entries: usize,
 }
 
 impl Default for BatchConfig {
@@ -49,6 +52,7 @@ impl Default for BatchConfig {
             torch_threads: 1,
             inline_states: 8,
             max_in_flight_states: 1024,
+            forward_memo_entries: 8192,
         }
     }
 }
@@ -192,6 +196,7 @@ pub struct InferenceHandle {
     /// False once the inference thread has exited (readiness reports it).
     alive: Arc<AtomicBool>,
     faults: Arc<Faults>,
+    memo: Arc<ForwardMemo>,
 }
 
 /// Clears `alive` when the inference thread ends, however it ends.
@@ -213,6 +218,7 @@ impl InferenceHandle {
         let admission = Arc::new(Semaphore::new(config.max_in_flight_states.max(1)));
         let alive = Arc::new(AtomicBool::new(true));
         let faults = Arc::new(Faults::default());
+        let memo = Arc::new(ForwardMemo::new(config.forward_memo_entries));
         let (taken, guard, thread_faults) =
             (queued.clone(), AliveGuard(alive.clone()), faults.clone());
         thread::Builder::new()
@@ -230,6 +236,7 @@ impl InferenceHandle {
             admission,
             alive,
             faults,
+            memo,
         }
     }
 
@@ -310,6 +317,19 @@ impl InferenceHandle {
             || states.iter().any(|s| s.0.generation != model.generation)
         {
             return None;
+        }
+        if let [(_, features, mask)] = states {
+            // One state (the common request): by its exact input, from the memo or the pass.
+            let started = Instant::now();
+            self.faults.maybe_panic();
+            let probs = self
+                .memo
+                .get_or_compute(model.generation, features, mask.as_ref(), || {
+                    let p = host.distribution_raw(features, mask.as_ref().map(|m| &m[..]));
+                    p[..].try_into().expect("one row of NUM_ACTIONS")
+                });
+            metrics::inference_batch(1, started.elapsed());
+            return Some(Inferred::rows(&probs, &model.label(), model.generation).collect());
         }
         let masked = states.iter().all(|s| s.2.is_some());
         let mut feats = Vec::with_capacity(states.len() * model.schema.len());

@@ -7,5 +7,6 @@ pub mod error;
 pub mod fleet_claims;
 pub mod inference;
 pub mod ingest;
+pub mod memo;
 pub mod models;
 pub mod outcomes;
