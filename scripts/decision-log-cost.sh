@@ -7,7 +7,8 @@
 # come from the server's own counter (`cac_decisions_logged_total`). PostgreSQL runs when CAC_COST_POSTGRES_URL
 # (or CAC_TEST_POSTGRES_URL) names one; its backend's CPU is not the server's and is not counted.
 # Knobs: CAC_COST_RATE (7000 req/s), CAC_COST_SECONDS (8), CAC_COST_PAIRS (3), CAC_COST_PORT (19080),
-# CAC_COST_DIR (runs/decision-log), CAC_COST_SERVER (another cac-server binary, e.g. an older build).
+# CAC_COST_DIR (runs/decision-log), CAC_COST_SERVER (another cac-server binary, e.g. an older build),
+# CAC_COST_SERVER_ARGS (extra server flags, e.g. "--decision-log-flush-ms 100").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
@@ -46,7 +47,7 @@ measure() { # STORE_NAME DATABASE_URL on|off
   local flags=()
   [ "$3" = off ] && flags=(--no-decision-log)
   timeout 600 "$SERVER_BIN" --model models/default --database-url "$2" --http-addr "127.0.0.1:$PORT" \
-    --grpc-addr "127.0.0.1:$((PORT + 1))" --admin-addr "127.0.0.1:$((PORT + 2))" "${flags[@]}" \
+    --grpc-addr "127.0.0.1:$((PORT + 1))" --admin-addr "127.0.0.1:$((PORT + 2))" "${flags[@]}" ${CAC_COST_SERVER_ARGS:-} \
     > "$OUT/server.log" 2>&1 &
   local server=$!
   trap 'kill '"$server"' 2>/dev/null || true' EXIT

@@ -11,19 +11,6 @@ use std::time::{Duration, Instant};
 
 use serde_json::{json, Value};
 
-fn copy_tree(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let e = e.unwrap();
-        let target = to.join(e.file_name());
-        if e.file_type().unwrap().is_dir() {
-            copy_tree(&e.path(), &target);
-        } else {
-            std::fs::copy(e.path(), &target).unwrap();
-        }
-    }
-}
-
 /// Checkpoints `m/v1`, `m/v2` and `m/v3` (three different networks) in one folder that replicas copy, so
 /// every replica has byte-identical versions.
 fn versions() -> tempfile::TempDir {
@@ -41,7 +28,7 @@ async fn replica(src: &Path, db_url: &str, id: &str, versions: &[&str]) -> commo
     common::start_server(move |dir, c| {
         let models = dir.join("fleet-models");
         for v in &versions {
-            copy_tree(&src.join("m").join(v), &models.join("m").join(v));
+            common::copy_tree(&src.join("m").join(v), &models.join("m").join(v));
         }
         c.model = models.join("m").join("v1");
         c.model_dir = models;

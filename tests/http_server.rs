@@ -479,34 +479,34 @@ async fn fleet_aware_serving_steers_a_second_vehicle_off_the_first_one_s_move() 
 }
 
 /// The forward memo answers a repeated state (the vehicles of one cell in one slot) without the pass, with
-/// the distribution the pass gives: a server without it answers every cell the same, bit for bit, and a
-/// swap's new model is not answered from the old one's entries.
+/// the distribution the pass gives: a server without it, serving the same checkpoint, answers every cell the
+/// same, bit for bit, and after a swap the new model is not answered from the old one's entries.
 #[tokio::test]
 async fn a_repeated_state_is_answered_from_the_memo_as_the_pass_answers_it() {
     let with = start().await;
     let without = common::start_server(|_, c| c.forward_memo_entries = 0).await;
-    let client = reqwest::Client::new();
-    let probs = |base: String, row: u32, col: u32| {
-        let client = client.clone();
-        async move {
-            let body = json!({ "lat": 22.5 + (row as f64 + 0.5) * 0.009, "lng": 114.0 + (col as f64 + 0.5) * 0.0097,
-                "timestamp": "2016-07-04T08:00:00+08:00" });
-            let d: Value = client
-                .post(format!("{base}/v1/action"))
-                .json(&body)
-                .send()
-                .await
-                .unwrap()
-                .json()
-                .await
-                .unwrap();
-            d["actions"]
-                .as_array()
-                .unwrap()
-                .iter()
-                .map(|a| a["prob"].as_f64().unwrap())
-                .collect::<Vec<_>>()
+    // The same bytes on both (tests running beside this one share libtorch's generator).
+    let (with, without) = (&with, &without);
+    let serve_on_both = |version: &'static str, seed: i64| async move {
+        common::write_random_actor(&with.models(), "m", version, seed);
+        let from = with.models().join("m").join(version);
+        common::copy_tree(&from, &without.models().join("m").join(version));
+        let load = json!({ "name": "m", "version": version });
+        for s in [with, without] {
+            assert_eq!(
+                common::admin_post(s, "/admin/v1/models/load", &load).await,
+                200
+            );
         }
+    };
+    let probs = |base: String, row: u32, col: u32| async move {
+        let (lat, lng) = common::center(row, col);
+        let body = json!({ "lat": lat, "lng": lng, "timestamp": "2016-07-04T08:00:00+08:00" });
+        let d = common::post_json(&format!("{base}/v1/action"), &body).await;
+        let actions = d["actions"].as_array().unwrap().iter();
+        actions
+            .map(|a| a["prob"].as_f64().unwrap())
+            .collect::<Vec<_>>()
     };
     let hits = || {
         common::metric_sum(
@@ -514,7 +514,9 @@ async fn a_repeated_state_is_answered_from_the_memo_as_the_pass_answers_it() {
             "cac_inference_forward_memo_total{result=\"hit\"}",
         )
     };
+    serve_on_both("v2", 98).await;
     let before = hits().await;
+    let mut v2 = Vec::new();
     for (row, col) in [(2, 1), (4, 5), (0, 7)] {
         let first = probs(with.http.clone(), row, col).await;
         assert_eq!(probs(with.http.clone(), row, col).await, first);
@@ -523,23 +525,14 @@ async fn a_repeated_state_is_answered_from_the_memo_as_the_pass_answers_it() {
             first,
             "cell ({row}, {col})"
         );
+        v2.push(first);
     }
     assert!(hits().await >= before + 3.0, "every repeat is a hit");
-    for s in [&with, &without] {
-        common::write_random_actor(&s.models(), "m", "v2", 99);
-    }
-    let load = json!({ "name": "m", "version": "v2" });
-    assert_eq!(
-        common::admin_post(&with, "/admin/v1/models/load", &load).await,
-        200
-    );
-    assert_eq!(
-        common::admin_post(&without, "/admin/v1/models/load", &load).await,
-        200
-    );
+    serve_on_both("v3", 99).await;
     let (a, b) = (
         probs(with.http.clone(), 2, 1).await,
         probs(without.http.clone(), 2, 1).await,
     );
-    assert_eq!(a, b, "the new model's own answer, not the old one's entry");
+    assert_eq!(a, b, "the new model's own answer");
+    assert_ne!(a, v2[0], "not the old model's entry");
 }

@@ -134,9 +134,9 @@ pub struct ServeConfig {
     /// `cac_decisions_dropped_total`), never waited for.
     #[arg(long, env = "CAC_DECISION_BUFFER", default_value_t = 65_536)]
     pub decision_buffer: usize,
-    /// How often the decision log's writer appends what has queued, in milliseconds: shorter appends take
-    /// a core for less time at once (the paced tail), longer ones cost less per row.
-    #[arg(long, env = "CAC_DECISION_LOG_FLUSH_MS", default_value_t = 10)]
+    /// The longest a decision waits before the log's writer appends it, in milliseconds; it appends sooner
+    /// once 256 rows have queued, so that no append holds a core for long (the paced tail).
+    #[arg(long, env = "CAC_DECISION_LOG_FLUSH_MS", default_value_t = 100)]
     pub decision_log_flush_ms: u64,
     /// Decisions older than this are deleted from the log.
     #[arg(long, env = "CAC_DECISION_RETENTION_HOURS", default_value_t = 168)]
@@ -208,7 +208,7 @@ impl Default for ServeConfig {
             replica_id: None,
             fleet_poll_ms: 2000,
             no_decision_log: false,
-            decision_log_flush_ms: 10,
+            decision_log_flush_ms: 100,
             decision_buffer: 65_536,
             decision_retention_hours: 168,
             header_timeout_secs: 10,

@@ -17,12 +17,17 @@ use crate::store::Store;
 
 /// Most rows one append writes.
 const BATCH: usize = 4096;
-/// How often the writer takes what has queued, by default (`--decision-log-flush-ms`). The request path never
-/// wakes it (a woken writer per decision cost a cross-thread wake-up per request, and small appends cost
-/// more per row than large ones): it sleeps, then drains the queue into appends of up to [`BATCH`] rows.
-/// Short, so that each append is short: a 100 ms flush (1,500 rows at 15k decisions/s) took a core for
-/// milliseconds at a time, and the requests behind it made the paced tail (BENCHMARKS.md, "Decision log").
-pub const FLUSH_EVERY: Duration = Duration::from_millis(10);
+/// The longest a decision waits in the queue, by default (`--decision-log-flush-ms`). The request path never
+/// wakes the writer (a woken writer per decision cost a cross-thread wake-up per request): it looks every
+/// [`FLUSH_TICK`] and appends what has queued once [`FLUSH_ROWS`] rows have, or this long after its last
+/// append. Small appends cost more per row (a transaction each), long ones hold a core for longer at once:
+/// 1,500 rows at a time (100 ms at 15k decisions/s) made the paced tail (BENCHMARKS.md, "Decision log").
+pub const FLUSH_EVERY: Duration = Duration::from_millis(100);
+/// How often the writer looks at the queue.
+const FLUSH_TICK: Duration = Duration::from_millis(10);
+/// Rows queued that make an append worth it before [`FLUSH_EVERY`] has passed (about a millisecond of
+/// the writer's CPU on SQLite).
+const FLUSH_ROWS: usize = 256;
 /// How often rows past the retention are deleted.
 const EXPIRE_EVERY: Duration = Duration::from_secs(60);
 /// The writer thread's nice value (Linux: per thread). 10 weighs it at ~1/9 of a request worker when all
@@ -132,7 +137,10 @@ fn write_batches(
         if !drain(&mut appender, &mut rx, &mut batch) {
             return; // every sender is gone and the queue is empty
         }
-        std::thread::sleep(flush_every);
+        let appended = Instant::now();
+        while rx.len() < FLUSH_ROWS && appended.elapsed() < flush_every && !*stop.borrow() {
+            std::thread::sleep(FLUSH_TICK.min(flush_every));
+        }
     }
 }
 
