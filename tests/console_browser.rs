@@ -56,7 +56,7 @@ async fn ingest(s: &common::TestServer, cells: &[(u32, u32)], at: chrono::DateTi
 }
 
 /// Publishes `m/v2` and asks the admin API to deploy it with an off-policy report that does not bound it
-/// below the live model: refused (422), and the verdict is kept for the console.
+/// below the live model: refused (409), and the verdict is kept for the console.
 async fn refuse_by_the_gate(s: &common::TestServer) {
     let publish = json!({ "name": "m", "version": "v2" });
     assert_eq!(
@@ -79,7 +79,7 @@ async fn refuse_by_the_gate(s: &common::TestServer) {
         .await
         .unwrap()
         .status();
-    assert_eq!(status.as_u16(), 422);
+    assert_eq!(status.as_u16(), 409);
 }
 
 async fn active_version(s: &common::TestServer) -> String {

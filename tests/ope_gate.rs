@@ -123,7 +123,7 @@ async fn the_admin_api_gates_a_deployment(database_url: Option<String>) {
         }
     };
     let (status, refused) = deploy(12.2).await;
-    assert_eq!(status, 422, "{refused}");
+    assert_eq!(status, 409, "{refused}");
     let why = refused["error"].as_str().unwrap();
     assert!(
         why.contains("off-policy gate") && why.contains("log 0"),

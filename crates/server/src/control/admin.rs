@@ -83,7 +83,7 @@ impl From<AdminError> for ApiError {
             AdminError::Rejected(_) => {
                 ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, e.to_string(), None)
             }
-            AdminError::NothingToRollBack(_) | AdminError::Conflict(_) => {
+            AdminError::NothingToRollBack(_) | AdminError::Conflict(_) | AdminError::Gated(_) => {
                 ApiError::new(StatusCode::CONFLICT, e.to_string(), None)
             }
             AdminError::Internal(_) => {
@@ -97,9 +97,10 @@ fn status_of(e: &AdminError) -> Status {
     match e {
         AdminError::BadName { .. } => Status::invalid_argument(e.to_string()),
         AdminError::NotFound(_) => Status::not_found(e.to_string()),
-        AdminError::Rejected(_) | AdminError::NothingToRollBack(_) | AdminError::Conflict(_) => {
-            Status::failed_precondition(e.to_string())
-        }
+        AdminError::Rejected(_)
+        | AdminError::NothingToRollBack(_)
+        | AdminError::Conflict(_)
+        | AdminError::Gated(_) => Status::failed_precondition(e.to_string()),
         AdminError::Internal(_) => Status::internal(e.to_string()),
     }
 }
@@ -177,7 +178,8 @@ pub struct DeployBody {
     pub by: Option<String>,
     /// An off-policy report (`cac-train ope`'s `ope.json`): the deployment is made only when it bounds the
     /// candidate (`canary_version` when given, else `version`) below the live model's mean seek on every
-    /// log, as `cac-server deploy --require-ope` does; the verdict is kept for the fleet view either way.
+    /// log, as `cac-server deploy --require-ope` does (409 with the reason when it does not, or when it is no
+    /// report); the verdict is kept for the fleet view either way.
     #[serde(default)]
     #[schema(value_type = Option<Object>)]
     pub ope_report: Option<serde_json::Value>,
@@ -192,8 +194,9 @@ pub struct DeployBody {
     params(("name" = String, Path, description = "model name")), request_body = DeployBody, responses(
     (status = 200, body = Deployment), (status = 400, body = api::ErrorBody, description = "malformed JSON"),
     (status = 401, body = api::ErrorBody), (status = 404, body = api::ErrorBody, description = "the version is not published"),
+    (status = 409, body = api::ErrorBody, description = "refused by the off-policy gate (ope_report)"),
     (status = 413, body = api::ErrorBody), (status = 415, body = api::ErrorBody, description = "not application/json"),
-    (status = 422, body = api::ErrorBody, description = "bad name, or refused by the off-policy gate")))]
+    (status = 422, body = api::ErrorBody, description = "bad name")))]
 pub async fn deploy(
     State(fleet): State<Arc<Fleet>>,
     Path(name): Path<String>,

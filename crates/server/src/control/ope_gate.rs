@@ -77,7 +77,7 @@ pub fn check(report: &Value, candidate: &str, estimator: &str) -> Result<Vec<Log
     let logs = read_logs(report, candidate, estimator)?;
     if let Some(v) = logs.iter().find(|v| !v.passes()) {
         return Err(format!(
-            "refused by the off-policy gate: on log {} the {estimator} estimate of {candidate}'s mean seek \
+            "on log {} the {estimator} estimate of {candidate}'s mean seek \
              reaches {:.2} min (95 % interval's upper end), not below the live model's {:.2} min",
             v.log_seed, v.candidate_high, v.live_mean
         ));
@@ -144,7 +144,7 @@ pub async fn gate(
     if v.passed {
         Ok(v)
     } else {
-        Err(AdminError::Rejected(v.reason.clone()))
+        Err(AdminError::Gated(v.reason.clone()))
     }
 }
 

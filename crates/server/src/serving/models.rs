@@ -57,6 +57,10 @@ pub enum AdminError {
     Rejected(String),
     #[error("{0}")]
     NothingToRollBack(String),
+    /// A deployment the off-policy gate refused (`control::ope_gate`): the evidence, not the request, is
+    /// wrong, so a well-formed request may meet it (409, not 422).
+    #[error("refused by the off-policy gate: {0}")]
+    Gated(String),
     /// A write that contradicts what is stored (a published version is immutable).
     #[error("{0}")]
     Conflict(String),
