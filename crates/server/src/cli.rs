@@ -192,7 +192,7 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
                     &args.by,
                 )
                 .await?;
-                tracing::info!(candidate = %format!("{}/{}", v.name, v.version), logs = v.logs,
+                tracing::info!(candidate = %cac_core::checkpoint::label(&v.name, &v.version), logs = v.logs,
                     estimator = %v.estimator, "the off-policy gate passed");
             }
             let d = store

@@ -71,18 +71,22 @@ fn read_logs(report: &Value, candidate: &str, estimator: &str) -> Result<Vec<Log
     Ok(logs)
 }
 
+/// Why `logs` refuse `candidate`: the first log whose interval is not below the live model's mean.
+fn refusal(logs: &[LogVerdict], candidate: &str, estimator: &str) -> Option<String> {
+    logs.iter().find(|v| !v.passes()).map(|v| {
+        format!(
+            "on log {} the {estimator} estimate of {candidate}'s mean seek \
+             reaches {:.2} min (95 % interval's upper end), not below the live model's {:.2} min",
+            v.log_seed, v.candidate_high, v.live_mean
+        )
+    })
+}
+
 /// Checks `candidate` against the report's live model with `estimator`: every log's verdict when the
 /// candidate passes on all of them, or why it is refused.
 pub fn check(report: &Value, candidate: &str, estimator: &str) -> Result<Vec<LogVerdict>, String> {
     let logs = read_logs(report, candidate, estimator)?;
-    if let Some(v) = logs.iter().find(|v| !v.passes()) {
-        return Err(format!(
-            "on log {} the {estimator} estimate of {candidate}'s mean seek \
-             reaches {:.2} min (95 % interval's upper end), not below the live model's {:.2} min",
-            v.log_seed, v.candidate_high, v.live_mean
-        ));
-    }
-    Ok(logs)
+    refusal(&logs, candidate, estimator).map_or(Ok(logs), Err)
 }
 
 /// The gate's verdict on `name`/`version` as the store keeps it: passed or refused with the reason, and the
@@ -95,16 +99,25 @@ pub fn verdict(
     (checked_by, checked_at_ms): (&str, i64),
 ) -> OpeVerdict {
     let candidate = cac_core::checkpoint::label(name, version);
-    let logs = read_logs(report, &candidate, estimator).unwrap_or_default();
+    let (logs, refused) = match read_logs(report, &candidate, estimator) {
+        Ok(logs) => {
+            let why = refusal(&logs, &candidate, estimator);
+            (logs, why)
+        }
+        Err(why) => (Vec::new(), Some(why)),
+    };
     let mean = |f: fn(&LogVerdict) -> f64| {
         (!logs.is_empty()).then(|| logs.iter().map(f).sum::<f64>() / logs.len() as f64)
     };
-    let (passed, reason) = match check(report, &candidate, estimator) {
-        Ok(logs) => (
+    let (passed, reason) = match refused {
+        None => (
             true,
-            format!("passed: the {estimator} interval lies below the live model's mean seek on all {} logs", logs.len()),
+            format!(
+                "passed: the {estimator} interval lies below the live model's mean seek on all {} logs",
+                logs.len()
+            ),
         ),
-        Err(why) => (false, why),
+        Some(why) => (false, why),
     };
     OpeVerdict {
         name: name.to_string(),

@@ -130,9 +130,11 @@ impl LiveEvents {
                 return t;
             }
         }
-        let counts = Counts {
+        // `live::windows` reads the view's slot counts, never its kept windows.
+        let counts = EventsView {
             events: self,
             feed_since: Some(since),
+            table: Default::default(),
         };
         let reached = |slot: i64| slot >= since.max(now - MAX_WINDOW_SLOTS) && slot < now;
         let keys: HashSet<u32> = self
@@ -215,21 +217,6 @@ impl LiveLookup for EventsView<'_> {
     }
 }
 
-/// The same reading, its windows computed from the slot counts (what a table is built with).
-struct Counts<'a> {
-    events: &'a LiveEvents,
-    feed_since: Option<i64>,
-}
-
-impl LiveLookup for Counts<'_> {
-    fn counts(&self, cell: Cell, slot: i64) -> SlotCounts {
-        self.events.tally.get(cell_key(cell.row, cell.col), slot)
-    }
-    fn feed_since(&self, _: i64) -> Option<i64> {
-        self.feed_since
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -266,14 +253,11 @@ mod tests {
         let cells = [(1, 2), (1, 3), (4, 0), (0, 0), (7, 9)].map(|(row, col)| Cell { row, col });
         for now in [100, 101, 105, 112, 113, 114, 120, 130] {
             let view = e.view(2_000, 60_000);
-            let counts = Counts {
-                events: &e,
-                feed_since: view.feed_since(now),
-            };
             for &cell in &cells {
+                // The free function computes from the slot counts; the method reads the kept table.
                 assert_eq!(
                     view.cell_windows(cell, now),
-                    live::windows(&counts, cell, now),
+                    live::windows(&view, cell, now),
                     "{cell:?} at {now}"
                 );
             }
@@ -283,14 +267,10 @@ mod tests {
         assert_eq!(down.cell_windows(cells[0], 110), CellWindows::default());
         // A view reading two slots (a request never does) still gets each slot's own windows.
         let view = e.view(2_000, 60_000);
-        let counts = Counts {
-            events: &e,
-            feed_since: view.feed_since(0),
-        };
         for now in [110, 111, 110] {
             assert_eq!(
                 view.cell_windows(cells[1], now),
-                live::windows(&counts, cells[1], now)
+                live::windows(&view, cells[1], now)
             );
         }
     }
