@@ -60,7 +60,13 @@ def module_rows(crate):
             doc = os.path.join(path, "mod.rs")
             if not os.path.exists(doc):
                 doc = os.path.join(src, name + ".rs")
-            children = sorted(n[:-3] for n in os.listdir(path) if n.endswith(".rs") and n != "mod.rs")
+            children = sorted(
+                n[:-3] if n.endswith(".rs") else n + "/"
+                for n in os.listdir(path)
+                if (n.endswith(".rs") and n != "mod.rs") or os.path.isdir(os.path.join(path, n))
+            )
+            # A sub-folder and its file of the same name are one module.
+            children = [c for c in children if c + "/" not in children]
             rows.append((f"`{name}/` ({', '.join(children)})", first_doc_line(doc)))
             # Check the children's first lines too.
             for n in os.listdir(path):

@@ -6,7 +6,8 @@
 static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
 
 pub use cac_core::{
-    action, checkpoint, city, crowding, features, files, live, mdp, nn, policy, tables,
+    action, checkpoint, city, crowding, decision_log, features, files, live, mdp, nn, policy,
+    tables,
 };
 pub use cac_loop as closed_loop;
 pub use cac_server as serve;

@@ -170,13 +170,31 @@ async fn check_log(s: &common::TestServer, url: &str) {
     let mut reader = csv::Reader::from_path(&csv).unwrap();
     assert_eq!(
         reader.headers().unwrap().iter().collect::<Vec<_>>(),
-        cac_serve::serve::serving::decisions::csv_header()
+        cac_serve::decision_log::decision_columns()
     );
     let records: Vec<csv::StringRecord> = reader.records().map(Result::unwrap).collect();
     assert_eq!(records.len(), rows.len());
     assert_eq!(&records[0][1], rows[0].request_id);
     // Bit-exact by promise: the CSV's shortest round-trip decimal parses back to the stored f32.
     assert_eq!(records[0][12].parse::<f32>().unwrap(), rows[0].probs[0]);
+
+    // A path without an extension is a Parquet folder, one file per UTC day, that gives the rows exactly.
+    let parquet = s.dir.path().join("decisions");
+    common::export_log(url, &parquet, None).await;
+    let files = cac_serve::decision_log::parquet::files(&parquet).unwrap();
+    let today = cac_serve::decision_log::parquet::day_folder(rows[0].decided_at_ms);
+    assert!(
+        files[0].ends_with(format!("{today}/decisions.parquet")),
+        "{files:?}"
+    );
+    let mut back = Vec::new();
+    cac_serve::decision_log::parquet::read::<DecisionRow>(&parquet, |r| {
+        back.push(r);
+        Ok(())
+    })
+    .unwrap();
+    // Bit-exact by promise: Parquet keeps every stored f32 as written.
+    assert_eq!(back, rows);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -152,6 +152,20 @@ async fn a_model_is_retrained_from_a_closed_loop_log_of_the_tiny_city() {
         "{counts:?}"
     );
     let ds = Dataset::load(&out).unwrap();
+
+    // The same log exported as Parquet day folders (paths without an extension) prepares the same data set.
+    let (days, outcome_days) = (root.path().join("d"), root.path().join("o"));
+    common::export_log(&s.db_url, &days, Some(&outcome_days)).await;
+    let from_parquet = root.path().join("from-parquet");
+    let again = from_log::run(&days, Some(&outcome_days), &base, &from_parquet, false).unwrap();
+    assert_eq!(again, counts);
+    let twin = Dataset::load(&from_parquet).unwrap();
+    assert_eq!(twin.transitions.state, ds.transitions.state);
+    assert_eq!(twin.transitions.action, ds.transitions.action);
+    assert_eq!(twin.transitions.next_state, ds.transitions.next_state);
+    // Bit-exact by promise: the same rewards computed from the same fares.
+    assert_eq!(twin.transitions.reward, ds.transitions.reward);
+
     let train: Vec<usize> = ds.trajectories.of(Split::Train).collect();
     assert_eq!(train.len(), 2, "the log's seeks alone train");
     let base_ds = Dataset::load(&base).unwrap();

@@ -5,11 +5,12 @@
 //! on-disk format of a trained model, [`policy`] loads and runs a served actor, [`tables`] the state-indexed
 //! tables the trainer writes and the server imports, [`files`] hashing and atomic folder writes, [`device`]
 //! the `--device` flag, [`crowding`] the rule that keeps a fleet's vehicles from piling into one cell, [`live`] the live events and
-//! their causal windows.
+//! their causal windows, [`decision_log`] the served decisions as exported (JSON lines, CSV, Parquet by day).
 pub mod action;
 pub mod checkpoint;
 pub mod city;
 pub mod crowding;
+pub mod decision_log;
 pub mod device;
 pub mod features;
 pub mod files;

@@ -63,11 +63,12 @@ pub struct ExportArgs {
     until: Option<chrono::DateTime<chrono::FixedOffset>>,
     #[arg(long)]
     out: PathBuf,
-    /// Default: csv for a `.csv` file, JSON lines otherwise.
+    /// Default: csv for a `.csv` file, a Parquet folder (one `day=YYYY-MM-DD/` per UTC day) for a path
+    /// without an extension, JSON lines otherwise.
     #[arg(long, value_enum)]
-    format: Option<crate::serving::decisions::ExportFormat>,
+    format: Option<crate::serving::export::ExportFormat>,
     /// Also write the outcomes that occurred in the same window here (same format), each joined to the
-    /// decision it follows (`serving::outcomes::join`).
+    /// decision it follows (`serving::outcomes::Joiner`).
     #[arg(long)]
     outcomes: Option<PathBuf>,
 }
@@ -211,57 +212,25 @@ pub async fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Some(Command::Decisions(DecisionsCommand::Export(args))) => {
-            use crate::serving::decisions::{export, ExportFormat};
+            use crate::serving::export::{export, ExportFormat};
             let store = Store::connect(&args.database_url).await?;
             let until = args.until.map_or_else(
                 || chrono::Utc::now().timestamp_millis(),
                 |t| t.timestamp_millis(),
             );
-            let since = args.since.timestamp_millis();
-            // The join looks back up to its window before the first outcome.
-            let look_back = crate::serving::outcomes::JOIN_WINDOW.as_millis() as i64;
-            let from = if args.outcomes.is_some() {
-                since - look_back
-            } else {
-                since
-            };
-            let all = store.decisions_between(from, until).await?;
-            let first = all.partition_point(|d| d.decided_at_ms < since);
-            let format =
-                args.format
-                    .unwrap_or(if args.out.extension().is_some_and(|e| e == "csv") {
-                        ExportFormat::Csv
-                    } else {
-                        ExportFormat::Jsonl
-                    });
-            let n = write_atomically(&args.out, |f| export(&all[first..], format, f))?;
-            tracing::info!(rows = n, out = %args.out.display(), ?format, "decisions exported");
-            if let Some(path) = &args.outcomes {
-                use crate::serving::outcomes;
-                let reported = store.outcomes_between(since, until).await?;
-                let joined = outcomes::join(&all, &reported);
-                let n = write_atomically(path, |f| outcomes::export(&joined, format, f))?;
-                let unjoined = joined.iter().filter(|j| j.joined_by == "none").count();
-                tracing::info!(rows = n, unjoined, out = %path.display(), "outcomes exported");
-            }
+            let format = args
+                .format
+                .unwrap_or_else(|| ExportFormat::of_path(&args.out));
+            let window = (args.since.timestamp_millis(), until);
+            let n = export(&store, window, &args.out, args.outcomes.as_deref(), format).await?;
+            tracing::info!(decisions = n.decisions, outcomes = n.outcomes, unjoined = n.unjoined,
+                out = %args.out.display(), ?format, "decision log exported");
             store.close().await;
             Ok(())
         }
         Some(Command::Serve(config)) => serve(*config).await,
         None => serve(cli.serve).await,
     }
-}
-
-/// Writes a file beside `path` and renames it over `path`: a reader never sees half a file.
-fn write_atomically<T>(
-    path: &std::path::Path,
-    write: impl FnOnce(&mut std::fs::File) -> anyhow::Result<T>,
-) -> anyhow::Result<T> {
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty());
-    let mut tmp = tempfile::NamedTempFile::new_in(dir.unwrap_or(std::path::Path::new(".")))?;
-    let out = write(tmp.as_file_mut())?;
-    tmp.persist(path)?;
-    Ok(out)
 }
 
 async fn serve(config: ServeConfig) -> anyhow::Result<()> {

@@ -4,6 +4,7 @@ pub mod candidate;
 pub mod core;
 pub mod decisions;
 pub mod error;
+pub mod export;
 pub mod fleet_claims;
 pub mod inference;
 pub mod ingest;

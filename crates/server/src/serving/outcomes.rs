@@ -3,6 +3,7 @@
 //! and a rate bucket of their own ([`crate::serving::ingest::IngestGate`]), are kept beside the decision log
 //! for its retention, and are joined to decisions when exported ([`join`]): to the decision whose request the
 //! report names, else to the vehicle's newest decision at most [`JOIN_WINDOW`] before the outcome.
+use std::collections::HashMap;
 use std::time::Duration;
 
 use chrono::{DateTime, Utc};
@@ -155,102 +156,174 @@ pub fn validate(
     Ok((rows, expired))
 }
 
-/// An outcome with the decision it follows, as `cac-server decisions export --outcomes` writes it.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
-pub struct JoinedOutcome {
-    pub occurred_at_ms: i64,
-    pub reported_at_ms: i64,
-    pub vehicle_id: String,
-    pub kind: String,
-    pub cell: Option<u32>,
-    pub fare: Option<f64>,
-    pub request_id: Option<String>,
-    /// How the decision was found: `request_id`, `vehicle_time`, or `none` (no decision of the vehicle in
-    /// the window, or the named request is not in the log).
-    pub joined_by: &'static str,
-    pub decision_request_id: Option<String>,
-    pub decision_state_index: Option<u32>,
-    pub decision_at_ms: Option<i64>,
-    /// Minutes from the decision to the outcome.
-    pub minutes_after_decision: Option<f64>,
-}
+pub use cac_core::decision_log::JoinedOutcome;
 
 /// Joins each outcome to the decision it follows. `decisions` must be in time order (as
 /// [`crate::store::Store::decisions_between`] returns them) and reach [`JOIN_WINDOW`] before the first
-/// outcome. A named request joins its state of the same vehicle (a batch of one state: that state); without a
-/// name, the vehicle's newest decision at or before the outcome and at most [`JOIN_WINDOW`] older.
+/// outcome.
 pub fn join(decisions: &[DecisionRow], outcomes: &[OutcomeRow]) -> Vec<JoinedOutcome> {
-    use std::collections::HashMap;
-    let mut by_vehicle: HashMap<&str, Vec<&DecisionRow>> = HashMap::new();
-    let mut by_request: HashMap<&str, Vec<&DecisionRow>> = HashMap::new();
-    for d in decisions {
-        if let Some(v) = d.vehicle_id.as_deref() {
-            by_vehicle.entry(v).or_default().push(d);
-        }
-        by_request.entry(d.request_id.as_str()).or_default().push(d);
-    }
-    let window = JOIN_WINDOW.as_millis() as i64;
-    outcomes
-        .iter()
-        .map(|o| {
-            let named = o.request_id.as_deref().and_then(|r| {
-                let states = by_request.get(r)?;
-                let own = states
-                    .iter()
-                    .find(|d| d.vehicle_id.as_deref() == Some(o.vehicle_id.as_str()));
-                own.or((states.len() == 1).then(|| &states[0])).copied()
-            });
-            let by_time = || {
-                let mine = by_vehicle.get(o.vehicle_id.as_str())?;
-                let upto = mine.partition_point(|d| d.decided_at_ms <= o.occurred_at_ms);
-                let d = *mine.get(upto.checked_sub(1)?)?;
-                (o.occurred_at_ms - d.decided_at_ms <= window).then_some(d)
-            };
-            let (joined_by, d) = match named {
-                Some(d) => ("request_id", Some(d)),
-                None if o.request_id.is_some() => ("none", None),
-                None => match by_time() {
-                    Some(d) => ("vehicle_time", Some(d)),
-                    None => ("none", None),
-                },
-            };
-            JoinedOutcome {
-                occurred_at_ms: o.occurred_at_ms,
-                reported_at_ms: o.reported_at_ms,
-                vehicle_id: o.vehicle_id.clone(),
-                kind: o.kind.clone(),
-                cell: o.cell,
-                fare: o.fare,
-                request_id: o.request_id.clone(),
-                joined_by,
-                decision_request_id: d.map(|d| d.request_id.clone()),
-                decision_state_index: d.map(|d| d.state_index),
-                decision_at_ms: d.map(|d| d.decided_at_ms),
-                minutes_after_decision: d
-                    .map(|d| (o.occurred_at_ms - d.decided_at_ms) as f64 / 60_000.0),
-            }
-        })
-        .collect()
+    let mut joiner = Joiner::new(outcomes);
+    decisions.iter().for_each(|d| joiner.see(d));
+    joiner.finish()
 }
 
-/// Writes joined outcomes in `format` (CSV: one column per field, empty for none); returns how many.
-pub fn export(
-    rows: &[JoinedOutcome],
-    format: crate::serving::decisions::ExportFormat,
-    out: impl std::io::Write,
-) -> anyhow::Result<usize> {
-    use crate::serving::decisions::{write_jsonl, ExportFormat};
-    match format {
-        ExportFormat::Jsonl => write_jsonl(rows, out)?,
-        ExportFormat::Csv => {
-            let mut w = csv::Writer::from_writer(out);
-            for r in rows {
-                w.serialize(r)?;
-            }
-            w.flush()?;
+/// A decision as the join keeps it.
+#[derive(Debug, Clone)]
+struct Found {
+    request_id: String,
+    state_index: u32,
+    at_ms: i64,
+}
+
+impl Found {
+    fn of(d: &DecisionRow) -> Found {
+        Found {
+            request_id: d.request_id.clone(),
+            state_index: d.state_index,
+            at_ms: d.decided_at_ms,
         }
     }
-    Ok(rows.len())
+}
+
+/// One vehicle's outcomes without a request id, in time order, and its newest decision seen so far.
+#[derive(Default)]
+struct VehicleQueue {
+    outcomes: Vec<usize>,
+    next: usize,
+    last: Option<Found>,
+}
+
+/// What a named request's states gave an outcome that names it.
+#[derive(Default, Clone)]
+struct Named {
+    own: Option<Found>,
+    first: Option<Found>,
+    states: u32,
+}
+
+/// The join over a stream of decisions in time order ([`Joiner::see`] each, then [`Joiner::finish`]): it
+/// holds the outcomes and, per vehicle, one decision, never the log. A named request joins its state of the
+/// same vehicle (a request of one state: that state); without a name, the vehicle's newest decision at or
+/// before the outcome and at most [`JOIN_WINDOW`] older.
+pub struct Joiner<'o> {
+    outcomes: &'o [OutcomeRow],
+    by_time: Vec<Option<Found>>,
+    named: Vec<Named>,
+    vehicles: HashMap<&'o str, VehicleQueue>,
+    requests: HashMap<&'o str, Vec<usize>>,
+}
+
+impl<'o> Joiner<'o> {
+    pub fn new(outcomes: &'o [OutcomeRow]) -> Joiner<'o> {
+        let mut vehicles: HashMap<&str, VehicleQueue> = HashMap::new();
+        let mut requests: HashMap<&str, Vec<usize>> = HashMap::new();
+        for (i, o) in outcomes.iter().enumerate() {
+            match o.request_id.as_deref() {
+                Some(r) => requests.entry(r).or_default().push(i),
+                None => vehicles
+                    .entry(o.vehicle_id.as_str())
+                    .or_default()
+                    .outcomes
+                    .push(i),
+            }
+        }
+        for q in vehicles.values_mut() {
+            q.outcomes.sort_by_key(|&i| outcomes[i].occurred_at_ms);
+        }
+        Joiner {
+            outcomes,
+            by_time: vec![None; outcomes.len()],
+            named: vec![Named::default(); outcomes.len()],
+            vehicles,
+            requests,
+        }
+    }
+
+    /// The next decision of the log (time order).
+    pub fn see(&mut self, d: &DecisionRow) {
+        if let Some(q) = d
+            .vehicle_id
+            .as_deref()
+            .and_then(|v| self.vehicles.get_mut(v))
+        {
+            settle(self.outcomes, q, &mut self.by_time, Some(d.decided_at_ms));
+            q.last = Some(Found::of(d));
+        }
+        if let Some(waiting) = self.requests.get(d.request_id.as_str()) {
+            for &i in waiting {
+                let n = &mut self.named[i];
+                n.states += 1;
+                n.first.get_or_insert_with(|| Found::of(d));
+                if n.own.is_none()
+                    && d.vehicle_id.as_deref() == Some(self.outcomes[i].vehicle_id.as_str())
+                {
+                    n.own = Some(Found::of(d));
+                }
+            }
+        }
+    }
+
+    /// Every outcome with its decision, in the outcomes' order.
+    pub fn finish(mut self) -> Vec<JoinedOutcome> {
+        for q in self.vehicles.values_mut() {
+            settle(self.outcomes, q, &mut self.by_time, None);
+        }
+        self.outcomes
+            .iter()
+            .zip(self.by_time)
+            .zip(self.named)
+            .map(|((o, by_time), named)| {
+                let (joined_by, d) = match o.request_id {
+                    Some(_) => {
+                        let single = (named.states == 1).then_some(named.first).flatten();
+                        match named.own.or(single) {
+                            Some(d) => ("request_id", Some(d)),
+                            None => ("none", None),
+                        }
+                    }
+                    None => match by_time {
+                        Some(d) => ("vehicle_time", Some(d)),
+                        None => ("none", None),
+                    },
+                };
+                JoinedOutcome {
+                    occurred_at_ms: o.occurred_at_ms,
+                    reported_at_ms: o.reported_at_ms,
+                    vehicle_id: o.vehicle_id.clone(),
+                    kind: o.kind.clone(),
+                    cell: o.cell,
+                    fare: o.fare,
+                    request_id: o.request_id.clone(),
+                    joined_by,
+                    minutes_after_decision: d
+                        .as_ref()
+                        .map(|d| (o.occurred_at_ms - d.at_ms) as f64 / 60_000.0),
+                    decision_at_ms: d.as_ref().map(|d| d.at_ms),
+                    decision_state_index: d.as_ref().map(|d| d.state_index),
+                    decision_request_id: d.map(|d| d.request_id),
+                }
+            })
+            .collect()
+    }
+}
+
+/// Gives the vehicle's outcomes before `before_ms` (all of them, for `None`) its newest decision, when that
+/// is within the window.
+fn settle(
+    outcomes: &[OutcomeRow],
+    q: &mut VehicleQueue,
+    by_time: &mut [Option<Found>],
+    before_ms: Option<i64>,
+) {
+    let window = JOIN_WINDOW.as_millis() as i64;
+    while let Some(&i) = q.outcomes.get(q.next) {
+        let at = outcomes[i].occurred_at_ms;
+        if before_ms.is_some_and(|b| at >= b) {
+            break;
+        }
+        by_time[i] = q.last.clone().filter(|d| at - d.at_ms <= window);
+        q.next += 1;
+    }
 }
 
 #[cfg(test)]

@@ -7,39 +7,7 @@ use sqlx::Row;
 use super::{Store, StoreError};
 use cac_core::action::NUM_ACTIONS;
 
-/// One served state as the log keeps it (and as `cac-server decisions export` writes it).
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct DecisionRow {
-    pub decided_at_ms: i64,
-    pub request_id: String,
-    /// The state's place in its request (0 for a single state).
-    pub state_index: u32,
-    pub vehicle_id: Option<String>,
-    pub cell: u32,
-    pub slot: u32,
-    pub day: u32,
-    pub feature_source: String,
-    pub features_missing: u32,
-    pub features_stale: u32,
-    pub model_name: String,
-    pub model_version: String,
-    /// The served distribution, in action order.
-    pub probs: [f32; NUM_ACTIONS],
-    /// The move the vehicle was told: the sampled one when `sampled`, else the most likely.
-    pub action: u32,
-    pub sampled: bool,
-    /// `probs[action]`.
-    pub propensity: f32,
-    /// The shadow's distribution of the same state, when a shadow scored it.
-    pub shadow: Option<ShadowRow>,
-}
-
-/// A shadow model's answer to a logged state.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct ShadowRow {
-    pub model_version: String,
-    pub probs: [f32; NUM_ACTIONS],
-}
+pub use cac_core::decision_log::{DecisionRow, ShadowRow};
 
 const COLUMNS: &str = "decided_at_ms, request_id, state_index, vehicle_id, cell, slot, day, feature_source, \
      features_missing, features_stale, model_name, model_version, p0, p1, p2, p3, p4, p5, p6, p7, p8, p9, \
@@ -54,36 +22,34 @@ enum Value<'a> {
     Bool(bool),
 }
 
-impl DecisionRow {
-    /// The row's values in [`COLUMNS`] order: the one place that order is written, read by the three
-    /// encoders (COPY text, sqlx's bindings, rusqlite's bindings).
-    fn values(&self) -> impl Iterator<Item = Value<'_>> {
-        use Value::*;
-        let shadow = self.shadow.as_ref();
-        [
-            Int(self.decided_at_ms),
-            Text(Some(&self.request_id)),
-            Int(self.state_index.into()),
-            Text(self.vehicle_id.as_deref()),
-            Int(self.cell.into()),
-            Int(self.slot.into()),
-            Int(self.day.into()),
-            Text(Some(&self.feature_source)),
-            Int(self.features_missing.into()),
-            Int(self.features_stale.into()),
-            Text(Some(&self.model_name)),
-            Text(Some(&self.model_version)),
-        ]
-        .into_iter()
-        .chain(self.probs.iter().map(|&p| Real(Some(p))))
-        .chain([
-            Int(self.action.into()),
-            Bool(self.sampled),
-            Real(Some(self.propensity)),
-            Text(shadow.map(|s| s.model_version.as_str())),
-        ])
-        .chain((0..NUM_ACTIONS).map(move |i| Real(shadow.map(|s| s.probs[i]))))
-    }
+/// A row's values in [`COLUMNS`] order: the one place that order is written, read by the three encoders
+/// (COPY text, sqlx's bindings, rusqlite's bindings).
+fn values(row: &DecisionRow) -> impl Iterator<Item = Value<'_>> {
+    use Value::*;
+    let shadow = row.shadow.as_ref();
+    [
+        Int(row.decided_at_ms),
+        Text(Some(&row.request_id)),
+        Int(row.state_index.into()),
+        Text(row.vehicle_id.as_deref()),
+        Int(row.cell.into()),
+        Int(row.slot.into()),
+        Int(row.day.into()),
+        Text(Some(&row.feature_source)),
+        Int(row.features_missing.into()),
+        Int(row.features_stale.into()),
+        Text(Some(&row.model_name)),
+        Text(Some(&row.model_version)),
+    ]
+    .into_iter()
+    .chain(row.probs.iter().map(|&p| Real(Some(p))))
+    .chain([
+        Int(row.action.into()),
+        Bool(row.sampled),
+        Real(Some(row.propensity)),
+        Text(shadow.map(|s| s.model_version.as_str())),
+    ])
+    .chain((0..NUM_ACTIONS).map(move |i| Real(shadow.map(|s| s.probs[i]))))
 }
 
 /// Rows per SQLite INSERT: a batch is cut into statements of 128, 64, 32, ... 1 rows, so there are only
@@ -145,7 +111,7 @@ fn copy_csv(rows: &[DecisionRow]) -> String {
     let mut floats = ryu::Buffer::new();
     let mut out = String::with_capacity(rows.len() * 240);
     for r in rows {
-        for (i, v) in r.values().enumerate() {
+        for (i, v) in values(r).enumerate() {
             if i > 0 {
                 out.push(',');
             }
@@ -213,7 +179,7 @@ impl Appender {
 
 /// Binds `r` to the single-row INSERT.
 fn bind_row(insert: &mut rusqlite::CachedStatement<'_>, r: &DecisionRow) -> rusqlite::Result<()> {
-    for (i, v) in r.values().enumerate() {
+    for (i, v) in values(r).enumerate() {
         let at = i + 1;
         match v {
             Value::Int(n) => insert.raw_bind_parameter(at, n)?,
@@ -292,7 +258,7 @@ impl Store {
                 let mut tx = pool.begin().await?;
                 for chunk in sqlite_chunks(rows) {
                     let mut q = sqlx::query(sqlite_insert(chunk.len()));
-                    for v in chunk.iter().flat_map(DecisionRow::values) {
+                    for v in chunk.iter().flat_map(values) {
                         // Borrowed text: the rows outlive the statement, nothing is copied to bind.
                         q = match v {
                             Value::Int(n) => q.bind(n),
@@ -315,6 +281,23 @@ impl Store {
         since_ms: i64,
         until_ms: i64,
     ) -> Result<Vec<DecisionRow>, StoreError> {
+        let mut out = Vec::new();
+        self.each_decision(since_ms, until_ms, |d| {
+            out.push(d);
+            Ok::<_, StoreError>(())
+        })
+        .await?;
+        Ok(out)
+    }
+
+    /// Hands `each` the decisions made at or after `since_ms` and before `until_ms`, oldest first, as the
+    /// backend streams them (an export of any size holds one row at a time); returns how many.
+    pub async fn each_decision<E: From<StoreError>>(
+        &self,
+        since_ms: i64,
+        until_ms: i64,
+        mut each: impl FnMut(DecisionRow) -> Result<(), E>,
+    ) -> Result<u64, E> {
         // Integer and REAL columns are read as 64-bit on both backends (PostgreSQL casts them up).
         let select = format!(
             "SELECT decided_at_ms, request_id, CAST(state_index AS BIGINT) AS state_index, vehicle_id, \
@@ -334,13 +317,14 @@ impl Store {
                 .collect::<Vec<_>>()
                 .join(", ")
         );
-        let mut out = Vec::new();
+        let mut n = 0;
         match self {
             Store::Postgres(p) => {
                 let sql = select.replace("{a}", "$1").replace("{b}", "$2");
                 let mut rows = sqlx::query(&sql).bind(since_ms).bind(until_ms).fetch(p);
-                while let Some(r) = rows.try_next().await? {
-                    out.push(decision_of!(&r));
+                while let Some(r) = rows.try_next().await.map_err(StoreError::from)? {
+                    each(decode(|| Ok(decision_of!(&r)))?)?;
+                    n += 1;
                 }
             }
             Store::Sqlite(p) => {
@@ -350,12 +334,13 @@ impl Store {
                     .replace("{a}", "?")
                     .replace("{b}", "?");
                 let mut rows = sqlx::query(&sql).bind(since_ms).bind(until_ms).fetch(p);
-                while let Some(r) = rows.try_next().await? {
-                    out.push(decision_of!(&r));
+                while let Some(r) = rows.try_next().await.map_err(StoreError::from)? {
+                    each(decode(|| Ok(decision_of!(&r)))?)?;
+                    n += 1;
                 }
             }
         }
-        Ok(out)
+        Ok(n)
     }
 
     /// Deletes decisions made before `before_ms`; returns how many.
@@ -363,6 +348,11 @@ impl Store {
         self.delete_before("decisions", "decided_at_ms", before_ms)
             .await
     }
+}
+
+/// Runs a decoding closure (`decision_of!` returns with `?`, which needs a function's return type).
+fn decode(f: impl FnOnce() -> Result<DecisionRow, StoreError>) -> Result<DecisionRow, StoreError> {
+    f()
 }
 
 #[cfg(test)]
@@ -394,7 +384,7 @@ pub(crate) mod tests {
     #[test]
     fn a_row_has_one_value_per_column() {
         assert_eq!(
-            row(1, "a", None).values().count(),
+            values(&row(1, "a", None)).count(),
             COLUMNS.split(',').count()
         );
     }

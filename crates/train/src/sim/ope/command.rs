@@ -28,8 +28,9 @@ pub struct OpeArgs {
     /// The ground-truth world (`synth`'s world.json) the log is driven in, and the truth measured in.
     #[arg(long, required_unless_present = "log")]
     pub world: Option<PathBuf>,
-    /// Instead of a world: a served fleet's decision log (`cac-server decisions export`, JSON lines), its served
-    /// distributions the behaviour; no truth.
+    /// Instead of a world: a served fleet's decision log (`cac-server decisions export`: JSON lines, or
+    /// Parquet, a file or a folder of days), read as it streams, its served distributions the behaviour; no
+    /// truth.
     #[arg(long, conflicts_with_all = ["world", "behaviour"])]
     pub log: Option<PathBuf>,
     /// The export's outcomes (`decisions export --outcomes`), which end its seeks.
@@ -116,18 +117,15 @@ fn candidate<'a>(ds: &'a Dataset, name: &str) -> Result<Box<dyn Probabilities + 
 /// behaviour. There is no truth to check against; the candidates' features are rebuilt from the data set's
 /// profile, which is what the server served from only where no live traffic was ingested.
 fn run_on_export(args: &OpeArgs, ds: &Dataset, log: &std::path::Path) -> Result<()> {
-    let (decisions, outcomes) = crate::prepare::from_log::read_log(log, args.outcomes.as_ref())?;
-    let (seeks, counts) = crate::prepare::from_log::logged_seeks(&ds.city, &decisions, &outcomes)?;
+    let (seeks, counts) =
+        crate::prepare::from_log::logged_seeks_of(&ds.city, log, args.outcomes.as_deref())?;
     let mut episodes = Vec::new();
     let mut served = Vec::new();
-    for seek in &seeks {
+    for (k, seek) in seeks.iter().enumerate() {
         let mut steps = Vec::new();
         for d in &seek.decisions {
             let probs = d.probs.with_context(|| {
-                format!(
-                    "decision {}/{} carries no served distribution",
-                    d.request_id, d.state_index
-                )
+                format!("a decision of seek {k} carries no served distribution (an export without probs)")
             })?;
             served.extend(probs);
             steps.push(Step {

@@ -1,5 +1,5 @@
 //! `cac-train prepare --decisions`: the fleet's own experience as training data. The decision log and the
-//! outcomes that `cac-server decisions export --outcomes` writes (JSON lines) become seeking trajectories in
+//! outcomes that `cac-server decisions export --outcomes` writes (JSON lines or Parquet) become seeking trajectories in
 //! the data set's format, in its train split, beside a base data set's city, traffic tables and evaluation
 //! splits (the features of a logged state are rebuilt from the base's train profile, as for GPS history).
 //!
@@ -12,27 +12,28 @@
 //!   vehicle took a passenger it met) adds that move and a PICKUP there with `mdp::reward` of the fare; a pickup
 //!   in the decision's own cell is that PICKUP; a seek abandoned or a shift ended is the move, unsuccessful;
 //! - decisions without a vehicle id cannot be chained and are skipped; the counts say how many of each.
-use std::collections::HashMap;
-use std::io::BufRead;
+mod read;
+mod seeks;
+
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 
 use crate::dataset::{Dataset, Split, Trajectories, Transitions};
 use crate::prepare::clock::LocalClock;
-use cac_core::action::{Action, NUM_ACTIONS};
-use cac_core::city::{Cell, City, TimeSlot};
-use cac_core::mdp;
-use cac_core::tables::state_index;
+use cac_core::city::City;
+pub use read::{each_decision, read_outcomes, LoggedDecision, LoggedOutcome};
+pub use seeks::SeekDecision;
+use seeks::{Seek, Seeker};
 
 /// `prepare --decisions EXPORT --base DATASET [--outcomes FILE] [--with-history] --out DIR`.
 #[derive(clap::Args, Debug, Clone, Default)]
 pub struct LogArgs {
-    /// A decision log export (`cac-server decisions export`, JSON lines): prepare the fleet's own
-    /// experience instead of GPS.
+    /// A decision log export (`cac-server decisions export`: JSON lines, a Parquet file or a folder of
+    /// day partitions), read as it streams: prepare the fleet's own experience instead of GPS.
     #[arg(long, requires = "base")]
     pub decisions: Option<PathBuf>,
-    /// Its outcomes (`decisions export --outcomes`, JSON lines, joined to the decisions).
+    /// Its outcomes (`decisions export --outcomes`, joined to the decisions; JSON lines or Parquet).
     #[arg(long, requires = "decisions")]
     pub outcomes: Option<PathBuf>,
     /// The data set whose city, traffic tables and validation / test splits the log's seeks join.
@@ -45,34 +46,6 @@ pub struct LogArgs {
 
 /// The longest wait between two decisions of one seek: two 5-minute steps.
 pub const MAX_GAP_MS: i64 = 10 * 60 * 1000;
-
-/// The fields of an exported decision this reads (the export's other fields are ignored).
-#[derive(Debug, Clone, serde::Deserialize)]
-pub struct LoggedDecision {
-    pub decided_at_ms: i64,
-    pub request_id: String,
-    pub state_index: u32,
-    pub vehicle_id: Option<String>,
-    pub cell: u32,
-    pub slot: u32,
-    pub day: u32,
-    pub action: u32,
-    /// The served distribution (absent in an export that lacks it).
-    #[serde(default)]
-    pub probs: Option<[f32; NUM_ACTIONS]>,
-}
-
-/// The fields of an exported, joined outcome this reads.
-#[derive(Debug, Clone, serde::Deserialize)]
-pub struct LoggedOutcome {
-    pub occurred_at_ms: i64,
-    pub vehicle_id: String,
-    pub kind: String,
-    pub cell: Option<u32>,
-    pub fare: Option<f64>,
-    pub decision_request_id: Option<String>,
-    pub decision_state_index: Option<u32>,
-}
 
 /// What turning a log into trajectories kept and skipped.
 #[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize)]
@@ -91,177 +64,21 @@ pub struct LogCounts {
     pub transitions: u64,
 }
 
-fn read_jsonl<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Vec<T>> {
-    let file = std::fs::File::open(path).with_context(|| format!("reading {}", path.display()))?;
-    let mut out = Vec::new();
-    for (i, line) in std::io::BufReader::new(file).lines().enumerate() {
-        let line = line?;
-        if line.trim().is_empty() {
-            continue;
-        }
-        out.push(
-            serde_json::from_str(&line)
-                .with_context(|| format!("{} line {}", path.display(), i + 1))?,
-        );
-    }
-    Ok(out)
-}
-
-/// One logged seek, built step by step.
-struct Seek {
-    steps: Vec<(u32, u8, f32, u32, f32)>,
-    /// The logged decisions the steps come from (a pickup's PICKUP step after a move comes from none).
-    decisions: Vec<LoggedDecision>,
-    start_ms: i64,
-    end_ms: i64,
-    success: bool,
-    fare: f32,
-    vehicle: usize,
-}
-
-fn state_of(city: &City, d: &LoggedDecision) -> Result<(Cell, TimeSlot)> {
-    anyhow::ensure!(
-        d.cell < city.num_cells() && d.slot < 288 && d.day < 7 && (d.action as usize) < NUM_ACTIONS,
-        "decision {}/{} is not a state of the base data set's city {} (cell {}, slot {}, day {}, action {})",
-        d.request_id,
-        d.state_index,
-        city.name,
-        d.cell,
-        d.slot,
-        d.day,
-        d.action
-    );
-    Ok((
-        city.cell_of_id(d.cell),
-        TimeSlot {
-            slot: d.slot,
-            day: d.day,
-        },
-    ))
-}
-
-/// The seeks of the log (see the module's rules), with what was kept and skipped.
-fn seeks(
+/// The seeks of an export read as it streams (a JSON lines file, a Parquet file or a folder of days).
+fn seeks_of(
     city: &City,
     alpha: f64,
-    decisions: &[LoggedDecision],
-    outcomes: &[LoggedOutcome],
+    decisions: &Path,
+    outcomes: Option<&Path>,
+    keep_decisions: bool,
 ) -> Result<(Vec<Seek>, Vec<String>, LogCounts)> {
-    let mut counts = LogCounts {
-        decisions: decisions.len() as u64,
-        outcomes: outcomes.len() as u64,
-        ..Default::default()
+    let outcomes = match outcomes {
+        Some(p) => read_outcomes(p)?,
+        None => Vec::new(),
     };
-    let mut ending: HashMap<(&str, u32), &LoggedOutcome> = HashMap::new();
-    for o in outcomes {
-        match (&o.decision_request_id, o.decision_state_index) {
-            (Some(r), Some(i)) => {
-                ending.insert((r.as_str(), i), o);
-            }
-            _ => counts.unjoined_outcomes += 1,
-        }
-    }
-    let mut vehicles: Vec<String> = Vec::new();
-    let mut by_vehicle: HashMap<&str, Vec<&LoggedDecision>> = HashMap::new();
-    for d in decisions {
-        match d.vehicle_id.as_deref() {
-            Some(v) => by_vehicle.entry(v).or_default().push(d),
-            None => counts.without_vehicle += 1,
-        }
-    }
-    let mut names: Vec<&str> = by_vehicle.keys().copied().collect();
-    names.sort_unstable();
-    let penalty = mdp::reward(None, alpha);
-    let mut out = Vec::new();
-    for name in names {
-        let mut ds = by_vehicle.remove(name).expect("listed");
-        ds.sort_by_key(|d| (d.decided_at_ms, d.state_index));
-        let vehicle = vehicles.len();
-        vehicles.push(name.to_string());
-        let mut seek: Option<Seek> = None;
-        for (k, d) in ds.iter().enumerate() {
-            let (cell, t) = state_of(city, d)?;
-            let s = state_index(city, &cell, t);
-            let action = Action::ALL[d.action as usize];
-            let led = mdp::transition(city, cell, t, action);
-            let current = seek.get_or_insert_with(|| Seek {
-                steps: Vec::new(),
-                decisions: Vec::new(),
-                start_ms: d.decided_at_ms,
-                end_ms: d.decided_at_ms,
-                success: false,
-                fare: 0.0,
-                vehicle,
-            });
-            if let Some(o) = ending.get(&(d.request_id.as_str(), d.state_index)) {
-                current.end_ms = o.occurred_at_ms.max(d.decided_at_ms);
-                let before = current.steps.len();
-                if o.kind == "pickup" {
-                    let fare = o.fare.unwrap_or(0.0);
-                    let pickup = |at: u32| {
-                        (
-                            at,
-                            Action::Pickup.index() as u8,
-                            mdp::reward(Some(fare), alpha),
-                            at,
-                            1.0,
-                        )
-                    };
-                    match (o.cell, led) {
-                        (Some(c), _) if c == d.cell => current.steps.push(pickup(s)),
-                        (Some(c), Some((to, t2))) if c == city.cell_id(to) => {
-                            let s2 = state_index(city, &to, t2);
-                            current.steps.push((s, d.action as u8, penalty, s2, 0.0));
-                            current.steps.push(pickup(s2));
-                        }
-                        _ => counts.pickups_elsewhere += 1,
-                    }
-                    if current.steps.last().is_some_and(|st| st.4 == 1.0) {
-                        current.success = true;
-                        current.fare = fare as f32;
-                    }
-                } else if let Some((to, t2)) = led {
-                    current.steps.push((
-                        s,
-                        d.action as u8,
-                        penalty,
-                        state_index(city, &to, t2),
-                        0.0,
-                    ));
-                }
-                if current.steps.len() > before {
-                    current.decisions.push((*d).clone());
-                }
-                out.extend(seek.take());
-                continue;
-            }
-            // No outcome here: the next decision of the vehicle says where the move led, if it followed.
-            let next = ds
-                .get(k + 1)
-                .filter(|n| n.decided_at_ms - d.decided_at_ms <= MAX_GAP_MS);
-            let followed = match (next, led) {
-                (Some(n), Some((to, _))) => n.cell == city.cell_id(to),
-                _ => false,
-            };
-            if followed {
-                let n = next.expect("followed");
-                let (nc, nt) = state_of(city, n)?;
-                current
-                    .steps
-                    .push((s, d.action as u8, penalty, state_index(city, &nc, nt), 0.0));
-                current.decisions.push((*d).clone());
-                current.end_ms = n.decided_at_ms;
-            } else {
-                if next.is_some() {
-                    counts.not_followed += 1;
-                }
-                out.extend(seek.take());
-            }
-        }
-        out.extend(seek.take());
-    }
-    out.retain(|s| !s.steps.is_empty());
-    Ok((out, vehicles, counts))
+    let mut seeker = Seeker::new(city, alpha, outcomes, keep_decisions);
+    each_decision(decisions, |d| seeker.see(d))?;
+    seeker.finish()
 }
 
 /// One seek of the log as off-policy evaluation reads it: the decisions it is made of (each with the
@@ -269,53 +86,68 @@ fn seeks(
 /// 5 for a last move that led where its pickup or abandonment was reported).
 #[derive(Debug, Clone)]
 pub struct LoggedSeek {
-    pub decisions: Vec<LoggedDecision>,
+    pub decisions: Vec<SeekDecision>,
     pub step_minutes: f64,
 }
 
-/// The log's seeks (by the same rules as the training data) for off-policy evaluation.
+/// The reward's alpha for seeks that off-policy evaluation reads: only their steps and ends matter.
+const ANY_ALPHA: f64 = 0.8;
+
+/// The log's seeks (by the same rules as the training data) for off-policy evaluation, from an export read
+/// as it streams: it holds the outcomes and the seeks' decisions (state, move, served distribution), not
+/// the export's rows.
+pub fn logged_seeks_of(
+    city: &City,
+    decisions: &Path,
+    outcomes: Option<&Path>,
+) -> Result<(Vec<LoggedSeek>, LogCounts)> {
+    let (seeks, _, counts) = seeks_of(city, ANY_ALPHA, decisions, outcomes, true)?;
+    Ok((seeks.into_iter().map(logged).collect(), counts))
+}
+
+/// [`logged_seeks_of`] for decisions and outcomes already in memory.
 pub fn logged_seeks(
     city: &City,
     decisions: &[LoggedDecision],
     outcomes: &[LoggedOutcome],
 ) -> Result<(Vec<LoggedSeek>, LogCounts)> {
-    // The reward's alpha does not matter here: only the steps and their ends are read.
-    let (seeks, _, counts) = seeks(city, 0.8, decisions, outcomes)?;
-    Ok((
-        seeks
-            .into_iter()
-            .map(|s| LoggedSeek {
-                step_minutes: cac_core::city::SLOT_MINUTES
-                    * (s.steps.len() - s.success as usize) as f64,
-                decisions: s.decisions,
-            })
-            .collect(),
-        counts,
-    ))
+    let mut seeker = Seeker::new(city, ANY_ALPHA, outcomes.to_vec(), true);
+    decisions.iter().try_for_each(|d| seeker.see(d.clone()))?;
+    let (seeks, _, counts) = seeker.finish()?;
+    Ok((seeks.into_iter().map(logged).collect(), counts))
 }
 
-/// Reads an export's decisions and outcomes (JSON lines).
+fn logged(s: Seek) -> LoggedSeek {
+    LoggedSeek {
+        step_minutes: cac_core::city::SLOT_MINUTES * (s.steps.len() - s.success as usize) as f64,
+        decisions: s.decisions,
+    }
+}
+
+/// Reads an export's decisions and outcomes into memory (for small logs; the commands stream).
 pub fn read_log(
     decisions: &Path,
     outcomes: Option<&PathBuf>,
 ) -> Result<(Vec<LoggedDecision>, Vec<LoggedOutcome>)> {
-    let logged = read_jsonl(decisions)?;
+    let mut logged = Vec::new();
+    each_decision(decisions, |d| {
+        logged.push(d);
+        Ok(())
+    })?;
     let reported = match outcomes {
-        Some(p) => read_jsonl(p)?,
+        Some(p) => read_outcomes(p)?,
         None => Vec::new(),
     };
     Ok((logged, reported))
 }
 
 /// `base` with its train trajectories replaced by the log's seeks (or, `with_history`, joined by them).
-pub fn dataset_from_log(
+fn dataset_from_seeks(
     base: &Dataset,
-    decisions: &[LoggedDecision],
-    outcomes: &[LoggedOutcome],
+    (seeks, vehicles, mut counts): (Vec<Seek>, Vec<String>, LogCounts),
     with_history: bool,
 ) -> Result<(Dataset, LogCounts)> {
     let city = &base.city;
-    let (seeks, vehicles, mut counts) = seeks(city, base.meta.alpha, decisions, outcomes)?;
     let mut ds = base.clone();
     let keep: Vec<usize> = (0..base.trajectories.len())
         .filter(|&j| with_history || base.trajectories.split[j] != Split::Train.id())
@@ -414,8 +246,14 @@ pub fn run(
 ) -> Result<LogCounts> {
     let base = Dataset::load(base)
         .with_context(|| format!("loading the base data set {}", base.display()))?;
-    let (logged, reported) = read_log(decisions, outcomes)?;
-    let (ds, counts) = dataset_from_log(&base, &logged, &reported, with_history)?;
+    let seeks = seeks_of(
+        &base.city,
+        base.meta.alpha,
+        decisions,
+        outcomes.map(PathBuf::as_path),
+        false,
+    )?;
+    let (ds, counts) = dataset_from_seeks(&base, seeks, with_history)?;
     ds.write_atomic(out)
         .with_context(|| format!("writing data set {}", out.display()))?;
     println!(
@@ -430,7 +268,22 @@ pub fn run(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use cac_core::action::Action;
     use cac_core::city::fixtures::tiny_city;
+    use cac_core::city::{Cell, TimeSlot};
+    use cac_core::tables::state_index;
+
+    /// The seeks of in-memory decisions and outcomes (see the module's rules), with what was kept and skipped.
+    fn seeks(
+        city: &City,
+        alpha: f64,
+        decisions: &[LoggedDecision],
+        outcomes: &[LoggedOutcome],
+    ) -> Result<(Vec<Seek>, Vec<String>, LogCounts)> {
+        let mut seeker = Seeker::new(city, alpha, outcomes.to_vec(), false);
+        decisions.iter().try_for_each(|d| seeker.see(d.clone()))?;
+        seeker.finish()
+    }
 
     fn decision(
         city: &City,
@@ -481,5 +334,17 @@ mod tests {
         assert_eq!(seeks[0].steps[1].3, at(c(2, 2), 102));
         assert_eq!(counts.not_followed, 1);
         assert_eq!(counts.without_vehicle, 0);
+    }
+
+    #[test]
+    fn a_vehicle_whose_decisions_go_back_in_time_is_refused() {
+        let city = tiny_city();
+        let c = |row, col| Cell { row, col };
+        let log = [
+            decision(&city, 5, "a", c(2, 0), 100, Action::E),
+            decision(&city, 0, "b", c(2, 1), 101, Action::E),
+        ];
+        let e = seeks(&city, 0.8, &log, &[]).err().expect("refused");
+        assert!(e.to_string().contains("not in time order"), "{e}");
     }
 }

@@ -1,0 +1,292 @@
+//! The log's seeks, built as the decisions stream by in time order ([`Seeker`]): per vehicle it holds the
+//! seek being built and the one decision whose successor is not yet known, never the log.
+use std::collections::HashMap;
+
+use anyhow::Result;
+
+use super::read::{LoggedDecision, LoggedOutcome};
+use super::{LogCounts, MAX_GAP_MS};
+use cac_core::action::{Action, NUM_ACTIONS};
+use cac_core::city::{Cell, City, TimeSlot};
+use cac_core::mdp;
+use cac_core::tables::state_index;
+
+/// A logged decision as a seek keeps it for off-policy evaluation: its state, the told move and the
+/// distribution that was served.
+#[derive(Debug, Clone, Copy)]
+pub struct SeekDecision {
+    pub cell: u32,
+    pub slot: u32,
+    pub day: u32,
+    pub action: u32,
+    pub probs: Option<[f32; NUM_ACTIONS]>,
+}
+
+/// One logged seek: its transitions `(state, action, reward, next state, done)`.
+pub(super) struct Seek {
+    pub steps: Vec<(u32, u8, f32, u32, f32)>,
+    /// The logged decisions the steps come from (a pickup's PICKUP step after a move comes from none); kept
+    /// only when the seeker is asked to.
+    pub decisions: Vec<SeekDecision>,
+    pub start_ms: i64,
+    pub end_ms: i64,
+    pub success: bool,
+    pub fare: f32,
+    /// The vehicle's place in the sorted list of vehicles ([`Seeker::finish`]).
+    pub vehicle: usize,
+    /// Creation order, which within a vehicle is time order.
+    order: u64,
+}
+
+/// A vehicle's open state: its seek being built and its newest decision, waiting for the next.
+#[derive(Default)]
+struct Open {
+    seek: Option<Seek>,
+    pending: Option<LoggedDecision>,
+}
+
+fn state_of(city: &City, d: &LoggedDecision) -> Result<(Cell, TimeSlot)> {
+    anyhow::ensure!(
+        d.cell < city.num_cells() && d.slot < 288 && d.day < 7 && (d.action as usize) < NUM_ACTIONS,
+        "decision {}/{} is not a state of the base data set's city {} (cell {}, slot {}, day {}, action {})",
+        d.request_id,
+        d.state_index,
+        city.name,
+        d.cell,
+        d.slot,
+        d.day,
+        d.action
+    );
+    Ok((
+        city.cell_of_id(d.cell),
+        TimeSlot {
+            slot: d.slot,
+            day: d.day,
+        },
+    ))
+}
+
+/// Builds the log's seeks by the rules of the module above, one decision at a time.
+pub(super) struct Seeker<'c> {
+    city: &'c City,
+    alpha: f64,
+    keep_decisions: bool,
+    ending: HashMap<(String, u32), LoggedOutcome>,
+    vehicles: HashMap<String, (usize, Open, i64)>,
+    names: Vec<String>,
+    done: Vec<Seek>,
+    counts: LogCounts,
+    order: u64,
+}
+
+impl<'c> Seeker<'c> {
+    pub fn new(
+        city: &'c City,
+        alpha: f64,
+        outcomes: Vec<LoggedOutcome>,
+        keep_decisions: bool,
+    ) -> Seeker<'c> {
+        let mut counts = LogCounts {
+            outcomes: outcomes.len() as u64,
+            ..Default::default()
+        };
+        let mut ending = HashMap::new();
+        for o in outcomes {
+            match (o.decision_request_id.clone(), o.decision_state_index) {
+                (Some(r), Some(i)) => {
+                    ending.insert((r, i), o);
+                }
+                _ => counts.unjoined_outcomes += 1,
+            }
+        }
+        Seeker {
+            city,
+            alpha,
+            keep_decisions,
+            ending,
+            vehicles: HashMap::new(),
+            names: Vec::new(),
+            done: Vec::new(),
+            counts,
+            order: 0,
+        }
+    }
+
+    /// The next decision of the log; a vehicle's decisions must come in time order.
+    pub fn see(&mut self, d: LoggedDecision) -> Result<()> {
+        self.counts.decisions += 1;
+        let Some(name) = d.vehicle_id.clone() else {
+            self.counts.without_vehicle += 1;
+            return Ok(());
+        };
+        if !self.vehicles.contains_key(&name) {
+            self.names.push(name.clone());
+            let v = self.names.len() - 1;
+            self.vehicles
+                .insert(name.clone(), (v, Open::default(), i64::MIN));
+        }
+        let (vehicle, mut open, last_ms) = self.vehicles.remove(&name).expect("inserted");
+        anyhow::ensure!(
+            d.decided_at_ms >= last_ms,
+            "the log is not in time order: vehicle {name}'s decision {}/{} comes after a later one",
+            d.request_id,
+            d.state_index
+        );
+        let at = d.decided_at_ms;
+        if let Some(p) = open.pending.take() {
+            self.resolve(&mut open, p, Some(&d))?;
+        }
+        self.start(&mut open, &d, vehicle)?;
+        self.vehicles.insert(name, (vehicle, open, at));
+        Ok(())
+    }
+
+    /// A decision that arrives: it opens a seek if none is open, and either ends it (an outcome joined to
+    /// it) or waits for the vehicle's next decision.
+    fn start(&mut self, open: &mut Open, d: &LoggedDecision, vehicle: usize) -> Result<()> {
+        let city = self.city;
+        let (cell, t) = state_of(city, d)?;
+        let s = state_index(city, &cell, t);
+        let led = mdp::transition(city, cell, t, Action::ALL[d.action as usize]);
+        let order = &mut self.order;
+        let current = open.seek.get_or_insert_with(|| {
+            *order += 1;
+            Seek {
+                steps: Vec::new(),
+                decisions: Vec::new(),
+                start_ms: d.decided_at_ms,
+                end_ms: d.decided_at_ms,
+                success: false,
+                fare: 0.0,
+                vehicle,
+                order: *order,
+            }
+        });
+        let Some(o) = self.ending.get(&(d.request_id.clone(), d.state_index)) else {
+            open.pending = Some(d.clone());
+            return Ok(());
+        };
+        let penalty = mdp::reward(None, self.alpha);
+        current.end_ms = o.occurred_at_ms.max(d.decided_at_ms);
+        let before = current.steps.len();
+        if o.kind == "pickup" {
+            let fare = o.fare.unwrap_or(0.0);
+            let alpha = self.alpha;
+            let pickup = |at: u32| {
+                (
+                    at,
+                    Action::Pickup.index() as u8,
+                    mdp::reward(Some(fare), alpha),
+                    at,
+                    1.0,
+                )
+            };
+            match (o.cell, led) {
+                (Some(c), _) if c == d.cell => current.steps.push(pickup(s)),
+                (Some(c), Some((to, t2))) if c == city.cell_id(to) => {
+                    let s2 = state_index(city, &to, t2);
+                    current.steps.push((s, d.action as u8, penalty, s2, 0.0));
+                    current.steps.push(pickup(s2));
+                }
+                _ => self.counts.pickups_elsewhere += 1,
+            }
+            if current.steps.last().is_some_and(|st| st.4 == 1.0) {
+                current.success = true;
+                current.fare = fare as f32;
+            }
+        } else if let Some((to, t2)) = led {
+            current
+                .steps
+                .push((s, d.action as u8, penalty, state_index(city, &to, t2), 0.0));
+        }
+        if current.steps.len() > before && self.keep_decisions {
+            current.decisions.push(compact(d));
+        }
+        self.close(open);
+        Ok(())
+    }
+
+    /// A waiting decision `d` once the vehicle's next decision (or the end of the log) is known: the next
+    /// decision says where the move led, if the vehicle followed it.
+    fn resolve(
+        &mut self,
+        open: &mut Open,
+        d: LoggedDecision,
+        next: Option<&LoggedDecision>,
+    ) -> Result<()> {
+        let city = self.city;
+        let (cell, t) = state_of(city, &d)?;
+        let led = mdp::transition(city, cell, t, Action::ALL[d.action as usize]);
+        let next = next.filter(|n| n.decided_at_ms - d.decided_at_ms <= MAX_GAP_MS);
+        let followed = match (next, led) {
+            (Some(n), Some((to, _))) => n.cell == city.cell_id(to),
+            _ => false,
+        };
+        if !followed {
+            if next.is_some() {
+                self.counts.not_followed += 1;
+            }
+            self.close(open);
+            return Ok(());
+        }
+        let n = next.expect("followed");
+        let (nc, nt) = state_of(city, n)?;
+        let penalty = mdp::reward(None, self.alpha);
+        let current = open.seek.as_mut().expect("a waiting decision has its seek");
+        current.steps.push((
+            state_index(city, &cell, t),
+            d.action as u8,
+            penalty,
+            state_index(city, &nc, nt),
+            0.0,
+        ));
+        if self.keep_decisions {
+            current.decisions.push(compact(&d));
+        }
+        current.end_ms = n.decided_at_ms;
+        Ok(())
+    }
+
+    fn close(&mut self, open: &mut Open) {
+        if let Some(s) = open.seek.take().filter(|s| !s.steps.is_empty()) {
+            self.done.push(s);
+        }
+    }
+
+    /// The seeks, vehicle by vehicle in the order of their names and each vehicle's in time order, the
+    /// sorted vehicle names, and the counts.
+    pub fn finish(mut self) -> Result<(Vec<Seek>, Vec<String>, LogCounts)> {
+        let open: Vec<(usize, Open)> = std::mem::take(&mut self.vehicles)
+            .into_values()
+            .map(|(v, o, _)| (v, o))
+            .collect();
+        for (_, mut o) in open {
+            if let Some(p) = o.pending.take() {
+                self.resolve(&mut o, p, None)?;
+            }
+            self.close(&mut o);
+        }
+        let mut rank: Vec<usize> = (0..self.names.len()).collect();
+        rank.sort_by(|&a, &b| self.names[a].cmp(&self.names[b]));
+        let mut place = vec![0; rank.len()];
+        for (p, &v) in rank.iter().enumerate() {
+            place[v] = p;
+        }
+        for s in &mut self.done {
+            s.vehicle = place[s.vehicle];
+        }
+        self.done.sort_by_key(|s| (s.vehicle, s.order));
+        let names = rank.into_iter().map(|v| self.names[v].clone()).collect();
+        Ok((self.done, names, self.counts))
+    }
+}
+
+fn compact(d: &LoggedDecision) -> SeekDecision {
+    SeekDecision {
+        cell: d.cell,
+        slot: d.slot,
+        day: d.day,
+        action: d.action,
+        probs: d.probs,
+    }
+}
