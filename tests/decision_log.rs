@@ -259,3 +259,186 @@ async fn a_log_that_cannot_keep_up_drops_and_counts_without_slowing_answers() {
 }
 
 use sqlx::Connection as _;
+
+/// A PostgreSQL URL whose connections work in `schema` (the other tests of this binary truncate the shared
+/// tables), after making it empty.
+async fn own_schema(url: &str, schema: &str) -> String {
+    let mut c = sqlx::PgConnection::connect(url).await.unwrap();
+    for q in [
+        format!("DROP SCHEMA IF EXISTS {schema} CASCADE"),
+        format!("CREATE SCHEMA {schema}"),
+    ] {
+        sqlx::query(&q).execute(&mut c).await.unwrap();
+    }
+    c.close().await.unwrap();
+    let sep = if url.contains('?') { '&' } else { '?' };
+    format!("{url}{sep}options=-c%20search_path%3D{schema}")
+}
+
+async fn partitions(url: &str, table: &str) -> Vec<String> {
+    let mut c = sqlx::PgConnection::connect(url).await.unwrap();
+    let mut names: Vec<String> = sqlx::query_scalar(
+        "SELECT c.relname::TEXT FROM pg_inherits i JOIN pg_class c ON c.oid = i.inhrelid \
+         WHERE i.inhparent = $1::regclass",
+    )
+    .bind(table)
+    .fetch_all(&mut c)
+    .await
+    .unwrap();
+    names.sort();
+    names
+}
+
+fn decision_at(at_ms: i64, request: &str) -> DecisionRow {
+    DecisionRow {
+        decided_at_ms: at_ms,
+        request_id: request.into(),
+        state_index: 0,
+        vehicle_id: Some("taxi".into()),
+        cell: 3,
+        slot: 120,
+        day: 0,
+        feature_source: "profile".into(),
+        features_missing: 0,
+        features_stale: 0,
+        model_name: "m".into(),
+        model_version: "v1".into(),
+        probs: [0.1; 10],
+        action: 2,
+        sampled: true,
+        propensity: 0.1,
+        shadow: None,
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn postgres_keeps_the_log_in_day_partitions_and_retention_drops_whole_days() {
+    use cac_serve::serve::store::days::{Expired, DAY_MS};
+    use cac_serve::serve::store::outcomes::OutcomeRow;
+    let Ok(url) = std::env::var("CAC_TEST_POSTGRES_URL") else {
+        eprintln!("note: CAC_TEST_POSTGRES_URL is not set; skipping the PostgreSQL partition test");
+        return;
+    };
+    let hour = 3_600_000;
+    let day0 = 11_323 * DAY_MS; // 2001-01-01
+
+    // A store migrated before partitioning, with rows of two days: migration 0008 moves them into their days.
+    let url_a = own_schema(&url, "cac_days_migrated").await;
+    let mut c = sqlx::PgConnection::connect(&url_a).await.unwrap();
+    let mut before = sqlx::migrate!("./migrations/postgres");
+    before.migrations = std::borrow::Cow::Owned(
+        before
+            .migrations
+            .iter()
+            .filter(|m| m.version < 8)
+            .cloned()
+            .collect(),
+    );
+    before.run(&mut c).await.unwrap();
+    for (at, r) in [(day0 + hour, "old-a"), (day0 + DAY_MS + hour, "old-b")] {
+        sqlx::query(
+            "INSERT INTO decisions (decided_at_ms, request_id, state_index, vehicle_id, cell, slot, day, \
+             feature_source, features_missing, features_stale, model_name, model_version, \
+             p0, p1, p2, p3, p4, p5, p6, p7, p8, p9, action, sampled, propensity) \
+             VALUES ($1, $2, 0, 'taxi', 3, 120, 0, 'profile', 0, 0, 'm', 'v1', \
+             0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 2, TRUE, 0.1)",
+        )
+        .bind(at)
+        .bind(r)
+        .execute(&mut c)
+        .await
+        .unwrap();
+    }
+    c.close().await.unwrap();
+    let store = Store::connect(&url_a).await.unwrap();
+    assert_eq!(
+        store
+            .decisions_between(0, i64::MAX)
+            .await
+            .unwrap()
+            .iter()
+            .map(|d| d.request_id.as_str())
+            .collect::<Vec<_>>(),
+        ["old-a", "old-b"]
+    );
+    assert_eq!(
+        partitions(&url_a, "decisions").await,
+        ["decisions_20010101", "decisions_20010102"]
+    );
+    store.close().await;
+
+    // A fresh store: appends create their days, replicas racing for one day all succeed, retention drops the
+    // days wholly before the cut and deletes only inside the day it falls in.
+    let url_b = own_schema(&url, "cac_days_fresh").await;
+    let store = Store::connect(&url_b).await.unwrap();
+    let rows = vec![
+        decision_at(day0 + 10 * hour, "a"),
+        decision_at(day0 + DAY_MS + 10 * hour, "b"),
+        decision_at(day0 + 2 * DAY_MS + 10 * hour, "c"),
+        decision_at(day0 + 2 * DAY_MS + 12 * hour, "d"),
+    ];
+    let racing = (0..4).map(|i| {
+        let s = store.clone();
+        let row = decision_at(day0 + 3 * DAY_MS + i, "race");
+        tokio::spawn(async move { s.append_decisions(&[row]).await })
+    });
+    for r in futures::future::join_all(racing).await {
+        r.unwrap().unwrap();
+    }
+    store.append_decisions(&rows).await.unwrap();
+    let outcome = |at| OutcomeRow {
+        reported_at_ms: at,
+        occurred_at_ms: at,
+        vehicle_id: "taxi".into(),
+        kind: "abandoned".into(),
+        request_id: None,
+        cell: None,
+        fare: None,
+    };
+    store
+        .insert_outcomes(&[outcome(day0 + hour), outcome(day0 + 2 * DAY_MS + 12 * hour)])
+        .await
+        .unwrap();
+    assert_eq!(
+        partitions(&url_b, "decisions").await,
+        [
+            "decisions_20010101",
+            "decisions_20010102",
+            "decisions_20010103",
+            "decisions_20010104"
+        ]
+    );
+    assert_eq!(
+        partitions(&url_b, "outcomes").await,
+        ["outcomes_20010101", "outcomes_20010103"]
+    );
+    let cut = day0 + 2 * DAY_MS + 11 * hour;
+    assert_eq!(
+        store.expire_decisions(cut).await.unwrap(),
+        Expired {
+            rows_deleted: 1,
+            days_dropped: 2
+        }
+    );
+    assert_eq!(
+        store.expire_outcomes(cut).await.unwrap(),
+        Expired {
+            rows_deleted: 0,
+            days_dropped: 1
+        }
+    );
+    let kept: Vec<String> = store
+        .decisions_between(0, i64::MAX)
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|d| d.request_id)
+        .collect();
+    assert_eq!(kept, ["d", "race", "race", "race", "race"]);
+    assert_eq!(
+        partitions(&url_b, "decisions").await,
+        ["decisions_20010103", "decisions_20010104"]
+    );
+    assert_eq!(store.outcomes_between(0, i64::MAX).await.unwrap().len(), 1);
+    store.close().await;
+}

@@ -123,8 +123,12 @@ fn write_batches(
             next_expire += EXPIRE_EVERY;
             let before = clock.now_ms() - retention.as_millis() as i64;
             match rt.block_on(store.expire_decisions(before)) {
-                Ok(n) if n > 0 => {
-                    tracing::debug!(deleted = n, "decisions past the retention deleted")
+                Ok(n) if n != Default::default() => {
+                    tracing::debug!(
+                        deleted = n.rows_deleted,
+                        days_dropped = n.days_dropped,
+                        "decisions past the retention removed"
+                    )
                 }
                 Ok(_) => {}
                 Err(e) => tracing::warn!(error = %e, "cannot delete old decisions"),

@@ -4,6 +4,7 @@ use futures::TryStreamExt;
 use sqlx::postgres::PgPoolCopyExt;
 use sqlx::Row;
 
+use super::days::{self, Expired};
 use super::{Store, StoreError};
 use cac_core::action::NUM_ACTIONS;
 
@@ -246,6 +247,7 @@ impl Store {
         }
         match self {
             Store::Postgres(pool) => {
+                days::ensure_days(pool, "decisions", rows.iter().map(|r| r.decided_at_ms)).await?;
                 let mut copy = pool
                     .copy_in_raw(&format!(
                         "COPY decisions ({COLUMNS}) FROM STDIN WITH (FORMAT csv)"
@@ -343,10 +345,9 @@ impl Store {
         Ok(n)
     }
 
-    /// Deletes decisions made before `before_ms`; returns how many.
-    pub async fn expire_decisions(&self, before_ms: i64) -> Result<u64, StoreError> {
-        self.delete_before("decisions", "decided_at_ms", before_ms)
-            .await
+    /// Removes decisions made before `before_ms` (on PostgreSQL whole days as partitions).
+    pub async fn expire_decisions(&self, before_ms: i64) -> Result<Expired, StoreError> {
+        days::expire(self, "decisions", "decided_at_ms", before_ms).await
     }
 }
 
@@ -471,7 +472,7 @@ pub(crate) mod tests {
         // Bit-exact by promise: the store gives back every f32 of a row (probabilities, propensity) as written.
         assert_eq!(back, vec![rows[1].clone(), rows[0].clone()]);
         assert_eq!(store.decisions_between(15, 100).await.unwrap().len(), 1);
-        assert_eq!(store.expire_decisions(15).await.unwrap(), 1);
+        assert_eq!(store.expire_decisions(15).await.unwrap().rows_deleted, 1);
         assert_eq!(
             store.decisions_between(0, 100).await.unwrap(),
             vec![rows[0].clone()]

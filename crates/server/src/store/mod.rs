@@ -3,6 +3,7 @@
 //! fleet's shared state ([`fleet`]:
 //! published checkpoints, deployments, heartbeats). Migrations run at connect. The request
 //! path never queries it: [`crate::features::snapshot`] keeps an in-memory copy.
+pub mod days;
 pub mod decisions;
 pub mod events;
 pub mod fleet;

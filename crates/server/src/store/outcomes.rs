@@ -4,6 +4,7 @@
 use futures::TryStreamExt;
 use sqlx::Row;
 
+use super::days::{self, Expired};
 use super::{Store, StoreError};
 
 /// One reported outcome as the store keeps it.
@@ -81,7 +82,10 @@ impl Store {
     /// Writes reported outcomes in one transaction.
     pub async fn insert_outcomes(&self, rows: &[OutcomeRow]) -> Result<(), StoreError> {
         match self {
-            Store::Postgres(pool) => insert_chunks!(sqlx::Postgres, pool, rows),
+            Store::Postgres(pool) => {
+                days::ensure_days(pool, "outcomes", rows.iter().map(|r| r.occurred_at_ms)).await?;
+                insert_chunks!(sqlx::Postgres, pool, rows)
+            }
             Store::Sqlite(pool) => insert_chunks!(sqlx::Sqlite, pool, rows),
         }
         Ok(())
@@ -117,9 +121,8 @@ impl Store {
         Ok(out)
     }
 
-    /// Deletes outcomes that occurred before `before_ms`; returns how many.
-    pub async fn expire_outcomes(&self, before_ms: i64) -> Result<u64, StoreError> {
-        self.delete_before("outcomes", "occurred_at_ms", before_ms)
-            .await
+    /// Removes outcomes that occurred before `before_ms` (on PostgreSQL whole days as partitions).
+    pub async fn expire_outcomes(&self, before_ms: i64) -> Result<Expired, StoreError> {
+        days::expire(self, "outcomes", "occurred_at_ms", before_ms).await
     }
 }
