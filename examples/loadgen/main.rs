@@ -4,10 +4,12 @@
 //!   http-rate    open-loop HTTP POSTs at a fixed, evenly paced rate: latency from each scheduled send time
 //!   sweep        http-rate at a list of rates, GET /healthz then POST /v1/action at each: latency against load
 //!   stalls       one thread per core spinning on the clock: how much CPU time the machine itself withholds
+//!   fill-log     a synthetic decision log of a fleet in a store (scripts/log-scale.sh)
 //!   bodies       JSON bodies of `POST /v1/action` over a model's accessible cells, one per line (for wrk/oha)
 //!   swap         HTTP `POST /v1/action` load while the admin API swaps models N times: every response must
 //!                succeed and name a model that was active while it was in flight
 //! `cargo run --release --example loadgen -- grpc-stream --help`
+mod fill_log;
 mod grpc_fair;
 mod grpc_stream;
 mod http_rate;
@@ -31,6 +33,7 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    FillLog(fill_log::Args),
     GrpcStream(grpc_stream::Args),
     GrpcFair(grpc_fair::Args),
     HttpRate(http_rate::Args),
@@ -69,6 +72,7 @@ pub fn cell_centres(model: &std::path::Path) -> anyhow::Result<Vec<(f64, f64)>> 
 fn main() -> anyhow::Result<()> {
     let runtime = || tokio::runtime::Runtime::new();
     match Cli::parse().command {
+        Command::FillLog(args) => runtime()?.block_on(fill_log::run(args)),
         Command::GrpcStream(args) => runtime()?.block_on(grpc_stream::run(args)),
         Command::GrpcFair(args) => runtime()?.block_on(grpc_fair::run(args)),
         Command::Swap(args) => runtime()?.block_on(swap::run(args)),

@@ -59,6 +59,10 @@ pub struct JoinedOutcome {
     pub minutes_after_decision: Option<f64>,
 }
 
+/// How long before an outcome its decision may be: a vehicle that seeks asks every step (5 minutes), so an
+/// older decision is not the one that led to it. The export's join and the trainer's readers both rely on it.
+pub const JOIN_WINDOW_MS: i64 = 30 * 60 * 1000;
+
 /// The ways an outcome is joined ([`JoinedOutcome::joined_by`]).
 pub const JOINED_BY: [&str; 3] = ["request_id", "vehicle_time", "none"];
 

@@ -150,20 +150,83 @@ pub fn files(path: &Path) -> Result<Vec<PathBuf>> {
 /// returns how many.
 pub fn read<T: Record>(path: &Path, mut each: impl FnMut(T) -> Result<()>) -> Result<u64> {
     let mut n = 0;
-    for file in files(path)? {
-        let f = File::open(&file).with_context(|| format!("reading {}", file.display()))?;
-        let reader = ParquetRecordBatchReaderBuilder::try_new(f)
-            .with_context(|| format!("{} is not a Parquet file", file.display()))?
-            .with_batch_size(BATCH_ROWS)
-            .build()?;
-        for batch in reader {
-            let rows =
-                T::from_batch(&batch?).with_context(|| format!("reading {}", file.display()))?;
-            n += rows.len() as u64;
-            rows.into_iter().try_for_each(&mut each)?;
-        }
+    for row in rows::<T>(path)? {
+        each(row?)?;
+        n += 1;
     }
     Ok(n)
+}
+
+/// The rows of `path` in file order as an iterator that reads a batch at a time (for a reader that pulls,
+/// such as a merge of two logs).
+pub fn rows<T: Record>(path: &Path) -> Result<Rows<T>> {
+    Ok(Rows {
+        files: files(path)?.into_iter(),
+        file: None,
+        reader: None,
+        batch: Vec::new().into_iter(),
+    })
+}
+
+/// See [`rows`].
+pub struct Rows<T: Record> {
+    files: std::vec::IntoIter<PathBuf>,
+    file: Option<PathBuf>,
+    reader: Option<parquet::arrow::arrow_reader::ParquetRecordBatchReader>,
+    batch: std::vec::IntoIter<T>,
+}
+
+impl<T: Record> Rows<T> {
+    /// The next batch's rows, or `None` when every file is read.
+    fn refill(&mut self) -> Result<Option<()>> {
+        loop {
+            if let Some(reader) = &mut self.reader {
+                let file = self.file.as_deref().unwrap_or(Path::new("?"));
+                match reader.next() {
+                    Some(batch) => {
+                        let rows = T::from_batch(&batch?)
+                            .with_context(|| format!("reading {}", file.display()))?;
+                        self.batch = rows.into_iter();
+                        return Ok(Some(()));
+                    }
+                    None => self.reader = None,
+                }
+            }
+            let Some(file) = self.files.next() else {
+                return Ok(None);
+            };
+            let f = File::open(&file).with_context(|| format!("reading {}", file.display()))?;
+            self.reader = Some(
+                ParquetRecordBatchReaderBuilder::try_new(f)
+                    .with_context(|| format!("{} is not a Parquet file", file.display()))?
+                    .with_batch_size(BATCH_ROWS)
+                    .build()?,
+            );
+            self.file = Some(file);
+        }
+    }
+}
+
+impl<T: Record> Iterator for Rows<T> {
+    type Item = Result<T>;
+
+    fn next(&mut self) -> Option<Result<T>> {
+        loop {
+            if let Some(row) = self.batch.next() {
+                return Some(Ok(row));
+            }
+            match self.refill() {
+                Ok(Some(())) => continue,
+                Ok(None) => return None,
+                Err(e) => {
+                    // An error ends the rows.
+                    self.files = Vec::new().into_iter();
+                    self.reader = None;
+                    return Some(Err(e));
+                }
+            }
+        }
+    }
 }
 
 fn column<'a>(batch: &'a RecordBatch, name: &str) -> Result<&'a ArrayRef> {

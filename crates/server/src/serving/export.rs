@@ -1,7 +1,8 @@
 //! `cac-server decisions export`: the decision log of a window, and the outcomes joined to it, as JSON lines,
 //! CSV or Parquet folders partitioned by day (`cac_core::decision_log::parquet`). The log is streamed from
-//! the store row by row into the writer and the join ([`crate::serving::outcomes::Joiner`]), so an export
-//! holds the window's outcomes and one row group, not the window's decisions. Each output appears whole or
+//! the store row by row into the writer and the join ([`crate::serving::outcomes::Joiner`]), a chunk of
+//! time at a time, so an export holds one chunk's outcomes, the join's window and one row group, not the
+//! range's rows. Each output appears whole or
 //! not at all (written beside its place, then renamed).
 use std::fs::File;
 use std::io::{BufWriter, Write};
@@ -188,9 +189,13 @@ pub struct ExportCounts {
     pub unjoined: u64,
 }
 
+/// How much of the range one pass reads the outcomes of: what an export holds of them at once.
+const CHUNK_MS: i64 = 15 * 60 * 1000;
+
 /// Exports the decisions made in `[since_ms, until_ms)` to `out` and, with `outcomes`, the outcomes that
-/// occurred in it, each joined to its decision (the join reads [`JOIN_WINDOW`] of decisions before `since_ms`
-/// too, without exporting them).
+/// occurred in it, each joined to its decision (the join also sees the [`JOIN_WINDOW`] of decisions before
+/// `since_ms`, without exporting them). The range is read a chunk of [`CHUNK_MS`] at a time, skipping
+/// stretches without rows, so an export holds one chunk's outcomes and the join's window, whatever its length.
 pub async fn export(
     store: &Store,
     (since_ms, until_ms): (i64, i64),
@@ -198,35 +203,165 @@ pub async fn export(
     outcomes: Option<&Path>,
     format: ExportFormat,
 ) -> Result<ExportCounts> {
-    let reported = match outcomes {
-        Some(_) => store.outcomes_between(since_ms, until_ms).await?,
-        None => Vec::new(),
-    };
-    let from = match outcomes {
-        Some(_) => since_ms - JOIN_WINDOW.as_millis() as i64,
-        None => since_ms,
-    };
-    let mut joiner = Joiner::new(&reported);
+    let mut joiner = Joiner::default();
     let mut sink = Sink::<DecisionRow>::create(out, format)?;
-    store
-        .each_decision(from, until_ms, |d| -> Result<()> {
-            joiner.see(&d);
-            if d.decided_at_ms >= since_ms {
-                sink.write(d)?;
-            }
-            Ok(())
-        })
-        .await?;
-    let mut done = ExportCounts {
-        decisions: sink.commit()?,
-        ..Default::default()
+    let mut joined = outcomes
+        .map(|p| Sink::<JoinedOutcome>::create(p, format))
+        .transpose()?;
+    let mut done = ExportCounts::default();
+    let mut write_settled = |joiner: &mut Joiner, joined: &mut Option<Sink<JoinedOutcome>>| {
+        let Some(sink) = joined else {
+            return Ok::<_, anyhow::Error>(());
+        };
+        for j in joiner.settled() {
+            done.unjoined += (j.joined_by == "none") as u64;
+            sink.write(j)?;
+        }
+        Ok(())
     };
-    if let Some(path) = outcomes {
-        let joined = joiner.finish();
-        done.unjoined = joined.iter().filter(|j| j.joined_by == "none").count() as u64;
-        let mut sink = Sink::<JoinedOutcome>::create(path, format)?;
-        joined.into_iter().try_for_each(|j| sink.write(j))?;
+    if joined.is_some() {
+        let before = since_ms - JOIN_WINDOW.as_millis() as i64;
+        store
+            .each_decision(before, since_ms, |d| -> Result<()> {
+                joiner.see(&d);
+                Ok(())
+            })
+            .await?;
+    }
+    let mut at = since_ms;
+    loop {
+        // The next stretch with rows: the earlier of the next decision and the next outcome.
+        let next_decision = store
+            .first_at_or_after("decisions", "decided_at_ms", at)
+            .await?;
+        let next_outcome = match joined {
+            Some(_) => {
+                store
+                    .first_at_or_after("outcomes", "occurred_at_ms", at)
+                    .await?
+            }
+            None => None,
+        };
+        let Some(start) = next_decision.into_iter().chain(next_outcome).min() else {
+            break;
+        };
+        if start >= until_ms {
+            break;
+        }
+        let end = until_ms.min(start.saturating_add(CHUNK_MS));
+        if joined.is_some() {
+            joiner.push_outcomes(store.outcomes_between(start, end).await?);
+        }
+        store
+            .each_decision(start, end, |d| -> Result<()> {
+                joiner.see(&d);
+                sink.write(d)?;
+                write_settled(&mut joiner, &mut joined)
+            })
+            .await?;
+        write_settled(&mut joiner, &mut joined)?;
+        at = end;
+    }
+    done.decisions = sink.commit()?;
+    if let Some(mut sink) = joined {
+        for j in joiner.finish() {
+            done.unjoined += (j.joined_by == "none") as u64;
+            sink.write(j)?;
+        }
         done.outcomes = sink.commit()?;
     }
     Ok(done)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::serving::outcomes::join;
+    use crate::store::decisions::tests::row;
+    use crate::store::outcomes::OutcomeRow;
+
+    fn outcome(at: i64, vehicle: &str, request: Option<&str>) -> OutcomeRow {
+        OutcomeRow {
+            reported_at_ms: at,
+            occurred_at_ms: at,
+            vehicle_id: vehicle.into(),
+            kind: "abandoned".into(),
+            request_id: request.map(str::to_string),
+            cell: None,
+            fare: None,
+        }
+    }
+
+    #[tokio::test]
+    async fn an_export_read_chunk_by_chunk_joins_as_the_whole_log_in_memory_does() {
+        let dir = tempfile::tempdir().unwrap();
+        let url = format!("sqlite://{}", dir.path().join("d.sqlite").display());
+        let store = Store::connect(&url).await.unwrap();
+        let min = 60_000;
+        // Two vehicles asking every 5 minutes for 3 hours (12 chunks), then a gap of a day and one more.
+        let mut decisions: Vec<DecisionRow> = (0..36)
+            .flat_map(|k| {
+                let at = 1_000_000 + k * 5 * min;
+                [
+                    row(at, &format!("a{k}"), Some("a")),
+                    row(at + 7, &format!("b{k}"), Some("b")),
+                ]
+            })
+            .collect();
+        decisions.push(row(1_000_000 + 26 * 60 * min, "late", Some("a")));
+        // On a chunk's edge, at a decision's own time, named from an earlier chunk, too old, unknown.
+        let chunk_edge = 1_000_000 + CHUNK_MS;
+        let outcomes = vec![
+            outcome(1_000_000 + 2 * min, "a", None),
+            outcome(chunk_edge, "b", None),
+            outcome(chunk_edge + 3 * min, "a", Some("a2")),
+            outcome(1_000_000 + 40 * min + 7, "b", None),
+            outcome(1_000_000 + 90 * min, "b", Some("b2")),
+            outcome(1_000_000 + 100 * min, "a", Some("gone")),
+            outcome(1_000_000 + 26 * 60 * min + min, "a", None),
+        ];
+        store.append_decisions(&decisions).await.unwrap();
+        store.insert_outcomes(&outcomes).await.unwrap();
+        let (d_out, o_out) = (dir.path().join("d.jsonl"), dir.path().join("o.jsonl"));
+        let n = export(
+            &store,
+            (1_000_000, i64::MAX),
+            &d_out,
+            Some(&o_out),
+            ExportFormat::Jsonl,
+        )
+        .await
+        .unwrap();
+        assert_eq!((n.decisions, n.outcomes), (73, 7));
+        let lines = |p: &Path| -> Vec<serde_json::Value> {
+            std::fs::read_to_string(p)
+                .unwrap()
+                .lines()
+                .map(|l| serde_json::from_str(l).unwrap())
+                .collect()
+        };
+        let expected: Vec<serde_json::Value> = join(&decisions, &outcomes)
+            .iter()
+            .map(|j| serde_json::to_value(j).unwrap())
+            .collect();
+        assert_eq!(lines(&o_out), expected);
+        let by: Vec<&str> = expected
+            .iter()
+            .map(|j| j["joined_by"].as_str().unwrap())
+            .collect();
+        assert_eq!(
+            by,
+            [
+                "vehicle_time",
+                "vehicle_time",
+                "request_id",
+                "vehicle_time",
+                "none",
+                "none",
+                "vehicle_time"
+            ]
+        );
+        assert_eq!(n.unjoined, 2);
+        assert_eq!(lines(&d_out).len(), 73);
+    }
 }

@@ -3,7 +3,7 @@
 //! and a rate bucket of their own ([`crate::serving::ingest::IngestGate`]), are kept beside the decision log
 //! for its retention, and are joined to decisions when exported ([`join`]): to the decision whose request the
 //! report names, else to the vehicle's newest decision at most [`JOIN_WINDOW`] before the outcome.
-use std::collections::HashMap;
+use std::collections::{HashMap, VecDeque};
 use std::time::Duration;
 
 use chrono::{DateTime, Utc};
@@ -20,7 +20,8 @@ pub const MAX_ID_BYTES: usize = 128;
 pub const MAX_FARE: f64 = 10_000.0;
 /// How far back an outcome without a request id looks for its vehicle's decision: a vehicle that seeks asks
 /// every step (5 minutes), so an older decision is not the one that led to it.
-pub const JOIN_WINDOW: Duration = Duration::from_secs(30 * 60);
+pub const JOIN_WINDOW: Duration =
+    Duration::from_millis(cac_core::decision_log::JOIN_WINDOW_MS as u64);
 
 /// What happened.
 #[derive(
@@ -158,13 +159,23 @@ pub fn validate(
 
 pub use cac_core::decision_log::JoinedOutcome;
 
-/// Joins each outcome to the decision it follows. `decisions` must be in time order (as
-/// [`crate::store::Store::decisions_between`] returns them) and reach [`JOIN_WINDOW`] before the first
-/// outcome.
+/// Joins each outcome to the decision it follows (the outcomes' order kept). `decisions` must be in time
+/// order (as [`crate::store::Store::decisions_between`] returns them) and reach [`JOIN_WINDOW`] before the
+/// first outcome.
 pub fn join(decisions: &[DecisionRow], outcomes: &[OutcomeRow]) -> Vec<JoinedOutcome> {
-    let mut joiner = Joiner::new(outcomes);
+    let mut order: Vec<usize> = (0..outcomes.len()).collect();
+    order.sort_by_key(|&i| outcomes[i].occurred_at_ms);
+    let mut joiner = Joiner::default();
+    joiner.push_outcomes(order.iter().map(|&i| outcomes[i].clone()));
     decisions.iter().for_each(|d| joiner.see(d));
-    joiner.finish()
+    let mut joined: Vec<Option<JoinedOutcome>> = vec![None; outcomes.len()];
+    for (j, &i) in joiner.finish().zip(&order) {
+        joined[i] = Some(j);
+    }
+    joined
+        .into_iter()
+        .map(|j| j.expect("every outcome joined"))
+        .collect()
 }
 
 /// A decision as the join keeps it.
@@ -185,144 +196,110 @@ impl Found {
     }
 }
 
-/// One vehicle's outcomes without a request id, in time order, and its newest decision seen so far.
+/// The join over decisions and outcomes that both come in time order: outcomes are pushed ahead of the
+/// decisions that reach them ([`Joiner::push_outcomes`]), decisions are seen one by one ([`Joiner::see`]),
+/// and an outcome is settled, in time order, once a later decision (or [`Joiner::finish`]) shows that every
+/// decision at or before it has been seen ([`Joiner::settled`]). It keeps each vehicle's newest decision
+/// and the decisions of the last [`JOIN_WINDOW`] by request: memory bounded by the fleet's size and rate,
+/// not by the length of the log.
+///
+/// An outcome that names its request joins that request's state of the same vehicle (a request of one
+/// state: that state); one without a name, the vehicle's newest decision. Either at or before the outcome
+/// and at most [`JOIN_WINDOW`] older, else it joins none.
 #[derive(Default)]
-struct VehicleQueue {
-    outcomes: Vec<usize>,
-    next: usize,
-    last: Option<Found>,
+pub struct Joiner {
+    pending: VecDeque<OutcomeRow>,
+    settled: VecDeque<JoinedOutcome>,
+    newest: HashMap<String, Found>,
+    by_request: HashMap<String, Vec<(Option<String>, Found)>>,
+    /// The requests of `by_request` in time order, for pruning.
+    requests_in_order: VecDeque<(i64, String)>,
 }
 
-/// What a named request's states gave an outcome that names it.
-#[derive(Default, Clone)]
-struct Named {
-    own: Option<Found>,
-    first: Option<Found>,
-    states: u32,
-}
-
-/// The join over a stream of decisions in time order ([`Joiner::see`] each, then [`Joiner::finish`]): it
-/// holds the outcomes and, per vehicle, one decision, never the log. A named request joins its state of the
-/// same vehicle (a request of one state: that state); without a name, the vehicle's newest decision at or
-/// before the outcome and at most [`JOIN_WINDOW`] older.
-pub struct Joiner<'o> {
-    outcomes: &'o [OutcomeRow],
-    by_time: Vec<Option<Found>>,
-    named: Vec<Named>,
-    vehicles: HashMap<&'o str, VehicleQueue>,
-    requests: HashMap<&'o str, Vec<usize>>,
-}
-
-impl<'o> Joiner<'o> {
-    pub fn new(outcomes: &'o [OutcomeRow]) -> Joiner<'o> {
-        let mut vehicles: HashMap<&str, VehicleQueue> = HashMap::new();
-        let mut requests: HashMap<&str, Vec<usize>> = HashMap::new();
-        for (i, o) in outcomes.iter().enumerate() {
-            match o.request_id.as_deref() {
-                Some(r) => requests.entry(r).or_default().push(i),
-                None => vehicles
-                    .entry(o.vehicle_id.as_str())
-                    .or_default()
-                    .outcomes
-                    .push(i),
-            }
-        }
-        for q in vehicles.values_mut() {
-            q.outcomes.sort_by_key(|&i| outcomes[i].occurred_at_ms);
-        }
-        Joiner {
-            outcomes,
-            by_time: vec![None; outcomes.len()],
-            named: vec![Named::default(); outcomes.len()],
-            vehicles,
-            requests,
-        }
+impl Joiner {
+    /// Outcomes to join, in time order and not older than any decision seen so far.
+    pub fn push_outcomes(&mut self, outcomes: impl IntoIterator<Item = OutcomeRow>) {
+        self.pending.extend(outcomes);
     }
 
     /// The next decision of the log (time order).
     pub fn see(&mut self, d: &DecisionRow) {
-        if let Some(q) = d
-            .vehicle_id
-            .as_deref()
-            .and_then(|v| self.vehicles.get_mut(v))
-        {
-            settle(self.outcomes, q, &mut self.by_time, Some(d.decided_at_ms));
-            q.last = Some(Found::of(d));
+        self.settle_before(Some(d.decided_at_ms));
+        let found = Found::of(d);
+        if let Some(v) = &d.vehicle_id {
+            self.newest.insert(v.clone(), found.clone());
         }
-        if let Some(waiting) = self.requests.get(d.request_id.as_str()) {
-            for &i in waiting {
-                let n = &mut self.named[i];
-                n.states += 1;
-                n.first.get_or_insert_with(|| Found::of(d));
-                if n.own.is_none()
-                    && d.vehicle_id.as_deref() == Some(self.outcomes[i].vehicle_id.as_str())
-                {
-                    n.own = Some(Found::of(d));
-                }
+        let states = self.by_request.entry(d.request_id.clone()).or_default();
+        if states.is_empty() {
+            self.requests_in_order
+                .push_back((d.decided_at_ms, d.request_id.clone()));
+        }
+        states.push((d.vehicle_id.clone(), found));
+        // A request older than the window can no longer be joined by an outcome still to come.
+        let window = JOIN_WINDOW.as_millis() as i64;
+        while let Some((at, r)) = self.requests_in_order.front() {
+            if *at >= d.decided_at_ms - window {
+                break;
             }
+            self.by_request.remove(r);
+            self.requests_in_order.pop_front();
         }
     }
 
-    /// Every outcome with its decision, in the outcomes' order.
-    pub fn finish(mut self) -> Vec<JoinedOutcome> {
-        for q in self.vehicles.values_mut() {
-            settle(self.outcomes, q, &mut self.by_time, None);
-        }
-        self.outcomes
-            .iter()
-            .zip(self.by_time)
-            .zip(self.named)
-            .map(|((o, by_time), named)| {
-                let (joined_by, d) = match o.request_id {
-                    Some(_) => {
-                        let single = (named.states == 1).then_some(named.first).flatten();
-                        match named.own.or(single) {
-                            Some(d) => ("request_id", Some(d)),
-                            None => ("none", None),
-                        }
-                    }
-                    None => match by_time {
-                        Some(d) => ("vehicle_time", Some(d)),
+    /// The outcomes settled so far, in time order (each taken once).
+    pub fn settled(&mut self) -> impl Iterator<Item = JoinedOutcome> + '_ {
+        self.settled.drain(..)
+    }
+
+    /// Settles the outcomes every decision of which has been seen: all of them once the log has ended.
+    pub fn finish(mut self) -> impl Iterator<Item = JoinedOutcome> {
+        self.settle_before(None);
+        self.settled.into_iter()
+    }
+
+    fn settle_before(&mut self, before_ms: Option<i64>) {
+        let window = JOIN_WINDOW.as_millis() as i64;
+        while let Some(o) = self.pending.front() {
+            if before_ms.is_some_and(|b| o.occurred_at_ms >= b) {
+                break;
+            }
+            let o = self.pending.pop_front().expect("a front");
+            let in_window =
+                |d: &Found| d.at_ms <= o.occurred_at_ms && o.occurred_at_ms - d.at_ms <= window;
+            let (joined_by, d) = match o.request_id.as_deref() {
+                Some(r) => {
+                    let states = self.by_request.get(r).map(Vec::as_slice).unwrap_or(&[]);
+                    let own = states
+                        .iter()
+                        .find(|(v, _)| v.as_deref() == Some(o.vehicle_id.as_str()));
+                    let single = (states.len() == 1).then(|| &states[0]);
+                    match own.or(single).map(|(_, d)| d).filter(|d| in_window(d)) {
+                        Some(d) => ("request_id", Some(d.clone())),
                         None => ("none", None),
-                    },
-                };
-                JoinedOutcome {
-                    occurred_at_ms: o.occurred_at_ms,
-                    reported_at_ms: o.reported_at_ms,
-                    vehicle_id: o.vehicle_id.clone(),
-                    kind: o.kind.clone(),
-                    cell: o.cell,
-                    fare: o.fare,
-                    request_id: o.request_id.clone(),
-                    joined_by,
-                    minutes_after_decision: d
-                        .as_ref()
-                        .map(|d| (o.occurred_at_ms - d.at_ms) as f64 / 60_000.0),
-                    decision_at_ms: d.as_ref().map(|d| d.at_ms),
-                    decision_state_index: d.as_ref().map(|d| d.state_index),
-                    decision_request_id: d.map(|d| d.request_id),
+                    }
                 }
-            })
-            .collect()
-    }
-}
-
-/// Gives the vehicle's outcomes before `before_ms` (all of them, for `None`) its newest decision, when that
-/// is within the window.
-fn settle(
-    outcomes: &[OutcomeRow],
-    q: &mut VehicleQueue,
-    by_time: &mut [Option<Found>],
-    before_ms: Option<i64>,
-) {
-    let window = JOIN_WINDOW.as_millis() as i64;
-    while let Some(&i) = q.outcomes.get(q.next) {
-        let at = outcomes[i].occurred_at_ms;
-        if before_ms.is_some_and(|b| at >= b) {
-            break;
+                None => match self.newest.get(&o.vehicle_id).filter(|d| in_window(d)) {
+                    Some(d) => ("vehicle_time", Some(d.clone())),
+                    None => ("none", None),
+                },
+            };
+            self.settled.push_back(JoinedOutcome {
+                occurred_at_ms: o.occurred_at_ms,
+                reported_at_ms: o.reported_at_ms,
+                minutes_after_decision: d
+                    .as_ref()
+                    .map(|d| (o.occurred_at_ms - d.at_ms) as f64 / 60_000.0),
+                decision_at_ms: d.as_ref().map(|d| d.at_ms),
+                decision_state_index: d.as_ref().map(|d| d.state_index),
+                decision_request_id: d.map(|d| d.request_id),
+                vehicle_id: o.vehicle_id,
+                kind: o.kind,
+                cell: o.cell,
+                fare: o.fare,
+                request_id: o.request_id,
+                joined_by,
+            });
         }
-        by_time[i] = q.last.clone().filter(|d| at - d.at_ms <= window);
-        q.next += 1;
     }
 }
 

@@ -5,7 +5,7 @@ use sqlx::postgres::PgPoolCopyExt;
 use sqlx::Row;
 
 use super::days::{self, Expired};
-use super::{Store, StoreError};
+use super::{to_u32, Store, StoreError};
 use cac_core::action::NUM_ACTIONS;
 
 pub use cac_core::decision_log::{DecisionRow, ShadowRow};
@@ -329,6 +329,25 @@ impl Store {
                     n += 1;
                 }
             }
+            Store::Sqlite(p) if p.connect_options().get_filename().is_file() => {
+                // A file: rusqlite on a thread of its own, a batch at a time (sqlx's SQLite worker hands
+                // rows over one by one, and the hand-over's locks cost more than the rows: 44k rows/s).
+                let path = p.connect_options().get_filename().to_path_buf();
+                let (tx, mut rx) = tokio::sync::mpsc::channel::<Vec<DecisionRow>>(4);
+                let reader = tokio::task::spawn_blocking(move || {
+                    read_sqlite_file(&path, since_ms, until_ms, tx)
+                });
+                while let Some(batch) = rx.recv().await {
+                    for d in batch {
+                        each(d)?;
+                        n += 1;
+                    }
+                }
+                // The reader stops early only when this side has gone (an `each` error returned above).
+                reader.await.map_err(|e| {
+                    StoreError::Invalid(format!("the SQLite export reader failed: {e}"))
+                })??;
+            }
             Store::Sqlite(p) => {
                 // SQLite has no DOUBLE PRECISION type name to cast to, but REAL is already 64-bit.
                 let sql = select
@@ -349,6 +368,84 @@ impl Store {
     pub async fn expire_decisions(&self, before_ms: i64) -> Result<Expired, StoreError> {
         days::expire(self, "decisions", "decided_at_ms", before_ms).await
     }
+}
+
+/// Rows per batch that [`read_sqlite_file`] hands over.
+const READ_BATCH: usize = 1024;
+
+/// Reads the decisions of `[since_ms, until_ms)` from a SQLite file in export order, sending them in batches
+/// until done or until the receiver is gone.
+fn read_sqlite_file(
+    path: &std::path::Path,
+    since_ms: i64,
+    until_ms: i64,
+    tx: tokio::sync::mpsc::Sender<Vec<DecisionRow>>,
+) -> Result<(), StoreError> {
+    let conn = rusqlite::Connection::open_with_flags(
+        path,
+        rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY | rusqlite::OpenFlags::SQLITE_OPEN_NO_MUTEX,
+    )?;
+    conn.busy_timeout(std::time::Duration::from_secs(5))?;
+    let mut q = conn.prepare(&format!(
+        "SELECT {COLUMNS} FROM decisions WHERE decided_at_ms >= ?1 AND decided_at_ms < ?2 \
+         ORDER BY decided_at_ms, request_id, state_index"
+    ))?;
+    let mut rows = q.query((since_ms, until_ms))?;
+    let mut batch = Vec::with_capacity(READ_BATCH);
+    let int = |r: &rusqlite::Row<'_>, i: usize| -> Result<u32, StoreError> {
+        let v: i64 = r.get(i)?;
+        // The column's name only for the error (finding it costs more than the row).
+        u32::try_from(v).or_else(|_| to_u32(v, COLUMNS.split(", ").nth(i).unwrap_or("?")))
+    };
+    while let Some(r) = rows.next()? {
+        let mut probs = [0f32; NUM_ACTIONS];
+        for (i, p) in probs.iter_mut().enumerate() {
+            *p = r.get::<_, f64>(12 + i)? as f32;
+        }
+        let at = 12 + NUM_ACTIONS;
+        let shadow = match r.get::<_, Option<String>>(at + 3)? {
+            None => None,
+            Some(model_version) => {
+                let mut probs = [0f32; NUM_ACTIONS];
+                for (i, p) in probs.iter_mut().enumerate() {
+                    *p = r.get::<_, f64>(at + 4 + i)? as f32;
+                }
+                Some(ShadowRow {
+                    model_version,
+                    probs,
+                })
+            }
+        };
+        batch.push(DecisionRow {
+            decided_at_ms: r.get(0)?,
+            request_id: r.get(1)?,
+            state_index: int(r, 2)?,
+            vehicle_id: r.get(3)?,
+            cell: int(r, 4)?,
+            slot: int(r, 5)?,
+            day: int(r, 6)?,
+            feature_source: r.get(7)?,
+            features_missing: int(r, 8)?,
+            features_stale: int(r, 9)?,
+            model_name: r.get(10)?,
+            model_version: r.get(11)?,
+            probs,
+            action: int(r, at)?,
+            sampled: r.get(at + 1)?,
+            propensity: r.get::<_, f64>(at + 2)? as f32,
+            shadow,
+        });
+        if batch.len() == READ_BATCH {
+            let full = std::mem::replace(&mut batch, Vec::with_capacity(READ_BATCH));
+            if tx.blocking_send(full).is_err() {
+                return Ok(());
+            }
+        }
+    }
+    if !batch.is_empty() {
+        let _ = tx.blocking_send(batch);
+    }
+    Ok(())
 }
 
 /// Runs a decoding closure (`decision_of!` returns with `?`, which needs a function's return type).

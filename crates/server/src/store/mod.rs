@@ -70,9 +70,9 @@ pub enum StoreError {
     },
     #[error("traffic store query failed: {0}")]
     Query(#[from] sqlx::Error),
-    /// The decision log's own SQLite connection (`decisions::Appender`).
-    #[error("decision log append failed: {0}")]
-    Append(#[from] rusqlite::Error),
+    /// The decision log's own SQLite connections (`decisions::Appender`, the export's reader).
+    #[error("decision log on SQLite: {0}")]
+    Sqlite(#[from] rusqlite::Error),
     #[error("{0}")]
     Invalid(String),
     /// A published version or deployment that is not there.
@@ -335,6 +335,31 @@ impl Store {
                 .rows_affected(),
         };
         Ok(done)
+    }
+
+    /// The smallest `column` (milliseconds) of `table` at or after `since_ms`, if any (an index seek).
+    /// `table` and `column` are the store's own names, never a caller's input.
+    pub(crate) async fn first_at_or_after(
+        &self,
+        table: &'static str,
+        column: &'static str,
+        since_ms: i64,
+    ) -> Result<Option<i64>, StoreError> {
+        let sql = format!("SELECT MIN({column}) FROM {table} WHERE {column} >= ");
+        Ok(match self {
+            Store::Postgres(p) => {
+                sqlx::query_scalar(&(sql + "$1"))
+                    .bind(since_ms)
+                    .fetch_one(p)
+                    .await?
+            }
+            Store::Sqlite(p) => {
+                sqlx::query_scalar(&(sql + "?"))
+                    .bind(since_ms)
+                    .fetch_one(p)
+                    .await?
+            }
+        })
     }
 
     pub async fn close(&self) {

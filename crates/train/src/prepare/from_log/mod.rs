@@ -22,7 +22,7 @@ use anyhow::{Context, Result};
 use crate::dataset::{Dataset, Split, Trajectories, Transitions};
 use crate::prepare::clock::LocalClock;
 use cac_core::city::City;
-pub use read::{each_decision, read_outcomes, LoggedDecision, LoggedOutcome};
+pub use read::{each_decision, outcomes, read_outcomes, LoggedDecision, LoggedOutcome, Outcomes};
 pub use seeks::SeekDecision;
 use seeks::{Seek, Seeker};
 
@@ -62,21 +62,23 @@ pub struct LogCounts {
     pub trajectories: u64,
     pub successful: u64,
     pub transitions: u64,
+    /// Every seek the log has (off-policy evaluation may keep a sample of them).
+    #[serde(default)]
+    pub seeks: u64,
 }
 
 /// The seeks of an export read as it streams (a JSON lines file, a Parquet file or a folder of days).
 fn seeks_of(
     city: &City,
     alpha: f64,
-    decisions: &Path,
-    outcomes: Option<&Path>,
+    (decisions, outcomes): (&Path, Option<&Path>),
     keep_decisions: bool,
+    sample: Option<usize>,
 ) -> Result<(Vec<Seek>, Vec<String>, LogCounts)> {
-    let outcomes = match outcomes {
-        Some(p) => read_outcomes(p)?,
-        None => Vec::new(),
-    };
-    let mut seeker = Seeker::new(city, alpha, outcomes, keep_decisions);
+    let mut seeker = Seeker::new(city, alpha, read::outcomes(outcomes)?, keep_decisions);
+    if let Some(n) = sample {
+        seeker = seeker.sampled(n, 0);
+    }
     each_decision(decisions, |d| seeker.see(d))?;
     seeker.finish()
 }
@@ -94,14 +96,15 @@ pub struct LoggedSeek {
 const ANY_ALPHA: f64 = 0.8;
 
 /// The log's seeks (by the same rules as the training data) for off-policy evaluation, from an export read
-/// as it streams: it holds the outcomes and the seeks' decisions (state, move, served distribution), not
-/// the export's rows.
+/// as it streams: it holds the outcomes and the kept seeks' decisions (state, move, served distribution),
+/// not the export's rows; with `sample`, a uniform sample of at most that many seeks (seeded, so a log gives
+/// the same sample every time).
 pub fn logged_seeks_of(
     city: &City,
-    decisions: &Path,
-    outcomes: Option<&Path>,
+    (decisions, outcomes): (&Path, Option<&Path>),
+    sample: Option<usize>,
 ) -> Result<(Vec<LoggedSeek>, LogCounts)> {
-    let (seeks, _, counts) = seeks_of(city, ANY_ALPHA, decisions, outcomes, true)?;
+    let (seeks, _, counts) = seeks_of(city, ANY_ALPHA, (decisions, outcomes), true, sample)?;
     Ok((seeks.into_iter().map(logged).collect(), counts))
 }
 
@@ -111,10 +114,17 @@ pub fn logged_seeks(
     decisions: &[LoggedDecision],
     outcomes: &[LoggedOutcome],
 ) -> Result<(Vec<LoggedSeek>, LogCounts)> {
-    let mut seeker = Seeker::new(city, ANY_ALPHA, outcomes.to_vec(), true);
+    let mut seeker = Seeker::new(city, ANY_ALPHA, in_time_order(outcomes), true);
     decisions.iter().try_for_each(|d| seeker.see(d.clone()))?;
     let (seeks, _, counts) = seeker.finish()?;
     Ok((seeks.into_iter().map(logged).collect(), counts))
+}
+
+/// Outcomes in memory as the seeker reads them: in time order.
+fn in_time_order(outcomes: &[LoggedOutcome]) -> Outcomes {
+    let mut sorted = outcomes.to_vec();
+    sorted.sort_by_key(|o| o.occurred_at_ms);
+    Box::new(sorted.into_iter().map(Ok))
 }
 
 fn logged(s: Seek) -> LoggedSeek {
@@ -249,9 +259,9 @@ pub fn run(
     let seeks = seeks_of(
         &base.city,
         base.meta.alpha,
-        decisions,
-        outcomes.map(PathBuf::as_path),
+        (decisions, outcomes.map(PathBuf::as_path)),
         false,
+        None,
     )?;
     let (ds, counts) = dataset_from_seeks(&base, seeks, with_history)?;
     ds.write_atomic(out)
@@ -280,7 +290,7 @@ mod tests {
         decisions: &[LoggedDecision],
         outcomes: &[LoggedOutcome],
     ) -> Result<(Vec<Seek>, Vec<String>, LogCounts)> {
-        let mut seeker = Seeker::new(city, alpha, outcomes.to_vec(), false);
+        let mut seeker = Seeker::new(city, alpha, in_time_order(outcomes), false);
         decisions.iter().try_for_each(|d| seeker.see(d.clone()))?;
         seeker.finish()
     }
@@ -345,6 +355,110 @@ mod tests {
             decision(&city, 0, "b", c(2, 1), 101, Action::E),
         ];
         let e = seeks(&city, 0.8, &log, &[]).err().expect("refused");
+        assert!(e.to_string().contains("not in time order"), "{e}");
+    }
+
+    #[test]
+    fn a_sample_of_seeks_is_uniform_bounded_and_the_same_each_time() {
+        let city = tiny_city();
+        let c = |row, col| Cell { row, col };
+        // 40 vehicles, one followed move each: 40 one-step seeks.
+        let log: Vec<LoggedDecision> = (0..40)
+            .flat_map(|v| {
+                let vehicle = Some(format!("v{v:02}"));
+                [
+                    LoggedDecision {
+                        vehicle_id: vehicle.clone(),
+                        ..decision(&city, 0, &format!("a{v}"), c(2, 0), 100, Action::E)
+                    },
+                    LoggedDecision {
+                        vehicle_id: vehicle,
+                        ..decision(&city, 5, &format!("b{v}"), c(2, 1), 101, Action::E)
+                    },
+                ]
+            })
+            .collect();
+        let sample = |n| {
+            let mut seeker = Seeker::new(&city, 0.8, in_time_order(&[]), false).sampled(n, 0);
+            log.iter().try_for_each(|d| seeker.see(d.clone())).unwrap();
+            let (seeks, names, counts) = seeker.finish().unwrap();
+            let kept: Vec<&str> = seeks.iter().map(|s| names[s.vehicle].as_str()).collect();
+            (
+                kept.into_iter().map(str::to_string).collect::<Vec<_>>(),
+                counts.seeks,
+            )
+        };
+        let (kept, total) = sample(5);
+        assert_eq!((kept.len(), total), (5, 40));
+        assert_eq!(sample(5).0, kept, "seeded: the same sample each time");
+        assert!(
+            kept.iter().any(|v| v.as_str() >= "v20"),
+            "not just the first seeks: {kept:?}"
+        );
+        assert_eq!(sample(100).0.len(), 40);
+    }
+
+    fn ended(at_min: i64, request: &str, decided_min: i64) -> LoggedOutcome {
+        LoggedOutcome {
+            occurred_at_ms: at_min * 60_000,
+            vehicle_id: "v".into(),
+            kind: "abandoned".into(),
+            cell: None,
+            fare: None,
+            decision_request_id: Some(request.into()),
+            decision_state_index: Some(0),
+            decision_at_ms: Some(decided_min * 60_000),
+        }
+    }
+
+    #[test]
+    fn outcomes_read_along_end_their_decisions_seek_and_must_come_in_time_order() {
+        let city = tiny_city();
+        let c = |row, col| Cell { row, col };
+        let log: Vec<LoggedDecision> = (0..30)
+            .map(|k| {
+                decision(
+                    &city,
+                    5 * k,
+                    &format!("r{k}"),
+                    c(2, k as u32 % 2),
+                    100,
+                    Action::E,
+                )
+            })
+            .map(|mut d| {
+                // East then west, forever: every move followed.
+                if d.cell % 2 == 1 {
+                    d.action = Action::W.index() as u32;
+                }
+                d
+            })
+            .collect();
+        // r3 ends a seek; an outcome of a decision the log never had is read, kept for its window and
+        // dropped; r20's outcome is read long after r3's.
+        let outs = [
+            ended(17, "r3", 15),
+            ended(30, "nowhere", 29),
+            ended(103, "r20", 100),
+        ];
+        let (seeks, _, counts) = seeks(&city, 0.8, &log, &outs).unwrap();
+        let lens: Vec<usize> = seeks.iter().map(|s| s.steps.len()).collect();
+        assert_eq!(
+            lens,
+            [4, 17, 8],
+            "r0..r3, r4..r20, r21..r28 (r29 has no next decision)"
+        );
+        assert_eq!((counts.outcomes, counts.unjoined_outcomes), (3, 0));
+        let mut seeker = Seeker::new(
+            &city,
+            0.8,
+            Box::new(vec![Ok(ended(17, "r3", 15)), Ok(ended(9, "r1", 5))].into_iter()),
+            false,
+        );
+        let e = log
+            .iter()
+            .try_for_each(|d| seeker.see(d.clone()))
+            .unwrap_err();
         assert!(e.to_string().contains("not in time order"), "{e}");
     }
 }

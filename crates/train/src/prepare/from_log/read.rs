@@ -51,6 +51,9 @@ pub struct LoggedOutcome {
     pub fare: Option<f64>,
     pub decision_request_id: Option<String>,
     pub decision_state_index: Option<u32>,
+    /// When its decision was made (absent in an export that lacks it: then only "at or before the outcome").
+    #[serde(default)]
+    pub decision_at_ms: Option<i64>,
 }
 
 impl From<JoinedOutcome> for LoggedOutcome {
@@ -63,6 +66,7 @@ impl From<JoinedOutcome> for LoggedOutcome {
             fare: o.fare,
             decision_request_id: o.decision_request_id,
             decision_state_index: o.decision_state_index,
+            decision_at_ms: o.decision_at_ms,
         }
     }
 }
@@ -82,21 +86,34 @@ pub fn each_decision(path: &Path, each: impl FnMut(LoggedDecision) -> Result<()>
     }
 }
 
-/// Every outcome of an export (they are few next to the decisions: held in memory).
-pub fn read_outcomes(path: &Path) -> Result<Vec<LoggedOutcome>> {
-    let mut out = Vec::new();
+/// An export's outcomes as they are read, in the file's (time) order.
+pub type Outcomes = Box<dyn Iterator<Item = Result<LoggedOutcome>>>;
+
+/// The outcomes of an export (none without one), read as they are pulled.
+pub fn outcomes(path: Option<&Path>) -> Result<Outcomes> {
+    let Some(path) = path else {
+        return Ok(Box::new(std::iter::empty()));
+    };
     if is_parquet(path) {
-        parquet::read::<JoinedOutcome>(path, |o| {
-            out.push(o.into());
-            Ok(())
-        })?;
-    } else {
-        each_jsonl(path, |o| {
-            out.push(o);
-            Ok(())
-        })?;
+        let rows = parquet::rows::<JoinedOutcome>(path)?;
+        return Ok(Box::new(rows.map(|o| o.map(LoggedOutcome::from))));
     }
-    Ok(out)
+    let shown = path.display().to_string();
+    let file = std::fs::File::open(path).with_context(|| format!("reading {shown}"))?;
+    Ok(Box::new(
+        std::io::BufReader::new(file)
+            .lines()
+            .enumerate()
+            .filter(|(_, l)| l.as_ref().map_or(true, |l| !l.trim().is_empty()))
+            .map(move |(i, l)| {
+                serde_json::from_str(&l?).with_context(|| format!("{shown} line {}", i + 1))
+            }),
+    ))
+}
+
+/// Every outcome of an export, in memory.
+pub fn read_outcomes(path: &Path) -> Result<Vec<LoggedOutcome>> {
+    outcomes(Some(path))?.collect()
 }
 
 fn each_jsonl<T: serde::de::DeserializeOwned>(

@@ -1,13 +1,16 @@
 //! The log's seeks, built as the decisions stream by in time order ([`Seeker`]): per vehicle it holds the
-//! seek being built and the one decision whose successor is not yet known, never the log.
-use std::collections::HashMap;
+//! seek being built and the one decision whose successor is not yet known, and of the outcomes (read along
+//! in time order) those whose decision may still come, never the log.
+use std::cmp::Reverse;
+use std::collections::{BinaryHeap, HashMap};
 
 use anyhow::Result;
 
-use super::read::{LoggedDecision, LoggedOutcome};
+use super::read::{LoggedDecision, LoggedOutcome, Outcomes};
 use super::{LogCounts, MAX_GAP_MS};
 use cac_core::action::{Action, NUM_ACTIONS};
 use cac_core::city::{Cell, City, TimeSlot};
+use cac_core::decision_log::JOIN_WINDOW_MS;
 use cac_core::mdp;
 use cac_core::tables::state_index;
 
@@ -71,50 +74,96 @@ pub(super) struct Seeker<'c> {
     city: &'c City,
     alpha: f64,
     keep_decisions: bool,
+    /// The outcomes not yet read, in time order.
+    outcomes: std::iter::Peekable<Outcomes>,
+    /// Outcomes read whose decision may still come, by that decision.
     ending: HashMap<(String, u32), LoggedOutcome>,
+    /// `ending`'s keys by the time after which their decision cannot come.
+    expiry: BinaryHeap<Reverse<(i64, String, u32)>>,
+    last_outcome_ms: i64,
     vehicles: HashMap<String, (usize, Open, i64)>,
     names: Vec<String>,
     done: Vec<Seek>,
     counts: LogCounts,
     order: u64,
+    /// At most this many seeks kept, a uniform sample of those closed (reservoir sampling); `None`: all.
+    sample: Option<(usize, rand_chacha::ChaCha8Rng)>,
+    closed: u64,
 }
 
 impl<'c> Seeker<'c> {
-    pub fn new(
-        city: &'c City,
-        alpha: f64,
-        outcomes: Vec<LoggedOutcome>,
-        keep_decisions: bool,
-    ) -> Seeker<'c> {
-        let mut counts = LogCounts {
-            outcomes: outcomes.len() as u64,
-            ..Default::default()
-        };
-        let mut ending = HashMap::new();
-        for o in outcomes {
-            match (o.decision_request_id.clone(), o.decision_state_index) {
-                (Some(r), Some(i)) => {
-                    ending.insert((r, i), o);
-                }
-                _ => counts.unjoined_outcomes += 1,
-            }
-        }
+    /// `outcomes` in time order (as an export writes them).
+    pub fn new(city: &'c City, alpha: f64, outcomes: Outcomes, keep_decisions: bool) -> Seeker<'c> {
         Seeker {
             city,
             alpha,
             keep_decisions,
-            ending,
+            outcomes: outcomes.peekable(),
+            ending: HashMap::new(),
+            expiry: BinaryHeap::new(),
+            last_outcome_ms: i64::MIN,
+            counts: LogCounts::default(),
             vehicles: HashMap::new(),
             names: Vec::new(),
             done: Vec::new(),
-            counts,
             order: 0,
+            sample: None,
+            closed: 0,
         }
+    }
+
+    /// Keeps a uniform sample of at most `n` seeks (seeded), so memory stays bounded by `n` and the number
+    /// of vehicles, not by the log.
+    pub fn sampled(mut self, n: usize, seed: u64) -> Self {
+        use rand::SeedableRng;
+        self.sample = Some((n, rand_chacha::ChaCha8Rng::seed_from_u64(seed)));
+        self
+    }
+
+    /// Reads the outcomes that may end a decision made at `t_ms` (an outcome's decision is at most the join's
+    /// window before it), and forgets those whose decision was before `t_ms` and did not come (`None`: reads
+    /// the rest, to count them).
+    fn read_outcomes_for(&mut self, t_ms: Option<i64>) -> Result<()> {
+        let horizon = t_ms.map_or(i64::MAX, |t| t.saturating_add(JOIN_WINDOW_MS));
+        while self
+            .outcomes
+            .peek()
+            .is_some_and(|o| o.as_ref().map_or(true, |o| o.occurred_at_ms <= horizon))
+        {
+            let o = self.outcomes.next().expect("peeked")?;
+            anyhow::ensure!(
+                o.occurred_at_ms >= self.last_outcome_ms,
+                "the outcomes are not in time order (an outcome of {} at {} ms after one at {} ms)",
+                o.vehicle_id,
+                o.occurred_at_ms,
+                self.last_outcome_ms
+            );
+            self.last_outcome_ms = o.occurred_at_ms;
+            self.counts.outcomes += 1;
+            match (o.decision_request_id.clone(), o.decision_state_index) {
+                (Some(r), Some(i)) if t_ms.is_some() => {
+                    let until = o.decision_at_ms.unwrap_or(o.occurred_at_ms);
+                    self.expiry.push(Reverse((until, r.clone(), i)));
+                    self.ending.insert((r, i), o);
+                }
+                (Some(_), Some(_)) => {}
+                _ => self.counts.unjoined_outcomes += 1,
+            }
+        }
+        while let Some(Reverse((until, ..))) = self.expiry.peek() {
+            if t_ms.is_some_and(|t| *until >= t) {
+                break;
+            }
+            let Reverse((_, r, i)) = self.expiry.pop().expect("peeked");
+            self.ending.remove(&(r, i));
+        }
+        Ok(())
     }
 
     /// The next decision of the log; a vehicle's decisions must come in time order.
     pub fn see(&mut self, d: LoggedDecision) -> Result<()> {
         self.counts.decisions += 1;
+        self.read_outcomes_for(Some(d.decided_at_ms))?;
         let Some(name) = d.vehicle_id.clone() else {
             self.counts.without_vehicle += 1;
             return Ok(());
@@ -248,18 +297,33 @@ impl<'c> Seeker<'c> {
     }
 
     fn close(&mut self, open: &mut Open) {
-        if let Some(s) = open.seek.take().filter(|s| !s.steps.is_empty()) {
-            self.done.push(s);
+        let Some(s) = open.seek.take().filter(|s| !s.steps.is_empty()) else {
+            return;
+        };
+        self.closed += 1;
+        match &mut self.sample {
+            Some((n, _)) if self.done.len() < *n => self.done.push(s),
+            Some((_, rng)) => {
+                // Algorithm R: the k-th seek replaces a kept one with probability n / k.
+                let at = rand::Rng::random_range(rng, 0..self.closed) as usize;
+                if let Some(slot) = self.done.get_mut(at) {
+                    *slot = s;
+                }
+            }
+            None => self.done.push(s),
         }
     }
 
-    /// The seeks, vehicle by vehicle in the order of their names and each vehicle's in time order, the
-    /// sorted vehicle names, and the counts.
+    /// The seeks (or the sample kept), vehicle by vehicle in the order of their names and each vehicle's in
+    /// time order, the sorted vehicle names, and the counts (`trajectories`: every seek the log has).
     pub fn finish(mut self) -> Result<(Vec<Seek>, Vec<String>, LogCounts)> {
-        let open: Vec<(usize, Open)> = std::mem::take(&mut self.vehicles)
+        self.read_outcomes_for(None)?;
+        let mut open: Vec<(usize, Open)> = std::mem::take(&mut self.vehicles)
             .into_values()
             .map(|(v, o, _)| (v, o))
             .collect();
+        // In the order vehicles first appeared, not the map's: a sample must not depend on hashing.
+        open.sort_by_key(|(v, _)| *v);
         for (_, mut o) in open {
             if let Some(p) = o.pending.take() {
                 self.resolve(&mut o, p, None)?;
@@ -276,6 +340,7 @@ impl<'c> Seeker<'c> {
             s.vehicle = place[s.vehicle];
         }
         self.done.sort_by_key(|s| (s.vehicle, s.order));
+        self.counts.seeks = self.closed;
         let names = rank.into_iter().map(|v| self.names[v].clone()).collect();
         Ok((self.done, names, self.counts))
     }

@@ -36,6 +36,10 @@ pub struct OpeArgs {
     /// The export's outcomes (`decisions export --outcomes`), which end its seeks.
     #[arg(long, requires = "log")]
     pub outcomes: Option<PathBuf>,
+    /// With `--log`: estimate from a uniform sample of at most this many of its seeks (seeded), so a log of
+    /// any length is estimated in bounded memory; the counts say how many seeks the log has.
+    #[arg(long, requires = "log")]
+    pub sample_seeks: Option<usize>,
     #[arg(long, value_enum, default_value_t = crate::sim::eval_args::EvalSplit::Validation)]
     pub split: crate::sim::eval_args::EvalSplit,
     /// The logging policy (a checkpoint, sampled as served).
@@ -117,8 +121,11 @@ fn candidate<'a>(ds: &'a Dataset, name: &str) -> Result<Box<dyn Probabilities + 
 /// behaviour. There is no truth to check against; the candidates' features are rebuilt from the data set's
 /// profile, which is what the server served from only where no live traffic was ingested.
 fn run_on_export(args: &OpeArgs, ds: &Dataset, log: &std::path::Path) -> Result<()> {
-    let (seeks, counts) =
-        crate::prepare::from_log::logged_seeks_of(&ds.city, log, args.outcomes.as_deref())?;
+    let (seeks, counts) = crate::prepare::from_log::logged_seeks_of(
+        &ds.city,
+        (log, args.outcomes.as_deref()),
+        args.sample_seeks,
+    )?;
     let mut episodes = Vec::new();
     let mut served = Vec::new();
     for (k, seek) in seeks.iter().enumerate() {
