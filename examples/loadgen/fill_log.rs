@@ -28,8 +28,8 @@ pub struct Args {
     /// Mean decisions per seek.
     #[arg(long, default_value_t = 6.0)]
     seek_steps: f64,
-    /// The first decision's time (ms since the epoch, UTC).
-    #[arg(long, default_value_t = 1_798_848_000_000)]
+    /// The first decision's time (ms since the epoch, UTC; default 2026-12-23 00:00).
+    #[arg(long, default_value_t = 1_797_984_000_000)]
     start_ms: i64,
     #[arg(long, default_value_t = 1)]
     seed: u64,

@@ -85,7 +85,7 @@ mod tests {
         assert_eq!(day_of("decisions", "decisions_19691231"), Some(-1));
         assert_eq!(
             day_of("decisions", "decisions_20261223").map(|d| d * DAY_MS),
-            Some(1_798_848_000_000)
+            Some(1_797_984_000_000)
         );
         assert_eq!(day_of("decisions", "outcomes_20261223"), None);
         assert_eq!(day_of("decisions", "decisions_unpartitioned"), None);
