@@ -9,7 +9,9 @@
 #      time, in CAC_LOAD_ROUNDS rounds with the median p99 (runs/load/paced-N.png: latency over each round),
 #      each beside GET /healthz paced at the same rate and after 2 s of `loadgen stalls` (the CPU time the
 #      machine itself withholds): the tail of the machine and the HTTP stack without our handler;
-#   4. a sweep of paced rates from 5 to 90 % of the peak, /healthz and /v1/action at each (runs/load/sweep.png);
+#   4. a sweep of paced rates from 5 to 90 % of the peak, /healthz and /v1/action at each (runs/load/sweep.png),
+#      then 90-130 % of the peak without and with a deadline on each request (CAC_LOAD_DEADLINE_MS, 20):
+#      what is read past its deadline is refused at once (503) instead of queueing in the connections;
 #   5. StreamActions over many gRPC streams (examples/loadgen);
 #   6. 50 hot swaps under HTTP load: no failed request, every model_version active while in flight;
 #   7. a soak of CAC_LOAD_SOAK_REQUESTS requests (default 1 M) with the server's RSS sampled throughout.
@@ -186,6 +188,17 @@ if ! skip http && ! skip sweep; then
   echo -e "\nLatency against offered load (loadgen sweep; $OUT/sweep.png):\n" >> "$SUMMARY"
   "$LOADGEN" sweep --addr "127.0.0.1:$PORT" --bodies "$OUT/bodies.jsonl" --rates "$RATES" \
     --seconds "$SECS" --plot "$OUT/sweep.png" | tee -a "$SUMMARY"
+  # Past the knee the queue is in the connections; requests that carry a deadline (x-request-deadline) and
+  # are read too late are refused at once (503), which frees their connections. Both ways at each rate.
+  KNEE=$(awk -v p="$PEAK" 'BEGIN { printf "%d,%d,%d", p * 0.9, p * 1.1, p * 1.3 }')
+  DEADLINE_MS="${CAC_LOAD_DEADLINE_MS:-20}"
+  step "past the knee: /v1/action paced at $KNEE req/s (90-130 % of the peak), without and with a ${DEADLINE_MS} ms deadline"
+  echo -e "\nPast the knee, without deadlines:\n" >> "$SUMMARY"
+  "$LOADGEN" sweep --addr "127.0.0.1:$PORT" --bodies "$OUT/bodies.jsonl" --rates "$KNEE" \
+    --seconds "$SECS" | tee -a "$SUMMARY"
+  echo -e "\nPast the knee, each request due ${DEADLINE_MS} ms after its scheduled time:\n" >> "$SUMMARY"
+  "$LOADGEN" sweep --addr "127.0.0.1:$PORT" --bodies "$OUT/bodies.jsonl" --rates "$KNEE" \
+    --seconds "$SECS" --deadline-ms "$DEADLINE_MS" | tee -a "$SUMMARY"
 fi
 
 if ! skip grpc; then

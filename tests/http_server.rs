@@ -536,3 +536,46 @@ async fn a_repeated_state_is_answered_from_the_memo_as_the_pass_answers_it() {
     assert_eq!(a, b, "the new model's own answer");
     assert_ne!(a, v2[0], "not the old model's entry");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_request_read_past_its_deadline_is_refused_at_once_and_one_in_time_is_answered() {
+    let s = common::start_server(|_, _| {}).await;
+    let client = reqwest::Client::new();
+    let body =
+        json!({ "lat": 22.5 + 2.5 * 0.009, "lng": 114.0 + 1.5 * 0.0097, "timestamp": 1467590400 });
+    let now_ms = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_millis() as u64;
+    let send = |path: &'static str, deadline: String| {
+        let payload = if path == "/v1/actions" {
+            json!({ "states": [body.clone()] })
+        } else {
+            body.clone()
+        };
+        client
+            .post(format!("{}{path}", s.http))
+            .header("x-request-deadline", deadline)
+            .json(&payload)
+            .send()
+    };
+    for path in ["/v1/action", "/v1/actions"] {
+        let late = send(path, (now_ms - 5).to_string()).await.unwrap();
+        assert_eq!(late.status(), 503, "{path}");
+        assert_eq!(late.headers()["retry-after"], "1");
+        let why: Value = late.json().await.unwrap();
+        assert_eq!(why["field"], "x-request-deadline", "{why}");
+        assert!(
+            why["error"].as_str().unwrap().contains("deadline passed"),
+            "{why}"
+        );
+        let in_time = send(path, (now_ms + 60_000).to_string()).await.unwrap();
+        assert_eq!(in_time.status(), 200, "{path}");
+        let bad = send(path, "soon".into()).await.unwrap();
+        assert_eq!(bad.status(), 400, "{path}");
+    }
+    assert_eq!(
+        common::metric_sum(&s.http, "cac_requests_rejected_total{reason=\"deadline\"}").await,
+        2.0
+    );
+}

@@ -52,6 +52,10 @@ pub struct Args {
     /// comes in bursts, it shows when.
     #[arg(long)]
     plot: Option<PathBuf>,
+    /// Sends each POST with `x-request-deadline` this many milliseconds after its scheduled time (the
+    /// server refuses with 503 what it reads too late); 503s are then counted as refused, not failed.
+    #[arg(long)]
+    deadline_ms: Option<u64>,
 }
 
 /// What one run saw.
@@ -59,6 +63,11 @@ pub struct Args {
 struct Tally {
     ok: usize,
     failed: usize,
+    /// 503 answers to requests sent with a deadline (`--deadline-ms`).
+    refused: usize,
+    /// Scheduled time -> response seen, of the 2xx answers and of the refusals (microseconds).
+    ok_latency_us: Vec<u32>,
+    refused_latency_us: Vec<u32>,
     /// Scheduled time -> response seen, per completed request (microseconds).
     latency_us: Vec<u32>,
     /// Each completed request's scheduled time after the start (microseconds), beside `latency_us`.
@@ -247,7 +256,12 @@ fn fail(tally: &mut Tally, conn: &mut Connection, why: &dyn std::fmt::Display) {
 
 /// Reads what arrived on `conn` and, when it completes the response to its request, tallies it (seen at
 /// `now`): true when the connection is idle again.
-fn answered(conn: &mut Connection, tally: &mut Tally, start: Instant, now: Instant) -> bool {
+fn answered(
+    conn: &mut Connection,
+    tally: &mut Tally,
+    (start, now): (Instant, Instant),
+    with_deadline: bool,
+) -> bool {
     let status = match conn.receive() {
         Ok(None) => return false,
         Ok(Some(status)) => status,
@@ -260,12 +274,17 @@ fn answered(conn: &mut Connection, tally: &mut Tally, start: Instant, now: Insta
         fail(tally, conn, &"a response to no request");
         return false;
     };
+    let latency = micros(now - scheduled);
     if (200..300).contains(&status) {
         tally.ok += 1;
+        tally.ok_latency_us.push(latency);
+    } else if status == 503 && with_deadline {
+        tally.refused += 1;
+        tally.refused_latency_us.push(latency);
     } else {
         tally.failed += 1;
     }
-    tally.latency_us.push(micros(now - scheduled));
+    tally.latency_us.push(latency);
     tally.scheduled_us.push(micros(scheduled - start));
     true
 }
@@ -302,6 +321,9 @@ fn drive(args: &Args, bodies: &[String]) -> anyhow::Result<(Tally, Duration, Dur
     let tick = Duration::from_micros(args.tick_us.max(1));
     let cpu_before = own_cpu();
     let start = Instant::now();
+    let unix_start_ms = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)?
+        .as_millis() as u64;
     let mut schedule = Schedule::new(start, args.rate, total);
     let deadline = start + Duration::from_secs(args.seconds) + DRAIN;
     let mut last_pass = start;
@@ -314,7 +336,8 @@ fn drive(args: &Args, bodies: &[String]) -> anyhow::Result<(Tally, Duration, Dur
         tally.longest_gap = tally.longest_gap.max(gap);
         for event in events.iter() {
             let c = event.token().0;
-            if conns[c].alive && answered(&mut conns[c], &mut tally, start, now) {
+            let with_deadline = args.deadline_ms.is_some();
+            if conns[c].alive && answered(&mut conns[c], &mut tally, (start, now), with_deadline) {
                 idle.push(c);
             }
         }
@@ -336,7 +359,23 @@ fn drive(args: &Args, bodies: &[String]) -> anyhow::Result<(Tally, Duration, Dur
             conn.in_flight = Some(scheduled);
             let request = &requests[conn.next_body % requests.len()];
             conn.next_body += 1;
-            if let Err(e) = conn.send(request) {
+            let sent = match args.deadline_ms.filter(|_| !bodies.is_empty()) {
+                // The head's first line is the request line: the deadline goes right after it.
+                Some(ms) => {
+                    let due = unix_start_ms + (scheduled - start).as_millis() as u64 + ms;
+                    let at = request
+                        .iter()
+                        .position(|&b| b == b'\n')
+                        .map_or(0, |i| i + 1);
+                    let mut r = Vec::with_capacity(request.len() + 40);
+                    r.extend_from_slice(&request[..at]);
+                    r.extend_from_slice(format!("x-request-deadline: {due}\r\n").as_bytes());
+                    r.extend_from_slice(&request[at..]);
+                    std::borrow::Cow::Owned(r)
+                }
+                None => std::borrow::Cow::Borrowed(request),
+            };
+            if let Err(e) = conn.send(&sent) {
                 fail(&mut tally, conn, &e);
             }
         }
@@ -413,7 +452,12 @@ fn plot_over_time(path: &std::path::Path, args: &Args, tally: &Tally) -> anyhow:
 pub struct Paced {
     pub ok: usize,
     pub failed: usize,
+    /// Refused for their deadline (503), when sent with one.
+    pub refused: usize,
     pub latency: Latencies,
+    /// The 2xx answers' latency, and the refusals'.
+    pub answered: Latencies,
+    pub refusals: Latencies,
     pub dispatch: Latencies,
     /// The generator's passes more than 1 ms apart, and the longest gap between two.
     pub late_passes: usize,
@@ -435,6 +479,14 @@ impl Args {
             seconds: DEFAULT_SECONDS,
             tick_us: DEFAULT_TICK_US,
             plot: None,
+            deadline_ms: None,
+        }
+    }
+
+    pub fn deadline_ms(self, deadline_ms: Option<u64>) -> Args {
+        Args {
+            deadline_ms,
+            ..self
         }
     }
 
@@ -480,6 +532,9 @@ pub fn measure(args: &Args) -> anyhow::Result<Paced> {
     Ok(Paced {
         ok: tally.ok,
         failed: tally.failed,
+        refused: tally.refused,
+        answered: Latencies::new(tally.ok_latency_us),
+        refusals: Latencies::new(tally.refused_latency_us),
         latency: Latencies::new(tally.latency_us),
         dispatch: Latencies::new(tally.dispatch_us),
         late_passes: tally.late_passes,
@@ -491,11 +546,12 @@ pub fn measure(args: &Args) -> anyhow::Result<Paced> {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let run = measure(&args)?;
-    let done = run.ok + run.failed;
+    let done = run.ok + run.failed + run.refused;
     println!(
-        "Paced {} {} at {:.0} req/s ({} connections, {} s, {} us ticks, loadgen http-rate): {} ok, {} failed of {} \
-         scheduled, {:.0} req/s; latency from the scheduled time {}; dispatch lag p99 {:.3} ms; generator \
-         CPU {:.2} cores ({:.1} us per request); generator passes > 1 ms apart {}, longest {:.1} ms",
+        "Paced {} {} at {:.0} req/s ({} connections, {} s, {} us ticks, loadgen http-rate): {} ok, {} failed, \
+         {} refused for their deadline of {} scheduled, {:.0} req/s; latency from the scheduled time {} \
+         (answered: {}; refused: {}); dispatch lag p99 {:.3} ms; generator CPU {:.2} cores ({:.1} us per \
+         request); generator passes > 1 ms apart {}, longest {:.1} ms",
         if args.bodies.is_some() { "POST" } else { "GET" },
         args.path,
         args.rate,
@@ -504,9 +560,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.tick_us,
         run.ok,
         run.failed,
+        run.refused,
         (args.rate * args.seconds as f64).round(),
         done as f64 / run.wall.as_secs_f64(),
         run.latency.summary(),
+        run.answered.summary(),
+        run.refusals.summary(),
         run.dispatch.ms(99.0),
         run.cpu.as_secs_f64() / run.wall.as_secs_f64(),
         run.cpu.as_secs_f64() * 1e6 / done.max(1) as f64,
@@ -616,5 +675,13 @@ mod tests {
     fn error_statuses_count_as_failed() {
         let (tally, _, _) = drive(&args(serve(503)), &["{}".to_string()]).unwrap();
         assert_eq!((tally.ok, tally.failed), (0, 2_000));
+    }
+
+    #[test]
+    fn with_a_deadline_a_503_is_a_refusal_not_a_failure() {
+        let with = args(serve(503)).deadline_ms(Some(50));
+        let (tally, _, _) = drive(&with, &["{}".to_string()]).unwrap();
+        assert_eq!((tally.ok, tally.failed, tally.refused), (0, 0, 2_000));
+        assert_eq!(tally.refused_latency_us.len(), 2_000);
     }
 }

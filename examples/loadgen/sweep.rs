@@ -31,6 +31,10 @@ pub struct Args {
     /// Writes a PNG of p50 and p99 against the offered rate, for both endpoints (log latency axis).
     #[arg(long)]
     plot: Option<PathBuf>,
+    /// Sends each `POST /v1/action` with `x-request-deadline` this many ms after its scheduled time; the
+    /// table then counts the server's 503 refusals and gives the answered requests' percentiles apart.
+    #[arg(long)]
+    deadline_ms: Option<u64>,
 }
 
 /// Both endpoints at one offered rate.
@@ -38,6 +42,8 @@ struct Point {
     rate: f64,
     reference: Paced,
     action: Paced,
+    /// `/v1/action` was sent with deadlines.
+    deadlines: bool,
 }
 
 fn triple(l: &Latencies) -> String {
@@ -46,10 +52,10 @@ fn triple(l: &Latencies) -> String {
 
 /// One Markdown table row: the rate, each endpoint's p50 / p99 / p99.9, the generator's longest gap
 /// between two passes in each run (a tail as long as it is the machine's, not the server's), and the
-/// failed requests.
+/// failed requests; with deadlines, `/v1/action`'s answered requests' percentiles, its refusals and their p99.
 fn row(p: &Point) -> String {
     let gap = |r: &Paced| r.longest_gap.as_secs_f64() * 1e3;
-    format!(
+    let mut row = format!(
         "| {:.0} | {} | {} | {:.1} / {:.1} | {} |",
         p.rate,
         triple(&p.reference.latency),
@@ -57,7 +63,18 @@ fn row(p: &Point) -> String {
         gap(&p.reference),
         gap(&p.action),
         p.reference.failed + p.action.failed
-    )
+    );
+    if p.deadlines {
+        let done = (p.action.ok + p.action.refused + p.action.failed).max(1);
+        row += &format!(
+            " {} | {} ({:.1} %) | {:.3} |",
+            triple(&p.action.answered),
+            p.action.refused,
+            100.0 * p.action.refused as f64 / done as f64,
+            p.action.refusals.ms(99.0)
+        );
+    }
+    row
 }
 
 /// p50 and p99 of each endpoint against the offered rate.
@@ -85,24 +102,40 @@ fn sweep(args: &Args) -> anyhow::Result<Vec<Point>> {
         args.rates.iter().all(|r| *r > 0.0),
         "every rate must be positive"
     );
+    let (extra, rule) = match args.deadline_ms {
+        Some(ms) => (
+            format!(
+                " /v1/action answered p50 / p99 / p99.9 ms | refused past the {ms} ms deadline | refusal p99 ms |"
+            ),
+            " --- | --- | --- |",
+        ),
+        None => (String::new(), ""),
+    };
     println!(
         "| offered req/s | GET {} p50 / p99 / p99.9 ms | POST /v1/action p50 / p99 / p99.9 ms | \
-         generator's longest gap, ms | failed |",
+         generator's longest gap, ms | failed |{extra}",
         args.reference
     );
-    println!("| --- | --- | --- | --- | --- |");
-    let paced = |path: &str, bodies: Option<PathBuf>, rate| {
+    println!("| --- | --- | --- | --- | --- |{rule}");
+    let paced = |path: &str, bodies: Option<PathBuf>, rate, deadline_ms| {
         let run = http_rate::Args::new(args.addr, path, bodies, rate)
             .connections(args.connections)
-            .seconds(args.seconds);
+            .seconds(args.seconds)
+            .deadline_ms(deadline_ms);
         http_rate::measure(&run)
     };
     let mut points = Vec::new();
     for &rate in &args.rates {
         let point = Point {
             rate,
-            reference: paced(&args.reference, None, rate)?,
-            action: paced("/v1/action", Some(args.bodies.clone()), rate)?,
+            reference: paced(&args.reference, None, rate, None)?,
+            action: paced(
+                "/v1/action",
+                Some(args.bodies.clone()),
+                rate,
+                args.deadline_ms,
+            )?,
+            deadlines: args.deadline_ms.is_some(),
         };
         println!("{}", row(&point));
         points.push(point);
@@ -131,6 +164,9 @@ mod tests {
         Paced {
             ok: latency_us.len(),
             failed,
+            refused: 0,
+            answered: Latencies::new(latency_us.clone()),
+            refusals: Latencies::new(vec![]),
             latency: Latencies::new(latency_us),
             dispatch: Latencies::new(vec![]),
             late_passes: 0,
@@ -145,6 +181,7 @@ mod tests {
             rate: 5000.0,
             reference: paced((1..=1000).collect(), 1, 4),
             action: paced((1..=1000).map(|u| u * 2).collect(), 2, 44),
+            deadlines: false,
         }
     }
 
@@ -173,6 +210,19 @@ mod tests {
     }
 
     #[test]
+    fn with_deadlines_a_row_adds_the_answered_percentiles_and_the_refusals() {
+        let mut p = point();
+        p.deadlines = true;
+        p.action.refused = 10;
+        p.action.refusals = Latencies::new(vec![300; 10]);
+        assert_eq!(
+            row(&p),
+            "| 5000 | 0.500 / 0.990 / 0.999 | 1.000 / 1.980 / 1.998 | 4.0 / 44.0 | 3 | \
+             1.000 / 1.980 / 1.998 | 10 (1.0 %) | 0.300 |"
+        );
+    }
+
+    #[test]
     fn a_sweep_runs_both_endpoints_at_each_rate_and_draws_them() {
         let dir = tempfile::tempdir().unwrap();
         let bodies = dir.path().join("bodies.jsonl");
@@ -186,6 +236,7 @@ mod tests {
             connections: 4,
             seconds: 1,
             plot: Some(plot.clone()),
+            deadline_ms: None,
         };
         let points = sweep(&args).unwrap();
         let answered = |p: &Point| {

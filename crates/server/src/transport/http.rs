@@ -2,14 +2,16 @@
 use std::sync::Arc;
 
 use axum::extract::rejection::JsonRejection;
-use axum::extract::State;
+use axum::extract::{Request, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::middleware::{from_fn, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::Json;
 use chrono::{DateTime, Utc};
 use serde::{Deserialize, Serialize};
 
+use crate::ops::deadline::{self, Deadline};
 use crate::ops::metrics;
 use crate::serving::core::{
     Decision, ObservationInput, OutcomeInput, OutcomeReceipt, PolicyCore, Readiness, ServeError,
@@ -277,15 +279,27 @@ pub async fn metrics_text() -> impl IntoResponse {
     )
 }
 
+/// The client's deadline, documented for both policy routes.
+#[derive(utoipa::IntoParams)]
+#[into_params(parameter_in = Header)]
+#[allow(dead_code)] // read by the middleware from the raw headers; this only documents it
+struct DeadlineHeader {
+    /// The unix time in milliseconds (the client's clock) after which the answer is of no use: a request
+    /// read with less than 1 ms left is refused with 503 and Retry-After before its body is read.
+    #[param(rename = "x-request-deadline", minimum = 0)]
+    x_request_deadline: Option<u64>,
+}
+
 /// The action distribution for one vehicle state.
-#[utoipa::path(post, path = "/v1/action", tag = "policy", request_body = ActionRequest, responses(
+#[utoipa::path(post, path = "/v1/action", tag = "policy", request_body = ActionRequest, params(DeadlineHeader), responses(
     (status = 200, body = Decision),
     (status = 400, body = ErrorBody, description = "malformed JSON"),
     (status = 413, body = ErrorBody, description = "body too large"),
     (status = 415, body = ErrorBody, description = "not application/json"),
     (status = 422, body = ErrorBody, description = "invalid field"),
     (status = 429, body = ErrorBody, description = "queue full; Retry-After"),
-    (status = 503, body = ErrorBody), (status = 504, body = ErrorBody, description = "deadline passed")))]
+    (status = 503, body = ErrorBody, description = "x-request-deadline passed, or not ready; Retry-After"),
+    (status = 504, body = ErrorBody, description = "inference past the server's request timeout")))]
 pub async fn action(
     State(core): State<Arc<PolicyCore>>,
     headers: HeaderMap,
@@ -325,7 +339,7 @@ fn json_sized<T: Serialize>(value: &T, capacity: usize) -> Result<Response, ApiE
 }
 
 /// Distributions for a batch of states (at most `--max-states-per-request`), all or nothing.
-#[utoipa::path(post, path = "/v1/actions", tag = "policy", request_body = ActionsRequest, responses(
+#[utoipa::path(post, path = "/v1/actions", tag = "policy", request_body = ActionsRequest, params(DeadlineHeader), responses(
     (status = 200, body = ActionsResponse),
     (status = 400, body = ErrorBody), (status = 413, body = ErrorBody), (status = 415, body = ErrorBody),
     (status = 422, body = ErrorBody), (status = 429, body = ErrorBody), (status = 503, body = ErrorBody),
@@ -396,6 +410,30 @@ fn bearer(headers: &HeaderMap) -> Option<&str> {
         .and_then(|v| v.to_str().ok())
 }
 
+/// Middleware of the policy routes: a request whose `x-request-deadline` leaves less than the margin is
+/// answered 503 with Retry-After before its body is read (`ops::deadline`).
+async fn deadline_guard(req: Request, next: Next) -> Response {
+    let value = req
+        .headers()
+        .get(deadline::HEADER)
+        .map(HeaderValue::as_bytes);
+    match deadline::read(value, std::time::SystemTime::now()) {
+        Ok(Deadline::Unset | Deadline::Left(_)) => next.run(req).await,
+        Ok(Deadline::Passed(late)) => {
+            metrics::rejected("deadline");
+            let why = format!(
+                "the request's deadline passed {:.1} ms before it could be answered; retry with a later one",
+                late.as_secs_f64() * 1e3
+            );
+            ApiError::new(StatusCode::SERVICE_UNAVAILABLE, why, Some(deadline::HEADER))
+                .into_response()
+        }
+        Err(why) => {
+            ApiError::new(StatusCode::BAD_REQUEST, why, Some(deadline::HEADER)).into_response()
+        }
+    }
+}
+
 /// A router that remembers which (method, path) it serves, so the OpenAPI test can compare.
 /// Every public route but `/openapi.json` (the server assembly adds that one: `openapi`).
 pub fn routes() -> RouteTable<Arc<PolicyCore>> {
@@ -403,8 +441,16 @@ pub fn routes() -> RouteTable<Arc<PolicyCore>> {
         .add("get", "/healthz", get(healthz))
         .add("get", "/readyz", get(readyz))
         .add("get", "/metrics", get(metrics_text))
-        .add("post", "/v1/action", post(action))
-        .add("post", "/v1/actions", post(actions))
+        .add(
+            "post",
+            "/v1/action",
+            post(action).layer(from_fn(deadline_guard)),
+        )
+        .add(
+            "post",
+            "/v1/actions",
+            post(actions).layer(from_fn(deadline_guard)),
+        )
         .add("post", "/v1/traffic", post(traffic))
         .add("post", "/v1/outcomes", post(outcomes))
 }
