@@ -11,7 +11,7 @@
 #      machine itself withholds): the tail of the machine and the HTTP stack without our handler;
 #   4. a sweep of paced rates from 5 to 90 % of the peak, /healthz and /v1/action at each (runs/load/sweep.png),
 #      then 90-130 % of the peak without and with a deadline on each request (CAC_LOAD_DEADLINE_MS, 20):
-#      what is read past its deadline is refused at once (503) instead of queueing in the connections;
+#      what is read past its deadline is refused at once (429) instead of queueing in the connections;
 #   5. StreamActions over many gRPC streams (examples/loadgen);
 #   6. 50 hot swaps under HTTP load: no failed request, every model_version active while in flight;
 #   7. a soak of CAC_LOAD_SOAK_REQUESTS requests (default 1 M) with the server's RSS sampled throughout.
@@ -189,7 +189,7 @@ if ! skip http && ! skip sweep; then
   "$LOADGEN" sweep --addr "127.0.0.1:$PORT" --bodies "$OUT/bodies.jsonl" --rates "$RATES" \
     --seconds "$SECS" --plot "$OUT/sweep.png" | tee -a "$SUMMARY"
   # Past the knee the queue is in the connections; requests that carry a deadline (x-request-deadline) and
-  # are read too late are refused at once (503), which frees their connections. Both ways at each rate.
+  # are read too late are refused at once (429), which frees their connections. Both ways at each rate.
   KNEE=$(awk -v p="$PEAK" 'BEGIN { printf "%d,%d,%d", p * 0.9, p * 1.1, p * 1.3 }')
   DEADLINE_MS="${CAC_LOAD_DEADLINE_MS:-20}"
   step "past the knee: /v1/action paced at $KNEE req/s (90-130 % of the peak), without and with a ${DEADLINE_MS} ms deadline"

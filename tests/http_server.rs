@@ -561,7 +561,7 @@ async fn a_request_read_past_its_deadline_is_refused_at_once_and_one_in_time_is_
     };
     for path in ["/v1/action", "/v1/actions"] {
         let late = send(path, (now_ms - 5).to_string()).await.unwrap();
-        assert_eq!(late.status(), 503, "{path}");
+        assert_eq!(late.status(), 429, "{path}");
         assert_eq!(late.headers()["retry-after"], "1");
         let why: Value = late.json().await.unwrap();
         assert_eq!(why["field"], "x-request-deadline", "{why}");

@@ -53,7 +53,7 @@ pub struct Args {
     #[arg(long)]
     plot: Option<PathBuf>,
     /// Sends each POST with `x-request-deadline` this many milliseconds after its scheduled time (the
-    /// server refuses with 503 what it reads too late); 503s are then counted as refused, not failed.
+    /// server refuses with 429 what it reads too late); 429s are then counted as refused, not failed.
     #[arg(long)]
     deadline_ms: Option<u64>,
 }
@@ -63,7 +63,7 @@ pub struct Args {
 struct Tally {
     ok: usize,
     failed: usize,
-    /// 503 answers to requests sent with a deadline (`--deadline-ms`).
+    /// 429 answers to requests sent with a deadline (`--deadline-ms`).
     refused: usize,
     /// Scheduled time -> response seen, of the 2xx answers and of the refusals (microseconds).
     ok_latency_us: Vec<u32>,
@@ -278,7 +278,7 @@ fn answered(
     if (200..300).contains(&status) {
         tally.ok += 1;
         tally.ok_latency_us.push(latency);
-    } else if status == 503 && with_deadline {
+    } else if status == 429 && with_deadline {
         tally.refused += 1;
         tally.refused_latency_us.push(latency);
     } else {
@@ -452,7 +452,7 @@ fn plot_over_time(path: &std::path::Path, args: &Args, tally: &Tally) -> anyhow:
 pub struct Paced {
     pub ok: usize,
     pub failed: usize,
-    /// Refused for their deadline (503), when sent with one.
+    /// Refused for their deadline (429), when sent with one.
     pub refused: usize,
     pub latency: Latencies,
     /// The 2xx answers' latency, and the refusals'.
@@ -678,8 +678,8 @@ mod tests {
     }
 
     #[test]
-    fn with_a_deadline_a_503_is_a_refusal_not_a_failure() {
-        let with = args(serve(503)).deadline_ms(Some(50));
+    fn with_a_deadline_a_429_is_a_refusal_not_a_failure() {
+        let with = args(serve(429)).deadline_ms(Some(50));
         let (tally, _, _) = drive(&with, &["{}".to_string()]).unwrap();
         assert_eq!((tally.ok, tally.failed, tally.refused), (0, 0, 2_000));
         assert_eq!(tally.refused_latency_us.len(), 2_000);

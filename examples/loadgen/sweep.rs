@@ -32,7 +32,7 @@ pub struct Args {
     #[arg(long)]
     plot: Option<PathBuf>,
     /// Sends each `POST /v1/action` with `x-request-deadline` this many ms after its scheduled time; the
-    /// table then counts the server's 503 refusals and gives the answered requests' percentiles apart.
+    /// table then counts the server's 429 refusals and gives the answered requests' percentiles apart.
     #[arg(long)]
     deadline_ms: Option<u64>,
 }

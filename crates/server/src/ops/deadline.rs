@@ -2,12 +2,14 @@
 //! answer is of no use to it, on its own clock (hosts kept within a few milliseconds by NTP, or one host).
 //! A request that reaches its handler with less than [`MARGIN`] left (it waited in the client, the network
 //! or the server's sockets) is refused at once instead of being computed for nobody: past the knee, a
-//! request that cannot be answered in time costs a header read, and its connection is free for the next.
+//! request that cannot be answered in time costs a parse, and its connection is free for the next.
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 pub const HEADER: &str = "x-request-deadline";
 /// The least time left worth starting a request for: about what answering one takes at the knee.
 pub const MARGIN: Duration = Duration::from_millis(1);
+/// The latest deadline read (the end of year 9999, as for a state's time).
+pub const MAX_MS: u64 = 253_402_300_799_999;
 
 /// What a request's deadline says.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -28,6 +30,7 @@ pub fn read(value: Option<&[u8]>, now: SystemTime) -> Result<Deadline, String> {
     let ms: u64 = std::str::from_utf8(value)
         .ok()
         .and_then(|v| v.trim().parse().ok())
+        .filter(|&ms| ms <= MAX_MS)
         .ok_or_else(|| format!("{HEADER} is the unix time in milliseconds the answer is due by"))?;
     let due = UNIX_EPOCH + Duration::from_millis(ms);
     Ok(match due.duration_since(now + MARGIN) {
@@ -57,7 +60,7 @@ mod tests {
             read(Some(b" 999990 "), now),
             Ok(Deadline::Passed(Duration::from_millis(11)))
         );
-        for bad in [&b"soon"[..], b"-5", b"1.5e6", b"\xff"] {
+        for bad in [&b"soon"[..], b"-5", b"1.5e6", b"\xff", b"253402300800000"] {
             assert!(read(Some(bad), now).unwrap_err().contains(HEADER));
         }
     }

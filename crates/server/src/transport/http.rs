@@ -2,9 +2,8 @@
 use std::sync::Arc;
 
 use axum::extract::rejection::JsonRejection;
-use axum::extract::{Request, State};
+use axum::extract::State;
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
-use axum::middleware::{from_fn, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::Json;
@@ -285,9 +284,9 @@ pub async fn metrics_text() -> impl IntoResponse {
 #[allow(dead_code)] // read by the middleware from the raw headers; this only documents it
 struct DeadlineHeader {
     /// The unix time in milliseconds (the client's clock) after which the answer is of no use: a request
-    /// read with less than 1 ms left is refused with 503 and Retry-After before its body is read.
-    #[param(rename = "x-request-deadline", minimum = 0)]
-    x_request_deadline: Option<u64>,
+    /// read with less than 1 ms left is refused with 429 and Retry-After (once the request is known valid).
+    #[param(rename = "x-request-deadline", required = false, minimum = 0, maximum = 253_402_300_799_999_u64)]
+    x_request_deadline: u64,
 }
 
 /// The action distribution for one vehicle state.
@@ -297,8 +296,8 @@ struct DeadlineHeader {
     (status = 413, body = ErrorBody, description = "body too large"),
     (status = 415, body = ErrorBody, description = "not application/json"),
     (status = 422, body = ErrorBody, description = "invalid field"),
-    (status = 429, body = ErrorBody, description = "queue full; Retry-After"),
-    (status = 503, body = ErrorBody, description = "x-request-deadline passed, or not ready; Retry-After"),
+    (status = 429, body = ErrorBody, description = "queue full, or x-request-deadline passed; Retry-After"),
+    (status = 503, body = ErrorBody),
     (status = 504, body = ErrorBody, description = "inference past the server's request timeout")))]
 pub async fn action(
     State(core): State<Arc<PolicyCore>>,
@@ -307,6 +306,7 @@ pub async fn action(
 ) -> Result<Response, ApiError> {
     let Json(req) = body?;
     let query = req.to_query()?;
+    refuse_if_late(&headers)?;
     let decision = core.decide(&query, request_id(&headers)).await?;
     json_sized(&decision, DECISION_JSON_BYTES)
 }
@@ -356,6 +356,7 @@ pub async fn actions(
         .enumerate()
         .map(|(i, s)| s.to_query().map_err(|e| e.within(&format!("states[{i}]"))))
         .collect::<Result<Vec<_>, _>>()?;
+    refuse_if_late(&headers)?;
     let decisions = core.decide_many(&queries, request_id(&headers)).await?;
     let capacity = 16 + DECISION_JSON_BYTES * decisions.len();
     json_sized(&ActionsResponse { decisions }, capacity)
@@ -410,27 +411,31 @@ fn bearer(headers: &HeaderMap) -> Option<&str> {
         .and_then(|v| v.to_str().ok())
 }
 
-/// Middleware of the policy routes: a request whose `x-request-deadline` leaves less than the margin is
-/// answered 503 with Retry-After before its body is read (`ops::deadline`).
-async fn deadline_guard(req: Request, next: Next) -> Response {
-    let value = req
-        .headers()
-        .get(deadline::HEADER)
-        .map(HeaderValue::as_bytes);
+/// Refuses a valid policy request whose `x-request-deadline` leaves less than the margin (`ops::deadline`):
+/// 429 with Retry-After, the server's overload answer, since it is behind what it is asked to do in time.
+/// Checked once the request is known valid (a malformed one is the client's error whenever it arrives) and
+/// before any feature, forward pass or log row is spent on it.
+fn refuse_if_late(headers: &HeaderMap) -> Result<(), ApiError> {
+    let value = headers.get(deadline::HEADER).map(HeaderValue::as_bytes);
     match deadline::read(value, std::time::SystemTime::now()) {
-        Ok(Deadline::Unset | Deadline::Left(_)) => next.run(req).await,
+        Ok(Deadline::Unset | Deadline::Left(_)) => Ok(()),
         Ok(Deadline::Passed(late)) => {
             metrics::rejected("deadline");
             let why = format!(
                 "the request's deadline passed {:.1} ms before it could be answered; retry with a later one",
                 late.as_secs_f64() * 1e3
             );
-            ApiError::new(StatusCode::SERVICE_UNAVAILABLE, why, Some(deadline::HEADER))
-                .into_response()
+            Err(ApiError::new(
+                StatusCode::TOO_MANY_REQUESTS,
+                why,
+                Some(deadline::HEADER),
+            ))
         }
-        Err(why) => {
-            ApiError::new(StatusCode::BAD_REQUEST, why, Some(deadline::HEADER)).into_response()
-        }
+        Err(why) => Err(ApiError::new(
+            StatusCode::BAD_REQUEST,
+            why,
+            Some(deadline::HEADER),
+        )),
     }
 }
 
@@ -441,16 +446,8 @@ pub fn routes() -> RouteTable<Arc<PolicyCore>> {
         .add("get", "/healthz", get(healthz))
         .add("get", "/readyz", get(readyz))
         .add("get", "/metrics", get(metrics_text))
-        .add(
-            "post",
-            "/v1/action",
-            post(action).layer(from_fn(deadline_guard)),
-        )
-        .add(
-            "post",
-            "/v1/actions",
-            post(actions).layer(from_fn(deadline_guard)),
-        )
+        .add("post", "/v1/action", post(action))
+        .add("post", "/v1/actions", post(actions))
         .add("post", "/v1/traffic", post(traffic))
         .add("post", "/v1/outcomes", post(outcomes))
 }
