@@ -547,11 +547,17 @@ pub fn measure(args: &Args) -> anyhow::Result<Paced> {
 pub fn run(args: Args) -> anyhow::Result<()> {
     let run = measure(&args)?;
     let done = run.ok + run.failed + run.refused;
+    let deadlines = args.deadline_ms.map(|ms| {
+        format!(
+            " (due {ms} ms after it; answered: {}; refused: {})",
+            run.answered.summary(),
+            run.refusals.summary()
+        )
+    });
     println!(
-        "Paced {} {} at {:.0} req/s ({} connections, {} s, {} us ticks, loadgen http-rate): {} ok, {} failed, \
-         {} refused for their deadline of {} scheduled, {:.0} req/s; latency from the scheduled time {} \
-         (answered: {}; refused: {}); dispatch lag p99 {:.3} ms; generator CPU {:.2} cores ({:.1} us per \
-         request); generator passes > 1 ms apart {}, longest {:.1} ms",
+        "Paced {} {} at {:.0} req/s ({} connections, {} s, {} us ticks, loadgen http-rate): {} ok, {} failed{} of \
+         {} scheduled, {:.0} req/s; latency from the scheduled time {}{}; dispatch lag p99 {:.3} ms; generator \
+         CPU {:.2} cores ({:.1} us per request); generator passes > 1 ms apart {}, longest {:.1} ms",
         if args.bodies.is_some() { "POST" } else { "GET" },
         args.path,
         args.rate,
@@ -560,12 +566,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.tick_us,
         run.ok,
         run.failed,
-        run.refused,
+        deadlines
+            .as_ref()
+            .map_or(String::new(), |_| format!(", {} refused for their deadline", run.refused)),
         (args.rate * args.seconds as f64).round(),
         done as f64 / run.wall.as_secs_f64(),
         run.latency.summary(),
-        run.answered.summary(),
-        run.refusals.summary(),
+        // After the whole run's percentiles, so that scripts reading "p99 X ms, p99.9" read those.
+        deadlines.unwrap_or_default(),
         run.dispatch.ms(99.0),
         run.cpu.as_secs_f64() / run.wall.as_secs_f64(),
         run.cpu.as_secs_f64() * 1e6 / done.max(1) as f64,
