@@ -20,33 +20,26 @@ EXCEPTION WHEN duplicate_table OR unique_violation THEN
 END
 $$;
 
--- The rows already logged move into their days' partitions.
-ALTER TABLE decisions RENAME TO decisions_unpartitioned;
-DROP INDEX IF EXISTS decisions_decided_at;
-CREATE TABLE decisions (LIKE decisions_unpartitioned INCLUDING DEFAULTS) PARTITION BY RANGE (decided_at_ms);
-CREATE INDEX decisions_decided_at ON decisions (decided_at_ms);
-DO $$
-DECLARE d BIGINT;
+-- Rebuilds `parent` (its rows already logged moved into their days) as a table partitioned by day of `time_column`,
+-- with the index `time_index` on that column.
+CREATE FUNCTION cac_partition_by_day(parent TEXT, time_column TEXT, time_index TEXT) RETURNS VOID
+LANGUAGE plpgsql AS $$
+DECLARE
+    old TEXT := parent || '_unpartitioned';
+    d BIGINT;
 BEGIN
-    FOR d IN SELECT DISTINCT floor(decided_at_ms / 86400000.0)::BIGINT FROM decisions_unpartitioned LOOP
-        PERFORM cac_day_partition('decisions', d);
+    EXECUTE format('ALTER TABLE %I RENAME TO %I', parent, old);
+    EXECUTE format('DROP INDEX IF EXISTS %I', time_index);
+    EXECUTE format('CREATE TABLE %I (LIKE %I INCLUDING DEFAULTS) PARTITION BY RANGE (%I)', parent, old, time_column);
+    EXECUTE format('CREATE INDEX %I ON %I (%I)', time_index, parent, time_column);
+    FOR d IN EXECUTE format('SELECT DISTINCT floor(%I / 86400000.0)::BIGINT FROM %I', time_column, old) LOOP
+        PERFORM cac_day_partition(parent, d);
     END LOOP;
+    EXECUTE format('INSERT INTO %I SELECT * FROM %I', parent, old);
+    EXECUTE format('DROP TABLE %I', old);
 END
 $$;
-INSERT INTO decisions SELECT * FROM decisions_unpartitioned;
-DROP TABLE decisions_unpartitioned;
 
-ALTER TABLE outcomes RENAME TO outcomes_unpartitioned;
-DROP INDEX IF EXISTS outcomes_occurred_at;
-CREATE TABLE outcomes (LIKE outcomes_unpartitioned INCLUDING DEFAULTS) PARTITION BY RANGE (occurred_at_ms);
-CREATE INDEX outcomes_occurred_at ON outcomes (occurred_at_ms);
-DO $$
-DECLARE d BIGINT;
-BEGIN
-    FOR d IN SELECT DISTINCT floor(occurred_at_ms / 86400000.0)::BIGINT FROM outcomes_unpartitioned LOOP
-        PERFORM cac_day_partition('outcomes', d);
-    END LOOP;
-END
-$$;
-INSERT INTO outcomes SELECT * FROM outcomes_unpartitioned;
-DROP TABLE outcomes_unpartitioned;
+SELECT cac_partition_by_day('decisions', 'decided_at_ms', 'decisions_decided_at');
+SELECT cac_partition_by_day('outcomes', 'occurred_at_ms', 'outcomes_occurred_at');
+DROP FUNCTION cac_partition_by_day(TEXT, TEXT, TEXT);
