@@ -285,7 +285,12 @@ pub async fn metrics_text() -> impl IntoResponse {
 struct DeadlineHeader {
     /// The unix time in milliseconds (the client's clock) after which the answer is of no use: a request
     /// read with less than 1 ms left is refused with 429 and Retry-After (once the request is known valid).
-    #[param(rename = "x-request-deadline", required = false, minimum = 0, maximum = 253_402_300_799_999_u64)]
+    #[param(
+        rename = "x-request-deadline",
+        required = false,
+        minimum = 0,
+        maximum = 253_402_300_799_999_u64
+    )]
     x_request_deadline: u64,
 }
 
