@@ -13,6 +13,7 @@ source scripts/env.sh
 OUT=${1:-runs/log-scale}
 N=${CAC_LOG_SCALE_DECISIONS:-10000000}
 DB=${CAC_LOG_SCALE_DB:-sqlite://$OUT/log.sqlite}
+SHOWN=$(sed -E 's#://([^:/@]+):[^@]*@#://\1:***@#' <<<"$DB") # the URL without its password, for the log
 mkdir -p "$OUT"
 step() { printf '\n[log-scale %s] %s\n' "$(date +%T)" "$*" >&2; }
 
@@ -32,7 +33,7 @@ print(f'{sys.argv[4]:<16} {s:8.1f} s  {n / s:>12,.0f} rows/s  peak RSS {kb / 102
 }
 
 if [ ! -f "$OUT/filled-$N" ]; then
-  step "filling $DB with $N decisions"
+  step "filling $SHOWN with $N decisions"
   rm -f "$OUT/log.sqlite" "$OUT/log.sqlite-wal" "$OUT/log.sqlite-shm"
   measure fill "$N" target/release/examples/loadgen fill-log --city "$OUT/data/city.json" \
     --database-url "$DB" --decisions "$N"
