@@ -421,8 +421,11 @@ fn bearer(headers: &HeaderMap) -> Option<&str> {
 /// Checked once the request is known valid (a malformed one is the client's error whenever it arrives) and
 /// before any feature, forward pass or log row is spent on it.
 fn refuse_if_late(headers: &HeaderMap) -> Result<(), ApiError> {
-    let value = headers.get(deadline::HEADER).map(HeaderValue::as_bytes);
-    match deadline::read(value, std::time::SystemTime::now()) {
+    // Most requests carry none: they pay a header lookup, not a clock read.
+    let Some(value) = headers.get(deadline::HEADER) else {
+        return Ok(());
+    };
+    match deadline::read(Some(value.as_bytes()), std::time::SystemTime::now()) {
         Ok(Deadline::Unset | Deadline::Left(_)) => Ok(()),
         Ok(Deadline::Passed(late)) => {
             metrics::rejected("deadline");
