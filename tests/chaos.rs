@@ -518,29 +518,66 @@ async fn an_ingest_rate_past_the_limit_is_refused_with_429() {
     assert_eq!(resp.headers()["retry-after"], "1");
 }
 
+/// A store down at start: the server starts degraded on the snapshot it kept on disk, profile, live
+/// observations and schema v3's live events alike, and answers with the features it had.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_store_down_at_start_starts_degraded_from_the_snapshot_kept_on_disk() {
+    use cac_serve::serve::serving::core::StateQuery;
     let kept = tempfile::tempdir().unwrap();
     let snapshot = kept.path().join("traffic-snapshot.json");
-    let now = chrono::Utc::now().timestamp();
+    let wall = chrono::Utc::now();
+    let now = wall.timestamp();
     let (lat, lng) = common::center(2, 3);
     let action = json!({ "lat": lat, "lng": lng, "timestamp": now });
     let file = snapshot.clone();
-    let mut s = common::start_server(move |_, c| c.snapshot_file = Some(file)).await;
-    let resp = common::ingest_client()
-        .post(format!("{}/v1/traffic", s.http))
-        .json(
-            &json!({ "observations": [{ "row": 2, "col": 3, "event_time": now, "demand": 4.0 }] }),
+    let mut s = common::start_server(move |dir, c| {
+        let m = dir.join("models").join("m3");
+        let city = common::tiny_city();
+        cac_serve::policy::write_initialised_for(
+            &m,
+            "v3",
+            city,
+            5,
+            cac_serve::features::Schema::V3,
         )
-        .send()
-        .await
         .unwrap();
-    assert_eq!(resp.status(), 200);
-    let before = common::eventually(|| async {
-        let v = common::post_json(&format!("{}/v1/action", s.http), &action).await;
-        (v["features"]["source"] != "none").then_some(v)
+        c.model = m;
+        c.snapshot_file = Some(file);
     })
     .await;
+    let ingest = |body: Value| {
+        let url = format!("{}/v1/traffic", s.http);
+        async move {
+            let resp = common::ingest_client()
+                .post(url)
+                .json(&body)
+                .send()
+                .await
+                .unwrap();
+            assert_eq!(resp.status(), 200, "{}", resp.text().await.unwrap());
+        }
+    };
+    ingest(json!({ "observations": [{ "row": 2, "col": 3, "event_time": now, "demand": 4.0 }] }))
+        .await;
+    // Half an hour of events around the state's cell: pickups and drop-offs, and vacant vehicles.
+    let events: Vec<Value> = (1..=30)
+        .map(|m| {
+            let kind = ["pickup", "dropoff", "vacant"][m % 3];
+            let at = (wall - chrono::Duration::minutes(m as i64)).to_rfc3339();
+            json!({ "kind": kind, "row": 2, "col": 2 + (m % 3) as u32, "event_time": at,
+                    "vehicle_id": format!("car-{}", m % 4) })
+        })
+        .collect();
+    ingest(json!({ "events": events })).await;
+    let query = StateQuery::unsampled(lat, lng, wall);
+    let live_planes = 8 * cac_serve::features::PLANE..cac_serve::features::Schema::V3.len();
+    let features_before = common::eventually(|| async {
+        let (f, _) = s.core().raw_features(&query).unwrap();
+        let live = f[live_planes.clone()].iter().any(|&v| v > 0.0);
+        (live && s.core().traffic().snapshot().live_len() > 0).then_some(f)
+    })
+    .await;
+    let before = common::post_json(&format!("{}/v1/action", s.http), &action).await;
     let models = s.models();
     s.shutdown().await;
     assert!(
@@ -552,7 +589,7 @@ async fn a_store_down_at_start_starts_degraded_from_the_snapshot_kept_on_disk() 
     // starts degraded from the file.
     std::fs::write(kept.path().join("blocker"), b"not a folder").unwrap();
     let unreachable = format!("sqlite://{}/blocker/t.sqlite", kept.path().display());
-    let mut cfg = cac_serve::serve::ServeConfig::ephemeral(models.join("m"), unreachable);
+    let mut cfg = cac_serve::serve::ServeConfig::ephemeral(models.join("m3"), unreachable);
     cfg.snapshot_file = Some(snapshot.clone());
     cfg.device = "cpu".into();
     let handle = cac_serve::serve::Server::start(cfg)
@@ -563,9 +600,15 @@ async fn a_store_down_at_start_starts_degraded_from_the_snapshot_kept_on_disk() 
     assert_eq!(r.status(), 200);
     let ready: Value = r.json().await.unwrap();
     assert_eq!(ready["status"], "degraded", "{ready}");
+    // The same features, live windows included, hence the same distribution, as before the restart.
+    // Bit-exact by promise: the same inputs through the same code path on the same machine.
+    let (features_after, _) = handle.core.raw_features(&query).unwrap();
+    assert_eq!(
+        features_after[live_planes.clone()],
+        features_before[live_planes]
+    );
+    assert_eq!(features_after, features_before);
     let after = common::post_json(&format!("{http}/v1/action"), &action).await;
-    // The same features, hence the same distribution, as before the restart.
-    // Bit-exact by promise: the same request through the same code path on the same machine.
     assert_eq!(after["features"], before["features"]);
     assert_eq!(after["actions"], before["actions"]);
     handle.shutdown().await.unwrap();

@@ -221,6 +221,53 @@ impl LiveTally {
         self.counts.iter().map(|(&k, &c)| (k, c))
     }
 
+    /// The tally as plain lists, in a fixed order (the server keeps its snapshot on disk this way).
+    pub fn to_parts(&self) -> TallyParts {
+        let mut counts: Vec<_> = self
+            .counts
+            .iter()
+            .map(|(&(cell, slot), c)| (cell, slot, c.pickups, c.dropoffs, c.vacant))
+            .collect();
+        counts.sort_unstable();
+        let mut vacant: Vec<_> = self
+            .vacant
+            .iter()
+            .map(|(&(vehicle, slot), &(time, cell))| (vehicle, slot, time, cell))
+            .collect();
+        vacant.sort_unstable();
+        TallyParts {
+            feed_since: self.feed_since,
+            counts,
+            vacant,
+        }
+    }
+
+    /// The tally [`LiveTally::to_parts`] wrote.
+    pub fn from_parts(parts: TallyParts) -> LiveTally {
+        let counts = parts
+            .counts
+            .into_iter()
+            .map(|(cell, slot, pickups, dropoffs, vacant)| {
+                let c = SlotCounts {
+                    pickups,
+                    dropoffs,
+                    vacant,
+                };
+                ((cell, slot), c)
+            })
+            .collect();
+        let vacant = parts
+            .vacant
+            .into_iter()
+            .map(|(vehicle, slot, time, cell)| ((vehicle, slot), (time, cell)))
+            .collect();
+        LiveTally {
+            counts,
+            vacant,
+            feed_since: parts.feed_since,
+        }
+    }
+
     /// (cell, slot) entries held.
     pub fn len(&self) -> usize {
         self.counts.len()
@@ -234,6 +281,16 @@ impl LiveTally {
     pub fn view<'a>(&'a self, city: &'a City) -> TallyView<'a> {
         TallyView { tally: self, city }
     }
+}
+
+/// A [`LiveTally`] as plain lists: what a file or a wire can hold (JSON has no tuple keys).
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct TallyParts {
+    pub feed_since: Option<i64>,
+    /// (cell id, slot, pickups, drop-offs, vacant vehicles).
+    pub counts: Vec<(u32, i64, u32, u32, u32)>,
+    /// (vehicle, slot, event time, cell id) of each vehicle's latest vacancy report in a slot.
+    pub vacant: Vec<(u64, i64, i64, u32)>,
 }
 
 /// A [`LiveTally`] read by cell (it keys by cell id).
@@ -301,5 +358,20 @@ mod tests {
         }
         forward.forget_before(5);
         assert!(forward.is_empty());
+    }
+
+    #[test]
+    fn a_tally_written_as_parts_reads_back_the_same_and_keeps_counting() {
+        let mut t = LiveTally::new(Some(3));
+        t.pickup(4, 10);
+        t.dropoff(5, 11);
+        t.vacant(9, 4, 11, 100);
+        let json = serde_json::to_string(&t.to_parts()).unwrap();
+        let mut back = LiveTally::from_parts(serde_json::from_str(&json).unwrap());
+        assert_eq!(back.to_parts(), t.to_parts());
+        // The vacancy map came back too: a later report of the same vehicle and slot moves it.
+        back.vacant(9, 5, 11, 200);
+        assert_eq!((back.get(4, 11).vacant, back.get(5, 11).vacant), (0, 1));
+        assert_eq!(back.get(5, 11).dropoffs, 1);
     }
 }

@@ -17,7 +17,7 @@ use rustc_hash::{FxHashMap as HashMap, FxHashSet as HashSet, FxHasher};
 use crate::store::events::EventRow;
 use cac_core::city::Cell;
 use cac_core::live::{
-    self, CellWindows, EventKind, LiveLookup, LiveTally, SlotCounts, MAX_WINDOW_SLOTS,
+    self, CellWindows, EventKind, LiveLookup, LiveTally, SlotCounts, TallyParts, MAX_WINDOW_SLOTS,
 };
 
 /// How long the store keeps an event: the longest window and the slot in progress.
@@ -78,7 +78,42 @@ pub struct LiveEvents {
     windows: WindowCache,
 }
 
+/// [`LiveEvents`] as a file holds them (the snapshot kept on local disk): the tally, what was merged, and
+/// when, so that a server started from the file reads the same windows (or, its feed silent for too long,
+/// none) and would merge the store's events into it as into the original.
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct KeptEvents {
+    tally: TallyParts,
+    /// (store key hash, slot) of each pickup and drop-off held, sorted.
+    seen: Vec<(u64, i64)>,
+    newest_slot: Option<i64>,
+    last_received_ms: Option<i64>,
+}
+
 impl LiveEvents {
+    /// What a file keeps of these events.
+    pub fn kept(&self) -> KeptEvents {
+        let mut seen: Vec<_> = self.seen.iter().map(|(&k, &s)| (k, s)).collect();
+        seen.sort_unstable();
+        KeptEvents {
+            tally: self.tally.to_parts(),
+            seen,
+            newest_slot: self.newest_slot,
+            last_received_ms: self.last_received_ms,
+        }
+    }
+
+    /// The events a file kept.
+    pub fn from_kept(kept: KeptEvents) -> LiveEvents {
+        LiveEvents {
+            tally: LiveTally::from_parts(kept.tally),
+            seen: kept.seen.into_iter().collect(),
+            newest_slot: kept.newest_slot,
+            last_received_ms: kept.last_received_ms,
+            windows: WindowCache::default(),
+        }
+    }
+
     /// Merges events with their write times; `silence_ms` is the live age limit after which the feed counts
     /// as having stopped (and begins again with these events).
     pub fn merge<'a>(
@@ -273,6 +308,35 @@ mod tests {
                 live::windows(&view, cells[1], now)
             );
         }
+    }
+
+    #[test]
+    fn events_kept_in_a_file_read_the_same_windows_and_merge_a_re_read_once() {
+        let e = busy_feed();
+        let json = serde_json::to_vec(&e.kept()).unwrap();
+        let back = LiveEvents::from_kept(serde_json::from_slice(&json).unwrap());
+        assert_eq!(back.kept(), e.kept());
+        let cells = [(1, 2), (1, 3), (4, 0)].map(|(row, col)| Cell { row, col });
+        for now in [101, 110, 114] {
+            let (a, b) = (e.view(2_000, 60_000), back.view(2_000, 60_000));
+            for &cell in &cells {
+                assert_eq!(b.cell_windows(cell, now), a.cell_windows(cell, now));
+            }
+        }
+        // Silent for longer than the live age limit: unknown, as the original would be.
+        assert_eq!(back.view(1_000_000, 60_000).feed_since, None);
+        // A pickup it already holds, read again from the store, counts once.
+        let mut merged = back;
+        let again = EventRow {
+            kind: EventKind::Pickup,
+            row: 1,
+            col: 2,
+            event_time_ms: 113 * 300_000,
+            vehicle_id: "v0".into(),
+            slot: 113,
+        };
+        merged.merge(&[(again, 1_113)], 60_000);
+        assert_eq!(merged.kept(), e.kept());
     }
 
     fn event(kind: EventKind, slot: i64, ms: i64, vehicle: &str) -> EventRow {

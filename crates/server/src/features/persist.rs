@@ -5,10 +5,12 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use crate::features::events::KeptEvents;
 use crate::store::{LiveRow, ProfileRow};
 
-/// Bumped when the layout below changes; a file of another format is ignored.
-const FORMAT: u32 = 1;
+/// Bumped when the layout below changes; a file of another format is ignored, except format 1 (before the
+/// live events were kept), which reads as a snapshot without events.
+const FORMAT: u32 = 2;
 
 /// (row, col, slot, day, [demand, volume, speed, wait]).
 type ProfileTuple = (u32, u32, u32, u32, [f32; 4]);
@@ -21,13 +23,17 @@ struct OnDisk {
     profile_version: i64,
     profile: Vec<ProfileTuple>,
     live: Vec<LiveTuple>,
+    /// Schema v3's live events (absent in format 1).
+    #[serde(default)]
+    events: KeptEvents,
 }
 
-/// What a snapshot is made of: the profile's version and rows, and the live rows.
+/// What a snapshot is made of: the profile's version and rows, the live rows and the live events.
 pub struct Kept {
     pub profile_version: i64,
     pub profile: Vec<ProfileRow>,
     pub live: Vec<LiveRow>,
+    pub events: KeptEvents,
 }
 
 /// Writes `kept` to `path` atomically. Non-finite values are left out (JSON has no spelling for them).
@@ -50,6 +56,7 @@ pub fn write(path: &Path, kept: &Kept) -> std::io::Result<()> {
                 (r.row, r.col, r.slot, r.day, r.event_time_ms, values)
             })
             .collect(),
+        events: kept.events.clone(),
     };
     let bytes = serde_json::to_vec(&on_disk).map_err(std::io::Error::other)?;
     let dir = match path.parent() {
@@ -77,7 +84,7 @@ pub fn read(path: &Path) -> Option<Kept> {
             |e| tracing::warn!(path = %path.display(), error = %e, "unreadable snapshot file"),
         )
         .ok()?;
-    if on_disk.format != FORMAT {
+    if on_disk.format != FORMAT && on_disk.format != 1 {
         tracing::warn!(path = %path.display(), format = on_disk.format, "snapshot file of another format");
         return None;
     }
@@ -108,6 +115,7 @@ pub fn read(path: &Path) -> Option<Kept> {
         profile_version: on_disk.profile_version,
         profile,
         live,
+        events: on_disk.events,
     })
 }
 
@@ -136,6 +144,7 @@ mod tests {
                 event_time_ms: 1_000,
                 values: [Some(9.0), None, Some(f32::INFINITY), None],
             }],
+            events: events_of_one_pickup(),
         };
         write(&path, &kept).unwrap();
         let back = read(&path).unwrap();
@@ -143,6 +152,38 @@ mod tests {
         // Bit-exact by promise: the snapshot file round-trips each f32 (a non-finite value is dropped, not kept).
         assert_eq!(back.profile, kept.profile);
         assert_eq!(back.live[0].values, [Some(9.0), None, None, None]);
+        assert_eq!(back.events, kept.events);
         assert!(read(&dir.path().join("none.json")).is_none());
+    }
+
+    fn events_of_one_pickup() -> KeptEvents {
+        let mut e = crate::features::events::LiveEvents::default();
+        let pickup = crate::store::events::EventRow {
+            kind: cac_core::live::EventKind::Pickup,
+            row: 3,
+            col: 5,
+            event_time_ms: 1_000,
+            vehicle_id: String::new(),
+            slot: 4,
+        };
+        e.merge(&[(pickup, 1_000)], 60_000);
+        e.kept()
+    }
+
+    #[test]
+    fn a_file_of_format_1_reads_as_a_snapshot_without_events() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("old.json");
+        let old =
+            r#"{"format":1,"profile_version":3,"profile":[[1,2,3,4,[1.0,2.0,3.0,4.0]]],"live":[]}"#;
+        std::fs::write(&path, old).unwrap();
+        let back = read(&path).unwrap();
+        assert_eq!((back.profile_version, back.profile.len()), (3, 1));
+        assert_eq!(back.events, KeptEvents::default());
+        std::fs::write(&path, old.replace("\"format\":1", "\"format\":9")).unwrap();
+        assert!(
+            read(&path).is_none(),
+            "a format this build does not know is ignored"
+        );
     }
 }

@@ -323,6 +323,7 @@ impl TrafficSnapshot {
             max_live_age,
             source,
         )
+        .with_events(Arc::new(LiveEvents::from_kept(kept.events.clone())))
     }
 
     /// Profile entries.
@@ -561,6 +562,7 @@ impl TrafficFeed {
                 profile_version: snap.profile.version,
                 profile: snap.profile.rows(),
                 live: snap.live.rows(),
+                events: snap.events.kept(),
             };
             crate::features::persist::write(&path, &kept)
         })
