@@ -188,3 +188,85 @@ async fn the_admin_api_gates_a_deployment_on_postgres() {
     .await;
     the_admin_api_gates_a_deployment(Some(url)).await;
 }
+
+/// `POST path` with `body` on `s`'s admin listener: the status and the JSON reply.
+async fn admin_call(
+    s: &common::TestServer,
+    path: &str,
+    body: serde_json::Value,
+) -> (u16, serde_json::Value) {
+    let resp = reqwest::Client::new()
+        .post(format!("{}{path}", s.admin.as_ref().unwrap()))
+        .bearer_auth(common::ADMIN_TOKEN)
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
+    let status = resp.status().as_u16();
+    (status, resp.json().await.unwrap_or_default())
+}
+
+/// `--require-ope-gate`: no route lets a version answer vehicles without a passing verdict (a load, a
+/// canary, a promotion; HTTP and gRPC), a report sent with a local canary or load is gated as a deployment's,
+/// and a shadow, which answers nobody, needs none.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_server_that_requires_the_gate_lets_no_route_around_it() {
+    let s = common::start_server(|_, c| c.require_ope_gate = true).await;
+    common::write_random_actor(&s.models(), "m", "v2", 12);
+    let why = |v: &serde_json::Value| v["error"].as_str().unwrap_or_default().to_string();
+
+    let (status, r) = admin_call(
+        &s,
+        "/admin/v1/models/load",
+        json!({ "name": "m", "version": "v2" }),
+    )
+    .await;
+    assert_eq!(status, 409, "{r}");
+    assert!(why(&r).contains("m/v2 has no verdict"), "{r}");
+    let mut grpc = cac_serve::proto::admin_service_client::AdminServiceClient::connect(
+        s.admin.clone().unwrap(),
+    )
+    .await
+    .unwrap();
+    let mut request = tonic::Request::new(cac_serve::proto::LoadModelRequest {
+        name: "m".into(),
+        version: "latest".into(),
+    });
+    let bearer = format!("Bearer {}", common::ADMIN_TOKEN).parse().unwrap();
+    request.metadata_mut().insert("authorization", bearer);
+    let refused = grpc.load_model(request).await.unwrap_err();
+    assert_eq!(refused.code(), tonic::Code::FailedPrecondition, "{refused}");
+
+    let (status, r) = admin_call(
+        &s,
+        "/admin/v1/models/shadow",
+        json!({ "name": "m", "version": "v2" }),
+    )
+    .await;
+    assert_eq!(status, 200, "a shadow answers nobody: {r}");
+    let (status, r) = admin_call(&s, "/admin/v1/models/candidate/promote", json!({})).await;
+    assert_eq!(status, 409, "a shadow is promoted only past the gate: {r}");
+
+    let canary = |high: f64| json!({ "name": "m", "version": "v2", "share": 0.5, "ope_report": report_on_v2(high), "by": "ci" });
+    let (status, r) = admin_call(&s, "/admin/v1/models/canary", canary(12.2)).await;
+    assert_eq!(status, 409, "{r}");
+    assert!(why(&r).contains("log 0"), "{r}");
+    let (_, fleet) = common::admin_get(&s, "/admin/v1/fleet").await;
+    assert_eq!(fleet["ope_verdicts"][0]["passed"], false, "{fleet}");
+    let (status, r) = admin_call(
+        &s,
+        "/admin/v1/models/canary",
+        json!({ "name": "m", "version": "v2", "share": 0.5 }),
+    )
+    .await;
+    assert_eq!(status, 409, "the kept refusal still refuses: {r}");
+    assert!(why(&r).contains("log 0"), "{r}");
+
+    let (status, r) = admin_call(&s, "/admin/v1/models/canary", canary(11.0)).await;
+    assert_eq!(status, 200, "{r}");
+    let (status, r) = admin_call(&s, "/admin/v1/models/candidate/promote", json!({})).await;
+    assert_eq!(status, 200, "{r}");
+    assert_eq!(r["version"], "v2");
+    let ready = common::get_json(&format!("{}/readyz", s.http)).await;
+    assert_eq!(ready["model_version"], "m/v2", "{ready}");
+}

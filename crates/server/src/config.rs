@@ -107,6 +107,12 @@ pub struct ServeConfig {
     /// serving one; by default such a load is refused, since every request of the fleet would then fail.
     #[arg(long, env = "CAC_ALLOW_OTHER_CITY")]
     pub allow_other_city: bool,
+    /// Let a model answer vehicles (a load or hot swap, a canary, a promotion, a deployment followed) only
+    /// when the off-policy gate has passed that version (a verdict in the store, from an `ope_report` sent
+    /// with the request or from `cac-server deploy --require-ope`). The model given at start, a shadow and
+    /// a rollback are not gated.
+    #[arg(long, env = "CAC_REQUIRE_OPE_GATE")]
+    pub require_ope_gate: bool,
     /// Serve the raw distribution, without masking moves that leave the grid or enter inaccessible cells.
     #[arg(long, env = "CAC_NO_ACTION_MASK")]
     pub no_action_mask: bool,
@@ -199,6 +205,7 @@ impl Default for ServeConfig {
             refresh_interval_ms: 1000,
             max_live_age_secs: 900,
             allow_other_city: false,
+            require_ope_gate: false,
             no_action_mask: false,
             fleet_aware: false,
             driven_clock: false,

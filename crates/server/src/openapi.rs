@@ -155,6 +155,8 @@ pub fn spec_for(city: &City, max_states: usize, max_observations: usize) -> Valu
     for (schema, field) in [
         ("LoadModelBody", "name"),
         ("LoadModelBody", "version"),
+        ("ModelRefBody", "name"),
+        ("ModelRefBody", "version"),
         ("DeployBody", "version"),
         ("DeployBody", "canary_version"),
         ("CanaryBody", "name"),

@@ -103,7 +103,8 @@ impl Server {
             config.allow_other_city,
         )
         .await
-        .map_err(|e| anyhow!("cannot serve model {}: {e}", config.model.display()))?;
+        .map_err(|e| anyhow!("cannot serve model {}: {e}", config.model.display()))?
+        .requiring_ope(config.require_ope_gate.then(|| store.clone()));
         let model = models.active();
         tracing::info!(model = %model.label(), algorithm = %model.algorithm, city = %model.city.name, "model loaded");
         if let Ok(Some(city)) = store.meta("profile_city").await {

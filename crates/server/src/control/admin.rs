@@ -66,6 +66,51 @@ pub struct LoadModelBody {
     pub name: String,
     /// A version folder of that model, or `latest`.
     pub version: String,
+    /// An off-policy report (`cac-train ope`'s `ope.json`): the model answers vehicles only when it bounds
+    /// this version below the live model's mean seek on every log (409 with the reason otherwise); the
+    /// verdict is kept either way. Without one a server started with `--require-ope-gate` needs a passing
+    /// verdict already kept for the version.
+    #[serde(default)]
+    #[schema(value_type = Option<Object>)]
+    pub ope_report: Option<serde_json::Value>,
+    /// The estimator the gate reads from `ope_report` (default `DR`).
+    #[serde(default)]
+    pub ope_estimator: Option<String>,
+    /// Who asks (recorded with the verdict).
+    #[serde(default)]
+    pub by: Option<String>,
+}
+
+#[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ModelRefBody {
+    /// A folder under `--model-dir`.
+    pub name: String,
+    /// A version folder of that model, or `latest`.
+    pub version: String,
+}
+
+/// The off-policy gate of a request that lets a model answer vehicles, when it carries a report: the
+/// verdict is kept (for the fleet view, the console and `--require-ope-gate`) and a refusal is a 409.
+async fn gate_on_report(
+    (fleet, models): (&Fleet, &ModelRegistry),
+    (name, version): (&str, &str),
+    (report, estimator, by): (Option<&serde_json::Value>, Option<&str>, Option<&str>),
+) -> Result<(), ApiError> {
+    let Some(report) = report else {
+        return Ok(());
+    };
+    let version = models.resolve_version(name, version)?;
+    let estimator = estimator.unwrap_or("DR");
+    ope_gate::gate(
+        fleet.store(),
+        report,
+        (name, &version),
+        estimator,
+        by.unwrap_or("admin"),
+    )
+    .await?;
+    Ok(())
 }
 
 #[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
@@ -119,13 +164,21 @@ pub async fn list(State(models): State<Arc<ModelRegistry>>) -> Result<Json<Model
     request_body = LoadModelBody, responses(
     (status = 200, body = ModelInfo), (status = 400, body = api::ErrorBody, description = "malformed JSON"),
     (status = 401, body = api::ErrorBody), (status = 404, body = api::ErrorBody),
+    (status = 409, body = api::ErrorBody, description = "refused by the off-policy gate (ope_report, --require-ope-gate)"),
     (status = 413, body = api::ErrorBody), (status = 415, body = api::ErrorBody, description = "not application/json"),
     (status = 422, body = api::ErrorBody, description = "bad name, or checkpoint refused (sha256, schema, shapes)")))]
 pub async fn load(
     State(models): State<Arc<ModelRegistry>>,
+    State(fleet): State<Arc<Fleet>>,
     body: Result<Json<LoadModelBody>, JsonRejection>,
 ) -> Result<Json<ModelInfo>, ApiError> {
     let Json(b) = body?;
+    let report = (
+        b.ope_report.as_ref(),
+        b.ope_estimator.as_deref(),
+        b.by.as_deref(),
+    );
+    gate_on_report((&fleet, &models), (&b.name, &b.version), report).await?;
     Ok(Json(models.load(&b.name, &b.version).await?))
 }
 
@@ -141,7 +194,7 @@ pub async fn rollback(
 
 /// Publishes a version folder of `--model-dir` into the store, where every replica can deploy it from.
 #[utoipa::path(post, path = "/admin/v1/models/publish", tag = "admin", security(("bearer" = [])),
-    request_body = LoadModelBody, responses(
+    request_body = ModelRefBody, responses(
     (status = 200, body = PublishedInfo), (status = 400, body = api::ErrorBody, description = "malformed JSON"),
     (status = 401, body = api::ErrorBody), (status = 404, body = api::ErrorBody),
     (status = 409, body = api::ErrorBody, description = "published already with another manifest"),
@@ -149,7 +202,7 @@ pub async fn rollback(
     (status = 422, body = api::ErrorBody, description = "bad name, or checkpoint refused")))]
 pub async fn publish(
     State(fleet): State<Arc<Fleet>>,
-    body: Result<Json<LoadModelBody>, JsonRejection>,
+    body: Result<Json<ModelRefBody>, JsonRejection>,
 ) -> Result<Json<PublishedInfo>, ApiError> {
     let Json(b) = body?;
     let v = fleet.publish(&b.name, &b.version, "admin").await?;
@@ -268,20 +321,30 @@ pub struct CanaryBody {
     pub version: String,
     /// The share of vehicles (by a hash of their `vehicle_id`) the canary answers, in [0, 1].
     pub share: f64,
+    /// An off-policy report, gated as a load's (`LoadModelBody.ope_report`).
+    #[serde(default)]
+    #[schema(value_type = Option<Object>)]
+    pub ope_report: Option<serde_json::Value>,
+    /// The estimator the gate reads from `ope_report` (default `DR`).
+    #[serde(default)]
+    pub ope_estimator: Option<String>,
+    /// Who asks (recorded with the verdict).
+    #[serde(default)]
+    pub by: Option<String>,
 }
 
 /// Validates a checkpoint as a load does and scores every state on it beside the live model, off the
 /// response path (`cac_shadow_*` in `/metrics`, its distribution in the decision log). Replaces any
 /// candidate; the live model keeps answering.
 #[utoipa::path(post, path = "/admin/v1/models/shadow", tag = "admin", security(("bearer" = [])),
-    request_body = LoadModelBody, responses(
+    request_body = ModelRefBody, responses(
     (status = 200, body = ModelInfo), (status = 400, body = api::ErrorBody, description = "malformed JSON"),
     (status = 401, body = api::ErrorBody), (status = 404, body = api::ErrorBody), (status = 413, body = api::ErrorBody),
     (status = 415, body = api::ErrorBody, description = "not application/json"),
     (status = 422, body = api::ErrorBody, description = "bad name, or checkpoint refused")))]
 pub async fn shadow(
     State(models): State<Arc<ModelRegistry>>,
-    body: Result<Json<LoadModelBody>, JsonRejection>,
+    body: Result<Json<ModelRefBody>, JsonRejection>,
 ) -> Result<Json<ModelInfo>, ApiError> {
     let Json(b) = body?;
     Ok(Json(
@@ -296,14 +359,22 @@ pub async fn shadow(
 #[utoipa::path(post, path = "/admin/v1/models/canary", tag = "admin", security(("bearer" = [])),
     request_body = CanaryBody, responses(
     (status = 200, body = ModelInfo), (status = 400, body = api::ErrorBody, description = "malformed JSON"),
-    (status = 401, body = api::ErrorBody), (status = 404, body = api::ErrorBody), (status = 413, body = api::ErrorBody),
+    (status = 401, body = api::ErrorBody), (status = 404, body = api::ErrorBody), (status = 409, body = api::ErrorBody, description = "refused by the off-policy gate (ope_report, --require-ope-gate)"),
+    (status = 413, body = api::ErrorBody),
     (status = 415, body = api::ErrorBody, description = "not application/json"),
     (status = 422, body = api::ErrorBody, description = "bad name or share, or checkpoint refused")))]
 pub async fn canary(
     State(models): State<Arc<ModelRegistry>>,
+    State(fleet): State<Arc<Fleet>>,
     body: Result<Json<CanaryBody>, JsonRejection>,
 ) -> Result<Json<ModelInfo>, ApiError> {
     let Json(b) = body?;
+    let report = (
+        b.ope_report.as_ref(),
+        b.ope_estimator.as_deref(),
+        b.by.as_deref(),
+    );
+    gate_on_report((&fleet, &models), (&b.name, &b.version), report).await?;
     let role = Role::Canary { share: b.share };
     Ok(Json(models.set_candidate(&b.name, &b.version, role).await?))
 }
@@ -324,7 +395,9 @@ pub async fn candidate(
 /// Makes the candidate the live model (re-validated from its folder, recorded for restarts and rollback).
 #[utoipa::path(post, path = "/admin/v1/models/candidate/promote", tag = "admin", security(("bearer" = [])), responses(
     (status = 200, body = ModelInfo), (status = 401, body = api::ErrorBody),
-    (status = 404, body = api::ErrorBody, description = "none is set"), (status = 422, body = api::ErrorBody)))]
+    (status = 404, body = api::ErrorBody, description = "none is set"),
+    (status = 409, body = api::ErrorBody, description = "no passing off-policy verdict (--require-ope-gate)"),
+    (status = 422, body = api::ErrorBody)))]
 pub async fn promote(
     State(models): State<Arc<ModelRegistry>>,
 ) -> Result<Json<ModelInfo>, ApiError> {

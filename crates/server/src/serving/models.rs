@@ -12,6 +12,7 @@ use arc_swap::{ArcSwap, ArcSwapOption};
 use crate::ops::metrics;
 use crate::serving::candidate::{Candidate, Role};
 use crate::serving::inference::{ActiveModel, InferenceHandle};
+use crate::store::Store;
 use cac_core::checkpoint::{self, is_plain_file_name, Manifest, LATEST, MANIFEST};
 use cac_core::city::City;
 use cac_core::policy::Policy;
@@ -82,6 +83,8 @@ pub struct ModelRegistry {
     load_lock: tokio::sync::Mutex<()>,
     /// Accept a model whose city differs from the serving one (a server told it serves several cities).
     allow_other_city: bool,
+    /// With `--require-ope-gate`: the store whose off-policy verdicts admit a version.
+    ope_required: Option<Store>,
     /// A shadow or canary beside the live model ([`crate::serving::candidate`]).
     candidate: ArcSwapOption<Candidate>,
 }
@@ -258,6 +261,7 @@ impl ModelRegistry {
             device,
             load_lock: tokio::sync::Mutex::new(()),
             allow_other_city,
+            ope_required: None,
             candidate: ArcSwapOption::empty(),
         };
         if let Some(kept) = state.candidate {
@@ -277,6 +281,52 @@ impl ModelRegistry {
             }
         }
         Ok(registry)
+    }
+
+    /// With `store`, a version answers vehicles (load, canary, promotion) only when the off-policy gate passed
+    /// it: the verdict `store` keeps (`--require-ope-gate`).
+    pub fn requiring_ope(mut self, store: Option<Store>) -> ModelRegistry {
+        self.ope_required = store;
+        self
+    }
+
+    /// The version `version` names (`latest` resolved to its folder).
+    pub fn resolve_version(&self, name: &str, version: &str) -> Result<String, AdminError> {
+        if version != LATEST {
+            return Ok(version.to_string());
+        }
+        plain_name("name", name)?;
+        let dir = checkpoint::resolve(&self.model_dir.join(name))
+            .map_err(|e| AdminError::NotFound(e.to_string()))?;
+        Ok(dir
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or_default()
+            .to_string())
+    }
+
+    /// Refuses `name`/`version` unless the off-policy gate passed it, when the gate is required.
+    async fn admitted(&self, name: &str, version: &str) -> Result<(), AdminError> {
+        let Some(store) = &self.ope_required else {
+            return Ok(());
+        };
+        let version = self.resolve_version(name, version)?;
+        let verdicts = store
+            .ope_verdicts()
+            .await
+            .map_err(|e| AdminError::Internal(format!("reading the off-policy verdicts: {e}")))?;
+        let label = checkpoint::label(name, &version);
+        match verdicts
+            .iter()
+            .find(|v| v.name == name && v.version == version)
+        {
+            Some(v) if v.passed => Ok(()),
+            Some(v) => Err(AdminError::Gated(format!("{label}: {}", v.reason))),
+            None => Err(AdminError::Gated(format!(
+                "{label} has no verdict, and this server requires one (--require-ope-gate): send an \
+                 ope_report with the request, or deploy it with cac-server deploy --require-ope"
+            ))),
+        }
     }
 
     /// Records the load history and the candidate for the next start ([`SERVING_STATE`]).
@@ -397,6 +447,7 @@ impl ModelRegistry {
     /// Loads `<model-dir>/<name>/<version>` (`version` may be `latest`) and serves it.
     pub async fn load(&self, name: &str, version: &str) -> Result<ModelInfo, AdminError> {
         let path = self.version_dir(name, version)?;
+        self.admitted(name, version).await?;
         let _guard = self.load_lock.lock().await;
         let model = self.activate(path).await?;
         self.history.lock().unwrap().push(model.path.clone());
@@ -421,6 +472,9 @@ impl ModelRegistry {
             }
         }
         let path = self.version_dir(name, version)?;
+        if matches!(role, Role::Canary { .. }) {
+            self.admitted(name, version).await?;
+        }
         let _guard = self.load_lock.lock().await;
         let model = self.validate_and_install(path).await?;
         tracing::info!(candidate = %model.label(), ?role, "candidate set");
