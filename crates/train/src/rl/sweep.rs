@@ -48,6 +48,12 @@ pub struct SweepArgs {
     /// the mean of its ratios at them, so a policy that wins at one share by crowding at another does not.
     #[arg(long, value_delimiter = ',', default_value = "0.1")]
     pub share: Vec<f64>,
+    /// The stability rule budgets must pass: a checkpoint is chosen only when its candidate's score at twice
+    /// its steps is within this share of the candidate's best (0.05: within 5 %), so `--steps` must reach
+    /// twice a budget for it to be chosen. An algorithm none of whose checkpoints passes gets its best one,
+    /// marked as not holding. 0 turns the rule off.
+    #[arg(long, default_value_t = 0.05)]
+    pub stable_within: f64,
 }
 
 /// `cac-train fit`'s flags as a command line, for parsing a candidate.
@@ -68,6 +74,9 @@ pub struct Scored {
     /// With `--world`: robotaxi seek / human seek in the mixed world with hails on the validation days, at
     /// each share in `--share` order (empty without a world).
     pub mixed_ratios: Vec<f64>,
+    /// Whether the curve holds at twice this checkpoint's steps (the stability rule); `None` when the run
+    /// has no checkpoint there.
+    pub holds: Option<bool>,
 }
 
 impl Scored {
@@ -177,10 +186,12 @@ pub fn run(args: SweepArgs) -> anyhow::Result<()> {
                 step,
                 validation,
                 mixed_ratios,
+                holds: None,
             });
         }
     }
-    let chosen = choose(&all);
+    mark_holding(&mut all, args.stable_within);
+    let chosen = choose(&all, args.stable_within > 0.0);
     for best in chosen.values() {
         std::fs::write(
             args.out.join("chosen").join(format!("{}.args", best.algo)),
@@ -197,6 +208,7 @@ pub fn run(args: SweepArgs) -> anyhow::Result<()> {
             "common": args.common,
             "steps": args.steps,
             "save_every": args.save_every,
+            "stable_within": args.stable_within,
             "shares": args.world.as_ref().map(|_| &args.share),
             "scored": all,
             "chosen": chosen,
@@ -212,11 +224,42 @@ fn mean_ratio(ratios: &[f64]) -> Option<f64> {
     (!ratios.is_empty()).then(|| ratios.iter().sum::<f64>() / ratios.len() as f64)
 }
 
+/// Sets each checkpoint's [`Scored::holds`]: its candidate's score at twice its steps is within `within` of
+/// the candidate's best (issue 29's rule: a budget counts when training on to twice it does not lose more).
+fn mark_holding(all: &mut [Scored], within: f64) {
+    let best = |label: &str, all: &[Scored]| {
+        all.iter()
+            .filter(|r| r.label == label)
+            .map(Scored::score)
+            .fold(f64::INFINITY, f64::min)
+    };
+    let holds: Vec<Option<bool>> = all
+        .iter()
+        .map(|r| {
+            let twice = all
+                .iter()
+                .find(|o| o.label == r.label && o.step == 2 * r.step)?;
+            Some(twice.score() <= best(&r.label, all) * (1.0 + within))
+        })
+        .collect();
+    for (r, h) in all.iter_mut().zip(holds) {
+        r.holds = h;
+    }
+}
+
 /// Per algorithm, the candidate and checkpoint with the lowest validation score (as served): the mixed
-/// world's ratio when the sweep scored there, else the DataEnv's seeking time.
-pub fn choose(all: &[Scored]) -> BTreeMap<String, Scored> {
+/// world's ratio when the sweep scored there, else the DataEnv's seeking time. With `stable`, only among the
+/// checkpoints whose curve holds ([`mark_holding`]), when the algorithm has any.
+pub fn choose(all: &[Scored], stable: bool) -> BTreeMap<String, Scored> {
     let mut best: BTreeMap<String, Scored> = BTreeMap::new();
-    for s in all {
+    let eligible = |s: &Scored| {
+        !stable
+            || s.holds == Some(true)
+            || !all
+                .iter()
+                .any(|o| o.algo == s.algo && o.holds == Some(true))
+    };
+    for s in all.iter().filter(|s| eligible(s)) {
         let better = best.get(&s.algo).is_none_or(|b| s.score() < b.score());
         if better {
             best.insert(s.algo.clone(), s.clone());
@@ -239,15 +282,20 @@ fn mixed_cell(r: &Scored) -> String {
 
 fn markdown(all: &[Scored], chosen: &BTreeMap<String, Scored>) -> String {
     let mut s = String::from(
-        "| Candidate | Flags | Step | Validation seek (min) | EE (Yuan/hour) | Success rate | Mixed world, robotaxi / human seek | Chosen |\n|---|---|---|---|---|---|---|---|\n",
+        "| Candidate | Flags | Step | Validation seek (min) | EE (Yuan/hour) | Success rate | Mixed world, robotaxi / human seek | Holds at twice the steps | Chosen |\n|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in all {
         let m = &r.validation.mean;
         let is_chosen = chosen
             .get(&r.algo)
             .is_some_and(|c| c.label == r.label && c.step == r.step);
+        let holds = match r.holds {
+            Some(true) => "yes",
+            Some(false) => "no",
+            None => "-",
+        };
         s += &format!(
-            "| {} | `{}` | {} | {:.2} | {:.2} | {:.3} | {} | {} |\n",
+            "| {} | `{}` | {} | {:.2} | {:.2} | {:.3} | {} | {holds} | {} |\n",
             r.label,
             r.flags,
             r.step,
@@ -283,6 +331,7 @@ mod tests {
             step,
             validation: MetricSpread::of(&[m]),
             mixed_ratios: Vec::new(),
+            holds: None,
         }
     }
 
@@ -294,7 +343,7 @@ mod tests {
             scored("b", "cac", 5000, 11.5),
             scored("c", "cql", 5000, 20.0),
         ];
-        let c = choose(&all);
+        let c = choose(&all, false);
         assert_eq!((c["cac"].label.as_str(), c["cac"].step), ("a", 10000));
         assert_eq!(c["cql"].label, "c");
         let table = markdown(&all, &c);
@@ -310,7 +359,7 @@ mod tests {
         world[0].mixed_ratios = vec![0.6];
         world[1].mixed_ratios = vec![0.9];
         world[2].mixed_ratios = vec![0.7];
-        let c = choose(&world);
+        let c = choose(&world, false);
         assert_eq!((c["cac"].label.as_str(), c["cac"].step), ("a", 5000));
         assert!(parse_candidate("no-flags").is_err());
         assert!(parse_candidate("../x=--algo cac").is_err());
@@ -323,11 +372,61 @@ mod tests {
         a.mixed_ratios = vec![0.5, 1.4];
         let mut b = scored("b", "cac", 5000, 12.0);
         b.mixed_ratios = vec![0.7, 1.0];
-        let c = choose(&[a.clone(), b]);
+        let c = choose(&[a.clone(), b], false);
         assert_eq!(c["cac"].label, "b");
         assert_eq!(mixed_cell(&a), "0.500 / 1.400 (mean 0.950)");
         assert_eq!(mean_ratio(&[]), None);
         assert_eq!(mean_ratio(&[0.6, f64::INFINITY]), Some(f64::INFINITY));
+    }
+
+    #[test]
+    fn a_budget_is_chosen_only_where_its_curve_holds_at_twice_the_steps() {
+        // Candidate a peaks at 10k and falls off by 20k (the reproduction's CAC); b is a little worse at its
+        // best but holds. c has no checkpoint at twice any of its steps.
+        let curve = |label: &str, algo: &str, seeks: &[(u64, f64)]| -> Vec<Scored> {
+            seeks
+                .iter()
+                .map(|&(step, seek)| scored(label, algo, step, seek))
+                .collect()
+        };
+        let mut all = curve(
+            "a",
+            "cac",
+            &[(5000, 0.93), (10000, 0.54), (15000, 0.59), (20000, 0.71)],
+        );
+        all.extend(curve(
+            "b",
+            "cac",
+            &[(5000, 1.0), (10000, 0.61), (15000, 0.60), (20000, 0.62)],
+        ));
+        all.extend(curve("c", "sac", &[(15000, 0.7), (20000, 0.6)]));
+        mark_holding(&mut all, 0.05);
+        let holds: Vec<_> = all.iter().map(|r| r.holds).collect();
+        assert_eq!(
+            holds,
+            [
+                Some(true),
+                Some(false),
+                None,
+                None,
+                Some(true),
+                Some(true),
+                None,
+                None,
+                None,
+                None
+            ]
+        );
+        let c = choose(&all, true);
+        assert_eq!((c["cac"].label.as_str(), c["cac"].step), ("b", 10000));
+        // An algorithm without a holding checkpoint still gets its best, marked as not known to hold.
+        assert_eq!((c["sac"].step, c["sac"].holds), (20000, None));
+        assert_eq!((choose(&all, false)["cac"].label.as_str()), "a");
+        let table = markdown(&all, &c);
+        assert!(
+            table.contains("| 10000 | 0.61 | 0.00 | 1.000 | - | yes | yes |"),
+            "{table}"
+        );
     }
 
     #[test]
