@@ -11,7 +11,8 @@
 #      machine itself withholds): the tail of the machine and the HTTP stack without our handler;
 #   4. a sweep of paced rates from 5 to 90 % of the peak, /healthz and /v1/action at each (runs/load/sweep.png),
 #      then 90-130 % of the peak without and with a deadline on each request (CAC_LOAD_DEADLINE_MS, 20):
-#      what is read past its deadline is refused at once (429) instead of queueing in the connections;
+#      what is read past its deadline is refused at once (429) instead of queueing in the connections, and
+#      once more with a client that drops unsent what can no longer make its deadline (--drop-late);
 #   5. StreamActions over many gRPC streams (examples/loadgen);
 #   6. 50 hot swaps under HTTP load: no failed request, every model_version active while in flight;
 #   7. a soak of CAC_LOAD_SOAK_REQUESTS requests (default 1 M) with the server's RSS sampled throughout.
@@ -199,6 +200,10 @@ if ! skip http && ! skip sweep; then
   echo -e "\nPast the knee, each request due ${DEADLINE_MS} ms after its scheduled time:\n" >> "$SUMMARY"
   "$LOADGEN" sweep --addr "127.0.0.1:$PORT" --bodies "$OUT/bodies.jsonl" --rates "$KNEE" \
     --seconds "$SECS" --deadline-ms "$DEADLINE_MS" | tee -a "$SUMMARY"
+  # A client that keeps deadlines (as gRPC clients do) does not send what can no longer make it.
+  echo -e "\nPast the knee, due ${DEADLINE_MS} ms after, the client dropping what can no longer make it:\n" >> "$SUMMARY"
+  "$LOADGEN" sweep --addr "127.0.0.1:$PORT" --bodies "$OUT/bodies.jsonl" --rates "$KNEE" \
+    --seconds "$SECS" --deadline-ms "$DEADLINE_MS" --drop-late | tee -a "$SUMMARY"
 fi
 
 if ! skip grpc; then

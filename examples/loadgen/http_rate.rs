@@ -56,7 +56,16 @@ pub struct Args {
     /// server refuses with 429 what it reads too late); 429s are then counted as refused, not failed.
     #[arg(long)]
     deadline_ms: Option<u64>,
+    /// With `--deadline-ms`: a request still unsent when less than the server's margin (1 ms) of its
+    /// deadline is left is given up at once, never sent (as a gRPC client fails a call with
+    /// DEADLINE_EXCEEDED), and counted as dropped.
+    #[arg(long, requires = "deadline_ms")]
+    drop_late: bool,
 }
+
+/// What a client that keeps deadlines leaves unsent: a request with less than this left (the server's own
+/// margin, `ops::deadline::MARGIN`) would only be refused.
+const CLIENT_MARGIN: Duration = Duration::from_millis(1);
 
 /// What one run saw.
 #[derive(Default)]
@@ -65,6 +74,9 @@ struct Tally {
     failed: usize,
     /// 429 answers to requests sent with a deadline (`--deadline-ms`).
     refused: usize,
+    /// Requests given up unsent for their deadline (`--drop-late`), and how long after their scheduled time.
+    dropped: usize,
+    dropped_latency_us: Vec<u32>,
     /// Scheduled time -> response seen, of the 2xx answers and of the refusals (microseconds).
     ok_latency_us: Vec<u32>,
     refused_latency_us: Vec<u32>,
@@ -348,6 +360,21 @@ fn drive(args: &Args, bodies: &[String]) -> anyhow::Result<(Tally, Duration, Dur
             }
         }
         schedule.release(now, &mut backlog);
+        if let Some(ms) = args
+            .deadline_ms
+            .filter(|_| args.drop_late && !bodies.is_empty())
+        {
+            // The backlog is in scheduled order: what can no longer make its deadline is at its front.
+            let due = |scheduled: Instant| scheduled + Duration::from_millis(ms);
+            while backlog
+                .front()
+                .is_some_and(|&s| now + CLIENT_MARGIN >= due(s))
+            {
+                let scheduled = backlog.pop_front().expect("not empty");
+                tally.dropped += 1;
+                tally.dropped_latency_us.push(micros(now - scheduled));
+            }
+        }
         while !backlog.is_empty() {
             let Some(c) = idle.pop() else { break };
             let conn = &mut conns[c];
@@ -454,6 +481,9 @@ pub struct Paced {
     pub failed: usize,
     /// Refused for their deadline (429), when sent with one.
     pub refused: usize,
+    /// Given up unsent for their deadline (`--drop-late`), and when.
+    pub dropped: usize,
+    pub drops: Latencies,
     pub latency: Latencies,
     /// The 2xx answers' latency, and the refusals'.
     pub answered: Latencies,
@@ -480,6 +510,7 @@ impl Args {
             tick_us: DEFAULT_TICK_US,
             plot: None,
             deadline_ms: None,
+            drop_late: false,
         }
     }
 
@@ -488,6 +519,10 @@ impl Args {
             deadline_ms,
             ..self
         }
+    }
+
+    pub fn drop_late(self, drop_late: bool) -> Args {
+        Args { drop_late, ..self }
     }
 
     pub fn connections(self, connections: usize) -> Args {
@@ -533,6 +568,8 @@ pub fn measure(args: &Args) -> anyhow::Result<Paced> {
         ok: tally.ok,
         failed: tally.failed,
         refused: tally.refused,
+        dropped: tally.dropped,
+        drops: Latencies::new(tally.dropped_latency_us),
         answered: Latencies::new(tally.ok_latency_us),
         refusals: Latencies::new(tally.refused_latency_us),
         latency: Latencies::new(tally.latency_us),
@@ -548,8 +585,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let run = measure(&args)?;
     let done = run.ok + run.failed + run.refused;
     let deadlines = args.deadline_ms.map(|ms| {
+        let dropped = if args.drop_late {
+            format!("; {} dropped unsent: {}", run.dropped, run.drops.summary())
+        } else {
+            String::new()
+        };
         format!(
-            " (due {ms} ms after it; answered: {}; refused: {})",
+            " (due {ms} ms after it; answered: {}; refused: {}{dropped})",
             run.answered.summary(),
             run.refusals.summary()
         )
@@ -691,5 +733,35 @@ mod tests {
         let (tally, _, _) = drive(&with, &["{}".to_string()]).unwrap();
         assert_eq!((tally.ok, tally.failed, tally.refused), (0, 0, 2_000));
         assert_eq!(tally.refused_latency_us.len(), 2_000);
+    }
+
+    #[test]
+    fn a_client_that_drops_late_requests_never_sends_what_cannot_make_its_deadline() {
+        // One connection to a server that answers after 20 ms, 200 requests a second for a second: every
+        // request waits behind the one before it, so with a 5 ms deadline only those sent at once go out.
+        let addr = crate::test_server::serve_after(200, Duration::from_millis(20));
+        let late = Args::new(addr, "/v1/action", None, 200.0)
+            .connections(1)
+            .seconds(1)
+            .deadline_ms(Some(5))
+            .drop_late(true);
+        let (tally, _, _) = drive(&late, &["{}".to_string()]).unwrap();
+        assert_eq!(tally.ok + tally.dropped, 200, "{} ok", tally.ok);
+        assert!(
+            tally.ok <= 60 && tally.dropped >= 140,
+            "{} ok, {} dropped",
+            tally.ok,
+            tally.dropped
+        );
+        // Given up at its deadline less the margin (4 ms), not when the connection came free (up to 20 ms).
+        let drops = Latencies::new(tally.dropped_latency_us.clone());
+        assert!(
+            drops.ms(50.0) >= 4.0 && drops.ms(50.0) < 8.0,
+            "{}",
+            drops.summary()
+        );
+        // Without dropping, all are sent and answered, late.
+        let (all, _, _) = drive(&late.clone().drop_late(false), &["{}".to_string()]).unwrap();
+        assert_eq!((all.ok, all.dropped), (200, 0));
     }
 }

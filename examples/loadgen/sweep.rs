@@ -35,6 +35,10 @@ pub struct Args {
     /// table then counts the server's 429 refusals and gives the answered requests' percentiles apart.
     #[arg(long)]
     deadline_ms: Option<u64>,
+    /// With `--deadline-ms`: the client gives up unsent what can no longer make its deadline
+    /// (`http-rate --drop-late`).
+    #[arg(long, requires = "deadline_ms")]
+    drop_late: bool,
 }
 
 /// Both endpoints at one offered rate.
@@ -65,13 +69,17 @@ fn row(p: &Point) -> String {
         p.reference.failed + p.action.failed
     );
     if p.deadlines {
-        let done = (p.action.ok + p.action.refused + p.action.failed).max(1);
+        let a = &p.action;
+        let scheduled = (a.ok + a.refused + a.failed + a.dropped).max(1) as f64;
         row += &format!(
-            " {} | {} ({:.1} %) | {:.3} |",
-            triple(&p.action.answered),
-            p.action.refused,
-            100.0 * p.action.refused as f64 / done as f64,
-            p.action.refusals.ms(99.0)
+            " {} | {} ({:.1} %) | {:.3} | {} ({:.1} %) | {:.0} |",
+            triple(&a.answered),
+            a.refused,
+            100.0 * a.refused as f64 / scheduled,
+            a.refusals.ms(99.0),
+            a.dropped,
+            100.0 * a.dropped as f64 / scheduled,
+            a.ok as f64 / a.wall.as_secs_f64()
         );
     }
     row
@@ -105,9 +113,10 @@ fn sweep(args: &Args) -> anyhow::Result<Vec<Point>> {
     let (extra, rule) = match args.deadline_ms {
         Some(ms) => (
             format!(
-                " /v1/action answered p50 / p99 / p99.9 ms | refused past the {ms} ms deadline | refusal p99 ms |"
+                " /v1/action answered p50 / p99 / p99.9 ms | refused past the {ms} ms deadline | refusal p99 ms | \
+                 dropped unsent by the client | answered req/s |"
             ),
-            " --- | --- | --- |",
+            " --- | --- | --- | --- | --- |",
         ),
         None => (String::new(), ""),
     };
@@ -121,7 +130,8 @@ fn sweep(args: &Args) -> anyhow::Result<Vec<Point>> {
         let run = http_rate::Args::new(args.addr, path, bodies, rate)
             .connections(args.connections)
             .seconds(args.seconds)
-            .deadline_ms(deadline_ms);
+            .deadline_ms(deadline_ms)
+            .drop_late(args.drop_late && deadline_ms.is_some());
         http_rate::measure(&run)
     };
     let mut points = Vec::new();
@@ -165,6 +175,8 @@ mod tests {
             ok: latency_us.len(),
             failed,
             refused: 0,
+            dropped: 0,
+            drops: Latencies::new(vec![]),
             answered: Latencies::new(latency_us.clone()),
             refusals: Latencies::new(vec![]),
             latency: Latencies::new(latency_us),
@@ -215,10 +227,11 @@ mod tests {
         p.deadlines = true;
         p.action.refused = 10;
         p.action.refusals = Latencies::new(vec![300; 10]);
+        p.action.dropped = 988;
         assert_eq!(
             row(&p),
             "| 5000 | 0.500 / 0.990 / 0.999 | 1.000 / 1.980 / 1.998 | 4.0 / 44.0 | 3 | \
-             1.000 / 1.980 / 1.998 | 10 (1.0 %) | 0.300 |"
+             1.000 / 1.980 / 1.998 | 10 (0.5 %) | 0.300 | 988 (49.4 %) | 1000 |"
         );
     }
 
@@ -237,6 +250,7 @@ mod tests {
             seconds: 1,
             plot: Some(plot.clone()),
             deadline_ms: None,
+            drop_late: false,
         };
         let points = sweep(&args).unwrap();
         let answered = |p: &Point| {

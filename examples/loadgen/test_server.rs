@@ -5,6 +5,12 @@ use std::net::SocketAddr;
 /// A loopback HTTP/1.1 server that answers each request (head plus a body of `content-length`) with
 /// `status`, split over two writes to exercise partial reads.
 pub fn serve(status: u16) -> SocketAddr {
+    serve_after(status, std::time::Duration::ZERO)
+}
+
+/// [`serve`], each answer `delay` after its request arrived whole (a busy server, one request at a time per
+/// connection).
+pub fn serve_after(status: u16, delay: std::time::Duration) -> SocketAddr {
     let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
     let addr = listener.local_addr().unwrap();
     std::thread::spawn(move || {
@@ -27,6 +33,7 @@ pub fn serve(status: u16) -> SocketAddr {
                             .unwrap_or(0);
                         if buf.len() >= head + len {
                             buf.drain(..head + len);
+                            std::thread::sleep(delay);
                             let body = "{\"ok\":true}";
                             let head = format!(
                                 "HTTP/1.1 {status} X\r\ncontent-length: {}\r\n\r\n",
