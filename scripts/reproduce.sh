@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The paper's experiment end to end, on an honest protocol:
 #   synth -> prepare (temporal split: the last week is test, the week before it validation, the rest train)
-#   -> sweep (each algorithm's settings and checkpoint chosen on the validation week's mixed world, one seed)
+#   -> sweep (each algorithm's settings and checkpoint chosen on the validation week's mixed world, one seed;
+#      a budget only where the curve holds at twice its steps), and a second sweep for the live configuration
 #   -> fit BC, CQL, SAC, CAC (5 training seeds each) and GAIL, cGAIL, TrajGAIL (3 seeds) with those settings,
 #      and CAC with the live windows (schema v3, a tenth of its transitions feed-less: the published model)
 #   -> eval on the test week, once -> Table I with the spread over training seeds (beside the humans, a heuristic,
@@ -12,7 +13,8 @@
 #   scripts/reproduce.sh --publish  also export the seed-1 live CAC checkpoint, with its evaluation, its training
 #                                   profile (seeds an empty store at start) and its report page, to models/default
 # Environment: CAC_REPRO_SEEDS (offline training seeds, default 5), CAC_REPRO_IL_SEEDS (default 3),
-# CAC_REPRO_SWEEP_STEPS (default 20000), CAC_REPRO_IL_STEPS (default 30), CAC_REPRO_DIR, CAC_REPRO_SEED (synth).
+# CAC_REPRO_SWEEP_STEPS (default 20000), CAC_REPRO_LIVE_STEPS (the live sweep's, default 40000),
+# CAC_REPRO_IL_STEPS (default 30), CAC_REPRO_DIR, CAC_REPRO_SEED (synth).
 # Stages run one after another: libtorch's threads spin, so two torch jobs side by side slow both down.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -36,6 +38,7 @@ if [ $QUICK = 1 ]; then
   SWEEP=(--steps 300 --save-every 150)
   SWEEP_COMMON="--target-update-every 100"
   SWEEP_SHARE=0.5 # the tiny city has too few drivers for a 10 % share to draw robotaxis in every run
+  LIVE_SWEEP=(--steps 300 --save-every 150 --share 0.5 --eval-seeds 2 --episodes 500)
   IL=(--steps 5 --save-every 0 --log-every 1 --rollout-episodes 32 --experts 10)
   EVAL=(--seeds 2 --episodes 500 --fleet 1,10,50)
   SEEDS="${CAC_REPRO_SEEDS:-2}"
@@ -51,6 +54,10 @@ else
   SWEEP=(--steps "${CAC_REPRO_SWEEP_STEPS:-20000}" --save-every 5000)
   SWEEP_COMMON="--target-update-every 2000 --critic-lr 2.5e-4 --actor-lr 2.5e-4"
   SWEEP_SHARE=0.1
+  # The live configuration's own curve, at every share the headline reports, with more evaluation seeds
+  # (a 1 % share has ~300 robotaxi seeks a run): docs/results/curves.md.
+  LIVE_SWEEP=(--steps "${CAC_REPRO_LIVE_STEPS:-40000}" --save-every 5000 --share 0.01,0.1,0.5 --eval-seeds 4
+    --episodes 2000)
   # Imitation learners: a step is one iteration (256 DataEnv rollouts, a discriminator step, 4 PPO epochs).
   IL=(--steps "${CAC_REPRO_IL_STEPS:-20}" --save-every 0 --log-every 5)
   EVAL=(--seeds 3 --episodes 10000 --fleet-aware)
@@ -96,16 +103,23 @@ for algo in bc cql sac cac; do
     MODELS+=("$OUT/models/$algo/seed-$s")
   done
 done
-# The published configuration: CAC's chosen settings with the live windows (schema v3: the train days' own
-# pickups, drop-offs and vacant vehicles before each state's slot) and a tenth of the transitions built as if the
-# feed were down, so that the served model survives a feed that stops. Chosen on the validation week against
-# plain v3 and the daily hazard (docs/results/live-features.md).
-read -r -a CHOSEN < "$OUT/sweep/chosen/cac.args"
+# The published configuration: CAC with the live windows (schema v3: the train days' own pickups, drop-offs and
+# vacant vehicles before each state's slot) and a tenth of the transitions built as if the feed were down, so
+# that the served model survives a feed that stops (chosen on the validation week against plain v3 and the
+# daily hazard, docs/results/live-features.md). Its conservative weight and budget come from its own validation
+# curve, scored at 1 / 10 / 50 %, where the stability rule holds (docs/results/curves.md).
+LIVE="--features v3 --live-dropout 0.1"
+stage "sweep of the live configuration on the validation week (${LIVE_SWEEP[*]})"
+timed "$BIN" sweep --data "$OUT/data" --out "$OUT/sweep-live" --seed 1 "${LIVE_SWEEP[@]}" --common "$SWEEP_COMMON" \
+  --world "$OUT/synth/world.json" \
+  --candidate "cac-v3d-b01=--algo cac --beta 0.1 --auto-entropy true --target-entropy-ratio 0.2 $HAZARD $LIVE" \
+  --candidate "cac-v3d-b1=--algo cac --beta 1.0 --auto-entropy true --target-entropy-ratio 0.2 $HAZARD $LIVE"
+read -r -a CHOSEN < "$OUT/sweep-live/chosen/cac.args"
 for s in $(seq 1 "$SEEDS"); do
-  stage "fit cac-v3-drop seed $s: ${CHOSEN[*]} --features v3 --live-dropout 0.1"
+  stage "fit cac-v3-drop seed $s: ${CHOSEN[*]}"
   rm -rf "$OUT/models/cac-v3-drop/seed-$s"
   timed "$BIN" fit --data "$OUT/data" --name cac-v3-drop --seed "$s" --out "$OUT/models/cac-v3-drop/seed-$s" \
-    --no-progress --save-every 0 "${CHOSEN[@]}" --features v3 --live-dropout 0.1
+    --no-progress --save-every 0 "${CHOSEN[@]}"
   MODELS+=("$OUT/models/cac-v3-drop/seed-$s")
 done
 # GAIL, cGAIL and TrajGAIL learn from the top earners' train-week demonstrations by acting on the DataEnv
