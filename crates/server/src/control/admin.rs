@@ -252,6 +252,7 @@ pub struct DeployBody {
     (status = 422, body = api::ErrorBody, description = "bad name")))]
 pub async fn deploy(
     State(fleet): State<Arc<Fleet>>,
+    State(models): State<Arc<ModelRegistry>>,
     Path(name): Path<String>,
     body: Result<Json<DeployBody>, JsonRejection>,
 ) -> Result<Json<Deployment>, ApiError> {
@@ -264,12 +265,14 @@ pub async fn deploy(
         }
         .into());
     }
+    let candidate = b.canary_version.as_deref().unwrap_or(&b.version);
+    let report = (
+        b.ope_report.as_ref(),
+        b.ope_estimator.as_deref(),
+        b.by.as_deref(),
+    );
+    gate_on_report((&fleet, &models), (&name, candidate), report).await?;
     let by = b.by.unwrap_or_else(|| "admin".into());
-    if let Some(report) = &b.ope_report {
-        let candidate = b.canary_version.as_deref().unwrap_or(&b.version);
-        let estimator = b.ope_estimator.as_deref().unwrap_or("DR");
-        ope_gate::gate(fleet.store(), report, (&name, candidate), estimator, &by).await?;
-    }
     let d = Deployment {
         name,
         version: b.version,

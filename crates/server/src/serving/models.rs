@@ -290,14 +290,12 @@ impl ModelRegistry {
         self
     }
 
-    /// The version `version` names (`latest` resolved to its folder).
+    /// The version `version` names (`latest` resolved to its folder, as [`ModelRegistry::version_dir`] does).
     pub fn resolve_version(&self, name: &str, version: &str) -> Result<String, AdminError> {
         if version != LATEST {
             return Ok(version.to_string());
         }
-        plain_name("name", name)?;
-        let dir = checkpoint::resolve(&self.model_dir.join(name))
-            .map_err(|e| AdminError::NotFound(e.to_string()))?;
+        let dir = self.version_dir(name, version)?;
         Ok(dir
             .file_name()
             .and_then(|n| n.to_str())
