@@ -98,6 +98,29 @@ impl Goals {
             .ok()
             .map(|i| self.mean_fare[i])
     }
+
+    /// How many pickups the train days saw in `state` (0 where none).
+    pub fn count_at(&self, state: i64) -> f32 {
+        self.state
+            .binary_search(&state)
+            .map_or(0.0, |i| self.count[i])
+    }
+
+    /// The mean fare of a pickup, over every pickup of the split (each goal state weighed by its count).
+    pub fn fare_per_pickup(&self) -> f64 {
+        let n: f64 = self.count.iter().map(|&c| c as f64).sum();
+        let total: f64 = self
+            .count
+            .iter()
+            .zip(&self.mean_fare)
+            .map(|(&c, &f)| c as f64 * f as f64)
+            .sum();
+        if n > 0.0 {
+            total / n
+        } else {
+            0.0
+        }
+    }
 }
 
 /// One split's tables: what a learner (train), a model selection (validation) or the final score (test) reads.

@@ -166,6 +166,12 @@ hyper_params! {
         /// With `pickup_chance`: every logged step, not only PICKUP, ends with a passenger met in its cell with
         /// the model's chance (the product's hail rule, as the mixed world scores).
         hail: bool = false;
+        /// With `pickup_chance`: the fare a PICKUP outcome pays in a state is the train days' mean fare there
+        /// shrunk toward the mean fare of all pickups, as if this many pickups at that mean had been seen there
+        /// too (0 = the state's own mean). A state seen once with a long trip otherwise promises that fare
+        /// every week, and a critic trained long enough drives to it; a large value pays one fare everywhere,
+        /// so that the value is the time to a passenger, which the mixed world scores.
+        fare_prior: f64 = 0.0;
         /// The pickup model's demand scale (`sim::chance`, the profile model only).
         demand_scale: f64 = 1.0;
         /// With `pickup_chance`: which pickup model (`sim::chance`): the profile's pickups per day, or the

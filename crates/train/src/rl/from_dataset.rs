@@ -8,7 +8,7 @@ use std::collections::{HashMap, HashSet};
 
 use tch::Device;
 
-use crate::dataset::{decode_state, Dataset, Split};
+use crate::dataset::{decode_state, Dataset, Goals, Split};
 use crate::live_events::{clock, DayEvents};
 use crate::rl::buffer::{OfflineBuffer, TransitionRows};
 use crate::rl::config::OfflineParams;
@@ -96,6 +96,37 @@ pub fn train_buffer(
     })
 }
 
+/// What a PICKUP outcome pays under the pickup model (`OfflineParams::fare_prior`): a state's train mean
+/// fare shrunk toward the mean fare per pickup with `prior` pseudo-pickups; with no prior, the state's own
+/// mean, and `fallback` where it had none.
+struct FareModel<'a> {
+    goals: &'a Goals,
+    fallback: f64,
+    prior: f64,
+    per_pickup: f64,
+}
+
+impl<'a> FareModel<'a> {
+    fn new(goals: &'a Goals, fallback: f64, prior: f64) -> Self {
+        let per_pickup = goals.fare_per_pickup();
+        FareModel {
+            goals,
+            fallback,
+            prior,
+            per_pickup,
+        }
+    }
+
+    fn fare(&self, state: i64) -> f64 {
+        let own = self.goals.fare_at(state).map(f64::from);
+        if self.prior <= 0.0 {
+            return own.unwrap_or(self.fallback);
+        }
+        let n = self.goals.count_at(state) as f64;
+        (n * own.unwrap_or(0.0) + self.prior * self.per_pickup) / (n + self.prior)
+    }
+}
+
 /// The buffer's transitions (see [`train_buffer`]) over the distinct rows they name, in first-seen order: a
 /// row is a state and, when `live`, its absolute slot (else 0).
 fn transition_rows(
@@ -115,6 +146,7 @@ fn transition_rows(
     } else {
         goals.mean_fare.iter().map(|&f| f as f64).sum::<f64>() / goals.mean_fare.len() as f64
     };
+    let fares = FareModel::new(goals, mean_fare, params.fare_prior);
     let daily = (params.pickup_chance && params.daily_hazard).then(|| DayEvents::of(ds, split));
     let mut row_of: HashMap<(u32, i64), i64> = HashMap::new();
     let mut keys: Vec<(u32, i64)> = Vec::new();
@@ -152,7 +184,7 @@ fn transition_rows(
                 }
                 None => model.at_index(state as usize),
             };
-            let fare = goals.fare_at(state).map_or(mean_fare, f64::from);
+            let fare = fares.fare(state);
             // The expected reward of a step that finds a passenger with chance p.
             let expected =
                 |p: f32| p * mdp::reward(Some(fare), alpha) + (1.0 - p) * mdp::reward(None, alpha);
@@ -356,5 +388,47 @@ mod tests {
             .map(|r| r[8 * plane..13 * plane].iter().sum::<f32>())
             .sum();
         assert!(live_sum > 0.0);
+    }
+
+    #[test]
+    fn a_fare_prior_pulls_rarely_seen_states_toward_the_mean_fare_per_pickup() {
+        // One state seen once with a long trip, one seen nine times with short ones.
+        let goals = Goals {
+            state: vec![3, 7],
+            count: vec![1.0, 9.0],
+            mean_fare: vec![90.0, 10.0],
+        };
+        assert!((goals.fare_per_pickup() - 18.0).abs() < 1e-9);
+        let own = FareModel::new(&goals, 50.0, 0.0);
+        assert_eq!((own.fare(3), own.fare(7), own.fare(5)), (90.0, 10.0, 50.0));
+        let shrunk = FareModel::new(&goals, 50.0, 1.0);
+        assert!((shrunk.fare(3) - 54.0).abs() < 1e-9, "(90 + 18) / 2");
+        assert!((shrunk.fare(7) - 10.8).abs() < 1e-9, "(90 + 18) / 10");
+        assert!(
+            (shrunk.fare(5) - 18.0).abs() < 1e-9,
+            "no pickups: the prior"
+        );
+        let flat = FareModel::new(&goals, 50.0, 1e9);
+        assert!((flat.fare(3) - 18.0).abs() < 1e-6 && (flat.fare(7) - 18.0).abs() < 1e-6);
+        // The buffer's PICKUP rows pay the shrunk fare: with one fare everywhere every expected reward is
+        // p * (2 - alpha) * fare - (1 - p) * alpha for that one fare.
+        let (_dir, ds) = tiny_dataset();
+        let params = OfflineParams {
+            pickup_chance: true,
+            fare_prior: 1e9,
+            ..OfflineParams::default()
+        };
+        let (_, rows) = transition_rows(&ds, &params, false);
+        let fare = ds.tables(Split::Train).goals.fare_per_pickup();
+        let alpha = ds.meta.alpha;
+        for i in (0..rows.len()).filter(|&i| rows.action[i] == PICKUP) {
+            let p = rows.done[i] as f64;
+            let want = p * (2.0 - alpha) * fare - (1.0 - p) * alpha;
+            assert!(
+                (rows.reward[i] as f64 - want).abs() < 1e-3,
+                "{} vs {want}",
+                rows.reward[i]
+            );
+        }
     }
 }
