@@ -4,7 +4,8 @@
 Usage: scripts/curve-table.py SWEEP_OUT [LABEL ...]
 
 Reads SWEEP_OUT/sweep.json (`cac-train sweep --out SWEEP_OUT`) and each candidate's training.csv, and prints one
-table per candidate: every scored checkpoint's mixed-world ratios (robotaxi seek over the humans' beside them)
+table per candidate (with several training seeds, their means and the spread of the seeds' mean ratios):
+every scored checkpoint's mixed-world ratios (robotaxi seek over the humans' beside them)
 at the sweep's shares and their mean, the DataEnv's seek and mean fare, and the critics' mean Q and CQL gap of
 the batch logged at that step.
 """
@@ -35,19 +36,28 @@ def main():
     for label, points in by_label.items():
         if only and label not in only:
             continue
-        log = training_log(out / "models" / label / "training.csv")
-        print(f"**{label}** (`{points[0]['flags']}`):\n")
-        print("| steps | " + " | ".join(shares) + " | mean | DataEnv seek (min) | DataEnv mean fare (Yuan) "
-              "| critics' mean Q | CQL gap |")
-        print("|---" * (len(shares) + 6) + "|")
+        seeds = sweep.get("seeds", [sweep.get("seed", 1)])
+        folders = [out / "models" / label] if len(seeds) == 1 else \
+            [out / "models" / label / f"seed-{s}" for s in seeds]
+        logs = [training_log(f / "training.csv") for f in folders]
+        several = len(seeds) > 1
+        print(f"**{label}** (`{points[0]['flags']}`{f', training seeds {seeds}' if several else ''}):\n")
+        print("| steps | " + " | ".join(shares) + " | mean" + (" | sd over seeds" if several else "")
+              + " | DataEnv seek (min) | DataEnv mean fare (Yuan) | critics' mean Q | CQL gap |")
+        print("|---" * (len(shares) + 6 + several) + "|")
         for p in sorted(points, key=lambda p: p["step"]):
             ratios = p["mixed_ratios"]
             env = p["validation"]["mean"]
-            at = log.get(p["step"], {})
-            q = float(at["mean_q"]) if at else float("nan")
-            gap = float(at["conservative"]) if at else float("nan")
+            at = [log[p["step"]] for log in logs if p["step"] in log]
+            q = sum(float(a["mean_q"]) for a in at) / len(at) if at else float("nan")
+            gap = sum(float(a["conservative"]) for a in at) / len(at) if at else float("nan")
             cells = " | ".join(f"{r:.3f}" for r in ratios)
-            print(f"| {p['step'] // 1000}k | {cells} | {sum(ratios) / len(ratios):.3f} | "
+            spread = ""
+            if several:
+                means = [sum(r) / len(r) for r in p["seed_ratios"]]
+                centre = sum(means) / len(means)
+                spread = f" | {(sum((m - centre) ** 2 for m in means) / len(means)) ** 0.5:.3f}"
+            print(f"| {p['step'] // 1000}k | {cells} | {sum(ratios) / len(ratios):.3f}{spread} | "
                   f"{env['avg_seek_minutes']:.2f} | {env['mean_fare']:.2f} | {q:.1f} | {gap:.2f} |")
         print()
 

@@ -8,6 +8,7 @@ use cac_serve::policy::Policy;
 use cac_serve::prepare::{prepare, PrepareArgs};
 use cac_serve::rl::config::{Algo, HyperArgs};
 use cac_serve::rl::fit::{run as fit, FitArgs};
+use cac_serve::rl::sweep::{run as sweep, SweepArgs};
 use cac_serve::sim::eval::{row_for, run as eval, EvalArgs, EvalSplit};
 use cac_serve::synth::{generate, SynthArgs};
 
@@ -101,6 +102,45 @@ fn synth_prepare_fit_eval_export() {
         ratios.iter().all(|r| r.is_finite() && *r > 0.0),
         "{ratios:?}"
     );
+    // The sweep over two training seeds: each seed's checkpoints apart, a checkpoint's score their mean.
+    let sweep_out = root.join("sweep");
+    sweep(SweepArgs {
+        data: root.join("data"),
+        out: sweep_out.clone(),
+        candidates: vec!["cac-t=--algo cac --threads 1 --log-every 20".into()],
+        common: String::new(),
+        steps: 40,
+        save_every: 20,
+        seeds: vec![1, 2],
+        eval_seeds: 1,
+        episodes: 50,
+        world: Some(root.join("synth/world.json")),
+        share: vec![0.5],
+        stable_within: 0.05,
+    })
+    .unwrap();
+    for seed in [1, 2] {
+        let dir = sweep_out.join(format!("models/cac-t/seed-{seed}"));
+        assert!(dir.join("step-00000040").is_dir(), "{}", dir.display());
+    }
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(sweep_out.join("sweep.json")).unwrap())
+            .unwrap();
+    assert_eq!(json["seeds"], serde_json::json!([1, 2]));
+    let scored = json["scored"].as_array().unwrap();
+    assert_eq!(scored.len(), 2, "steps 20 and 40, each over both seeds");
+    for point in scored {
+        let per_seed: Vec<f64> = point["seed_ratios"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|r| r[0].as_f64().unwrap())
+            .collect();
+        assert_eq!(per_seed.len(), 2);
+        let mean = point["mixed_ratios"][0].as_f64().unwrap();
+        assert!((mean - (per_seed[0] + per_seed[1]) / 2.0).abs() < 1e-12);
+    }
+    assert!(sweep_out.join("chosen/cac.args").is_file());
     let report = root.join("report");
     eval(EvalArgs {
         data: root.join("data"),

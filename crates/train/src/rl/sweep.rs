@@ -1,8 +1,9 @@
 //! `cac-train sweep`: model selection on the validation days only. Each candidate (an algorithm with its
-//! flags) is trained with one seed, every checkpoint it saves is scored on the validation split as served,
-//! and the best candidate and checkpoint per algorithm (lowest validation seeking time, or with `--world` the
-//! lowest robotaxi / human seek in the mixed world with hails, averaged over the `--share`s) are written as the
-//! flags the reproduction trains every seed with. The test split is never read here.
+//! flags) is trained with each `--seed`, every checkpoint it saves is scored on the validation split as
+//! served, and the best candidate and checkpoint per algorithm (lowest validation seeking time, or with
+//! `--world` the lowest robotaxi / human seek in the mixed world with hails, averaged over the `--share`s and
+//! the training seeds) are written as the flags the reproduction trains every seed with. The test split is
+//! never read here.
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
@@ -33,8 +34,11 @@ pub struct SweepArgs {
     pub steps: u64,
     #[arg(long)]
     pub save_every: u64,
-    #[arg(long, default_value_t = 1)]
-    pub seed: u64,
+    /// Training seeds of every candidate (comma-separated): a checkpoint's score is its mean over them, so
+    /// that one seed's luck does not choose a budget. With one seed a candidate's checkpoints are in
+    /// `models/LABEL`, with several in `models/LABEL/seed-S`.
+    #[arg(long = "seed", value_delimiter = ',', default_value = "1")]
+    pub seeds: Vec<u64>,
     /// Evaluation seeds and validation start states per checkpoint.
     #[arg(long, default_value_t = 2)]
     pub eval_seeds: u64,
@@ -70,10 +74,14 @@ pub struct Scored {
     pub algo: String,
     pub flags: String,
     pub step: u64,
+    /// The DataEnv's metrics: over evaluation seeds with one training seed, else over the training seeds
+    /// (each one's mean over its evaluation seeds).
     pub validation: MetricSpread,
     /// With `--world`: robotaxi seek / human seek in the mixed world with hails on the validation days, at
-    /// each share in `--share` order (empty without a world).
+    /// each share in `--share` order, the mean over the training seeds (empty without a world).
     pub mixed_ratios: Vec<f64>,
+    /// Each training seed's ratios (in `--seed` order), of which `mixed_ratios` is the mean.
+    pub seed_ratios: Vec<Vec<f64>>,
     /// Whether the curve holds at twice this checkpoint's steps (the stability rule); `None` when the run
     /// has no checkpoint there.
     pub holds: Option<bool>,
@@ -120,74 +128,60 @@ fn step_of(version: &str) -> Option<u64> {
 pub fn run(args: SweepArgs) -> anyhow::Result<()> {
     let ds = Dataset::load(&args.data)
         .with_context(|| format!("loading data set {}", args.data.display()))?;
+    anyhow::ensure!(!args.seeds.is_empty(), "--seed: at least one training seed");
     std::fs::create_dir_all(args.out.join("chosen"))?;
     let mut all: Vec<Scored> = Vec::new();
     for text in &args.candidates {
         let (label, flags) = parse_candidate(text)?;
-        let out = args.out.join("models").join(&label);
-        let line = format!(
-            "fit --data {} --out {} --seed {} --no-progress --save-every {} {} {} --steps {}",
-            args.data.display(),
-            out.display(),
-            args.seed,
-            args.save_every,
-            args.common,
-            flags,
-            args.steps
-        );
-        let fit = FitLine::try_parse_from(line.split_whitespace())
-            .with_context(|| format!("candidate {label}: {line}"))?
-            .fit;
-        let algo = fit.algo.name().to_string();
-        eprintln!("sweep: {label}: {flags}");
-        if out.exists() {
-            std::fs::remove_dir_all(&out)?;
-        }
-        crate::rl::fit::run(fit)?;
-        let versions = cac_core::checkpoint::list_versions(&out)?;
-        let paths: Vec<PathBuf> = versions.iter().map(|v| out.join(v)).collect();
-        let scores = crate::sim::eval::score_each(
-            &ds,
-            &paths,
-            Split::Validation,
-            args.eval_seeds,
-            args.episodes,
-        )?;
-        // Per checkpoint, its ratio at each share (none without a world).
-        let mut ratios: Vec<Vec<f64>> = vec![Vec::new(); paths.len()];
-        if let Some(world) = &args.world {
-            for &share in &args.share {
-                let at = crate::sim::fleet::mixed_ratios(
-                    &ds,
-                    world,
-                    Split::Validation,
-                    &paths,
-                    share,
-                    args.eval_seeds,
-                )?;
-                for (r, x) in ratios.iter_mut().zip(at) {
-                    r.push(x);
-                }
+        let mut algo = String::new();
+        // Per training seed, its checkpoints' steps, DataEnv metrics and ratios at each share.
+        let mut runs: Vec<Vec<Checkpoint>> = Vec::new();
+        for &seed in &args.seeds {
+            let mut out = args.out.join("models").join(&label);
+            if args.seeds.len() > 1 {
+                out = out.join(format!("seed-{seed}"));
             }
+            eprintln!("sweep: {label} seed {seed}: {flags}");
+            let (fit_algo, run) = fit_and_score(&ds, &args, &out, seed, &flags)
+                .with_context(|| format!("candidate {label}, seed {seed}"))?;
+            algo = fit_algo;
+            runs.push(run);
         }
-        for ((v, validation), mixed_ratios) in versions.iter().zip(scores).zip(ratios) {
-            let step = step_of(v).with_context(|| format!("{label}: version {v}"))?;
-            eprintln!(
-                "sweep: {label} step {step}: validation seek {:.2} min{}",
-                validation.mean.avg_seek_minutes,
-                mean_ratio(&mixed_ratios).map_or(String::new(), |r| format!(
-                    ", mixed world {r:.3} x the humans"
-                ))
+        anyhow::ensure!(
+            runs.iter().all(|r| r.len() == runs[0].len()),
+            "{label}: the seeds saved different checkpoints"
+        );
+        for (i, (step, _, _)) in runs[0].iter().enumerate() {
+            let at: Vec<&Checkpoint> = runs.iter().map(|r| &r[i]).collect();
+            anyhow::ensure!(
+                at.iter().all(|(s, _, _)| s == step),
+                "{label}: the seeds saved different checkpoints"
             );
-            all.push(Scored {
+            let seed_ratios: Vec<Vec<f64>> = at.iter().map(|(_, _, r)| r.clone()).collect();
+            let validation = if at.len() == 1 {
+                at[0].1.clone()
+            } else {
+                let means: Vec<_> = at.iter().map(|(_, v, _)| v.mean).collect();
+                MetricSpread::of(&means)
+            };
+            let scored = Scored {
                 label: label.clone(),
                 algo: algo.clone(),
                 flags: flags.clone(),
-                step,
+                step: *step,
                 validation,
-                mixed_ratios,
+                mixed_ratios: mean_over_seeds(&seed_ratios),
+                seed_ratios,
                 holds: None,
-            });
+            };
+            eprintln!(
+                "sweep: {label} step {step}: validation seek {:.2} min{}",
+                scored.validation.mean.avg_seek_minutes,
+                scored.mixed_ratio().map_or(String::new(), |r| format!(
+                    ", mixed world {r:.3} x the humans"
+                ))
+            );
+            all.push(scored);
         }
     }
     mark_holding(&mut all, args.stable_within);
@@ -204,7 +198,7 @@ pub fn run(args: SweepArgs) -> anyhow::Result<()> {
         args.out.join("sweep.json"),
         serde_json::to_string_pretty(&serde_json::json!({
             "split": "validation",
-            "seed": args.seed,
+            "seeds": args.seeds,
             "common": args.common,
             "steps": args.steps,
             "save_every": args.save_every,
@@ -216,6 +210,77 @@ pub fn run(args: SweepArgs) -> anyhow::Result<()> {
     )?;
     println!("{table}");
     Ok(())
+}
+
+/// One scored checkpoint of one training seed: its step, the DataEnv's metrics over the evaluation seeds, and
+/// its ratio at each share (empty without a world).
+type Checkpoint = (u64, MetricSpread, Vec<f64>);
+
+/// Trains one candidate with one seed into `out` and scores every checkpoint it saved: its step, the DataEnv's
+/// metrics over the evaluation seeds, and with a world its ratio at each share. Returns the algorithm's name too.
+fn fit_and_score(
+    ds: &Dataset,
+    args: &SweepArgs,
+    out: &std::path::Path,
+    seed: u64,
+    flags: &str,
+) -> anyhow::Result<(String, Vec<Checkpoint>)> {
+    let line = format!(
+        "fit --data {} --out {} --seed {seed} --no-progress --save-every {} {} {flags} --steps {}",
+        args.data.display(),
+        out.display(),
+        args.save_every,
+        args.common,
+        args.steps
+    );
+    let fit = FitLine::try_parse_from(line.split_whitespace())
+        .with_context(|| line.clone())?
+        .fit;
+    let algo = fit.algo.name().to_string();
+    if out.exists() {
+        std::fs::remove_dir_all(out)?;
+    }
+    crate::rl::fit::run(fit)?;
+    let versions = cac_core::checkpoint::list_versions(out)?;
+    let paths: Vec<PathBuf> = versions.iter().map(|v| out.join(v)).collect();
+    let scores = crate::sim::eval::score_each(
+        ds,
+        &paths,
+        Split::Validation,
+        args.eval_seeds,
+        args.episodes,
+    )?;
+    // Per checkpoint, its ratio at each share (none without a world).
+    let mut ratios: Vec<Vec<f64>> = vec![Vec::new(); paths.len()];
+    if let Some(world) = &args.world {
+        for &share in &args.share {
+            let at = crate::sim::fleet::mixed_ratios(
+                ds,
+                world,
+                Split::Validation,
+                &paths,
+                share,
+                args.eval_seeds,
+            )?;
+            for (r, x) in ratios.iter_mut().zip(at) {
+                r.push(x);
+            }
+        }
+    }
+    let mut run = Vec::with_capacity(versions.len());
+    for ((v, validation), mixed) in versions.iter().zip(scores).zip(ratios) {
+        let step = step_of(v).with_context(|| format!("version {v}"))?;
+        run.push((step, validation, mixed));
+    }
+    Ok((algo, run))
+}
+
+/// Per share, the mean of the training seeds' ratios (`seed_ratios[seed][share]`).
+fn mean_over_seeds(seed_ratios: &[Vec<f64>]) -> Vec<f64> {
+    let shares = seed_ratios.first().map_or(0, Vec::len);
+    (0..shares)
+        .map(|i| seed_ratios.iter().map(|r| r[i]).sum::<f64>() / seed_ratios.len() as f64)
+        .collect()
 }
 
 /// The mean of a checkpoint's ratios over the shares (`None` when it was not scored in the mixed world; an
@@ -268,16 +333,25 @@ pub fn choose(all: &[Scored], stable: bool) -> BTreeMap<String, Scored> {
     best
 }
 
-/// The table's mixed-world cell: the ratio, or with several shares each one and their mean.
+/// The table's mixed-world cell: the ratio, or with several shares each one and their mean; with several
+/// training seeds, the standard deviation of the seeds' means beside it.
 fn mixed_cell(r: &Scored) -> String {
-    match (r.mixed_ratio(), r.mixed_ratios.as_slice()) {
-        (None, _) => "-".to_string(),
+    let cell = match (r.mixed_ratio(), r.mixed_ratios.as_slice()) {
+        (None, _) => return "-".to_string(),
         (Some(x), [_]) => format!("{x:.3}"),
         (Some(x), each) => {
             let each: Vec<String> = each.iter().map(|v| format!("{v:.3}")).collect();
             format!("{} (mean {x:.3})", each.join(" / "))
         }
+    };
+    if r.seed_ratios.len() < 2 {
+        return cell;
     }
+    let means: Vec<f64> = r.seed_ratios.iter().filter_map(|s| mean_ratio(s)).collect();
+    let n = means.len() as f64;
+    let mean = means.iter().sum::<f64>() / n;
+    let sd = (means.iter().map(|m| (m - mean).powi(2)).sum::<f64>() / n).sqrt();
+    format!("{cell}, sd {sd:.3} over {} seeds", means.len())
 }
 
 fn markdown(all: &[Scored], chosen: &BTreeMap<String, Scored>) -> String {
@@ -331,6 +405,7 @@ mod tests {
             step,
             validation: MetricSpread::of(&[m]),
             mixed_ratios: Vec::new(),
+            seed_ratios: Vec::new(),
             holds: None,
         }
     }
@@ -375,6 +450,14 @@ mod tests {
         let c = choose(&[a.clone(), b], false);
         assert_eq!(c["cac"].label, "b");
         assert_eq!(mixed_cell(&a), "0.500 / 1.400 (mean 0.950)");
+        // Over training seeds: each share's mean, and the spread of the seeds' own means.
+        a.seed_ratios = vec![vec![0.4, 1.2], vec![0.6, 1.6]];
+        a.mixed_ratios = mean_over_seeds(&a.seed_ratios);
+        assert_eq!(a.mixed_ratios, vec![0.5, 1.4]);
+        assert_eq!(
+            mixed_cell(&a),
+            "0.500 / 1.400 (mean 0.950), sd 0.150 over 2 seeds"
+        );
         assert_eq!(mean_ratio(&[]), None);
         assert_eq!(mean_ratio(&[0.6, f64::INFINITY]), Some(f64::INFINITY));
     }
