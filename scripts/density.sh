@@ -4,18 +4,18 @@
 # month's validation sweep chose, runs/repro/sweep/chosen), three training seeds each, scored on the test week
 # as reproduce.sh scores the month. Run scripts/reproduce.sh first. With CAC_DENSITY_DAYS=28, a month of the
 # same fleet split as the reproduction splits its month (two train weeks, validation, test): a fifth of its data.
-#   CAC_DENSITY_SEEDS (default 3), CAC_DENSITY_ALGOS (default "cac sac cql bc"; "cac-v3-drop" is the published
-#   configuration: CAC's chosen flags with --features v3 --live-dropout 0.1), CAC_DENSITY_DIR,
-#   CAC_DENSITY_DAYS (14 or 28).
+#   CAC_DENSITY_SEEDS (default 3), CAC_DENSITY_ALGOS (default "cac sac cql bc"; "cac-live" is the published
+#   configuration, what reproduce.sh's live sweep chose, runs/repro/sweep-live/chosen; "cac-v3-drop" the one
+#   before it: CAC's chosen flags with --features v3 --live-dropout 0.1), CAC_DENSITY_DIR,
+#   CAC_DENSITY_DAYS (14 or 28), CAC_REPRO_DIR (where the sweeps' choices are, runs/repro).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
 OUT="${CAC_DENSITY_DIR:-runs/density-week}"
-CHOSEN="${CAC_REPRO_DIR:-runs/repro}/sweep/chosen"
+REPRO="${CAC_REPRO_DIR:-runs/repro}"
 SEEDS="${CAC_DENSITY_SEEDS:-3}"
 DAYS="${CAC_DENSITY_DAYS:-14}"
 case "$DAYS" in 14) VALIDATION=0 ;; 28) VALIDATION=7 ;; *) echo "CAC_DENSITY_DAYS is 14 or 28" >&2; exit 2 ;; esac
-[ -d "$CHOSEN" ] || { echo "no $CHOSEN: run scripts/reproduce.sh first" >&2; exit 2; }
 stage() { printf '\n[density %s] %s\n' "$(date +%T)" "$*" >&2; }
 cargo build --release --bin cac-train
 BIN=target/release/cac-train
@@ -25,11 +25,17 @@ stage "synth: the defaults' 600 taxis, $DAYS days"
   --validation-days "$VALIDATION" --test-days 7
 MODELS=()
 for algo in ${CAC_DENSITY_ALGOS:-cac sac cql bc}; do
+  EXTRA=()
   case "$algo" in
-    # The published configuration (scripts/reproduce.sh): CAC's chosen flags on the live windows.
-    cac-v3-drop) read -r -a FLAGS < "$CHOSEN/cac.args"; FLAGS+=(--features v3 --live-dropout 0.1) ;;
-    *) read -r -a FLAGS < "$CHOSEN/$algo.args" ;;
+    # The published configuration: what scripts/reproduce.sh's live sweep chose.
+    cac-live) ARGS="$REPRO/sweep-live/chosen/cac.args" ;;
+    # The configuration published before it: CAC's chosen flags on the live windows.
+    cac-v3-drop) ARGS="$REPRO/sweep/chosen/cac.args"; EXTRA=(--features v3 --live-dropout 0.1) ;;
+    *) ARGS="$REPRO/sweep/chosen/$algo.args" ;;
   esac
+  [ -f "$ARGS" ] || { echo "no $ARGS: run scripts/reproduce.sh first" >&2; exit 2; }
+  read -r -a FLAGS < "$ARGS"
+  FLAGS+=("${EXTRA[@]}")
   for s in $(seq 1 "$SEEDS"); do
     stage "fit $algo seed $s: ${FLAGS[*]}"
     "$BIN" fit --data "$OUT/data" --name "$algo" --seed "$s" --out "$OUT/models/$algo/seed-$s" \
