@@ -143,12 +143,14 @@ async fn history_conditioned_checkpoints_are_refused_for_serving() {
     use cac_serve::policy::{HistoryPolicy, ACTOR_PATH};
 
     let dir = tempfile::tempdir().unwrap();
-    tch::manual_seed(3);
-    let vs = tch::nn::VarStore::new(Device::Cpu);
     let config = NetConfig::default();
-    let p = vs.root() / ACTOR_PATH;
-    let _net = PolicyNet::new(&p, &config);
-    let _history = HistoryEncoder::new(&(&p / "history"), config.hidden, 16);
+    let vs = common::seeded(3, || {
+        let vs = tch::nn::VarStore::new(Device::Cpu);
+        let p = vs.root() / ACTOR_PATH;
+        let _net = PolicyNet::new(&p, &config);
+        let _history = HistoryEncoder::new(&(&p / "history"), config.hidden, 16);
+        vs
+    });
     let path = common::write_test_checkpoint(
         &dir.path().join("traj"),
         common::TestVersion {

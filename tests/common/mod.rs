@@ -78,6 +78,19 @@ pub fn write_test_checkpoint(model_dir: &Path, v: TestVersion, vs: &nn::VarStore
     .unwrap()
 }
 
+/// Held while libtorch's generator is seeded and used ([`seeded`]).
+static TORCH_SEED: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// Runs `init` (random initialisations) right after seeding libtorch's generator with `seed`, with no other
+/// test's seeding or initialisation in between. libtorch has one generator per process: a test initialising
+/// beside another would draw from between its seed and its initialisation, and that test's actor would not be
+/// the one its seed names (one that needs its favourite move then sees another).
+pub fn seeded<T>(seed: i64, init: impl FnOnce() -> T) -> T {
+    let _held = TORCH_SEED.lock().unwrap_or_else(|e| e.into_inner());
+    tch::manual_seed(seed);
+    init()
+}
+
 /// Writes a randomly initialised actor as `<dir>/<name>/<version>`; returns the folder, store and network.
 pub fn write_random_actor(
     dir: &Path,
@@ -96,10 +109,12 @@ pub fn write_random_actor_for(
     seed: i64,
     city: City,
 ) -> (PathBuf, nn::VarStore, PolicyNet) {
-    tch::manual_seed(seed);
-    let vs = nn::VarStore::new(Device::Cpu);
     let config = NetConfig::default();
-    let net = PolicyNet::new(&(vs.root() / ACTOR_PATH), &config);
+    let (vs, net) = seeded(seed, || {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = PolicyNet::new(&(vs.root() / ACTOR_PATH), &config);
+        (vs, net)
+    });
     let path = write_test_checkpoint(
         &dir.join(name),
         TestVersion {
