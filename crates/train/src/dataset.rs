@@ -93,17 +93,13 @@ pub struct Goals {
 
 impl Goals {
     pub fn fare_at(&self, state: i64) -> Option<f32> {
-        self.state
-            .binary_search(&state)
-            .ok()
-            .map(|i| self.mean_fare[i])
+        self.pickups_at(state).map(|(_, fare)| fare)
     }
 
-    /// How many pickups the train days saw in `state` (0 where none).
-    pub fn count_at(&self, state: i64) -> f32 {
-        self.state
-            .binary_search(&state)
-            .map_or(0.0, |i| self.count[i])
+    /// How many pickups `state` had and their mean fare (`None` where it had none).
+    pub fn pickups_at(&self, state: i64) -> Option<(f32, f32)> {
+        let i = self.state.binary_search(&state).ok()?;
+        Some((self.count[i], self.mean_fare[i]))
     }
 
     /// The mean fare of a pickup, over every pickup of the split (each goal state weighed by its count).

@@ -98,32 +98,40 @@ pub fn train_buffer(
 
 /// What a PICKUP outcome pays under the pickup model (`OfflineParams::fare_prior`): a state's train mean
 /// fare shrunk toward the mean fare per pickup with `prior` pseudo-pickups; with no prior, the state's own
-/// mean, and `fallback` where it had none.
+/// mean, and where it had none the mean over goal states (the rule from before the prior).
 struct FareModel<'a> {
     goals: &'a Goals,
-    fallback: f64,
     prior: f64,
     per_pickup: f64,
+    per_goal_state: f64,
 }
 
 impl<'a> FareModel<'a> {
-    fn new(goals: &'a Goals, fallback: f64, prior: f64) -> Self {
-        let per_pickup = goals.fare_per_pickup();
+    fn new(goals: &'a Goals, prior: f64) -> Self {
+        let fares = &goals.mean_fare;
+        let per_goal_state = if fares.is_empty() {
+            0.0
+        } else {
+            fares.iter().map(|&f| f as f64).sum::<f64>() / fares.len() as f64
+        };
         FareModel {
             goals,
-            fallback,
             prior,
-            per_pickup,
+            per_pickup: goals.fare_per_pickup(),
+            per_goal_state,
         }
     }
 
     fn fare(&self, state: i64) -> f64 {
-        let own = self.goals.fare_at(state).map(f64::from);
+        let (n, own) = self.goals.pickups_at(state).unwrap_or((0.0, 0.0));
         if self.prior <= 0.0 {
-            return own.unwrap_or(self.fallback);
+            return if n > 0.0 {
+                own as f64
+            } else {
+                self.per_goal_state
+            };
         }
-        let n = self.goals.count_at(state) as f64;
-        (n * own.unwrap_or(0.0) + self.prior * self.per_pickup) / (n + self.prior)
+        (n as f64 * own as f64 + self.prior * self.per_pickup) / (n as f64 + self.prior)
     }
 }
 
@@ -141,12 +149,7 @@ fn transition_rows(
     let chance = params
         .pickup_chance
         .then(|| PickupChance::of(ds, params.pickup_model, params.demand_scale as f32));
-    let mean_fare = if goals.mean_fare.is_empty() {
-        0.0
-    } else {
-        goals.mean_fare.iter().map(|&f| f as f64).sum::<f64>() / goals.mean_fare.len() as f64
-    };
-    let fares = FareModel::new(goals, mean_fare, params.fare_prior);
+    let fares = FareModel::new(goals, params.fare_prior);
     let daily = (params.pickup_chance && params.daily_hazard).then(|| DayEvents::of(ds, split));
     let mut row_of: HashMap<(u32, i64), i64> = HashMap::new();
     let mut keys: Vec<(u32, i64)> = Vec::new();
@@ -399,16 +402,17 @@ mod tests {
             mean_fare: vec![90.0, 10.0],
         };
         assert!((goals.fare_per_pickup() - 18.0).abs() < 1e-9);
-        let own = FareModel::new(&goals, 50.0, 0.0);
+        let own = FareModel::new(&goals, 0.0);
+        // A state without pickups pays the mean over goal states, (90 + 10) / 2.
         assert_eq!((own.fare(3), own.fare(7), own.fare(5)), (90.0, 10.0, 50.0));
-        let shrunk = FareModel::new(&goals, 50.0, 1.0);
+        let shrunk = FareModel::new(&goals, 1.0);
         assert!((shrunk.fare(3) - 54.0).abs() < 1e-9, "(90 + 18) / 2");
         assert!((shrunk.fare(7) - 10.8).abs() < 1e-9, "(90 + 18) / 10");
         assert!(
             (shrunk.fare(5) - 18.0).abs() < 1e-9,
             "no pickups: the prior"
         );
-        let flat = FareModel::new(&goals, 50.0, 1e9);
+        let flat = FareModel::new(&goals, 1e9);
         assert!((flat.fare(3) - 18.0).abs() < 1e-6 && (flat.fare(7) - 18.0).abs() < 1e-6);
         // The buffer's PICKUP rows pay the shrunk fare: with one fare everywhere every expected reward is
         // p * (2 - alpha) * fare - (1 - p) * alpha for that one fare.
