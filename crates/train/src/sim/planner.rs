@@ -24,6 +24,7 @@ use cac_core::tables::{state_index, TIMES_PER_WEEK};
 const TIMEOUT_MINUTES: f32 = MAX_STEPS as f32 * SLOT_MINUTES as f32;
 
 /// The solved plan: the best action and its expected minutes to a passenger, per state.
+#[derive(Clone)]
 pub struct Planner {
     city: City,
     action: Vec<u8>,

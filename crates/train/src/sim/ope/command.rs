@@ -7,7 +7,7 @@ use anyhow::{Context, Result};
 use super::estimators::ESTIMATORS;
 use super::{
     evaluate, Budget, CheckpointProbs, Deterministic, Episode, EpisodeLog, Exploring,
-    Probabilities, Replayed, Step,
+    Probabilities, Replayed, Step, UniformAllowed,
 };
 use crate::dataset::{Dataset, Split};
 use crate::sim::data_env::EvalPolicy;
@@ -48,7 +48,9 @@ pub struct OpeArgs {
     /// The behaviour's exploration: the chance of a uniformly drawn allowed move instead of its own draw.
     #[arg(long, default_value_t = 0.0)]
     pub explore: f32,
-    /// Candidates: checkpoints, or `heuristic`.
+    /// Candidates: checkpoints, or the references `heuristic`, `planner` (the profile model's plan, with
+    /// hails) and `uniform` (every allowed move alike): references differ from a learner by more than
+    /// learners differ from each other, which a ranking needs.
     #[arg(long, num_args = 1.., required = true)]
     pub candidate: Vec<String>,
     /// Robotaxi share of the drivers.
@@ -101,19 +103,45 @@ fn pooled_seek(runs: &[crate::sim::metrics::Metrics]) -> f64 {
         / n.max(1) as f64
 }
 
-/// `cac-train ope`: logs with the behaviour, estimates each candidate on each log, measures each candidate's
-/// truth in the same world, and writes the table.
-/// A candidate by name: `heuristic`, or a checkpoint's path.
+/// A reference candidate by name (`heuristic`, `planner`, `uniform`), both as it drives and as the
+/// probabilities the estimators read; `None` for a checkpoint's path.
+fn reference<'a>(
+    ds: &'a Dataset,
+    name: &str,
+) -> Option<(Box<dyn EvalPolicy + 'a>, Box<dyn Probabilities + 'a>)> {
+    let heuristic = || Heuristic {
+        city: &ds.city,
+        profile: ds.profile(),
+    };
+    let planner = || {
+        let chance = crate::sim::chance::PickupChance::of(
+            ds,
+            crate::sim::chance::PickupModel::Profile,
+            crate::sim::chance::DEFAULT_DEMAND_SCALE,
+        );
+        crate::sim::planner::Planner::solve(&ds.city, &chance, true)
+    };
+    match name {
+        "heuristic" => Some((Box::new(heuristic()), Box::new(Deterministic(heuristic())))),
+        "planner" => {
+            let p = planner();
+            Some((Box::new(p.clone()), Box::new(Deterministic(p))))
+        }
+        "uniform" => Some((
+            Box::new(UniformAllowed(&ds.city)),
+            Box::new(UniformAllowed(&ds.city)),
+        )),
+        _ => None,
+    }
+}
+
+/// A candidate's probabilities by name: a reference, or a checkpoint's path.
 fn candidate<'a>(ds: &'a Dataset, name: &str) -> Result<Box<dyn Probabilities + 'a>> {
-    Ok(if name == "heuristic" {
-        Box::new(Deterministic(Heuristic {
-            city: &ds.city,
-            profile: ds.profile(),
-        }))
-    } else {
-        Box::new(CheckpointProbs {
+    Ok(match reference(ds, name) {
+        Some((_, probs)) => probs,
+        None => Box::new(CheckpointProbs {
             policy: load(ds, name)?,
-        })
+        }),
     })
 }
 
@@ -227,11 +255,8 @@ pub fn run(args: OpeArgs) -> Result<()> {
     let drive = |name: &str, seeds: &[u64]| -> Result<(f64, f64, usize)> {
         let mut policy: Box<dyn EvalPolicy + '_> = if name == behaviour_name {
             Box::new(behaviour()?)
-        } else if name == "heuristic" {
-            Box::new(Heuristic {
-                city: &ds.city,
-                profile: ds.profile(),
-            })
+        } else if let Some((driving, _)) = reference(&ds, name) {
+            driving
         } else {
             Box::new(load(&ds, name)?)
         };

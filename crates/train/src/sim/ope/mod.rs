@@ -143,12 +143,9 @@ impl Probabilities for Exploring<'_> {
         let mut p = self.inner.probs(states);
         if self.epsilon > 0.0 {
             let city = &self.inner.policy.model.manifest().city;
-            for (row, &(cell, _)) in p.chunks_mut(NUM_ACTIONS).zip(states) {
-                let allowed = mdp::allowed_actions(city, cell);
-                let n = allowed.iter().filter(|&&a| a).count().max(1) as f32;
-                for (x, ok) in row.iter_mut().zip(allowed) {
-                    *x = (1.0 - self.epsilon) * *x + if ok { self.epsilon / n } else { 0.0 };
-                }
+            let uniform = UniformAllowed(city).probs(states);
+            for (x, u) in p.iter_mut().zip(uniform) {
+                *x = (1.0 - self.epsilon) * *x + self.epsilon * u;
             }
         }
         p
@@ -156,6 +153,44 @@ impl Probabilities for Exploring<'_> {
 }
 
 impl EvalPolicy for Exploring<'_> {
+    fn name(&self) -> String {
+        Probabilities::name(self)
+    }
+    fn act(
+        &mut self,
+        _: &[usize],
+        states: &[(Cell, TimeSlot)],
+        rng: &mut ChaCha8Rng,
+    ) -> Vec<Action> {
+        self.probs(states)
+            .chunks(NUM_ACTIONS)
+            .map(|p| Action::ALL[sample_index(p, rng.random::<f32>())])
+            .collect()
+    }
+}
+
+/// Every move the cell allows alike: a candidate far from any learner, so that estimates can be checked
+/// on candidates whose truths differ.
+pub struct UniformAllowed<'a>(pub &'a cac_core::city::City);
+
+impl Probabilities for UniformAllowed<'_> {
+    fn name(&self) -> String {
+        "uniform".into()
+    }
+    fn probs(&mut self, states: &[(Cell, TimeSlot)]) -> Vec<f32> {
+        let mut out = vec![0f32; states.len() * NUM_ACTIONS];
+        for (row, &(cell, _)) in out.chunks_mut(NUM_ACTIONS).zip(states) {
+            let allowed = mdp::allowed_actions(self.0, cell);
+            let n = allowed.iter().filter(|&&a| a).count().max(1) as f32;
+            for (x, ok) in row.iter_mut().zip(allowed) {
+                *x = if ok { 1.0 / n } else { 0.0 };
+            }
+        }
+        out
+    }
+}
+
+impl EvalPolicy for UniformAllowed<'_> {
     fn name(&self) -> String {
         Probabilities::name(self)
     }
@@ -205,5 +240,34 @@ impl<P: EvalPolicy> Probabilities for Deterministic<P> {
             out[i * NUM_ACTIONS + a.index()] = 1.0;
         }
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cac_core::city::fixtures::tiny_city;
+
+    #[test]
+    fn the_uniform_reference_spreads_its_mass_over_the_allowed_moves_only() {
+        let city = tiny_city();
+        let t = TimeSlot { slot: 100, day: 0 };
+        // A corner cell allows fewer moves than an inner one; both rows sum to one.
+        let states = [(Cell { row: 0, col: 0 }, t), (Cell { row: 1, col: 1 }, t)];
+        let p = UniformAllowed(&city).probs(&states);
+        for (row, &(cell, _)) in p.chunks(NUM_ACTIONS).zip(&states) {
+            let allowed = mdp::allowed_actions(&city, cell);
+            let n = allowed.iter().filter(|&&a| a).count() as f32;
+            assert!((row.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+            for (x, ok) in row.iter().zip(allowed) {
+                assert_eq!(*x, if ok { 1.0 / n } else { 0.0 });
+            }
+        }
+        // Its draws never leave the allowed moves.
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let corner = [(Cell { row: 0, col: 0 }, t); 200];
+        let allowed = mdp::allowed_actions(&city, corner[0].0);
+        let moves = UniformAllowed(&city).act(&[], &corner, &mut rng);
+        assert!(moves.iter().all(|a| allowed[a.index()]));
     }
 }
