@@ -349,6 +349,7 @@ fn synth_then_prepare_then_load() {
     let synth = |seed: u64, rate: f64, out: &str| {
         generate(&SynthArgs {
             preset: "tiny".into(),
+            world: None,
             seed,
             out: case.root.join(out),
             drivers: Some(40),
@@ -458,6 +459,7 @@ fn no_test_day_reaches_a_train_or_validation_table() {
     let case = Case::new();
     generate(&SynthArgs {
         preset: "tiny".into(),
+        world: None,
         seed: 9,
         out: case.root.join("w"),
         drivers: Some(30),

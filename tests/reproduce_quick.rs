@@ -18,6 +18,7 @@ fn synth_prepare_fit_eval_export() {
     let root = dir.path();
     generate(&SynthArgs {
         preset: "tiny".into(),
+        world: None,
         seed: 2,
         out: root.join("synth"),
         drivers: Some(30),

@@ -47,6 +47,7 @@ pub fn tiny_data_set(
 ) -> std::path::PathBuf {
     crate::synth::generate(&crate::synth::SynthArgs {
         preset: "tiny".into(),
+        world: None,
         seed,
         out: root.join("synth"),
         drivers: Some(drivers),

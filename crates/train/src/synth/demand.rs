@@ -160,7 +160,8 @@ impl DemandModel {
     }
 }
 
-fn spread(city: &City, h: &Hotspot) -> Vec<(u32, f64)> {
+/// A hot spot's passengers/hour per accessible cell: its Gaussian bump cut at 1 % of the peak.
+pub fn spread(city: &City, h: &Hotspot) -> Vec<(u32, f64)> {
     let reach = (3.0 * h.radius_km / (city.cell_m / 1000.0)).ceil() as i32 + 1;
     let Some(centre) = city.cell_at(h.lat, h.lng) else {
         return Vec::new();

@@ -34,6 +34,11 @@ pub struct SynthArgs {
     /// City preset: shenzhen (40 x 50 cells) or tiny (10 x 12, for tests).
     #[arg(long, default_value = "shenzhen")]
     pub preset: String,
+    /// Simulate a world written elsewhere (a `world.json` of another generator: its demand, trips, speeds
+    /// and drivers, on its preset's grid) instead of building one; it is checked first
+    /// ([`world::World::validate`]). Its own seed, days and drivers are used.
+    #[arg(long, conflicts_with_all = ["seed", "drivers", "days", "passengers_per_driver_day"])]
+    pub world: Option<PathBuf>,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// Output folder (replaced atomically).
@@ -126,6 +131,14 @@ pub fn generate(args: &SynthArgs) -> Result<SynthSummary> {
         (1..=3600).contains(&args.sample_secs),
         "--sample-secs must be in 1..=3600"
     );
+    if let Some(path) = &args.world {
+        let mut world = crate::sim::fleet::load_world(path)?;
+        let preset = preset::by_name(&world.preset)?;
+        world.validate(&preset.city)?;
+        world.gps.sample_secs = args.sample_secs;
+        world.gps.defect_rate = args.defect_rate;
+        return simulate(args, &preset.city, &world, started);
+    }
     let preset = preset::by_name(&args.preset)?;
     let cfg = WorldConfig {
         preset: args.preset.clone(),
@@ -140,24 +153,30 @@ pub fn generate(args: &SynthArgs) -> Result<SynthSummary> {
         cfg.drivers > 0 && cfg.days > 0,
         "--drivers and --days must be positive"
     );
-    let city = &preset.city;
     let world = world::build(&preset, &cfg);
-    let sim = Sim::new(city, &world);
+    simulate(args, &preset.city, &world, started)
+}
+
+/// Simulates `world` and writes the output folder; returns the summary.
+fn simulate(
+    args: &SynthArgs,
+    city: &cac_core::city::City,
+    world: &World,
+    started: Instant,
+) -> Result<SynthSummary> {
+    let sim = Sim::new(city, world);
 
     let mut stats = SimStats::default();
     let mut defects = DefectCounts::default();
     write_dir_atomic(&args.out, |dir| {
         std::fs::write(dir.join("city.json"), city.to_json())?;
-        std::fs::write(
-            dir.join("world.json"),
-            serde_json::to_string_pretty(&world)?,
-        )?;
-        heatmap::write_demand_png(&dir.join("demand.png"), city, &world)?;
+        std::fs::write(dir.join("world.json"), serde_json::to_string_pretty(world)?)?;
+        heatmap::write_demand_png(&dir.join("demand.png"), city, world)?;
         write_gps(
             &dir.join("gps.csv.gz"),
             &sim,
             city,
-            &world,
+            world,
             &mut stats,
             &mut defects,
         )?;
@@ -166,8 +185,8 @@ pub fn generate(args: &SynthArgs) -> Result<SynthSummary> {
 
     let n = stats.pickups.max(1) as f64;
     let summary = SynthSummary {
-        drivers: cfg.drivers,
-        days: cfg.days,
+        drivers: world.drivers.len(),
+        days: world.days,
         rows: defects.rows,
         passengers: stats.passengers,
         pickups: stats.pickups,
@@ -357,5 +376,58 @@ mod tests {
             counts.rows as usize,
             String::from_utf8(out).unwrap().lines().count()
         );
+    }
+
+    #[test]
+    fn a_world_written_elsewhere_is_checked_completed_and_simulated_like_a_built_one() {
+        let (p, built) = tiny_world(12);
+        let city = &p.city;
+        // A built world passes unchanged.
+        let mut same = built.clone();
+        same.validate(city).unwrap();
+        assert_eq!(same, built);
+        // A file may leave the hot spots' cells out: they are derived as the generator does.
+        let mut bare = built.clone();
+        bare.demand.hotspot_cells.clear();
+        bare.validate(city).unwrap();
+        // (`build` scales the rates after spreading them, so they agree to rounding.)
+        let (a, b) = (&bare.demand.hotspot_cells, &built.demand.hotspot_cells);
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().flatten().zip(b.iter().flatten()) {
+            assert_eq!(x.0, y.0);
+            assert!((x.1 - y.1).abs() <= 1e-9 * y.1.abs(), "{x:?} vs {y:?}");
+        }
+        assert_eq!(a.iter().flatten().count(), b.iter().flatten().count());
+        // A world read back from its file simulates the same day as the world itself.
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("world.json");
+        std::fs::write(&file, serde_json::to_string(&bare).unwrap()).unwrap();
+        let args = SynthArgs {
+            preset: "ignored: the world names its preset".into(),
+            world: Some(file),
+            seed: 1,
+            out: dir.path().join("out"),
+            drivers: None,
+            days: None,
+            sample_secs: 30,
+            defect_rate: 0.0,
+            passengers_per_driver_day: 24.0,
+        };
+        let summary = generate(&args).unwrap();
+        let direct = Sim::new(city, &bare).run_day(0);
+        assert_eq!(summary.drivers, 12);
+        assert_eq!(summary.pickups, direct.stats.pickups);
+        // What cannot be simulated is refused with the reason.
+        let inaccessible = city.inaccessible[0];
+        let mut broken = built.clone();
+        broken.drivers[0].zone_cell = inaccessible;
+        let err = broken.validate(city).unwrap_err().to_string();
+        assert!(err.contains("not an accessible cell"), "{err}");
+        let mut unknown = built.clone();
+        unknown.demand.hotspots[0].profile = "carnival".into();
+        assert!(unknown.validate(city).is_err());
+        let mut short = built;
+        short.trips.attract.pop();
+        assert!(short.validate(city).is_err());
     }
 }

@@ -169,6 +169,136 @@ pub fn build(preset: &Preset, cfg: &WorldConfig) -> World {
 }
 
 impl World {
+    /// Checks a world written elsewhere against `city` (every index inside it, every profile named, every
+    /// rate and time usable by the simulator), and derives the hot spots' cells from the hot spots when the
+    /// file leaves `hotspot_cells` empty. `build`'s worlds pass it unchanged.
+    pub fn validate(&mut self, city: &City) -> anyhow::Result<()> {
+        use anyhow::ensure;
+        let cells = city.num_cells() as usize;
+        let inside = |id: u32| (id as usize) < cells;
+        let usable = |v: f64| v.is_finite() && v >= 0.0;
+        ensure!(
+            self.format_version == WORLD_FORMAT_VERSION,
+            "world format {} (this build reads {WORLD_FORMAT_VERSION})",
+            self.format_version
+        );
+        ensure!(
+            self.timezone == city.timezone,
+            "the world's time zone {} is not its city's {}",
+            self.timezone,
+            city.timezone
+        );
+        ensure!(
+            self.days > 0 && !self.drivers.is_empty(),
+            "a world needs days and drivers"
+        );
+        ensure!(
+            self.tick_secs > 0 && 300 % self.tick_secs == 0,
+            "tick_secs must divide a 5-minute slot"
+        );
+        ensure!(
+            self.passenger_max_wait_min > 0.0
+                && self.pickup_prob_per_min > 0.0
+                && self.pickup_prob_per_min <= 1.0,
+            "passenger_max_wait_min must be positive and pickup_prob_per_min in (0, 1]"
+        );
+        let d = &mut self.demand;
+        let named = |name: &str| d.profiles.iter().any(|p| p.name == name);
+        ensure!(
+            named(&d.background_profile),
+            "unknown background profile {:?}",
+            d.background_profile
+        );
+        for h in &d.hotspots {
+            ensure!(
+                named(&h.profile),
+                "hot spot {:?}: unknown profile {:?}",
+                h.name,
+                h.profile
+            );
+            ensure!(
+                city.cell_at(h.lat, h.lng).is_some()
+                    && h.radius_km > 0.0
+                    && usable(h.peak_per_hour),
+                "hot spot {:?} is outside the city or has no radius or peak",
+                h.name
+            );
+        }
+        for p in &d.profiles {
+            ensure!(
+                p.hourly.iter().chain(&p.daily).all(|&v| usable(v)),
+                "profile {:?}: levels must be finite and non-negative",
+                p.name
+            );
+        }
+        ensure!(
+            d.background_per_hour.len() == cells
+                && d.background_per_hour.iter().all(|&v| usable(v)),
+            "background_per_hour needs one non-negative rate per cell ({cells})"
+        );
+        if d.hotspot_cells.is_empty() {
+            d.hotspot_cells = d
+                .hotspots
+                .iter()
+                .map(|h| super::demand::spread(city, h))
+                .collect();
+        }
+        ensure!(
+            d.hotspot_cells.len() == d.hotspots.len()
+                && d.hotspot_cells
+                    .iter()
+                    .flatten()
+                    .all(|&(id, v)| inside(id) && usable(v)),
+            "hotspot_cells must list each hot spot's (cell, rate) inside the city"
+        );
+        for p in &self.pois {
+            ensure!(
+                inside(p.cell) && p.hotspot < d.hotspots.len(),
+                "POI {:?}: cell or hot spot out of range",
+                p.name
+            );
+        }
+        let t = &self.trips;
+        ensure!(
+            t.attract.len() == cells
+                && t.attract.iter().all(|&v| usable(v))
+                && t.attract.iter().sum::<f64>() > 0.0,
+            "trips.attract needs one non-negative weight per cell ({cells}), not all zero"
+        );
+        ensure!(
+            t.distance_scale_km > 0.0
+                && t.airport_distance_scale_km > 0.0
+                && t.airport_cells.iter().all(|&c| inside(c)),
+            "trip distance scales must be positive and airport cells inside the city"
+        );
+        ensure!(
+            self.speeds
+                .occupied_kmh
+                .iter()
+                .all(|&v| v > 0.0 && v.is_finite())
+                && self.speeds.seeking_factor > 0.0,
+            "speeds must be positive"
+        );
+        for dr in &self.drivers {
+            ensure!(
+                inside(dr.zone_cell) && city.is_accessible(city.cell_of_id(dr.zone_cell)),
+                "driver {}: zone cell {} is not an accessible cell",
+                dr.plate,
+                dr.zone_cell
+            );
+            ensure!(
+                dr.shift_len_min > 0
+                    && dr.shift_start_min + dr.shift_len_min <= 24 * 60
+                    && dr.day_off < 7
+                    && (0.0..=1.0).contains(&dr.proficiency)
+                    && dr.patience_min > 0.0,
+                "driver {}: a shift within one day, a day off 0-6, proficiency in [0, 1] and a positive patience",
+                dr.plate
+            );
+        }
+        Ok(())
+    }
+
     /// Unix seconds of local midnight starting simulated day `d`.
     pub fn day_start_unix(&self, city: &City, d: u32) -> i64 {
         let tz: chrono_tz::Tz = city.timezone.parse().expect("city time zone validated");
