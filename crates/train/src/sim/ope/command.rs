@@ -6,7 +6,7 @@ use anyhow::{Context, Result};
 
 use super::estimators::ESTIMATORS;
 use super::{
-    evaluate, Budget, CheckpointProbs, Deterministic, Episode, EpisodeLog, Exploring,
+    evaluate, Budget, CheckpointProbs, Deterministic, EndModel, Episode, EpisodeLog, Exploring,
     Probabilities, Replayed, Step, UniformAllowed,
 };
 use crate::dataset::{Dataset, Split};
@@ -69,6 +69,10 @@ pub struct OpeArgs {
     pub rollouts: usize,
     #[arg(long, default_value_t = 400)]
     pub bootstrap: usize,
+    /// Scale the direct method's end model so that the behaviour's rollouts in it cost the log's own mean
+    /// seek (`EndModel::calibrate`), before DM, DR and WDR use it.
+    #[arg(long)]
+    pub calibrate: bool,
     /// Where ope.json and ope.md go.
     #[arg(long)]
     pub out: PathBuf,
@@ -181,6 +185,17 @@ fn run_on_export(args: &OpeArgs, ds: &Dataset, log: &std::path::Path) -> Result<
     let log_mean = episodes.iter().map(|e| e.seek_minutes).sum::<f64>() / episodes.len() as f64;
     let hazard =
         crate::sim::chance::PickupChance::of(ds, crate::sim::chance::PickupModel::Hazard, 1.0);
+    let mut model = EndModel::fit(&ds.city, &episodes, Some(hazard));
+    if args.calibrate {
+        let scale = model.calibrate(
+            &ds.city,
+            &episodes,
+            &mut Replayed(served.clone()),
+            args.rollouts,
+            0,
+        );
+        eprintln!("ope: the end model calibrated to the log's own seeks: scale {scale:.3}");
+    }
     let mut rows = Vec::new();
     for name in &args.candidate {
         let mut c = candidate(ds, name)?;
@@ -189,7 +204,7 @@ fn run_on_export(args: &OpeArgs, ds: &Dataset, log: &std::path::Path) -> Result<
             &episodes,
             &mut Replayed(served.clone()),
             c.as_mut(),
-            Some(hazard.clone()),
+            &model,
             Budget {
                 rollouts: args.rollouts,
                 bootstrap: args.bootstrap,
@@ -302,6 +317,18 @@ pub fn run(args: OpeArgs) -> Result<()> {
             "log {log_seed}: {} seeks logged ({log_mean} min), {n} scored ({world_mean} min)",
             log.episodes.len()
         );
+        let mut model = EndModel::fit(&ds.city, &log.episodes, Some(hazard.clone()));
+        let scale = if args.calibrate {
+            model.calibrate(
+                &ds.city,
+                &log.episodes,
+                &mut behaviour,
+                args.rollouts,
+                log_seed,
+            )
+        } else {
+            1.0
+        };
         for name in &args.candidate {
             let mut c = candidate(name)?;
             let e = evaluate(
@@ -309,7 +336,7 @@ pub fn run(args: OpeArgs) -> Result<()> {
                 &log.episodes,
                 &mut behaviour,
                 c.as_mut(),
-                Some(hazard.clone()),
+                &model,
                 Budget {
                     rollouts: args.rollouts,
                     bootstrap: args.bootstrap,
@@ -330,11 +357,11 @@ pub fn run(args: OpeArgs) -> Result<()> {
         }
         rows.push(
             serde_json::json!({ "log_seed": log_seed, "name": "behaviour (the log's own mean)",
-            "seek_minutes": log_mean, "seeks": n }),
+            "seek_minutes": log_mean, "seeks": n, "model_scale": scale }),
         );
     }
     let doc = serde_json::json!({ "share": args.share, "split": split.name(), "logs": args.logs,
-        "explore": args.explore,
+        "explore": args.explore, "calibrate": args.calibrate,
         "seeds_per_log": args.seeds_per_log,
         "truth_seeds": args.truth_seeds, "rollouts": args.rollouts, "bootstrap": args.bootstrap,
         "truth": truths, "rows": rows });

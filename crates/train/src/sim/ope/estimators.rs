@@ -20,6 +20,8 @@ pub struct EndModel {
     counts: HashMap<(u32, u32, bool), (f64, f64)>,
     prior: [f64; 2],
     hazard: Option<crate::sim::chance::PickupChance>,
+    /// The hazard's scale: a chance `p` is used as `1 - (1 - p)^scale` (1 until [`EndModel::calibrate`]).
+    scale: f64,
 }
 
 const PRIOR_VISITS: f64 = 2.0;
@@ -56,7 +58,51 @@ impl EndModel {
             counts,
             prior,
             hazard,
+            scale: 1.0,
         }
+    }
+
+    /// Scales the model's end chances so that the behaviour, rolled out in the model from the log's seek
+    /// starts, costs what its seeks cost in the log: the one policy whose value the log shows directly.
+    /// A model that is off by a common factor (the world ends seeks faster than the train days' hazard
+    /// says, as hails do) is then off by less for every candidate; one that is off in some cells only is
+    /// not repaired. Bisection on the scale (log-spaced in 1/16 .. 16, common random numbers, so the
+    /// value falls with it); returns the scale.
+    pub fn calibrate(
+        &mut self,
+        city: &City,
+        episodes: &[Episode],
+        behaviour: &mut dyn Probabilities,
+        rollouts: usize,
+        seed: u64,
+    ) -> f64 {
+        let starts: Vec<(Cell, TimeSlot, usize)> = episodes
+            .iter()
+            .filter_map(|e| e.steps.first().map(|s| (s.cell, s.t, MAX_STEPS)))
+            .collect();
+        if starts.is_empty() {
+            return self.scale;
+        }
+        let target = episodes.iter().map(|e| e.seek_minutes).sum::<f64>() / episodes.len() as f64;
+        let (mut lo, mut hi) = ((1.0f64 / 16.0).ln(), 16f64.ln());
+        for _ in 0..14 {
+            let mid = 0.5 * (lo + hi);
+            self.scale = mid.exp();
+            let v = model_values(city, self, behaviour, &starts, rollouts, seed ^ 0xCA11);
+            let mean = v.iter().sum::<f64>() / v.len() as f64;
+            // A larger scale ends seeks sooner: too long a mean wants a larger scale.
+            if mean > target {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        self.scale = (0.5 * (lo + hi)).exp();
+        self.scale
+    }
+
+    pub fn scale(&self) -> f64 {
+        self.scale
     }
 
     pub fn end_chance(&self, city: &City, cell: Cell, t: TimeSlot, a: Action) -> f64 {
@@ -70,7 +116,12 @@ impl EndModel {
             .get(&(city.cell_id(cell), t.hour(), pickup))
             .copied()
             .unwrap_or_default();
-        (e + PRIOR_VISITS * p0) / (n + PRIOR_VISITS)
+        let p = (e + PRIOR_VISITS * p0) / (n + PRIOR_VISITS);
+        if self.scale == 1.0 {
+            p
+        } else {
+            1.0 - (1.0 - p).powf(self.scale)
+        }
     }
 }
 
@@ -209,13 +260,14 @@ pub struct Budget {
     pub seed: u64,
 }
 
-/// Estimates `candidate`'s mean seek from `episodes` driven by `behaviour`.
+/// Estimates `candidate`'s mean seek from `episodes` driven by `behaviour`, with `model` (the log's
+/// [`EndModel`], fitted once per log) for DM, DR and WDR.
 pub fn evaluate(
     city: &City,
     episodes: &[Episode],
     behaviour: &mut dyn Probabilities,
     candidate: &mut dyn Probabilities,
-    hazard: Option<crate::sim::chance::PickupChance>,
+    model: &EndModel,
     budget: Budget,
 ) -> Estimates {
     let Budget {
@@ -223,7 +275,6 @@ pub fn evaluate(
         bootstrap,
         seed,
     } = budget;
-    let model = EndModel::fit(city, episodes, hazard);
     let states: Vec<(Cell, TimeSlot)> = episodes
         .iter()
         .flat_map(|e| e.steps.iter().map(|s| (s.cell, s.t)))
@@ -241,8 +292,8 @@ pub fn evaluate(
             after.push((nc, nt, left - 1));
         }
     }
-    let v_at = model_values(city, &model, candidate, &at, rollouts, seed);
-    let v_after = model_values(city, &model, candidate, &after, rollouts, seed ^ 0x5EED);
+    let v_at = model_values(city, model, candidate, &at, rollouts, seed);
+    let v_after = model_values(city, model, candidate, &after, rollouts, seed ^ 0x5EED);
     let mut terms = Vec::with_capacity(episodes.len());
     let mut k = 0;
     let mut outside = 0f64;
@@ -371,12 +422,13 @@ mod tests {
             assert!((e.costs().iter().sum::<f64>() - e.seek_minutes).abs() < 1e-9);
         }
         let mut b = Fixed(row(0.5, 0.5));
+        let model = EndModel::fit(&city, &episodes, None);
         let same = evaluate(
             &city,
             &episodes,
             &mut b,
             &mut Fixed(row(0.5, 0.5)),
-            None,
+            &model,
             Budget {
                 rollouts: 4,
                 bootstrap: 50,
@@ -396,7 +448,7 @@ mod tests {
             &episodes,
             &mut b,
             &mut Fixed(row(0.2, 0.8)),
-            None,
+            &model,
             Budget {
                 rollouts: 4,
                 bootstrap: 50,
@@ -413,5 +465,44 @@ mod tests {
         }
         assert!(eager.effective_seeks < 40.0);
         assert_eq!(eager.mass_outside_support, 0.0);
+    }
+
+    #[test]
+    fn calibration_makes_the_model_give_the_behaviour_its_own_mean_seek() {
+        let city = tiny_city();
+        let here = Cell { row: 0, col: 0 };
+        let t = TimeSlot { slot: 100, day: 0 };
+        // Seeks of STAYs ended by the world (a hail) after 2-6 decisions: a model whose prior says a STAY
+        // seldom ends a seek (a tenth of the world's rate) puts the behaviour far above its logged mean.
+        let episodes: Vec<Episode> = (0..60)
+            .map(|i| {
+                let n = 2 + i % 5;
+                Episode {
+                    steps: vec![
+                        Step {
+                            cell: here,
+                            t,
+                            action: Action::Stay,
+                        };
+                        n
+                    ],
+                    seek_minutes: SLOT_MINUTES * (n - 1) as f64,
+                }
+            })
+            .collect();
+        let mean = episodes.iter().map(|e| e.seek_minutes).sum::<f64>() / episodes.len() as f64;
+        let weak = crate::sim::chance::PickupChance::from_vec(
+            &city,
+            vec![0.02; cac_core::tables::num_states(&city) as usize],
+        );
+        let mut model = EndModel::fit(&city, &[], Some(weak));
+        let starts = [(here, t, MAX_STEPS)];
+        let mut stay = Fixed(row(1.0, 0.0));
+        let before = model_values(&city, &model, &mut stay, &starts, 400, 3)[0];
+        assert!(before > 3.0 * mean, "{before} vs {mean}");
+        let scale = model.calibrate(&city, &episodes, &mut stay, 400, 3);
+        assert!(scale > 1.0);
+        let after = model_values(&city, &model, &mut stay, &starts, 4000, 9)[0];
+        assert!((after - mean).abs() < 0.15 * mean, "{after} vs {mean}");
     }
 }
