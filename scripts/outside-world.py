@@ -80,6 +80,7 @@ def mean_level(name):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--city", required=True, help="city.json of the grid (e.g. a shenzhen synth's)")
+    ap.add_argument("--preset", default="shenzhen", help="the preset whose grid --city is")
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--drivers", type=int, default=3000)
     ap.add_argument("--days", type=int, default=28)
@@ -169,7 +170,7 @@ def main():
 
     speeds = curve([(8.0, 1.2, -14.0), (18.0, 1.5, -16.0), (3.0, 3.0, 6.0)], 34.0)
     world = {
-        "format_version": 1, "preset": "shenzhen", "seed": a.seed, "start_date": "2016-07-04", "days": a.days,
+        "format_version": 1, "preset": a.preset, "seed": a.seed, "start_date": "2016-07-04", "days": a.days,
         "timezone": city["timezone"], "fare": city["fare"],
         "passenger_max_wait_min": 8.0, "pickup_prob_per_min": 0.6, "tick_secs": 60,
         "demand": {"profiles": [{"name": nm, "hourly": h, "daily": d} for nm, h, d in PROFILES],

@@ -343,6 +343,60 @@ fn bad_inputs_fail_cleanly_without_output() {
     );
 }
 
+/// `scripts/outside-world.py` writes a world the simulator accepts: checked, completed and simulated on the
+/// tiny grid, with passengers found (docs/results/outside-city.md runs it on the Shenzhen grid).
+#[test]
+fn a_world_written_by_the_outside_script_is_simulated() {
+    let case = Case::new();
+    let grid = generate(&SynthArgs {
+        preset: "tiny".into(),
+        world: None,
+        seed: 1,
+        out: case.root.join("grid"),
+        drivers: Some(5),
+        days: Some(1),
+        sample_secs: 30,
+        defect_rate: 0.0,
+        passengers_per_driver_day: 24.0,
+    });
+    grid.unwrap();
+    let world = case.root.join("outside.json");
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/outside-world.py");
+    let status = std::process::Command::new("python3")
+        .args([
+            script,
+            "--preset",
+            "tiny",
+            "--drivers",
+            "60",
+            "--days",
+            "2",
+            "--seed",
+            "3",
+        ])
+        .arg("--city")
+        .arg(case.root.join("grid/city.json"))
+        .arg("--out")
+        .arg(&world)
+        .status()
+        .expect("python3 runs");
+    assert!(status.success());
+    let s = generate(&SynthArgs {
+        preset: "tiny".into(),
+        world: Some(world),
+        seed: 1,
+        out: case.root.join("outside"),
+        drivers: None,
+        days: None,
+        sample_secs: 30,
+        defect_rate: 0.0,
+        passengers_per_driver_day: 24.0,
+    })
+    .unwrap();
+    assert_eq!((s.drivers, s.days), (60, 2));
+    assert!(s.pickups > 50, "{}", s.pickups);
+}
+
 #[test]
 fn synth_then_prepare_then_load() {
     let case = Case::new();
