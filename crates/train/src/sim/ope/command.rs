@@ -70,8 +70,9 @@ pub struct OpeArgs {
     #[arg(long, default_value_t = 400)]
     pub bootstrap: usize,
     /// Scale the direct method's end model so that the behaviour's rollouts in it cost the log's own mean
-    /// seek (`EndModel::calibrate`), before DM, DR and WDR use it.
-    #[arg(long)]
+    /// seek (`EndModel::calibrate`), before DM, DR and WDR use it. Needs the behaviour's checkpoint (its
+    /// probabilities off the logged states), so not with `--log`.
+    #[arg(long, conflicts_with = "log")]
     pub calibrate: bool,
     /// Where ope.json and ope.md go.
     #[arg(long)]
@@ -185,17 +186,8 @@ fn run_on_export(args: &OpeArgs, ds: &Dataset, log: &std::path::Path) -> Result<
     let log_mean = episodes.iter().map(|e| e.seek_minutes).sum::<f64>() / episodes.len() as f64;
     let hazard =
         crate::sim::chance::PickupChance::of(ds, crate::sim::chance::PickupModel::Hazard, 1.0);
-    let mut model = EndModel::fit(&ds.city, &episodes, Some(hazard));
-    if args.calibrate {
-        let scale = model.calibrate(
-            &ds.city,
-            &episodes,
-            &mut Replayed(served.clone()),
-            args.rollouts,
-            0,
-        );
-        eprintln!("ope: the end model calibrated to the log's own seeks: scale {scale:.3}");
-    }
+    // (Not calibrated: a served log has the behaviour's distributions only where it decided.)
+    let model = EndModel::fit(&ds.city, &episodes, Some(hazard));
     let mut rows = Vec::new();
     for name in &args.candidate {
         let mut c = candidate(ds, name)?;
