@@ -1,175 +1,14 @@
-//! The estimators of `sim::ope`: the log's end model, model rollouts, and IS, WIS, PDIS, WPDIS, DM, DR and
-//! WDR with their bootstrap intervals.
-use std::collections::HashMap;
-
+//! The estimators of `sim::ope`: IS, WIS, PDIS, WPDIS, DM, DR and WDR of a log, with their bootstrap
+//! intervals; the model the direct method rolls out in is `end_model`.
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+pub use super::end_model::{model_values, EndModel};
 use super::{Episode, Probabilities};
 use crate::sim::data_env::MAX_STEPS;
-use cac_core::action::{Action, NUM_ACTIONS};
+use cac_core::action::NUM_ACTIONS;
 use cac_core::city::{Cell, City, TimeSlot, SLOT_MINUTES};
 use cac_core::mdp;
-use cac_core::policy::sample_index;
-
-/// The log's model of the world: the chance that a decision ends its seek, by (cell, hour, PICKUP or not),
-/// smoothed (a prior worth [`PRIOR_VISITS`] visits) toward the train days' pickup hazard of the state when one
-/// is given, else toward the log's own rate of that kind. The log only visits where the behaviour drives, so
-/// its own rate is that of the behaviour's favourite cells: an optimistic prior for anywhere else.
-pub struct EndModel {
-    counts: HashMap<(u32, u32, bool), (f64, f64)>,
-    prior: [f64; 2],
-    hazard: Option<crate::sim::chance::PickupChance>,
-    /// The hazard's scale: a chance `p` is used as `1 - (1 - p)^scale` (1 until [`EndModel::calibrate`]).
-    scale: f64,
-}
-
-const PRIOR_VISITS: f64 = 2.0;
-
-impl EndModel {
-    pub fn fit(
-        city: &City,
-        episodes: &[Episode],
-        hazard: Option<crate::sim::chance::PickupChance>,
-    ) -> EndModel {
-        let mut counts: HashMap<(u32, u32, bool), (f64, f64)> = HashMap::new();
-        let mut kind = [(0f64, 0f64); 2];
-        for e in episodes {
-            // Every decision but the last went on; the last ended the seek unless it timed out (a full
-            // horizon of decisions costing the whole horizon's minutes).
-            let timed_out =
-                e.steps.len() == MAX_STEPS && e.seek_minutes == MAX_STEPS as f64 * SLOT_MINUTES;
-            let ended_last = !timed_out;
-            for (k, s) in e.steps.iter().enumerate() {
-                let end = (k + 1 == e.steps.len() && ended_last) as u8 as f64;
-                let pickup = s.action == Action::Pickup;
-                let c = counts
-                    .entry((city.cell_id(s.cell), s.t.hour(), pickup))
-                    .or_default();
-                c.0 += end;
-                c.1 += 1.0;
-                let g = &mut kind[pickup as usize];
-                g.0 += end;
-                g.1 += 1.0;
-            }
-        }
-        let prior = kind.map(|(e, n)| if n > 0.0 { e / n } else { 0.0 });
-        EndModel {
-            counts,
-            prior,
-            hazard,
-            scale: 1.0,
-        }
-    }
-
-    /// Scales the model's end chances so that the behaviour, rolled out in the model from the log's seek
-    /// starts, costs what its seeks cost in the log: the one policy whose value the log shows directly.
-    /// A model that is off by a common factor (the world ends seeks faster than the train days' hazard
-    /// says, as hails do) is then off by less for every candidate; one that is off in some cells only is
-    /// not repaired. Bisection on the scale (log-spaced in 1/16 .. 16, common random numbers, so the
-    /// value falls with it); returns the scale.
-    pub fn calibrate(
-        &mut self,
-        city: &City,
-        episodes: &[Episode],
-        behaviour: &mut dyn Probabilities,
-        rollouts: usize,
-        seed: u64,
-    ) -> f64 {
-        let starts: Vec<(Cell, TimeSlot, usize)> = episodes
-            .iter()
-            .filter_map(|e| e.steps.first().map(|s| (s.cell, s.t, MAX_STEPS)))
-            .collect();
-        if starts.is_empty() {
-            return self.scale;
-        }
-        let target = episodes.iter().map(|e| e.seek_minutes).sum::<f64>() / episodes.len() as f64;
-        let (mut lo, mut hi) = ((1.0f64 / 16.0).ln(), 16f64.ln());
-        for _ in 0..14 {
-            let mid = 0.5 * (lo + hi);
-            self.scale = mid.exp();
-            let v = model_values(city, self, behaviour, &starts, rollouts, seed ^ 0xCA11);
-            let mean = v.iter().sum::<f64>() / v.len() as f64;
-            // A larger scale ends seeks sooner: too long a mean wants a larger scale.
-            if mean > target {
-                lo = mid;
-            } else {
-                hi = mid;
-            }
-        }
-        self.scale = (0.5 * (lo + hi)).exp();
-        self.scale
-    }
-
-    pub fn scale(&self) -> f64 {
-        self.scale
-    }
-
-    pub fn end_chance(&self, city: &City, cell: Cell, t: TimeSlot, a: Action) -> f64 {
-        let pickup = a == Action::Pickup;
-        let p0 = match &self.hazard {
-            Some(h) => h.at(cell, t) as f64,
-            None => self.prior[pickup as usize],
-        };
-        let (e, n) = self
-            .counts
-            .get(&(city.cell_id(cell), t.hour(), pickup))
-            .copied()
-            .unwrap_or_default();
-        let p = (e + PRIOR_VISITS * p0) / (n + PRIOR_VISITS);
-        if self.scale == 1.0 {
-            p
-        } else {
-            1.0 - (1.0 - p).powf(self.scale)
-        }
-    }
-}
-
-/// Mean remaining seek minutes of the candidate from each `(cell, t, decisions left)`, over `rollouts`
-/// rollouts each in the fitted model (all rollouts advance together, one batch of states per step).
-pub fn model_values(
-    city: &City,
-    model: &EndModel,
-    candidate: &mut dyn Probabilities,
-    starts: &[(Cell, TimeSlot, usize)],
-    rollouts: usize,
-    seed: u64,
-) -> Vec<f64> {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let n = starts.len() * rollouts;
-    let mut state: Vec<(Cell, TimeSlot)> = (0..n)
-        .map(|i| (starts[i / rollouts].0, starts[i / rollouts].1))
-        .collect();
-    let mut left: Vec<usize> = (0..n).map(|i| starts[i / rollouts].2).collect();
-    let mut cost = vec![0f64; n];
-    let mut alive: Vec<usize> = (0..n).filter(|&i| left[i] > 0).collect();
-    while !alive.is_empty() {
-        let states: Vec<(Cell, TimeSlot)> = alive.iter().map(|&i| state[i]).collect();
-        let probs = candidate.probs(&states);
-        let mut next = Vec::with_capacity(alive.len());
-        for (k, &i) in alive.iter().enumerate() {
-            let a = Action::ALL[sample_index(
-                &probs[k * NUM_ACTIONS..(k + 1) * NUM_ACTIONS],
-                rng.random::<f32>(),
-            )];
-            let (cell, t) = state[i];
-            if rng.random::<f64>() < model.end_chance(city, cell, t, a) {
-                continue;
-            }
-            cost[i] += SLOT_MINUTES;
-            left[i] -= 1;
-            state[i] = mdp::transition(city, cell, t, a).unwrap_or((cell, t.next()));
-            if left[i] > 0 {
-                next.push(i);
-            }
-        }
-        alive = next;
-    }
-    cost.chunks(rollouts.max(1))
-        .map(|c| c.iter().sum::<f64>() / c.len() as f64)
-        .collect()
-}
-
 /// What each estimator needs of one seek: its costs, cumulative weights and the model's values.
 struct Terms {
     cost: Vec<f64>,
@@ -204,52 +43,85 @@ pub struct Estimates {
 
 pub(super) const ESTIMATORS: [&str; 7] = ["IS", "WIS", "PDIS", "WPDIS", "DM", "DR", "WDR"];
 
-/// The seven estimates of the episodes in `pick` (indices into `terms`, repeats allowed).
-fn estimate(terms: &[Terms], pick: &[usize]) -> [f64; 7] {
-    let n = pick.len().max(1) as f64;
-    let horizon = pick.iter().map(|&i| terms[i].cost.len()).max().unwrap_or(0);
-    // Mean weight at each decision, an ended seek keeping its final weight.
-    let mut mean_rho = vec![0f64; horizon];
-    for &i in pick {
-        let r = &terms[i].rho;
-        for (t, m) in mean_rho.iter_mut().enumerate() {
-            *m += r[t.min(r.len() - 1)] / n;
+/// Weighted sums over seeks from which the seven estimates follow (a seek counted `k` times adds `k`
+/// times): the point estimate adds each seek once, a bootstrap replicate each by its draw count, so the
+/// in-memory and the streaming paths share one rule.
+#[derive(Debug, Clone, Default)]
+struct Sums {
+    n: f64,
+    is: f64,
+    w: f64,
+    dm: f64,
+    pdis: f64,
+    dr: f64,
+    /// Per decision `t`: `rho_t` of the seeks still going (`m`), the final weights of those that ended at
+    /// `t` (`tail`), `rho_t c_t` (`a`), `rho_t (c_t - Q_t)` (`d`) and `rho_{t-1} V_t` (`e`).
+    m: Vec<f64>,
+    tail: Vec<f64>,
+    a: Vec<f64>,
+    d: Vec<f64>,
+    e: Vec<f64>,
+}
+
+impl Sums {
+    fn add(&mut self, x: &Terms, k: f64) {
+        if k == 0.0 {
+            return;
         }
-    }
-    let (mut is, mut w, mut pdis, mut wpdis, mut dm, mut dr, mut wdr) =
-        (0f64, 0f64, 0f64, 0f64, 0f64, 0f64, 0f64);
-    for &i in pick {
-        let x = &terms[i];
+        let len = x.cost.len();
+        for v in [
+            &mut self.m,
+            &mut self.tail,
+            &mut self.a,
+            &mut self.d,
+            &mut self.e,
+        ] {
+            if v.len() <= len {
+                v.resize(len + 1, 0.0);
+            }
+        }
         let last = *x.rho.last().unwrap_or(&1.0);
-        // The seek's minutes: its costs add up to them.
-        is += last * x.cost.iter().sum::<f64>();
-        w += last;
-        dm += x.v.first().copied().unwrap_or(0.0);
-        let (mut prev, mut prev_n) = (1.0, 1.0);
-        let steps = x
-            .rho
-            .iter()
-            .zip(&mean_rho)
-            .zip(&x.cost)
-            .zip(x.q.iter().zip(&x.v));
-        for (((&r, &m), &c), (&q, &v)) in steps {
-            let rn = r / m.max(1e-300);
-            pdis += r * c;
-            wpdis += rn * c;
-            dr += r * (c - q) + prev * v;
-            wdr += rn * (c - q) + prev_n * v;
-            (prev, prev_n) = (r, rn);
+        self.n += k;
+        self.is += k * last * x.cost.iter().sum::<f64>();
+        self.w += k * last;
+        self.dm += k * x.v.first().copied().unwrap_or(0.0);
+        let mut prev = 1.0;
+        for t in 0..len {
+            let (r, c, q, v) = (x.rho[t], x.cost[t], x.q[t], x.v[t]);
+            self.m[t] += k * r;
+            self.a[t] += k * r * c;
+            self.d[t] += k * r * (c - q);
+            self.e[t] += k * prev * v;
+            self.pdis += k * r * c;
+            self.dr += k * (r * (c - q) + prev * v);
+            prev = r;
         }
+        self.tail[len] += k * last;
     }
-    [
-        is / n,
-        is / w.max(1e-300),
-        pdis / n,
-        wpdis / n,
-        dm / n,
-        dr / n,
-        wdr / n,
-    ]
+
+    /// IS, WIS, PDIS, WPDIS, DM, DR, WDR. The weighted forms divide each decision's weight by its mean over
+    /// the seeks, an ended seek keeping its final weight.
+    fn finish(&self) -> [f64; 7] {
+        let n = self.n.max(1.0);
+        let (mut ended, mut prev_m) = (0.0, 1.0);
+        let (mut wpdis, mut wdr) = (0.0, 0.0);
+        for t in 0..self.a.len() {
+            ended += self.tail[t];
+            let m = ((self.m[t] + ended) / n).max(1e-300);
+            wpdis += self.a[t] / m;
+            wdr += self.d[t] / m + self.e[t] / prev_m;
+            prev_m = m;
+        }
+        [
+            self.is / n,
+            self.is / self.w.max(1e-300),
+            self.pdis / n,
+            wpdis / n,
+            self.dm / n,
+            self.dr / n,
+            wdr / n,
+        ]
+    }
 }
 
 /// How much work an estimate gets: model rollouts per state, bootstrap resamples, and the seed of both.
@@ -260,21 +132,16 @@ pub struct Budget {
     pub seed: u64,
 }
 
-/// Estimates `candidate`'s mean seek from `episodes` driven by `behaviour`, with `model` (the log's
-/// [`EndModel`], fitted once per log) for DM, DR and WDR.
-pub fn evaluate(
+/// Each seek's [`Terms`] for `candidate` from `episodes` driven by `behaviour`, with `model`'s values, and
+/// the candidate's probability summed over decisions on moves the behaviour gives under 1e-3.
+fn terms_of(
     city: &City,
     episodes: &[Episode],
     behaviour: &mut dyn Probabilities,
     candidate: &mut dyn Probabilities,
     model: &EndModel,
-    budget: Budget,
-) -> Estimates {
-    let Budget {
-        rollouts,
-        bootstrap,
-        seed,
-    } = budget;
+    (rollouts, seed): (usize, u64),
+) -> (Vec<Terms>, f64) {
     let states: Vec<(Cell, TimeSlot)> = episodes
         .iter()
         .flat_map(|e| e.steps.iter().map(|s| (s.cell, s.t)))
@@ -285,7 +152,7 @@ pub fn evaluate(
     let mut after = Vec::with_capacity(states.len());
     for e in episodes {
         for (k, s) in e.steps.iter().enumerate() {
-            let left = MAX_STEPS - k;
+            let left = MAX_STEPS.saturating_sub(k).max(1);
             at.push((s.cell, s.t, left));
             let (nc, nt) =
                 mdp::transition(city, s.cell, s.t, s.action).unwrap_or((s.cell, s.t.next()));
@@ -321,18 +188,12 @@ pub fn evaluate(
             v,
         });
     }
-    let all: Vec<usize> = (0..terms.len()).collect();
-    let point = estimate(&terms, &all);
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xB007);
-    let mut samples: Vec<[f64; 7]> = (0..bootstrap)
-        .map(|_| {
-            let pick: Vec<usize> = (0..terms.len())
-                .map(|_| rng.random_range(0..terms.len()))
-                .collect();
-            estimate(&terms, &pick)
-        })
-        .collect();
-    let by = (0..ESTIMATORS.len())
+    (terms, outside)
+}
+
+/// The estimates with their 95 % intervals from the bootstrap replicates' estimates.
+fn intervals(point: [f64; 7], mut samples: Vec<[f64; 7]>) -> Vec<(String, Interval)> {
+    (0..ESTIMATORS.len())
         .map(|j| {
             samples.sort_by(|x, y| x[j].total_cmp(&y[j]));
             let q = |f: f64| {
@@ -349,27 +210,158 @@ pub fn evaluate(
                 },
             )
         })
-        .collect();
-    let w: Vec<f64> = terms
-        .iter()
-        .map(|t| *t.rho.last().unwrap_or(&1.0))
-        .collect();
-    let (s1, s2) = (w.iter().sum::<f64>(), w.iter().map(|x| x * x).sum::<f64>());
+        .collect()
+}
+
+/// A log's seeks estimated a chunk at a time ([`Streamed::add`]), so a log of any length is estimated in
+/// the memory of one chunk: the point sums, and `bootstrap` replicates in which each seek counts a
+/// Poisson(1) number of times (the streaming form of resampling seeks with replacement).
+pub struct Streamed {
+    point: Sums,
+    replicates: Vec<Sums>,
+    rng: ChaCha8Rng,
+    weights: (f64, f64),
+    outside: f64,
+    seeks: usize,
+    decisions: usize,
+    chunks: u64,
+    budget: Budget,
+}
+
+impl Streamed {
+    pub fn new(budget: Budget) -> Streamed {
+        Streamed {
+            point: Sums::default(),
+            replicates: vec![Sums::default(); budget.bootstrap],
+            rng: ChaCha8Rng::seed_from_u64(budget.seed ^ 0xB007),
+            weights: (0.0, 0.0),
+            outside: 0.0,
+            seeks: 0,
+            decisions: 0,
+            chunks: 0,
+            budget,
+        }
+    }
+
+    /// Adds a chunk of the log's seeks; `behaviour` answers for exactly these seeks' states.
+    pub fn add(
+        &mut self,
+        city: &City,
+        episodes: &[Episode],
+        behaviour: &mut dyn Probabilities,
+        candidate: &mut dyn Probabilities,
+        model: &EndModel,
+    ) {
+        let seed = self.budget.seed ^ self.chunks.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        self.chunks += 1;
+        let (terms, outside) = terms_of(
+            city,
+            episodes,
+            behaviour,
+            candidate,
+            model,
+            (self.budget.rollouts, seed),
+        );
+        let one = rand_distr::Poisson::new(1.0).expect("a valid rate");
+        for t in &terms {
+            self.point.add(t, 1.0);
+            for r in &mut self.replicates {
+                r.add(t, rand_distr::Distribution::sample(&one, &mut self.rng));
+            }
+            let w = *t.rho.last().unwrap_or(&1.0);
+            self.weights.0 += w;
+            self.weights.1 += w * w;
+        }
+        self.outside += outside;
+        self.seeks += episodes.len();
+        self.decisions += episodes.iter().map(|e| e.steps.len()).sum::<usize>();
+    }
+
+    pub fn finish(self, candidate: String) -> Estimates {
+        let samples = self.replicates.iter().map(Sums::finish).collect();
+        summarise(
+            candidate,
+            (self.seeks, self.decisions),
+            intervals(self.point.finish(), samples),
+            self.weights,
+            self.outside,
+        )
+    }
+}
+
+fn summarise(
+    candidate: String,
+    (seeks, decisions): (usize, usize),
+    by: Vec<(String, Interval)>,
+    (s1, s2): (f64, f64),
+    outside: f64,
+) -> Estimates {
     Estimates {
-        candidate: candidate.name(),
-        seeks: episodes.len(),
-        decisions: states.len(),
+        candidate,
+        seeks,
+        decisions,
         by,
         effective_seeks: if s2 > 0.0 { s1 * s1 / s2 } else { 0.0 },
-        mean_weight: s1 / w.len().max(1) as f64,
-        mass_outside_support: outside / states.len().max(1) as f64,
+        mean_weight: s1 / seeks.max(1) as f64,
+        mass_outside_support: outside / decisions.max(1) as f64,
     }
+}
+
+/// Estimates `candidate`'s mean seek from `episodes` driven by `behaviour`, with `model` (the log's
+/// [`EndModel`], fitted once per log) for DM, DR and WDR; intervals by resampling the seeks.
+pub fn evaluate(
+    city: &City,
+    episodes: &[Episode],
+    behaviour: &mut dyn Probabilities,
+    candidate: &mut dyn Probabilities,
+    model: &EndModel,
+    budget: Budget,
+) -> Estimates {
+    let Budget {
+        rollouts,
+        bootstrap,
+        seed,
+    } = budget;
+    let (terms, outside) = terms_of(
+        city,
+        episodes,
+        behaviour,
+        candidate,
+        model,
+        (rollouts, seed),
+    );
+    let sums = |pick: &mut dyn Iterator<Item = usize>| {
+        let mut s = Sums::default();
+        pick.for_each(|i| s.add(&terms[i], 1.0));
+        s.finish()
+    };
+    let point = sums(&mut (0..terms.len()));
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xB007);
+    let samples: Vec<[f64; 7]> = (0..bootstrap)
+        .map(|_| {
+            let pick: Vec<usize> = (0..terms.len())
+                .map(|_| rng.random_range(0..terms.len()))
+                .collect();
+            sums(&mut pick.into_iter())
+        })
+        .collect();
+    let w = terms.iter().map(|t| *t.rho.last().unwrap_or(&1.0));
+    let weights = w.fold((0.0, 0.0), |(a, b), x| (a + x, b + x * x));
+    let decisions = episodes.iter().map(|e| e.steps.len()).sum();
+    summarise(
+        candidate.name(),
+        (episodes.len(), decisions),
+        intervals(point, samples),
+        weights,
+        outside,
+    )
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::sim::ope::Step;
+    use cac_core::action::Action;
     use cac_core::city::fixtures::tiny_city;
 
     /// A policy that draws from fixed probabilities everywhere.
@@ -504,5 +496,77 @@ mod tests {
         assert!(scale > 1.0);
         let after = model_values(&city, &model, &mut stay, &starts, 4000, 9)[0];
         assert!((after - mean).abs() < 0.15 * mean, "{after} vs {mean}");
+    }
+
+    #[test]
+    fn a_log_streamed_in_chunks_estimates_what_the_whole_log_does() {
+        let city = tiny_city();
+        let here = Cell { row: 0, col: 0 };
+        let t = TimeSlot { slot: 100, day: 0 };
+        let step = |a| Step {
+            cell: here,
+            t,
+            action: a,
+        };
+        let episodes: Vec<Episode> = (0..90)
+            .map(|i| {
+                let stays = i % 5;
+                let mut steps = vec![step(Action::Stay); stays];
+                steps.push(step(Action::Pickup));
+                Episode {
+                    steps,
+                    seek_minutes: SLOT_MINUTES * stays as f64,
+                }
+            })
+            .collect();
+        let model = EndModel::fit(&city, &episodes, None);
+        let budget = Budget {
+            rollouts: 2000,
+            bootstrap: 200,
+            seed: 4,
+        };
+        let whole = evaluate(
+            &city,
+            &episodes,
+            &mut Fixed(row(0.5, 0.5)),
+            &mut Fixed(row(0.3, 0.7)),
+            &model,
+            budget,
+        );
+        let mut streamed = Streamed::new(budget);
+        for chunk in episodes.chunks(17) {
+            streamed.add(
+                &city,
+                chunk,
+                &mut Fixed(row(0.5, 0.5)),
+                &mut Fixed(row(0.3, 0.7)),
+                &model,
+            );
+        }
+        let streamed = streamed.finish("fixed".into());
+        assert_eq!(
+            (streamed.seeks, streamed.decisions),
+            (whole.seeks, whole.decisions)
+        );
+        assert!((streamed.effective_seeks - whole.effective_seeks).abs() < 1e-9);
+        for ((name, s), (_, w)) in streamed.by.iter().zip(&whole.by) {
+            // The weighted estimators are the same sums; the model's are rollouts with other draws.
+            let tolerance = if ["DM", "DR", "WDR"].contains(&name.as_str()) {
+                0.05 * w.estimate.abs()
+            } else {
+                1e-9
+            };
+            assert!(
+                (s.estimate - w.estimate).abs() <= tolerance,
+                "{name}: {s:?} vs {w:?}"
+            );
+            assert!(s.low <= s.estimate && s.estimate <= s.high, "{name}: {s:?}");
+            // Poisson and multinomial resampling give intervals of about the same width.
+            let (ws, ww) = (s.high - s.low, w.high - w.low);
+            assert!(
+                ws < 2.0 * ww + 1e-9 && ww < 2.0 * ws + 1e-9,
+                "{name}: {ws} vs {ww}"
+            );
+        }
     }
 }

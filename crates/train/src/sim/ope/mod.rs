@@ -19,6 +19,7 @@
 //! a seek's value also depends on the other robotaxis, which the candidate would move too; at a small
 //! robotaxi share that coupling is small, which is where these estimates are meant to be read.
 pub mod command;
+pub mod end_model;
 pub mod estimators;
 
 use std::collections::HashMap;
