@@ -10,6 +10,11 @@ use cac_core::action::NUM_ACTIONS;
 
 pub use cac_core::decision_log::{DecisionRow, ShadowRow};
 
+/// The export's row order: by the time a decision was logged, and a vehicle's decisions logged in the same
+/// millisecond by the time of their states (the vehicle's own clock: a fast client's consecutive states can
+/// share a millisecond of the server's, and a request id says nothing of their order), then by request.
+const EXPORT_ORDER: &str = "decided_at_ms, vehicle_id, day, slot, request_id, state_index";
+
 const COLUMNS: &str = "decided_at_ms, request_id, state_index, vehicle_id, cell, slot, day, feature_source, \
      features_missing, features_stale, model_name, model_version, p0, p1, p2, p3, p4, p5, p6, p7, p8, p9, \
      action, sampled, propensity, shadow_model_version, s0, s1, s2, s3, s4, s5, s6, s7, s8, s9";
@@ -309,7 +314,7 @@ impl Store {
              CAST(action AS BIGINT) AS action, sampled, CAST(propensity AS DOUBLE PRECISION) AS propensity, \
              shadow_model_version, {} \
              FROM decisions WHERE decided_at_ms >= {{a}} AND decided_at_ms < {{b}} \
-             ORDER BY decided_at_ms, request_id, state_index",
+             ORDER BY {EXPORT_ORDER}",
             (0..NUM_ACTIONS)
                 .map(|i| format!("CAST(p{i} AS DOUBLE PRECISION) AS p{i}"))
                 .collect::<Vec<_>>()
@@ -388,7 +393,7 @@ fn read_sqlite_file(
     conn.busy_timeout(std::time::Duration::from_secs(5))?;
     let mut q = conn.prepare(&format!(
         "SELECT {COLUMNS} FROM decisions WHERE decided_at_ms >= ?1 AND decided_at_ms < ?2 \
-         ORDER BY decided_at_ms, request_id, state_index"
+         ORDER BY {EXPORT_ORDER}"
     ))?;
     let mut rows = q.query((since_ms, until_ms))?;
     let mut batch = Vec::with_capacity(READ_BATCH);
@@ -538,6 +543,25 @@ pub(crate) mod tests {
         appender.append(&rows).unwrap();
         // Bit-exact by promise: the store gives back every f32 of a row (probabilities, propensity) as written.
         assert_eq!(rt.block_on(store.decisions_between(0, 1000)).unwrap(), rows);
+    }
+
+    #[test]
+    fn a_vehicles_decisions_in_one_millisecond_are_read_back_in_the_order_of_their_states() {
+        let rt = tokio::runtime::Runtime::new().unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let file = format!("sqlite://{}", dir.path().join("d.sqlite").display());
+        for url in [file.as_str(), "sqlite::memory:"] {
+            let store = rt.block_on(Store::connect(url)).unwrap();
+            let mut appender = Appender::open(&store, rt.handle().clone()).unwrap();
+            // Slot 96 then 97 of one vehicle, logged in the same millisecond; the later state's request id
+            // sorts first.
+            let (mut first, mut second) = (row(7, "zz", Some("taxi")), row(7, "aa", Some("taxi")));
+            first.slot = 96;
+            second.slot = 97;
+            appender.append(&[first.clone(), second.clone()]).unwrap();
+            let back = rt.block_on(store.decisions_between(0, 10)).unwrap();
+            assert_eq!(back, vec![first, second], "{url}");
+        }
     }
 
     #[test]
