@@ -37,17 +37,18 @@ async fn drive(
         assert_eq!(resp.status(), 200);
         let id = resp.headers()["x-request-id"].to_str().unwrap().to_string();
         let body: Value = resp.json().await.unwrap();
-        // Unsampled: the vehicle is told the most likely allowed move.
+        // Unsampled: the vehicle is told the most likely allowed move, the first in action order among equals
+        // (`cac_core::policy::argmax`, what the decision log records; `max_by` would take the last, and a
+        // state whose distribution ties, e.g. before the store's profile is seeded, would then be logged as a
+        // move the vehicle did not make).
         let told = body["actions"]
             .as_array()
             .unwrap()
             .iter()
             .filter(|a| !a["masked"].as_bool().unwrap())
-            .max_by(|a, b| {
-                a["prob"]
-                    .as_f64()
-                    .unwrap()
-                    .total_cmp(&b["prob"].as_f64().unwrap())
+            .fold(None::<&Value>, |best, a| match best {
+                Some(b) if b["prob"].as_f64() >= a["prob"].as_f64() => Some(b),
+                _ => Some(a),
             })
             .unwrap()
             .clone();
@@ -124,6 +125,7 @@ async fn a_model_is_retrained_from_a_closed_loop_log_of_the_tiny_city() {
         report.to_str().unwrap(),
     ])
     .unwrap();
+    let ope_args = ope.args.clone();
     cac_serve::sim::ope::run(ope.args).unwrap();
     let doc: Value =
         serde_json::from_str(&std::fs::read_to_string(report.join("ope.json")).unwrap()).unwrap();
@@ -134,9 +136,40 @@ async fn a_model_is_retrained_from_a_closed_loop_log_of_the_tiny_city() {
         .filter(|r| r["estimates"].is_object())
         .collect();
     assert_eq!(estimated.len(), 2);
-    for r in estimated {
+    for r in &estimated {
         assert_eq!(r["estimates"]["seeks"], 2, "{r}");
         assert_eq!(r["estimates"]["decisions"], 7, "{r}");
+    }
+    // Streamed from the export (the run above) or estimated from a sample held in memory (here every seek):
+    // the same sums, so the weighted estimators agree.
+    let sampled_report = root.path().join("ope-sampled");
+    let mut sampled_args = ope_args.clone();
+    sampled_args.sample_seeks = Some(100);
+    sampled_args.out = sampled_report.clone();
+    cac_serve::sim::ope::run(sampled_args).unwrap();
+    let again: Value =
+        serde_json::from_str(&std::fs::read_to_string(sampled_report.join("ope.json")).unwrap())
+            .unwrap();
+    for (a, b) in doc["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(again["rows"].as_array().unwrap())
+    {
+        if !a["estimates"].is_object() {
+            continue;
+        }
+        for j in 0..4 {
+            let (x, y) = (
+                a["estimates"]["by"][j][1]["estimate"].as_f64().unwrap(),
+                b["estimates"]["by"][j][1]["estimate"].as_f64().unwrap(),
+            );
+            assert!(
+                (x - y).abs() <= 1e-9 * x.abs().max(1.0),
+                "{}: {x} vs {y}",
+                a["estimates"]["by"][j][0]
+            );
+        }
     }
 
     let out = root.path().join("from-log");

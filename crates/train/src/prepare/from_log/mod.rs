@@ -108,6 +108,20 @@ pub fn logged_seeks_of(
     Ok((seeks.into_iter().map(logged).collect(), counts))
 }
 
+/// Every seek of an export by the rules of [`logged_seeks_of`], handed to `each` as it closes (in the order
+/// seeks close), so that a log of any length is read in the memory of its open seeks and the join's window;
+/// returns the counts.
+pub fn each_logged_seek(
+    city: &City,
+    (decisions, outcomes): (&Path, Option<&Path>),
+    mut each: impl FnMut(LoggedSeek) -> Result<()>,
+) -> Result<LogCounts> {
+    let mut seeker = Seeker::new(city, ANY_ALPHA, read::outcomes(outcomes)?, true)
+        .streaming(|s| each(logged(s)));
+    each_decision(decisions, |d| seeker.see(d))?;
+    Ok(seeker.finish()?.2)
+}
+
 /// [`logged_seeks_of`] for decisions and outcomes already in memory.
 pub fn logged_seeks(
     city: &City,
@@ -344,6 +358,50 @@ mod tests {
         assert_eq!(seeks[0].steps[1].3, at(c(2, 2), 102));
         assert_eq!(counts.not_followed, 1);
         assert_eq!(counts.without_vehicle, 0);
+    }
+
+    #[test]
+    fn a_streamed_log_hands_on_the_seeks_a_kept_one_returns() {
+        let city = tiny_city();
+        let c = |row, col| Cell { row, col };
+        let log: Vec<LoggedDecision> = (0..30)
+            .map(|k| {
+                let mut d = decision(
+                    &city,
+                    5 * k,
+                    &format!("r{k}"),
+                    c(2, k as u32 % 2),
+                    100,
+                    Action::E,
+                );
+                if k % 2 == 1 {
+                    d.action = Action::W.index() as u32;
+                }
+                // Two vehicles, one breaking its run of followed moves at r12.
+                if k % 3 == 0 {
+                    d.vehicle_id = Some("w".into());
+                }
+                d
+            })
+            .collect();
+        let outs = [ended(17, "r3", 15), ended(103, "r20", 100)];
+        let (kept, _, counts) = seeks(&city, 0.8, &log, &outs).unwrap();
+        let mut streamed = Vec::new();
+        let mut seeker = Seeker::new(&city, 0.8, in_time_order(&outs), false).streaming(|s| {
+            streamed.push(s);
+            Ok(())
+        });
+        log.iter().try_for_each(|d| seeker.see(d.clone())).unwrap();
+        let (none, _, again) = seeker.finish().unwrap();
+        assert!(none.is_empty());
+        assert_eq!(again, counts);
+        // Kept seeks come vehicle by vehicle; streamed ones as they close.
+        let shape = |v: &[Seek]| {
+            let mut s: Vec<_> = v.iter().map(|s| (s.start_ms, s.steps.clone())).collect();
+            s.sort_by_key(|x| x.0);
+            s
+        };
+        assert_eq!(shape(&streamed), shape(&kept));
     }
 
     #[test]

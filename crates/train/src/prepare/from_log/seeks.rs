@@ -88,8 +88,12 @@ pub(super) struct Seeker<'c> {
     order: u64,
     /// At most this many seeks kept, a uniform sample of those closed (reservoir sampling); `None`: all.
     sample: Option<(usize, rand_chacha::ChaCha8Rng)>,
+    /// Instead of keeping them: each seek handed on as it closes ([`Seeker::streaming`]).
+    sink: Option<SeekSink<'c>>,
     closed: u64,
 }
+
+type SeekSink<'c> = Box<dyn FnMut(Seek) -> Result<()> + 'c>;
 
 impl<'c> Seeker<'c> {
     /// `outcomes` in time order (as an export writes them).
@@ -108,8 +112,16 @@ impl<'c> Seeker<'c> {
             done: Vec::new(),
             order: 0,
             sample: None,
+            sink: None,
             closed: 0,
         }
+    }
+
+    /// Hands every seek to `each` as it closes (in the order seeks close) instead of keeping it, so memory
+    /// holds only the open seeks and the join's window whatever the log's length.
+    pub fn streaming(mut self, each: impl FnMut(Seek) -> Result<()> + 'c) -> Self {
+        self.sink = Some(Box::new(each));
+        self
     }
 
     /// Keeps a uniform sample of at most `n` seeks (seeded), so memory stays bounded by `n` and the number
@@ -251,8 +263,7 @@ impl<'c> Seeker<'c> {
         if current.steps.len() > before && self.keep_decisions {
             current.decisions.push(compact(d));
         }
-        self.close(open);
-        Ok(())
+        self.close(open)
     }
 
     /// A waiting decision `d` once the vehicle's next decision (or the end of the log) is known: the next
@@ -275,8 +286,7 @@ impl<'c> Seeker<'c> {
             if next.is_some() {
                 self.counts.not_followed += 1;
             }
-            self.close(open);
-            return Ok(());
+            return self.close(open);
         }
         let n = next.expect("followed");
         let (nc, nt) = state_of(city, n)?;
@@ -296,11 +306,14 @@ impl<'c> Seeker<'c> {
         Ok(())
     }
 
-    fn close(&mut self, open: &mut Open) {
+    fn close(&mut self, open: &mut Open) -> Result<()> {
         let Some(s) = open.seek.take().filter(|s| !s.steps.is_empty()) else {
-            return;
+            return Ok(());
         };
         self.closed += 1;
+        if let Some(each) = &mut self.sink {
+            return each(s);
+        }
         match &mut self.sample {
             Some((n, _)) if self.done.len() < *n => self.done.push(s),
             Some((_, rng)) => {
@@ -312,6 +325,7 @@ impl<'c> Seeker<'c> {
             }
             None => self.done.push(s),
         }
+        Ok(())
     }
 
     /// The seeks (or the sample kept), vehicle by vehicle in the order of their names and each vehicle's in
@@ -328,7 +342,7 @@ impl<'c> Seeker<'c> {
             if let Some(p) = o.pending.take() {
                 self.resolve(&mut o, p, None)?;
             }
-            self.close(&mut o);
+            self.close(&mut o)?;
         }
         let mut rank: Vec<usize> = (0..self.names.len()).collect();
         rank.sort_by(|&a, &b| self.names[a].cmp(&self.names[b]));

@@ -4,12 +4,14 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 
+use super::estimators::Streamed;
 use super::estimators::ESTIMATORS;
 use super::{
     evaluate, Budget, CheckpointProbs, Deterministic, EndModel, Episode, EpisodeLog, Exploring,
     Probabilities, Replayed, Step, UniformAllowed,
 };
 use crate::dataset::{Dataset, Split};
+use crate::prepare::from_log::LoggedSeek;
 use crate::sim::data_env::EvalPolicy;
 use crate::sim::eval_set::EvalSet;
 use crate::sim::metrics::MetricSpread;
@@ -150,64 +152,119 @@ fn candidate<'a>(ds: &'a Dataset, name: &str) -> Result<Box<dyn Probabilities + 
     })
 }
 
-/// `ope --log`: the candidates estimated from a served fleet's export, whose served distributions are the
-/// behaviour. There is no truth to check against; the candidates' features are rebuilt from the data set's
-/// profile, which is what the server served from only where no live traffic was ingested.
-fn run_on_export(args: &OpeArgs, ds: &Dataset, log: &std::path::Path) -> Result<()> {
-    let (seeks, counts) = crate::prepare::from_log::logged_seeks_of(
-        &ds.city,
-        (log, args.outcomes.as_deref()),
-        args.sample_seeks,
-    )?;
-    let mut episodes = Vec::new();
-    let mut served = Vec::new();
-    for (k, seek) in seeks.iter().enumerate() {
-        let mut steps = Vec::new();
-        for d in &seek.decisions {
-            let probs = d.probs.with_context(|| {
-                format!("a decision of seek {k} carries no served distribution (an export without probs)")
-            })?;
-            served.extend(probs);
-            steps.push(Step {
-                cell: ds.city.cell_of_id(d.cell),
-                t: TimeSlot {
-                    slot: d.slot,
-                    day: d.day,
-                },
-                action: Action::ALL[d.action as usize],
-            });
-        }
-        episodes.push(Episode {
-            steps,
-            seek_minutes: seek.step_minutes,
+/// A logged seek as the estimators read it, and the distributions served at its decisions.
+fn episode_of(
+    city: &cac_core::city::City,
+    k: u64,
+    seek: &LoggedSeek,
+) -> Result<(Episode, Vec<f32>)> {
+    let mut steps = Vec::with_capacity(seek.decisions.len());
+    let mut served = Vec::with_capacity(seek.decisions.len() * cac_core::action::NUM_ACTIONS);
+    for d in &seek.decisions {
+        let probs = d.probs.with_context(|| {
+            format!(
+                "a decision of seek {k} carries no served distribution (an export without probs)"
+            )
+        })?;
+        served.extend(probs);
+        steps.push(Step {
+            cell: city.cell_of_id(d.cell),
+            t: TimeSlot {
+                slot: d.slot,
+                day: d.day,
+            },
+            action: Action::ALL[d.action as usize],
         });
     }
-    anyhow::ensure!(!episodes.is_empty(), "the log has no seeks ({counts:?})");
-    let log_mean = episodes.iter().map(|e| e.seek_minutes).sum::<f64>() / episodes.len() as f64;
+    let episode = Episode {
+        steps,
+        seek_minutes: seek.step_minutes,
+    };
+    Ok((episode, served))
+}
+
+/// Seeks per chunk of a streamed estimate: one batch of forward passes and model rollouts.
+const CHUNK_SEEKS: usize = 4096;
+
+type Streams<'a> = Vec<(String, Box<dyn Probabilities + 'a>, Streamed)>;
+
+/// `ope --log`: the candidates estimated from a served fleet's export, whose served distributions are the
+/// behaviour. There is no truth to check against; the candidates' features are rebuilt from the data set's
+/// profile, which is what the server served from only where no live traffic was ingested. The export is read
+/// twice as it streams (the end model, then every candidate's estimates a chunk of seeks at a time), so its
+/// length does not bound memory; `--sample-seeks` estimates from a sample held in memory instead.
+fn run_on_export(args: &OpeArgs, ds: &Dataset, log: &std::path::Path) -> Result<()> {
+    use crate::prepare::from_log::{each_logged_seek, logged_seeks_of};
+    let city = &ds.city;
+    let paths = (log, args.outcomes.as_deref());
+    let sample = args
+        .sample_seeks
+        .map(|n| logged_seeks_of(city, paths, Some(n)))
+        .transpose()?;
+    let each = |f: &mut dyn FnMut(LoggedSeek) -> Result<()>| match &sample {
+        Some((seeks, counts)) => {
+            seeks.iter().try_for_each(|s| f(s.clone()))?;
+            Ok(counts.clone())
+        }
+        None => each_logged_seek(city, paths, &mut *f),
+    };
     let hazard =
         crate::sim::chance::PickupChance::of(ds, crate::sim::chance::PickupModel::Hazard, 1.0);
     // (Not calibrated: a served log has the behaviour's distributions only where it decided.)
-    let model = EndModel::fit(&ds.city, &episodes, Some(hazard));
-    let mut rows = Vec::new();
-    for name in &args.candidate {
-        let mut c = candidate(ds, name)?;
-        let e = evaluate(
-            &ds.city,
-            &episodes,
-            &mut Replayed(served.clone()),
-            c.as_mut(),
-            &model,
-            Budget {
-                rollouts: args.rollouts,
-                bootstrap: args.bootstrap,
-                seed: 0,
-            },
-        );
-        rows.push(serde_json::json!({ "log_seed": 0, "name": name, "estimates": e }));
-    }
+    let mut model = EndModel::new(Some(hazard));
+    let (mut total, mut seeks) = (0.0, 0u64);
+    let counts = each(&mut |seek| {
+        let (e, _) = episode_of(city, seeks, &seek)?;
+        model.add(city, &e);
+        total += e.seek_minutes;
+        seeks += 1;
+        Ok(())
+    })?;
+    anyhow::ensure!(seeks > 0, "the log has no seeks ({counts:?})");
+    let budget = Budget {
+        rollouts: args.rollouts,
+        bootstrap: args.bootstrap,
+        seed: 0,
+    };
+    let mut streams: Streams<'_> = args
+        .candidate
+        .iter()
+        .map(|name| Ok((name.clone(), candidate(ds, name)?, Streamed::new(budget))))
+        .collect::<Result<_>>()?;
+    let flush = |chunk: &mut Vec<Episode>, served: &mut Vec<f32>, streams: &mut Streams<'_>| {
+        for (_, c, s) in streams.iter_mut() {
+            s.add(
+                city,
+                chunk,
+                &mut Replayed(served.clone()),
+                c.as_mut(),
+                &model,
+            );
+        }
+        chunk.clear();
+        served.clear();
+    };
+    let (mut chunk, mut served, mut k) = (Vec::new(), Vec::new(), 0u64);
+    each(&mut |seek| {
+        let (e, p) = episode_of(city, k, &seek)?;
+        k += 1;
+        chunk.push(e);
+        served.extend(p);
+        if chunk.len() == CHUNK_SEEKS {
+            flush(&mut chunk, &mut served, &mut streams);
+        }
+        Ok(())
+    })?;
+    flush(&mut chunk, &mut served, &mut streams);
+    let mut rows: Vec<serde_json::Value> = streams
+        .into_iter()
+        .map(|(name, _, s)| {
+            serde_json::json!({ "log_seed": 0, "name": name, "estimates": s.finish(name.clone()) })
+        })
+        .collect();
     rows.push(
         serde_json::json!({ "log_seed": 0, "name": "behaviour (the log's own mean)",
-        "seek_minutes": log_mean, "seeks": episodes.len() }),
+        "seek_minutes": total / seeks as f64, "seeks": seeks }),
     );
     write_report(
         &args.out,
