@@ -387,20 +387,16 @@ mod tests {
         p
     }
 
-    #[test]
-    fn the_behaviour_estimated_on_its_own_log_is_its_mean_and_weights_move_the_estimate() {
-        let city = tiny_city();
-        let here = Cell { row: 0, col: 0 };
-        let t = TimeSlot { slot: 100, day: 0 };
-        let step = |a| Step {
-            cell: here,
-            t,
-            action: a,
+    /// `n` seeks in one cell: `i % cycle` STAYs, then a PICKUP that ends the seek.
+    fn stays_then_pickup(n: usize, cycle: usize) -> Vec<Episode> {
+        let step = |action| Step {
+            cell: Cell { row: 0, col: 0 },
+            t: TimeSlot { slot: 100, day: 0 },
+            action,
         };
-        // PICKUP ends a seek at once; STAY never does: seeks of STAYs then a PICKUP.
-        let episodes: Vec<Episode> = (0..40)
+        (0..n)
             .map(|i| {
-                let stays = i % 4;
+                let stays = i % cycle;
                 let mut steps = vec![step(Action::Stay); stays];
                 steps.push(step(Action::Pickup));
                 Episode {
@@ -408,7 +404,14 @@ mod tests {
                     seek_minutes: SLOT_MINUTES * stays as f64,
                 }
             })
-            .collect();
+            .collect()
+    }
+
+    #[test]
+    fn the_behaviour_estimated_on_its_own_log_is_its_mean_and_weights_move_the_estimate() {
+        let city = tiny_city();
+        // PICKUP ends a seek at once; STAY never does: seeks of STAYs then a PICKUP.
+        let episodes = stays_then_pickup(40, 4);
         let mean = episodes.iter().map(|e| e.seek_minutes).sum::<f64>() / 40.0;
         for e in &episodes {
             assert!((e.costs().iter().sum::<f64>() - e.seek_minutes).abs() < 1e-9);
@@ -501,24 +504,7 @@ mod tests {
     #[test]
     fn a_log_streamed_in_chunks_estimates_what_the_whole_log_does() {
         let city = tiny_city();
-        let here = Cell { row: 0, col: 0 };
-        let t = TimeSlot { slot: 100, day: 0 };
-        let step = |a| Step {
-            cell: here,
-            t,
-            action: a,
-        };
-        let episodes: Vec<Episode> = (0..90)
-            .map(|i| {
-                let stays = i % 5;
-                let mut steps = vec![step(Action::Stay); stays];
-                steps.push(step(Action::Pickup));
-                Episode {
-                    steps,
-                    seek_minutes: SLOT_MINUTES * stays as f64,
-                }
-            })
-            .collect();
+        let episodes = stays_then_pickup(90, 5);
         let model = EndModel::fit(&city, &episodes, None);
         let budget = Budget {
             rollouts: 2000,

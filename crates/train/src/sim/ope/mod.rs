@@ -163,11 +163,16 @@ impl EvalPolicy for Exploring<'_> {
         states: &[(Cell, TimeSlot)],
         rng: &mut ChaCha8Rng,
     ) -> Vec<Action> {
-        self.probs(states)
-            .chunks(NUM_ACTIONS)
-            .map(|p| Action::ALL[sample_index(p, rng.random::<f32>())])
-            .collect()
+        draw(&self.probs(states), rng)
     }
+}
+
+/// One move drawn from each row of probabilities: how a stochastic [`Probabilities`] drives.
+fn draw(probs: &[f32], rng: &mut ChaCha8Rng) -> Vec<Action> {
+    probs
+        .chunks(NUM_ACTIONS)
+        .map(|p| Action::ALL[sample_index(p, rng.random::<f32>())])
+        .collect()
 }
 
 /// Every move the cell allows alike: a candidate far from any learner, so that estimates can be checked
@@ -201,10 +206,7 @@ impl EvalPolicy for UniformAllowed<'_> {
         states: &[(Cell, TimeSlot)],
         rng: &mut ChaCha8Rng,
     ) -> Vec<Action> {
-        self.probs(states)
-            .chunks(NUM_ACTIONS)
-            .map(|p| Action::ALL[sample_index(p, rng.random::<f32>())])
-            .collect()
+        draw(&self.probs(states), rng)
     }
 }
 
