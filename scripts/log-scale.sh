@@ -7,6 +7,7 @@
 #   CAC_LOG_SCALE_DECISIONS=N      decisions to log (default 10000000)
 #   CAC_LOG_SCALE_DB=URL           the store (default sqlite://DIR/log.sqlite; a postgres:// URL works too)
 #   CAC_LOG_SCALE_OPE=0            skip the off-policy estimate (20,000 of the log's seeks, models/default)
+#   CAC_LOG_SCALE_OPE_SEEKS=all    estimate every seek, the export streamed (default: a sample of 20000)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
@@ -55,8 +56,11 @@ measure prepare-jsonl "$N" target/release/cac-train prepare --decisions "$OUT/js
   --outcomes "$OUT/jsonl/outcomes.jsonl" --base "$OUT/data" --out "$OUT/from-jsonl"
 tail -1 "$OUT/prepare-parquet.out"
 if [ "${CAC_LOG_SCALE_OPE:-1}" != 0 ]; then
-  # The estimators hold every kept step's features: a seeded sample of the log's seeks bounds them.
+  # A seeded sample of the log's seeks held in memory, or (all) every seek with the export streamed twice.
+  SEEKS=${CAC_LOG_SCALE_OPE_SEEKS:-20000}
+  SAMPLE=(--sample-seeks "$SEEKS")
+  [ "$SEEKS" = all ] && SAMPLE=()
   measure ope-parquet "$N" target/release/cac-train ope --data "$OUT/data" --log "$OUT/parquet/decisions" \
-    --outcomes "$OUT/parquet/outcomes" --sample-seeks 20000 --candidate models/default --rollouts 1 \
+    --outcomes "$OUT/parquet/outcomes" "${SAMPLE[@]}" --candidate models/default --rollouts 1 \
     --bootstrap 20 --out "$OUT/ope"
 fi
