@@ -24,7 +24,6 @@ use cac_core::tables::{state_index, TIMES_PER_WEEK};
 const TIMEOUT_MINUTES: f32 = MAX_STEPS as f32 * SLOT_MINUTES as f32;
 
 /// The solved plan: the best action and its expected minutes to a passenger, per state.
-#[derive(Clone)]
 pub struct Planner {
     city: City,
     action: Vec<u8>,
@@ -103,6 +102,21 @@ impl Planner {
 }
 
 impl EvalPolicy for Planner {
+    fn name(&self) -> String {
+        "planner".into()
+    }
+    fn act(
+        &mut self,
+        e: &[usize],
+        states: &[(Cell, TimeSlot)],
+        rng: &mut ChaCha8Rng,
+    ) -> Vec<Action> {
+        (&*self).act(e, states, rng)
+    }
+}
+
+/// A solved plan shared by several users (a plan only reads itself to act).
+impl EvalPolicy for &Planner {
     fn name(&self) -> String {
         "planner".into()
     }

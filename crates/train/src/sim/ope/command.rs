@@ -110,46 +110,60 @@ fn pooled_seek(runs: &[crate::sim::metrics::Metrics]) -> f64 {
         / n.max(1) as f64
 }
 
-/// A reference candidate by name (`heuristic`, `planner`, `uniform`), both as it drives and as the
-/// probabilities the estimators read; `None` for a checkpoint's path.
-fn reference<'a>(
+/// The reference candidates by name (`heuristic`, `planner`, `uniform`), each both as it drives and as the
+/// probabilities the estimators read; the planner is solved once, however often it is asked for.
+struct References<'a> {
     ds: &'a Dataset,
-    name: &str,
-) -> Option<(Box<dyn EvalPolicy + 'a>, Box<dyn Probabilities + 'a>)> {
-    let heuristic = || Heuristic {
-        city: &ds.city,
-        profile: ds.profile(),
-    };
-    let planner = || {
-        let chance = crate::sim::chance::PickupChance::of(
-            ds,
-            crate::sim::chance::PickupModel::Profile,
-            crate::sim::chance::DEFAULT_DEMAND_SCALE,
-        );
-        crate::sim::planner::Planner::solve(&ds.city, &chance, true)
-    };
-    match name {
-        "heuristic" => Some((Box::new(heuristic()), Box::new(Deterministic(heuristic())))),
-        "planner" => {
-            let p = planner();
-            Some((Box::new(p.clone()), Box::new(Deterministic(p))))
-        }
-        "uniform" => Some((
-            Box::new(UniformAllowed(&ds.city)),
-            Box::new(UniformAllowed(&ds.city)),
-        )),
-        _ => None,
-    }
+    planner: std::cell::OnceCell<crate::sim::planner::Planner>,
 }
 
-/// A candidate's probabilities by name: a reference, or a checkpoint's path.
-fn candidate<'a>(ds: &'a Dataset, name: &str) -> Result<Box<dyn Probabilities + 'a>> {
-    Ok(match reference(ds, name) {
-        Some((_, probs)) => probs,
-        None => Box::new(CheckpointProbs {
-            policy: load(ds, name)?,
-        }),
-    })
+type Reference<'a> = (Box<dyn EvalPolicy + 'a>, Box<dyn Probabilities + 'a>);
+
+impl<'a> References<'a> {
+    fn new(ds: &'a Dataset) -> References<'a> {
+        References {
+            ds,
+            planner: std::cell::OnceCell::new(),
+        }
+    }
+
+    /// `None` for a checkpoint's path.
+    fn get(&'a self, name: &str) -> Option<Reference<'a>> {
+        let ds = self.ds;
+        let heuristic = || Heuristic {
+            city: &ds.city,
+            profile: ds.profile(),
+        };
+        match name {
+            "heuristic" => Some((Box::new(heuristic()), Box::new(Deterministic(heuristic())))),
+            "planner" => {
+                let plan = self.planner.get_or_init(|| {
+                    let chance = crate::sim::chance::PickupChance::of(
+                        ds,
+                        crate::sim::chance::PickupModel::Profile,
+                        crate::sim::chance::DEFAULT_DEMAND_SCALE,
+                    );
+                    crate::sim::planner::Planner::solve(&ds.city, &chance, true)
+                });
+                Some((Box::new(plan), Box::new(Deterministic(plan))))
+            }
+            "uniform" => Some((
+                Box::new(UniformAllowed(&ds.city)),
+                Box::new(UniformAllowed(&ds.city)),
+            )),
+            _ => None,
+        }
+    }
+
+    /// A candidate's probabilities by name: a reference, or a checkpoint's path.
+    fn candidate(&'a self, name: &str) -> Result<Box<dyn Probabilities + 'a>> {
+        Ok(match self.get(name) {
+            Some((_, probs)) => probs,
+            None => Box::new(CheckpointProbs {
+                policy: load(self.ds, name)?,
+            }),
+        })
+    }
 }
 
 /// A logged seek as the estimators read it, and the distributions served at its decisions.
@@ -196,6 +210,7 @@ type Streams<'a> = Vec<(String, Box<dyn Probabilities + 'a>, Streamed)>;
 fn run_on_export(args: &OpeArgs, ds: &Dataset, log: &std::path::Path) -> Result<()> {
     use crate::prepare::from_log::{each_logged_seek, logged_seeks_of};
     let city = &ds.city;
+    let references = References::new(ds);
     let paths = (log, args.outcomes.as_deref());
     let sample = args
         .sample_seeks
@@ -229,7 +244,10 @@ fn run_on_export(args: &OpeArgs, ds: &Dataset, log: &std::path::Path) -> Result<
     let mut streams: Streams<'_> = args
         .candidate
         .iter()
-        .map(|name| Ok((name.clone(), candidate(ds, name)?, Streamed::new(budget))))
+        .map(|name| {
+            let c = references.candidate(name)?;
+            Ok((name.clone(), c, Streamed::new(budget)))
+        })
         .collect::<Result<_>>()?;
     let flush = |chunk: &mut Vec<Episode>, served: &mut Vec<f32>, streams: &mut Streams<'_>| {
         for (_, c, s) in streams.iter_mut() {
@@ -296,7 +314,8 @@ pub fn run(args: OpeArgs) -> Result<()> {
     let split: Split = args.split.split();
     let starts = EvalSet::new(&ds, split, usize::MAX, 0).starts;
     anyhow::ensure!(!starts.is_empty(), "the data set has no start states");
-    let candidate = |name: &str| candidate(&ds, name);
+    let references = References::new(&ds);
+    let candidate = |name: &str| references.candidate(name);
     let mut rows = Vec::new();
     // Drives the world with `name` on `seeds`: its per-seek mean, the spread over seeds, and the seeks.
     let behaviour_name = args
@@ -319,7 +338,7 @@ pub fn run(args: OpeArgs) -> Result<()> {
     let drive = |name: &str, seeds: &[u64]| -> Result<(f64, f64, usize)> {
         let mut policy: Box<dyn EvalPolicy + '_> = if name == behaviour_name {
             Box::new(behaviour()?)
-        } else if let Some((driving, _)) = reference(&ds, name) {
+        } else if let Some((driving, _)) = references.get(name) {
             driving
         } else {
             Box::new(load(&ds, name)?)

@@ -50,12 +50,12 @@ pub(super) const ESTIMATORS: [&str; 7] = ["IS", "WIS", "PDIS", "WPDIS", "DM", "D
 struct Sums {
     n: f64,
     is: f64,
-    w: f64,
     dm: f64,
     pdis: f64,
     dr: f64,
     /// Per decision `t`: `rho_t` of the seeks still going (`m`), the final weights of those that ended at
-    /// `t` (`tail`), `rho_t c_t` (`a`), `rho_t (c_t - Q_t)` (`d`) and `rho_{t-1} V_t` (`e`).
+    /// `t` (`tail`, summing to WIS's denominator), `rho_t c_t` (`a`), `rho_t (c_t - Q_t)` (`d`) and
+    /// `rho_{t-1} V_t` (`e`).
     m: Vec<f64>,
     tail: Vec<f64>,
     a: Vec<f64>,
@@ -83,7 +83,6 @@ impl Sums {
         let last = *x.rho.last().unwrap_or(&1.0);
         self.n += k;
         self.is += k * last * x.cost.iter().sum::<f64>();
-        self.w += k * last;
         self.dm += k * x.v.first().copied().unwrap_or(0.0);
         let mut prev = 1.0;
         for t in 0..len {
@@ -114,7 +113,7 @@ impl Sums {
         }
         [
             self.is / n,
-            self.is / self.w.max(1e-300),
+            self.is / self.tail.iter().sum::<f64>().max(1e-300),
             self.pdis / n,
             wpdis / n,
             self.dm / n,
